@@ -1,0 +1,263 @@
+"""``MPEVecEnv``: a scenario on batched tensors, stepping ``E`` worlds per call."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+
+from mira_marl.envs.core import (
+    DEFAULT_ACCEL,
+    NUM_MOVE_ACTIONS,
+    MPEPhysics,
+    continuous_to_direction,
+    discrete_directions,
+)
+from mira_marl.envs.scenarios.base import Scenario
+from mira_marl.envs.scripted import ScriptContext, ScriptedPolicy, resolve_scripted_policy
+from mira_marl.envs.vec_env import VecEnv, VecStep
+
+
+class MPEVecEnv(VecEnv):
+    """``num_envs`` copies of ``scenario`` stepped together.
+
+    Args:
+        scenario: the task (see ``mira_marl.envs.SCENARIOS``).
+        num_envs: ``E``, the number of independent envs.
+        seed: seeds the env's own ``torch.Generator`` (resets and scripted agents).
+        device, dtype: where state lives and its precision (float32 or float64).
+        continuous_actions: Box(0, 1, (5,)) actions if true (mpe2's continuous mode),
+            Discrete(5) if false.
+        max_cycles: episode length; an episode is truncated after this many steps.
+        scripted: agent name -> scripted policy name (``random``, ``still``, ``flee``,
+            or a registered one) or callable. Agents not listed learn. ``None`` takes
+            the scenario's default (predator_prey: the prey acts at random).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        num_envs: int,
+        *,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        continuous_actions: bool = True,
+        max_cycles: int = 25,
+        scripted: Mapping[str, str | ScriptedPolicy] | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1:
+            raise ValueError(f"option 'max_cycles' must be an integer >= 1, got {max_cycles!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+        self.scenario = scenario
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.continuous_actions = bool(continuous_actions)
+        self.max_cycles = max_cycles
+        self.action_dim = NUM_MOVE_ACTIONS
+        self.possible_agents = scenario.agent_names
+        n = scenario.num_agents
+
+        scripted = scenario.default_scripted() if scripted is None else dict(scripted)
+        unknown = sorted(set(scripted) - set(self.possible_agents))
+        if unknown:
+            raise ValueError(
+                f"option 'scripted' names unknown agents {unknown}; agents are {self.possible_agents}"
+            )
+        self.agents = [a for a in self.possible_agents if a not in scripted]
+        if not self.agents:
+            raise ValueError("option 'scripted' leaves no learning agent; at least one must learn")
+        # Group scripted agents by policy so each policy runs once per step over its agents.
+        groups: dict[int, tuple[ScriptedPolicy, list[int]]] = {}
+        for name, spec in scripted.items():
+            policy = resolve_scripted_policy(name, spec)
+            groups.setdefault(id(policy), (policy, []))[1].append(self.possible_agents.index(name))
+        self.scripted = {name: scripted[name] for name in self.possible_agents if name in scripted}
+        self._script_groups = [
+            (policy, torch.tensor(idx, device=self.device)) for policy, idx in groups.values()
+        ]
+        self.learn_index = torch.tensor(
+            [self.possible_agents.index(a) for a in self.agents], device=self.device
+        )
+        self._all_learn = len(self.agents) == n
+
+        self.physics = MPEPhysics(scenario.entities, device=self.device, dtype=dtype)
+        agent_specs = scenario.entities[:n]
+        self.accel = torch.tensor(
+            [s.accel if s.accel is not None else DEFAULT_ACCEL for s in agent_specs],
+            device=self.device,
+            dtype=dtype,
+        )[:, None]  # [n, 1]
+        self.teams = torch.tensor(scenario.teams, device=self.device)
+        self._directions = discrete_directions(self.device, dtype)
+        self._landmark_pad = scenario.num_landmarks
+
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+
+        # Observation widths of every agent, from one probe world.
+        probe = scenario.observations(
+            torch.zeros((1, len(scenario.entities), 2), device=self.device, dtype=dtype),
+            torch.zeros((1, len(scenario.entities), 2), device=self.device, dtype=dtype),
+        )
+        widths = [g.shape[-1] for g in probe for _ in range(g.shape[1])]
+        self.all_obs_dims = tuple(widths)
+        self.obs_dims = tuple(widths[self.possible_agents.index(a)] for a in self.agents)
+        self.state_dim = sum(widths)
+        self._all_obs_dim = max(widths)
+        inf = np.float32(np.inf)
+        self.observation_spaces = {
+            a: spaces.Box(-inf, inf, shape=(d,), dtype=np.float32)
+            for a, d in zip(self.agents, self.obs_dims, strict=True)
+        }
+        if self.continuous_actions:
+            self.action_spaces = {
+                a: spaces.Box(0.0, 1.0, shape=(NUM_MOVE_ACTIONS,), dtype=np.float32)
+                for a in self.agents
+            }
+        else:
+            self.action_spaces = {a: spaces.Discrete(NUM_MOVE_ACTIONS) for a in self.agents}
+        self.state_space = spaces.Box(-inf, inf, shape=(self.state_dim,), dtype=np.float32)
+
+        e, k = num_envs, len(scenario.entities)
+        self.pos = torch.zeros((e, k, 2), device=self.device, dtype=dtype)
+        self.vel = torch.zeros_like(self.pos)
+        self.t = torch.zeros(e, dtype=torch.long, device=self.device)
+        # Camera range at each env's reset, for rendering as mpe2 does.
+        self.cam_range0 = torch.ones(e, device=self.device, dtype=dtype)
+        self._final_pos, self._final_cam = self.pos, self.cam_range0
+        self._obs, self._state = self._observe()
+
+    # ------------------------------------------------------------------ state
+    def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        groups = self.scenario.observations(self.pos, self.vel)
+        e = self.num_envs
+        state = torch.cat([g.reshape(e, -1) for g in groups], dim=1)  # [E, S]
+        width = self._all_obs_dim
+        padded = [g if g.shape[-1] == width else F.pad(g, (0, width - g.shape[-1])) for g in groups]
+        obs = padded[0] if len(padded) == 1 else torch.cat(padded, dim=1)  # [E, n, D_all]
+        if not self._all_learn:
+            obs = obs[:, self.learn_index, : self.obs_dim]
+        return obs, state
+
+    def _fresh_positions(self) -> torch.Tensor:
+        return self.scenario.reset_positions(self.num_envs, self.generator, self.device, self.dtype)
+
+    def reset(self, seed: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+        self.pos = self._fresh_positions()
+        self.vel = torch.zeros_like(self.pos)
+        self.t = torch.zeros_like(self.t)
+        self.cam_range0 = self.pos.abs().amax(dim=(1, 2))
+        self._final_pos, self._final_cam = self.pos, self.cam_range0
+        self._obs, self._state = self._observe()
+        return self._obs, self._state
+
+    def set_world(
+        self, pos: torch.Tensor, vel: torch.Tensor, steps: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Place every env in a given state (``pos, vel [E, K, 2]``), e.g. copied from mpe2."""
+        want = tuple(self.pos.shape)
+        for name, value in (("pos", pos), ("vel", vel)):
+            if tuple(value.shape) != want:
+                raise ValueError(f"{name} must have shape {list(want)}, got {list(value.shape)}")
+        self.pos = torch.as_tensor(pos, device=self.device, dtype=self.dtype).clone()
+        self.vel = torch.as_tensor(vel, device=self.device, dtype=self.dtype).clone()
+        self.t = (
+            torch.zeros_like(self.t) if steps is None else torch.as_tensor(steps).to(self.t).clone()
+        )
+        self.cam_range0 = self.pos.abs().amax(dim=(1, 2))
+        self._final_pos, self._final_cam = self.pos, self.cam_range0
+        self._obs, self._state = self._observe()
+        return self._obs, self._state
+
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "pos": self.pos.clone(),
+            "vel": self.vel.clone(),
+            "t": self.t.clone(),
+            "cam_range0": self.cam_range0.clone(),
+            "generator": self.generator.get_state(),
+        }
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        self.set_world(state["pos"], state["vel"], state["t"])
+        self.cam_range0 = state["cam_range0"].to(self.cam_range0).clone()
+        self.generator.set_state(state["generator"])
+
+    # ------------------------------------------------------------------- step
+    def _directions_of(self, actions: torch.Tensor) -> torch.Tensor:
+        """Unit-accel control ``[E, k, 2]`` from actions in this env's action format."""
+        if self.continuous_actions:
+            return continuous_to_direction(actions)
+        return self._directions[actions]
+
+    def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
+        a = self.stack_actions(actions)
+        control = self._directions_of(a)  # [E, N, 2]
+        if not self._all_learn:
+            full = control.new_zeros((self.num_envs, len(self.possible_agents), 2))
+            full[:, self.learn_index] = control
+            for policy, idx in self._script_groups:
+                ctx = ScriptContext(
+                    idx, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
+                )
+                full[:, idx] = self._directions_of(policy(ctx))
+            control = full
+        force = control * self.accel  # [E, n, 2]
+        if self._landmark_pad:
+            force = F.pad(force, (0, 0, 0, self._landmark_pad))  # landmarks get no control
+        self.pos, self.vel = self.physics.step(self.pos, self.vel, force)
+        reward = self.scenario.rewards(self.pos, self.vel)
+        if not self._all_learn:
+            reward = reward[:, self.learn_index]
+        self.t = self.t + 1
+        truncated = self.t >= self.max_cycles
+        terminated = torch.zeros_like(truncated)
+        final_obs, final_state = self._observe()
+        obs, state = final_obs, final_state
+        # Kept (by reference, no copy) so the state a step reached can be drawn after a reset.
+        self._final_pos, self._final_cam = self.pos, self.cam_range0
+        if bool(truncated.any()):
+            done = truncated[:, None, None]
+            self.pos = torch.where(done, self._fresh_positions(), self.pos)
+            self.vel = torch.where(done, torch.zeros_like(self.vel), self.vel)
+            self.t = torch.where(truncated, torch.zeros_like(self.t), self.t)
+            self.cam_range0 = torch.where(truncated, self.pos.abs().amax(dim=(1, 2)), self.cam_range0)
+            obs, state = self._observe()
+        self._obs, self._state = obs, state
+        return VecStep(obs, state, reward, terminated, truncated, final_obs, final_state)
+
+    # ------------------------------------------------------------- rendering
+    def render(self, index: int = 0, final: bool = False) -> np.ndarray:
+        """RGB frame of env ``index``; ``final=True`` draws the state the last step reached
+        (before an automatic reset) instead of the current one."""
+        from mira_marl.envs.render import render_world
+
+        if not 0 <= index < self.num_envs:
+            raise IndexError(f"env index must be in [0, {self.num_envs - 1}], got {index}")
+        pos, cam = (self._final_pos, self._final_cam) if final else (self.pos, self.cam_range0)
+        ents = self.scenario.entities
+        return render_world(
+            pos[index].detach().cpu().double().numpy(),
+            sizes=[e.size for e in ents],
+            colors=[e.color for e in ents],
+            original_cam_range=float(cam[index]),
+        )
+
+    def __repr__(self) -> str:
+        kind = "continuous" if self.continuous_actions else "discrete"
+        return (
+            f"MPEVecEnv({self.scenario.name}, num_envs={self.num_envs}, agents={self.agents}, "
+            f"scripted={ {k: getattr(v, '__name__', v) for k, v in self.scripted.items()} }, "
+            f"{kind}, dtype={self.dtype}, device={self.device})"
+        )

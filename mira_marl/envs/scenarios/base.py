@@ -1,0 +1,84 @@
+"""Scenario interface: reset / observation / reward over batched entity state."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import torch
+
+from mira_marl.envs.core import EntitySpec
+
+
+class Scenario(ABC):
+    """A particle-world task over ``E`` envs.
+
+    Subclasses fill ``entities`` (agents first, then landmarks, in mpe2's order) and
+    implement ``reset_positions``, ``observations`` and ``rewards``. State is
+    ``pos, vel`` of shape ``[E, K, 2]``.
+    """
+
+    #: Registry name, e.g. ``"predator_prey"``.
+    name: ClassVar[str]
+    #: The mpe2 module this scenario reproduces, e.g. ``"simple_tag_v3"``.
+    mpe2_name: ClassVar[str]
+    #: Options accepted by ``__init__`` with their defaults (used for validation and docs).
+    option_defaults: ClassVar[Mapping[str, Any]]
+
+    entities: list[EntitySpec]
+    #: Team id of every agent; the ``flee`` policy runs from the nearest agent of another team.
+    teams: list[int]
+
+    @property
+    def agent_names(self) -> list[str]:
+        return [e.name for e in self.entities if e.is_agent]
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agent_names)
+
+    @property
+    def num_landmarks(self) -> int:
+        return len(self.entities) - self.num_agents
+
+    def default_scripted(self) -> dict[str, str]:
+        """Agents driven by a scripted policy unless the user says otherwise."""
+        return {}
+
+    @abstractmethod
+    def reset_positions(
+        self, num_envs: int, generator: torch.Generator, device: torch.device, dtype: torch.dtype
+    ) -> torch.Tensor:
+        """Initial positions ``[num_envs, K, 2]``; velocities start at zero."""
+
+    @abstractmethod
+    def observations(self, pos: torch.Tensor, vel: torch.Tensor) -> list[torch.Tensor]:
+        """Observations of all agents as consecutive groups of equal width.
+
+        Returns a list of ``[E, n_g, D_g]`` tensors whose agent counts sum to
+        ``num_agents``, in agent order.
+        """
+
+    @abstractmethod
+    def rewards(self, pos: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
+        """Reward of every agent after a step, ``[E, num_agents]``."""
+
+    def mpe2_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments that build the equivalent mpe2 environment."""
+        return {}
+
+
+def others_index(n: int, device: torch.device) -> torch.Tensor:
+    """``[n, n-1]`` indices of every agent other than ``i``, in increasing order."""
+    idx = torch.arange(n, device=device)
+    full = idx.expand(n, n)
+    keep = full != idx[:, None]
+    return full[keep].reshape(n, n - 1)
+
+
+def check_count(name: str, value: Any, minimum: int = 1) -> int:
+    """Validate an integer count option."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"option {name!r} must be an integer >= {minimum}, got {value!r}")
+    return value

@@ -1,0 +1,172 @@
+"""The vectorized multi-agent interface every algorithm trains on.
+
+A ``VecEnv`` holds ``E`` independent copies of a task and exposes only the *learning*
+agents; scripted agents act inside it. Observations of agents with different widths
+are zero-padded to the widest one so that agents can be a batch dimension of one
+stacked network. Finished envs reset automatically and independently.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import warnings
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+
+@dataclass
+class VecStep:
+    """What one ``VecEnv.step`` returns. ``N`` is the number of learning agents."""
+
+    obs: torch.Tensor
+    """``[E, N, D]`` observations to act on next (a new episode's first one where reset)."""
+    state: torch.Tensor
+    """``[E, S]`` global state matching ``obs``."""
+    reward: torch.Tensor
+    """``[E, N]`` reward of the step."""
+    terminated: torch.Tensor
+    """``[E]`` bool, the episode ended in a terminal state."""
+    truncated: torch.Tensor
+    """``[E]`` bool, the episode hit its step limit."""
+    final_obs: torch.Tensor
+    """``[E, N, D]`` observations the step reached, before any automatic reset."""
+    final_state: torch.Tensor
+    """``[E, S]`` global state the step reached, before any automatic reset."""
+
+    @property
+    def done(self) -> torch.Tensor:
+        """``[E]`` bool, the episode ended for either reason."""
+        return self.terminated | self.truncated
+
+
+class VecEnv(ABC):
+    """Batched multi-agent env with a leading env dimension."""
+
+    num_envs: int
+    #: Learning agents, in the order of the agent dimension.
+    agents: list[str]
+    #: Every agent of the task, learning or scripted.
+    possible_agents: list[str]
+    #: Width of each learning agent's observation before padding.
+    obs_dims: tuple[int, ...]
+    state_dim: int
+    #: ``True`` for Box actions, ``False`` for Discrete.
+    continuous_actions: bool
+    #: Action width: Box dimension, or the number of Discrete choices.
+    action_dim: int
+    observation_spaces: dict[str, spaces.Box]
+    action_spaces: dict[str, spaces.Space]
+    state_space: spaces.Box
+    device: torch.device
+    dtype: torch.dtype
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agents)
+
+    @property
+    def obs_dim(self) -> int:
+        """Padded observation width ``D``."""
+        return max(self.obs_dims)
+
+    def action_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[N, action_dim]`` lower and upper bounds of Box actions."""
+        if not self.continuous_actions:
+            raise TypeError("action_bounds() is only defined for continuous actions")
+        low = np.stack([self.action_spaces[a].low for a in self.agents])
+        high = np.stack([self.action_spaces[a].high for a in self.agents])
+        kw = {"device": self.device, "dtype": self.dtype}
+        return torch.as_tensor(low, **kw), torch.as_tensor(high, **kw)
+
+    @abstractmethod
+    def reset(self, seed: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reset every env. Returns ``(obs [E, N, D], state [E, S])``."""
+
+    @abstractmethod
+    def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
+        """Advance every env by one step.
+
+        ``actions`` is ``[E, N, action_dim]`` (Box) or ``[E, N]`` integers (Discrete), or a
+        mapping from every learning agent's name to its ``[E, ...]`` slice.
+        """
+
+    def render(self, index: int = 0) -> np.ndarray:
+        """RGB frame ``[H, W, 3]`` uint8 of env ``index``."""
+        raise NotImplementedError(f"{type(self).__name__} does not render")
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release resources."""
+
+    # Checkpointing: a crashed run resumes with the envs exactly where they were.
+    def get_state(self) -> dict[str, Any]:
+        raise NotImplementedError(f"{type(self).__name__} cannot save its state")
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        raise NotImplementedError(f"{type(self).__name__} cannot restore its state")
+
+    def _cached_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        bounds = getattr(self, "_bounds", None)
+        if bounds is None:
+            bounds = self._bounds = self.action_bounds()
+        return bounds
+
+    def stack_actions(self, actions: torch.Tensor | Mapping[str, Any]) -> torch.Tensor:
+        """Validate ``actions`` and return them as one tensor (see ``step``)."""
+        if isinstance(actions, Mapping):
+            got, want = set(actions), set(self.agents)
+            if got != want:
+                missing, extra = sorted(want - got), sorted(got - want)
+                raise ValueError(
+                    f"actions must have exactly the learning agents {self.agents}; "
+                    f"missing {missing}, unexpected {extra}"
+                )
+            actions = torch.stack([torch.as_tensor(actions[a]) for a in self.agents], dim=1)
+        if not isinstance(actions, torch.Tensor):
+            actions = torch.as_tensor(actions)
+        e, n = self.num_envs, self.num_agents
+        if self.continuous_actions:
+            want_shape = (e, n, self.action_dim)
+            if tuple(actions.shape) != want_shape:
+                raise ValueError(
+                    f"continuous actions must have shape [envs, agents, action_dim] = "
+                    f"{list(want_shape)}, got {list(actions.shape)}"
+                )
+            if not actions.is_floating_point():
+                raise TypeError(
+                    f"continuous actions must be a floating-point tensor, got {actions.dtype}"
+                )
+            actions = actions.to(device=self.device, dtype=self.dtype)
+            if bool(torch.isnan(actions).any()):
+                raise ValueError("continuous actions contain NaN")
+            low, high = self._cached_bounds()
+            if bool(((actions < low) | (actions > high)).any()):
+                # mpe2 (PettingZoo's ClipOutOfBoundsWrapper) clips and warns; we warn once.
+                if not getattr(self, "_warned_clip", False):
+                    warnings.warn(
+                        f"continuous actions outside the action space [{low.min().item()}, "
+                        f"{high.max().item()}] are clipped (warned once per env)",
+                        stacklevel=3,
+                    )
+                    self._warned_clip = True
+                actions = torch.maximum(torch.minimum(actions, high), low)
+            return actions
+        if tuple(actions.shape) != (e, n):
+            raise ValueError(
+                f"discrete actions must have shape [envs, agents] = {[e, n]}, "
+                f"got {list(actions.shape)}"
+            )
+        if actions.is_floating_point() or actions.dtype == torch.bool or actions.is_complex():
+            raise TypeError(f"discrete actions must be an integer tensor, got {actions.dtype}")
+        actions = actions.to(device=self.device, dtype=torch.long)
+        lo, hi = int(actions.min()), int(actions.max())
+        if lo < 0 or hi >= self.action_dim:
+            raise ValueError(
+                f"discrete actions must be in [0, {self.action_dim - 1}], got values in [{lo}, {hi}]"
+            )
+        return actions
