@@ -44,7 +44,13 @@ def test_open_loop_parity(config: str, continuous: bool, dtype: torch.dtype) -> 
     rec = recording(config, continuous)
     scenario, options = CONFIGS[config]
     env = make_vec_env(
-        scenario, EPISODES, seed=0, dtype=dtype, continuous_actions=continuous, scripted={}, **options
+        scenario,
+        EPISODES,
+        seed=0,
+        dtype=dtype,
+        continuous_actions=continuous,
+        scripted={},
+        **options,
     )
     assert list(env.obs_dims) == rec.obs_dims
     tol = TOLERANCE[dtype]

@@ -91,7 +91,9 @@ def make_vec_env(
     return MPEVecEnv(sc, num_envs, seed=seed, device=device, dtype=resolve_dtype(dtype), **common)
 
 
-def make_parallel_env(scenario: str, *, seed: int | None = None, render_mode: str | None = None, **options: Any):
+def make_parallel_env(
+    scenario: str, *, seed: int | None = None, render_mode: str | None = None, **options: Any
+):
     """One of our envs as a PettingZoo ``ParallelEnv`` (NumPy in and out)."""
     from mira_marl.envs.pettingzoo_adapters import MPEParallelEnv
 

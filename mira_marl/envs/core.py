@@ -46,6 +46,12 @@ class EntitySpec:
 class MPEPhysics:
     """Integrates positions and velocities of ``K`` entities in ``E`` envs at once.
 
+    Contacts are evaluated only on the pairs ``a < b`` that can exert a force (both
+    collide, at least one movable). Gathering pair offsets and scattering pair forces
+    back onto entities are both written as matmuls with fixed 0/+-1 matrices on the
+    flat ``[E, 2K]`` state: exact (every output is a single signed term plus zeros) and
+    far faster on CPU than broadcasting over a trailing dimension of 2.
+
     Args:
         entities: the entities in mpe2 order (agents first, then landmarks).
         device, dtype: where and in which precision state lives.
@@ -67,35 +73,54 @@ class MPEPhysics:
         self.contact_force, self.contact_margin = contact_force, contact_margin
         k = len(self.entities)
         kw = {"device": device, "dtype": dtype}
-        self.size = torch.tensor([e.size for e in self.entities], **kw)  # [K]
-        self.movable = torch.tensor([e.movable for e in self.entities], device=device)
-        collide = torch.tensor([e.collide for e in self.entities], device=device)
-        # Sum of radii for every pair: mpe2's dist_min.
-        self.dist_min = self.size[:, None] + self.size[None, :]  # [K, K]
-        # Force on receiver a from source b exists iff both collide, a != b and a can move
-        # (mpe2 returns None for immovable entities and skips non-colliders).
-        eye = torch.eye(k, dtype=torch.bool, device=device)
-        pair = collide[:, None] & collide[None, :] & ~eye & self.movable[:, None]
-        self.pair_mask = pair.to(dtype)  # [K, K]
-        # Keeps the self-pair distance away from zero so delta / dist stays finite.
-        self.self_pad = eye.to(dtype)
-        self.any_contact = bool(pair.any())
-        inf = math.inf
-        self.max_speed = torch.tensor(
-            [e.max_speed if e.max_speed is not None else inf for e in self.entities], **kw
-        )  # [K]
+        pairs = [
+            (a, b)
+            for a in range(k)
+            for b in range(a + 1, k)
+            if self.entities[a].collide
+            and self.entities[b].collide
+            and (self.entities[a].movable or self.entities[b].movable)
+        ]
+        p = len(pairs)
+        self.num_pairs = p
+        # gather [2K, 2P]: columns 0..P-1 give x_a - x_b, columns P..2P-1 give y_a - y_b.
+        gather = torch.zeros((2 * k, 2 * p), **kw)
+        # scatter [2P, 2K]: pair force (+f on a, -f on b) onto movable entities only;
+        # mpe2 gives immovable entities no force.
+        scatter = torch.zeros((2 * p, 2 * k), **kw)
+        for j, (a, b) in enumerate(pairs):
+            for c in range(2):
+                gather[2 * a + c, c * p + j] = 1.0
+                gather[2 * b + c, c * p + j] = -1.0
+                if self.entities[a].movable:
+                    scatter[c * p + j, 2 * a + c] = 1.0
+                if self.entities[b].movable:
+                    scatter[c * p + j, 2 * b + c] = -1.0
+        self.pair_gather, self.pair_scatter = gather, scatter
+        self.pair_dist_min = torch.tensor(
+            [self.entities[a].size + self.entities[b].size for a, b in pairs], **kw
+        )  # [P]
+        # [2K, K] sums x^2 + y^2 of each entity.
+        self.sum_xy = torch.repeat_interleave(torch.eye(k, **kw), 2, dim=0)
+        max_speed = [e.max_speed if e.max_speed is not None else math.inf for e in self.entities]
+        self.max_speed = torch.tensor(max_speed, **kw)  # [K]
+        self.max_speed_xy = self.max_speed.repeat_interleave(2)  # [2K]
         self.has_max_speed = bool(torch.isfinite(self.max_speed).any())
 
     def contact_forces(self, pos: torch.Tensor) -> torch.Tensor:
         """Softplus contact force on every entity. ``pos [E, K, 2]`` -> ``[E, K, 2]``."""
-        delta = pos[:, :, None, :] - pos[:, None, :, :]  # [E, K, K, 2], p_a - p_b
-        dist = torch.sqrt((delta * delta).sum(-1)) + self.self_pad  # [E, K, K]
-        k = self.contact_margin
-        # mpe2: np.logaddexp(0, -(dist - dist_min) / k) * k; no distance cutoff.
-        penetration = F.softplus(-(dist - self.dist_min) / k) * k
-        scale = (penetration / dist) * self.pair_mask  # [E, K, K]
-        force = self.contact_force * delta * scale[..., None]
-        return force.sum(2)
+        e, k, _ = pos.shape
+        p = self.num_pairs
+        delta = pos.reshape(e, 2 * k) @ self.pair_gather  # [E, 2P] = (dx..., dy...)
+        dx, dy = delta[:, :p], delta[:, p:]
+        dist = torch.sqrt(dx * dx + dy * dy)  # [E, P]
+        k_m = self.contact_margin
+        # mpe2: np.logaddexp(0, -(dist - dist_min) / k) * k, no distance cutoff, then
+        # force = contact_force * delta / dist * penetration.
+        penetration = F.softplus(-(dist - self.pair_dist_min) / k_m) * k_m
+        scale = penetration / dist
+        force = self.contact_force * delta * scale.repeat(1, 2)  # [E, 2P]
+        return (force @ self.pair_scatter).reshape(e, k, 2)
 
     def step(
         self, pos: torch.Tensor, vel: torch.Tensor, action_force: torch.Tensor
@@ -111,7 +136,7 @@ class MPEPhysics:
             the new ``(pos, vel)``.
         """
         force = action_force
-        if self.any_contact:
+        if self.num_pairs:
             force = force + self.contact_forces(pos)
         # Position moves with the *old* velocity, then velocity is damped and forced
         # (mass is 1 for every entity in mpe2). Immovable entities have zero velocity
@@ -120,10 +145,12 @@ class MPEPhysics:
         vel = vel * (1 - self.damping)
         vel = vel + force * self.dt
         if self.has_max_speed:
-            speed = torch.sqrt(vel[..., 0] * vel[..., 0] + vel[..., 1] * vel[..., 1])  # [E, K]
-            too_fast = speed > self.max_speed
-            clipped = vel / speed[..., None] * self.max_speed[:, None]
-            vel = torch.where(too_fast[..., None], clipped, vel)
+            e, k, _ = vel.shape
+            flat = vel.reshape(e, 2 * k)
+            speed = torch.sqrt((flat * flat) @ self.sum_xy)  # [E, K]
+            speed_xy = speed.repeat_interleave(2, dim=1)  # [E, 2K]
+            clipped = flat / speed_xy * self.max_speed_xy
+            vel = torch.where(speed_xy > self.max_speed_xy, clipped, flat).reshape(e, k, 2)
         return pos, vel
 
 
@@ -134,6 +161,4 @@ def discrete_directions(device: torch.device, dtype: torch.dtype) -> torch.Tenso
 
 def continuous_to_direction(action: torch.Tensor) -> torch.Tensor:
     """mpe2's continuous mapping ``[..., 5] -> [..., 2]``: (a2 - a1, a4 - a3)."""
-    return torch.stack(
-        (action[..., 2] - action[..., 1], action[..., 4] - action[..., 3]), dim=-1
-    )
+    return torch.stack((action[..., 2] - action[..., 1], action[..., 4] - action[..., 3]), dim=-1)

@@ -134,12 +134,17 @@ class MPEVecEnv(VecEnv):
         # Camera range at each env's reset, for rendering as mpe2 does.
         self.cam_range0 = torch.ones(e, device=self.device, dtype=dtype)
         self._final_pos, self._final_cam = self.pos, self.cam_range0
+        # MPE observations are linear in (pos, vel): one matmul instead of many gathers.
+        self._obs_maps = self._linear_observation_map() if scenario.linear_observations else None
         self._obs, self._state = self._observe()
 
     # ------------------------------------------------------------------ state
-    def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
-        groups = self.scenario.observations(self.pos, self.vel)
-        e = self.num_envs
+    def _observe_direct(
+        self, pos: torch.Tensor, vel: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(obs [E, N, D], state [E, S])`` straight from the scenario's definition."""
+        groups = self.scenario.observations(pos, vel)
+        e = pos.shape[0]
         state = torch.cat([g.reshape(e, -1) for g in groups], dim=1)  # [E, S]
         width = self._all_obs_dim
         padded = [g if g.shape[-1] == width else F.pad(g, (0, width - g.shape[-1])) for g in groups]
@@ -147,6 +152,50 @@ class MPEVecEnv(VecEnv):
         if not self._all_learn:
             obs = obs[:, self.learn_index, : self.obs_dim]
         return obs, state
+
+    def _linear_observation_map(self) -> tuple[torch.Tensor, ...]:
+        """Matrices ``W`` with ``obs = pos @ W_p + vel @ W_v`` (same for state).
+
+        Derived by evaluating the scenario's own ``observations`` on unit worlds, so the
+        fast path cannot drift from the readable definition; checked on random worlds.
+        """
+        k2 = 2 * len(self.scenario.entities)
+        kw = {"device": self.device, "dtype": self.dtype}
+        basis = torch.eye(2 * k2, **kw).reshape(2 * k2, 2, k2 // 2, 2)
+        obs, state = self._observe_direct(basis[:, 0], basis[:, 1])
+        zero_obs, zero_state = self._observe_direct(
+            torch.zeros((1, k2 // 2, 2), **kw), torch.zeros((1, k2 // 2, 2), **kw)
+        )
+        if zero_obs.abs().max() > 0 or zero_state.abs().max() > 0:
+            raise RuntimeError(f"{self.scenario.name}: linear_observations needs obs(0) == 0")
+        w_obs, w_state = obs.reshape(2 * k2, -1), state
+        maps = (w_obs[:k2], w_obs[k2:], w_state[:k2], w_state[k2:])
+        gen = torch.Generator(device=self.device).manual_seed(0)
+        pos = torch.randn((4, k2 // 2, 2), generator=gen, **kw)
+        vel = torch.randn((4, k2 // 2, 2), generator=gen, **kw)
+        want_obs, want_state = self._observe_direct(pos, vel)
+        got_obs, got_state = self._observe_linear(pos, vel, maps)
+        if not (
+            torch.allclose(got_obs, want_obs, atol=1e-5)
+            and torch.allclose(got_state, want_state, atol=1e-5)
+        ):
+            raise RuntimeError(
+                f"{self.scenario.name} declares linear_observations but its observations are not linear"
+            )
+        return maps
+
+    def _observe_linear(self, pos, vel, maps) -> tuple[torch.Tensor, torch.Tensor]:
+        e = pos.shape[0]
+        p, v = pos.reshape(e, -1), vel.reshape(e, -1)
+        w_op, w_ov, w_sp, w_sv = maps
+        obs = torch.addmm(p @ w_op, v, w_ov).reshape(e, self.num_agents, self.obs_dim)
+        state = torch.addmm(p @ w_sp, v, w_sv)
+        return obs, state
+
+    def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._obs_maps is None:
+            return self._observe_direct(self.pos, self.vel)
+        return self._observe_linear(self.pos, self.vel, self._obs_maps)
 
     def _fresh_positions(self) -> torch.Tensor:
         return self.scenario.reset_positions(self.num_envs, self.generator, self.device, self.dtype)
@@ -232,7 +281,9 @@ class MPEVecEnv(VecEnv):
             self.pos = torch.where(done, self._fresh_positions(), self.pos)
             self.vel = torch.where(done, torch.zeros_like(self.vel), self.vel)
             self.t = torch.where(truncated, torch.zeros_like(self.t), self.t)
-            self.cam_range0 = torch.where(truncated, self.pos.abs().amax(dim=(1, 2)), self.cam_range0)
+            self.cam_range0 = torch.where(
+                truncated, self.pos.abs().amax(dim=(1, 2)), self.cam_range0
+            )
             obs, state = self._observe()
         self._obs, self._state = obs, state
         return VecStep(obs, state, reward, terminated, truncated, final_obs, final_state)

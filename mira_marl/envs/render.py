@@ -44,9 +44,11 @@ def render_world(
         y0, y1 = max(int(y - radius) - 1, 0), min(int(y + radius) + 2, height)
         if x0 >= x1 or y0 >= y1:
             continue
-        d2 = (xs[y0:y1, x0:x1] - x + 0.5) ** 2 + (ys[y0:y1, x0:x1] - y + 0.5) ** 2
-        inside = d2 <= radius * radius
-        border = inside & (d2 > (radius - 1) ** 2)
+        # pygame truncates centre and radius to whole pixels.
+        cx, cy, rr = int(x), int(y), int(radius)
+        d2 = (xs[y0:y1, x0:x1] - cx) ** 2 + (ys[y0:y1, x0:x1] - cy) ** 2
+        inside = d2 <= rr * rr
+        border = inside & (d2 > (rr - 1) ** 2)
         box = frame[y0:y1, x0:x1]
         box[inside] = np.asarray(color, dtype=np.float64) * 200
         box[border] = 0
@@ -99,8 +101,12 @@ def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: int = 10) -
         images = [Image.fromarray(f) for f in frames]
         tmp = path.with_name(path.name + ".tmp")
         images[0].save(
-            tmp, format="GIF", save_all=True, append_images=images[1:],
-            duration=int(1000 / fps), loop=0,
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / fps),
+            loop=0,
         )
         tmp.replace(path)
         return path

@@ -40,7 +40,10 @@ def random_policy(ctx: ScriptContext) -> torch.Tensor:
     e, k = ctx.pos.shape[0], ctx.agent_index.numel()
     if ctx.continuous:
         return torch.rand(
-            (e, k, NUM_MOVE_ACTIONS), generator=ctx.generator, device=ctx.pos.device, dtype=ctx.pos.dtype
+            (e, k, NUM_MOVE_ACTIONS),
+            generator=ctx.generator,
+            device=ctx.pos.device,
+            dtype=ctx.pos.dtype,
         )
     return torch.randint(
         0, NUM_MOVE_ACTIONS, (e, k), generator=ctx.generator, device=ctx.pos.device
@@ -80,7 +83,13 @@ def flee_policy(ctx: ScriptContext) -> torch.Tensor:
         d = direction / scale  # [E, k, 2], larger component +-1
         zero = torch.zeros_like(d[..., 0])
         return torch.stack(
-            (zero, (-d[..., 0]).clamp_min(0), d[..., 0].clamp_min(0), (-d[..., 1]).clamp_min(0), d[..., 1].clamp_min(0)),
+            (
+                zero,
+                (-d[..., 0]).clamp_min(0),
+                d[..., 0].clamp_min(0),
+                (-d[..., 1]).clamp_min(0),
+                d[..., 1].clamp_min(0),
+            ),
             dim=-1,
         )
     x_major = direction[..., 0].abs() >= direction[..., 1].abs()

@@ -8,12 +8,11 @@ stacked network. Finished envs reset automatically and independently.
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
-
-import warnings
 
 import numpy as np
 import torch

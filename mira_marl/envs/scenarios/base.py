@@ -26,6 +26,10 @@ class Scenario(ABC):
     #: Options accepted by ``__init__`` with their defaults (used for validation and docs).
     option_defaults: ClassVar[Mapping[str, Any]]
 
+    #: True when observations are a linear function of ``(pos, vel)`` with no offset;
+    #: the env then evaluates them as one matmul derived from ``observations``.
+    linear_observations: ClassVar[bool] = False
+
     entities: list[EntitySpec]
     #: Team id of every agent; the ``flee`` policy runs from the nearest agent of another team.
     teams: list[int]

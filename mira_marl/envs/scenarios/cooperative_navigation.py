@@ -24,12 +24,15 @@ DIM_C = 2
 class CooperativeNavigation(Scenario):
     name: ClassVar[str] = "cooperative_navigation"
     mpe2_name: ClassVar[str] = "simple_spread_v3"
+    linear_observations: ClassVar[bool] = True
     option_defaults: ClassVar[dict[str, Any]] = {"num_agents": 3, "local_ratio": 0.5}
 
     def __init__(self, num_agents: int = 3, local_ratio: float = 0.5) -> None:
         self.n = check_count("num_agents", num_agents)
         if isinstance(local_ratio, bool) or not isinstance(local_ratio, (int, float)):
-            raise ValueError(f"option 'local_ratio' must be a number in [0, 1], got {local_ratio!r}")
+            raise ValueError(
+                f"option 'local_ratio' must be a number in [0, 1], got {local_ratio!r}"
+            )
         if not 0.0 <= float(local_ratio) <= 1.0:
             raise ValueError(f"option 'local_ratio' must be in [0, 1], got {local_ratio!r}")
         self.local_ratio = float(local_ratio)

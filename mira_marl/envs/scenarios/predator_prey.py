@@ -30,6 +30,7 @@ def boundary_penalty(x: torch.Tensor) -> torch.Tensor:
 class PredatorPrey(Scenario):
     name: ClassVar[str] = "predator_prey"
     mpe2_name: ClassVar[str] = "simple_tag_v3"
+    linear_observations: ClassVar[bool] = True
     option_defaults: ClassVar[dict[str, Any]] = {
         "num_predators": 3,
         "num_prey": 1,
@@ -53,7 +54,8 @@ class PredatorPrey(Scenario):
             for i in range(num_predators)
         ]
         prey = [
-            EntitySpec(f"agent_{i}", 0.05, True, True, PREY_COLOR, 4.0, 1.3) for i in range(num_prey)
+            EntitySpec(f"agent_{i}", 0.05, True, True, PREY_COLOR, 4.0, 1.3)
+            for i in range(num_prey)
         ]
         obstacles = [
             EntitySpec(f"landmark {i}", 0.2, False, True, OBSTACLE_COLOR, is_agent=False)

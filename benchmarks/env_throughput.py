@@ -1,0 +1,86 @@
+"""Env-steps per second of our batched MPE against mpe2, measured in one process.
+
+    python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete]
+
+For each scenario it times mpe2's parallel env (one env, the usual Python loop) and
+ours at E = 1, 32, 1024, 4096, then prints env-steps/s, the ratio to mpe2 and the
+bytes of simulator state per env. Actions are drawn before timing so only the env
+step is measured; our env validates every action batch as in normal use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from mira_marl.envs import make_vec_env
+
+SCENARIOS = {"predator_prey": "simple_tag_v3", "cooperative_navigation": "simple_spread_v3"}
+SIZES = (1, 32, 1024, 4096)
+
+
+def time_mpe2(module: str, continuous: bool, seconds: float) -> float:
+    import importlib
+
+    env = importlib.import_module(f"mpe2.{module}").parallel_env(continuous_actions=continuous)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n = len(env.possible_agents)
+    acts = rng.random((256, n, 5), dtype=np.float32) if continuous else rng.integers(0, 5, (256, n))
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for t in range(25):
+            a = acts[(steps + t) % 256]
+            env.step({ag: a[i] for i, ag in enumerate(env.possible_agents)})
+        env.reset()
+        steps += 25
+    return steps / (time.perf_counter() - start)
+
+
+def time_ours(scenario: str, num_envs: int, continuous: bool, seconds: float) -> tuple[float, int]:
+    env = make_vec_env(scenario, num_envs, seed=0, continuous_actions=continuous)
+    env.reset()
+    shape = (16, num_envs, env.num_agents) + ((env.action_dim,) if continuous else ())
+    acts = torch.rand(shape) if continuous else torch.randint(0, 5, shape)
+    for i in range(30):  # warm-up, includes auto-resets
+        env.step(acts[i % 16])
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for i in range(16):
+            env.step(acts[i])
+        steps += 16
+    rate = steps * num_envs / (time.perf_counter() - start)
+    state = env.get_state()
+    nbytes = sum(v.numel() * v.element_size() for k, v in state.items() if k != "generator")
+    return rate, nbytes // num_envs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
+    parser.add_argument(
+        "--discrete", action="store_true", help="Discrete(5) instead of Box actions"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    continuous = not args.discrete
+    print(
+        f"torch {torch.__version__}, threads={args.threads}, actions={'continuous' if continuous else 'discrete'}"
+    )
+    print(
+        f"{'scenario':<24}{'impl':<10}{'E':>6}{'env-steps/s':>14}{'x mpe2':>10}{'state B/env':>13}"
+    )
+    for scenario, module in SCENARIOS.items():
+        base = time_mpe2(module, continuous, args.seconds)
+        print(f"{scenario:<24}{'mpe2':<10}{1:>6}{base:>14,.0f}{1.0:>10.1f}{'-':>13}")
+        for e in SIZES:
+            rate, nbytes = time_ours(scenario, e, continuous, args.seconds)
+            print(f"{scenario:<24}{'mira':<10}{e:>6}{rate:>14,.0f}{rate / base:>10.1f}{nbytes:>13}")
+
+
+if __name__ == "__main__":
+    main()
