@@ -33,7 +33,7 @@ def mpe2_env(scenario: str, continuous: bool, max_cycles: int = 25, **options):
 def record(
     scenario: str, continuous: bool, episodes: int, steps: int = 25, seed: int = 0, **options
 ) -> Recording:
-    sc, env = mpe2_env(scenario, continuous, max_cycles=steps, **options)
+    _sc, env = mpe2_env(scenario, continuous, max_cycles=steps, **options)
     agents = env.possible_agents
     n = len(agents)
     rng = np.random.default_rng(seed)
@@ -58,7 +58,7 @@ def record(
         else:
             act = rng.integers(0, 5, (steps, n))
         for t in range(steps):
-            o, r, term, trunc, _ = env.step({a: act[t, i] for i, a in enumerate(agents)})
+            o, r, _term, trunc, _ = env.step({a: act[t, i] for i, a in enumerate(agents)})
             ep_pos.append(np.stack([e.state.p_pos.copy() for e in world.entities]))
             ep_rew.append([r[a] for a in agents])
             ep_state.append(env.state())

@@ -81,7 +81,7 @@ def test_wrapped_mpe2_matches_our_env(continuous: bool) -> None:
     torch.testing.assert_close(obs_o, obs_w, atol=1e-6, rtol=0)
     torch.testing.assert_close(state_o, state_w, atol=1e-6, rtol=0)
     gen = torch.Generator().manual_seed(0)
-    for t in range(10):
+    for _t in range(10):
         if continuous:
             act = torch.rand((e, 3, 5), generator=gen, dtype=torch.float64).float().double()
         else:
