@@ -136,7 +136,9 @@ class MPEVecEnv(VecEnv):
         self._final_pos, self._final_cam = self.pos, self.cam_range0
         # MPE observations are linear in (pos, vel): one matmul instead of many gathers.
         self._obs_maps = self._linear_observation_map() if scenario.linear_observations else None
-        self._obs, self._state = self._observe()
+        # Like mpe2's constructor, start from a valid world (all-zero positions would put
+        # every entity on top of each other).
+        self.reset()
 
     # ------------------------------------------------------------------ state
     def _observe_direct(
