@@ -83,3 +83,12 @@ def test_cli_render_and_errors(tmp_path, capsys) -> None:
     with pytest.raises(SystemExit):
         main(["render", "--env", "nowhere", "--out", str(out)])
     assert "unknown scenario 'nowhere'" in capsys.readouterr().err
+
+
+def test_rollout_mp4(tmp_path) -> None:
+    iio = pytest.importorskip("imageio.v2")
+    pytest.importorskip("imageio_ffmpeg")
+    env = make_vec_env("cooperative_navigation", 1, seed=0, max_cycles=5)
+    path = write_video(rollout_frames(env, seed=0), tmp_path / "ep.mp4")
+    with iio.get_reader(path) as reader:
+        assert reader.count_frames() == 6
