@@ -6,7 +6,7 @@ import ast
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -69,13 +69,135 @@ def envs() -> None:
     print(f"scripted policies: {', '.join(sorted(SCRIPTED_POLICIES))}")
 
 
-COMMANDS = {"render": render, "envs": envs}
+def evaluate(
+    run_dir: Path,
+    /,
+    checkpoint: str | None = None,
+    episodes: int = 100,
+    seed: int = 0,
+    backend: Literal["mira", "mpe2"] = "mira",
+    stochastic: bool = False,
+    render: Path | None = None,
+) -> None:
+    """Evaluate a trained run: mean +- std episode return over K episodes.
+
+    Args:
+        run_dir: the run directory written by ``mira train``.
+        checkpoint: checkpoint file name in run_dir/checkpoints (default: the newest).
+        episodes: number of evaluation episodes K.
+        seed: seeds the evaluation envs.
+        backend: mira (our batched env) or mpe2 (the reference env through PettingZoo).
+        stochastic: sample actions instead of taking the deterministic (mean) action.
+        render: also write one episode of the policy to this .gif/.mp4 file.
+    """
+    from mira_marl.training.evaluation import evaluate_run, load_policy
+
+    res = evaluate_run(
+        run_dir,
+        checkpoint=checkpoint,
+        episodes=episodes,
+        seed=seed,
+        backend=backend,
+        deterministic=not stochastic,
+    )
+    print(
+        f"{res['algo']} {res['checkpoint']} on {res['backend']}: return {res['mean']:.2f} +- {res['std']:.2f} "
+        f"over {res['episodes']} episodes ({'stochastic' if stochastic else 'deterministic'} actions)"
+    )
+    if render is not None:
+        from mira_marl.envs.render import rollout_frames, write_video
+        from mira_marl.training.runner import build_envs
+
+        cfg, algo, _ = load_policy(run_dir, checkpoint)
+        env = build_envs(cfg, 1, seed)
+        frames = rollout_frames(
+            env, lambda o, s: algo.act(o, s, deterministic=not stochastic), seed=seed
+        )
+        print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
+
+
+def train(argv: Sequence[str]) -> None:
+    """Train an algorithm on a scenario (``mira train --help`` for every option)."""
+    from mira_marl.config import TrainConfig, load_config_file
+    from mira_marl.training.evaluation import load_run_config
+    from mira_marl.training.runner import train as run_training
+
+    resume = _flag_value(argv, "--resume")
+    config = _flag_value(argv, "--config")
+    base = TrainConfig()
+    if resume is not None:
+        base = load_run_config(Path(resume))
+        base.resume = Path(resume)
+    elif config is not None:
+        base = load_config_file(Path(config))
+        base.config = Path(config)
+    cfg = tyro.cli(
+        TrainConfig, default=base, args=list(argv), prog="mira train", description=_TRAIN_HELP
+    )
+    if cfg.resume is not None:
+        cfg.run_dir = Path(cfg.resume)
+    cfg.validate()
+    run_training(cfg, resume=cfg.resume is not None)
+
+
+_TRAIN_HELP = """Train one algorithm on one scenario.
+
+Examples:
+  mira train --algo masac --env predator_prey --seed 0
+  mira train --env cooperative_navigation --episodes 20000 --masac.lr-actor 3e-4
+  mira train --config exp.toml --seed 3        # file first, flags override
+  mira train --resume runs/predator_prey-masac-s0-...   # continue a crashed run
+"""
+
+
+def _flag_value(argv: Sequence[str], flag: str) -> str | None:
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+#: Subcommands taking parsed arguments (tyro builds their --help from the signature).
+COMMANDS = {"eval": evaluate, "render": render, "envs": envs}
+
+
+def _usage() -> str:
+    lines = [
+        "usage: mira {train,eval,render,envs} ...",
+        "",
+        "MIRA and multi-agent RL baselines on a batched, mpe2-exact MPE.",
+        "",
+        "commands:",
+    ]
+    lines.append(f"  {'train':<8}{train.__doc__.splitlines()[0]}")
+    for name, fn in COMMANDS.items():
+        lines.append(f"  {name:<8}{fn.__doc__.splitlines()[0]}")
+    lines.append("")
+    lines.append("Run 'mira COMMAND --help' for a command's options.")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        print(_usage())
+        return
+    cmd, rest = args[0], args[1:]
+    if cmd != "train" and cmd not in COMMANDS:
+        print(_usage(), file=sys.stderr)
+        print(
+            f"mira: error: unknown command {cmd!r}; choose from train, {', '.join(COMMANDS)}",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
     try:
-        tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="mira")
-    except (ValueError, TypeError, ImportError) as exc:
+        if cmd == "train":
+            train(rest)
+        else:
+            tyro.cli(COMMANDS[cmd], args=rest, prog=f"mira {cmd}")
+    except (ValueError, TypeError, ImportError, FileNotFoundError) as exc:
         print(f"mira: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
 

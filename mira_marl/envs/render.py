@@ -57,7 +57,7 @@ def render_world(
 
 def rollout_frames(
     env,
-    policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     *,
     steps: int | None = None,
     index: int = 0,
@@ -65,16 +65,16 @@ def rollout_frames(
 ) -> list[np.ndarray]:
     """Frames of one episode of env ``index``: the reset frame, then one per step.
 
-    ``policy(obs [E, N, D]) -> actions``; ``None`` acts uniformly at random.
+    ``policy(obs [E, N, D], state [E, S]) -> actions``; ``None`` acts uniformly at random.
     """
-    obs, _ = env.reset(seed=seed)
+    obs, state = env.reset(seed=seed)
     steps = getattr(env, "max_cycles", 25) if steps is None else steps
     gen = torch.Generator(device=env.device)
     gen.manual_seed(0 if seed is None else seed)
     frames = [env.render(index)]
     for _ in range(steps):
         if policy is not None:
-            actions = policy(obs)
+            actions = policy(obs, state)
         elif env.continuous_actions:
             shape = (env.num_envs, env.num_agents, env.action_dim)
             actions = torch.rand(shape, generator=gen, device=env.device, dtype=env.dtype)
@@ -86,7 +86,7 @@ def rollout_frames(
         frames.append(env.render(index, final=True))
         if bool(out.done[index]):
             break
-        obs = out.obs
+        obs, state = out.obs, out.state
     return frames
 
 

@@ -1,0 +1,99 @@
+"""What every algorithm provides to the runner, and what the runner tells it."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from mira_marl.buffers import Batch
+from mira_marl.envs.vec_env import VecEnv
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What an algorithm can do and needs; the runner and the tests read these."""
+
+    continuous_actions: bool
+    discrete_actions: bool
+    off_policy: bool = True
+    #: Length of the H-step replay windows the update needs (0: none).
+    window_length: int = 0
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """The shapes an algorithm builds its networks for."""
+
+    agents: tuple[str, ...]
+    obs_dim: int
+    obs_dims: tuple[int, ...]
+    state_dim: int
+    action_dim: int
+    continuous_actions: bool
+    action_low: torch.Tensor | None  # [N, A] Box bounds, None for Discrete
+    action_high: torch.Tensor | None
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agents)
+
+    @classmethod
+    def from_env(cls, env: VecEnv) -> EnvSpec:
+        low, high = env.action_bounds() if env.continuous_actions else (None, None)
+        return cls(
+            agents=tuple(env.agents),
+            obs_dim=env.obs_dim,
+            obs_dims=tuple(env.obs_dims),
+            state_dim=env.state_dim,
+            action_dim=env.action_dim,
+            continuous_actions=env.continuous_actions,
+            action_low=None if low is None else low.float().cpu(),
+            action_high=None if high is None else high.float().cpu(),
+        )
+
+
+class Algorithm(nn.Module, ABC):
+    """An algorithm acts and updates; the runner owns the loop.
+
+    Subclasses set ``name``, ``capabilities`` and ``config_cls`` and keep all their
+    optimisers and learnable state reachable from ``train_state``.
+    """
+
+    name: ClassVar[str]
+    capabilities: ClassVar[Capabilities]
+    config_cls: ClassVar[type]
+
+    #: Transitions per gradient update (the runner samples this many).
+    batch_size: int
+
+    @abstractmethod
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        """Actions ``[E, N, A]`` (Box) or ``[E, N]`` (Discrete) for ``obs [E, N, D]``."""
+
+    @abstractmethod
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        """One gradient update; returns scalar metrics keyed like ``losses/critic``."""
+
+    def reset_episodes(self, done: torch.Tensor) -> None:
+        """Called with the ``[E]`` done mask after every env step (for stateful actors)."""
+
+    def train_state(self) -> dict[str, Any]:
+        """Everything needed to resume: parameters, buffers and optimiser states."""
+        return {
+            "module": self.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+        }
+
+    def load_train_state(self, state: dict[str, Any]) -> None:
+        self.load_state_dict(state["module"])
+        for k, opt in self.optimizers().items():
+            opt.load_state_dict(state["optimizers"][k])
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {}

@@ -1,0 +1,250 @@
+"""MASAC: multi-agent soft actor-critic (the paper's MIRA-w, section 4.4 without z).
+
+Decentralised squashed-Gaussian actors pi_i(a_i | o_i), centralised twin critics
+Q_i(s, a_i, a_-i) with Polyak-averaged targets, and a learned temperature alpha_i per
+agent tuned to a target entropy. Agents are the leading batch dimension of every
+network, so one update trains all of them with batched matmuls. The whole loss and
+update reads top to bottom in ``_update``.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import torch
+from torch import nn
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.buffers import Batch
+from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update
+
+
+@dataclass
+class MASACConfig:
+    """MASAC hyperparameters (defaults: the paper's Table 1)."""
+
+    lr_actor: float = 1e-3
+    """Actor learning rate."""
+    lr_critic: float = 1e-3
+    """Critic learning rate."""
+    lr_alpha: float = 1e-3
+    """Temperature learning rate."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Target-network Polyak rate (Table 1's lambda)."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of actors and critics."""
+    batch_size: int = 128
+    """Transitions per gradient update."""
+    target_entropy: float = -0.05
+    """Target policy entropy per agent for the temperature tuning (Table 1)."""
+    init_alpha: float = 0.2
+    """Initial temperature."""
+    actor_others: Literal["policy", "buffer"] = "policy"
+    """Other agents' actions in the actor loss: fresh samples of their current policies
+    (as in MAAC's soft actor-critic) or the replayed ones (as in MADDPG)."""
+    max_grad_norm: float = 0.0
+    """Clip gradient norms of each network to this value (0: no clipping)."""
+
+    def validate(self, prefix: str = "masac") -> None:
+        for name in ("lr_actor", "lr_critic", "lr_alpha", "init_alpha"):
+            _positive(f"{prefix}.{name}", getattr(self, name))
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
+        if self.actor_others not in ("policy", "buffer"):
+            raise ValueError(
+                f"{prefix}.actor_others must be 'policy' or 'buffer', got {self.actor_others!r}"
+            )
+        if self.max_grad_norm < 0:
+            raise ValueError(f"{prefix}.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+
+
+def _positive(name: str, value: float) -> None:
+    if not value > 0:
+        raise ValueError(f"{name} must be > 0, got {value}")
+
+
+def own_first_index(n: int) -> torch.Tensor:
+    """``[n, n]``: row i lists agent i, then every other agent in increasing order."""
+    idx = torch.arange(n)
+    rows = [torch.cat((idx[i : i + 1], idx[idx != i])) for i in range(n)]
+    return torch.stack(rows)
+
+
+class CentralCritic(nn.Module):
+    """Twin critics per agent, ``Q_i(s, a_i, a_-i [, extra])``, as one stacked MLP of 2N groups."""
+
+    def __init__(
+        self, num_agents: int, state_dim: int, action_dim: int, hidden, extra_dim: int = 0
+    ) -> None:
+        super().__init__()
+        self.n = num_agents
+        in_dim = state_dim + num_agents * action_dim + extra_dim
+        self.net = StackedMLP(2 * num_agents, in_dim, hidden, 1)
+
+    def forward(
+        self, state: torch.Tensor, joint: torch.Tensor, extra: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``state [B, S]``, ``joint [N, B, N*A]`` (own action first) -> ``Q [2, N, B]``."""
+        n, b = joint.shape[0], joint.shape[1]
+        parts = [state.unsqueeze(0).expand(n, -1, -1), joint]
+        if extra is not None:
+            parts.append(extra)  # [N, B, extra]
+        x = torch.cat(parts, dim=-1)  # [N, B, in]
+        q = self.net(x.repeat(2, 1, 1))  # [2N, B, 1]
+        return q.view(2, n, b)
+
+
+class MASAC(Algorithm):
+    name: ClassVar[str] = "masac"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=True, discrete_actions=False
+    )
+    config_cls: ClassVar[type] = MASACConfig
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: MASACConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        if not spec.continuous_actions:
+            raise ValueError(
+                "masac needs continuous (Box) actions; build the env with continuous_actions=True"
+            )
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = cfg.batch_size
+        n, a = spec.num_agents, spec.action_dim
+        self.actor = SquashedGaussianActor(
+            n, spec.obs_dim, a, cfg.hidden, spec.action_low, spec.action_high
+        )
+        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.full((n,), float(cfg.init_alpha)).log())
+        self.register_buffer("perm", own_first_index(n))  # [N, N]
+        self.register_buffer("eye", torch.eye(n, dtype=torch.bool))
+        self.to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha, fused=True)
+        self._update_fn = torch.compile(self._update, fullgraph=True) if compile else self._update
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
+
+    # ----------------------------------------------------------------- helpers
+    def joint(self, actions: torch.Tensor) -> torch.Tensor:
+        """Joint actions ``[B, N, A]`` -> per-critic inputs ``[N, B, N*A]``, own action first."""
+        b = actions.shape[0]
+        return actions[:, self.perm].permute(1, 0, 2, 3).reshape(self.spec.num_agents, b, -1)
+
+    def joint_own(self, own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
+        """Critic i sees its agent's ``own [N, B, A]`` and everyone else's ``others [B, N, A]``."""
+        mixed = torch.where(
+            self.eye[:, None, :, None], own.transpose(0, 1)[None], others[None]
+        )  # [N, B, N, A]
+        n, b = mixed.shape[0], mixed.shape[1]
+        return torch.gather(
+            mixed, 2, self.perm[:, None, :, None].expand(n, b, n, mixed.shape[-1])
+        ).reshape(n, b, -1)
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        action, _ = self.actor.sample(obs.transpose(0, 1), deterministic)  # [N, E, A]
+        return action.transpose(0, 1)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        out = self._update_fn(
+            batch.obs,
+            batch.state,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.next_state,
+            batch.terminated,
+        )
+        keys = (
+            "losses/critic",
+            "losses/actor",
+            "losses/alpha",
+            "charts/alpha",
+            "charts/q",
+            "charts/entropy",
+        )
+        return dict(zip(keys, out.unbind(0), strict=True))
+
+    def _clip(self, params) -> None:
+        if self.cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+
+    def _update(self, obs, state, action, reward, next_obs, next_state, terminated) -> torch.Tensor:
+        cfg = self.cfg
+        o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
+        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
+
+        # Critic (Eq. 11-12): y_i = r_i + gamma * (min_k Q'_k(s', a') - alpha_i log pi_i(a'_i | o'_i)),
+        # with every agent's next action a' drawn from its current policy.
+        with torch.no_grad():
+            a2, logp2 = self.actor.sample(o2)  # [N, B, A], [N, B]
+            q_next = (
+                self.critic_target(next_state, self.joint(a2.transpose(0, 1))).min(0).values
+            )  # [N, B]
+            y = reward.transpose(0, 1) + cfg.gamma * (1.0 - terminated)[None] * (
+                q_next - alpha * logp2
+            )
+        q = self.critic(state, self.joint(action))  # [2, N, B]
+        critic_loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self._clip(self.critic.parameters())
+        self.critic_opt.step()
+
+        # Actor (Eq. 13-14): maximise min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
+        # reparameterised; the other agents' actions carry no gradient into agent i's critic.
+        a_new, logp = self.actor.sample(o)  # [N, B, A], [N, B]
+        others = a_new.detach().transpose(0, 1) if cfg.actor_others == "policy" else action
+        q_pi = self.critic(state, self.joint_own(a_new, others)).min(0).values  # [N, B]
+        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self._clip(self.actor.parameters())
+        self.actor_opt.step()
+
+        # Temperature: drive each policy's entropy towards the target.
+        alpha_loss = (
+            -(self.log_alpha[:, None] * (logp.detach() + cfg.target_entropy)).mean(-1).sum()
+        )
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        polyak_update(self.critic_target, self.critic, cfg.tau)
+        n = self.spec.num_agents
+        return torch.stack(
+            (
+                critic_loss.detach() / n,
+                actor_loss.detach() / n,
+                alpha_loss.detach() / n,
+                alpha.mean(),
+                q.detach().mean(),
+                -logp.detach().mean(),
+            )
+        )

@@ -1,0 +1,178 @@
+"""Replay buffer of joint transitions with a leading time and env dimension.
+
+Storage is ``[T, E, ...]``: slot ``t`` holds the transition every env made at the same
+vector step, so an env's consecutive steps sit in consecutive slots and an H-step
+window is a strided gather, never a copy of the buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+import torch
+
+
+@dataclass
+class Batch:
+    """Sampled transitions; leading dims ``[B]`` (or ``[B, H]`` for windows)."""
+
+    obs: torch.Tensor  # [..., N, D]
+    state: torch.Tensor  # [..., S]
+    action: torch.Tensor  # [..., N, A] float (Box) or [..., N] long (Discrete)
+    reward: torch.Tensor  # [..., N]
+    next_obs: torch.Tensor  # [..., N, D]
+    next_state: torch.Tensor  # [..., S]
+    terminated: torch.Tensor  # [...] float, 1 where the episode ended in a terminal state
+    truncated: torch.Tensor  # [...] float, 1 where it hit the step limit
+
+    def to(self, device: torch.device) -> Batch:
+        return Batch(*(getattr(self, f.name).to(device) for f in fields(self)))
+
+
+_FIELDS = tuple(f.name for f in fields(Batch))
+
+
+class ReplayBuffer:
+    """Circular buffer of ``capacity`` transitions from ``num_envs`` parallel envs.
+
+    Args:
+        capacity: transitions kept (rounded up to a multiple of ``num_envs``).
+        num_envs, num_agents, obs_dim, state_dim, action_dim: layout.
+        continuous_actions: Box actions stored as floats, Discrete as longs.
+        seed: seeds the buffer's own sampling generator (saved with the buffer).
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        num_envs: int,
+        num_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        action_dim: int,
+        *,
+        continuous_actions: bool = True,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        seed: int = 0,
+    ) -> None:
+        if capacity < num_envs:
+            raise ValueError(f"buffer capacity {capacity} must be >= num_envs {num_envs}")
+        self.num_envs = num_envs
+        self.steps = -(-capacity // num_envs)  # T, slots along time
+        self.capacity = self.steps * num_envs
+        self.device = torch.device(device)
+        t, e, n = self.steps, num_envs, num_agents
+        kw = {"device": self.device, "dtype": dtype}
+        act_shape = (t, e, n, action_dim) if continuous_actions else (t, e, n)
+        act_dtype = dtype if continuous_actions else torch.long
+        self.data: dict[str, torch.Tensor] = {
+            "obs": torch.zeros((t, e, n, obs_dim), **kw),
+            "state": torch.zeros((t, e, state_dim), **kw),
+            "action": torch.zeros(act_shape, device=self.device, dtype=act_dtype),
+            "reward": torch.zeros((t, e, n), **kw),
+            "next_obs": torch.zeros((t, e, n, obs_dim), **kw),
+            "next_state": torch.zeros((t, e, state_dim), **kw),
+            "terminated": torch.zeros((t, e), **kw),
+            "truncated": torch.zeros((t, e), **kw),
+        }
+        self.ptr = 0  # next slot to write
+        self.filled = 0  # slots written, <= T
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self.filled * self.num_envs
+
+    def add(self, **transition: torch.Tensor) -> None:
+        """Store one vector step: every ``Batch`` field with a leading ``[E]`` dim."""
+        missing = set(_FIELDS) - set(transition)
+        if missing:
+            raise ValueError(f"transition is missing fields {sorted(missing)}")
+        for name, value in transition.items():
+            self.data[name][self.ptr] = value
+        self.ptr = (self.ptr + 1) % self.steps
+        self.filled = min(self.filled + 1, self.steps)
+
+    def _gather(self, t: torch.Tensor, e: torch.Tensor) -> Batch:
+        return Batch(**{name: buf[t, e] for name, buf in self.data.items()})
+
+    def sample(self, batch_size: int) -> Batch:
+        """``batch_size`` transitions uniformly from everything stored."""
+        if self.filled == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        flat = torch.randint(
+            0,
+            self.filled * self.num_envs,
+            (batch_size,),
+            generator=self.generator,
+            device=self.device,
+        )
+        return self._gather(flat // self.num_envs, flat % self.num_envs)
+
+    def sample_windows(self, batch_size: int, length: int, max_tries: int = 64) -> Batch:
+        """``batch_size`` windows of ``length`` consecutive steps of one env each.
+
+        No window crosses an episode end (a done flag may only be on its last step) or
+        the write pointer. Fields come back as ``[B, length, ...]``.
+        """
+        if length < 1:
+            raise ValueError(f"window length must be >= 1, got {length}")
+        starts = self.filled - length + 1
+        if starts < 1:
+            raise RuntimeError(
+                f"buffer holds {self.filled} steps per env, fewer than a window of {length}"
+            )
+        oldest = self.ptr if self.filled == self.steps else 0
+        done = (self.data["terminated"] + self.data["truncated"]) > 0  # [T, E]
+        offsets = torch.arange(length, device=self.device)
+        t = torch.empty(batch_size, dtype=torch.long, device=self.device)
+        e = torch.empty(batch_size, dtype=torch.long, device=self.device)
+        todo = torch.arange(batch_size, device=self.device)
+        for _ in range(max_tries):
+            k = todo.numel()
+            rel = torch.randint(0, starts, (k,), generator=self.generator, device=self.device)
+            env = torch.randint(
+                0, self.num_envs, (k,), generator=self.generator, device=self.device
+            )
+            start = (oldest + rel) % self.steps
+            if length > 1:
+                inner = (start[:, None] + offsets[None, :-1]) % self.steps  # [k, L-1]
+                ok = ~done[inner, env[:, None]].any(dim=1)
+            else:
+                ok = torch.ones(k, dtype=torch.bool, device=self.device)
+            t[todo[ok]], e[todo[ok]] = start[ok], env[ok]
+            todo = todo[~ok]
+            if todo.numel() == 0:
+                break
+        else:
+            raise RuntimeError(
+                f"could not draw {batch_size} windows of {length} steps inside episodes; "
+                "are episodes shorter than the window?"
+            )
+        steps = (t[:, None] + offsets[None, :]) % self.steps  # [B, L]
+        return self._gather(steps, e[:, None].expand(-1, length))
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        # Only the written slots: a fresh 1e6 buffer does not cost 1e6 rows on disk.
+        return {
+            "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
+            "ptr": self.ptr,
+            "filled": self.filled,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        filled = int(state["filled"])
+        if filled > self.steps:
+            raise ValueError(f"saved buffer has {filled} slots, more than capacity {self.steps}")
+        for k, v in state["data"].items():
+            if tuple(v.shape[1:]) != tuple(self.data[k].shape[1:]):
+                raise ValueError(
+                    f"saved buffer field {k!r} has shape {tuple(v.shape)}, expected [*, {tuple(self.data[k].shape[1:])}]"
+                )
+            self.data[k][:filled] = v.to(self.data[k])
+        self.ptr, self.filled = int(state["ptr"]), filled
+        self.generator.set_state(state["generator"])

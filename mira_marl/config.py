@@ -1,0 +1,186 @@
+"""Typed experiment configuration, config files and validation.
+
+``TrainConfig`` holds the runner's settings and one field per algorithm config (the
+command line shows each as its own group, e.g. ``--masac.lr-actor``). A JSON or TOML
+file with the same nesting can be loaded and then overridden by flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from mira_marl.algos.masac import MASACConfig
+
+#: ``--algo`` name -> (algorithm module path, class name, TrainConfig field of its config).
+ALGORITHMS: dict[str, tuple[str, str, str]] = {
+    "masac": ("mira_marl.algos.masac", "MASAC", "masac"),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Train one algorithm on one scenario."""
+
+    algo: str = "masac"
+    """Algorithm: masac."""
+    env: str = "predator_prey"
+    """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
+    env_option: list[str] = field(default_factory=list)
+    """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
+    seed: int = 0
+    """Seeds the networks, the envs and the replay sampling."""
+    episodes: int = 5000
+    """Training budget in episodes, summed over the parallel envs."""
+    num_envs: int = 8
+    """Parallel training envs (episodes run in lockstep batches of this size)."""
+    max_cycles: int = 25
+    """Episode length in steps."""
+    warmup_steps: int = 5000
+    """Env steps (summed over envs) of uniformly random actions before learning starts."""
+    updates_per_step: float = 1.0
+    """Gradient updates per vector env step (fractions spread updates over steps)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (Table 1), capped at what the run can fill."""
+    eval_every: int = 500
+    """Evaluate every this many training episodes (0: only at the end)."""
+    eval_episodes: int = 32
+    """Episodes per evaluation, run as one batch with deterministic actions."""
+    log_every: int = 50
+    """Write a metrics row every this many training episodes."""
+    checkpoint_every: int = 500
+    """Checkpoint every this many training episodes (and always at the end)."""
+    keep_checkpoints: int = 2
+    """Newest checkpoints to keep."""
+    run_dir: Path | None = None
+    """Run directory (default: runs/<env>-<algo>-s<seed>-<time>)."""
+    threads: int = 1
+    """torch intra-op threads (1 is fastest for these small networks on a shared machine)."""
+    device: str = "cpu"
+    """Torch device for envs and networks."""
+    compile: bool = False
+    """torch.compile the update step (fullgraph); eager is the default."""
+    smoothing_sigma: float = 0.0
+    """Gaussian sigma (episodes) for the curve and CD; 0 picks the paper's (35 predator_prey, 15 otherwise)."""
+    progress: Literal["auto", "bar", "lines", "off"] = "auto"
+    """Progress display: a live line on a terminal, periodic lines otherwise."""
+    config: Path | None = None
+    """Load settings from this JSON or TOML file first; flags given as well override it."""
+    resume: Path | None = None
+    """Continue the interrupted run in this directory (its saved config is used)."""
+    masac: MASACConfig = field(default_factory=MASACConfig)
+    """MASAC / MIRA-w hyperparameters."""
+
+    def algo_config(self) -> Any:
+        return getattr(self, ALGORITHMS[self.algo][2])
+
+    def sigma(self) -> float:
+        if self.smoothing_sigma > 0:
+            return self.smoothing_sigma
+        return 35.0 if self.env in ("predator_prey", "simple_tag") else 15.0
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""
+        from mira_marl.envs import scenario_class, scenario_options
+
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
+        scenario_class(self.env)
+        from mira_marl.cli import parse_options
+
+        opts = parse_options(self.env_option)
+        allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
+        unknown = sorted(set(opts) - allowed)
+        if unknown:
+            raise ValueError(
+                f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
+            )
+        for name, minimum in (
+            ("episodes", 1),
+            ("num_envs", 1),
+            ("max_cycles", 1),
+            ("warmup_steps", 0),
+            ("buffer_size", 1),
+            ("eval_every", 0),
+            ("eval_episodes", 1),
+            ("log_every", 1),
+            ("checkpoint_every", 1),
+            ("keep_checkpoints", 1),
+            ("threads", 1),
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
+            raise ValueError(
+                f"updates_per_step must be a positive number, got {self.updates_per_step!r}"
+            )
+        if self.smoothing_sigma < 0:
+            raise ValueError(f"smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
+        if self.progress not in ("auto", "bar", "lines", "off"):
+            raise ValueError(f"progress must be auto, bar, lines or off, got {self.progress!r}")
+        if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
+            raise ValueError(f"device must be cpu, cuda[:i] or mps, got {self.device!r}")
+        self.algo_config().validate(ALGORITHMS[self.algo][2])
+
+    def to_dict(self) -> dict[str, Any]:
+        return _asdict(self)
+
+
+def _asdict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (list, tuple)):
+        return [_asdict(v) for v in obj]
+    return obj
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build dataclass ``cls`` from nested ``data``, rejecting unknown keys by name."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ValueError(
+            f"unknown config key(s) {[where + k for k in unknown]}; allowed: {sorted(names)}"
+        )
+    kwargs = {}
+    defaults = cls()
+    for key, value in data.items():
+        default = getattr(defaults, key)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(value, dict):
+                raise ValueError(
+                    f"config key {where + key!r} must be a table of settings, got {value!r}"
+                )
+            kwargs[key] = from_dict(type(default), value, f"{where}{key}.")
+        elif isinstance(default, tuple) or key == "hidden":
+            kwargs[key] = tuple(value)
+        elif isinstance(default, Path) or key in ("run_dir", "config", "resume"):
+            kwargs[key] = None if value is None else Path(value)
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            kwargs[key] = float(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def load_config_file(path: Path) -> TrainConfig:
+    """Read a JSON (``.json``) or TOML (``.toml``) config file."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"config file {str(path)!r} does not exist")
+    if path.suffix == ".json":
+        data = json.loads(path.read_text())
+    elif path.suffix == ".toml":
+        import tomllib
+
+        data = tomllib.loads(path.read_text())
+    else:
+        raise ValueError(f"config file must be .json or .toml, got {str(path)!r}")
+    return from_dict(TrainConfig, data)

@@ -1,0 +1,112 @@
+"""Stacked networks: one weight tensor ``[G, in, out]`` holds ``G`` independent MLPs.
+
+``G`` is a batch dimension (agents, twin critics x agents, ensemble members x agents),
+so every member runs in one ``torch.baddbmm``; there is no Python loop over agents or
+members in a forward pass. Inputs and outputs are ``[G, B, features]``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class StackedLinear(nn.Module):
+    """``G`` independent affine maps, initialised like ``nn.Linear`` each."""
+
+    def __init__(self, groups: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.groups, self.in_features, self.out_features = groups, in_features, out_features
+        self.weight = nn.Parameter(torch.empty(groups, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(groups, 1, out_features))
+        bound = 1.0 / math.sqrt(in_features) if in_features > 0 else 0.0
+        # nn.Linear's default: kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(in), 1/sqrt(in)).
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [G, B, in] -> [G, B, out]
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return f"groups={self.groups}, in={self.in_features}, out={self.out_features}"
+
+
+class StackedMLP(nn.Module):
+    """``G`` MLPs with ReLU hidden layers: ``[G, B, in] -> [G, B, out]``."""
+
+    def __init__(
+        self, groups: int, in_features: int, hidden: Sequence[int], out_features: int
+    ) -> None:
+        super().__init__()
+        sizes = [in_features, *hidden, out_features]
+        self.layers = nn.ModuleList(
+            StackedLinear(groups, a, b) for a, b in itertools.pairwise(sizes)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        return self.layers[-1](x)
+
+
+class SquashedGaussianActor(nn.Module):
+    """Per-agent SAC policy ``tanh(N(mu, sigma))`` rescaled to the Box ``[low, high]``.
+
+    Args:
+        num_agents: ``N``, stacked as the leading dimension.
+        in_features: policy input width (observation, plus z for MIRA).
+        action_dim: Box dimension.
+        low, high: ``[N, action_dim]`` bounds.
+    """
+
+    def __init__(
+        self,
+        num_agents: int,
+        in_features: int,
+        action_dim: int,
+        hidden: Sequence[int],
+        low: torch.Tensor,
+        high: torch.Tensor,
+    ) -> None:
+        super().__init__()
+        self.net = StackedMLP(num_agents, in_features, hidden, 2 * action_dim)
+        self.action_dim = action_dim
+        self.register_buffer("scale", ((high - low) / 2)[:, None, :].clone())  # [N, 1, A]
+        self.register_buffer("center", ((high + low) / 2)[:, None, :].clone())
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x [N, B, in]`` -> mean and log-std ``[N, B, A]`` of the pre-tanh Gaussian."""
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(
+        self, x: torch.Tensor, deterministic: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action ``[N, B, A]`` and the log-density ``[N, B]`` of its squashed
+        form ``tanh(u)`` in ``[-1, 1]^A``."""
+        mean, log_std = self(x)
+        std = log_std.exp()
+        u = mean if deterministic else mean + std * torch.randn_like(mean)
+        y = torch.tanh(u)
+        # log N(u; mean, std) - log|dy/du| with the tanh term written stably. The density is
+        # that of y = tanh(u) in [-1, 1]^A, not of the rescaled action: entropy targets then
+        # mean the same for every Box (in [0, 1]^5 the uniform policy has entropy 0, so the
+        # paper's target of -0.05 would demand near-uniform actions).
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_det = (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return y * self.scale + self.center, log_prob - log_det
+
+
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """``target <- (1 - tau) target + tau source`` over all parameters, in one fused op."""
+    with torch.no_grad():
+        t = [p for p in target.parameters()]
+        s = [p for p in source.parameters()]
+        torch._foreach_lerp_(t, s, tau)

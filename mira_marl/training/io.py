@@ -1,0 +1,179 @@
+"""Atomic files, the metrics table, checkpoints and the progress line."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(
+        path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n"
+    )
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, tuple):
+        return list(obj)
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    raise TypeError(f"cannot serialise {type(obj).__name__}")
+
+
+def write_csv(
+    path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None
+) -> None:
+    """Rewrite the whole table atomically (rows are few: one per logging interval)."""
+    cols = list(columns) if columns else []
+    for row in rows:
+        cols.extend(k for k in row if k not in cols)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=cols, restval="", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: _fmt(v) for k, v in row.items()})
+    atomic_write_text(path, buf.getvalue())
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def read_csv(path: Path) -> list[dict[str, float]]:
+    """Read a table written by ``write_csv`` back as floats (empty cells: NaN)."""
+    with open(path, newline="") as f:
+        return [
+            {k: (float(v) if v != "" else math.nan) for k, v in row.items()}
+            for row in csv.DictReader(f)
+        ]
+
+
+# --------------------------------------------------------------------------- checkpoints
+_CKPT = re.compile(r"^ckpt_(\d+)\.pt$")
+
+
+def checkpoint_paths(run_dir: Path) -> list[Path]:
+    """Checkpoints of a run, oldest first."""
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def save_checkpoint(run_dir: Path, episode: int, state: Mapping[str, Any], keep: int) -> Path:
+    """Write ``checkpoints/ckpt_<episode>.pt`` atomically; keep the newest ``keep``."""
+    buf = io.BytesIO()
+    torch.save(dict(state), buf)
+    path = Path(run_dir) / "checkpoints" / f"ckpt_{episode:08d}.pt"
+    atomic_write_bytes(path, buf.getvalue())
+    for old in checkpoint_paths(run_dir)[:-keep]:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(run_dir: Path, name: str | None = None) -> tuple[Path, dict[str, Any]]:
+    """Load the newest checkpoint, or the one called ``name`` (file name or path)."""
+    if name is not None:
+        path = Path(name)
+        if not path.exists():
+            path = Path(run_dir) / "checkpoints" / name
+        if not path.exists():
+            have = [p.name for p in checkpoint_paths(run_dir)]
+            raise FileNotFoundError(
+                f"checkpoint {name!r} not found in {run_dir}; available: {have}"
+            )
+    else:
+        paths = checkpoint_paths(run_dir)
+        if not paths:
+            raise FileNotFoundError(f"no checkpoints in {Path(run_dir) / 'checkpoints'}")
+        path = paths[-1]
+    return path, torch.load(path, map_location="cpu", weights_only=False)
+
+
+# ------------------------------------------------------------------------------ progress
+class Progress:
+    """A live line on a terminal, plain periodic lines otherwise (or nothing)."""
+
+    def __init__(
+        self, total_episodes: int, mode: str = "auto", every_s: float = 10.0, stream=None
+    ) -> None:
+        self.stream = stream or sys.stderr
+        if mode == "auto":
+            mode = "bar" if getattr(self.stream, "isatty", lambda: False)() else "lines"
+        self.mode, self.total, self.every_s = mode, total_episodes, every_s
+        self._last = 0.0
+
+    def update(
+        self,
+        episodes: int,
+        env_steps: int,
+        ret: float,
+        steps_per_s: float,
+        elapsed: float,
+        force: bool = False,
+    ) -> None:
+        if self.mode == "off":
+            return
+        now = time.monotonic()
+        if not force and now - self._last < (0.5 if self.mode == "bar" else self.every_s):
+            return
+        self._last = now
+        frac = episodes / max(self.total, 1)
+        eta = elapsed / frac - elapsed if frac > 0 else math.nan
+        line = (
+            f"episodes {episodes}/{self.total} ({100 * frac:4.1f}%)  return {ret:8.2f}  "
+            f"{steps_per_s:8.0f} env-steps/s  elapsed {_hms(elapsed)}  eta {_hms(eta)}"
+        )
+        if self.mode == "bar":
+            self.stream.write("\r" + line + "\x1b[K")
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.mode == "bar":
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    s = int(seconds)
+    return (
+        f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
+        if s >= 3600
+        else f"{s // 60:02d}:{s % 60:02d}"
+    )

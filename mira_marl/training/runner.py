@@ -1,0 +1,421 @@
+"""The experiment runner: collect, store, update, evaluate, log, checkpoint, resume.
+
+Algorithms only act and update (``mira_marl.algos.base.Algorithm``); everything else
+lives here and is the same for every algorithm. What differs is read from the
+algorithm's ``capabilities`` (action kind, replay windows), never from its name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import random
+import time
+from collections.abc import Callable
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mira_marl.algos.base import Algorithm, EnvSpec
+from mira_marl.buffers import ReplayBuffer
+from mira_marl.config import ALGORITHMS, TrainConfig
+from mira_marl.envs import make_vec_env
+from mira_marl.envs.vec_env import VecEnv
+from mira_marl.training import io
+from mira_marl.training.metrics import convergence_duration, convergence_reward
+
+METRICS_FILE, EPISODES_FILE, SUMMARY_FILE, CONFIG_FILE = (
+    "metrics.csv",
+    "episodes.csv",
+    "summary.json",
+    "config.json",
+)
+ROW_COLUMNS = (
+    "episodes",
+    "env_steps",
+    "updates",
+    "wall_time",
+    "train_return",
+    "train_return_std",
+    "eval_return",
+    "eval_return_std",
+    "env_steps_per_s",
+)
+
+
+def algorithm_class(name: str) -> type[Algorithm]:
+    if name not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {name!r}")
+    module, cls, _ = ALGORITHMS[name]
+    return getattr(importlib.import_module(module), cls)
+
+
+def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
+    """The scenario with the action kind the algorithm wants."""
+    from mira_marl.cli import parse_options
+
+    caps = algorithm_class(cfg.algo).capabilities
+    return make_vec_env(
+        cfg.env,
+        num_envs,
+        seed=seed,
+        device=cfg.device,
+        continuous_actions=caps.continuous_actions,
+        max_cycles=cfg.max_cycles,
+        **parse_options(cfg.env_option),
+    )
+
+
+def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
+    return algorithm_class(cfg.algo)(
+        spec, cfg.algo_config(), device=cfg.device, compile=cfg.compile
+    )
+
+
+def random_actions(env: VecEnv, generator: torch.Generator) -> torch.Tensor:
+    """Uniform actions over the action space, for warm-up."""
+    e, n = env.num_envs, env.num_agents
+    if env.continuous_actions:
+        low, high = env.action_bounds()
+        u = torch.rand(
+            (e, n, env.action_dim), generator=generator, device=env.device, dtype=env.dtype
+        )
+        return low + u * (high - low)
+    return torch.randint(0, env.action_dim, (e, n), generator=generator, device=env.device)
+
+
+@torch.no_grad()
+def evaluate(
+    algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
+) -> torch.Tensor:
+    """Returns ``[episodes]`` of episode returns summed over learning agents.
+
+    Runs ``env.num_envs`` episodes at a time from a fresh reset (every env restarts
+    together, so each batch is exactly one episode per env).
+    """
+    returns: list[torch.Tensor] = []
+    while sum(r.numel() for r in returns) < episodes:
+        obs, state = env.reset()
+        total = torch.zeros(env.num_envs, device=env.device)
+        finished = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+        while not bool(finished.all()):
+            out = env.step(algo.act(obs, state, deterministic=deterministic))
+            total += torch.where(finished, 0.0, out.reward.sum(-1).float())
+            finished |= out.done
+            algo.reset_episodes(out.done)
+            obs, state = out.obs, out.state
+        returns.append(total)
+    return torch.cat(returns)[:episodes].cpu()
+
+
+class Runner:
+    """Runs ``cfg`` to completion in ``cfg.run_dir``; ``resume=True`` continues it."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        *,
+        resume: bool = False,
+        on_log: Callable[[dict], None] | None = None,
+    ) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.on_log = on_log
+        if cfg.run_dir is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            cfg.run_dir = Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}-{stamp}"
+        self.run_dir = Path(cfg.run_dir)
+        if not resume and io.checkpoint_paths(self.run_dir):
+            raise ValueError(
+                f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
+            )
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed % 2**32)
+        random.seed(cfg.seed)
+
+        self.env = build_envs(cfg, cfg.num_envs, cfg.seed)
+        self.eval_env = build_envs(cfg, cfg.eval_episodes, cfg.seed + 1_000_003)
+        self.spec = EnvSpec.from_env(self.env)
+        self.algo = build_algorithm(cfg, self.spec)
+        self.window = self.algo.capabilities.window_length
+        # The buffer never needs more room than the run can fill.
+        run_steps = (cfg.episodes + cfg.num_envs) * cfg.max_cycles
+        self.buffer = ReplayBuffer(
+            max(min(cfg.buffer_size, run_steps), cfg.num_envs),
+            cfg.num_envs,
+            self.spec.num_agents,
+            self.spec.obs_dim,
+            self.spec.state_dim,
+            self.spec.action_dim,
+            continuous_actions=self.spec.continuous_actions,
+            device=cfg.device,
+            seed=cfg.seed,
+        )
+        self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
+
+        # Counters and logs (all restored on resume).
+        self.env_steps = self.episodes = self.updates = 0
+        self.wall_time = 0.0
+        self.update_credit = 0.0
+        self.rows: list[dict[str, Any]] = []
+        self.episode_log: list[tuple[int, int, float]] = []  # (episode, env_steps, return)
+        self.ep_return = torch.zeros(cfg.num_envs, device=self.env.device)
+        self.obs, self.state = self.env.reset(seed=cfg.seed)
+        self._reset_interval()
+        self.next_log = cfg.log_every
+        self.next_eval = cfg.eval_every if cfg.eval_every > 0 else math.inf
+        self.next_ckpt = cfg.checkpoint_every
+        if resume:
+            self._restore()
+        else:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            io.write_json(self.run_dir / CONFIG_FILE, cfg.to_dict())
+        from torch.utils.tensorboard import SummaryWriter
+
+        # purge_step drops events a crashed run logged after its last checkpoint.
+        self.tb = SummaryWriter(
+            str(self.run_dir / "tb"), purge_step=self.env_steps if resume else None
+        )
+
+    # ---------------------------------------------------------------- bookkeeping
+    def _reset_interval(self) -> None:
+        self.interval_returns: list[float] = []
+        self.interval_metrics: dict[str, torch.Tensor] = {}
+        self.interval_updates = 0
+        self.interval_start = (time.monotonic(), self.env_steps)
+
+    def _checkpoint_state(self) -> dict[str, Any]:
+        return {
+            "algo": self.algo.train_state(),
+            "buffer": self.buffer.state_dict(),
+            "env": self.env.get_state(),
+            "eval_env": self.eval_env.get_state(),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "numpy": np.random.get_state(),
+                "python": random.getstate(),
+                "action": self.action_gen.get_state(),
+            },
+            "counters": {
+                "env_steps": self.env_steps,
+                "episodes": self.episodes,
+                "updates": self.updates,
+                "wall_time": self.wall_time,
+                "update_credit": self.update_credit,
+                "next_log": self.next_log,
+                "next_eval": self.next_eval,
+                "next_ckpt": self.next_ckpt,
+            },
+            "ep_return": self.ep_return.clone(),
+            "rows": list(self.rows),
+            "episode_log": list(self.episode_log),
+        }
+
+    def _restore(self) -> None:
+        path, ck = io.load_checkpoint(self.run_dir)
+        self.algo.load_train_state(ck["algo"])
+        self.buffer.load_state_dict(ck["buffer"])
+        self.env.set_state(ck["env"])
+        self.eval_env.set_state(ck["eval_env"])
+        self.obs, self.state = self.env._obs, self.env._state
+        rng = ck["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        self.action_gen.set_state(rng["action"])
+        for k, v in ck["counters"].items():
+            setattr(self, k, v)
+        self.ep_return = ck["ep_return"].to(self.ep_return)
+        self.rows, self.episode_log = list(ck["rows"]), list(ck["episode_log"])
+        # Rows a crashed run wrote after this checkpoint are dropped; they will be redone.
+        self._write_tables()
+        self._reset_interval()
+        print(f"resumed {self.run_dir} from {path.name} at episode {self.episodes}", flush=True)
+
+    def _write_tables(self) -> None:
+        io.write_csv(self.run_dir / METRICS_FILE, self.rows, ROW_COLUMNS)
+        io.write_csv(
+            self.run_dir / EPISODES_FILE,
+            [{"episode": e, "env_steps": s, "return": r} for e, s, r in self.episode_log],
+            ("episode", "env_steps", "return"),
+        )
+
+    # ----------------------------------------------------------------------- loop
+    def _collect_step(self) -> None:
+        cfg = self.cfg
+        if self.env_steps < cfg.warmup_steps:
+            actions = random_actions(self.env, self.action_gen)
+        else:
+            actions = self.algo.act(self.obs, self.state)
+        out = self.env.step(actions)
+        self.buffer.add(
+            obs=self.obs,
+            state=self.state,
+            action=actions,
+            reward=out.reward,
+            next_obs=out.final_obs,
+            next_state=out.final_state,
+            terminated=out.terminated.float(),
+            truncated=out.truncated.float(),
+        )
+        self.ep_return += out.reward.sum(-1)
+        done = out.done
+        self.algo.reset_episodes(done)
+        self.env_steps += self.env.num_envs
+        if bool(done.any()):
+            for r in self.ep_return[done].tolist():
+                self.episodes += 1
+                self.episode_log.append((self.episodes, self.env_steps, r))
+                self.interval_returns.append(r)
+            self.ep_return = torch.where(done, torch.zeros_like(self.ep_return), self.ep_return)
+        self.obs, self.state = out.obs, out.state
+
+    def _learn(self) -> None:
+        cfg = self.cfg
+        if self.env_steps < cfg.warmup_steps or len(self.buffer) < self.algo.batch_size:
+            return
+        if self.window and self.buffer.filled < self.window:
+            return
+        self.update_credit += cfg.updates_per_step
+        while self.update_credit >= 1.0:
+            self.update_credit -= 1.0
+            batch = self.buffer.sample(self.algo.batch_size)
+            windows = (
+                self.buffer.sample_windows(self.algo.batch_size, self.window)
+                if self.window
+                else None
+            )
+            metrics = self.algo.update(batch, windows)
+            for k, v in metrics.items():
+                self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
+            self.updates += 1
+            self.interval_updates += 1
+
+    def _log_row(self, eval_returns: torch.Tensor | None) -> dict[str, Any]:
+        now, steps0 = time.monotonic(), self.interval_start[1]
+        rets = np.asarray(self.interval_returns, dtype=np.float64)
+        dt = max(now - self.interval_start[0], 1e-9)
+        row: dict[str, Any] = {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_time": round(self.wall_time, 3),
+            "train_return": float(rets.mean()) if rets.size else math.nan,
+            "train_return_std": float(rets.std()) if rets.size else math.nan,
+            "eval_return": math.nan,
+            "eval_return_std": math.nan,
+            "env_steps_per_s": (self.env_steps - steps0) / dt,
+        }
+        if eval_returns is not None:
+            row["eval_return"] = float(eval_returns.mean())
+            row["eval_return_std"] = float(eval_returns.std(unbiased=False))
+        for k, v in self.interval_metrics.items():
+            row[k] = float(v) / max(self.interval_updates, 1)
+        step = self.env_steps
+        for k, v in row.items():
+            if k not in ("episodes", "env_steps") and isinstance(v, float) and math.isfinite(v):
+                key = k if "/" in k else f"charts/{k}"
+                self.tb.add_scalar(key, v, step)
+        for _ep, s, r in self.episode_log[len(self.episode_log) - rets.size :] if rets.size else []:
+            self.tb.add_scalar("charts/episode_return", r, s)
+        self.rows.append(row)
+        return row
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        progress = io.Progress(cfg.episodes, cfg.progress)
+        last_eval: torch.Tensor | None = None
+        tick = time.monotonic()
+        while self.episodes < cfg.episodes:
+            self._collect_step()
+            self._learn()
+            now = time.monotonic()
+            self.wall_time += now - tick
+            tick = now
+            recent = (
+                self.interval_returns[-20:]
+                or [r for _, _, r in self.episode_log[-20:]]
+                or [math.nan]
+            )
+            rate = (self.env_steps - self.interval_start[1]) / max(
+                now - self.interval_start[0], 1e-9
+            )
+            progress.update(
+                self.episodes, self.env_steps, float(np.mean(recent)), rate, self.wall_time
+            )
+            if self.episodes >= self.next_log or self.episodes >= cfg.episodes:
+                eval_returns = None
+                if self.episodes >= self.next_eval or self.episodes >= cfg.episodes:
+                    eval_returns = last_eval = evaluate(self.algo, self.eval_env, cfg.eval_episodes)
+                    while self.next_eval <= self.episodes:
+                        self.next_eval += cfg.eval_every
+                row = self._log_row(eval_returns)
+                while self.next_log <= self.episodes:
+                    self.next_log += cfg.log_every
+                self._write_tables()
+                if self.on_log is not None:
+                    self.on_log(row)
+                if self.episodes >= self.next_ckpt or self.episodes >= cfg.episodes:
+                    while self.next_ckpt <= self.episodes:
+                        self.next_ckpt += cfg.checkpoint_every
+                    io.save_checkpoint(
+                        self.run_dir, self.episodes, self._checkpoint_state(), cfg.keep_checkpoints
+                    )
+                self._reset_interval()
+                tick = time.monotonic()
+        progress.update(
+            self.episodes,
+            self.env_steps,
+            self.rows[-1]["train_return"] if self.rows else math.nan,
+            0.0,
+            self.wall_time,
+            force=True,
+        )
+        progress.close()
+        self.tb.close()
+        return self.finish(last_eval)
+
+    def finish(self, last_eval: torch.Tensor | None = None) -> dict[str, Any]:
+        """Write summary.json and the learning-curve PNG; print CR and CD."""
+        from mira_marl.training.plots import plot_learning_curve
+
+        returns = [r for _, _, r in self.episode_log]
+        sigma = self.cfg.sigma()
+        evals = [r for r in self.rows if math.isfinite(r.get("eval_return", math.nan))]
+        summary = {
+            "algo": self.cfg.algo,
+            "env": self.cfg.env,
+            "seed": self.cfg.seed,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_time_s": round(self.wall_time, 2),
+            "convergence_reward": convergence_reward(returns),
+            "convergence_duration": convergence_duration(returns, sigma=sigma),
+            "smoothing_sigma": sigma,
+            "final_eval_return": evals[-1]["eval_return"] if evals else math.nan,
+            "final_eval_return_std": evals[-1]["eval_return_std"] if evals else math.nan,
+        }
+        io.write_json(self.run_dir / SUMMARY_FILE, summary)
+        plot_learning_curve(
+            self.run_dir,
+            returns,
+            sigma,
+            title=f"{self.cfg.algo} on {self.cfg.env} (seed {self.cfg.seed})",
+        )
+        print(
+            f"done: {self.episodes} episodes, {self.env_steps} env steps in {summary['wall_time_s']:.0f}s | "
+            f"CR {summary['convergence_reward']:.2f}  CD {summary['convergence_duration']} episodes | "
+            f"eval {summary['final_eval_return']:.2f} +- {summary['final_eval_return_std']:.2f} | {self.run_dir}",
+            flush=True,
+        )
+        return summary
+
+
+def train(cfg: TrainConfig, *, resume: bool = False) -> dict[str, Any]:
+    """Run (or resume) one training run; returns its summary."""
+    return Runner(cfg, resume=resume).run()
