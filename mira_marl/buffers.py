@@ -12,6 +12,8 @@ from typing import Any
 
 import torch
 
+from mira_marl.envs.vec_env import VecEnv, VecStep
+
 
 @dataclass
 class Batch:
@@ -82,6 +84,21 @@ class ReplayBuffer:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed)
 
+    @classmethod
+    def for_env(cls, env: VecEnv, capacity: int, seed: int = 0) -> ReplayBuffer:
+        """A buffer laid out for ``env``'s agents, observations, state and actions."""
+        return cls(
+            capacity,
+            env.num_envs,
+            env.num_agents,
+            env.obs_dim,
+            env.state_dim,
+            env.action_dim,
+            continuous_actions=env.continuous_actions,
+            device=env.device,
+            seed=seed,
+        )
+
     def __len__(self) -> int:
         return self.filled * self.num_envs
 
@@ -94,6 +111,22 @@ class ReplayBuffer:
             self.data[name][self.ptr] = value
         self.ptr = (self.ptr + 1) % self.steps
         self.filled = min(self.filled + 1, self.steps)
+
+    def add_step(
+        self, obs: torch.Tensor, state: torch.Tensor, action: torch.Tensor, step: VecStep
+    ) -> None:
+        """Store the transition of one ``VecEnv.step`` taken from ``obs, state`` with ``action``;
+        the next observation is the one the step reached (before any automatic reset)."""
+        self.add(
+            obs=obs,
+            state=state,
+            action=action,
+            reward=step.reward,
+            next_obs=step.final_obs,
+            next_state=step.final_state,
+            terminated=step.terminated.float(),
+            truncated=step.truncated.float(),
+        )
 
     def _gather(self, t: torch.Tensor, e: torch.Tensor) -> Batch:
         return Batch(**{name: buf[t, e] for name, buf in self.data.items()})

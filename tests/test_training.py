@@ -21,7 +21,7 @@ from mira_marl.cli import main
 from mira_marl.config import TrainConfig, load_config_file
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
-from mira_marl.training.runner import Runner, random_actions
+from mira_marl.training.runner import Runner, fill_random
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,31 +44,8 @@ def tiny(run_dir: Path, **kw) -> TrainConfig:
 
 
 def filled_buffer(env, steps: int = 40) -> ReplayBuffer:
-    buf = ReplayBuffer(
-        env.num_envs * steps,
-        env.num_envs,
-        env.num_agents,
-        env.obs_dim,
-        env.state_dim,
-        env.action_dim,
-        seed=0,
-    )
-    gen = torch.Generator().manual_seed(0)
-    obs, state = env.reset(seed=0)
-    for _ in range(steps):
-        a = random_actions(env, gen)
-        out = env.step(a)
-        buf.add(
-            obs=obs,
-            state=state,
-            action=a,
-            reward=out.reward,
-            next_obs=out.final_obs,
-            next_state=out.final_state,
-            terminated=out.terminated.float(),
-            truncated=out.truncated.float(),
-        )
-        obs, state = out.obs, out.state
+    buf = ReplayBuffer.for_env(env, env.num_envs * steps)
+    fill_random(env, buf, steps)
     return buf
 
 

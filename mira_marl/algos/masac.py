@@ -4,7 +4,7 @@ Decentralised squashed-Gaussian actors pi_i(a_i | o_i), centralised twin critics
 Q_i(s, a_i, a_-i) with Polyak-averaged targets, and a learned temperature alpha_i per
 agent tuned to a target entropy. Agents are the leading batch dimension of every
 network, so one update trains all of them with batched matmuls. The whole loss and
-update reads top to bottom in ``_update``.
+update reads top to bottom in ``update``.
 """
 
 from __future__ import annotations
@@ -142,7 +142,11 @@ class MASAC(Algorithm):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha, fused=True)
-        self._update_fn = torch.compile(self._update, fullgraph=True) if compile else self._update
+        self._critic_loss_fn = self._critic_loss
+        self._actor_loss_fn = self._actor_loss
+        if compile:
+            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
+            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
@@ -172,8 +176,10 @@ class MASAC(Algorithm):
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
-        out = self._update_fn(
-            batch.obs,
+        # Critic step, then actor and temperature against the updated critic. The loss
+        # functions are pure tensor code, so ``compile=True`` hands each of them (forward
+        # and backward) to torch.compile(fullgraph=True); optimiser steps are fused Adam.
+        critic_loss, q_mean = self._critic_loss_fn(
             batch.state,
             batch.action,
             batch.reward,
@@ -181,70 +187,64 @@ class MASAC(Algorithm):
             batch.next_state,
             batch.terminated,
         )
-        keys = (
-            "losses/critic",
-            "losses/actor",
-            "losses/alpha",
-            "charts/alpha",
-            "charts/q",
-            "charts/entropy",
-        )
-        return dict(zip(keys, out.unbind(0), strict=True))
-
-    def _clip(self, params) -> None:
-        if self.cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
-
-    def _update(self, obs, state, action, reward, next_obs, next_state, terminated) -> torch.Tensor:
-        cfg = self.cfg
-        o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
-        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
-
-        # Critic (Eq. 11-12): y_i = r_i + gamma * (min_k Q'_k(s', a') - alpha_i log pi_i(a'_i | o'_i)),
-        # with every agent's next action a' drawn from its current policy.
-        with torch.no_grad():
-            a2, logp2 = self.actor.sample(o2)  # [N, B, A], [N, B]
-            q_next = (
-                self.critic_target(next_state, self.joint(a2.transpose(0, 1))).min(0).values
-            )  # [N, B]
-            y = reward.transpose(0, 1) + cfg.gamma * (1.0 - terminated)[None] * (
-                q_next - alpha * logp2
-            )
-        q = self.critic(state, self.joint(action))  # [2, N, B]
-        critic_loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
-        # Actor (Eq. 13-14): maximise min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
-        # reparameterised; the other agents' actions carry no gradient into agent i's critic.
-        a_new, logp = self.actor.sample(o)  # [N, B, A], [N, B]
-        others = a_new.detach().transpose(0, 1) if cfg.actor_others == "policy" else action
-        q_pi = self.critic(state, self.joint_own(a_new, others)).min(0).values  # [N, B]
-        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
+        actor_loss, alpha_loss, entropy = self._actor_loss_fn(batch.obs, batch.state, batch.action)
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
+        (actor_loss + alpha_loss).backward()
         self._clip(self.actor.parameters())
         self.actor_opt.step()
-
-        # Temperature: drive each policy's entropy towards the target.
-        alpha_loss = (
-            -(self.log_alpha[:, None] * (logp.detach() + cfg.target_entropy)).mean(-1).sum()
-        )
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
         self.alpha_opt.step()
 
-        polyak_update(self.critic_target, self.critic, cfg.tau)
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
         n = self.spec.num_agents
-        return torch.stack(
-            (
-                critic_loss.detach() / n,
-                actor_loss.detach() / n,
-                alpha_loss.detach() / n,
-                alpha.mean(),
-                q.detach().mean(),
-                -logp.detach().mean(),
+        return {
+            "losses/critic": critic_loss.detach() / n,
+            "losses/actor": actor_loss.detach() / n,
+            "losses/alpha": alpha_loss.detach() / n,
+            "charts/alpha": self.log_alpha.detach().exp().mean(),
+            "charts/q": q_mean,
+            "charts/entropy": entropy,
+        }
+
+    def _clip(self, params) -> None:
+        if self.cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+
+    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
+        """Eq. 11-12: y_i = r_i + gamma * (min_k Q'_k(s', a') - alpha_i log pi_i(a'_i | o'_i)),
+        every agent's next action a' drawn from its current policy. Returns (loss, mean Q)."""
+        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
+        with torch.no_grad():
+            a2, logp2 = self.actor.sample(next_obs.transpose(0, 1))  # [N, B, A], [N, B]
+            q_next = (
+                self.critic_target(next_state, self.joint(a2.transpose(0, 1))).min(0).values
+            )  # [N, B]
+            y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * (
+                q_next - alpha * logp2
             )
+        q = self.critic(state, self.joint(action))  # [2, N, B]
+        loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()  # summed over twins and agents
+        return loss, q.detach().mean()
+
+    def _actor_loss(self, obs, state, action):
+        """Eq. 13-14 and the temperature loss. Returns (actor loss, alpha loss, entropy).
+
+        The actor maximises min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
+        reparameterised; the other agents' actions carry no gradient into agent i's critic.
+        """
+        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
+        a_new, logp = self.actor.sample(obs.transpose(0, 1))  # [N, B, A], [N, B]
+        others = a_new.detach().transpose(0, 1) if self.cfg.actor_others == "policy" else action
+        q_pi = self.critic(state, self.joint_own(a_new, others)).min(0).values  # [N, B]
+        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
+        # Temperature: drive each policy's entropy -E[log pi] towards the target.
+        alpha_loss = (
+            -(self.log_alpha[:, None] * (logp.detach() + self.cfg.target_entropy)).mean(-1).sum()
         )
+        return actor_loss, alpha_loss, -logp.detach().mean()

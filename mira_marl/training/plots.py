@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -11,29 +11,38 @@ import numpy as np
 from mira_marl.training.io import atomic_write_bytes
 from mira_marl.training.metrics import gaussian_smooth
 
+YLABEL = "episode return (sum over learning agents)"
 
-def plot_learning_curve(
-    run_dir: Path, returns: Sequence[float], sigma: float, title: str = ""
+
+def plot_curves(
+    path: Path,
+    curves: Mapping[str, Sequence[Sequence[float]]],
+    sigma: float,
+    title: str = "",
+    raw: bool = False,
 ) -> Path:
-    """``learning_curve.png``: raw episode returns (faint) and their Gaussian smoothing."""
+    """Write a PNG of Gaussian-smoothed curves: for each label, the mean over its runs
+    (seeds) with a min-max band. ``raw=True`` also draws a single run's unsmoothed returns."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x = np.arange(1, len(returns) + 1)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
-    if len(returns):
-        ax.plot(x, returns, color="tab:blue", alpha=0.2, linewidth=0.6, label="episode return")
-        ax.plot(
-            x,
-            gaussian_smooth(returns, sigma),
-            color="tab:blue",
-            linewidth=1.8,
-            label=f"smoothed (sigma={sigma:g})",
-        )
+    for label, runs in curves.items():
+        runs = [r for r in runs if len(r)]
+        if not runs:
+            continue
+        n = min(len(r) for r in runs)
+        smooth = np.stack([gaussian_smooth(r[:n], sigma) for r in runs])
+        x = np.arange(1, n + 1)
+        if raw:
+            ax.plot(x, runs[0][:n], alpha=0.2, linewidth=0.6, label="episode return")
+        (line,) = ax.plot(x, smooth.mean(0), linewidth=1.8, label=label)
+        if len(runs) > 1:
+            ax.fill_between(x, smooth.min(0), smooth.max(0), color=line.get_color(), alpha=0.25)
     ax.set_xlabel("episode")
-    ax.set_ylabel("episode return (sum over learning agents)")
+    ax.set_ylabel(YLABEL)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
@@ -41,6 +50,18 @@ def plot_learning_curve(
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
-    path = Path(run_dir) / "learning_curve.png"
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return Path(path)
+
+
+def plot_learning_curve(
+    run_dir: Path, returns: Sequence[float], sigma: float, title: str = ""
+) -> Path:
+    """``learning_curve.png`` of one run: raw episode returns and their smoothing."""
+    return plot_curves(
+        Path(run_dir) / "learning_curve.png",
+        {f"smoothed (sigma={sigma:g})": [list(returns)]},
+        sigma,
+        title,
+        raw=True,
+    )

@@ -87,6 +87,17 @@ def random_actions(env: VecEnv, generator: torch.Generator) -> torch.Tensor:
     return torch.randint(0, env.action_dim, (e, n), generator=generator, device=env.device)
 
 
+def fill_random(env: VecEnv, buffer: ReplayBuffer, steps: int, seed: int = 0) -> None:
+    """Store ``steps`` vector steps of uniformly random play (tests and benchmarks)."""
+    gen = torch.Generator(device=env.device).manual_seed(seed)
+    obs, state = env.reset(seed=seed)
+    for _ in range(steps):
+        action = random_actions(env, gen)
+        out = env.step(action)
+        buffer.add_step(obs, state, action, out)
+        obs, state = out.obs, out.state
+
+
 @torch.no_grad()
 def evaluate(
     algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
@@ -252,16 +263,7 @@ class Runner:
         else:
             actions = self.algo.act(self.obs, self.state)
         out = self.env.step(actions)
-        self.buffer.add(
-            obs=self.obs,
-            state=self.state,
-            action=actions,
-            reward=out.reward,
-            next_obs=out.final_obs,
-            next_state=out.final_state,
-            terminated=out.terminated.float(),
-            truncated=out.truncated.float(),
-        )
+        self.buffer.add_step(self.obs, self.state, actions, out)
         self.ep_return += out.reward.sum(-1)
         done = out.done
         self.algo.reset_episodes(done)

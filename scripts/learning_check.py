@@ -1,0 +1,117 @@
+"""Multi-seed learning check: train, then tabulate CR / CD and plot curves over seeds.
+
+    python scripts/learning_check.py --algo masac --seeds 0 1 2 --jobs 2 --out results/masac
+
+Each (scenario, seed) is an ordinary ``mira train`` run under ``OUT/<env>-s<seed>``;
+finished runs are reused, so an interrupted check picks up where it stopped. Writes
+``OUT/learning_check.md`` (CR mean +- std over seeds, CD, eval return, wall time) and
+``OUT/<env>.png`` (Gaussian-smoothed curves, mean and min-max band over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from mira_marl.training.io import read_csv
+from mira_marl.training.plots import plot_curves
+
+SIGMA = {"predator_prey": 35.0, "cooperative_navigation": 15.0}
+
+
+def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: list[str]) -> Path:
+    run = out / f"{env}-s{seed}"
+    if (run / "summary.json").exists():
+        return run
+    cmd = [
+        sys.executable,
+        "-m",
+        "mira_marl.cli",
+        "train",
+        "--algo",
+        algo,
+        "--env",
+        env,
+        "--seed",
+        str(seed),
+        "--episodes",
+        str(episodes),
+        "--progress",
+        "lines",
+        *extra,
+    ]
+    if (run / "checkpoints").is_dir():
+        cmd = [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)]
+    else:
+        cmd += ["--run-dir", str(run)]
+    log = out / f"{env}-s{seed}.log"
+    with open(log, "a") as f:
+        subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=True)
+    return run
+
+
+def curves_figure(env: str, runs: list[Path], path: Path, title: str) -> None:
+    returns = [[r["return"] for r in read_csv(run / "episodes.csv")] for run in runs]
+    plot_curves(
+        path, {f"mean of {len(runs)} seeds (band: min-max)": returns}, SIGMA.get(env, 15.0), title
+    )
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--algo", default="masac")
+    p.add_argument("--envs", nargs="+", default=["predator_prey", "cooperative_navigation"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=5000)
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel (one torch thread each)")
+    p.add_argument("--out", type=Path, default=Path("results/learning_check"))
+    p.add_argument("extra", nargs="*", help="extra 'mira train' flags after --")
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    jobs = [(env, s) for env in args.envs for s in args.seeds]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = {
+            job: pool.submit(
+                run_one, args.algo, job[0], job[1], args.episodes, args.out, args.extra
+            )
+            for job in jobs
+        }
+        runs = {job: f.result() for job, f in futures.items()}
+    table = {}
+    lines = [
+        f"# {args.algo} learning check ({args.episodes} episodes, seeds {args.seeds})",
+        "",
+        "| scenario | CR mean +- std | CR per seed | CD per seed | final eval | wall s per run |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for env in args.envs:
+        sums = [json.loads((runs[(env, s)] / "summary.json").read_text()) for s in args.seeds]
+        cr = np.array([x["convergence_reward"] for x in sums])
+        table[env] = {"cr_mean": float(cr.mean()), "cr_std": float(cr.std()), "summaries": sums}
+        cds = ", ".join(str(x["convergence_duration"]) for x in sums)
+        evals = ", ".join(f"{x['final_eval_return']:.1f}" for x in sums)
+        walls = ", ".join(f"{x['wall_time_s']:.0f}" for x in sums)
+        crs = ", ".join(f"{c:.1f}" for c in cr)
+        lines.append(
+            f"| {env} | {cr.mean():.2f} +- {cr.std():.2f} | {crs} | {cds} | {evals} | {walls} |"
+        )
+        curves_figure(
+            env,
+            [runs[(env, s)] for s in args.seeds],
+            args.out / f"{env}.png",
+            f"{args.algo} on {env}",
+        )
+    (args.out / "learning_check.md").write_text("\n".join(lines) + "\n")
+    (args.out / "learning_check.json").write_text(json.dumps(table, indent=2) + "\n")
+    print("\n".join(lines))
+    return table
+
+
+if __name__ == "__main__":
+    main()
