@@ -25,7 +25,7 @@ from torch import nn
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import ReplayBuffer
-from mira_marl.config import TrainConfig
+from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor
 from mira_marl.training.runner import Runner, fill_random
@@ -104,16 +104,16 @@ def training_env_steps_per_s(variant: str, episodes: int, threads: int) -> float
     tmp = tempfile.mkdtemp()
     try:
         cfg = TrainConfig(
-            episodes=episodes,
-            warmup_steps=200,
-            eval_every=0,
-            eval_episodes=8,
-            log_every=episodes,
-            checkpoint_every=episodes,
             run_dir=f"{tmp}/run",
-            progress="off",
-            threads=threads,
-            compile=variant == "compiled",
+            schedule=ScheduleConfig(episodes=episodes, warmup_steps=200),
+            logging=LoggingConfig(
+                eval_every=0,
+                eval_episodes=8,
+                log_every=episodes,
+                checkpoint_every=episodes,
+                progress="off",
+            ),
+            system=SystemConfig(threads=threads, compile=variant == "compiled"),
         )
         runner = Runner(cfg)
         if variant == "naive":
@@ -161,7 +161,12 @@ def main() -> None:
         tmp = tempfile.mkdtemp()
         try:
             start = time.perf_counter()
-            Runner(TrainConfig(run_dir=f"{tmp}/run", progress="off", threads=args.threads)).run()
+            cfg = TrainConfig(
+                run_dir=f"{tmp}/run",
+                logging=LoggingConfig(progress="off"),
+                system=SystemConfig(threads=args.threads),
+            )
+            Runner(cfg).run()
             print(
                 f"default 5,000-episode predator_prey MASAC run: {time.perf_counter() - start:.0f} s wall"
             )

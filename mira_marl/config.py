@@ -12,7 +12,9 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from mira_marl.algos.masac import MASACConfig
 
@@ -20,6 +22,96 @@ from mira_marl.algos.masac import MASACConfig
 ALGORITHMS: dict[str, tuple[str, str, str]] = {
     "masac": ("mira_marl.algos.masac", "MASAC", "masac"),
 }
+
+
+def _check_ints(obj: Any, prefix: str, minimums: dict[str, int]) -> None:
+    for name, minimum in minimums.items():
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass
+class ScheduleConfig:
+    """How long to train and how collection and updates interleave."""
+
+    episodes: int = 5000
+    """Training budget in episodes, summed over the parallel envs."""
+    num_envs: int = 8
+    """Parallel training envs (episodes run in lockstep batches of this size)."""
+    max_cycles: int = 25
+    """Episode length in steps."""
+    warmup_steps: int = 5000
+    """Env steps (summed over envs) of uniformly random actions before learning starts."""
+    updates_per_step: float = 1.0
+    """Gradient updates per vector env step (fractions spread updates over steps)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions (Table 1), capped at what the run can fill."""
+
+    def validate(self) -> None:
+        _check_ints(
+            self,
+            "",
+            {"episodes": 1, "num_envs": 1, "max_cycles": 1, "warmup_steps": 0, "buffer_size": 1},
+        )
+        if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
+            raise ValueError(
+                f"updates_per_step must be a positive number, got {self.updates_per_step!r}"
+            )
+
+
+@dataclass
+class LoggingConfig:
+    """Evaluation, metrics, checkpoints and progress."""
+
+    eval_every: int = 500
+    """Evaluate every this many training episodes (0: only at the end)."""
+    eval_episodes: int = 32
+    """Episodes per evaluation, run as one batch with deterministic actions."""
+    log_every: int = 50
+    """Write a metrics row every this many training episodes."""
+    checkpoint_every: int = 500
+    """Checkpoint every this many training episodes (and always at the end)."""
+    keep_checkpoints: int = 2
+    """Newest checkpoints to keep."""
+    smoothing_sigma: float = 0.0
+    """Gaussian sigma (episodes) for the curve and CD; 0 picks the paper's (35 predator_prey, 15 otherwise)."""
+    progress: Literal["auto", "bar", "lines", "off"] = "auto"
+    """Progress display: a live line on a terminal, periodic lines otherwise."""
+
+    def validate(self) -> None:
+        _check_ints(
+            self,
+            "",
+            {
+                "eval_every": 0,
+                "eval_episodes": 1,
+                "log_every": 1,
+                "checkpoint_every": 1,
+                "keep_checkpoints": 1,
+            },
+        )
+        if self.smoothing_sigma < 0:
+            raise ValueError(f"smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
+        if self.progress not in ("auto", "bar", "lines", "off"):
+            raise ValueError(f"progress must be auto, bar, lines or off, got {self.progress!r}")
+
+
+@dataclass
+class SystemConfig:
+    """Where and how fast."""
+
+    threads: int = 1
+    """torch intra-op threads (1 is fastest for these small networks on a shared machine)."""
+    device: str = "cpu"
+    """Torch device for envs and networks."""
+    compile: bool = False
+    """torch.compile the loss functions (fullgraph); eager is the default."""
+
+    def validate(self) -> None:
+        _check_ints(self, "", {"threads": 1})
+        if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
+            raise ValueError(f"device must be cpu, cuda[:i] or mps, got {self.device!r}")
 
 
 @dataclass
@@ -34,44 +126,22 @@ class TrainConfig:
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""
-    episodes: int = 5000
-    """Training budget in episodes, summed over the parallel envs."""
-    num_envs: int = 8
-    """Parallel training envs (episodes run in lockstep batches of this size)."""
-    max_cycles: int = 25
-    """Episode length in steps."""
-    warmup_steps: int = 5000
-    """Env steps (summed over envs) of uniformly random actions before learning starts."""
-    updates_per_step: float = 1.0
-    """Gradient updates per vector env step (fractions spread updates over steps)."""
-    buffer_size: int = 1_000_000
-    """Replay capacity in transitions (Table 1), capped at what the run can fill."""
-    eval_every: int = 500
-    """Evaluate every this many training episodes (0: only at the end)."""
-    eval_episodes: int = 32
-    """Episodes per evaluation, run as one batch with deterministic actions."""
-    log_every: int = 50
-    """Write a metrics row every this many training episodes."""
-    checkpoint_every: int = 500
-    """Checkpoint every this many training episodes (and always at the end)."""
-    keep_checkpoints: int = 2
-    """Newest checkpoints to keep."""
     run_dir: Path | None = None
     """Run directory (default: runs/<env>-<algo>-s<seed>-<time>)."""
-    threads: int = 1
-    """torch intra-op threads (1 is fastest for these small networks on a shared machine)."""
-    device: str = "cpu"
-    """Torch device for envs and networks."""
-    compile: bool = False
-    """torch.compile the update step (fullgraph); eager is the default."""
-    smoothing_sigma: float = 0.0
-    """Gaussian sigma (episodes) for the curve and CD; 0 picks the paper's (35 predator_prey, 15 otherwise)."""
-    progress: Literal["auto", "bar", "lines", "off"] = "auto"
-    """Progress display: a live line on a terminal, periodic lines otherwise."""
     config: Path | None = None
     """Load settings from this JSON or TOML file first; flags given as well override it."""
     resume: Path | None = None
     """Continue the interrupted run in this directory (its saved config is used)."""
+    schedule: Annotated[ScheduleConfig, tyro.conf.OmitArgPrefixes] = field(
+        default_factory=ScheduleConfig
+    )
+    """Budget and schedule."""
+    logging: Annotated[LoggingConfig, tyro.conf.OmitArgPrefixes] = field(
+        default_factory=LoggingConfig
+    )
+    """Evaluation, metrics, checkpoints, progress."""
+    system: Annotated[SystemConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SystemConfig)
+    """Device and speed."""
     masac: MASACConfig = field(default_factory=MASACConfig)
     """MASAC / MIRA-w hyperparameters."""
 
@@ -79,19 +149,18 @@ class TrainConfig:
         return getattr(self, ALGORITHMS[self.algo][2])
 
     def sigma(self) -> float:
-        if self.smoothing_sigma > 0:
-            return self.smoothing_sigma
+        if self.logging.smoothing_sigma > 0:
+            return self.logging.smoothing_sigma
         return 35.0 if self.env in ("predator_prey", "simple_tag") else 15.0
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""
+        from mira_marl.cli import parse_options
         from mira_marl.envs import scenario_class, scenario_options
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
         scenario_class(self.env)
-        from mira_marl.cli import parse_options
-
         opts = parse_options(self.env_option)
         allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
         unknown = sorted(set(opts) - allowed)
@@ -99,32 +168,11 @@ class TrainConfig:
             raise ValueError(
                 f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
             )
-        for name, minimum in (
-            ("episodes", 1),
-            ("num_envs", 1),
-            ("max_cycles", 1),
-            ("warmup_steps", 0),
-            ("buffer_size", 1),
-            ("eval_every", 0),
-            ("eval_episodes", 1),
-            ("log_every", 1),
-            ("checkpoint_every", 1),
-            ("keep_checkpoints", 1),
-            ("threads", 1),
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-        if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
-            raise ValueError(
-                f"updates_per_step must be a positive number, got {self.updates_per_step!r}"
-            )
-        if self.smoothing_sigma < 0:
-            raise ValueError(f"smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
-        if self.progress not in ("auto", "bar", "lines", "off"):
-            raise ValueError(f"progress must be auto, bar, lines or off, got {self.progress!r}")
-        if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
-            raise ValueError(f"device must be cpu, cuda[:i] or mps, got {self.device!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        self.schedule.validate()
+        self.logging.validate()
+        self.system.validate()
         self.algo_config().validate(ALGORITHMS[self.algo][2])
 
     def to_dict(self) -> dict[str, Any]:

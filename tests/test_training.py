@@ -18,7 +18,7 @@ from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.cli import main
-from mira_marl.config import TrainConfig, load_config_file
+from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig, load_config_file
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.runner import Runner, fill_random
@@ -26,21 +26,22 @@ from mira_marl.training.runner import Runner, fill_random
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def tiny(run_dir: Path, **kw) -> TrainConfig:
-    base = dict(
-        episodes=48,
-        num_envs=8,
-        warmup_steps=200,
-        log_every=16,
-        eval_every=32,
-        eval_episodes=8,
-        checkpoint_every=16,
+def tiny(
+    run_dir: Path, episodes: int = 48, seed: int = 0, checkpoint_every: int = 16
+) -> TrainConfig:
+    return TrainConfig(
         run_dir=run_dir,
-        progress="off",
+        seed=seed,
+        schedule=ScheduleConfig(episodes=episodes, num_envs=8, warmup_steps=200),
+        logging=LoggingConfig(
+            log_every=16,
+            eval_every=32,
+            eval_episodes=8,
+            checkpoint_every=checkpoint_every,
+            progress="off",
+        ),
         masac=MASACConfig(hidden=(32, 32), batch_size=32),
     )
-    base.update(kw)
-    return TrainConfig(**base)
 
 
 def filled_buffer(env, steps: int = 40) -> ReplayBuffer:
@@ -268,16 +269,18 @@ def test_config_file_then_flags(tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     cfg_file = tmp_path / "exp.toml"
     cfg_file.write_text(
-        'env = "cooperative_navigation"\nseed = 3\nepisodes = 16\nnum_envs = 8\nwarmup_steps = 100\nlog_every = 8\neval_every = 0\neval_episodes = 4\nprogress = "off"\n\n[masac]\nhidden = [16, 16]\nbatch_size = 16\nlr_actor = 0.0005\n'
+        'env = "cooperative_navigation"\nseed = 3\n\n'
+        "[schedule]\nepisodes = 16\nnum_envs = 8\nwarmup_steps = 100\n\n"
+        '[logging]\nlog_every = 8\neval_every = 0\neval_episodes = 4\nprogress = "off"\n\n'
+        "[masac]\nhidden = [16, 16]\nbatch_size = 16\nlr_actor = 0.0005\n"
     )
     assert load_config_file(cfg_file).masac.lr_actor == 5e-4
     main(["train", "--config", str(cfg_file), "--seed", "5", "--run-dir", "r"])
     saved = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert (
-        saved["seed"] == 5
-        and saved["env"] == "cooperative_navigation"
-        and saved["masac"]["lr_actor"] == 5e-4
-    )
+    assert saved["seed"] == 5 and saved["env"] == "cooperative_navigation"
+    assert saved["masac"]["lr_actor"] == 5e-4 and saved["masac"]["hidden"] == [16, 16]
+    assert saved["schedule"]["episodes"] == 16 and saved["logging"]["log_every"] == 8
+    assert len(io.read_csv(tmp_path / "r" / "metrics.csv")) == 2
 
 
 @pytest.mark.parametrize(

@@ -36,8 +36,8 @@ def load_policy(
 ) -> tuple[TrainConfig, Algorithm, Path]:
     """The run's config and its algorithm with the checkpoint's weights."""
     cfg = load_run_config(run_dir)
-    cfg.device = "cpu"
-    cfg.compile = False
+    cfg.system.device = "cpu"
+    cfg.system.compile = False
     spec_env = build_envs(cfg, 1, cfg.seed)
     algo = build_algorithm(cfg, EnvSpec.from_env(spec_env))
     path, ck = io.load_checkpoint(run_dir, checkpoint)
@@ -64,7 +64,7 @@ def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
     module = importlib.import_module(f"mpe2.{scenario.mpe2_name}")
     kwargs: dict[str, Any] = dict(
         continuous_actions=ours.continuous_actions,
-        max_cycles=cfg.max_cycles,
+        max_cycles=cfg.schedule.max_cycles,
         **scenario.mpe2_kwargs(),
     )
     return PettingZooVecEnv(

@@ -62,16 +62,16 @@ def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
         cfg.env,
         num_envs,
         seed=seed,
-        device=cfg.device,
+        device=cfg.system.device,
         continuous_actions=caps.continuous_actions,
-        max_cycles=cfg.max_cycles,
+        max_cycles=cfg.schedule.max_cycles,
         **parse_options(cfg.env_option),
     )
 
 
 def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
     return algorithm_class(cfg.algo)(
-        spec, cfg.algo_config(), device=cfg.device, compile=cfg.compile
+        spec, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile
     )
 
 
@@ -143,27 +143,27 @@ class Runner:
             raise ValueError(
                 f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
             )
-        torch.set_num_threads(cfg.threads)
+        torch.set_num_threads(cfg.system.threads)
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
         random.seed(cfg.seed)
 
-        self.env = build_envs(cfg, cfg.num_envs, cfg.seed)
-        self.eval_env = build_envs(cfg, cfg.eval_episodes, cfg.seed + 1_000_003)
+        self.env = build_envs(cfg, cfg.schedule.num_envs, cfg.seed)
+        self.eval_env = build_envs(cfg, cfg.logging.eval_episodes, cfg.seed + 1_000_003)
         self.spec = EnvSpec.from_env(self.env)
         self.algo = build_algorithm(cfg, self.spec)
         self.window = self.algo.capabilities.window_length
         # The buffer never needs more room than the run can fill.
-        run_steps = (cfg.episodes + cfg.num_envs) * cfg.max_cycles
+        run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
         self.buffer = ReplayBuffer(
-            max(min(cfg.buffer_size, run_steps), cfg.num_envs),
-            cfg.num_envs,
+            max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs),
+            cfg.schedule.num_envs,
             self.spec.num_agents,
             self.spec.obs_dim,
             self.spec.state_dim,
             self.spec.action_dim,
             continuous_actions=self.spec.continuous_actions,
-            device=cfg.device,
+            device=cfg.system.device,
             seed=cfg.seed,
         )
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
@@ -174,12 +174,12 @@ class Runner:
         self.update_credit = 0.0
         self.rows: list[dict[str, Any]] = []
         self.episode_log: list[tuple[int, int, float]] = []  # (episode, env_steps, return)
-        self.ep_return = torch.zeros(cfg.num_envs, device=self.env.device)
+        self.ep_return = torch.zeros(cfg.schedule.num_envs, device=self.env.device)
         self.obs, self.state = self.env.reset(seed=cfg.seed)
         self._reset_interval()
-        self.next_log = cfg.log_every
-        self.next_eval = cfg.eval_every if cfg.eval_every > 0 else math.inf
-        self.next_ckpt = cfg.checkpoint_every
+        self.next_log = cfg.logging.log_every
+        self.next_eval = cfg.logging.eval_every if cfg.logging.eval_every > 0 else math.inf
+        self.next_ckpt = cfg.logging.checkpoint_every
         if resume:
             self._restore()
         else:
@@ -258,7 +258,7 @@ class Runner:
     # ----------------------------------------------------------------------- loop
     def _collect_step(self) -> None:
         cfg = self.cfg
-        if self.env_steps < cfg.warmup_steps:
+        if self.env_steps < cfg.schedule.warmup_steps:
             actions = random_actions(self.env, self.action_gen)
         else:
             actions = self.algo.act(self.obs, self.state)
@@ -278,11 +278,11 @@ class Runner:
 
     def _learn(self) -> None:
         cfg = self.cfg
-        if self.env_steps < cfg.warmup_steps or len(self.buffer) < self.algo.batch_size:
+        if self.env_steps < cfg.schedule.warmup_steps or len(self.buffer) < self.algo.batch_size:
             return
         if self.window and self.buffer.filled < self.window:
             return
-        self.update_credit += cfg.updates_per_step
+        self.update_credit += cfg.schedule.updates_per_step
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
             batch = self.buffer.sample(self.algo.batch_size)
@@ -329,10 +329,10 @@ class Runner:
 
     def run(self) -> dict[str, Any]:
         cfg = self.cfg
-        progress = io.Progress(cfg.episodes, cfg.progress)
+        progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
         last_eval: torch.Tensor | None = None
         tick = time.monotonic()
-        while self.episodes < cfg.episodes:
+        while self.episodes < cfg.schedule.episodes:
             self._collect_step()
             self._learn()
             now = time.monotonic()
@@ -349,23 +349,28 @@ class Runner:
             progress.update(
                 self.episodes, self.env_steps, float(np.mean(recent)), rate, self.wall_time
             )
-            if self.episodes >= self.next_log or self.episodes >= cfg.episodes:
+            if self.episodes >= self.next_log or self.episodes >= cfg.schedule.episodes:
                 eval_returns = None
-                if self.episodes >= self.next_eval or self.episodes >= cfg.episodes:
-                    eval_returns = last_eval = evaluate(self.algo, self.eval_env, cfg.eval_episodes)
+                if self.episodes >= self.next_eval or self.episodes >= cfg.schedule.episodes:
+                    eval_returns = last_eval = evaluate(
+                        self.algo, self.eval_env, cfg.logging.eval_episodes
+                    )
                     while self.next_eval <= self.episodes:
-                        self.next_eval += cfg.eval_every
+                        self.next_eval += cfg.logging.eval_every
                 row = self._log_row(eval_returns)
                 while self.next_log <= self.episodes:
-                    self.next_log += cfg.log_every
+                    self.next_log += cfg.logging.log_every
                 self._write_tables()
                 if self.on_log is not None:
                     self.on_log(row)
-                if self.episodes >= self.next_ckpt or self.episodes >= cfg.episodes:
+                if self.episodes >= self.next_ckpt or self.episodes >= cfg.schedule.episodes:
                     while self.next_ckpt <= self.episodes:
-                        self.next_ckpt += cfg.checkpoint_every
+                        self.next_ckpt += cfg.logging.checkpoint_every
                     io.save_checkpoint(
-                        self.run_dir, self.episodes, self._checkpoint_state(), cfg.keep_checkpoints
+                        self.run_dir,
+                        self.episodes,
+                        self._checkpoint_state(),
+                        cfg.logging.keep_checkpoints,
                     )
                 self._reset_interval()
                 tick = time.monotonic()
