@@ -27,12 +27,21 @@ class Batch:
     next_state: torch.Tensor  # [..., S]
     terminated: torch.Tensor  # [...] float, 1 where the episode ended in a terminal state
     truncated: torch.Tensor  # [...] float, 1 where it hit the step limit
+    valid: torch.Tensor | None = (
+        None  # [B, H] bool for padded windows: step k belongs to the episode
+    )
 
     def to(self, device: torch.device) -> Batch:
-        return Batch(*(getattr(self, f.name).to(device) for f in fields(self)))
+        return Batch(
+            *(None if (v := getattr(self, f.name)) is None else v.to(device) for f in fields(self))
+        )
+
+    def first(self) -> Batch:
+        """The first step of every window, as a ``[B]`` batch."""
+        return Batch(*(getattr(self, f.name)[:, 0] for f in fields(self) if f.name != "valid"))
 
 
-_FIELDS = tuple(f.name for f in fields(Batch))
+_FIELDS = tuple(f.name for f in fields(Batch) if f.name != "valid")
 
 
 class ReplayBuffer:
@@ -144,22 +153,49 @@ class ReplayBuffer:
         )
         return self._gather(flat // self.num_envs, flat % self.num_envs)
 
-    def sample_windows(self, batch_size: int, length: int, max_tries: int = 64) -> Batch:
-        """``batch_size`` windows of ``length`` consecutive steps of one env each.
+    def sample_windows(
+        self, batch_size: int, length: int, *, pad: bool = False, max_tries: int = 64
+    ) -> Batch:
+        """``batch_size`` windows of ``length`` consecutive steps of one env each, ``[B, L, ...]``.
 
-        No window crosses an episode end (a done flag may only be on its last step) or
-        the write pointer. Fields come back as ``[B, length, ...]``.
+        ``pad=False``: whole windows only; no window crosses an episode end (a done flag
+        may only be on its last step) or the write pointer.
+
+        ``pad=True``: the first steps are uniform over all stored transitions (exactly
+        like ``sample``) and each window runs forward until its episode ends; ``valid
+        [B, L]`` marks the steps that belong to it (the rest is padding to be masked).
+        This keeps the last steps of every episode in the training distribution.
         """
         if length < 1:
             raise ValueError(f"window length must be >= 1, got {length}")
+        if self.filled == 0:
+            raise RuntimeError("cannot sample from an empty replay buffer")
+        oldest = self.ptr if self.filled == self.steps else 0
+        done = (self.data["terminated"] + self.data["truncated"]) > 0  # [T, E]
+        offsets = torch.arange(length, device=self.device)
+        if pad:
+            flat = torch.randint(
+                0,
+                self.filled * self.num_envs,
+                (batch_size,),
+                generator=self.generator,
+                device=self.device,
+            )
+            rel, e = flat // self.num_envs, flat % self.num_envs
+            steps = (oldest + rel[:, None] + offsets[None, :]) % self.steps  # [B, L]
+            env = e[:, None].expand(-1, length)
+            # Step k is valid if it was written (not past the newest slot) and no episode
+            # ended at steps 0..k-1 of the window.
+            written = (rel[:, None] + offsets[None, :]) < self.filled
+            ended_before = torch.cumsum(done[steps, env].int(), dim=1) - done[steps, env].int()
+            batch = self._gather(steps, env)
+            batch.valid = written & (ended_before == 0)
+            return batch
         starts = self.filled - length + 1
         if starts < 1:
             raise RuntimeError(
                 f"buffer holds {self.filled} steps per env, fewer than a window of {length}"
             )
-        oldest = self.ptr if self.filled == self.steps else 0
-        done = (self.data["terminated"] + self.data["truncated"]) > 0  # [T, E]
-        offsets = torch.arange(length, device=self.device)
         t = torch.empty(batch_size, dtype=torch.long, device=self.device)
         e = torch.empty(batch_size, dtype=torch.long, device=self.device)
         todo = torch.arange(batch_size, device=self.device)

@@ -17,10 +17,49 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from mira_marl.algos.masac import MASACConfig
+from mira_marl.algos.mira import MIRAConfig
 
-#: ``--algo`` name -> (algorithm module path, class name, TrainConfig field of its config).
-ALGORITHMS: dict[str, tuple[str, str, str]] = {
-    "masac": ("mira_marl.algos.masac", "MASAC", "masac"),
+
+@dataclass(frozen=True)
+class AlgoEntry:
+    """What ``--algo NAME`` builds."""
+
+    module: str
+    cls: str
+    #: The TrainConfig field holding the algorithm's own settings.
+    config_field: str
+    #: Settings the preset fixes on top of that config (the paper's ablations).
+    preset: tuple[tuple[str, Any], ...] = ()
+    summary: str = ""
+
+
+ALGORITHMS: dict[str, AlgoEntry] = {
+    "masac": AlgoEntry(
+        "mira_marl.algos.masac", "MASAC", "masac", summary="multi-agent soft actor-critic"
+    ),
+    "mira-w": AlgoEntry(
+        "mira_marl.algos.masac", "MASAC", "masac", summary="MIRA without world model or z (= masac)"
+    ),
+    "mira": AlgoEntry(
+        "mira_marl.algos.mira",
+        "MIRA",
+        "mira",
+        summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
+    ),
+    "mira-i": AlgoEntry(
+        "mira_marl.algos.mira",
+        "MIRA",
+        "mira",
+        (("beta", 0.0),),
+        "MIRA with beta = 0 (no information bottleneck)",
+    ),
+    "mira-q": AlgoEntry(
+        "mira_marl.algos.mira",
+        "MIRA",
+        "mira",
+        (("latent", "embedding"), ("beta", 0.0)),
+        "MIRA with a real-valued LSTM embedding instead of q(z | tau)",
+    ),
 }
 
 
@@ -43,8 +82,9 @@ class ScheduleConfig:
     """Episode length in steps."""
     warmup_steps: int = 5000
     """Env steps (summed over envs) of uniformly random actions before learning starts."""
-    updates_per_step: float = 1.0
-    """Gradient updates per vector env step (fractions spread updates over steps)."""
+    updates_per_step: float = 2.0
+    """Gradient updates per vector env step (fractions spread updates over steps); the
+    default, with 8 envs, is one update per 4 transitions."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (Table 1), capped at what the run can fill."""
 
@@ -119,7 +159,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: list[str] = field(default_factory=list)
@@ -143,10 +183,14 @@ class TrainConfig:
     system: Annotated[SystemConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SystemConfig)
     """Device and speed."""
     masac: MASACConfig = field(default_factory=MASACConfig)
-    """MASAC / MIRA-w hyperparameters."""
+    """Soft actor-critic hyperparameters, shared by masac and every MIRA variant."""
+    mira: Annotated[MIRAConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=MIRAConfig)
+    """World model, imagined rollouts and latent variable (mira, mira-i, mira-q)."""
 
     def algo_config(self) -> Any:
-        return getattr(self, ALGORITHMS[self.algo][2])
+        """The algorithm's own config with its preset applied."""
+        entry = ALGORITHMS[self.algo]
+        return dataclasses.replace(getattr(self, entry.config_field), **dict(entry.preset))
 
     def sigma(self) -> float:
         if self.logging.smoothing_sigma > 0:
@@ -173,7 +217,10 @@ class TrainConfig:
         self.schedule.validate()
         self.logging.validate()
         self.system.validate()
-        self.algo_config().validate(ALGORITHMS[self.algo][2])
+        self.masac.validate("masac")
+        entry = ALGORITHMS[self.algo]
+        if entry.config_field != "masac":
+            self.algo_config().validate()
 
     def to_dict(self) -> dict[str, Any]:
         return _asdict(self)

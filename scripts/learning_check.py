@@ -2,7 +2,7 @@
 
     python scripts/learning_check.py --algo masac --seeds 0 1 2 --jobs 2 --out results/masac
 
-Each (scenario, seed) is an ordinary ``mira train`` run under ``OUT/<env>-s<seed>``;
+Each (scenario, seed) is an ordinary ``mira train`` run under ``RUNS/<env>-s<seed>``;
 finished runs are reused, so an interrupted check picks up where it stopped. Writes
 ``OUT/learning_check.md`` (CR mean +- std over seeds, CD, eval return, wall time) and
 ``OUT/<env>.png`` (Gaussian-smoothed curves, mean and min-max band over seeds).
@@ -70,15 +70,22 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=5000)
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (one torch thread each)")
-    p.add_argument("--out", type=Path, default=Path("results/learning_check"))
+    p.add_argument(
+        "--out", type=Path, default=Path("results/learning_check"), help="tables and figures"
+    )
+    p.add_argument(
+        "--runs-dir", type=Path, default=None, help="run directories (default: OUT/runs)"
+    )
     p.add_argument("extra", nargs="*", help="extra 'mira train' flags after --")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    runs_dir = args.runs_dir or args.out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(env, s) for env in args.envs for s in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {
             job: pool.submit(
-                run_one, args.algo, job[0], job[1], args.episodes, args.out, args.extra
+                run_one, args.algo, job[0], job[1], args.episodes, runs_dir, args.extra
             )
             for job in jobs
         }

@@ -165,3 +165,22 @@ def test_convergence_duration_on_known_curves() -> None:
     spike[3500] = -1000.0
     assert convergence_duration(spike, sigma=0) == 3501
     assert convergence_duration(np.full(10, 5.0)) == 0
+
+
+def test_padded_windows_start_uniformly_and_mask_after_episode_end() -> None:
+    buf = ReplayBuffer(4 * 30, 4, 2, 3, 4, 5, seed=2)
+    _fill(buf, 47, 5)  # wrapped; episodes are steps [5k, 5k+4]
+    w = buf.sample_windows(4000, 4, pad=True)
+    assert w.obs.shape == (4000, 4, 2, 3) and w.valid.shape == (4000, 4)
+    t = w.obs[:, :, 0, 0]
+    start = t[:, 0]
+    # Starts cover every stored step, including the last ones of each episode.
+    assert set(start.long().tolist()) == set(range(47 - 30, 47))
+    # Valid steps: consecutive and inside the start's episode; the rest is masked.
+    for k in range(1, 4):
+        same_episode = (start // 5 == (start + k) // 5) & (start + k <= 46)
+        assert torch.equal(w.valid[:, k], same_episode)
+        assert torch.all(t[w.valid[:, k], k] == start[w.valid[:, k]] + k)
+    assert w.valid[:, 0].all()
+    first = w.first()
+    assert first.obs.shape == (4000, 2, 3) and first.valid is None

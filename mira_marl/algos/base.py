@@ -70,6 +70,20 @@ class Algorithm(nn.Module, ABC):
     #: Transitions per gradient update (the runner samples this many).
     batch_size: int
 
+    @classmethod
+    def build(cls, spec: EnvSpec, cfg: Any) -> Algorithm:
+        """Construct from a ``TrainConfig`` (reads the algorithm's own config group)."""
+        return cls(spec, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile)
+
+    @property
+    def window_length(self) -> int:
+        """Steps per replay window the update needs (0: plain transitions only)."""
+        return self.capabilities.window_length
+
+    def interval_metrics(self) -> dict[str, float]:
+        """Metrics accumulated outside ``update`` (e.g. acting time) since the last call."""
+        return {}
+
     @abstractmethod
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False

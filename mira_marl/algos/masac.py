@@ -120,20 +120,22 @@ class MASAC(Algorithm):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        latent_dim: int = 0,
     ) -> None:
         super().__init__()
         if not spec.continuous_actions:
             raise ValueError(
-                "masac needs continuous (Box) actions; build the env with continuous_actions=True"
+                f"{self.name} needs continuous (Box) actions; build the env with continuous_actions=True"
             )
         cfg.validate()
         self.cfg, self.spec = cfg, spec
         self.batch_size = cfg.batch_size
         n, a = spec.num_agents, spec.action_dim
+        # latent_dim > 0 (MIRA): actors take [o_i, z_i] and critics [s, a_i, a_-i, z_i].
         self.actor = SquashedGaussianActor(
-            n, spec.obs_dim, a, cfg.hidden, spec.action_low, spec.action_high
+            n, spec.obs_dim + latent_dim, a, cfg.hidden, spec.action_low, spec.action_high
         )
-        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden)
+        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden, extra_dim=latent_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((n,), float(cfg.init_alpha)).log())
         self.register_buffer("perm", own_first_index(n))  # [N, N]

@@ -49,8 +49,8 @@ ROW_COLUMNS = (
 def algorithm_class(name: str) -> type[Algorithm]:
     if name not in ALGORITHMS:
         raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {name!r}")
-    module, cls, _ = ALGORITHMS[name]
-    return getattr(importlib.import_module(module), cls)
+    entry = ALGORITHMS[name]
+    return getattr(importlib.import_module(entry.module), entry.cls)
 
 
 def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
@@ -70,9 +70,7 @@ def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
 
 
 def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
-    return algorithm_class(cfg.algo)(
-        spec, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile
-    )
+    return algorithm_class(cfg.algo).build(spec, cfg)
 
 
 def random_actions(env: VecEnv, generator: torch.Generator) -> torch.Tensor:
@@ -152,7 +150,10 @@ class Runner:
         self.eval_env = build_envs(cfg, cfg.logging.eval_episodes, cfg.seed + 1_000_003)
         self.spec = EnvSpec.from_env(self.env)
         self.algo = build_algorithm(cfg, self.spec)
-        self.window = self.algo.capabilities.window_length
+        # Record the preset's effective settings, so config.json says what really ran.
+        entry = ALGORITHMS[cfg.algo]
+        setattr(cfg, entry.config_field, cfg.algo_config())
+        self.window = self.algo.window_length
         # The buffer never needs more room than the run can fill.
         run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
         self.buffer = ReplayBuffer(
@@ -195,8 +196,11 @@ class Runner:
     # ---------------------------------------------------------------- bookkeeping
     def _reset_interval(self) -> None:
         self.interval_returns: list[float] = []
+        # Sums and counts per key: some metrics (diagnostics) come from only some updates.
         self.interval_metrics: dict[str, torch.Tensor] = {}
+        self.interval_counts: dict[str, int] = {}
         self.interval_updates = 0
+        self.time_collect = self.time_update = 0.0
         self.interval_start = (time.monotonic(), self.env_steps)
 
     def _checkpoint_state(self) -> dict[str, Any]:
@@ -285,15 +289,16 @@ class Runner:
         self.update_credit += cfg.schedule.updates_per_step
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
-            batch = self.buffer.sample(self.algo.batch_size)
-            windows = (
-                self.buffer.sample_windows(self.algo.batch_size, self.window)
-                if self.window
-                else None
-            )
+            if self.window:
+                # Padded windows start uniformly over transitions; their first steps are the batch.
+                windows = self.buffer.sample_windows(self.algo.batch_size, self.window, pad=True)
+                batch = windows.first()
+            else:
+                windows, batch = None, self.buffer.sample(self.algo.batch_size)
             metrics = self.algo.update(batch, windows)
             for k, v in metrics.items():
                 self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
+                self.interval_counts[k] = self.interval_counts.get(k, 0) + 1
             self.updates += 1
             self.interval_updates += 1
 
@@ -316,7 +321,10 @@ class Runner:
             row["eval_return"] = float(eval_returns.mean())
             row["eval_return_std"] = float(eval_returns.std(unbiased=False))
         for k, v in self.interval_metrics.items():
-            row[k] = float(v) / max(self.interval_updates, 1)
+            row[k] = float(v) / self.interval_counts[k]
+        row["time/collect_s"] = round(self.time_collect, 4)
+        row["time/update_s"] = round(self.time_update, 4)
+        row.update(self.algo.interval_metrics())
         step = self.env_steps
         for k, v in row.items():
             if k not in ("episodes", "env_steps") and isinstance(v, float) and math.isfinite(v):
@@ -333,9 +341,13 @@ class Runner:
         last_eval: torch.Tensor | None = None
         tick = time.monotonic()
         while self.episodes < cfg.schedule.episodes:
+            t0 = time.monotonic()
             self._collect_step()
+            t1 = time.monotonic()
             self._learn()
             now = time.monotonic()
+            self.time_collect += t1 - t0
+            self.time_update += now - t1
             self.wall_time += now - tick
             tick = now
             recent = (

@@ -1,0 +1,259 @@
+"""MIRA's world model and latent-variable encoder, stacked over agents (and members).
+
+* ``DynamicsEnsemble``: M probabilistic networks per agent, ``(o_i, a_i, a_-i) -> N(mu, Sigma)``
+  over the observation change, as one stacked MLP of ``M * N`` groups (member-major).
+* ``OpponentModel``: per agent i, ``o_i -> pi_hat(a_j | o_i)`` for every other agent j
+  (Eq. 4), squashed Gaussians like the actors.
+* ``TrajectoryEncoder``: an LSTM per agent over an H-step trajectory, giving the mean and
+  log-variance of z (or, for MIRA-q, a real-valued embedding).
+* ``RunningNorm``: per-agent input/output normalisation statistics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP
+
+
+class RunningNorm(nn.Module):
+    """Per-group running mean and std of features ``[G, F]`` (counts shared by a group)."""
+
+    def __init__(self, groups: int, features: int, min_std: float = 1e-4) -> None:
+        super().__init__()
+        self.min_std = min_std
+        self.register_buffer("count", torch.zeros(()))
+        self.register_buffer("mean", torch.zeros(groups, features))
+        self.register_buffer("m2", torch.zeros(groups, features))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        """Fold in a batch ``x [G, B, F]`` (Chan et al.'s parallel variance update)."""
+        b = x.shape[1]
+        if b == 0:
+            return
+        batch_mean = x.mean(1)
+        batch_m2 = ((x - batch_mean[:, None]) ** 2).sum(1)
+        total = self.count + b
+        delta = batch_mean - self.mean
+        self.mean += delta * (b / total)
+        self.m2 += batch_m2 + delta**2 * (self.count * b / total)
+        self.count.fill_(total)
+
+    @property
+    def std(self) -> torch.Tensor:
+        var = self.m2 / self.count.clamp_min(1.0)
+        return var.sqrt().clamp_min(self.min_std)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:  # [G, B, F]
+        return (x - self.mean[:, None]) / self.std[:, None]
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std[:, None] + self.mean[:, None]
+
+
+class DynamicsEnsemble(nn.Module):
+    """``M`` Gaussian dynamics models per agent over ``delta o_i``, with bounded log-variance.
+
+    Inputs and targets are normalised with statistics of the training data; the
+    log-variance is softly bounded between learned limits (as in PETS / mbrl-lib).
+    ``obs_mask [N, D]`` marks each agent's real (unpadded) observation entries.
+    """
+
+    def __init__(
+        self,
+        members: int,
+        num_agents: int,
+        obs_dim: int,
+        joint_action_dim: int,
+        hidden: Sequence[int],
+        obs_mask: torch.Tensor,
+    ) -> None:
+        super().__init__()
+        self.m, self.n, self.d = members, num_agents, obs_dim
+        in_dim = obs_dim + joint_action_dim
+        self.net = StackedMLP(members * num_agents, in_dim, hidden, 2 * obs_dim)
+        self.in_norm = RunningNorm(num_agents, in_dim)
+        self.out_norm = RunningNorm(num_agents, obs_dim)
+        self.max_logvar = nn.Parameter(torch.full((members * num_agents, 1, obs_dim), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((members * num_agents, 1, obs_dim), -10.0))
+        self.register_buffer("obs_mask", obs_mask.float())  # [N, D]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x [N, B, in]`` (raw) -> normalised mean and log-variance ``[M, N, B, D]``."""
+        n, b, _ = x.shape
+        xn = self.in_norm.normalize(x)
+        out = self.net(xn.unsqueeze(0).expand(self.m, -1, -1, -1).reshape(self.m * n, b, -1))
+        mean, logvar = out.chunk(2, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean.view(self.m, n, b, self.d), logvar.view(self.m, n, b, self.d)
+
+    def loss(
+        self, x: torch.Tensor, delta: torch.Tensor, member_index: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 7 summed over members: ``(mu - d)^T Sigma^-1 (mu - d) + log det Sigma``.
+
+        ``x [N, B, in]``, ``delta [N, B, D]``; ``member_index [M, B]`` optionally gives each
+        member its own bootstrap resample of the batch. Returns (loss, per-agent NLL [N]).
+        """
+        target = self.out_norm.normalize(delta)  # [N, B, D]
+        if member_index is not None:
+            x = x[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, in]
+            target = target[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, D]
+            mean, logvar = self._forward_members(x)
+        else:
+            mean, logvar = self(x)
+            target = target.unsqueeze(0)
+        mask = self.obs_mask[None, :, None, :]  # [1, N, 1, D]
+        nll = (((mean - target) ** 2) * torch.exp(-logvar) + logvar) * mask
+        per_agent = nll.sum(-1).mean(-1)  # [M, N]
+        bound = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        return per_agent.sum() + bound, per_agent.mean(0).detach() / self.obs_mask.sum(-1)
+
+    def _forward_members(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like ``forward`` but member m gets its own inputs ``x [M, N, B, in]``."""
+        m, n, b, _ = x.shape
+        xn = (x - self.in_norm.mean[None, :, None]) / self.in_norm.std[None, :, None]
+        out = self.net(xn.reshape(m * n, b, -1))
+        mean, logvar = out.chunk(2, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean.view(m, n, b, self.d), logvar.view(m, n, b, self.d)
+
+    def predict_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]``."""
+        mean, logvar = self(x)
+        std_out = self.out_norm.std[None, :, None]
+        mu = mean * std_out + self.out_norm.mean[None, :, None]
+        return mu * self.obs_mask[None, :, None], (0.5 * logvar).exp() * std_out * self.obs_mask[
+            None, :, None
+        ]
+
+
+class OpponentModel(nn.Module):
+    """Agent i's model of every other agent's policy from its own observation (Eq. 4).
+
+    For each other agent j, a diagonal Gaussian over a_j directly in j's Box: the mean is
+    squashed into the Box, samples are clipped to it. (A tanh-squashed density would be
+    dominated by the many saturated actions of trained policies, whose atanh is huge.)
+    """
+
+    def __init__(
+        self,
+        num_agents: int,
+        obs_dim: int,
+        action_dim: int,
+        hidden: Sequence[int],
+        low: torch.Tensor,
+        high: torch.Tensor,
+    ) -> None:
+        super().__init__()
+        if num_agents < 2:
+            raise ValueError("an opponent model needs at least two learning agents")
+        self.n, self.a = num_agents, action_dim
+        self.others = num_agents - 1
+        self.net = StackedMLP(num_agents, obs_dim, hidden, 2 * self.others * action_dim)
+        # Row i: the other agents in increasing order; their Boxes are [N, N-1, A].
+        idx = torch.tensor([[j for j in range(num_agents) if j != i] for i in range(num_agents)])
+        self.register_buffer("other_index", idx)
+        self.register_buffer("low", low[idx].clone())
+        self.register_buffer("high", high[idx].clone())
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``obs [N, B, D]`` -> mean and log-std ``[N, B, N-1, A]`` of the others' actions."""
+        n, b, _ = obs.shape
+        out = self.net(obs).view(n, b, self.others, 2 * self.a)
+        raw_mean, log_std = out.chunk(2, dim=-1)
+        low, high = self.low[:, None], self.high[:, None]
+        mean = low + (high - low) * torch.sigmoid(raw_mean)
+        return mean, log_std.clamp(LOG_STD_MIN, 1.0)
+
+    def loss(
+        self, obs: torch.Tensor, others: torch.Tensor, rho: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 9: NLL of the true actions ``others [N, B, N-1, A]`` minus ``rho`` times the
+        policy entropy. Returns (loss, per-agent loss [N], each averaged per action entry)."""
+        mean, log_std = self(obs)
+        nll = 0.5 * ((others - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
+        entropy = log_std + 0.5 * math.log(2 * math.pi * math.e)
+        per_entry = (nll - rho * entropy).mean(1)  # [N, N-1, A]
+        return per_entry.sum(), per_entry.detach().mean((1, 2))
+
+    def sample(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Predicted actions of the other agents ``[N, B, N-1, A]`` in their Box."""
+        mean, log_std = self(obs)
+        if deterministic:
+            return mean
+        a = mean + log_std.exp() * torch.randn_like(mean)
+        return torch.maximum(torch.minimum(a, self.high[:, None]), self.low[:, None])
+
+
+class StackedLSTMCell(nn.Module):
+    """``G`` LSTM cells as batched matmuls: ``x [G, B, in], (h, c) [G, B, H]``."""
+
+    def __init__(self, groups: int, in_features: int, hidden: int) -> None:
+        super().__init__()
+        self.hidden = hidden
+        self.ih = StackedLinear(groups, in_features, 4 * hidden)
+        self.hh = StackedLinear(groups, hidden, 4 * hidden)
+        with torch.no_grad():  # forget-gate bias 1: remember by default
+            self.ih.bias[..., hidden : 2 * hidden].fill_(1.0)
+            self.hh.bias.zero_()
+
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        h, c = state
+        i, f, g, o = (self.ih(x) + self.hh(h)).chunk(4, dim=-1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, c
+
+
+class TrajectoryEncoder(nn.Module):
+    """``q_phi(z | tau)``: an LSTM per agent over ``tau [N, B, H, F]`` (section 4.3).
+
+    ``gaussian=True`` returns the mean and log-variance of a diagonal Gaussian over z;
+    ``gaussian=False`` (MIRA-q) a real-valued embedding as the mean and no log-variance.
+    ``mask [N or 1, B, H]`` marks valid steps; the state is held over masked ones.
+    """
+
+    def __init__(
+        self, num_agents: int, in_features: int, hidden: int, latent_dim: int, gaussian: bool = True
+    ) -> None:
+        super().__init__()
+        self.gaussian = gaussian
+        self.cell = StackedLSTMCell(num_agents, in_features, hidden)
+        self.head = StackedLinear(num_agents, hidden, latent_dim * (2 if gaussian else 1))
+        self.in_norm = RunningNorm(num_agents, in_features)
+
+    def forward(
+        self, tau: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        n, b, steps, _ = tau.shape
+        x = (tau - self.in_norm.mean[:, None, None]) / self.in_norm.std[:, None, None]
+        h = tau.new_zeros(n, b, self.cell.hidden)
+        c = torch.zeros_like(h)
+        for k in range(steps):  # H is small; agents and envs are batched
+            h_new, c_new = self.cell(x[:, :, k], (h, c))
+            if mask is None:
+                h, c = h_new, c_new
+            else:
+                keep = mask[:, :, k, None]
+                h, c = torch.where(keep, h_new, h), torch.where(keep, c_new, c)
+        out = self.head(h)
+        if not self.gaussian:
+            return out, None
+        mean, logvar = out.chunk(2, dim=-1)
+        return mean, logvar.clamp(-10.0, 2.0)
+
+
+def kl_to_standard_normal(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """``KL(N(mean, exp(logvar)) || N(0, I))`` summed over the last dimension."""
+    return 0.5 * (mean**2 + logvar.exp() - 1.0 - logvar).sum(-1)

@@ -1,0 +1,323 @@
+"""MIRA: world model, opponent models, encoder, rollouts, presets, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.masac import MASACConfig
+from mira_marl.algos.mira import MIRA, MIRAConfig
+from mira_marl.buffers import ReplayBuffer
+from mira_marl.cli import main
+from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.diagnostics import k_step_errors
+from mira_marl.envs import make_vec_env
+from mira_marl.models import (
+    DynamicsEnsemble,
+    OpponentModel,
+    TrajectoryEncoder,
+    kl_to_standard_normal,
+)
+from mira_marl.training import io
+from mira_marl.training.runner import Runner, fill_random
+
+SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
+
+
+def small_mira(**kw) -> MIRAConfig:
+    base = dict(
+        model_hidden=(32, 32),
+        encoder_hidden=16,
+        latent_dim=4,
+        rollout_horizon=3,
+        diagnostics_every=0,
+    )
+    base.update(kw)
+    return MIRAConfig(**base)
+
+
+def env_and_buffer(scenario: str = "predator_prey", steps: int = 60):
+    env = make_vec_env(scenario, 8, seed=0)
+    buf = ReplayBuffer.for_env(env, 8 * steps)
+    fill_random(env, buf, steps)
+    return env, buf
+
+
+# ------------------------------------------------------------------------------ components
+
+
+def test_dynamics_loss_falls_and_members_agree_on_data_only() -> None:
+    torch.manual_seed(0)
+    n, d, ja = 2, 4, 6
+    model = DynamicsEnsemble(5, n, d, ja, (64, 64), torch.ones(n, d))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    x = torch.rand(n, 512, d + ja) * 2 - 1  # data lives in [-1, 1]
+    delta = 0.1 * torch.sin(3 * x[..., :d]) + 0.05 * x[..., d : 2 * d]
+    model.in_norm.update(x)
+    model.out_norm.update(delta)
+    losses = []
+    for _ in range(400):
+        loss, _ = model.loss(x, delta, torch.randint(0, 512, (5, 512)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-10:]) < np.mean(losses[:10]) - 20
+    with torch.no_grad():
+        on, _ = model.predict_delta(x[:, :256])
+        off, _ = model.predict_delta(x[:, :256] * 8.0)  # far outside the training range
+    spread_on = on.std(0).mean()
+    spread_off = off.std(0).mean()
+    assert spread_off > 5 * spread_on
+    # On data the ensemble mean fits the target (|delta| is ~0.07 on average).
+    assert (on.mean(0) - delta[:, :256]).abs().mean() < 0.01
+
+
+def test_opponent_model_learns_a_scripted_deterministic_policy() -> None:
+    torch.manual_seed(0)
+    n, d, a = 3, 6, 5
+    low, high = torch.zeros(n, a), torch.ones(n, a)
+    model = OpponentModel(n, d, a, (64, 64), low, high)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    w = torch.randn(d, a)
+    obs = torch.randn(n, 1024, d)
+    # Every other agent j plays sigmoid(o_i @ w + j): deterministic given o_i.
+    target = torch.stack(
+        [torch.sigmoid(obs @ w + j) for j in range(n - 1)], dim=2
+    )  # [N, B, N-1, A]
+    for _ in range(600):
+        loss, per_agent = model.loss(obs, target, rho=0.01)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = model.sample(obs, deterministic=True)
+    assert pred.shape == target.shape
+    assert (pred - target).abs().mean() < 0.03
+    assert per_agent.shape == (n,)
+    sampled = model.sample(obs)
+    assert sampled.min() >= 0 and sampled.max() <= 1
+
+
+def test_kl_is_zero_for_the_prior_and_positive_otherwise() -> None:
+    zero = torch.zeros(3, 7, 4)
+    assert torch.all(kl_to_standard_normal(zero, zero) == 0)
+    assert torch.all(kl_to_standard_normal(zero + 0.5, zero) > 0)
+    assert torch.all(kl_to_standard_normal(zero, zero - 1) > 0)
+
+
+def test_encoder_masks_padding_and_shapes() -> None:
+    torch.manual_seed(0)
+    enc = TrajectoryEncoder(2, 5, 16, 3)
+    tau = torch.randn(2, 4, 6, 5)
+    mask = torch.ones(2, 4, 6, dtype=torch.bool)
+    mask[:, :, 3:] = False
+    mean, logvar = enc(tau, mask)
+    assert mean.shape == logvar.shape == (2, 4, 3)
+    # Steps after the mask do not matter.
+    tau2 = tau.clone()
+    tau2[:, :, 3:] = 100.0
+    mean2, _ = enc(tau2, mask)
+    torch.testing.assert_close(mean, mean2)
+    emb, none = TrajectoryEncoder(2, 5, 16, 3, gaussian=False)(tau)
+    assert emb.shape == (2, 4, 3) and none is None
+
+
+# --------------------------------------------------------------------------------- MIRA
+
+
+def test_imagined_rollout_and_window_shapes() -> None:
+    env, buf = env_and_buffer()
+    algo = MIRA(EnvSpec.from_env(env), SMALL_SAC, small_mira(rollout_horizon=4))
+    assert algo.window_length == 5
+    obs, state = env.reset()
+    tau = algo.imagine(obs.transpose(0, 1), torch.zeros(3, 8, 4))
+    feat = env.obs_dim + 3 * 5
+    assert tau.shape == (3, 8, 5, feat)  # [agents, envs, H + 1, features]
+    torch.testing.assert_close(tau[:, :, 0, : env.obs_dim], obs.transpose(0, 1))  # step 0 is real
+    assert not torch.allclose(tau[:, :, 1, : env.obs_dim], tau[:, :, 0, : env.obs_dim])
+    a = algo.act(obs, state)
+    assert a.shape == (8, 3, 5) and a.min() >= 0 and a.max() <= 1
+    w = buf.sample_windows(32, algo.window_length, pad=True)
+    real = algo.trajectory_features(w.obs, w.action)
+    assert real.shape == (3, 32, 5, feat)
+    # Own action first, then the others in increasing order.
+    torch.testing.assert_close(real[1, :, :, env.obs_dim : env.obs_dim + 5], w.action[:, :, 1])
+    torch.testing.assert_close(real[1, :, :, env.obs_dim + 5 : env.obs_dim + 10], w.action[:, :, 0])
+
+
+def test_ensemble_mean_rollout_follows_the_model() -> None:
+    env, _ = env_and_buffer(steps=10)
+    algo = MIRA(
+        EnvSpec.from_env(env), SMALL_SAC, small_mira(propagation="ensemble_mean", rollout_horizon=1)
+    )
+    obs, _ = env.reset()
+    o = obs.transpose(0, 1)
+    torch.manual_seed(5)
+    tau = algo.imagine(o, torch.zeros(3, 8, 4))
+    torch.manual_seed(5)
+    own, _ = algo.actor.sample(torch.cat((o, torch.zeros(3, 8, 4)), -1))
+    others = algo.opponent.sample(o)
+    mu, _ = algo.dynamics.predict_delta(torch.cat((o, algo.joint_of(own, others)), -1))
+    torch.testing.assert_close(tau[:, :, 1, : env.obs_dim], o + mu.mean(0))
+
+
+def test_mira_update_trains_every_part_and_reports_diagnostics() -> None:
+    torch.manual_seed(0)
+    env, buf = env_and_buffer()
+    algo = MIRA(EnvSpec.from_env(env), SMALL_SAC, small_mira(diagnostics_every=1))
+    before = {k: v.clone() for k, v in algo.state_dict().items()}
+    history = []
+    for _ in range(40):
+        w = buf.sample_windows(64, algo.window_length, pad=True)
+        history.append(algo.update(w.first(), w))
+    after = algo.state_dict()
+    for prefix in (
+        "dynamics.net",
+        "opponent.net",
+        "encoder.cell",
+        "encoder.head",
+        "actor.net",
+        "critic.net",
+    ):
+        keys = [k for k in after if k.startswith(prefix)]
+        assert keys and any(not torch.equal(before[k], after[k]) for k in keys), prefix
+    for key in (
+        "losses/dynamics_nll",
+        "losses/opponent",
+        "losses/opponent/adversary_1",
+        "losses/kl",
+        "model/k_step_error/3",
+        "charts/z_posterior_std",
+    ):
+        assert key in history[-1], key
+    nll = [float(h["losses/dynamics_nll"]) for h in history]
+    assert np.mean(nll[-5:]) < np.mean(nll[:5])
+    errs = k_step_errors(algo, buf.sample_windows(64, 4, pad=True), 3)
+    assert errs.shape == (3,) and torch.isfinite(errs).all()
+    assert errs[2] >= errs[0]  # open-loop error grows with k
+
+
+def test_target_z_next_and_previous_rollout_z_run() -> None:
+    env, buf = env_and_buffer()
+    algo = MIRA(EnvSpec.from_env(env), SMALL_SAC, small_mira(target_z="next", rollout_z="previous"))
+    assert algo.window_length == 5
+    w = buf.sample_windows(32, algo.window_length, pad=True)
+    out = algo.update(w.first(), w)
+    assert torch.isfinite(out["losses/critic"])
+    obs, state = env.reset()
+    algo.act(obs, state)
+    assert 8 in algo._prev_z
+    algo.reset_episodes(torch.ones(8, dtype=torch.bool))
+    assert torch.all(algo._prev_z[8] == 0)
+
+
+def test_mira_config_validation() -> None:
+    with pytest.raises(ValueError, match="rollout_horizon must be an integer >= 1, got 0"):
+        MIRAConfig(rollout_horizon=0).validate()
+    with pytest.raises(ValueError, match="propagation must be one of"):
+        MIRAConfig(propagation="tsinf").validate()
+    with pytest.raises(ValueError, match="beta must be 0 with latent='embedding'"):
+        MIRAConfig(latent="embedding").validate()
+
+
+# ------------------------------------------------------------------------ runner / presets
+
+
+def tiny(run_dir: Path, algo: str = "mira", episodes: int = 32) -> TrainConfig:
+    return TrainConfig(
+        algo=algo,
+        run_dir=run_dir,
+        schedule=ScheduleConfig(episodes=episodes, warmup_steps=200, updates_per_step=1.0),
+        logging=LoggingConfig(
+            log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+        ),
+        masac=SMALL_SAC,
+        mira=small_mira(diagnostics_every=5),
+    )
+
+
+@pytest.mark.parametrize("algo", ["mira", "mira-i", "mira-q", "mira-w"])
+def test_every_preset_trains_end_to_end(tmp_path, algo) -> None:
+    summary = Runner(tiny(tmp_path / algo, algo)).run()
+    assert summary["episodes"] == 32 and np.isfinite(summary["convergence_reward"])
+    saved = json.loads((tmp_path / algo / "config.json").read_text())
+    row = io.read_csv(tmp_path / algo / "metrics.csv")[-1]
+    if algo == "mira":
+        assert saved["mira"]["beta"] == 0.1 and saved["mira"]["latent"] == "gaussian"
+        assert row["losses/kl"] > 0 and "time/imagine_s" in row and "model/k_step_error/1" in row
+    if algo == "mira-i":
+        assert saved["mira"]["beta"] == 0.0
+    if algo == "mira-q":
+        assert saved["mira"]["latent"] == "embedding" and row["losses/kl"] == 0
+    if algo == "mira-w":
+        assert "losses/kl" not in row
+
+
+def test_cli_rollout_horizon_flag(tmp_path) -> None:
+    run = tmp_path / "h2"
+    main(
+        [
+            "train",
+            "--algo",
+            "mira",
+            "--rollout-horizon",
+            "2",
+            "--episodes",
+            "16",
+            "--warmup-steps",
+            "100",
+            "--log-every",
+            "16",
+            "--eval-episodes",
+            "4",
+            "--progress",
+            "off",
+            "--run-dir",
+            str(run),
+            "--masac.hidden",
+            "16",
+            "--masac.batch-size",
+            "32",
+            "--model-hidden",
+            "16",
+            "--encoder-hidden",
+            "8",
+        ]
+    )
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["mira"]["rollout_horizon"] == 2
+
+
+def test_mira_same_seed_same_results_and_resume_restores_everything(tmp_path) -> None:
+    a = Runner(tiny(tmp_path / "a")).run()
+    b = Runner(tiny(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    ra, rb = (
+        io.read_csv(tmp_path / "a" / "metrics.csv"),
+        io.read_csv(tmp_path / "b" / "metrics.csv"),
+    )
+    assert [r["losses/dynamics_nll"] for r in ra] == [r["losses/dynamics_nll"] for r in rb]
+    assert [r["losses/critic"] for r in ra] == [r["losses/critic"] for r in rb]
+    # Resume: every network, optimiser and normaliser comes back.
+    first = Runner(tiny(tmp_path / "a"), resume=True)
+    src = Runner(tiny(tmp_path / "c"))
+    src.run()
+    again = Runner(tiny(tmp_path / "c"), resume=True)
+    for k, v in src.algo.state_dict().items():
+        torch.testing.assert_close(again.algo.state_dict()[k], v, msg=k)
+    for name in ("dynamics.in_norm.mean", "dynamics.out_norm.m2", "encoder.in_norm.count"):
+        assert (
+            torch.equal(again.algo.state_dict()[name], src.algo.state_dict()[name])
+            and src.algo.state_dict()[name].abs().sum() > 0
+        )
+    for opt_name, opt in src.algo.optimizers().items():
+        assert (
+            again.algo.optimizers()[opt_name].state_dict()["state"].keys()
+            == opt.state_dict()["state"].keys()
+        ), opt_name
+    assert first.episodes == 32
