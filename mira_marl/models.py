@@ -207,10 +207,12 @@ class StackedLSTMCell(nn.Module):
             self.hh.bias.zero_()
 
     def forward(
-        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
+        self, x_proj: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step from the input projection ``x_proj = ih(x) [G, B, 4H]`` (computed for
+        all steps at once by the caller) and the previous ``(h, c)``."""
         h, c = state
-        i, f, g, o = (self.ih(x) + self.hh(h)).chunk(4, dim=-1)
+        i, f, g, o = (x_proj + self.hh(h)).chunk(4, dim=-1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
         return h, c
@@ -238,10 +240,12 @@ class TrajectoryEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         n, b, steps, _ = tau.shape
         x = (tau - self.in_norm.mean[:, None, None]) / self.in_norm.std[:, None, None]
+        # Input projections of every step in one batched matmul: [N, B, L, 4H].
+        x_proj = self.cell.ih(x.reshape(n, b * steps, -1)).view(n, b, steps, -1)
         h = tau.new_zeros(n, b, self.cell.hidden)
         c = torch.zeros_like(h)
         for k in range(steps):  # H is small; agents and envs are batched
-            h_new, c_new = self.cell(x[:, :, k], (h, c))
+            h_new, c_new = self.cell(x_proj[:, :, k], (h, c))
             if mask is None:
                 h, c = h_new, c_new
             else:

@@ -1,0 +1,131 @@
+"""What MIRA's world model costs: act step, update and training episode against MASAC.
+
+    python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
+
+Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
+per vector step): one act call (MIRA imagines H steps per agent and env, encodes them
+and samples z), one update (MIRA adds the dynamics ensemble, opponent models and the
+LSTM encoder on real windows), and wall time per training episode of the full loop
+after warm-up. Prints each cost and the MIRA / MASAC ratio, and a per-part profile of
+the MIRA update.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+
+import torch
+
+from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+from mira_marl.training.runner import Runner
+
+
+def runner(algo: str, horizon: int, episodes: int, tmp: str, threads: int) -> Runner:
+    cfg = TrainConfig(
+        algo=algo,
+        run_dir=f"{tmp}/{algo}",
+        schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
+        logging=LoggingConfig(eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"),
+        system=SystemConfig(threads=threads),
+    )
+    cfg.mira.rollout_horizon = horizon
+    cfg.mira.diagnostics_every = 0
+    r = Runner(cfg)
+    while r.env_steps < 2000:  # past warm-up, with data for windows
+        r._collect_step()
+        r._learn()
+    return r
+
+
+def time_it(fn, n: int) -> float:
+    for _ in range(3):
+        fn()
+    start = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - start) / n
+
+
+def episode_time(r: Runner, episodes: int) -> float:
+    start, ep0 = time.perf_counter(), r.episodes
+    while r.episodes - ep0 < episodes:
+        r._collect_step()
+        r._learn()
+    return (time.perf_counter() - start) / (r.episodes - ep0)
+
+
+def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
+    """Wall time of each part of one MIRA update (same work as ``MIRA.update``)."""
+    algo, buf = r.algo, r.buffer
+    w = buf.sample_windows(algo.batch_size, algo.window_length, pad=True)
+    b = w.first()
+    tau = algo.trajectory_features(w.obs, w.action)
+    h1 = algo.mcfg.rollout_horizon + 1
+    mask = w.valid[None, :, :h1].expand(tau.shape[0], -1, -1)
+
+    def encoder_fwd_bwd():
+        z, mean, logvar = algo.encode(tau[:, :, :h1], mask)
+        (z.sum() + logvar.sum()).backward()
+
+    def critic():
+        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
+        loss, _ = algo._critic_loss(b.state, b.action, b.reward, b.next_obs, b.next_state, b.terminated, z, z)
+        loss.backward()
+
+    def actor():
+        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
+        a, al, _ = algo._actor_loss(b.obs, b.state, b.action, z)
+        (a + al).backward()
+
+    parts = {
+        "world model step": lambda: algo._model_step(b),
+        "encoder fwd+bwd": encoder_fwd_bwd,
+        "critic loss fwd+bwd": critic,
+        "actor loss fwd+bwd": actor,
+        "whole update": lambda: algo.update(b, w),
+    }
+    return {k: time_it(f, n) for k, f in parts.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--horizon", type=int, default=5, help="MIRA rollout horizon H")
+    p.add_argument("--episodes", type=int, default=160, help="training episodes timed per algorithm")
+    p.add_argument("--repeats", type=int, default=100, help="calls per act / update timing")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    tmp = tempfile.mkdtemp()
+    try:
+        runs = {a: runner(a, args.horizon, args.episodes, tmp, args.threads) for a in ("masac", "mira")}
+        rows = {}
+        for name, r in runs.items():
+            obs, state = r.obs, r.state
+            act = time_it(lambda r=r, o=obs, s=state: r.algo.act(o, s), args.repeats)
+
+            def upd(r=r):
+                if r.window:
+                    w = r.buffer.sample_windows(r.algo.batch_size, r.window, pad=True)
+                    r.algo.update(w.first(), w)
+                else:
+                    r.algo.update(r.buffer.sample(r.algo.batch_size))
+
+            rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
+        print(f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, torch threads={args.threads}")
+        print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
+        for name, (a, u, e) in rows.items():
+            print(f"{name:<8}{1e3 * a:>10.2f}{1e3 * u:>12.2f}{1e3 * e:>13.1f}")
+        (a0, u0, e0), (a1, u1, e1) = rows["masac"], rows["mira"]
+        print(f"{'ratio':<8}{a1 / a0:>10.1f}{u1 / u0:>12.2f}{e1 / e0:>13.2f}   (MIRA / MASAC)")
+        print("\nMIRA update by part (ms):")
+        for k, v in profile_mira_update(runs["mira"], max(args.repeats // 2, 10)).items():
+            print(f"  {k:<22}{1e3 * v:8.2f}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
