@@ -28,7 +28,9 @@ def runner(algo: str, horizon: int, episodes: int, tmp: str, threads: int) -> Ru
         algo=algo,
         run_dir=f"{tmp}/{algo}",
         schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
-        logging=LoggingConfig(eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"),
+        logging=LoggingConfig(
+            eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
+        ),
         system=SystemConfig(threads=threads),
     )
     cfg.mira.rollout_horizon = horizon
@@ -72,7 +74,9 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
 
     def critic():
         z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
-        loss, _ = algo._critic_loss(b.state, b.action, b.reward, b.next_obs, b.next_state, b.terminated, z, z)
+        loss, _ = algo._critic_loss(
+            b.state, b.action, b.reward, b.next_obs, b.next_state, b.terminated, z, z
+        )
         loss.backward()
 
     def actor():
@@ -94,13 +98,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--horizon", type=int, default=5, help="MIRA rollout horizon H")
-    p.add_argument("--episodes", type=int, default=160, help="training episodes timed per algorithm")
+    p.add_argument(
+        "--episodes", type=int, default=160, help="training episodes timed per algorithm"
+    )
     p.add_argument("--repeats", type=int, default=100, help="calls per act / update timing")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     tmp = tempfile.mkdtemp()
     try:
-        runs = {a: runner(a, args.horizon, args.episodes, tmp, args.threads) for a in ("masac", "mira")}
+        runs = {
+            a: runner(a, args.horizon, args.episodes, tmp, args.threads) for a in ("masac", "mira")
+        }
         rows = {}
         for name, r in runs.items():
             obs, state = r.obs, r.state
@@ -114,7 +122,9 @@ def main() -> None:
                     r.algo.update(r.buffer.sample(r.algo.batch_size))
 
             rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
-        print(f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, torch threads={args.threads}")
+        print(
+            f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, torch threads={args.threads}"
+        )
         print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
         for name, (a, u, e) in rows.items():
             print(f"{name:<8}{1e3 * a:>10.2f}{1e3 * u:>12.2f}{1e3 * e:>13.1f}")

@@ -286,7 +286,10 @@ def test_config_file_then_flags(tmp_path, monkeypatch) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--algo", "ppo"], "algo must be one of ['masac'], got 'ppo'"),
+        (
+            ["--algo", "ppo"],
+            "algo must be one of ['masac', 'mira', 'mira-i', 'mira-q', 'mira-w'], got 'ppo'",
+        ),
         (["--env", "simple_adversary"], "unknown scenario 'simple_adversary'"),
         (["--episodes", "0"], "episodes must be an integer >= 1, got 0"),
         (["--masac.gamma", "1.5"], "masac.gamma must be in [0, 1), got 1.5"),

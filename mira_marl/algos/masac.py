@@ -198,7 +198,9 @@ class MASAC(Algorithm):
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
-        (actor_loss + alpha_loss).backward()
+        # Only actor and temperature gradients: the critic's weight gradients from this
+        # loss would be discarded anyway, so autograd skips computing them.
+        (actor_loss + alpha_loss).backward(inputs=[*self.actor.parameters(), self.log_alpha])
         self._clip(self.actor.parameters())
         self.actor_opt.step()
         self.alpha_opt.step()

@@ -361,7 +361,9 @@ class MIRA(MASAC):
         )
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
-        (actor_loss + alpha_loss).backward()
+        # Only actor and temperature gradients: the critic's weight gradients from this
+        # loss would be discarded anyway, so autograd skips computing them.
+        (actor_loss + alpha_loss).backward(inputs=[*self.actor.parameters(), self.log_alpha])
         self._clip(self.actor.parameters())
         self.actor_opt.step()
         self.alpha_opt.step()
