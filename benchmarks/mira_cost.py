@@ -69,7 +69,7 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
     mask = w.valid[None, :, :h1].expand(tau.shape[0], -1, -1)
 
     def encoder_fwd_bwd():
-        z, mean, logvar = algo.encode(tau[:, :, :h1], mask)
+        z, _mean, logvar = algo.encode(tau[:, :, :h1], mask)
         (z.sum() + logvar.sum()).backward()
 
     def critic():
