@@ -194,7 +194,17 @@ class MASAC(Algorithm):
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
-        actor_loss, alpha_loss, entropy = self._actor_loss_fn(batch.obs, batch.state, batch.action)
+        metrics = self._actor_step(batch.obs, batch.state, batch.action)
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        return {
+            "losses/critic": critic_loss.detach() / self.spec.num_agents,
+            "charts/q": q_mean,
+            **metrics,
+        }
+
+    def _actor_step(self, obs, state, action, z=None) -> dict[str, torch.Tensor]:
+        """Actor and temperature step against the (just updated) critic."""
+        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z)
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
@@ -204,48 +214,55 @@ class MASAC(Algorithm):
         self._clip(self.actor.parameters())
         self.actor_opt.step()
         self.alpha_opt.step()
-
-        polyak_update(self.critic_target, self.critic, self.cfg.tau)
         n = self.spec.num_agents
         return {
-            "losses/critic": critic_loss.detach() / n,
             "losses/actor": actor_loss.detach() / n,
             "losses/alpha": alpha_loss.detach() / n,
             "charts/alpha": self.log_alpha.detach().exp().mean(),
-            "charts/q": q_mean,
             "charts/entropy": entropy,
         }
+
+    @staticmethod
+    def _with_z(x: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        """Policy input ``[N, B, D]``, with the latent ``z [N, B, Z]`` appended when given."""
+        return x if z is None else torch.cat((x, z), dim=-1)
 
     def _clip(self, params) -> None:
         if self.cfg.max_grad_norm > 0:
             nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
 
-    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
+    def _critic_loss(
+        self, state, action, reward, next_obs, next_state, terminated, z=None, z_next=None
+    ):
         """Eq. 11-12: y_i = r_i + gamma * (min_k Q'_k(s', a') - alpha_i log pi_i(a'_i | o'_i)),
-        every agent's next action a' drawn from its current policy. Returns (loss, mean Q)."""
+        every agent's next action a' drawn from its current policy. MIRA passes its latent
+        ``z`` (and ``z_next`` for the target), which both networks then also take.
+        Returns (loss, mean Q)."""
         alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
         with torch.no_grad():
-            a2, logp2 = self.actor.sample(next_obs.transpose(0, 1))  # [N, B, A], [N, B]
+            a2, logp2 = self.actor.sample(
+                self._with_z(next_obs.transpose(0, 1), z_next)
+            )  # [N, B, A], [N, B]
             q_next = (
-                self.critic_target(next_state, self.joint(a2.transpose(0, 1))).min(0).values
+                self.critic_target(next_state, self.joint(a2.transpose(0, 1)), z_next).min(0).values
             )  # [N, B]
             y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * (
                 q_next - alpha * logp2
             )
-        q = self.critic(state, self.joint(action))  # [2, N, B]
+        q = self.critic(state, self.joint(action), z)  # [2, N, B]
         loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()  # summed over twins and agents
         return loss, q.detach().mean()
 
-    def _actor_loss(self, obs, state, action):
+    def _actor_loss(self, obs, state, action, z=None):
         """Eq. 13-14 and the temperature loss. Returns (actor loss, alpha loss, entropy).
 
         The actor maximises min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
         reparameterised; the other agents' actions carry no gradient into agent i's critic.
         """
         alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
-        a_new, logp = self.actor.sample(obs.transpose(0, 1))  # [N, B, A], [N, B]
+        a_new, logp = self.actor.sample(self._with_z(obs.transpose(0, 1), z))  # [N, B, A], [N, B]
         others = a_new.detach().transpose(0, 1) if self.cfg.actor_others == "policy" else action
-        q_pi = self.critic(state, self.joint_own(a_new, others)).min(0).values  # [N, B]
+        q_pi = self.critic(state, self.joint_own(a_new, others), z).min(0).values  # [N, B]
         actor_loss = (alpha * logp - q_pi).mean(-1).sum()
         # Temperature: drive each policy's entropy -E[log pi] towards the target.
         alpha_loss = (

@@ -13,7 +13,8 @@ pi_i(a | o_i, z_i), Q_i(s, a_i, a_-i, z_i).
   and is trained through the critic loss plus beta * KL(q(z | tau) || N(0, I)) (Eq. 10);
   critic (Eq. 11-12), actor (Eq. 13-14, with z detached) and temperature as in MASAC.
 
-The ablations are presets of this class: ``mira-i`` (beta = 0) and ``mira-q`` (a
+The soft actor-critic losses are MASAC's (``mira_marl.algos.masac``), which take z. The
+ablations are presets of this class: ``mira-i`` (beta = 0) and ``mira-q`` (a
 deterministic LSTM embedding instead of q(z | tau)). All networks are stacked over agents
 (and ensemble members); the only Python loops run over the H rollout steps.
 """
@@ -170,8 +171,7 @@ class MIRA(MASAC):
         self.encoder_opt = torch.optim.Adam(
             self.encoder.parameters(), lr=cfg.lr_encoder, fused=True
         )
-        self._critic_loss_fn, self._actor_loss_fn = self._critic_loss, self._actor_loss
-        if compile:
+        if compile:  # MASAC's loss functions, which take z
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
         self._prev_z: dict[int, torch.Tensor] = {}  # rollout_z="previous": per env-batch size
@@ -355,30 +355,16 @@ class MIRA(MASAC):
         self.critic_opt.step()
         self.encoder_opt.step()
 
-        # Actor and temperature (Eq. 13-14) with z detached (z-bar).
-        actor_loss, alpha_loss, entropy = self._actor_loss_fn(
-            batch.obs, batch.state, batch.action, z.detach()
-        )
-        self.actor_opt.zero_grad(set_to_none=True)
-        self.alpha_opt.zero_grad(set_to_none=True)
-        # Only actor and temperature gradients: the critic's weight gradients from this
-        # loss would be discarded anyway, so autograd skips computing them.
-        (actor_loss + alpha_loss).backward(inputs=[*self.actor.parameters(), self.log_alpha])
-        self._clip(self.actor.parameters())
-        self.actor_opt.step()
-        self.alpha_opt.step()
+        # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC.
+        metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z.detach()))
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
 
         n = self.spec.num_agents
         metrics.update(
             {
                 "losses/critic": critic_loss.detach() / n,
-                "losses/actor": actor_loss.detach() / n,
-                "losses/alpha": alpha_loss.detach() / n,
                 "losses/kl": kl.detach() / n,
-                "charts/alpha": self.log_alpha.detach().exp().mean(),
                 "charts/q": q_mean,
-                "charts/entropy": entropy,
                 "charts/z_posterior_std": (0.5 * logvar).exp().mean().detach()
                 if logvar is not None
                 else z.std().detach(),
@@ -419,30 +405,3 @@ class MIRA(MASAC):
         loss.backward()
         self.model_opt.step()
         return out
-
-    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated, z, z_next):
-        """Eq. 11-12 with z: y_i = r_i + gamma (min_k Q'_k(s', a', z') - alpha_i log pi_i(a'_i | o'_i, z'))."""
-        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
-        with torch.no_grad():
-            o2 = next_obs.transpose(0, 1)  # [N, B, D]
-            a2, logp2 = self.actor.sample(torch.cat((o2, z_next), dim=-1))
-            q_next = (
-                self.critic_target(next_state, self.joint(a2.transpose(0, 1)), z_next).min(0).values
-            )
-            y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * (
-                q_next - alpha * logp2
-            )
-        q = self.critic(state, self.joint(action), z)  # [2, N, B]
-        return 0.5 * ((q - y[None]) ** 2).mean(-1).sum(), q.detach().mean()
-
-    def _actor_loss(self, obs, state, action, z):
-        """Eq. 13-14 with z-bar; the temperature loss as in MASAC."""
-        alpha = self.log_alpha.exp().detach()[:, None]
-        a_new, logp = self.actor.sample(torch.cat((obs.transpose(0, 1), z), dim=-1))  # [N, B, A]
-        others = a_new.detach().transpose(0, 1) if self.cfg.actor_others == "policy" else action
-        q_pi = self.critic(state, self.joint_own(a_new, others), z).min(0).values  # [N, B]
-        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
-        alpha_loss = (
-            -(self.log_alpha[:, None] * (logp.detach() + self.cfg.target_entropy)).mean(-1).sum()
-        )
-        return actor_loss, alpha_loss, -logp.detach().mean()

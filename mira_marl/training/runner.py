@@ -156,17 +156,8 @@ class Runner:
         self.window = self.algo.window_length
         # The buffer never needs more room than the run can fill.
         run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
-        self.buffer = ReplayBuffer(
-            max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs),
-            cfg.schedule.num_envs,
-            self.spec.num_agents,
-            self.spec.obs_dim,
-            self.spec.state_dim,
-            self.spec.action_dim,
-            continuous_actions=self.spec.continuous_actions,
-            device=cfg.system.device,
-            seed=cfg.seed,
-        )
+        capacity = max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs)
+        self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed)
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
 
         # Counters and logs (all restored on resume).
