@@ -8,6 +8,7 @@ file with the same nesting can be loaded and then overridden by flags.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
 
@@ -39,6 +41,12 @@ ALGORITHMS: dict[str, AlgoEntry] = {
     ),
     "mira-w": AlgoEntry(
         "mira_marl.algos.masac", "MASAC", "masac", summary="MIRA without world model or z (= masac)"
+    ),
+    "maddpg": AlgoEntry(
+        "mira_marl.algos.maddpg",
+        "MADDPG",
+        "maddpg",
+        summary="deterministic actors, centralised critics (Lowe et al. 2017)",
     ),
     "mira": AlgoEntry(
         "mira_marl.algos.mira",
@@ -159,13 +167,15 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: list[str] = field(default_factory=list)
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""
+    actions: Literal["auto", "continuous", "discrete"] = "auto"
+    """Action space: auto takes continuous (Box) when the algorithm supports it, else discrete."""
     run_dir: Path | None = None
     """Run directory (default: runs/<env>-<algo>-s<seed>-<time>)."""
     config: Path | None = None
@@ -186,6 +196,8 @@ class TrainConfig:
     """Soft actor-critic hyperparameters, shared by masac and every MIRA variant."""
     mira: Annotated[MIRAConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=MIRAConfig)
     """World model, imagined rollouts and latent variable (mira, mira-i, mira-q)."""
+    maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
+    """MADDPG hyperparameters."""
 
     def algo_config(self) -> Any:
         """The algorithm's own config with its preset applied."""
@@ -214,12 +226,31 @@ class TrainConfig:
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.actions not in ("auto", "continuous", "discrete"):
+            raise ValueError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
+        caps = getattr(
+            importlib.import_module(ALGORITHMS[self.algo].module), ALGORITHMS[self.algo].cls
+        ).capabilities
+        supported = [
+            k
+            for k, ok in (
+                ("continuous", caps.continuous_actions),
+                ("discrete", caps.discrete_actions),
+            )
+            if ok
+        ]
+        if self.actions != "auto" and self.actions not in supported:
+            raise ValueError(
+                f"actions={self.actions!r} is not supported by {self.algo}; allowed: {supported}"
+            )
         self.schedule.validate()
         self.logging.validate()
         self.system.validate()
         self.masac.validate("masac")
         entry = ALGORITHMS[self.algo]
-        if entry.config_field != "masac":
+        if entry.config_field == "maddpg":
+            self.maddpg.validate("maddpg")
+        elif entry.config_field != "masac":
             self.algo_config().validate()
 
     def to_dict(self) -> dict[str, Any]:

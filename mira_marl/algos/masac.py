@@ -82,28 +82,56 @@ def own_first_index(n: int) -> torch.Tensor:
     return torch.stack(rows)
 
 
+def joint_actions(actions: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """Joint actions ``[B, N, A]`` -> per-critic inputs ``[N, B, N*A]``, own action first
+    (``perm = own_first_index(N)``)."""
+    n, b = perm.shape[0], actions.shape[0]
+    return actions[:, perm].permute(1, 0, 2, 3).reshape(n, b, -1)
+
+
+def joint_with_own(own: torch.Tensor, others: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """Critic i sees agent i's ``own [N, B, A]`` and every other agent's ``others [B, N, A]``,
+    as ``[N, B, N*A]`` with the own action first."""
+    n = perm.shape[0]
+    eye = torch.eye(n, dtype=torch.bool, device=own.device)
+    mixed = torch.where(
+        eye[:, None, :, None], own.transpose(0, 1)[None], others[None]
+    )  # [N, B, N, A]
+    b = mixed.shape[1]
+    return torch.gather(mixed, 2, perm[:, None, :, None].expand(n, b, n, mixed.shape[-1])).reshape(
+        n, b, -1
+    )
+
+
 class CentralCritic(nn.Module):
-    """Twin critics per agent, ``Q_i(s, a_i, a_-i [, extra])``, as one stacked MLP of 2N groups."""
+    """``twins`` critics per agent, ``Q_i(s, a_i, a_-i [, extra])``, as one stacked MLP of
+    ``twins * N`` groups (MASAC: twin critics; MADDPG: one)."""
 
     def __init__(
-        self, num_agents: int, state_dim: int, action_dim: int, hidden, extra_dim: int = 0
+        self,
+        num_agents: int,
+        state_dim: int,
+        action_dim: int,
+        hidden,
+        extra_dim: int = 0,
+        twins: int = 2,
     ) -> None:
         super().__init__()
-        self.n = num_agents
+        self.n, self.twins = num_agents, twins
         in_dim = state_dim + num_agents * action_dim + extra_dim
-        self.net = StackedMLP(2 * num_agents, in_dim, hidden, 1)
+        self.net = StackedMLP(twins * num_agents, in_dim, hidden, 1)
 
     def forward(
         self, state: torch.Tensor, joint: torch.Tensor, extra: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """``state [B, S]``, ``joint [N, B, N*A]`` (own action first) -> ``Q [2, N, B]``."""
+        """``state [B, S]``, ``joint [N, B, N*A]`` (own action first) -> ``Q [twins, N, B]``."""
         n, b = joint.shape[0], joint.shape[1]
         parts = [state.unsqueeze(0).expand(n, -1, -1), joint]
         if extra is not None:
             parts.append(extra)  # [N, B, extra]
         x = torch.cat(parts, dim=-1)  # [N, B, in]
-        q = self.net(x.repeat(2, 1, 1))  # [2N, B, 1]
-        return q.view(2, n, b)
+        q = self.net(x.repeat(self.twins, 1, 1) if self.twins > 1 else x)  # [twins*N, B, 1]
+        return q.view(self.twins, n, b)
 
 
 class MASAC(Algorithm):
@@ -139,7 +167,6 @@ class MASAC(Algorithm):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((n,), float(cfg.init_alpha)).log())
         self.register_buffer("perm", own_first_index(n))  # [N, N]
-        self.register_buffer("eye", torch.eye(n, dtype=torch.bool))
         self.to(device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
@@ -156,18 +183,11 @@ class MASAC(Algorithm):
     # ----------------------------------------------------------------- helpers
     def joint(self, actions: torch.Tensor) -> torch.Tensor:
         """Joint actions ``[B, N, A]`` -> per-critic inputs ``[N, B, N*A]``, own action first."""
-        b = actions.shape[0]
-        return actions[:, self.perm].permute(1, 0, 2, 3).reshape(self.spec.num_agents, b, -1)
+        return joint_actions(actions, self.perm)
 
     def joint_own(self, own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
         """Critic i sees its agent's ``own [N, B, A]`` and everyone else's ``others [B, N, A]``."""
-        mixed = torch.where(
-            self.eye[:, None, :, None], own.transpose(0, 1)[None], others[None]
-        )  # [N, B, N, A]
-        n, b = mixed.shape[0], mixed.shape[1]
-        return torch.gather(
-            mixed, 2, self.perm[:, None, :, None].expand(n, b, n, mixed.shape[-1])
-        ).reshape(n, b, -1)
+        return joint_with_own(own, others, self.perm)
 
     @torch.no_grad()
     def act(

@@ -53,17 +53,37 @@ def algorithm_class(name: str) -> type[Algorithm]:
     return getattr(importlib.import_module(entry.module), entry.cls)
 
 
+def action_kind(cfg: TrainConfig) -> bool:
+    """True for Box actions: what ``cfg.actions`` asks for, checked against the algorithm."""
+    caps = algorithm_class(cfg.algo).capabilities
+    if cfg.actions == "auto":
+        return caps.continuous_actions
+    want = cfg.actions == "continuous"
+    if (want and not caps.continuous_actions) or (not want and not caps.discrete_actions):
+        kinds = [
+            k
+            for k, ok in (
+                ("continuous", caps.continuous_actions),
+                ("discrete", caps.discrete_actions),
+            )
+            if ok
+        ]
+        raise ValueError(
+            f"actions={cfg.actions!r} is not supported by {cfg.algo}; allowed: {kinds}"
+        )
+    return want
+
+
 def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
     """The scenario with the action kind the algorithm wants."""
     from mira_marl.cli import parse_options
 
-    caps = algorithm_class(cfg.algo).capabilities
     return make_vec_env(
         cfg.env,
         num_envs,
         seed=seed,
         device=cfg.system.device,
-        continuous_actions=caps.continuous_actions,
+        continuous_actions=action_kind(cfg),
         max_cycles=cfg.schedule.max_cycles,
         **parse_options(cfg.env_option),
     )

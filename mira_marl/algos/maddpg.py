@@ -1,0 +1,203 @@
+"""MADDPG (Lowe et al. 2017): deterministic decentralised actors, centralised critics.
+
+Each agent i has an actor mu_i(o_i) and a critic Q_i(s, a_1..a_N) over the global state
+and every agent's action, both with Polyak-averaged targets. Critics regress on
+y_i = r_i + gamma Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); actors ascend
+Q_i(s, mu_i(o_i), a_-i) with the other agents' actions taken from the replay buffer, as
+in the original. Box actions: tanh actors with Gaussian exploration noise. Discrete
+actions: Gumbel-softmax relaxation of the actor's logits, as in the original release
+(the critic sees the relaxed one-hot; the env gets its argmax). Agents are stacked.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
+from mira_marl.buffers import Batch
+from mira_marl.nn import StackedMLP, polyak_update
+
+
+@dataclass
+class MADDPGConfig:
+    """MADDPG hyperparameters (shared ones: the paper's Table 1; the rest: Lowe et al.'s release)."""
+
+    lr_actor: float = 1e-3
+    """Actor learning rate."""
+    lr_critic: float = 1e-3
+    """Critic learning rate."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Target-network Polyak rate."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of actors and critics."""
+    batch_size: int = 128
+    """Transitions per gradient update."""
+    exploration_noise: float = 0.1
+    """Box actions: std of the Gaussian noise added to the actor's tanh output (in [-1, 1] units)."""
+    gumbel_temperature: float = 1.0
+    """Discrete actions: temperature of the Gumbel-softmax relaxation."""
+    action_reg: float = 1e-3
+    """Weight of the squared pre-activation penalty on actor outputs (the original's 1e-3)."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip of actors and critics (the original's 0.5; 0 disables)."""
+
+    def validate(self, prefix: str = "maddpg") -> None:
+        for name in ("lr_actor", "lr_critic", "gumbel_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
+        for name in ("exploration_noise", "action_reg", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{prefix}.{name} must be >= 0, got {getattr(self, name)}")
+
+
+class MADDPG(Algorithm):
+    name: ClassVar[str] = "maddpg"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=True, discrete_actions=True
+    )
+    config_cls: ClassVar[type] = MADDPGConfig
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: MADDPGConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = cfg.batch_size
+        self.discrete = not spec.continuous_actions
+        n, a = spec.num_agents, spec.action_dim  # Discrete: a = number of choices (one-hot width)
+        self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden, twins=1)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.register_buffer("perm", own_first_index(n))
+        if not self.discrete:
+            self.register_buffer(
+                "scale", ((spec.action_high - spec.action_low) / 2)[:, None, :].clone()
+            )
+            self.register_buffer(
+                "center", ((spec.action_high + spec.action_low) / 2)[:, None, :].clone()
+            )
+        self.to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        self._critic_loss_fn, self._actor_loss_fn = self._critic_loss, self._actor_loss
+        if compile:
+            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
+            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_opt, "critic": self.critic_opt}
+
+    # ----------------------------------------------------------------- policy
+    def policy(
+        self, net: nn.Module, obs_nb: torch.Tensor, explore: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``obs [N, B, D]`` -> (critic-space action ``[N, B, A]``, pre-activation).
+
+        Box: ``center + scale * tanh(out)`` (plus clipped noise when exploring). Discrete:
+        a Gumbel-softmax sample of the logits when exploring, else their softmax.
+        """
+        out = net(obs_nb)
+        if self.discrete:
+            if explore:
+                return F.gumbel_softmax(out, tau=self.cfg.gumbel_temperature, hard=False), out
+            return F.softmax(out, dim=-1), out
+        y = torch.tanh(out)
+        if explore and self.cfg.exploration_noise > 0:
+            y = (y + self.cfg.exploration_noise * torch.randn_like(y)).clamp(-1.0, 1.0)
+        return self.center + self.scale * y, out
+
+    def to_critic_space(self, actions: torch.Tensor) -> torch.Tensor:
+        """Replayed actions ``[B, N(, A)]`` as the critic reads them (one-hot for Discrete)."""
+        if self.discrete:
+            return F.one_hot(actions.long(), self.spec.action_dim).to(torch.float32)
+        return actions
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        a, out = self.policy(self.actor, obs.transpose(0, 1), explore=not deterministic)
+        if self.discrete:
+            choice = out.argmax(-1) if deterministic else a.argmax(-1)
+            return choice.transpose(0, 1)
+        return a.transpose(0, 1)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        action = self.to_critic_space(batch.action)  # [B, N, A]
+        critic_loss, q_mean = self._critic_loss_fn(
+            batch.state, action, batch.reward, batch.next_obs, batch.next_state, batch.terminated
+        )
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self._clip(self.critic.parameters())
+        self.critic_opt.step()
+
+        actor_loss, reg = self._actor_loss_fn(batch.obs, batch.state, action)
+        self.actor_opt.zero_grad(set_to_none=True)
+        # The critic's weight gradients from this loss would be discarded: skip them.
+        actor_loss.backward(inputs=list(self.actor.parameters()))
+        self._clip(self.actor.parameters())
+        self.actor_opt.step()
+
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        polyak_update(self.actor_target, self.actor, self.cfg.tau)
+        n = self.spec.num_agents
+        return {
+            "losses/critic": critic_loss.detach() / n,
+            "losses/actor": actor_loss.detach() / n,
+            "charts/q": q_mean,
+            "charts/action_reg": reg,
+        }
+
+    def _clip(self, params) -> None:
+        if self.cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+
+    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
+        """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared error."""
+        with torch.no_grad():
+            a2, _ = self.policy(
+                self.actor_target, next_obs.transpose(0, 1), explore=self.discrete
+            )  # [N, B, A]
+            q_next = self.critic_target(next_state, joint_actions(a2.transpose(0, 1), self.perm))[
+                0
+            ]  # [N, B]
+            y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * q_next
+        q = self.critic(state, joint_actions(action, self.perm))[0]  # [N, B]
+        return ((q - y) ** 2).mean(-1).sum(), q.detach().mean()
+
+    def _actor_loss(self, obs, state, action):
+        """-Q_i(s, mu_i(o_i), a_-i from the buffer) plus the pre-activation penalty."""
+        a_new, out = self.policy(
+            self.actor, obs.transpose(0, 1), explore=self.discrete
+        )  # [N, B, A]
+        q = self.critic(state, joint_with_own(a_new, action, self.perm))[0]  # [N, B]
+        reg = (out**2).mean(-1).mean(-1)  # [N]
+        return (-q.mean(-1) + self.cfg.action_reg * reg).sum(), reg.detach().mean()

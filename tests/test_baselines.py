@@ -1,0 +1,133 @@
+"""The paper's baselines under the same runner (MADDPG so far)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
+from mira_marl.buffers import ReplayBuffer
+from mira_marl.cli import main
+from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.envs import make_vec_env
+from mira_marl.training import io
+from mira_marl.training.runner import Runner, fill_random
+
+SMALL = MADDPGConfig(hidden=(16,), batch_size=32)
+
+
+def batch_for(continuous: bool):
+    env = make_vec_env("cooperative_navigation", 4, seed=0, continuous_actions=continuous)
+    buf = ReplayBuffer.for_env(env, 4 * 30)
+    fill_random(env, buf, 30)
+    return env, buf.sample(32)
+
+
+@pytest.mark.parametrize("continuous", [True, False])
+def test_maddpg_target_matches_hand_computation(continuous: bool) -> None:
+    torch.manual_seed(0)
+    env, b = batch_for(continuous)
+    algo = MADDPG(EnvSpec.from_env(env), SMALL)
+    n, a = 3, 5
+    # By hand: every agent's target action from its target actor, the joint action with
+    # agent i's own first, then the target critic i.
+    torch.manual_seed(1)
+    loss, _ = algo._critic_loss(
+        b.state, algo.to_critic_space(b.action), b.reward, b.next_obs, b.next_state, b.terminated
+    )
+    torch.manual_seed(1)
+    y_hand, q_hand = [], []
+    logits = torch.stack(
+        [
+            algo.actor_target.layers[1](
+                F.relu(algo.actor_target.layers[0](b.next_obs.transpose(0, 1)))
+            )[i]
+            for i in range(n)
+        ]
+    )
+    if continuous:
+        a2 = 0.5 + 0.5 * torch.tanh(logits)  # Box [0, 1]
+    else:
+        a2 = F.gumbel_softmax(logits, tau=1.0)
+    replay = b.action if continuous else F.one_hot(b.action, a).float()
+    for i in range(n):
+        order = [i] + [j for j in range(n) if j != i]
+        x_next = torch.cat([b.next_state] + [a2[j] for j in order], dim=-1)
+        x = torch.cat([b.state] + [replay[:, j] for j in order], dim=-1)
+        layers = algo.critic_target.net.layers
+        q_next = layers[1](F.relu(layers[0](x_next.expand(n, -1, -1))))[i, :, 0]
+        y_hand.append(b.reward[:, i] + 0.95 * (1 - b.terminated) * q_next)
+        layers = algo.critic.net.layers
+        q_hand.append(layers[1](F.relu(layers[0](x.expand(n, -1, -1))))[i, :, 0])
+    want = sum(((q - y) ** 2).mean() for q, y in zip(q_hand, y_hand, strict=True))
+    torch.testing.assert_close(loss, want, rtol=1e-5, atol=1e-6)
+
+
+def test_maddpg_actor_uses_replayed_actions_of_others() -> None:
+    torch.manual_seed(0)
+    env, b = batch_for(True)
+    algo = MADDPG(EnvSpec.from_env(env), SMALL)
+    obs = b.obs.clone().requires_grad_(True)
+    loss, _ = algo._actor_loss(obs, b.state, b.action)
+    loss.backward()
+    grads = algo.actor.layers[0].weight.grad
+    assert all(grads[i].abs().sum() > 0 for i in range(3))
+    # Changing agent 0's replayed action changes the loss (it enters critics 1 and 2) ...
+    act2 = b.action.clone()
+    act2[:, 0] = 1 - act2[:, 0]
+    loss2, _ = algo._actor_loss(b.obs, b.state, act2)
+    assert not torch.allclose(loss, loss2)
+
+
+@pytest.mark.parametrize("actions", ["continuous", "discrete"])
+def test_maddpg_trains_end_to_end_and_is_deterministic(tmp_path, actions) -> None:
+    def cfg(run: Path) -> TrainConfig:
+        return TrainConfig(
+            algo="maddpg",
+            actions=actions,
+            env="cooperative_navigation",
+            run_dir=run,
+            schedule=ScheduleConfig(episodes=32, warmup_steps=200),
+            logging=LoggingConfig(
+                log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+            ),
+            maddpg=SMALL,
+        )
+
+    a = Runner(cfg(tmp_path / "a")).run()
+    b = Runner(cfg(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    rows = io.read_csv(tmp_path / "a" / "metrics.csv")
+    assert np.isfinite(rows[-1]["losses/critic"]) and np.isfinite(rows[-1]["eval_return"])
+    resumed = Runner(cfg(tmp_path / "a"), resume=True)
+    for k, v in Runner(cfg(tmp_path / "c")).algo.state_dict().items():
+        assert resumed.algo.state_dict()[k].shape == v.shape
+    assert resumed.episodes == 32
+
+
+def test_maddpg_discrete_actions_are_integers() -> None:
+    env = make_vec_env("predator_prey", 4, seed=0, continuous_actions=False)
+    algo = MADDPG(EnvSpec.from_env(env), SMALL)
+    obs, state = env.reset()
+    act = algo.act(obs, state)
+    assert act.shape == (4, 3) and act.dtype == torch.long
+    env.step(act)
+    assert torch.equal(
+        algo.act(obs, state, deterministic=True), algo.act(obs, state, deterministic=True)
+    )
+
+
+def test_action_kind_validation(tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(
+            ["train", "--algo", "masac", "--actions", "discrete", "--run-dir", str(tmp_path / "x")]
+        )
+    assert (
+        "actions='discrete' is not supported by masac; allowed: ['continuous']"
+        in capsys.readouterr().err
+    )
