@@ -50,10 +50,8 @@ def test_maddpg_target_matches_hand_computation(continuous: bool) -> None:
             for i in range(n)
         ]
     )
-    if continuous:
-        a2 = 0.5 + 0.5 * torch.tanh(logits)  # Box [0, 1]
-    else:
-        a2 = F.gumbel_softmax(logits, tau=1.0)
+    # Box [0, 1]: center 0.5 + scale 0.5 * tanh; Discrete: a relaxed target sample.
+    a2 = 0.5 + 0.5 * torch.tanh(logits) if continuous else F.gumbel_softmax(logits, tau=1.0)
     replay = b.action if continuous else F.one_hot(b.action, a).float()
     for i in range(n):
         order = [i] + [j for j in range(n) if j != i]
