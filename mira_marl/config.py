@@ -20,6 +20,7 @@ import tyro
 from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
+from mira_marl.algos.vdn import VDNConfig
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,12 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "MADDPG",
         "maddpg",
         summary="deterministic actors, centralised critics (Lowe et al. 2017)",
+    ),
+    "vdn": AlgoEntry(
+        "mira_marl.algos.vdn",
+        "VDN",
+        "vdn",
+        summary="value decomposition, sum of per-agent Q (Sunehag et al. 2018)",
     ),
     "mira": AlgoEntry(
         "mira_marl.algos.mira",
@@ -167,7 +174,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: list[str] = field(default_factory=list)
@@ -198,6 +205,8 @@ class TrainConfig:
     """World model, imagined rollouts and latent variable (mira, mira-i, mira-q)."""
     maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
     """MADDPG hyperparameters."""
+    vdn: VDNConfig = field(default_factory=VDNConfig)
+    """VDN hyperparameters."""
 
     def algo_config(self) -> Any:
         """The algorithm's own config with its preset applied."""
@@ -248,8 +257,8 @@ class TrainConfig:
         self.system.validate()
         self.masac.validate("masac")
         entry = ALGORITHMS[self.algo]
-        if entry.config_field == "maddpg":
-            self.maddpg.validate("maddpg")
+        if entry.config_field in ("maddpg", "vdn"):
+            getattr(self, entry.config_field).validate(entry.config_field)
         elif entry.config_field != "masac":
             self.algo_config().validate()
 

@@ -129,3 +129,63 @@ def test_action_kind_validation(tmp_path, capsys) -> None:
         "actions='discrete' is not supported by masac; allowed: ['continuous']"
         in capsys.readouterr().err
     )
+
+
+# ----------------------------------------------------------------------------------- VDN
+
+
+def test_vdn_sum_and_target_by_hand() -> None:
+    from mira_marl.algos.vdn import VDN, VDNConfig
+
+    torch.manual_seed(0)
+    env, b = batch_for(False)
+    algo = VDN(EnvSpec.from_env(env), VDNConfig(hidden=(16,), batch_size=32))
+    loss, q_team = algo._loss(b.obs, b.action, b.reward, b.next_obs, b.terminated)
+    q_sum = torch.zeros(32)
+    v_sum = torch.zeros(32)
+    for i in range(3):
+        q_i = algo.q(b.obs.transpose(0, 1))[i]  # [B, A]
+        q_sum += q_i.gather(1, b.action[:, i : i + 1]).squeeze(1)
+        v_sum += algo.q_target(b.next_obs.transpose(0, 1))[i].max(-1).values
+    y = b.reward.sum(-1) + 0.95 * (1 - b.terminated) * v_sum
+    torch.testing.assert_close(loss, ((q_sum - y) ** 2).mean())
+    torch.testing.assert_close(q_team, q_sum.mean())
+
+
+def test_vdn_epsilon_schedule_and_greedy_eval() -> None:
+    from mira_marl.algos.vdn import VDN, VDNConfig
+
+    env = make_vec_env("cooperative_navigation", 10, seed=0, continuous_actions=False)
+    algo = VDN(EnvSpec.from_env(env), VDNConfig(hidden=(16,), epsilon_steps=100))
+    obs, state = env.reset()
+    assert algo.epsilon() == 1.0
+    for _ in range(5):
+        algo.act(obs, state)
+    assert algo.epsilon() == pytest.approx(1.0 - 0.5 * 0.95)
+    for _ in range(10):
+        algo.act(obs, state)
+    assert algo.epsilon() == pytest.approx(0.05)
+    g1, g2 = algo.act(obs, state, deterministic=True), algo.act(obs, state, deterministic=True)
+    assert torch.equal(g1, g2) and algo.explore_steps == 150
+
+
+def test_vdn_trains_end_to_end_and_resumes(tmp_path) -> None:
+    from mira_marl.algos.vdn import VDNConfig
+
+    def cfg(run: Path) -> TrainConfig:
+        return TrainConfig(
+            algo="vdn",
+            env="cooperative_navigation",
+            run_dir=run,
+            schedule=ScheduleConfig(episodes=32, warmup_steps=200),
+            logging=LoggingConfig(
+                log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+            ),
+            vdn=VDNConfig(hidden=(16,), batch_size=32, epsilon_steps=500),
+        )
+
+    a = Runner(cfg(tmp_path / "a")).run()
+    b = Runner(cfg(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    again = Runner(cfg(tmp_path / "a"), resume=True)
+    assert int(again.algo.explore_steps) > 0 and again.episodes == 32

@@ -1,0 +1,159 @@
+"""VDN (Sunehag et al. 2018): value decomposition, Q_team(s, a) = sum_i Q_i(o_i, a_i).
+
+Per-agent Q networks over the agent's own observation (stacked, MLPs as the paper's
+"similar MLP networks"; the original used recurrent agents), trained end to end on the
+team reward with one TD target, y = r_team + gamma * sum_i max_a Q'_i(o'_i, a), and
+epsilon-greedy exploration with a linear schedule. Discrete actions only (the paper
+discretises the action space for VDN).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import ClassVar, Literal
+
+import torch
+import torch.nn.functional as F
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.buffers import Batch
+from mira_marl.nn import StackedMLP, polyak_update
+
+
+@dataclass
+class VDNConfig:
+    """VDN hyperparameters (shared ones: the paper's Table 1)."""
+
+    lr: float = 1e-3
+    """Learning rate of the agents' Q networks."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Target-network Polyak rate."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of the Q networks."""
+    batch_size: int = 128
+    """Transitions per gradient update."""
+    epsilon_start: float = 1.0
+    """Exploration probability at the start of learning."""
+    epsilon_end: float = 0.05
+    """Final exploration probability (Table 1's epsilon 0.95 read as greedy 95% of the time)."""
+    epsilon_steps: int = 50_000
+    """Env steps (summed over envs) over which epsilon decays linearly."""
+    team_reward: Literal["sum", "mean"] = "sum"
+    """Team reward from the agents' rewards: their sum (the reported episode return) or mean."""
+    double_q: bool = False
+    """Pick the target's argmax with the online network (double DQN); the original VDN does not."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip (0 disables)."""
+
+    def validate(self, prefix: str = "vdn") -> None:
+        if not self.lr > 0:
+            raise ValueError(f"{prefix}.lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
+            )
+        if self.batch_size < 1 or self.epsilon_steps < 1:
+            raise ValueError(f"{prefix}.batch_size and {prefix}.epsilon_steps must be >= 1")
+        for name in ("epsilon_start", "epsilon_end"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.team_reward not in ("sum", "mean"):
+            raise ValueError(
+                f"{prefix}.team_reward must be 'sum' or 'mean', got {self.team_reward!r}"
+            )
+        if self.max_grad_norm < 0:
+            raise ValueError(f"{prefix}.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+
+
+class VDN(Algorithm):
+    name: ClassVar[str] = "vdn"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=False, discrete_actions=True
+    )
+    config_cls: ClassVar[type] = VDNConfig
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: VDNConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        if spec.continuous_actions:
+            raise ValueError(
+                "vdn needs discrete actions; build the env with continuous_actions=False"
+            )
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = cfg.batch_size
+        self.q = StackedMLP(spec.num_agents, spec.obs_dim, cfg.hidden, spec.action_dim)
+        self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+        # Env steps acted with exploration so far (drives epsilon; saved with the module).
+        self.register_buffer("explore_steps", torch.zeros((), dtype=torch.long))
+        self.to(device)
+        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        self._loss_fn = torch.compile(self._loss, fullgraph=True) if compile else self._loss
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"q": self.opt}
+
+    def epsilon(self) -> float:
+        frac = min(float(self.explore_steps) / self.cfg.epsilon_steps, 1.0)
+        return self.cfg.epsilon_start + frac * (self.cfg.epsilon_end - self.cfg.epsilon_start)
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        greedy = self.q(obs.transpose(0, 1)).argmax(-1).transpose(0, 1)  # [E, N]
+        if deterministic:
+            return greedy
+        e, n = greedy.shape
+        eps = self.epsilon()
+        self.explore_steps += e
+        explore = torch.rand((e, n), device=obs.device) < eps
+        return torch.where(explore, torch.randint_like(greedy, self.spec.action_dim), greedy)
+
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        loss, q_team = self._loss_fn(
+            batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated
+        )
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(self.q.parameters(), self.cfg.max_grad_norm)
+        self.opt.step()
+        polyak_update(self.q_target, self.q, self.cfg.tau)
+        return {
+            "losses/td": loss.detach(),
+            "charts/q_team": q_team,
+            "charts/epsilon": torch.tensor(self.epsilon()),
+        }
+
+    def team_reward(self, reward: torch.Tensor) -> torch.Tensor:
+        return reward.sum(-1) if self.cfg.team_reward == "sum" else reward.mean(-1)
+
+    def _loss(self, obs, action, reward, next_obs, terminated):
+        """TD error of Q_team = sum_i Q_i(o_i, a_i) against r_team + gamma * sum_i max_a Q'_i(o'_i, a)."""
+        q_all = self.q(obs.transpose(0, 1))  # [N, B, A]
+        q_taken = q_all.gather(-1, action.transpose(0, 1)[..., None]).squeeze(-1)  # [N, B]
+        q_team = q_taken.sum(0)  # [B]
+        with torch.no_grad():
+            o2 = next_obs.transpose(0, 1)
+            q_next = self.q_target(o2)  # [N, B, A]
+            if self.cfg.double_q:
+                best = self.q(o2).argmax(-1, keepdim=True)
+                v_next = q_next.gather(-1, best).squeeze(-1)
+            else:
+                v_next = q_next.max(-1).values  # [N, B]
+            y = self.team_reward(reward) + self.cfg.gamma * (1.0 - terminated) * v_next.sum(0)
+        return F.mse_loss(q_team, y), q_team.detach().mean()
