@@ -137,6 +137,16 @@ class ReplayBuffer:
             truncated=step.truncated.float(),
         )
 
+    def ordered(self) -> Batch:
+        """Everything stored, oldest step first, as ``[T, E, ...]`` (on-policy rollouts)."""
+        oldest = self.ptr if self.filled == self.steps else 0
+        t = (oldest + torch.arange(self.filled, device=self.device)) % self.steps
+        return Batch(**{name: buf[t] for name, buf in self.data.items()})
+
+    def clear(self) -> None:
+        """Forget everything stored (the storage is reused)."""
+        self.ptr = self.filled = 0
+
     def _gather(self, t: torch.Tensor, e: torch.Tensor) -> Batch:
         return Batch(**{name: buf[t, e] for name, buf in self.data.items()})
 

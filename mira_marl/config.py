@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
+from mira_marl.algos.coma import COMAConfig
 from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
@@ -48,6 +49,12 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "MADDPG",
         "maddpg",
         summary="deterministic actors, centralised critics (Lowe et al. 2017)",
+    ),
+    "coma": AlgoEntry(
+        "mira_marl.algos.coma",
+        "COMA",
+        "coma",
+        summary="counterfactual multi-agent policy gradients (Foerster et al. 2018)",
     ),
     "vdn": AlgoEntry(
         "mira_marl.algos.vdn",
@@ -174,7 +181,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, vdn."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, coma, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: list[str] = field(default_factory=list)
@@ -207,6 +214,8 @@ class TrainConfig:
     """MADDPG hyperparameters."""
     vdn: VDNConfig = field(default_factory=VDNConfig)
     """VDN hyperparameters."""
+    coma: COMAConfig = field(default_factory=COMAConfig)
+    """COMA hyperparameters."""
 
     def algo_config(self) -> Any:
         """The algorithm's own config with its preset applied."""
@@ -257,7 +266,7 @@ class TrainConfig:
         self.system.validate()
         self.masac.validate("masac")
         entry = ALGORITHMS[self.algo]
-        if entry.config_field in ("maddpg", "vdn"):
+        if entry.config_field in ("maddpg", "vdn", "coma"):
             getattr(self, entry.config_field).validate(entry.config_field)
         elif entry.config_field != "masac":
             self.algo_config().validate()

@@ -189,3 +189,69 @@ def test_vdn_trains_end_to_end_and_resumes(tmp_path) -> None:
     assert a["convergence_reward"] == b["convergence_reward"]
     again = Runner(cfg(tmp_path / "a"), resume=True)
     assert int(again.algo.explore_steps) > 0 and again.episodes == 32
+
+
+# ---------------------------------------------------------------------------------- COMA
+
+
+def test_coma_counterfactual_advantage_by_hand() -> None:
+    from mira_marl.algos.coma import counterfactual_advantage
+
+    # One agent, 3 actions: Q(s, a_-i, .) = [1, 4, -2], pi = [0.2, 0.5, 0.3], it took action 1.
+    q = torch.tensor([[1.0, 4.0, -2.0]])
+    pi = torch.tensor([[0.2, 0.5, 0.3]])
+    baseline = 0.2 * 1 + 0.5 * 4 + 0.3 * -2  # 1.6
+    adv = counterfactual_advantage(q, pi, torch.tensor([1]))
+    torch.testing.assert_close(adv, torch.tensor([4.0 - baseline]))
+    adv0 = counterfactual_advantage(q, pi, torch.tensor([2]))
+    torch.testing.assert_close(adv0, torch.tensor([-2.0 - baseline]))
+    # Under the policy the advantage averages to zero.
+    exp = sum(pi[0, k] * counterfactual_advantage(q, pi, torch.tensor([k]))[0] for k in range(3))
+    assert abs(float(exp)) < 1e-6
+
+
+def test_lambda_returns_by_hand() -> None:
+    from mira_marl.algos.coma import lambda_returns
+
+    g, lam = 0.9, 0.5
+    r = torch.tensor([1.0, 2.0, 3.0])
+    nv = torch.tensor([10.0, 20.0, 0.0])  # Q'(s_{t+1}, a_{t+1})
+    bv = torch.tensor([0.0, 0.0, 5.0])  # value where it stops
+    stop = torch.tensor([0.0, 0.0, 1.0])
+    out = lambda_returns(r, nv, bv, stop, g, lam)
+    g2 = 3 + g * 5
+    g1 = 2 + g * ((1 - lam) * 20 + lam * g2)
+    g0 = 1 + g * ((1 - lam) * 10 + lam * g1)
+    torch.testing.assert_close(out, torch.tensor([g0, g1, g2]))
+    # An episode end in the middle cuts the recursion.
+    stop_mid = torch.tensor([0.0, 1.0, 1.0])
+    out2 = lambda_returns(r, nv, torch.tensor([0.0, 7.0, 5.0]), stop_mid, g, lam)
+    torch.testing.assert_close(out2[1], torch.tensor(2 + g * 7))
+    torch.testing.assert_close(out2[0], 1 + g * ((1 - lam) * 10 + lam * out2[1]))
+
+
+def test_coma_trains_on_policy_end_to_end(tmp_path) -> None:
+    from mira_marl.algos.coma import COMAConfig
+
+    def cfg(run: Path) -> TrainConfig:
+        return TrainConfig(
+            algo="coma",
+            env="predator_prey",
+            run_dir=run,
+            schedule=ScheduleConfig(episodes=48, warmup_steps=5000),
+            logging=LoggingConfig(
+                log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+            ),
+            coma=COMAConfig(hidden=(16,)),
+        )
+
+    runner = Runner(cfg(tmp_path / "a"))
+    assert runner.buffer.capacity == 8 * 25  # one rollout
+    a = runner.run()
+    assert a["updates"] == 6  # 48 episodes = 6 rollouts of 8 envs x 25 steps, no warm-up
+    b = Runner(cfg(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    rows = io.read_csv(tmp_path / "a" / "metrics.csv")
+    assert np.isfinite(rows[-1]["losses/critic"]) and "charts/advantage_std" in rows[-1]
+    again = Runner(cfg(tmp_path / "a"), resume=True)
+    assert again.episodes == 48 and int(again.algo.explore_steps) == 48 * 25

@@ -76,6 +76,11 @@ class Algorithm(nn.Module, ABC):
         return cls(spec, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile)
 
     @property
+    def rollout_length(self) -> int:
+        """On-policy algorithms: vector steps per rollout handed to ``update`` as ``[T, E]``."""
+        return 0
+
+    @property
     def window_length(self) -> int:
         """Steps per replay window the update needs (0: plain transitions only)."""
         return self.capabilities.window_length
@@ -92,7 +97,12 @@ class Algorithm(nn.Module, ABC):
 
     @abstractmethod
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
-        """One gradient update; returns scalar metrics keyed like ``losses/critic``."""
+        """One update; returns scalar metrics keyed like ``losses/critic``.
+
+        Off-policy: ``batch`` holds ``[B]`` sampled transitions (and ``windows`` ``[B, H]``
+        replay windows when ``window_length > 0``). On-policy: ``batch`` is the whole last
+        rollout, ``[T, E]`` in time order, collected with the current policy.
+        """
 
     def reset_episodes(self, done: torch.Tensor) -> None:
         """Called with the ``[E]`` done mask after every env step (for stateful actors)."""

@@ -177,6 +177,9 @@ class Runner:
         # The buffer never needs more room than the run can fill.
         run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
         capacity = max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs)
+        self.on_policy = not self.algo.capabilities.off_policy
+        if self.on_policy:  # the buffer holds exactly one rollout
+            capacity = cfg.schedule.num_envs * self.algo.rollout_length
         self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed)
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
 
@@ -273,7 +276,8 @@ class Runner:
     # ----------------------------------------------------------------------- loop
     def _collect_step(self) -> None:
         cfg = self.cfg
-        if self.env_steps < cfg.schedule.warmup_steps:
+        # Warm-up is random play for the replay buffer; on-policy data must come from the policy.
+        if self.env_steps < cfg.schedule.warmup_steps and not self.on_policy:
             actions = random_actions(self.env, self.action_gen)
         else:
             actions = self.algo.act(self.obs, self.state)
@@ -293,6 +297,11 @@ class Runner:
 
     def _learn(self) -> None:
         cfg = self.cfg
+        if self.on_policy:
+            if self.buffer.filled == self.buffer.steps:
+                self._record(self.algo.update(self.buffer.ordered()))
+                self.buffer.clear()
+            return
         if self.env_steps < cfg.schedule.warmup_steps or len(self.buffer) < self.algo.batch_size:
             return
         if self.window and self.buffer.filled < self.window:
@@ -306,12 +315,14 @@ class Runner:
                 batch = windows.first()
             else:
                 windows, batch = None, self.buffer.sample(self.algo.batch_size)
-            metrics = self.algo.update(batch, windows)
-            for k, v in metrics.items():
-                self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
-                self.interval_counts[k] = self.interval_counts.get(k, 0) + 1
-            self.updates += 1
-            self.interval_updates += 1
+            self._record(self.algo.update(batch, windows))
+
+    def _record(self, metrics: dict[str, torch.Tensor]) -> None:
+        for k, v in metrics.items():
+            self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
+            self.interval_counts[k] = self.interval_counts.get(k, 0) + 1
+        self.updates += 1
+        self.interval_updates += 1
 
     def _log_row(self, eval_returns: torch.Tensor | None) -> dict[str, Any]:
         now, steps0 = time.monotonic(), self.interval_start[1]

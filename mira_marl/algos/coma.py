@@ -1,0 +1,264 @@
+"""COMA (Foerster et al. 2018): counterfactual multi-agent policy gradients.
+
+On-policy actor-critic with decentralised softmax actors pi_i(a_i | o_i) (MLPs, stacked;
+the original used GRUs) and a centralised critic per agent, Q_i(s, a_-i, .), that
+outputs a value for every action of agent i given the state and the others' actions.
+The actor's advantage is the counterfactual one,
+A_i(s, a) = Q_i(s, (a_-i, a_i)) - sum_a' pi_i(a' | o_i) Q_i(s, (a_-i, a')),
+and the critic regresses on TD(lambda) returns of the team reward computed with a
+target critic. Discrete actions; every rollout of ``rollout_steps`` vector steps is
+used once.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.buffers import Batch
+from mira_marl.nn import StackedMLP, polyak_update
+
+
+@dataclass
+class COMAConfig:
+    """COMA hyperparameters (shared ones: the paper's Table 1; the rest: Foerster et al.)."""
+
+    lr_actor: float = 1e-3
+    """Actor learning rate."""
+    lr_critic: float = 1e-3
+    """Critic learning rate."""
+    gamma: float = 0.95
+    """Discount factor."""
+    td_lambda: float = 0.8
+    """lambda of the critic's TD(lambda) targets (the original's 0.8)."""
+    tau: float = 0.01
+    """Target-critic Polyak rate."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layer widths of actors and critics."""
+    rollout_steps: int = 25
+    """Vector steps per on-policy rollout (25: one episode per env)."""
+    critic_epochs: int = 1
+    """Critic passes over each rollout before the actor update."""
+    entropy_coef: float = 0.01
+    """Weight of the policy-entropy bonus."""
+    epsilon_start: float = 0.5
+    """Exploration floor: the policy mixes in this much uniform probability at first ..."""
+    epsilon_end: float = 0.02
+    """... annealed linearly to this (the original's 0.5 -> 0.02) ..."""
+    epsilon_steps: int = 18_750
+    """... over this many env steps (750 episodes of 25 steps, as in the original)."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip (0 disables)."""
+
+    def validate(self, prefix: str = "coma") -> None:
+        for name in ("lr_actor", "lr_critic"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("gamma", "td_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(
+                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
+            )
+        for name in ("rollout_steps", "critic_epochs", "epsilon_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{prefix}.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("epsilon_start", "epsilon_end"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.entropy_coef < 0 or self.max_grad_norm < 0:
+            raise ValueError(f"{prefix}.entropy_coef and {prefix}.max_grad_norm must be >= 0")
+
+
+def counterfactual_advantage(
+    q_all: torch.Tensor, pi: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """COMA's advantage: ``Q(s, a) - sum_a' pi(a') Q(s, (a_-i, a'))``.
+
+    ``q_all [..., A]`` are agent i's critic values for each of its actions (others fixed),
+    ``pi [..., A]`` its policy, ``action [...]`` the action it took.
+    """
+    q_taken = q_all.gather(-1, action[..., None]).squeeze(-1)
+    return q_taken - (pi * q_all).sum(-1)
+
+
+def lambda_returns(
+    reward: torch.Tensor,
+    next_value: torch.Tensor,
+    boundary_value: torch.Tensor,
+    boundary: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> torch.Tensor:
+    """TD(lambda) returns over a time-major rollout, ``[T, ...]`` tensors.
+
+    ``next_value[t]``: the target value of the step taken at t+1 (used where t+1 continues
+    the episode inside the rollout); ``boundary_value[t]``: the value of the state after t
+    where the rollout or the episode stops there (0 for a terminal state);
+    ``boundary[t]``: 1 where it stops. G_t = r_t + gamma ((1 - lam) next_value_t + lam G_{t+1}),
+    and G_t = r_t + gamma boundary_value_t at a boundary.
+    """
+    out = torch.empty_like(reward)
+    g = boundary_value[-1]
+    for t in range(reward.shape[0] - 1, -1, -1):
+        cont = reward[t] + gamma * ((1 - lam) * next_value[t] + lam * g)
+        g = torch.where(boundary[t] > 0, reward[t] + gamma * boundary_value[t], cont)
+        out[t] = g
+    return out
+
+
+class COMA(Algorithm):
+    name: ClassVar[str] = "coma"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=False, discrete_actions=True, off_policy=False
+    )
+    config_cls: ClassVar[type] = COMAConfig
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: COMAConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        if spec.continuous_actions:
+            raise ValueError(
+                "coma needs discrete actions; build the env with continuous_actions=False"
+            )
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = cfg.rollout_steps  # informational: rollouts are used whole
+        n, a = spec.num_agents, spec.action_dim
+        self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)
+        # Critic i: state and the other agents' one-hot actions -> a value per own action.
+        self.critic = StackedMLP(n, spec.state_dim + (n - 1) * a, cfg.hidden, a)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.register_buffer(
+            "other_index",
+            torch.tensor(
+                [[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long
+            ).reshape(n, n - 1),
+        )
+        self.register_buffer("explore_steps", torch.zeros((), dtype=torch.long))
+        self.to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+
+    @property
+    def rollout_length(self) -> int:
+        return self.cfg.rollout_steps
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_opt, "critic": self.critic_opt}
+
+    def epsilon(self) -> float:
+        frac = min(float(self.explore_steps) / self.cfg.epsilon_steps, 1.0)
+        return self.cfg.epsilon_start + frac * (self.cfg.epsilon_end - self.cfg.epsilon_start)
+
+    def policy(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor:
+        """``obs [..., N, D]`` -> action probabilities ``[N, ..., A]`` with the epsilon floor."""
+        o = obs.movedim(-2, 0)
+        n = o.shape[0]
+        logits = self.actor(o.reshape(n, -1, o.shape[-1])).view(*o.shape[:-1], -1)
+        return (1 - epsilon) * F.softmax(logits, dim=-1) + epsilon / self.spec.action_dim
+
+    def critic_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``state [..., S]``, ``action [..., N]`` -> ``[N, prod(...), S + (N-1) A]``."""
+        n, a = self.spec.num_agents, self.spec.action_dim
+        onehot = F.one_hot(action, a).float()  # [..., N, A]
+        others = onehot[..., self.other_index, :].flatten(-2)  # [..., N, (N-1) A]
+        x = torch.cat((state.unsqueeze(-2).expand(*state.shape[:-1], n, -1), others), dim=-1)
+        return x.movedim(-2, 0).reshape(n, -1, x.shape[-1])
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        pi = self.policy(obs, 0.0 if deterministic else self.epsilon())  # [N, E, A]
+        if deterministic:
+            return pi.argmax(-1).transpose(0, 1)
+        self.explore_steps += obs.shape[0]
+        return torch.distributions.Categorical(probs=pi).sample().transpose(0, 1)
+
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        t_len, e = batch.action.shape[:2]
+        n, a = self.spec.num_agents, self.spec.action_dim
+        team_r = batch.reward.sum(-1)  # [T, E]
+        action_n = batch.action.movedim(-1, 0)  # [N, T, E]
+
+        # TD(lambda) targets from the target critic. Inside the rollout, the value of the next
+        # step is Q'(s_{t+1}, a_{t+1}); where the episode or the rollout stops it is the policy's
+        # expectation at the reached state, with the others' next actions sampled from their
+        # policies (0 after a terminal state).
+        with torch.no_grad():
+            q_t_all = self.critic_target(self.critic_input(batch.state, batch.action)).view(
+                n, t_len, e, a
+            )
+            q_t_taken = q_t_all.gather(-1, action_n[..., None]).squeeze(-1)  # [N, T, E]
+            next_value = torch.cat((q_t_taken[:, 1:], torch.zeros_like(q_t_taken[:, :1])), dim=1)
+            pi_next = self.policy(batch.next_obs, self.epsilon())  # [N, T, E, A]
+            a_next = (
+                torch.distributions.Categorical(probs=pi_next).sample().movedim(0, -1)
+            )  # [T, E, N]
+            q_next_all = self.critic_target(self.critic_input(batch.next_state, a_next)).view(
+                n, t_len, e, a
+            )
+            v_boundary = (pi_next * q_next_all).sum(-1) * (1.0 - batch.terminated)[
+                None
+            ]  # [N, T, E]
+            stop = ((batch.terminated + batch.truncated) > 0).float()
+            stop[-1] = 1.0  # the rollout ends here
+            targets = lambda_returns(
+                team_r[None].expand(n, -1, -1).movedim(1, 0),
+                next_value.movedim(1, 0),
+                v_boundary.movedim(1, 0),
+                stop[:, None].expand(-1, n, -1),
+                cfg.gamma,
+                cfg.td_lambda,
+            ).movedim(0, 1)  # [N, T, E]
+
+        x = self.critic_input(batch.state, batch.action)
+        for _ in range(cfg.critic_epochs):
+            q_all = self.critic(x).view(n, t_len, e, a)
+            q_taken = q_all.gather(-1, action_n[..., None]).squeeze(-1)
+            critic_loss = ((q_taken - targets) ** 2).mean((1, 2)).sum()
+            self.critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self._clip(self.critic.parameters())
+            self.critic_opt.step()
+        polyak_update(self.critic_target, self.critic, cfg.tau)
+
+        # Actors: counterfactual advantage from the updated critic.
+        with torch.no_grad():
+            q_all = self.critic(x).view(n, t_len, e, a)
+        pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
+        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
+        log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
+        entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
+        actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self._clip(self.actor.parameters())
+        self.actor_opt.step()
+        return {
+            "losses/critic": critic_loss.detach() / n,
+            "losses/actor": actor_loss.detach() / n,
+            "charts/advantage_std": adv.std(),
+            "charts/entropy": entropy.detach().mean(),
+            "charts/epsilon": torch.tensor(self.epsilon()),
+        }
+
+    def _clip(self, params) -> None:
+        if self.cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
