@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from mira_marl.algos.coma import COMAConfig
+from mira_marl.algos.maac import MAACConfig
 from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
@@ -55,6 +56,12 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "COMA",
         "coma",
         summary="counterfactual multi-agent policy gradients (Foerster et al. 2018)",
+    ),
+    "maac": AlgoEntry(
+        "mira_marl.algos.maac",
+        "MAAC",
+        "maac",
+        summary="actor-attention-critic (Iqbal and Sha 2019)",
     ),
     "vdn": AlgoEntry(
         "mira_marl.algos.vdn",
@@ -181,7 +188,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, coma, vdn."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, coma, maac, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: list[str] = field(default_factory=list)
@@ -216,6 +223,8 @@ class TrainConfig:
     """VDN hyperparameters."""
     coma: COMAConfig = field(default_factory=COMAConfig)
     """COMA hyperparameters."""
+    maac: MAACConfig = field(default_factory=MAACConfig)
+    """MAAC hyperparameters."""
 
     def algo_config(self) -> Any:
         """The algorithm's own config with its preset applied."""
@@ -266,7 +275,7 @@ class TrainConfig:
         self.system.validate()
         self.masac.validate("masac")
         entry = ALGORITHMS[self.algo]
-        if entry.config_field in ("maddpg", "vdn", "coma"):
+        if entry.config_field in ("maddpg", "vdn", "coma", "maac"):
             getattr(self, entry.config_field).validate(entry.config_field)
         elif entry.config_field != "masac":
             self.algo_config().validate()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -255,3 +256,62 @@ def test_coma_trains_on_policy_end_to_end(tmp_path) -> None:
     assert np.isfinite(rows[-1]["losses/critic"]) and "charts/advantage_std" in rows[-1]
     again = Runner(cfg(tmp_path / "a"), resume=True)
     assert again.episodes == 48 and int(again.algo.explore_steps) == 48 * 25
+
+
+# ---------------------------------------------------------------------------------- MAAC
+
+
+def test_maac_attention_weights_by_hand_and_self_exclusion() -> None:
+    from mira_marl.algos.maac import AttentionCritic
+
+    torch.manual_seed(0)
+    n, d, a, hidden, heads = 3, 4, 5, 8, 2
+    critic = AttentionCritic(n, d, a, hidden, heads)
+    obs = torch.randn(6, n, d)
+    act = F.one_hot(torch.randint(0, a, (6, n)), a).float()
+    s, x, logits = critic.attention(obs, act)
+    # By hand for agent 1, head 0, sample 0: queries from s_1, keys and values from the
+    # other agents' (o_j, a_j) encodings only.
+    o = obs.transpose(0, 1)
+    s_h = F.leaky_relu(critic.state_enc(o))
+    e_h = F.leaky_relu(critic.sa_enc(torch.cat((o, act.transpose(0, 1)), -1)))
+    dh = hidden // heads
+    q1 = critic.query(s_h[1, 0])[:dh]
+    ks = [critic.key(e_h[j, 0])[:dh] for j in (0, 2)]
+    vs = [F.leaky_relu(critic.value(e_h[j, 0]))[:dh] for j in (0, 2)]
+    scores = torch.stack([q1 @ k for k in ks]) / math.sqrt(dh)
+    w = torch.softmax(scores, 0)
+    torch.testing.assert_close(x[1, 0, :dh], w[0] * vs[0] + w[1] * vs[1])
+    torch.testing.assert_close(s, s_h)
+    # The regularised logits carry nothing for the masked self-pairs.
+    assert torch.all(logits[:, :, torch.arange(n), torch.arange(n)] == 0)
+    # Agent 1's own (o, a) does not enter its attention output.
+    act2 = act.clone()
+    act2[:, 1] = F.one_hot(torch.tensor(4), a).float()
+    obs2 = obs.clone()
+    _, x2, _ = critic.attention(obs2, act2)
+    torch.testing.assert_close(x2[1], x[1])
+    assert not torch.allclose(x2[0], x[0])
+
+
+def test_maac_trains_end_to_end(tmp_path) -> None:
+    from mira_marl.algos.maac import MAACConfig
+
+    def cfg(run: Path) -> TrainConfig:
+        return TrainConfig(
+            algo="maac",
+            env="cooperative_navigation",
+            run_dir=run,
+            schedule=ScheduleConfig(episodes=32, warmup_steps=200),
+            logging=LoggingConfig(
+                log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+            ),
+            maac=MAACConfig(hidden=16, heads=4, batch_size=32),
+        )
+
+    a = Runner(cfg(tmp_path / "a")).run()
+    b = Runner(cfg(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    rows = io.read_csv(tmp_path / "a" / "metrics.csv")
+    assert np.isfinite(rows[-1]["losses/critic"])
+    assert Runner(cfg(tmp_path / "a"), resume=True).episodes == 32

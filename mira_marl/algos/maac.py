@@ -1,0 +1,215 @@
+"""MAAC (Iqbal and Sha 2019): actor-attention-critic, soft actor-critic for discrete actions.
+
+Each agent's critic Q_i(o, a) = f_i(s_i, x_i) combines an embedding s_i = g_i(o_i) of its
+own observation with x_i, an attention-weighted sum over the *other* agents'
+(observation, action) embeddings e_j = h_j(o_j, a_j): x_i = sum_{j != i} alpha_ij v_j with
+alpha_ij = softmax_j((W_k e_j)^T (W_q s_i) / sqrt(d)) and v_j = LeakyReLU(V e_j), for each
+of 4 heads (Table 1); the attention maps W_q, W_k, V are shared by all agents. f_i outputs
+a value for every action of agent i. Policies are softmax actors trained with MAAC's
+multi-agent advantage Q_i(o, a) - sum_a' pi_i(a' | o_i) Q_i(o, (a', a_-i)) and a fixed
+temperature; critics regress on soft targets. Agents are stacked.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.buffers import Batch
+from mira_marl.nn import StackedLinear, StackedMLP, polyak_update
+
+
+@dataclass
+class MAACConfig:
+    """MAAC hyperparameters (shared ones: the paper's Table 1; the rest: Iqbal and Sha)."""
+
+    lr_actor: float = 1e-3
+    """Actor learning rate."""
+    lr_critic: float = 1e-3
+    """Critic learning rate."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Target-network Polyak rate."""
+    hidden: int = 128
+    """Width of the embeddings, the attention and the hidden layers."""
+    heads: int = 4
+    """Attention heads (Table 1)."""
+    batch_size: int = 128
+    """Transitions per gradient update."""
+    alpha: float = 0.01
+    """Fixed entropy temperature (the original's reward scale of 100)."""
+    attention_reg: float = 1e-3
+    """Penalty on squared attention logits (the original's 1e-3)."""
+    max_grad_norm: float = 10.0
+    """Gradient-norm clip (0 disables)."""
+
+    def validate(self, prefix: str = "maac") -> None:
+        for name in ("lr_actor", "lr_critic"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
+        if self.hidden < 1 or self.heads < 1 or self.hidden % self.heads:
+            raise ValueError(
+                f"{prefix}.hidden must be a positive multiple of {prefix}.heads, got {self.hidden} and {self.heads}"
+            )
+        if self.batch_size < 1:
+            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
+        for name in ("alpha", "attention_reg", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{prefix}.{name} must be >= 0, got {getattr(self, name)}")
+
+
+class AttentionCritic(nn.Module):
+    """``Q_i(o, a)`` for all agents at once: ``obs [B, N, D]``, one-hot ``act [B, N, A]`` -> ``[N, B, A]``."""
+
+    def __init__(
+        self, num_agents: int, obs_dim: int, action_dim: int, hidden: int, heads: int
+    ) -> None:
+        super().__init__()
+        self.n, self.heads, self.d = num_agents, heads, hidden // heads
+        self.state_enc = StackedLinear(num_agents, obs_dim, hidden)  # s_i = g_i(o_i)
+        self.sa_enc = StackedLinear(num_agents, obs_dim + action_dim, hidden)  # e_j = h_j(o_j, a_j)
+        # Shared across agents, one block of d columns per head.
+        self.query = nn.Linear(hidden, hidden, bias=False)
+        self.key = nn.Linear(hidden, hidden, bias=False)
+        self.value = nn.Linear(hidden, hidden)
+        self.head = StackedMLP(num_agents, 2 * hidden, (hidden,), action_dim)
+        self.register_buffer("not_self", ~torch.eye(num_agents, dtype=torch.bool))
+
+    def attention(
+        self, obs: torch.Tensor, act: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns (s [N, B, hidden], x [N, B, hidden], attention logits [B, heads, N, N])."""
+        o = obs.transpose(0, 1)  # [N, B, D]
+        s = F.leaky_relu(self.state_enc(o))
+        e = F.leaky_relu(self.sa_enc(torch.cat((o, act.transpose(0, 1)), dim=-1)))  # [N, B, hidden]
+        n, b, _ = e.shape
+        q = self.query(s).view(n, b, self.heads, self.d)
+        k = self.key(e).view(n, b, self.heads, self.d)
+        v = F.leaky_relu(self.value(e)).view(n, b, self.heads, self.d)
+        logits = torch.einsum("ibhd,jbhd->bhij", q, k) / math.sqrt(self.d)  # [B, heads, N_i, N_j]
+        # An agent attends only to the others: its own encoding gets no weight.
+        weights = torch.softmax(logits.masked_fill(~self.not_self, float("-inf")), dim=-1)
+        x = torch.einsum("bhij,jbhd->ibhd", weights, v).reshape(n, b, -1)
+        return s, x, logits.masked_fill(~self.not_self, 0.0)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """All-action values ``[N, B, A]`` and the attention logits (for the regulariser)."""
+        s, x, logits = self.attention(obs, act)
+        return self.head(torch.cat((s, x), dim=-1)), logits
+
+
+class MAAC(Algorithm):
+    name: ClassVar[str] = "maac"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=False, discrete_actions=True
+    )
+    config_cls: ClassVar[type] = MAACConfig
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        cfg: MAACConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        if spec.continuous_actions:
+            raise ValueError(
+                "maac needs discrete actions; build the env with continuous_actions=False"
+            )
+        if spec.num_agents < 2:
+            raise ValueError("maac's attention critic needs at least two learning agents")
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = cfg.batch_size
+        n, a = spec.num_agents, spec.action_dim
+        self.actor = StackedMLP(n, spec.obs_dim, (cfg.hidden, cfg.hidden), a)
+        self.critic = AttentionCritic(n, spec.obs_dim, a, cfg.hidden, cfg.heads)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.to(device)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_opt, "critic": self.critic_opt}
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs.transpose(0, 1))  # [N, B, A]
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        logits = self.logits(obs)
+        if deterministic:
+            return logits.argmax(-1).transpose(0, 1)
+        return torch.distributions.Categorical(logits=logits).sample().transpose(0, 1)
+
+    def _sample(
+        self, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sampled actions ``[N, B]``, their one-hot ``[B, N, A]``, log-probs ``[N, B, A]``, probs."""
+        logp = F.log_softmax(self.logits(obs), dim=-1)
+        a = torch.distributions.Categorical(logits=logp).sample()
+        return a, F.one_hot(a, self.spec.action_dim).float().transpose(0, 1), logp, logp.exp()
+
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        n, a = self.spec.num_agents, self.spec.action_dim
+        # Critic: y_i = r_i + gamma (Q'_i(o', a') - alpha log pi_i(a'_i | o'_i)), a' ~ pi.
+        with torch.no_grad():
+            a2, a2_hot, logp2, _ = self._sample(batch.next_obs)
+            q_next, _ = self.critic_target(batch.next_obs, a2_hot)
+            q_next = q_next.gather(-1, a2[..., None]).squeeze(-1)  # [N, B]
+            lp2 = logp2.gather(-1, a2[..., None]).squeeze(-1)
+            y = batch.reward.transpose(0, 1) + cfg.gamma * (1.0 - batch.terminated)[None] * (
+                q_next - cfg.alpha * lp2
+            )
+        act_hot = F.one_hot(batch.action, a).float()  # [B, N, A]
+        q_all, att_logits = self.critic(batch.obs, act_hot)
+        q = q_all.gather(-1, batch.action.transpose(0, 1)[..., None]).squeeze(-1)
+        critic_loss = ((q - y) ** 2).mean(-1).sum() + cfg.attention_reg * (att_logits**2).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self._clip(self.critic.parameters())
+        self.critic_opt.step()
+
+        # Actors: every agent samples from its current policy; agent i's advantage marginalises
+        # its own action under pi_i with the others' sampled actions fixed.
+        a_new, a_hot, logp, probs = self._sample(batch.obs)
+        with torch.no_grad():
+            q_all, _ = self.critic(batch.obs, a_hot)  # [N, B, A]
+            q_taken = q_all.gather(-1, a_new[..., None]).squeeze(-1)
+            baseline = (probs.detach() * q_all).sum(-1)
+        lp = logp.gather(-1, a_new[..., None]).squeeze(-1)  # [N, B]
+        adv = q_taken - baseline
+        actor_loss = (lp * (cfg.alpha * lp.detach() - adv)).mean(-1).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self._clip(self.actor.parameters())
+        self.actor_opt.step()
+        polyak_update(self.critic_target, self.critic, cfg.tau)
+        entropy = -(probs * logp).sum(-1).mean()
+        return {
+            "losses/critic": critic_loss.detach() / n,
+            "losses/actor": actor_loss.detach() / n,
+            "charts/q": q.detach().mean(),
+            "charts/entropy": entropy.detach(),
+        }
+
+    def _clip(self, params) -> None:
+        if self.cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
