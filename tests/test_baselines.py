@@ -247,9 +247,9 @@ def test_coma_trains_on_policy_end_to_end(tmp_path) -> None:
         )
 
     runner = Runner(cfg(tmp_path / "a"))
-    assert runner.buffer.capacity == 8 * 25  # one rollout
+    assert runner.buffer.capacity == 8 * 5  # one rollout
     a = runner.run()
-    assert a["updates"] == 6  # 48 episodes = 6 rollouts of 8 envs x 25 steps, no warm-up
+    assert a["updates"] == 48 * 25 // (8 * 5)  # every rollout once, no warm-up
     b = Runner(cfg(tmp_path / "b")).run()
     assert a["convergence_reward"] == b["convergence_reward"]
     rows = io.read_csv(tmp_path / "a" / "metrics.csv")

@@ -40,10 +40,12 @@ class COMAConfig:
     """Target-critic Polyak rate."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actors and critics."""
-    rollout_steps: int = 25
-    """Vector steps per on-policy rollout (25: one episode per env)."""
-    critic_epochs: int = 1
-    """Critic passes over each rollout before the actor update."""
+    rollout_steps: int = 5
+    """Vector steps per on-policy rollout. Short rollouts (5) mean more updates: at the
+    5,000-episode budget, one episode per rollout (25) left COMA below the random policy."""
+    critic_epochs: int = 10
+    """Critic passes over each rollout before the actor update (10: the critic must keep up
+    with the policy it evaluates; 1 reached CR -96 on navigation at 1,500 episodes, 10 -72)."""
     entropy_coef: float = 0.01
     """Weight of the policy-entropy bonus."""
     epsilon_start: float = 0.5
