@@ -312,7 +312,7 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
                     f"config key {where + key!r} must be a table of settings, got {value!r}"
                 )
             kwargs[key] = from_dict(type(default), value, f"{where}{key}.")
-        elif isinstance(default, tuple) or key == "hidden":
+        elif isinstance(default, tuple):
             kwargs[key] = tuple(value)
         elif isinstance(default, Path) or key in ("run_dir", "config", "resume"):
             kwargs[key] = None if value is None else Path(value)

@@ -25,3 +25,19 @@ def test_masac_learns_both_scenarios(tmp_path) -> None:
     )
     assert table["predator_prey"]["cr_mean"] >= 150
     assert table["cooperative_navigation"]["cr_mean"] >= -50
+
+
+#: "Clearly above" the random references: about 8 standard errors of a 100-episode mean.
+ABOVE_RANDOM = {"predator_prey": 40.0, "cooperative_navigation": -65.0}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["maddpg", "coma", "maac", "vdn"])
+def test_baselines_learn_both_scenarios(tmp_path, algo) -> None:
+    import learning_check
+
+    table = learning_check.main(
+        ["--algo", algo, "--seeds", "0", "1", "2", "--jobs", "2", "--out", str(tmp_path)]
+    )
+    for env, threshold in ABOVE_RANDOM.items():
+        assert table[env]["cr_mean"] >= threshold, (env, table[env]["cr_mean"])
