@@ -345,3 +345,13 @@ def test_eval_render_and_errors(trained_run, tmp_path, capsys) -> None:
     with pytest.raises(SystemExit):
         main(["eval", str(tmp_path)])
     assert "is not a run directory" in capsys.readouterr().err
+
+
+def test_every_algorithm_config_round_trips_through_json() -> None:
+    from mira_marl.config import ALGORITHMS, from_dict
+
+    for algo in ALGORITHMS:
+        cfg = TrainConfig(algo=algo)
+        back = from_dict(TrainConfig, json.loads(json.dumps(cfg.to_dict())))
+        assert back == cfg, algo
+        back.validate()
