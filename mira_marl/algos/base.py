@@ -104,6 +104,23 @@ class Algorithm(nn.Module, ABC):
         rollout, ``[T, E]`` in time order, collected with the current policy.
         """
 
+    def check_spec(self, spec: EnvSpec) -> None:
+        """Reject an env whose action kind the algorithm's capabilities do not cover."""
+        caps = self.capabilities
+        if spec.continuous_actions and not caps.continuous_actions:
+            raise ValueError(
+                f"{self.name} needs discrete actions; build the env with continuous_actions=False"
+            )
+        if not spec.continuous_actions and not caps.discrete_actions:
+            raise ValueError(
+                f"{self.name} needs continuous (Box) actions; build the env with continuous_actions=True"
+            )
+
+    def _clip(self, params) -> None:
+        """Clip the gradient norm of ``params`` to ``cfg.max_grad_norm`` (0: no clipping)."""
+        if self.cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+
     def reset_episodes(self, done: torch.Tensor) -> None:
         """Called with the ``[E]`` done mask after every env step (for stateful actors)."""
 

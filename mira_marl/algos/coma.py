@@ -133,10 +133,7 @@ class COMA(Algorithm):
         compile: bool = False,
     ) -> None:
         super().__init__()
-        if spec.continuous_actions:
-            raise ValueError(
-                "coma needs discrete actions; build the env with continuous_actions=False"
-            )
+        self.check_spec(spec)
         cfg.validate()
         self.cfg, self.spec = cfg, spec
         self.batch_size = cfg.rollout_steps  # informational: rollouts are used whole
@@ -260,7 +257,3 @@ class COMA(Algorithm):
             "charts/entropy": entropy.detach().mean(),
             "charts/epsilon": torch.tensor(self.epsilon()),
         }
-
-    def _clip(self, params) -> None:
-        if self.cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)

@@ -126,10 +126,7 @@ class MAAC(Algorithm):
         compile: bool = False,
     ) -> None:
         super().__init__()
-        if spec.continuous_actions:
-            raise ValueError(
-                "maac needs discrete actions; build the env with continuous_actions=False"
-            )
+        self.check_spec(spec)
         if spec.num_agents < 2:
             raise ValueError("maac's attention critic needs at least two learning agents")
         cfg.validate()
@@ -209,7 +206,3 @@ class MAAC(Algorithm):
             "charts/q": q.detach().mean(),
             "charts/entropy": entropy.detach(),
         }
-
-    def _clip(self, params) -> None:
-        if self.cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)

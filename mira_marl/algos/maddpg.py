@@ -176,10 +176,6 @@ class MADDPG(Algorithm):
             "charts/action_reg": reg,
         }
 
-    def _clip(self, params) -> None:
-        if self.cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
-
     def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
         """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared error."""
         with torch.no_grad():

@@ -151,10 +151,7 @@ class MASAC(Algorithm):
         latent_dim: int = 0,
     ) -> None:
         super().__init__()
-        if not spec.continuous_actions:
-            raise ValueError(
-                f"{self.name} needs continuous (Box) actions; build the env with continuous_actions=True"
-            )
+        self.check_spec(spec)
         cfg.validate()
         self.cfg, self.spec = cfg, spec
         self.batch_size = cfg.batch_size
@@ -246,10 +243,6 @@ class MASAC(Algorithm):
     def _with_z(x: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
         """Policy input ``[N, B, D]``, with the latent ``z [N, B, Z]`` appended when given."""
         return x if z is None else torch.cat((x, z), dim=-1)
-
-    def _clip(self, params) -> None:
-        if self.cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
 
     def _critic_loss(
         self, state, action, reward, next_obs, next_state, terminated, z=None, z_next=None

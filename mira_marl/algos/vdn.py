@@ -88,10 +88,7 @@ class VDN(Algorithm):
         compile: bool = False,
     ) -> None:
         super().__init__()
-        if spec.continuous_actions:
-            raise ValueError(
-                "vdn needs discrete actions; build the env with continuous_actions=False"
-            )
+        self.check_spec(spec)
         cfg.validate()
         self.cfg, self.spec = cfg, spec
         self.batch_size = cfg.batch_size
@@ -129,8 +126,7 @@ class VDN(Algorithm):
         )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        if self.cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(self.q.parameters(), self.cfg.max_grad_norm)
+        self._clip(self.q.parameters())
         self.opt.step()
         polyak_update(self.q_target, self.q, self.cfg.tau)
         return {
