@@ -23,6 +23,7 @@ from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
 from mira_marl.algos.vdn import VDNConfig
+from mira_marl.validation import check_ints
 
 
 @dataclass(frozen=True)
@@ -92,13 +93,6 @@ ALGORITHMS: dict[str, AlgoEntry] = {
 }
 
 
-def _check_ints(obj: Any, prefix: str, minimums: dict[str, int]) -> None:
-    for name, minimum in minimums.items():
-        value = getattr(obj, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {value!r}")
-
-
 @dataclass
 class ScheduleConfig:
     """How long to train and how collection and updates interleave."""
@@ -118,7 +112,7 @@ class ScheduleConfig:
     """Replay capacity in transitions (Table 1), capped at what the run can fill."""
 
     def validate(self) -> None:
-        _check_ints(
+        check_ints(
             self,
             "",
             {"episodes": 1, "num_envs": 1, "max_cycles": 1, "warmup_steps": 0, "buffer_size": 1},
@@ -149,7 +143,7 @@ class LoggingConfig:
     """Progress display: a live line on a terminal, periodic lines otherwise."""
 
     def validate(self) -> None:
-        _check_ints(
+        check_ints(
             self,
             "",
             {
@@ -178,7 +172,7 @@ class SystemConfig:
     """torch.compile the loss functions (fullgraph); eager is the default."""
 
     def validate(self) -> None:
-        _check_ints(self, "", {"threads": 1})
+        check_ints(self, "", {"threads": 1})
         if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
             raise ValueError(f"device must be cpu, cuda[:i] or mps, got {self.device!r}")
 
@@ -273,12 +267,9 @@ class TrainConfig:
         self.schedule.validate()
         self.logging.validate()
         self.system.validate()
-        self.masac.validate("masac")
-        entry = ALGORITHMS[self.algo]
-        if entry.config_field in ("maddpg", "vdn", "coma", "maac"):
-            getattr(self, entry.config_field).validate(entry.config_field)
-        elif entry.config_field != "masac":
-            self.algo_config().validate()
+        # MIRA's variants train with the masac group too; each config knows its flag prefix.
+        self.masac.validate()
+        self.algo_config().validate()
 
     def to_dict(self) -> dict[str, Any]:
         return _asdict(self)

@@ -22,6 +22,13 @@ import torch.nn.functional as F
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
+from mira_marl.validation import (
+    check_interval,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
 
 
 @dataclass
@@ -57,27 +64,14 @@ class COMAConfig:
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
 
-    def validate(self, prefix: str = "coma") -> None:
-        for name in ("lr_actor", "lr_critic"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("gamma", "td_lambda"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(
-                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
-            )
-        for name in ("rollout_steps", "critic_epochs", "epsilon_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{prefix}.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("epsilon_start", "epsilon_end"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.entropy_coef < 0 or self.max_grad_norm < 0:
-            raise ValueError(f"{prefix}.entropy_coef and {prefix}.max_grad_norm must be >= 0")
+    def validate(self, where: str = "coma.") -> None:
+        check_positive(self, where, "lr_actor", "lr_critic")
+        check_interval(self, where, ["gamma", "td_lambda"], 0, 1)
+        check_interval(self, where, ["tau"], 0, 1, low_open=True)
+        check_widths(self, where)
+        check_ints(self, where, {"rollout_steps": 1, "critic_epochs": 1, "epsilon_steps": 1})
+        check_interval(self, where, ["epsilon_start", "epsilon_end"], 0, 1)
+        check_nonnegative(self, where, "entropy_coef", "max_grad_norm")
 
 
 def counterfactual_advantage(

@@ -24,6 +24,12 @@ from torch import nn
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedLinear, StackedMLP, polyak_update
+from mira_marl.validation import (
+    check_discount_and_polyak,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+)
 
 
 @dataclass
@@ -51,23 +57,15 @@ class MAACConfig:
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
 
-    def validate(self, prefix: str = "maac") -> None:
-        for name in ("lr_actor", "lr_critic"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
-        if self.hidden < 1 or self.heads < 1 or self.hidden % self.heads:
+    def validate(self, where: str = "maac.") -> None:
+        check_positive(self, where, "lr_actor", "lr_critic")
+        check_discount_and_polyak(self, where)
+        check_ints(self, where, {"hidden": 1, "heads": 1, "batch_size": 1})
+        if self.hidden % self.heads:
             raise ValueError(
-                f"{prefix}.hidden must be a positive multiple of {prefix}.heads, got {self.hidden} and {self.heads}"
+                f"{where}hidden must be a multiple of {where}heads, got {self.hidden} and {self.heads}"
             )
-        if self.batch_size < 1:
-            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
-        for name in ("alpha", "attention_reg", "max_grad_norm"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{prefix}.{name} must be >= 0, got {getattr(self, name)}")
+        check_nonnegative(self, where, "alpha", "attention_reg", "max_grad_norm")
 
 
 class AttentionCritic(nn.Module):

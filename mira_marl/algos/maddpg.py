@@ -23,6 +23,13 @@ from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
+from mira_marl.validation import (
+    check_discount_and_polyak,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
 
 
 @dataclass
@@ -50,23 +57,12 @@ class MADDPGConfig:
     max_grad_norm: float = 0.5
     """Gradient-norm clip of actors and critics (the original's 0.5; 0 disables)."""
 
-    def validate(self, prefix: str = "maddpg") -> None:
-        for name in ("lr_actor", "lr_critic", "gumbel_temperature"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{prefix}.{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(
-                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
-            )
-        if self.batch_size < 1:
-            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
-        for name in ("exploration_noise", "action_reg", "max_grad_norm"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{prefix}.{name} must be >= 0, got {getattr(self, name)}")
+    def validate(self, where: str = "maddpg.") -> None:
+        check_positive(self, where, "lr_actor", "lr_critic", "gumbel_temperature")
+        check_discount_and_polyak(self, where)
+        check_widths(self, where)
+        check_ints(self, where, {"batch_size": 1})
+        check_nonnegative(self, where, "exploration_noise", "action_reg", "max_grad_norm")
 
 
 class MADDPG(Algorithm):

@@ -19,6 +19,14 @@ from torch import nn
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.buffers import Batch
 from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update
+from mira_marl.validation import (
+    check_choice,
+    check_discount_and_polyak,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
 
 
 @dataclass
@@ -49,30 +57,13 @@ class MASACConfig:
     max_grad_norm: float = 0.0
     """Clip gradient norms of each network to this value (0: no clipping)."""
 
-    def validate(self, prefix: str = "masac") -> None:
-        for name in ("lr_actor", "lr_critic", "lr_alpha", "init_alpha"):
-            _positive(f"{prefix}.{name}", getattr(self, name))
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(
-                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
-            )
-        if self.batch_size < 1:
-            raise ValueError(f"{prefix}.batch_size must be >= 1, got {self.batch_size}")
-        if self.actor_others not in ("policy", "buffer"):
-            raise ValueError(
-                f"{prefix}.actor_others must be 'policy' or 'buffer', got {self.actor_others!r}"
-            )
-        if self.max_grad_norm < 0:
-            raise ValueError(f"{prefix}.max_grad_norm must be >= 0, got {self.max_grad_norm}")
-
-
-def _positive(name: str, value: float) -> None:
-    if not value > 0:
-        raise ValueError(f"{name} must be > 0, got {value}")
+    def validate(self, where: str = "masac.") -> None:
+        check_positive(self, where, "lr_actor", "lr_critic", "lr_alpha", "init_alpha")
+        check_discount_and_polyak(self, where)
+        check_widths(self, where)
+        check_ints(self, where, {"batch_size": 1})
+        check_choice(self, where, "actor_others", ("policy", "buffer"))
+        check_nonnegative(self, where, "max_grad_norm")
 
 
 def own_first_index(n: int) -> torch.Tensor:

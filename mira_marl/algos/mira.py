@@ -37,6 +37,13 @@ from mira_marl.models import (
     kl_to_standard_normal,
 )
 from mira_marl.nn import polyak_update
+from mira_marl.validation import (
+    check_choice,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
 
 
 @dataclass
@@ -81,45 +88,33 @@ class MIRAConfig:
     diagnostics_every: int = 50
     """Compute the k-step prediction error every this many updates (0: never)."""
 
-    def validate(self, prefix: str = "") -> None:
-        for name, minimum in (
-            ("rollout_horizon", 1),
-            ("ensemble_size", 1),
-            ("latent_dim", 1),
-            ("encoder_hidden", 1),
-            ("model_every", 1),
-            ("diagnostics_every", 0),
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {value!r}")
-        if not self.model_hidden or any(h < 1 for h in self.model_hidden):
-            raise ValueError(
-                f"{prefix}model_hidden must be one or more positive widths, got {self.model_hidden}"
-            )
-        for name in ("lr_model", "lr_encoder"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{prefix}{name} must be > 0, got {getattr(self, name)}")
-        if self.beta < 0 or self.opponent_rho < 0:
-            raise ValueError(
-                f"{prefix}beta and opponent_rho must be >= 0, got {self.beta}, {self.opponent_rho}"
-            )
-        choices = {
-            "latent": ("gaussian", "embedding"),
-            "propagation": ("random_member", "random_member_mean", "ensemble_mean"),
-            "opponent_actions": ("sample", "mean"),
-            "rollout_z": ("zero", "previous"),
-            "target_z": ("current", "next"),
-            "act_z": ("sample", "mean"),
-        }
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(
-                    f"{prefix}{name} must be one of {list(allowed)}, got {getattr(self, name)!r}"
-                )
+    def validate(self, where: str = "") -> None:
+        check_ints(
+            self,
+            where,
+            {
+                "rollout_horizon": 1,
+                "ensemble_size": 1,
+                "latent_dim": 1,
+                "encoder_hidden": 1,
+                "model_every": 1,
+                "diagnostics_every": 0,
+            },
+        )
+        check_widths(self, where, "model_hidden")
+        check_positive(self, where, "lr_model", "lr_encoder")
+        check_nonnegative(self, where, "beta", "opponent_rho")
+        check_choice(self, where, "latent", ("gaussian", "embedding"))
+        check_choice(
+            self, where, "propagation", ("random_member", "random_member_mean", "ensemble_mean")
+        )
+        check_choice(self, where, "opponent_actions", ("sample", "mean"))
+        check_choice(self, where, "rollout_z", ("zero", "previous"))
+        check_choice(self, where, "target_z", ("current", "next"))
+        check_choice(self, where, "act_z", ("sample", "mean"))
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
-                f"{prefix}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
+                f"{where}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
             )
 
 

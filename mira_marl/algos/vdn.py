@@ -19,6 +19,15 @@ import torch.nn.functional as F
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
+from mira_marl.validation import (
+    check_choice,
+    check_discount_and_polyak,
+    check_interval,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
 
 
 @dataclass
@@ -48,28 +57,14 @@ class VDNConfig:
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
 
-    def validate(self, prefix: str = "vdn") -> None:
-        if not self.lr > 0:
-            raise ValueError(f"{prefix}.lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"{prefix}.gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"{prefix}.tau must be in (0, 1], got {self.tau}")
-        if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(
-                f"{prefix}.hidden must be one or more positive widths, got {self.hidden}"
-            )
-        if self.batch_size < 1 or self.epsilon_steps < 1:
-            raise ValueError(f"{prefix}.batch_size and {prefix}.epsilon_steps must be >= 1")
-        for name in ("epsilon_start", "epsilon_end"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{prefix}.{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.team_reward not in ("sum", "mean"):
-            raise ValueError(
-                f"{prefix}.team_reward must be 'sum' or 'mean', got {self.team_reward!r}"
-            )
-        if self.max_grad_norm < 0:
-            raise ValueError(f"{prefix}.max_grad_norm must be >= 0, got {self.max_grad_norm}")
+    def validate(self, where: str = "vdn.") -> None:
+        check_positive(self, where, "lr")
+        check_discount_and_polyak(self, where)
+        check_widths(self, where)
+        check_ints(self, where, {"batch_size": 1, "epsilon_steps": 1})
+        check_interval(self, where, ["epsilon_start", "epsilon_end"], 0, 1)
+        check_choice(self, where, "team_reward", ("sum", "mean"))
+        check_nonnegative(self, where, "max_grad_norm")
 
 
 class VDN(Algorithm):
