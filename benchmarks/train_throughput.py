@@ -2,12 +2,21 @@
 
     python benchmarks/train_throughput.py [--threads 1] [--updates 300] [--episodes 400]
 
-All three variants run the same MASAC math (``mira_marl.algos.masac``) in this process;
-the naive one swaps the stacked ``[agents, in, out]`` networks for a Python list of
-``nn.Linear`` MLPs per agent (and per twin critic), which is how most MARL code is
-written. Printed: updates/s on replayed batches, env-steps/s of the full training loop
-(collect + store + update), and each ratio to the naive baseline. ``--full-run`` also
-times a default 5,000-episode predator_prey run.
+Every variant runs the same MASAC math in this process:
+
+- ``naive``: how most MARL code is written, one agent object per agent: its own
+  ``nn.Linear`` actor, twin critics, targets, temperature and Adam optimisers, and an
+  update that loops over agents (critic step of agent 1, 2, ...; then actor steps).
+  This is the baseline every ratio is taken against.
+- ``per-agent-nets``: the stacked update's batched losses and single optimiser steps, but
+  a Python list of per-agent MLPs in place of each ``[agents, in, out]`` network, to
+  separate what the layout alone buys.
+- ``stacked``: ``mira_marl.algos.masac.MASAC`` as it trains (eager).
+- ``compiled``: the same with ``--compile`` (torch.compile(fullgraph=True) losses).
+
+Printed: updates/s on replayed batches, env-steps/s of the full training loop (collect +
+store + update), and each ratio to the naive baseline. ``--full-run`` also times a
+default 5,000-episode predator_prey run.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.envs import make_vec_env
-from mira_marl.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor
+from mira_marl.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor, polyak_update
 from mira_marl.training.runner import Runner, fill_random
 
 
@@ -78,9 +87,94 @@ def naive_masac(spec: EnvSpec, cfg: MASACConfig) -> MASAC:
     return algo
 
 
+class _AgentActor(SquashedGaussianActor):
+    """One agent's squashed-Gaussian policy as a plain ``nn.Sequential``: ``[B, obs]``."""
+
+    def __init__(self, in_features, action_dim, hidden, low, high) -> None:
+        super().__init__(1, in_features, action_dim, hidden, low[None], high[None])
+        self.net = mlp(in_features, hidden, 2 * action_dim)
+        self.scale, self.center = self.scale[0, 0], self.center[0, 0]  # [A]
+
+
+class _Agent(nn.Module):
+    """Everything one agent owns in a per-agent MASAC implementation."""
+
+    def __init__(self, spec: EnvSpec, i: int, cfg: MASACConfig) -> None:
+        super().__init__()
+        n, a = spec.num_agents, spec.action_dim
+        low, high = spec.action_low[i], spec.action_high[i]
+        self.actor = _AgentActor(spec.obs_dim, a, cfg.hidden, low, high)
+        self.q1 = mlp(spec.state_dim + n * a, cfg.hidden, 1)
+        self.q2 = mlp(spec.state_dim + n * a, cfg.hidden, 1)
+        self.q1_target = copy.deepcopy(self.q1).requires_grad_(False)
+        self.q2_target = copy.deepcopy(self.q2).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(float(cfg.init_alpha)).log())
+        critic_params = [*self.q1.parameters(), *self.q2.parameters()]
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
+        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.lr_critic, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha, fused=True)
+
+
+class PerAgentMASAC(MASAC):
+    """MASAC written agent by agent (the ``naive`` baseline): same losses as
+    ``MASAC._critic_loss`` / ``_actor_loss``, one agent at a time."""
+
+    def __init__(self, spec: EnvSpec, cfg: MASACConfig) -> None:
+        super().__init__(spec, cfg)
+        self.agents = nn.ModuleList(_Agent(spec, i, cfg) for i in range(spec.num_agents))
+
+    @staticmethod
+    def _joint(own: torch.Tensor, actions: list[torch.Tensor], i: int) -> torch.Tensor:
+        return torch.cat([own] + [a for j, a in enumerate(actions) if j != i], -1)
+
+    @torch.no_grad()
+    def act(self, obs, state, deterministic=False):
+        acts = [ag.actor.sample(obs[:, i], deterministic)[0] for i, ag in enumerate(self.agents)]
+        return torch.stack(acts, 1)
+
+    def update(self, batch, windows=None):
+        cfg = self.cfg
+        with torch.no_grad():
+            nxt = [ag.actor.sample(batch.next_obs[:, i]) for i, ag in enumerate(self.agents)]
+            a2 = [a for a, _ in nxt]
+        replayed = list(batch.action.unbind(1))
+        for i, ag in enumerate(self.agents):
+            alpha = ag.log_alpha.exp().detach()
+            with torch.no_grad():
+                x2 = torch.cat((batch.next_state, self._joint(a2[i], a2, i)), -1)
+                q_next = torch.min(ag.q1_target(x2), ag.q2_target(x2)).squeeze(-1)
+                y = batch.reward[:, i] + cfg.gamma * (1.0 - batch.terminated) * (
+                    q_next - alpha * nxt[i][1]
+                )
+            x = torch.cat((batch.state, self._joint(replayed[i], replayed, i)), -1)
+            loss = 0.5 * ((ag.q1(x).squeeze(-1) - y) ** 2).mean()
+            loss = loss + 0.5 * ((ag.q2(x).squeeze(-1) - y) ** 2).mean()
+            ag.critic_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            ag.critic_opt.step()
+        new = [ag.actor.sample(batch.obs[:, i]) for i, ag in enumerate(self.agents)]
+        detached = [a.detach() for a, _ in new]
+        for i, ag in enumerate(self.agents):
+            a_i, logp = new[i]
+            x = torch.cat((batch.state, self._joint(a_i, detached, i)), -1)
+            q_pi = torch.min(ag.q1(x), ag.q2(x)).squeeze(-1)
+            actor_loss = (ag.log_alpha.exp().detach() * logp - q_pi).mean()
+            alpha_loss = -(ag.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
+            ag.actor_opt.zero_grad(set_to_none=True)
+            ag.alpha_opt.zero_grad(set_to_none=True)
+            (actor_loss + alpha_loss).backward(inputs=[*ag.actor.parameters(), ag.log_alpha])
+            ag.actor_opt.step()
+            ag.alpha_opt.step()
+            polyak_update(ag.q1_target, ag.q1, cfg.tau)
+            polyak_update(ag.q2_target, ag.q2, cfg.tau)
+        return {"losses/critic": loss.detach()}
+
+
 def make_variant(name: str, spec: EnvSpec, cfg: MASACConfig) -> MASAC:
     torch.manual_seed(0)
     if name == "naive":
+        return PerAgentMASAC(spec, cfg)
+    if name == "per-agent-nets":
         return naive_masac(spec, cfg)
     return MASAC(spec, cfg, compile=name == "compiled")
 
@@ -116,8 +210,8 @@ def training_env_steps_per_s(variant: str, episodes: int, threads: int) -> float
             system=SystemConfig(threads=threads, compile=variant == "compiled"),
         )
         runner = Runner(cfg)
-        if variant == "naive":
-            runner.algo = naive_masac(runner.spec, cfg.masac)
+        if variant in ("naive", "per-agent-nets"):
+            runner.algo = make_variant(variant, runner.spec, cfg.masac)
         # Exclude compilation from the timing: trigger it on one update first.
         if variant == "compiled":
             runner.algo.update(replay(runner.env, 40).sample(runner.algo.batch_size))
@@ -146,17 +240,17 @@ def main() -> None:
     env = make_vec_env("predator_prey", 8, seed=0)
     spec = EnvSpec.from_env(env)
     buf = replay(env)
-    variants = ["naive", "stacked"] + ([] if args.no_compile else ["compiled"])
+    variants = ["naive", "per-agent-nets", "stacked"] + ([] if args.no_compile else ["compiled"])
     print(
         f"MASAC on predator_prey (3 learning agents, hidden 128x2, batch 128), torch {torch.__version__}, threads={args.threads}"
     )
-    print(f"{'variant':<10}{'updates/s':>12}{'x naive':>9}{'train env-steps/s':>20}{'x naive':>9}")
+    print(f"{'variant':<16}{'updates/s':>12}{'x naive':>9}{'train env-steps/s':>20}{'x naive':>9}")
     base_u = base_s = None
     for v in variants:
         u = updates_per_s(make_variant(v, spec, MASACConfig()), buf, args.updates)
         s = training_env_steps_per_s(v, args.episodes, args.threads)
         base_u, base_s = base_u or u, base_s or s
-        print(f"{v:<10}{u:>12.1f}{u / base_u:>9.2f}{s:>20.0f}{s / base_s:>9.2f}")
+        print(f"{v:<16}{u:>12.1f}{u / base_u:>9.2f}{s:>20.0f}{s / base_s:>9.2f}")
     if args.full_run:
         tmp = tempfile.mkdtemp()
         try:
