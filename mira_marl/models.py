@@ -200,11 +200,14 @@ class StackedLSTMCell(nn.Module):
     def __init__(self, groups: int, in_features: int, hidden: int) -> None:
         super().__init__()
         self.hidden = hidden
+        # Gates (i, f, o, g) along the 4H axis; one bias (ih's), as a second would be redundant.
         self.ih = StackedLinear(groups, in_features, 4 * hidden)
-        self.hh = StackedLinear(groups, hidden, 4 * hidden)
+        bound = 1.0 / math.sqrt(hidden)
+        self.hh_weight = nn.Parameter(
+            torch.empty(groups, hidden, 4 * hidden).uniform_(-bound, bound)
+        )
         with torch.no_grad():  # forget-gate bias 1: remember by default
             self.ih.bias[..., hidden : 2 * hidden].fill_(1.0)
-            self.hh.bias.zero_()
 
     def forward(
         self, x_proj: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
@@ -212,9 +215,13 @@ class StackedLSTMCell(nn.Module):
         """One step from the input projection ``x_proj = ih(x) [G, B, 4H]`` (computed for
         all steps at once by the caller) and the previous ``(h, c)``."""
         h, c = state
-        i, f, g, o = (x_proj + self.hh(h)).chunk(4, dim=-1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+        gates = torch.baddbmm(x_proj, h, self.hh_weight)  # [G, B, 4H]
+        # Gate order (i, f, o, g): one sigmoid over the first 3H, one tanh over the last H.
+        ifo = torch.sigmoid(gates[..., : 3 * self.hidden])
+        g = torch.tanh(gates[..., 3 * self.hidden :])
+        i, f, o = ifo.chunk(3, dim=-1)
+        c = f * c + i * g
+        h = o * torch.tanh(c)
         return h, c
 
 
@@ -240,12 +247,15 @@ class TrajectoryEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         n, b, steps, _ = tau.shape
         x = (tau - self.in_norm.mean[:, None, None]) / self.in_norm.std[:, None, None]
-        # Input projections of every step in one batched matmul: [N, B, L, 4H].
+        # Input projections of every step in one batched matmul, then one view per step.
+        # unbind (not x_proj[:, :, k]): its backward stacks the step gradients once, where
+        # indexing would build a zero-filled full-size gradient per step.
         x_proj = self.cell.ih(x.reshape(n, b * steps, -1)).view(n, b, steps, -1)
+        x_steps = x_proj.unbind(2)  # L x [N, B, 4H]
         h = tau.new_zeros(n, b, self.cell.hidden)
         c = torch.zeros_like(h)
         for k in range(steps):  # H is small; agents and envs are batched
-            h_new, c_new = self.cell(x_proj[:, :, k], (h, c))
+            h_new, c_new = self.cell(x_steps[k], (h, c))
             if mask is None:
                 h, c = h_new, c_new
             else:
