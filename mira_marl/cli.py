@@ -32,7 +32,11 @@ def render(
     seed: int = 0,
     steps: int | None = None,
     discrete: bool = False,
-    option: Annotated[list[str], tyro.conf.arg(help="scenario option key=value (repeatable)")] = [],  # noqa: B006
+    option: Annotated[
+        list[str],
+        tyro.conf.UseAppendAction,
+        tyro.conf.arg(help="scenario option key=value (repeatable)"),
+    ] = [],  # noqa: B006
     fps: int = 10,
 ) -> None:
     """Write one episode of random actions as a GIF (or MP4 with the video extra).
@@ -116,11 +120,13 @@ def evaluate(
         print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
 
 
-def train(argv: Sequence[str]) -> None:
-    """Train an algorithm on a scenario (``mira train --help`` for every option)."""
+def parse_train_args(argv: Sequence[str]):
+    """``mira train`` arguments -> the ``TrainConfig`` they describe (not yet validated).
+
+    ``--resume DIR`` starts from the run's saved config, ``--config FILE`` from the file;
+    other flags override either."""
     from mira_marl.config import TrainConfig, load_config_file
     from mira_marl.training.evaluation import load_run_config
-    from mira_marl.training.runner import train as run_training
 
     resume = _flag_value(argv, "--resume")
     config = _flag_value(argv, "--config")
@@ -136,8 +142,184 @@ def train(argv: Sequence[str]) -> None:
     )
     if cfg.resume is not None:
         cfg.run_dir = Path(cfg.resume)
+    return cfg
+
+
+def train(argv: Sequence[str]) -> None:
+    """Train an algorithm on a scenario (``mira train --help`` for every option)."""
+    from mira_marl.training.runner import train as run_training
+
+    cfg = parse_train_args(argv)
     cfg.validate()
     run_training(cfg, resume=cfg.resume is not None)
+
+
+def sweep(
+    file: Path | None = None,
+    /,
+    algos: list[str] = [],  # noqa: B006
+    envs: list[str] = [],  # noqa: B006
+    seeds: list[int] = [0, 1, 2],  # noqa: B006
+    set: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+    grid: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+    out: Path | None = None,
+    resume: Path | None = None,
+    backend: Literal["local", "ray"] = "local",
+    address: str | None = None,
+    jobs: int = 0,
+    threads: int = 1,
+    max_retries: int = 1,
+    report: bool = True,
+) -> None:
+    """Run algorithms x scenarios x seeds x overrides, one run directory per trial.
+
+    Either a sweep file (TOML/JSON, see docs/sweeps.md) or --algos/--envs/--seeds with
+    --set and --grid. Running it again (or --resume DIR) skips finished trials, resumes
+    interrupted ones and retries failed ones.
+
+    Args:
+        file: sweep file with [[group]] tables (algos, envs, seeds, set, grid).
+        algos: algorithms (mira train --algo values).
+        envs: scenarios.
+        seeds: seeds of every combination.
+        set: fixed override for every trial, as flag=value without dashes (episodes=2000).
+        grid: swept override as flag=v1,v2,... (rollout-horizon=1,3,5,10); every combination runs.
+        out: sweep directory (default: sweeps/<time>).
+        resume: continue the sweep recorded in this directory.
+        backend: local (a process pool on this machine) or ray (Ray tasks; needs mira-marl[ray]).
+        address: Ray cluster to join (default: start a local one on 127.0.0.1).
+        jobs: parallel trials on the local backend (0: cores / threads).
+        threads: torch threads per trial.
+        max_retries: further attempts of a failed trial (each resumes from its checkpoint).
+        report: write the sweep's report (mira report) when it ends.
+    """
+    import time
+
+    from mira_marl import sweep as sw
+
+    if resume is not None:
+        if file is not None or algos or envs or set or grid:
+            raise ValueError(
+                "--resume takes the recorded sweep; give no file, --algos, --envs, --set or --grid"
+            )
+        groups, _ = sw.load_manifest(resume)
+        out = resume
+    elif file is not None:
+        if algos or envs or set or grid:
+            raise ValueError("give either a sweep file or --algos/--envs/--set/--grid, not both")
+        groups = sw.load_sweep_file(file)
+    else:
+        if not algos or not envs:
+            raise ValueError("a sweep needs a sweep file, or --algos and --envs")
+        groups = [
+            sw.SweepGroup(
+                algos=list(algos),
+                envs=list(envs),
+                seeds=list(seeds),
+                set=sw.parse_assignments(set, "set", as_list=False),
+                grid=sw.parse_assignments(grid, "grid", as_list=True),
+            )
+        ]
+    out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
+    result = sw.run_sweep(
+        out,
+        groups,
+        backend=backend,
+        jobs=jobs,
+        threads=threads,
+        max_retries=max_retries,
+        address=address,
+    )
+    if report and result.done:
+        from mira_marl.report import build_report
+
+        print(f"report: {build_report(out)}")
+    if not result.ok:
+        raise SystemExit(1)
+
+
+def report(
+    sweep_dir: Path,
+    /,
+    out: Path | None = None,
+    sigma: float = 0.0,
+    last: int = 100,
+    bootstrap: int = 10_000,
+) -> None:
+    """Write a sweep's Markdown report with PNG figures and CSV tables.
+
+    Args:
+        sweep_dir: directory written by mira sweep (or mira reproduce).
+        out: report directory (default: SWEEP_DIR/report).
+        sigma: Gaussian smoothing of the curves in episodes (0: the paper's 35 predator_prey, 15 otherwise).
+        last: episodes at the end of training that CR and the box plots use.
+        bootstrap: resamples of the 95% bootstrap confidence intervals.
+    """
+    from mira_marl.report import build_report
+
+    print(
+        f"report: {build_report(sweep_dir, out=out, sigma=sigma, last=last, bootstrap=bootstrap)}"
+    )
+
+
+def reproduce(
+    profile: Literal["quick", "paper"] = "quick",
+    out: Path | None = None,
+    backend: Literal["local", "ray"] = "local",
+    address: str | None = None,
+    jobs: int = 0,
+    threads: int = 1,
+    max_retries: int = 1,
+    dry_run: bool = False,
+) -> None:
+    """Run the paper's comparison, ablations and H sweep, then write the report.
+
+    quick: a reduced budget that fits a 2-core machine in about an hour (trends, not the
+    paper's numbers). paper: 5 seeds at the paper's episode counts (5x10^4 predator-prey,
+    4x10^4 navigation), for a cluster or a long night. Re-running resumes.
+
+    Args:
+        profile: quick or paper (see docs/sweeps.md for what each runs).
+        out: sweep directory (default: sweeps/reproduce-<profile>).
+        backend: local or ray.
+        address: Ray cluster to join (default: a local one).
+        jobs: parallel trials on the local backend (0: cores / threads).
+        threads: torch threads per trial.
+        max_retries: further attempts of a failed trial.
+        dry_run: list the trials and exit.
+    """
+    from mira_marl import sweep as sw
+    from mira_marl.profiles import PROFILES
+
+    groups = PROFILES[profile]()
+    out = out or Path("sweeps") / f"reproduce-{profile}"
+    if dry_run:
+        trials = sw.expand(groups)
+        sw.validate_trials(trials)
+        for t in trials:
+            print(f"{t.name}: mira train {' '.join(t.args())}")
+        print(f"{len(trials)} trials")
+        return
+    if profile == "quick":
+        print(
+            "reproduce --profile quick: a REDUCED budget (see docs/sweeps.md); its numbers show "
+            "trends and are not comparable with the paper's tables"
+        )
+    result = sw.run_sweep(
+        out,
+        groups,
+        backend=backend,
+        jobs=jobs,
+        threads=threads,
+        max_retries=max_retries,
+        address=address,
+    )
+    if result.done:
+        from mira_marl.report import build_report
+
+        print(f"report: {build_report(out)}")
+    if not result.ok:
+        raise SystemExit(1)
 
 
 _TRAIN_HELP = """Train one algorithm on one scenario.
@@ -160,20 +342,27 @@ def _flag_value(argv: Sequence[str], flag: str) -> str | None:
 
 
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
-COMMANDS = {"eval": evaluate, "render": render, "envs": envs}
+COMMANDS = {
+    "eval": evaluate,
+    "render": render,
+    "envs": envs,
+    "sweep": sweep,
+    "report": report,
+    "reproduce": reproduce,
+}
 
 
 def _usage() -> str:
     lines = [
-        "usage: mira {train,eval,render,envs} ...",
+        "usage: mira {train,eval,render,envs,sweep,report,reproduce} ...",
         "",
         "MIRA and multi-agent RL baselines on a batched, mpe2-exact MPE.",
         "",
         "commands:",
     ]
-    lines.append(f"  {'train':<8}{train.__doc__.splitlines()[0]}")
+    lines.append(f"  {'train':<11}{train.__doc__.splitlines()[0]}")
     for name, fn in COMMANDS.items():
-        lines.append(f"  {name:<8}{fn.__doc__.splitlines()[0]}")
+        lines.append(f"  {name:<11}{fn.__doc__.splitlines()[0]}")
     lines.append("")
     lines.append("Run 'mira COMMAND --help' for a command's options.")
     return "\n".join(lines)

@@ -185,7 +185,7 @@ class TrainConfig:
     """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, coma, maac, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
-    env_option: list[str] = field(default_factory=list)
+    env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""

@@ -1,0 +1,467 @@
+"""``mira report SWEEP_DIR``: the paper's tables and figures from a sweep's run directories.
+
+Writes ``report.md`` with PNGs under ``figures/`` and CSVs under ``tables/``:
+
+- convergence tables (Tables 2-3): CR and CD per variant and scenario, mean +- std over
+  seeds, a 95% bootstrap confidence interval of the mean and the IQM;
+- learning curves (Figures 4-5, 6a-b): Gaussian-smoothed, mean and min-max band over seeds;
+- box plots of the end-of-training episode returns (Figure 6c-d);
+- opponent-model loss per agent (Figures 7-8);
+- the H sweep (Table 5, Figure 9): every ``mira`` run grouped by its rollout horizon;
+- the ablation table (Table 4) and the wall-clock and env-step cost of every run.
+
+CR and CD are recomputed from each run's ``episodes.csv`` (so ``sigma`` and ``last``
+apply to every run alike); unfinished trials are listed and left out.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mira_marl.stats import summarize
+from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
+from mira_marl.training.io import atomic_write_bytes, atomic_write_text, read_csv
+from mira_marl.training.metrics import convergence_duration, convergence_reward
+from mira_marl.training.plots import YLABEL, plot_curves
+
+ABLATION_ALGOS = ("mira", "mira-w", "masac", "mira-q", "mira-i")
+#: Table 4: what each preset keeps of MIRA.
+ABLATION_ROWS = {
+    "mira-w": ("no", "none", "-"),
+    "masac": ("no", "none", "-"),
+    "mira-q": ("yes", "real-valued LSTM embedding", "-"),
+    "mira-i": ("yes", "Gaussian q(z | tau)", "0 (no bottleneck)"),
+    "mira": ("yes", "Gaussian q(z | tau)", "beta"),
+}
+
+
+@dataclass
+class RunRecord:
+    trial: Trial
+    run_dir: Path
+    summary: dict[str, Any]
+    config: dict[str, Any]
+    returns: np.ndarray
+    metrics: list[dict[str, float]]
+
+    @property
+    def horizon(self) -> int:
+        return int(self.config.get("mira", {}).get("rollout_horizon", 0))
+
+    @property
+    def gridded(self) -> bool:
+        return self.trial.label != self.trial.algo
+
+
+def default_sigma(env: str) -> float:
+    return 35.0 if env in ("predator_prey", "simple_tag") else 15.0
+
+
+def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
+    """Finished runs of a sweep, and the names of the trials that are not finished."""
+    _, trials = load_manifest(sweep_dir)
+    runs, missing = [], []
+    for t in trials:
+        d = trial_dir(sweep_dir, t)
+        if not is_finished(d):
+            missing.append(t.name)
+            continue
+        returns = np.array([r["return"] for r in read_csv(d / "episodes.csv")], dtype=np.float64)
+        runs.append(
+            RunRecord(
+                t,
+                d,
+                json.loads((d / "summary.json").read_text()),
+                json.loads((d / "config.json").read_text()),
+                returns,
+                read_csv(d / "metrics.csv") if (d / "metrics.csv").exists() else [],
+            )
+        )
+    return runs, missing
+
+
+def _group(runs: Sequence[RunRecord], key) -> dict[Any, list[RunRecord]]:
+    out: dict[Any, list[RunRecord]] = defaultdict(list)
+    for r in runs:
+        out[key(r)].append(r)
+    return dict(out)
+
+
+def _fmt(x: float, digits: int = 1) -> str:
+    return "nan" if x != x else f"{x:.{digits}f}"
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    if not rows:
+        return
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
+    atomic_write_text(path, buf.getvalue())
+
+
+def _boxplot(path: Path, data: dict[str, np.ndarray], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4, 1.2 * len(data) + 2), 4), dpi=120)
+    ax.boxplot(list(data.values()), tick_labels=list(data), showmeans=True)
+    ax.set_ylabel(YLABEL)
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _lines(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], ylabel: str, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    for label, (x, y) in series.items():
+        ax.plot(x, y, linewidth=1.6, label=label)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def build_report(
+    sweep_dir: Path,
+    *,
+    out: Path | None = None,
+    sigma: float = 0.0,
+    last: int = 100,
+    bootstrap: int = 10_000,
+) -> Path:
+    """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
+    returns the path of ``report.md``."""
+    if sigma < 0:
+        raise ValueError(f"sigma must be >= 0 (0: the paper's per scenario), got {sigma}")
+    if last < 1:
+        raise ValueError(f"last must be >= 1, got {last}")
+    sweep_dir = Path(sweep_dir)
+    runs, missing = load_runs(sweep_dir)
+    if not runs:
+        raise ValueError(f"{sweep_dir} has no finished trials to report on")
+    out = Path(out) if out is not None else sweep_dir / "report"
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    (out / "tables").mkdir(parents=True, exist_ok=True)
+
+    def sig(env: str) -> float:
+        return sigma or default_sigma(env)
+
+    def cr_cd(r: RunRecord) -> tuple[float, int]:
+        env = r.trial.env
+        return convergence_reward(r.returns, last), convergence_duration(
+            r.returns, sigma=sig(env), window=last
+        )
+
+    episodes = sorted({int(r.summary["episodes"]) for r in runs})
+    md = [
+        f"# Sweep report: {sweep_dir.name}",
+        "",
+        f"{len(runs)} finished runs ({len(missing)} unfinished left out); training episodes per run: "
+        f"{', '.join(map(str, episodes))}. CR: mean return of the last {last} training episodes; "
+        f"CD: episodes until the Gaussian-smoothed curve stays within +-2.5% of CR "
+        f"(sigma {f'{sigma:g}' if sigma else '35 predator_prey, 15 otherwise'}). "
+        "Statistics are over seeds: mean +- std, a 95% percentile-bootstrap interval of the "
+        "mean, and the interquartile mean (IQM).",
+        "",
+    ]
+    if min(episodes) < 40_000:
+        md += [
+            f"**Reduced budget**: the paper trains 4-5x10^4 episodes per run; these runs have "
+            f"{', '.join(map(str, episodes))}. Compare trends, not values, with the paper's tables.",
+            "",
+        ]
+
+    # ---- per-run table (cost included) -------------------------------------------
+    run_rows = []
+    for r in runs:
+        cr, cd = cr_cd(r)
+        s = r.summary
+        run_rows.append(
+            {
+                "trial": r.trial.name,
+                "env": r.trial.env,
+                "variant": r.trial.label,
+                "seed": r.trial.seed,
+                "episodes": int(s["episodes"]),
+                "env_steps": int(s["env_steps"]),
+                "updates": int(s.get("updates", 0)),
+                "wall_time_s": float(s["wall_time_s"]),
+                "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
+                "cr": cr,
+                "cd": cd,
+                "final_eval_return": float(s.get("final_eval_return", float("nan"))),
+            }
+        )
+    _write_csv(out / "tables" / "runs.csv", run_rows)
+    by_name = {row["trial"]: row for row in run_rows}
+
+    # ---- convergence tables ----------------------------------------------------------
+    conv_rows = []
+    for env, env_runs in _group(runs, lambda r: r.trial.env).items():
+        md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
+        rows = []
+        for label, group in _group(env_runs, lambda r: r.trial.label).items():
+            crs = [by_name[r.trial.name]["cr"] for r in group]
+            cds = [by_name[r.trial.name]["cd"] for r in group]
+            evals = [by_name[r.trial.name]["final_eval_return"] for r in group]
+            c, d = summarize(crs, bootstrap), summarize(cds, bootstrap)
+            e = summarize(evals, bootstrap)
+            conv_rows.append(
+                {
+                    "env": env,
+                    "variant": label,
+                    "seeds": c["n"],
+                    **{f"cr_{k}": v for k, v in c.items() if k != "n"},
+                    **{f"cd_{k}": v for k, v in d.items() if k != "n"},
+                    "eval_mean": e["mean"],
+                    "eval_std": e["std"],
+                }
+            )
+            rows.append(
+                [
+                    label,
+                    str(c["n"]),
+                    f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+                    f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
+                    _fmt(c["iqm"]),
+                    f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)}",
+                    f"[{_fmt(d['ci_low'], 0)}, {_fmt(d['ci_high'], 0)}]",
+                    f"{_fmt(e['mean'])} +- {_fmt(e['std'])}",
+                ]
+            )
+        md += _md_table(
+            [
+                "variant",
+                "seeds",
+                "CR mean +- std",
+                "CR 95% CI",
+                "CR IQM",
+                "CD mean +- std",
+                "CD 95% CI",
+                "final eval",
+            ],
+            rows,
+        )
+        md.append("")
+
+        # ---- curves ------------------------------------------------------------------
+        plain = [r for r in env_runs if not r.gridded]
+        comparison = _group(
+            [r for r in plain if r.trial.algo not in ("mira-w", "mira-q", "mira-i")],
+            lambda r: r.trial.label,
+        )
+        ablation = _group(
+            [r for r in plain if r.trial.algo in ABLATION_ALGOS], lambda r: r.trial.label
+        )
+        figs = []
+        if comparison:
+            p = out / "figures" / f"curves_{env}.png"
+            plot_curves(
+                p,
+                {k: [r.returns for r in v] for k, v in comparison.items()},
+                sig(env),
+                f"{env}: learning curves (band: min-max over seeds)",
+            )
+            figs.append(("Learning curves (Figures 4-5)", p))
+        if len(ablation) > 1:
+            p = out / "figures" / f"ablation_curves_{env}.png"
+            plot_curves(
+                p,
+                {k: [r.returns for r in v] for k, v in ablation.items()},
+                sig(env),
+                f"{env}: ablations (band: min-max over seeds)",
+            )
+            figs.append(("Ablations (Figure 6a-b)", p))
+        if plain:
+            p = out / "figures" / f"box_{env}.png"
+            _boxplot(
+                p,
+                {
+                    k: np.concatenate([r.returns[-last:] for r in v])
+                    for k, v in _group(plain, lambda r: r.trial.label).items()
+                },
+                f"{env}: returns of the last {last} training episodes, all seeds",
+            )
+            figs.append(("End-of-training returns (Figure 6c-d)", p))
+
+        # ---- opponent-model losses (Figures 7-8) ---------------------------------------
+        opp = [r for r in env_runs if any(k.startswith("losses/opponent/") for k in _keys(r))]
+        if opp:
+            chosen = [r for r in opp if r.trial.label == "mira"] or opp
+            label = chosen[0].trial.label
+            chosen = [r for r in chosen if r.trial.label == label]
+            agents = sorted(k for k in _keys(chosen[0]) if k.startswith("losses/opponent/"))
+            series = {}
+            for key in agents:
+                x, y = _mean_metric(chosen, key)
+                if x.size:
+                    series[key.rsplit("/", 1)[-1]] = (x, y)
+            if series:
+                p = out / "figures" / f"opponent_loss_{env}.png"
+                _lines(
+                    p,
+                    series,
+                    "opponent-model loss (NLL - rho * entropy)",
+                    f"{env}: opponent models of {label}, mean over {len(chosen)} seeds",
+                )
+                figs.append(("Opponent-model loss per agent (Figures 7-8)", p))
+
+        # ---- H sweep (Table 5, Figure 9) ------------------------------------------------
+        mira_runs = [r for r in env_runs if r.trial.algo == "mira"]
+        by_h = _group(mira_runs, lambda r: r.horizon)
+        if len(by_h) > 1:
+            md += ["### Rollout horizon H (Table 5)", ""]
+            h_rows, curves = [], {}
+            for h in sorted(by_h):
+                group = by_h[h]
+                c = summarize([by_name[r.trial.name]["cr"] for r in group], bootstrap)
+                d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
+                w = np.mean([r.summary["wall_time_s"] for r in group])
+                h_rows.append(
+                    [
+                        str(h),
+                        str(c["n"]),
+                        f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+                        f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
+                        f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)}",
+                        f"{w:.0f}",
+                    ]
+                )
+                conv_rows.append(
+                    {
+                        "env": env,
+                        "variant": f"mira H={h} (H sweep)",
+                        "seeds": c["n"],
+                        **{f"cr_{k}": v for k, v in c.items() if k != "n"},
+                        **{f"cd_{k}": v for k, v in d.items() if k != "n"},
+                        "eval_mean": float("nan"),
+                        "eval_std": float("nan"),
+                    }
+                )
+                curves[f"mira H={h}"] = [r.returns for r in group]
+            base = [r for r in plain if r.trial.algo in ("mira-w", "masac")]
+            if base:
+                curves[base[0].trial.label] = [r.returns for r in base]
+            md += _md_table(
+                ["H", "seeds", "CR mean +- std", "CR 95% CI", "CD mean +- std", "wall s per run"],
+                h_rows,
+            )
+            md.append("")
+            p = out / "figures" / f"h_sweep_{env}.png"
+            plot_curves(p, curves, sig(env), f"{env}: MIRA for several rollout horizons H")
+            figs.append(("Rollout horizon (Figure 9)", p))
+
+        for title, p in figs:
+            md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
+
+    _write_csv(out / "tables" / "convergence.csv", conv_rows)
+
+    # ---- ablation table (Table 4) -------------------------------------------------------
+    present = [a for a in ABLATION_ROWS if any(r.trial.label == a for r in runs)]
+    if len(present) > 1:
+        envs = sorted({r.trial.env for r in runs})
+        rows = []
+        for a in present:
+            wm, latent, beta = ABLATION_ROWS[a]
+            if beta == "beta":
+                cfg = next(r for r in runs if r.trial.label == a).config
+                beta = str(cfg.get("mira", {}).get("beta", "?"))
+            cells = []
+            for env in envs:
+                crs = [
+                    by_name[r.trial.name]["cr"]
+                    for r in runs
+                    if r.trial.label == a and r.trial.env == env
+                ]
+                c = summarize(crs, bootstrap) if crs else None
+                cells.append(f"{_fmt(c['mean'])} +- {_fmt(c['std'])}" if c else "-")
+            rows.append([a, wm, latent, beta, *cells])
+        md += ["## Ablations (Table 4)", ""]
+        md += _md_table(
+            ["preset", "world model", "latent z", "KL weight", *[f"CR {e}" for e in envs]], rows
+        )
+        md.append("")
+
+    # ---- cost ----------------------------------------------------------------------------
+    md += [
+        "## Cost",
+        "",
+        "Mean over seeds of each variant's runs (all runs: `tables/runs.csv`).",
+        "",
+    ]
+    rows = []
+    for (env, label), group in _group(runs, lambda r: (r.trial.env, r.trial.label)).items():
+        g = [by_name[r.trial.name] for r in group]
+        rows.append(
+            [
+                env,
+                label,
+                str(len(g)),
+                f"{np.mean([x['episodes'] for x in g]):.0f}",
+                f"{np.mean([x['env_steps'] for x in g]):.0f}",
+                f"{np.mean([x['wall_time_s'] for x in g]):.0f}",
+                f"{np.mean([x['env_steps_per_s'] for x in g]):.0f}",
+            ]
+        )
+    md += _md_table(
+        ["scenario", "variant", "runs", "episodes", "env steps", "wall s", "env steps/s"], rows
+    )
+    md += ["", f"Total wall time of all runs: {sum(x['wall_time_s'] for x in run_rows):.0f} s.", ""]
+    if missing:
+        md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(md))
+    return path
+
+
+def _keys(r: RunRecord) -> set[str]:
+    return set(r.metrics[0]) if r.metrics else set()
+
+
+def _mean_metric(runs: Sequence[RunRecord], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over runs of a metrics.csv column against episodes (rows where all have it)."""
+    per_run = []
+    for r in runs:
+        pts = {int(row["episodes"]): row[key] for row in r.metrics if row.get(key) == row.get(key)}
+        pts = {k: v for k, v in pts.items() if v is not None and v != ""}
+        per_run.append(pts)
+    common = sorted(set.intersection(*(set(p) for p in per_run))) if per_run else []
+    x = np.array(common, dtype=np.float64)
+    y = np.array([np.mean([float(p[e]) for p in per_run]) for e in common], dtype=np.float64)
+    return x, y

@@ -1,0 +1,468 @@
+"""Sweeps: algorithms x scenarios x seeds x overrides, each trial an ordinary run directory.
+
+A sweep is a list of groups; a group is a cartesian product
+
+    algos x envs x seeds x grid (every combination of the grid's values)
+
+with fixed ``set`` overrides on top. Overrides use ``mira train``'s flag names without
+the leading dashes (``episodes``, ``rollout-horizon``, ``masac.lr-actor``). A sweep file
+(TOML or JSON) holds one or more groups::
+
+    [[group]]
+    algos = ["mira", "mira-w"]
+    envs = ["predator_prey"]
+    seeds = [0, 1, 2]
+    set = { episodes = 2000 }
+    grid = { rollout-horizon = [1, 3, 5, 10] }
+
+Every trial is validated (names and values, exactly as ``mira train`` would) before any
+runs. ``SWEEP_DIR/sweep.json`` records the trials; ``SWEEP_DIR/status.json`` their state.
+Trials run as ``mira train`` subprocesses, locally in a pool sized to the cores or as Ray
+tasks (``backend="ray"``). Running a sweep again skips finished trials, resumes
+interrupted ones from their last checkpoint and retries failed ones; a trial that fails
+``1 + max_retries`` times is reported and the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import io as _io
+import itertools
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import redirect_stderr
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mira_marl.training import io
+
+#: Flags a sweep sets itself on every trial.
+RESERVED = {"run-dir", "resume", "config", "algo", "env", "seed"}
+
+
+# ------------------------------------------------------------------------- spec
+@dataclass
+class SweepGroup:
+    """One cartesian product of trials."""
+
+    algos: list[str]
+    envs: list[str]
+    seeds: list[int]
+    set: dict[str, Any] = field(default_factory=dict)
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "group") -> SweepGroup:
+        allowed = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+        for key in ("algos", "envs", "seeds"):
+            if key not in data:
+                raise ValueError(f"{where}: missing {key!r} (a list)")
+        group = cls(**data)
+        for key in ("algos", "envs", "seeds"):
+            value = getattr(group, key)
+            if isinstance(value, (str, int)):
+                setattr(group, key, [value])
+            elif not isinstance(value, list) or not value:
+                raise ValueError(f"{where}.{key} must be a non-empty list, got {value!r}")
+        for s in group.seeds:
+            if isinstance(s, bool) or not isinstance(s, int):
+                raise ValueError(f"{where}.seeds must be integers, got {s!r}")
+        if not isinstance(group.set, dict) or not isinstance(group.grid, dict):
+            raise ValueError(f"{where}: 'set' and 'grid' must be tables of flag = value(s)")
+        for key, values in group.grid.items():
+            if not isinstance(values, list) or not values:
+                raise ValueError(
+                    f"{where}.grid.{key} must be a non-empty list of values, got {values!r}"
+                )
+        return group
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One ``mira train`` run of a sweep."""
+
+    name: str
+    """Directory name under ``SWEEP_DIR/trials``."""
+    algo: str
+    env: str
+    seed: int
+    label: str
+    """Variant: the algorithm plus its grid values (what the report groups seeds by)."""
+    overrides: tuple[tuple[str, Any], ...]
+    """Every override (set and grid), in flag-name form."""
+
+    def args(self) -> list[str]:
+        """``mira train`` arguments, without the run directory."""
+        argv = ["--algo", self.algo, "--env", self.env, "--seed", str(self.seed)]
+        for key, value in self.overrides:
+            argv += flag_args(key, value)
+        return argv
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["overrides"] = [list(kv) for kv in self.overrides]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Trial:
+        return cls(**{**d, "overrides": tuple(tuple(kv) for kv in d["overrides"])})
+
+
+def flag_args(key: str, value: Any) -> list[str]:
+    """One override as ``mira train`` arguments (booleans as ``--x`` / ``--no-x``)."""
+    if isinstance(value, bool):
+        if value:
+            return [f"--{key}"]
+        prefix, _, name = key.rpartition(".")
+        return [f"--{prefix + '.' if prefix else ''}no-{name}"]
+    if isinstance(value, (list, tuple)):
+        return [f"--{key}", *(str(v) for v in value)]
+    return [f"--{key}", str(value)]
+
+
+def _value_label(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return "+".join(str(v) for v in value)
+    return str(value)
+
+
+def _safe(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_.=+" else "_" for c in text)
+
+
+def expand(groups: Sequence[SweepGroup]) -> list[Trial]:
+    """Every trial of every group, in order; a trial listed twice is kept once."""
+    trials: dict[str, Trial] = {}
+    for group in groups:
+        keys = list(group.grid)
+        for algo, env, combo, seed in itertools.product(
+            group.algos, group.envs, itertools.product(*group.grid.values()), group.seeds
+        ):
+            grid = dict(zip(keys, combo, strict=True))
+            label = algo + "".join(f" {k}={_value_label(v)}" for k, v in grid.items())
+            overrides = tuple({**group.set, **grid}.items())
+            name = _safe(f"{env}__{label.replace(' ', '__')}__s{seed}")
+            trial = Trial(name, algo, env, seed, label, overrides)
+            if name in trials and trials[name] != trial:
+                raise ValueError(
+                    f"two trials named {name!r} differ in their fixed settings; "
+                    "give one of them a grid value that tells them apart"
+                )
+            trials[name] = trial
+    return list(trials.values())
+
+
+def train_flag_names() -> set[str]:
+    """Every flag ``mira train`` accepts, without dashes (``masac.lr-actor``, ``episodes``)."""
+    from mira_marl.config import TrainConfig
+
+    names: set[str] = set()
+
+    def walk(cls: type, prefix: str) -> None:
+        defaults = cls()
+        for f in dataclasses.fields(cls):
+            value = getattr(defaults, f.name)
+            flag = f.name.replace("_", "-")
+            if dataclasses.is_dataclass(value):
+                # Groups shown without a prefix (OmitArgPrefixes) vs prefixed ones.
+                omit = "OmitArgPrefixes" in str(f.type)
+                walk(type(value), prefix if omit else f"{prefix}{f.name}.")
+            else:
+                names.add(prefix + flag)
+
+    walk(TrainConfig, "")
+    return names
+
+
+def validate_trials(trials: Sequence[Trial]) -> None:
+    """Raise ``ValueError`` naming the trial and the override or value ``mira train`` would
+    reject, before anything runs."""
+    from mira_marl.cli import parse_train_args
+
+    if not trials:
+        raise ValueError("the sweep has no trials")
+    known = train_flag_names()
+    for trial in trials:
+        for key, _ in trial.overrides:
+            if key.startswith("-"):
+                raise ValueError(f"override {key!r}: write flag names without dashes")
+            if key in RESERVED:
+                raise ValueError(
+                    f"override {key!r} is set by the sweep itself (use the group's algos/envs/seeds)"
+                )
+            if key not in known:
+                close = difflib.get_close_matches(key, sorted(known), n=3)
+                hint = f"; did you mean {close}?" if close else ""
+                raise ValueError(
+                    f"unknown override {key!r} (trial {trial.name}){hint} "
+                    "Overrides are `mira train` flag names without the dashes."
+                )
+        err = _io.StringIO()
+        try:
+            with redirect_stderr(err):
+                cfg = parse_train_args(trial.args())
+            cfg.validate()
+        except SystemExit:
+            msg = err.getvalue().strip().splitlines()
+            raise ValueError(
+                f"trial {trial.name}: mira train rejects {trial.args()}: "
+                + " ".join(line.strip(" │╭╰─") for line in msg if line.strip(" │╭╰─"))
+            ) from None
+        except ValueError as exc:
+            raise ValueError(f"trial {trial.name}: {exc}") from None
+
+
+def load_sweep_file(path: Path) -> list[SweepGroup]:
+    """Groups from a TOML or JSON sweep file (``[[group]]`` tables, or one group's keys at
+    the top level)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"sweep file {str(path)!r} does not exist")
+    if path.suffix == ".toml":
+        import tomllib
+
+        data = tomllib.loads(path.read_text())
+    elif path.suffix == ".json":
+        data = json.loads(path.read_text())
+    else:
+        raise ValueError(f"sweep file must be .toml or .json, got {str(path)!r}")
+    if "group" in data:
+        extra = sorted(set(data) - {"group"})
+        if extra:
+            raise ValueError(f"{path}: keys {extra} outside [[group]] tables")
+        return [SweepGroup.from_dict(g, f"group[{i}]") for i, g in enumerate(data["group"])]
+    return [SweepGroup.from_dict(data, "sweep")]
+
+
+def parse_assignments(items: Sequence[str], what: str, as_list: bool) -> dict[str, Any]:
+    """``key=value`` (``key=v1,v2`` for a grid) from the command line; values parsed as
+    JSON where they are, else kept as strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--{what} expects key=value, got {item!r}")
+        values = [_parse_value(v) for v in raw.split(",")] if as_list else _parse_value(raw)
+        out[key.strip()] = values
+    return out
+
+
+def _parse_value(raw: str) -> Any:
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
+# -------------------------------------------------------------------- running
+@dataclass
+class TrialStatus:
+    state: str = "pending"  # pending | running | done | failed
+    attempts: int = 0
+    wall_s: float = 0.0
+    error: str = ""
+
+
+class SweepState:
+    """``status.json``: each trial's state, written atomically after every change."""
+
+    def __init__(self, sweep_dir: Path, trials: Sequence[Trial]) -> None:
+        self.path = Path(sweep_dir) / "status.json"
+        self.lock = threading.Lock()
+        old = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.status = {t.name: TrialStatus(**old.get(t.name, {})) for t in trials}
+
+    def update(self, name: str, **changes: Any) -> None:
+        with self.lock:
+            self.status[name] = dataclasses.replace(self.status[name], **changes)
+            io.write_json(self.path, {k: dataclasses.asdict(v) for k, v in self.status.items()})
+
+
+def trial_dir(sweep_dir: Path, trial: Trial) -> Path:
+    return Path(sweep_dir) / "trials" / trial.name
+
+
+def is_finished(run_dir: Path) -> bool:
+    return (run_dir / "summary.json").exists()
+
+
+def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
+    """The ``mira train`` command of a trial's next attempt: a resume where a checkpoint
+    exists; otherwise a fresh start (a half-made directory without one is cleared)."""
+    run = trial_dir(sweep_dir, trial)
+    base = [sys.executable, "-m", "mira_marl.cli", "train"]
+    if io.checkpoint_paths(run) and (run / "config.json").exists():
+        return [*base, "--resume", str(run), "--threads", str(threads), "--progress", "lines"]
+    if run.exists():
+        shutil.rmtree(run)
+    return [
+        *base,
+        *trial.args(),
+        "--run-dir",
+        str(run),
+        "--threads",
+        str(threads),
+        "--progress",
+        "lines",
+    ]
+
+
+def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, str]:
+    """Run one attempt, appending its output to ``log_path``. Returns (exit code, wall
+    seconds, last lines of output)."""
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with open(log_path, "a") as log:
+        log.write(f"\n$ {' '.join(command)}\n")
+        log.flush()
+        rc = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+    tail = Path(log_path).read_text().strip().splitlines()[-5:]
+    return rc, time.time() - start, "\n".join(tail)
+
+
+@dataclass
+class SweepResult:
+    done: list[str]
+    failed: dict[str, str]
+    skipped: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+
+def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[SweepGroup]) -> None:
+    """Record the sweep; a directory already holding a different sweep is refused."""
+    sweep_dir = Path(sweep_dir)
+    path = sweep_dir / "sweep.json"
+    data = {
+        "groups": [dataclasses.asdict(g) for g in groups],
+        "trials": [t.to_dict() for t in trials],
+    }
+    if path.exists():
+        old = json.loads(path.read_text())
+        old_names = {t["name"] for t in old["trials"]}
+        if not old_names <= {t.name for t in trials}:
+            raise ValueError(
+                f"{sweep_dir} holds another sweep (trials {sorted(old_names)[:3]}...); "
+                "resume it with `mira sweep --resume DIR` or choose a new --out"
+            )
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    io.write_json(path, data)
+
+
+def load_manifest(sweep_dir: Path) -> tuple[list[SweepGroup], list[Trial]]:
+    path = Path(sweep_dir) / "sweep.json"
+    if not path.exists():
+        raise ValueError(f"{str(sweep_dir)!r} is not a sweep directory (no sweep.json)")
+    data = json.loads(path.read_text())
+    groups = [SweepGroup(**g) for g in data["groups"]]
+    return groups, [Trial.from_dict(t) for t in data["trials"]]
+
+
+def run_sweep(
+    sweep_dir: Path,
+    groups: Sequence[SweepGroup],
+    *,
+    backend: str = "local",
+    jobs: int = 0,
+    threads: int = 1,
+    max_retries: int = 1,
+    address: str | None = None,
+    echo: Callable[[str], None] = print,
+) -> SweepResult:
+    """Validate, record and run every trial; returns what finished and what failed."""
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
+        raise ValueError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
+    trials = expand(groups)
+    validate_trials(trials)
+    sweep_dir = Path(sweep_dir)
+    write_manifest(sweep_dir, trials, groups)
+    state = SweepState(sweep_dir, trials)
+    skipped = [t.name for t in trials if is_finished(trial_dir(sweep_dir, t))]
+    for name in skipped:
+        if state.status[name].state != "done":
+            state.update(name, state="done")
+    todo = [t for t in trials if t.name not in skipped]
+    echo(
+        f"sweep {sweep_dir}: {len(trials)} trials, {len(skipped)} finished, {len(todo)} to run "
+        f"({backend} backend, {threads} torch thread(s) per trial, up to {max_retries} retries)"
+    )
+    if backend == "ray":
+        from mira_marl.sweep_ray import run_ray
+
+        failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, echo)
+    else:
+        workers = jobs or max(1, (os.cpu_count() or 1) // threads)
+        failed = _run_local(sweep_dir, todo, state, threads, max_retries, workers, echo)
+    done = [t.name for t in trials if state.status[t.name].state == "done"]
+    if failed:
+        echo(f"{len(failed)} trial(s) failed; logs under {sweep_dir / 'logs'}:")
+        for name, err in failed.items():
+            echo(f"  {name}: {err.splitlines()[-1] if err else 'no output'}")
+    else:
+        echo(f"sweep {sweep_dir}: all {len(done)} trials finished")
+    return SweepResult(done=done, failed=failed, skipped=skipped)
+
+
+def _attempt_loop(
+    sweep_dir: Path,
+    trial: Trial,
+    state: SweepState,
+    threads: int,
+    max_retries: int,
+    echo: Callable[[str], None],
+    launch: Callable[[list[str], str], tuple[int, float, str]],
+) -> str | None:
+    """Attempts of one trial until it finishes or runs out of retries; error or None."""
+    log = str(Path(sweep_dir) / "logs" / f"{trial.name}.log")
+    err = ""
+    for attempt in range(1, max_retries + 2):
+        state.update(trial.name, state="running", attempts=state.status[trial.name].attempts + 1)
+        rc, wall, tail = launch(trial_command(sweep_dir, trial, threads), log)
+        finished = rc == 0 and is_finished(trial_dir(sweep_dir, trial))
+        total = state.status[trial.name].wall_s + wall
+        if finished:
+            state.update(trial.name, state="done", wall_s=total, error="")
+            echo(f"done   {trial.name} ({wall:.0f} s)")
+            return None
+        err = f"exit code {rc}\n{tail}"
+        state.update(trial.name, state="failed", wall_s=total, error=err)
+        more = "retrying" if attempt <= max_retries else "giving up"
+        echo(f"failed {trial.name} (attempt {attempt}, exit code {rc}); {more}")
+    return err
+
+
+def _run_local(sweep_dir, todo, state, threads, max_retries, workers, echo) -> dict[str, str]:
+    failed: dict[str, str] = {}
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = {
+            pool.submit(
+                _attempt_loop, sweep_dir, t, state, threads, max_retries, echo, run_trial_process
+            ): t
+            for t in todo
+        }
+        for fut, trial in futures.items():
+            err = fut.result()
+            if err is not None:
+                failed[trial.name] = err
+    return failed

@@ -1,0 +1,356 @@
+"""Sweeps: expansion and validation, local runs with resume and retry, the Ray backend,
+the report built from a tiny real sweep, and the statistics on data with known answers."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mira_marl import sweep as sw
+from mira_marl.cli import main
+from mira_marl.profiles import PROFILES
+from mira_marl.report import build_report
+from mira_marl.stats import bootstrap_ci, iqm, summarize
+
+# A trial small enough for tests: a few seconds of VDN (or MIRA) training.
+TINY = {
+    "episodes": 40,
+    "warmup-steps": 200,
+    "eval-every": 0,
+    "eval-episodes": 4,
+    "log-every": 8,
+    "checkpoint-every": 8,
+    "progress": "off",
+}
+
+
+def group(**kw) -> sw.SweepGroup:
+    base = {"algos": ["vdn"], "envs": ["predator_prey"], "seeds": [0], "set": dict(TINY)}
+    return sw.SweepGroup(**{**base, **kw})
+
+
+# ------------------------------------------------------------------ expansion / validation
+def test_expand_products_labels_and_arguments():
+    g = group(
+        algos=["mira", "vdn"],
+        envs=["predator_prey", "cooperative_navigation"],
+        seeds=[0, 1, 2],
+        grid={"rollout-horizon": [1, 3], "masac.lr-actor": [1e-3, 3e-4]},
+    )
+    trials = sw.expand([g])
+    assert len(trials) == 2 * 2 * 3 * 2 * 2
+    names = [t.name for t in trials]
+    assert len(set(names)) == len(names)
+    t = next(t for t in trials if t.algo == "mira" and t.seed == 2 and "=3_" in t.name + "_")
+    assert t.label.startswith("mira rollout-horizon=3 masac.lr-actor=")
+    args = t.args()
+    assert args[:6] == ["--algo", "mira", "--env", t.env, "--seed", "2"]
+    assert args[args.index("--rollout-horizon") + 1] == "3"
+    assert args[args.index("--episodes") + 1] == "40"
+    # The same trial listed by two groups runs once.
+    assert len(sw.expand([group(), group()])) == 1
+
+
+def test_flag_args_booleans_and_lists():
+    assert sw.flag_args("coma.normalize", True) == ["--coma.normalize"]
+    assert sw.flag_args("coma.normalize", False) == ["--coma.no-normalize"]
+    assert sw.flag_args("bootstrap", False) == ["--no-bootstrap"]
+    assert sw.flag_args("hidden", [64, 64]) == ["--hidden", "64", "64"]
+
+
+def test_train_flag_names_match_the_cli():
+    names = sw.train_flag_names()
+    for flag in ("episodes", "rollout-horizon", "masac.lr-actor", "coma.td-lambda", "threads"):
+        assert flag in names
+    assert "schedule.episodes" not in names
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"algos": ["mira-x"]}, "algo must be one of"),
+        ({"envs": ["simple_spreadd"]}, "simple_spreadd"),
+        ({"grid": {"rollout-horizn": [1, 2]}}, "unknown override 'rollout-horizn'"),
+        ({"set": {**TINY, "episodes": -5}}, "episodes"),
+        ({"set": {**TINY, "rollout-horizon": "five"}}, "rollout-horizon"),
+        ({"set": {**TINY, "seed": 3}}, "set by the sweep itself"),
+        ({"set": {**TINY, "--episodes": 3}}, "without dashes"),
+    ],
+)
+def test_bad_sweeps_are_rejected_before_anything_runs(tmp_path, kw, message):
+    with pytest.raises(ValueError, match=message):
+        sw.run_sweep(tmp_path / "s", [group(**kw)])
+    assert not (tmp_path / "s").exists()
+
+
+def test_unknown_override_suggests_the_flag():
+    with pytest.raises(ValueError, match="did you mean"):
+        sw.validate_trials(sw.expand([group(grid={"rollout-horizn": [1]})]))
+
+
+def test_sweep_file_and_group_errors(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(
+        textwrap.dedent(
+            """
+            [[group]]
+            algos = ["mira", "mira-w"]
+            envs = ["predator_prey"]
+            seeds = [0, 1]
+            set = { episodes = 100 }
+            grid = { rollout-horizon = [1, 5] }
+
+            [[group]]
+            algos = "vdn"
+            envs = ["cooperative_navigation"]
+            seeds = [0]
+            """
+        )
+    )
+    groups = sw.load_sweep_file(f)
+    assert len(sw.expand(groups)) == 2 * 2 * 2 + 1
+    f.write_text('algos = ["vdn"]\nenvs = ["predator_prey"]\nseeds = [0]\nseed = 1\n')
+    with pytest.raises(ValueError, match="unknown key"):
+        sw.load_sweep_file(f)
+    f.write_text('algos = ["vdn"]\nenvs = ["predator_prey"]\n')
+    with pytest.raises(ValueError, match="missing 'seeds'"):
+        sw.load_sweep_file(f)
+    with pytest.raises(ValueError, match=r"grid\.rollout-horizon must be a non-empty list"):
+        sw.SweepGroup.from_dict(
+            {
+                "algos": ["mira"],
+                "envs": ["predator_prey"],
+                "seeds": [0],
+                "grid": {"rollout-horizon": 3},
+            }
+        )
+
+
+def test_reproduce_profiles_cover_the_paper():
+    for make in PROFILES.values():
+        trials = sw.expand(make())
+        sw.validate_trials(trials)
+        algos = {t.algo for t in trials}
+        assert {"mira", "maddpg", "coma", "maac", "vdn", "mira-w", "mira-q", "mira-i"} <= algos
+        assert {t.env for t in trials} == {"predator_prey", "cooperative_navigation"}
+        horizons = {dict(t.overrides).get("rollout-horizon", 5) for t in trials if t.algo == "mira"}
+        assert horizons == {1, 3, 5, 10}
+    paper = sw.expand(PROFILES["paper"]())
+    assert {t.seed for t in paper} == set(range(5))
+    eps = {t.env: dict(t.overrides)["episodes"] for t in paper}
+    assert eps == {"predator_prey": 50_000, "cooperative_navigation": 40_000}
+
+
+def test_cli_sweep_errors_exit_2(capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(
+            [
+                "sweep",
+                "--algos",
+                "vdn",
+                "--envs",
+                "predator_prey",
+                "--grid",
+                "episodes",
+                "--out",
+                str(tmp_path / "x"),
+            ]
+        )
+    assert exc.value.code == 2
+    assert "key=value" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------ statistics
+def test_iqm_known_answers():
+    assert iqm([1, 2, 3, 4, 100, 200, 300, 400]) == pytest.approx((3 + 4 + 100 + 200) / 4)
+    assert iqm([5.0]) == 5.0
+    assert iqm([1, 2, 3]) == 2.0  # floor(3/4) = 0 cut: the mean
+    assert iqm([0, 10, 10, 1000]) == 10.0
+
+
+def test_bootstrap_ci_known_answers():
+    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
+    assert bootstrap_ci([7.0]) == (7.0, 7.0)
+    rng = np.random.default_rng(1)
+    x = rng.normal(10.0, 2.0, size=400)
+    lo, hi = bootstrap_ci(x, resamples=4000)
+    half = 1.96 * x.std() / np.sqrt(x.size)  # the normal-theory interval it should match
+    assert lo == pytest.approx(x.mean() - half, abs=0.05)
+    assert hi == pytest.approx(x.mean() + half, abs=0.05)
+    lo_i, hi_i = bootstrap_ci(x, statistic="iqm", resamples=2000)
+    assert lo_i < iqm(x) < hi_i
+    with pytest.raises(ValueError, match="confidence"):
+        bootstrap_ci(x, confidence=1.5)
+    s = summarize([1.0, 2.0, 3.0])
+    assert s["n"] == 3 and s["mean"] == 2.0 and s["std"] == pytest.approx(np.std([1, 2, 3]))
+    assert 1.0 <= s["ci_low"] <= 2.0 <= s["ci_high"] <= 3.0
+
+
+# ---------------------------------------------------------------------------- local runs
+def _rows(run: Path) -> list[int]:
+    with open(run / "metrics.csv") as f:
+        return [int(r["episodes"]) for r in csv.DictReader(f)]
+
+
+def test_sweep_runs_skips_and_resumes_an_interrupted_trial(tmp_path):
+    out = tmp_path / "sweep"
+    g = group(seeds=[0, 1], set={**TINY, "episodes": 160})
+    code = (
+        "from mira_marl import sweep as sw; import json, sys; "
+        "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
+        f"sw.run_sweep({str(out)!r}, [g], jobs=1)"
+    )
+    payload = json.dumps({"algos": g.algos, "envs": g.envs, "seeds": g.seeds, "set": g.set})
+    proc = subprocess.Popen([sys.executable, "-c", code, payload], start_new_session=True)
+    first = out / "trials" / "predator_prey__vdn__s0"
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((first / "checkpoints").glob("ckpt_*.pt")):
+        time.sleep(0.2)
+    time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its trial, mid-run
+    proc.wait()
+    assert not (first / "summary.json").exists()
+
+    result = sw.run_sweep(out, [g], jobs=2, echo=lambda s: None)
+    assert result.ok and sorted(result.done) == ["predator_prey__vdn__s0", "predator_prey__vdn__s1"]
+    log = (out / "logs" / "predator_prey__vdn__s0.log").read_text()
+    assert "--resume" in log  # continued from its checkpoint, not restarted
+    rows = _rows(first)
+    assert rows == sorted(set(rows)) and rows[-1] == 160  # no metric row lost or repeated
+    status = json.loads((out / "status.json").read_text())
+    assert all(s["state"] == "done" for s in status.values())
+
+    again = sw.run_sweep(out, [g], echo=lambda s: None)
+    assert sorted(again.skipped) == sorted(again.done)
+    # A directory holding another sweep is refused.
+    with pytest.raises(ValueError, match="holds another sweep"):
+        sw.run_sweep(out, [group(algos=["coma"], seeds=[5])])
+
+
+FAIL_ONCE = """
+import os, sys
+_target, _marker = os.environ.get("MIRA_TEST_FAIL_ONCE", ":").split(":", 1)
+if _target and any(_target in a for a in sys.argv) and "train" in sys.argv and not os.path.exists(_marker):
+    open(_marker, "w").close()
+    sys.stderr.write("injected failure\\n")
+    os._exit(3)
+"""
+
+
+def _fail_once_env(tmp_path: Path, target: str, monkeypatch) -> None:
+    """Every Python process started from here on fails once when its arguments name
+    ``target`` (via sitecustomize on PYTHONPATH), as a crashed trial would."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(FAIL_ONCE)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("MIRA_TEST_FAIL_ONCE", f"{target}:{tmp_path / 'failed-once'}")
+
+
+def test_failed_trial_is_retried_then_reported(tmp_path, monkeypatch):
+    _fail_once_env(tmp_path, "vdn__s1", monkeypatch)
+    out = tmp_path / "sweep"
+    g = group(seeds=[0, 1])
+    result = sw.run_sweep(out, [g], jobs=2, max_retries=1, echo=lambda s: None)
+    assert result.ok
+    status = json.loads((out / "status.json").read_text())
+    assert status["predator_prey__vdn__s1"]["attempts"] == 2
+    assert status["predator_prey__vdn__s0"]["attempts"] == 1
+    assert "injected failure" in (out / "logs" / "predator_prey__vdn__s1.log").read_text()
+    # Without retries the failure is reported and the other trial still finishes.
+    (tmp_path / "failed-once").unlink()
+    out2 = tmp_path / "sweep2"
+    result = sw.run_sweep(out2, [g], jobs=1, max_retries=0, echo=lambda s: None)
+    assert list(result.failed) == ["predator_prey__vdn__s1"]
+    assert result.done == ["predator_prey__vdn__s0"]
+
+
+# ------------------------------------------------------------------------------ Ray backend
+def test_ray_backend_local_cluster_with_retry(tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    _fail_once_env(tmp_path, "vdn__s1", monkeypatch)
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    out = tmp_path / "sweep"
+    msgs: list[str] = []
+    result = sw.run_sweep(
+        out, [group(seeds=[0, 1])], backend="ray", max_retries=1, echo=msgs.append
+    )
+    assert result.ok, msgs
+    assert any(m.startswith("ray cluster:") for m in msgs)
+    status = json.loads((out / "status.json").read_text())
+    assert status["predator_prey__vdn__s1"]["attempts"] == 2
+    for name in ("predator_prey__vdn__s0", "predator_prey__vdn__s1"):
+        assert (out / "trials" / name / "summary.json").exists()
+
+
+# ------------------------------------------------------------------------------- report
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report") / "sweep"
+    mira_set = {**TINY, "episodes": 32, "log-every": 4, "diagnostics-every": 0}
+    groups = [
+        group(algos=["vdn"], seeds=[0, 1]),
+        group(algos=["mira", "mira-w"], seeds=[0, 1], set=mira_set),
+        group(algos=["mira"], seeds=[0, 1], set=mira_set, grid={"rollout-horizon": [2]}),
+    ]
+    assert sw.run_sweep(out, groups, echo=lambda s: None).ok
+    return out
+
+
+def test_report_from_a_tiny_real_sweep(tiny_sweep):
+    path = build_report(tiny_sweep, bootstrap=500)
+    text = path.read_text()
+    rep = path.parent
+    for heading in (
+        "Convergence (Tables 2-3)",
+        "Rollout horizon H (Table 5)",
+        "Ablations (Table 4)",
+        "## Cost",
+    ):
+        assert heading in text
+    for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep"):
+        assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
+    with open(rep / "tables" / "runs.csv") as f:
+        runs = list(csv.DictReader(f))
+    assert len(runs) == 8
+    with open(rep / "tables" / "convergence.csv") as f:
+        conv = {r["variant"]: r for r in csv.DictReader(f)}
+    assert {
+        "vdn",
+        "mira",
+        "mira-w",
+        "mira rollout-horizon=2",
+        "mira H=2 (H sweep)",
+        "mira H=5 (H sweep)",
+    } <= set(conv)
+    # The table's CR is the mean over seeds of each run's last-100-episode mean.
+    crs = []
+    for s in (0, 1):
+        with open(tiny_sweep / "trials" / f"predator_prey__vdn__s{s}" / "episodes.csv") as f:
+            crs.append(np.mean([float(r["return"]) for r in csv.DictReader(f)][-100:]))
+    assert float(conv["vdn"]["cr_mean"]) == pytest.approx(np.mean(crs), abs=1e-3)
+    assert (
+        float(conv["vdn"]["cr_ci_low"])
+        <= float(conv["vdn"]["cr_mean"])
+        <= float(conv["vdn"]["cr_ci_high"])
+    )
+
+
+def test_report_cli_and_unfinished_trials(tiny_sweep, tmp_path, capsys):
+    main(["report", str(tiny_sweep), "--out", str(tmp_path / "r"), "--sigma", "5", "--last", "10"])
+    assert "report:" in capsys.readouterr().out
+    assert "sigma 5" in (tmp_path / "r" / "report.md").read_text()
+    with pytest.raises(SystemExit) as exc:
+        main(["report", str(tmp_path)])
+    assert exc.value.code == 2
+    assert "not a sweep directory" in capsys.readouterr().err
