@@ -39,8 +39,8 @@ ABLATION_ROWS = {
     "mira-w": ("no", "none", "-"),
     "masac": ("no", "none", "-"),
     "mira-q": ("yes", "real-valued LSTM embedding", "-"),
-    "mira-i": ("yes", "Gaussian q(z | tau)", "0 (no bottleneck)"),
-    "mira": ("yes", "Gaussian q(z | tau)", "beta"),
+    "mira-i": ("yes", "Gaussian q(z \\| tau)", "0 (no bottleneck)"),
+    "mira": ("yes", "Gaussian q(z \\| tau)", "beta"),
 }
 
 
@@ -197,7 +197,8 @@ def build_report(
         f"CD: episodes until the Gaussian-smoothed curve stays within +-2.5% of CR "
         f"(sigma {f'{sigma:g}' if sigma else '35 predator_prey, 15 otherwise'}). "
         "Statistics are over seeds: mean +- std, a 95% percentile-bootstrap interval of the "
-        "mean, and the interquartile mean (IQM).",
+        "mean, and the interquartile mean (IQM). A run whose CD equals its length never "
+        "settled; the CD column counts the seeds that did.",
         "",
     ]
     if min(episodes) < 40_000:
@@ -260,7 +261,7 @@ def build_report(
                     f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
                     f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
                     _fmt(c["iqm"]),
-                    f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)}",
+                    f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, cds)})",
                     f"[{_fmt(d['ci_low'], 0)}, {_fmt(d['ci_high'], 0)}]",
                     f"{_fmt(e['mean'])} +- {_fmt(e['std'])}",
                 ]
@@ -359,7 +360,7 @@ def build_report(
                         str(c["n"]),
                         f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
                         f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
-                        f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)}",
+                        f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, [by_name[r.trial.name]['cd'] for r in group])})",
                         f"{w:.0f}",
                     ]
                 )
@@ -448,6 +449,13 @@ def build_report(
     path = out / "report.md"
     atomic_write_text(path, "\n".join(md))
     return path
+
+
+def _settled(group: Sequence[RunRecord], cds: Sequence[int]) -> str:
+    """How many seeds settled before their last episode (CD equal to the run length means
+    the smoothed curve was still outside the +-2.5% band at the end)."""
+    k = sum(int(cd < len(r.returns)) for r, cd in zip(group, cds, strict=True))
+    return f"{k}/{len(cds)} settled"
 
 
 def _keys(r: RunRecord) -> set[str]:
