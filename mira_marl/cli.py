@@ -170,6 +170,7 @@ def sweep(
     threads: int = 1,
     max_retries: int = 1,
     report: bool = True,
+    dry_run: bool = False,
 ) -> None:
     """Run algorithms x scenarios x seeds x overrides, one run directory per trial.
 
@@ -192,6 +193,7 @@ def sweep(
         threads: torch threads per trial.
         max_retries: further attempts of a failed trial (each resumes from its checkpoint).
         report: write the sweep's report (mira report) when it ends.
+        dry_run: validate and list the trials' commands, run nothing.
     """
     import time
 
@@ -220,6 +222,9 @@ def sweep(
                 grid=sw.parse_assignments(grid, "grid", as_list=True),
             )
         ]
+    if dry_run:
+        _list_trials(groups)
+        return
     out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
     result = sw.run_sweep(
         out,
@@ -236,6 +241,16 @@ def sweep(
         print(f"report: {build_report(out)}")
     if not result.ok:
         raise SystemExit(1)
+
+
+def _list_trials(groups) -> None:
+    from mira_marl import sweep as sw
+
+    trials = sw.expand(groups)
+    sw.validate_trials(trials)
+    for t in trials:
+        print(f"{t.name}: mira train {' '.join(t.args())}")
+    print(f"{len(trials)} trials (valid)")
 
 
 def report(
@@ -294,11 +309,7 @@ def reproduce(
     groups = PROFILES[profile]()
     out = out or Path("sweeps") / f"reproduce-{profile}"
     if dry_run:
-        trials = sw.expand(groups)
-        sw.validate_trials(trials)
-        for t in trials:
-            print(f"{t.name}: mira train {' '.join(t.args())}")
-        print(f"{len(trials)} trials")
+        _list_trials(groups)
         return
     if profile == "quick":
         print(

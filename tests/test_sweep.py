@@ -354,3 +354,28 @@ def test_report_cli_and_unfinished_trials(tiny_sweep, tmp_path, capsys):
         main(["report", str(tmp_path)])
     assert exc.value.code == 2
     assert "not a sweep directory" in capsys.readouterr().err
+
+
+def test_cli_dry_runs_list_valid_trials(capsys, tmp_path):
+    main(
+        [
+            "sweep",
+            "--algos",
+            "mira",
+            "--envs",
+            "predator_prey",
+            "--seeds",
+            "0",
+            "1",
+            "--grid",
+            "rollout-horizon=1,3",
+            "--set",
+            "episodes=100",
+            "--dry-run",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert "4 trials (valid)" in out and "--rollout-horizon 3" in out and "--episodes 100" in out
+    main(["reproduce", "--profile", "quick", "--dry-run"])
+    assert f"{len(sw.expand(PROFILES['quick']()))} trials (valid)" in capsys.readouterr().out
+    assert not (tmp_path / "sweeps").exists()
