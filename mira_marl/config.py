@@ -264,6 +264,17 @@ class TrainConfig:
             raise ValueError(
                 f"actions={self.actions!r} is not supported by {self.algo}; allowed: {supported}"
             )
+        # A preset fixes some fields; a flag asking for another value is a contradiction.
+        entry = ALGORITHMS[self.algo]
+        own = getattr(self, entry.config_field)
+        defaults = type(own)()
+        for key, value in entry.preset:
+            given = getattr(own, key)
+            if given != getattr(defaults, key) and given != value:
+                raise ValueError(
+                    f"--algo {self.algo} fixes {key}={value!r}, but {key}={given!r} was asked for; "
+                    f"drop that setting or pick another --algo (e.g. mira)"
+                )
         self.schedule.validate()
         self.logging.validate()
         self.system.validate()

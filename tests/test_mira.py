@@ -258,6 +258,18 @@ def test_every_preset_trains_end_to_end(tmp_path, algo) -> None:
         assert "losses/kl" not in row
 
 
+def test_preset_conflicts_are_errors(tmp_path) -> None:
+    cfg = tiny(tmp_path / "x", "mira-i")
+    cfg.mira.beta = 0.5
+    with pytest.raises(ValueError, match=r"--algo mira-i fixes beta=0.0, but beta=0.5"):
+        cfg.validate()
+    cfg = tiny(tmp_path / "y", "mira-q")
+    cfg.mira.latent = "gaussian"  # the default: the preset's value applies
+    cfg.validate()
+    cfg.mira.beta = 0.0  # agrees with the preset
+    cfg.validate()
+
+
 def test_cli_rollout_horizon_flag(tmp_path) -> None:
     run = tmp_path / "h2"
     main(
