@@ -181,7 +181,11 @@ class ReplayBuffer:
         if self.filled == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
         oldest = self.ptr if self.filled == self.steps else 0
-        done = (self.data["terminated"] + self.data["truncated"]) > 0  # [T, E]
+
+        def done(t: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+            # Episode ends at the gathered slots only (not a pass over the whole buffer).
+            return (self.data["terminated"][t, e] + self.data["truncated"][t, e]) > 0
+
         offsets = torch.arange(length, device=self.device)
         if pad:
             flat = torch.randint(
@@ -197,7 +201,8 @@ class ReplayBuffer:
             # Step k is valid if it was written (not past the newest slot) and no episode
             # ended at steps 0..k-1 of the window.
             written = (rel[:, None] + offsets[None, :]) < self.filled
-            ended_before = torch.cumsum(done[steps, env].int(), dim=1) - done[steps, env].int()
+            d = done(steps, env).int()  # [B, L]
+            ended_before = torch.cumsum(d, dim=1) - d
             batch = self._gather(steps, env)
             batch.valid = written & (ended_before == 0)
             return batch
@@ -218,7 +223,7 @@ class ReplayBuffer:
             start = (oldest + rel) % self.steps
             if length > 1:
                 inner = (start[:, None] + offsets[None, :-1]) % self.steps  # [k, L-1]
-                ok = ~done[inner, env[:, None]].any(dim=1)
+                ok = ~done(inner, env[:, None]).any(dim=1)
             else:
                 ok = torch.ones(k, dtype=torch.bool, device=self.device)
             t[todo[ok]], e[todo[ok]] = start[ok], env[ok]
