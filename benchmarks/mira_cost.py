@@ -104,6 +104,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=100, help="calls per act / update timing")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
         runs = {

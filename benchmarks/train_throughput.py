@@ -237,6 +237,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     env = make_vec_env("predator_prey", 8, seed=0)
     spec = EnvSpec.from_env(env)
     buf = replay(env)

@@ -170,6 +170,9 @@ class SystemConfig:
     """Torch device for envs and networks."""
     compile: bool = False
     """torch.compile the loss functions (fullgraph); eager is the default."""
+    flush_denormal: bool = True
+    """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
+    training by 10-20%; values below 1e-38 carry nothing for RL)."""
 
     def validate(self) -> None:
         check_ints(self, "", {"threads": 1})

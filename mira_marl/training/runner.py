@@ -162,6 +162,7 @@ class Runner:
                 f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
             )
         torch.set_num_threads(cfg.system.threads)
+        torch.set_flush_denormal(cfg.system.flush_denormal)
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
         random.seed(cfg.seed)
