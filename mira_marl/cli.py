@@ -226,6 +226,13 @@ def sweep(
         _list_trials(groups)
         return
     out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
+    _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries)
+
+
+def _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries) -> None:
+    """Run a sweep, write its report, exit 1 if any trial failed."""
+    from mira_marl import sweep as sw
+
     result = sw.run_sweep(
         out,
         groups,
@@ -303,7 +310,6 @@ def reproduce(
         max_retries: further attempts of a failed trial.
         dry_run: list the trials and exit.
     """
-    from mira_marl import sweep as sw
     from mira_marl.profiles import PROFILES
 
     groups = PROFILES[profile]()
@@ -316,21 +322,7 @@ def reproduce(
             "reproduce --profile quick: a REDUCED budget (see docs/sweeps.md); its numbers show "
             "trends and are not comparable with the paper's tables"
         )
-    result = sw.run_sweep(
-        out,
-        groups,
-        backend=backend,
-        jobs=jobs,
-        threads=threads,
-        max_retries=max_retries,
-        address=address,
-    )
-    if result.done:
-        from mira_marl.report import build_report
-
-        print(f"report: {build_report(out)}")
-    if not result.ok:
-        raise SystemExit(1)
+    _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries)
 
 
 _TRAIN_HELP = """Train one algorithm on one scenario.

@@ -413,7 +413,7 @@ def run_sweep(
         failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, echo)
     else:
         workers = jobs or max(1, (os.cpu_count() or 1) // threads)
-        failed = _run_local(sweep_dir, todo, state, threads, max_retries, workers, echo)
+        failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, echo)
     done = [t.name for t in trials if state.status[t.name].state == "done"]
     if failed:
         echo(f"{len(failed)} trial(s) failed; logs under {sweep_dir / 'logs'}:")
@@ -452,13 +452,24 @@ def _attempt_loop(
     return err
 
 
-def _run_local(sweep_dir, todo, state, threads, max_retries, workers, echo) -> dict[str, str]:
+def run_pool(
+    sweep_dir: Path,
+    todo: Sequence[Trial],
+    state: SweepState,
+    threads: int,
+    max_retries: int,
+    workers: int,
+    echo: Callable[[str], None],
+    launch: Callable[[list[str], str], tuple[int, float, str]] = run_trial_process,
+) -> dict[str, str]:
+    """Every trial's attempt loop on ``workers`` threads, each attempt started by
+    ``launch`` (a local subprocess, or a Ray task); returns the failed trials' errors."""
     failed: dict[str, str] = {}
+    if not todo:
+        return failed
     with ThreadPoolExecutor(max_workers=workers) as pool:
         futures = {
-            pool.submit(
-                _attempt_loop, sweep_dir, t, state, threads, max_retries, echo, run_trial_process
-            ): t
+            pool.submit(_attempt_loop, sweep_dir, t, state, threads, max_retries, echo, launch): t
             for t in todo
         }
         for fut, trial in futures.items():

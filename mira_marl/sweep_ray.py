@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from mira_marl.sweep import SweepState, Trial, _attempt_loop, run_trial_process
+from mira_marl.sweep import SweepState, Trial, run_pool, run_trial_process
 
 
 def _import_ray():
@@ -57,21 +56,11 @@ def run_ray(
         except ray.exceptions.RayError as exc:  # worker died, node lost, ...
             return -1, 0.0, f"ray task failed: {exc}"
 
-    failed: dict[str, str] = {}
     try:
-        if todo:
-            with ThreadPoolExecutor(max_workers=min(len(todo), 256)) as pool:
-                futures = {
-                    pool.submit(
-                        _attempt_loop, sweep_dir, t, state, threads, max_retries, echo, launch
-                    ): t
-                    for t in todo
-                }
-                for fut, trial in futures.items():
-                    err = fut.result()
-                    if err is not None:
-                        failed[trial.name] = err
+        # Ray queues what the cluster cannot run yet; the threads only wait on tasks.
+        return run_pool(
+            sweep_dir, todo, state, threads, max_retries, min(len(todo), 256) or 1, echo, launch
+        )
     finally:
         if started_here:
             ray.shutdown()
-    return failed
