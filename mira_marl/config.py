@@ -231,7 +231,9 @@ class TrainConfig:
     def sigma(self) -> float:
         if self.logging.smoothing_sigma > 0:
             return self.logging.smoothing_sigma
-        return 35.0 if self.env in ("predator_prey", "simple_tag") else 15.0
+        from mira_marl.training.metrics import paper_sigma
+
+        return paper_sigma(self.env)
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""

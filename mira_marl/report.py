@@ -16,9 +16,8 @@ apply to every run alike); unfinished trials are listed and left out.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,9 +28,9 @@ import numpy as np
 
 from mira_marl.stats import summarize
 from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
-from mira_marl.training.io import atomic_write_bytes, atomic_write_text, read_csv
-from mira_marl.training.metrics import convergence_duration, convergence_reward
-from mira_marl.training.plots import YLABEL, plot_curves
+from mira_marl.training.io import atomic_write_text, read_csv, write_csv
+from mira_marl.training.metrics import convergence_duration, convergence_reward, paper_sigma
+from mira_marl.training.plots import YLABEL, plot_curves, save_figure
 
 ABLATION_ALGOS = ("mira", "mira-w", "masac", "mira-q", "mira-i")
 #: Table 4: what each preset keeps of MIRA.
@@ -60,10 +59,6 @@ class RunRecord:
     @property
     def gridded(self) -> bool:
         return self.trial.label != self.trial.algo
-
-
-def default_sigma(env: str) -> float:
-    return 35.0 if env in ("predator_prey", "simple_tag") else 15.0
 
 
 def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
@@ -100,17 +95,6 @@ def _fmt(x: float, digits: int = 1) -> str:
     return "nan" if x != x else f"{x:.{digits}f}"
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    if not rows:
-        return
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    writer.writeheader()
-    for row in rows:
-        writer.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
-    atomic_write_text(path, buf.getvalue())
-
-
 def _boxplot(path: Path, data: dict[str, np.ndarray], title: str) -> None:
     import matplotlib
 
@@ -123,11 +107,7 @@ def _boxplot(path: Path, data: dict[str, np.ndarray], title: str) -> None:
     ax.set_title(title)
     ax.grid(alpha=0.3, axis="y")
     plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path)
 
 
 def _lines(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], ylabel: str, title: str):
@@ -144,11 +124,7 @@ def _lines(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], ylabel:
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    save_figure(fig, path)
 
 
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
@@ -180,7 +156,7 @@ def build_report(
     (out / "tables").mkdir(parents=True, exist_ok=True)
 
     def sig(env: str) -> float:
-        return sigma or default_sigma(env)
+        return sigma or paper_sigma(env)
 
     def cr_cd(r: RunRecord) -> tuple[float, int]:
         env = r.trial.env
@@ -229,7 +205,7 @@ def build_report(
                 "final_eval_return": float(s.get("final_eval_return", float("nan"))),
             }
         )
-    _write_csv(out / "tables" / "runs.csv", run_rows)
+    write_csv(out / "tables" / "runs.csv", run_rows)
     by_name = {row["trial"]: row for row in run_rows}
 
     # ---- convergence tables ----------------------------------------------------------
@@ -391,7 +367,7 @@ def build_report(
         for title, p in figs:
             md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
 
-    _write_csv(out / "tables" / "convergence.csv", conv_rows)
+    write_csv(out / "tables" / "convergence.csv", conv_rows)
 
     # ---- ablation table (Table 4) -------------------------------------------------------
     present = [a for a in ABLATION_ROWS if any(r.trial.label == a for r in runs)]
@@ -464,11 +440,14 @@ def _keys(r: RunRecord) -> set[str]:
 
 def _mean_metric(runs: Sequence[RunRecord], key: str) -> tuple[np.ndarray, np.ndarray]:
     """Mean over runs of a metrics.csv column against episodes (rows where all have it)."""
-    per_run = []
-    for r in runs:
-        pts = {int(row["episodes"]): row[key] for row in r.metrics if row.get(key) == row.get(key)}
-        pts = {k: v for k, v in pts.items() if v is not None and v != ""}
-        per_run.append(pts)
+    per_run = [
+        {
+            int(row["episodes"]): row[key]
+            for row in r.metrics
+            if not math.isnan(row.get(key, math.nan))
+        }
+        for r in runs
+    ]
     common = sorted(set.intersection(*(set(p) for p in per_run))) if per_run else []
     x = np.array(common, dtype=np.float64)
     y = np.array([np.mean([float(p[e]) for p in per_run]) for e in common], dtype=np.float64)

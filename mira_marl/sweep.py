@@ -303,20 +303,12 @@ def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     exists; otherwise a fresh start (a half-made directory without one is cleared)."""
     run = trial_dir(sweep_dir, trial)
     base = [sys.executable, "-m", "mira_marl.cli", "train"]
+    tail = ["--threads", str(threads), "--progress", "lines"]
     if io.checkpoint_paths(run) and (run / "config.json").exists():
-        return [*base, "--resume", str(run), "--threads", str(threads), "--progress", "lines"]
+        return [*base, "--resume", str(run), *tail]
     if run.exists():
         shutil.rmtree(run)
-    return [
-        *base,
-        *trial.args(),
-        "--run-dir",
-        str(run),
-        "--threads",
-        str(threads),
-        "--progress",
-        "lines",
-    ]
+    return [*base, *trial.args(), "--run-dir", str(run), *tail]
 
 
 def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, str]:

@@ -59,7 +59,7 @@ def run_ray(
     try:
         # Ray queues what the cluster cannot run yet; the threads only wait on tasks.
         return run_pool(
-            sweep_dir, todo, state, threads, max_retries, min(len(todo), 256) or 1, echo, launch
+            sweep_dir, todo, state, threads, max_retries, min(len(todo), 256), echo, launch
         )
     finally:
         if started_here:

@@ -20,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from mira_marl.training.io import read_csv
+from mira_marl.training.metrics import paper_sigma
 from mira_marl.training.plots import plot_curves
-
-SIGMA = {"predator_prey": 35.0, "cooperative_navigation": 15.0}
 
 
 def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: list[str]) -> Path:
@@ -59,7 +58,7 @@ def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: lis
 def curves_figure(env: str, runs: list[Path], path: Path, title: str) -> None:
     returns = [[r["return"] for r in read_csv(run / "episodes.csv")] for run in runs]
     plot_curves(
-        path, {f"mean of {len(runs)} seeds (band: min-max)": returns}, SIGMA.get(env, 15.0), title
+        path, {f"mean of {len(runs)} seeds (band: min-max)": returns}, paper_sigma(env), title
     )
 
 

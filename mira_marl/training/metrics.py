@@ -8,6 +8,11 @@ from collections.abc import Sequence
 import numpy as np
 
 
+def paper_sigma(env: str) -> float:
+    """The smoothing the paper's figures use: sigma 35 on predator-prey, 15 otherwise."""
+    return 35.0 if env in ("predator_prey", "simple_tag") else 15.0
+
+
 def gaussian_smooth(values: Sequence[float], sigma: float) -> np.ndarray:
     """1-D Gaussian filter (truncated at 4 sigma, edges reflected), as scipy's
     ``gaussian_filter1d`` used for the paper's curves."""
