@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -195,7 +196,11 @@ class OpponentModel(nn.Module):
 
 
 class StackedLSTMCell(nn.Module):
-    """``G`` LSTM cells as batched matmuls: ``x [G, B, in], (h, c) [G, B, H]``."""
+    """``G`` LSTM cells as batched matmuls: ``x [G, B, in], (h, c) [G, B, H]``.
+
+    Holds the parameters; ``lstm_final_state`` runs a whole masked sequence with them.
+    ``forward`` (one step, plain autograd) is the reference the tests check it against.
+    """
 
     def __init__(self, groups: int, in_features: int, hidden: int) -> None:
         super().__init__()
@@ -212,17 +217,112 @@ class StackedLSTMCell(nn.Module):
     def forward(
         self, x_proj: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step from the input projection ``x_proj = ih(x) [G, B, 4H]`` (computed for
-        all steps at once by the caller) and the previous ``(h, c)``."""
+        """One step from the input projection ``x_proj = ih(x) [G, B, 4H]`` and ``(h, c)``."""
         h, c = state
         gates = torch.baddbmm(x_proj, h, self.hh_weight)  # [G, B, 4H]
-        # Gate order (i, f, o, g): one sigmoid over the first 3H, one tanh over the last H.
         ifo = torch.sigmoid(gates[..., : 3 * self.hidden])
         g = torch.tanh(gates[..., 3 * self.hidden :])
         i, f, o = ifo.chunk(3, dim=-1)
         c = f * c + i * g
         h = o * torch.tanh(c)
         return h, c
+
+
+class _LSTMFinalState(torch.autograd.Function):
+    """Final hidden state of ``G`` stacked LSTMs over a masked sequence, zero initial state.
+
+    Why hand-written: autograd through the step cell records ~30 small ops per step
+    (slice views whose backward zero-fills a full 4H gradient, ``where`` for the mask),
+    and on a CPU these, not the matmuls, dominated MIRA's update. Inputs are step-major
+    (``x_proj [G, L, B, 4H]``) so every per-step tensor is contiguous; the backward
+    writes each step's gate gradients into one ``[G, L, B, 4H]`` buffer (the gradient of
+    ``x_proj``) and forms ``dW_hh`` in one batched matmul over all steps. Step 0 skips
+    the recurrent matmul (h = 0).
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, x_proj: torch.Tensor, w_hh: torch.Tensor, mask: torch.Tensor | None
+    ) -> torch.Tensor:
+        g_, steps, b, four_h = x_proj.shape
+        hid = four_h // 4
+        h = x_proj.new_zeros(g_, b, hid)
+        c = torch.zeros_like(h)
+        saved: list[torch.Tensor] = []
+        hs = [h]
+        for k in range(steps):
+            pre = x_proj[:, k] if k == 0 else torch.baddbmm(x_proj[:, k], h, w_hh)  # [G, B, 4H]
+            a = torch.sigmoid(pre)  # i, f, o (the 4th block is unused: contiguous is faster)
+            g = torch.tanh(pre[..., 3 * hid :])
+            i, f, o = a[..., :hid], a[..., hid : 2 * hid], a[..., 2 * hid : 3 * hid]
+            c_new = torch.addcmul(i * g, f, c)
+            tc = torch.tanh(c_new)
+            h_new = o * tc
+            saved += [a, g, c, tc]
+            if mask is None:
+                h, c = h_new, c_new
+            else:  # the state is held over padded steps
+                m = mask[:, k, :, None]
+                h, c = torch.where(m, h_new, h), torch.where(m, c_new, c)
+            hs.append(h)
+        ctx.steps = steps
+        ctx.save_for_backward(w_hh, mask, torch.stack(hs[1:steps], dim=1), *saved)
+        return h
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: Any, dh: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, None]:
+        w_hh, mask, h_prev, *saved = ctx.saved_tensors
+        steps = ctx.steps
+        g_, b, hid = dh.shape
+        w_t = w_hh.transpose(1, 2).contiguous()  # [G, 4H, H]
+        maskf = None if mask is None else mask.to(dh.dtype)
+        dgates = dh.new_empty(g_, steps, b, 4 * hid)  # = d x_proj
+        dh = dh.contiguous()
+        dc = torch.zeros_like(dh)
+        for k in range(steps - 1, -1, -1):
+            a, g, c_prev, tc = saved[4 * k : 4 * k + 4]
+            i, f, o = a[..., :hid], a[..., hid : 2 * hid], a[..., 2 * hid : 3 * hid]
+            if maskf is None:
+                dh_v, dc_v = dh, dc
+            else:  # padded steps pass the gradient straight to the previous state
+                m = maskf[:, k, :, None]
+                dh_v, dc_v = dh * m, dc * m
+                dh_skip, dc_skip = dh - dh_v, dc - dc_v
+            dct = torch.addcmul(dc_v, dh_v * o, 1.0 - tc * tc)  # total dL/dc^k
+            dpre = dgates[:, k]  # [G, B, 4H]
+            torch.mul(dct, g, out=dpre[..., :hid])  # d i
+            torch.mul(dct, c_prev, out=dpre[..., hid : 2 * hid])  # d f
+            torch.mul(dh_v, tc, out=dpre[..., 2 * hid : 3 * hid])  # d o
+            dpre[..., : 3 * hid].mul_(a[..., : 3 * hid] * (1.0 - a[..., : 3 * hid]))
+            torch.mul(dct * i, 1.0 - g * g, out=dpre[..., 3 * hid :])  # d g (pre-tanh)
+            dc = dct * f
+            if k > 0:
+                dh = torch.bmm(dpre, w_t)
+            if maskf is not None:
+                dc = dc + dc_skip
+                dh = dh + dh_skip
+        # dW_hh = sum_{k >= 1} (h^k)^T dgates^k, all steps in one matmul (h^0 = 0 adds nothing).
+        dw = torch.bmm(
+            h_prev.reshape(g_, -1, hid).transpose(1, 2), dgates[:, 1:].reshape(g_, -1, 4 * hid)
+        )
+        return dgates, dw, None
+
+
+def lstm_final_state(
+    cell: StackedLSTMCell, x: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``x [G, B, L, in]`` -> final hidden state ``[G, B, H]`` of ``cell`` from a zero state.
+
+    ``mask [G or 1, B, L]`` (bool) marks valid steps; the state is held over the others.
+    """
+    g_, b, steps, _ = x.shape
+    # Step-major input projections of every step in one batched matmul: [G, L, B, 4H].
+    x_proj = cell.ih(x.transpose(1, 2).reshape(g_, steps * b, -1)).view(g_, steps, b, -1)
+    if mask is not None:
+        mask = mask.expand(g_, b, steps).transpose(1, 2).contiguous()  # [G, L, B]
+    return _LSTMFinalState.apply(x_proj, cell.hh_weight, mask)
 
 
 class TrajectoryEncoder(nn.Module):
@@ -245,23 +345,8 @@ class TrajectoryEncoder(nn.Module):
     def forward(
         self, tau: torch.Tensor, mask: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        n, b, steps, _ = tau.shape
         x = (tau - self.in_norm.mean[:, None, None]) / self.in_norm.std[:, None, None]
-        # Input projections of every step in one batched matmul, then one view per step.
-        # unbind (not x_proj[:, :, k]): its backward stacks the step gradients once, where
-        # indexing would build a zero-filled full-size gradient per step.
-        x_proj = self.cell.ih(x.reshape(n, b * steps, -1)).view(n, b, steps, -1)
-        x_steps = x_proj.unbind(2)  # L x [N, B, 4H]
-        h = tau.new_zeros(n, b, self.cell.hidden)
-        c = torch.zeros_like(h)
-        for k in range(steps):  # H is small; agents and envs are batched
-            h_new, c_new = self.cell(x_steps[k], (h, c))
-            if mask is None:
-                h, c = h_new, c_new
-            else:
-                keep = mask[:, :, k, None]
-                h, c = torch.where(keep, h_new, h), torch.where(keep, c_new, c)
-        out = self.head(h)
+        out = self.head(lstm_final_state(self.cell, x, mask))
         if not self.gaussian:
             return out, None
         mean, logvar = out.chunk(2, dim=-1)

@@ -20,8 +20,10 @@ from mira_marl.envs import make_vec_env
 from mira_marl.models import (
     DynamicsEnsemble,
     OpponentModel,
+    StackedLSTMCell,
     TrajectoryEncoder,
     kl_to_standard_normal,
+    lstm_final_state,
 )
 from mira_marl.training import io
 from mira_marl.training.runner import Runner, fill_random
@@ -125,6 +127,50 @@ def test_encoder_masks_padding_and_shapes() -> None:
     torch.testing.assert_close(mean, mean2)
     emb, none = TrajectoryEncoder(2, 5, 16, 3, gaussian=False)(tau)
     assert emb.shape == (2, 4, 3) and none is None
+
+
+def _lstm_by_steps(cell: StackedLSTMCell, x: torch.Tensor, mask: torch.Tensor | None):
+    """Reference: the step cell under plain autograd, state held where the mask is off."""
+    g, b, steps, _ = x.shape
+    h = x.new_zeros(g, b, cell.hidden)
+    c = torch.zeros_like(h)
+    for k in range(steps):
+        h_new, c_new = cell(cell.ih(x[:, :, k]), (h, c))
+        if mask is None:
+            h, c = h_new, c_new
+        else:
+            keep = mask[:, :, k, None]
+            h, c = torch.where(keep, h_new, h), torch.where(keep, c_new, c)
+    return h
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_hand_written_lstm_matches_autograd_and_finite_differences(masked: bool) -> None:
+    torch.manual_seed(0)
+    cell = StackedLSTMCell(2, 3, 4).double()
+    x = torch.randn(2, 5, 4, 3, dtype=torch.float64)
+    # Prefix masks as the replay windows have (valid until an episode ends), plus one
+    # fully padded row and one with a gap, which must hold the state as well.
+    mask = torch.ones(2, 5, 4, dtype=torch.bool)
+    mask[:, 1, 2:] = False
+    mask[0, 2, :] = False
+    mask[1, 3, 1] = False
+    mask = mask if masked else None
+    out = lstm_final_state(cell, x, mask)
+    ref = _lstm_by_steps(cell, x, mask)
+    torch.testing.assert_close(out, ref)
+    w = torch.randn_like(out)
+    grads = torch.autograd.grad((out * w).sum(), list(cell.parameters()))
+    ref_grads = torch.autograd.grad((ref * w).sum(), list(cell.parameters()))
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want)
+    x_in = x.clone().requires_grad_()
+    assert torch.autograd.gradcheck(
+        lambda xx, whh: lstm_final_state(cell, xx, mask) + 0 * whh.sum(),
+        (x_in, cell.hh_weight),
+    )
+    if masked:  # a fully padded sequence keeps the zero initial state
+        assert torch.all(out[0, 2] == 0)
 
 
 # --------------------------------------------------------------------------------- MIRA
