@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from io import StringIO
 from pathlib import Path
 
 import numpy as np
@@ -355,3 +356,20 @@ def test_every_algorithm_config_round_trips_through_json() -> None:
         back = from_dict(TrainConfig, json.loads(json.dumps(cfg.to_dict())))
         assert back == cfg, algo
         back.validate()
+
+
+def test_progress_eta_follows_the_recent_rate(monkeypatch) -> None:
+    # A fast warm-up (100 episodes in 10 s) then 1 episode/s: after the slow stretch has
+    # filled the rate window, the ETA must be the remaining episodes at 1 episode/s.
+    clock = [0.0]
+    monkeypatch.setattr(io.time, "monotonic", lambda: clock[0])
+    out = StringIO()
+    prog = io.Progress(1000, "lines", every_s=0.0, stream=out)
+    for t in range(11):
+        clock[0] = float(t)
+        prog.update(10 * t, 0, 0.0, 0.0, clock[0])
+    for k in range(1, 301):
+        clock[0] = 10.0 + k
+        prog.update(100 + k, 0, 0.0, 0.0, clock[0])
+    last = out.getvalue().strip().splitlines()[-1]
+    assert last.endswith("eta 10:00"), last  # 600 episodes left at 1 per second

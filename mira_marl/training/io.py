@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import csv
 import io
 import json
@@ -126,6 +127,9 @@ def load_checkpoint(run_dir: Path, name: str | None = None) -> tuple[Path, dict[
 class Progress:
     """A live line on a terminal, plain periodic lines otherwise (or nothing)."""
 
+    rate_window_s: float = 120.0
+    """The ETA extrapolates the episode rate of about this many recent seconds."""
+
     def __init__(
         self, total_episodes: int, mode: str = "auto", every_s: float = 10.0, stream=None
     ) -> None:
@@ -134,6 +138,9 @@ class Progress:
             mode = "bar" if getattr(self.stream, "isatty", lambda: False)() else "lines"
         self.mode, self.total, self.every_s = mode, total_episodes, every_s
         self._last = 0.0
+        # (time, episodes) of recent updates: the ETA uses the recent episode rate, as the
+        # average since the start is inflated by the fast random warm-up (and by a resume).
+        self._recent: collections.deque[tuple[float, int]] = collections.deque()
 
     def update(
         self,
@@ -147,11 +154,16 @@ class Progress:
         if self.mode == "off":
             return
         now = time.monotonic()
+        self._recent.append((now, episodes))
+        while len(self._recent) > 2 and now - self._recent[1][0] >= self.rate_window_s:
+            self._recent.popleft()
         if not force and now - self._last < (0.5 if self.mode == "bar" else self.every_s):
             return
         self._last = now
         frac = episodes / max(self.total, 1)
-        eta = elapsed / frac - elapsed if frac > 0 else math.nan
+        t0, ep0 = self._recent[0]
+        rate = (episodes - ep0) / (now - t0) if now > t0 else 0.0  # episodes per second
+        eta = (self.total - episodes) / rate if rate > 0 else math.nan
         line = (
             f"episodes {episodes}/{self.total} ({100 * frac:4.1f}%)  return {ret:8.2f}  "
             f"{steps_per_s:8.0f} env-steps/s  elapsed {_hms(elapsed)}  eta {_hms(eta)}"
