@@ -1,6 +1,6 @@
 """MASAC training speed: stacked eager vs stacked compiled vs one network per agent.
 
-    python benchmarks/train_throughput.py [--threads 1] [--updates 300] [--episodes 400]
+    python benchmarks/train_throughput.py [--threads 1|2] [--rounds 3] [--updates 300] [--episodes 400]
 
 Every variant runs the same MASAC math in this process:
 
@@ -15,7 +15,7 @@ Every variant runs the same MASAC math in this process:
 - ``compiled``: the same with ``--compile`` (torch.compile(fullgraph=True) losses).
 
 Printed: updates/s on replayed batches, env-steps/s of the full training loop (collect +
-store + update), and each ratio to the naive baseline. ``--full-run`` also times a
+store + update), and each ratio to the naive baseline, as medians over interleaved rounds. ``--full-run`` also times a
 default 5,000-episode predator_prey run.
 """
 
@@ -25,6 +25,7 @@ import argparse
 import copy
 import itertools
 import shutil
+import statistics
 import tempfile
 import time
 
@@ -228,6 +229,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--updates", type=int, default=300, help="updates timed per variant")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of all variants")
     parser.add_argument(
         "--episodes", type=int, default=400, help="training episodes timed per variant"
     )
@@ -245,13 +247,44 @@ def main() -> None:
     print(
         f"MASAC on predator_prey (3 learning agents, hidden 128x2, batch 128), torch {torch.__version__}, threads={args.threads}"
     )
-    print(f"{'variant':<16}{'updates/s':>12}{'x naive':>9}{'train env-steps/s':>20}{'x naive':>9}")
-    base_u = base_s = None
+    # Rounds interleave the variants, and each ratio is taken within its round, so a burst
+    # of load from elsewhere on a shared machine hits one round rather than one variant.
+    rounds: list[dict[str, tuple[float, float]]] = []
+    for r in range(args.rounds):
+        rounds.append(
+            {
+                v: (
+                    updates_per_s(make_variant(v, spec, MASACConfig()), buf, args.updates),
+                    training_env_steps_per_s(v, args.episodes, args.threads),
+                )
+                for v in variants
+            }
+        )
+        print(
+            f"  round {r + 1}/{args.rounds}: "
+            + ", ".join(f"{v} {u:.0f} upd/s {s:.0f} steps/s" for v, (u, s) in rounds[-1].items())
+        )
+    print(f"medians over {args.rounds} rounds (ratio range over rounds in brackets)")
+    print(
+        f"{'variant':<16}{'updates/s':>11}{'x naive':>20}{'train env-steps/s':>19}{'x naive':>20}"
+    )
     for v in variants:
-        u = updates_per_s(make_variant(v, spec, MASACConfig()), buf, args.updates)
-        s = training_env_steps_per_s(v, args.episodes, args.threads)
-        base_u, base_s = base_u or u, base_s or s
-        print(f"{v:<16}{u:>12.1f}{u / base_u:>9.2f}{s:>20.0f}{s / base_s:>9.2f}")
+        cols = []
+        for k in (0, 1):
+            values = [rd[v][k] for rd in rounds]
+            ratios = [rd[v][k] / rd["naive"][k] for rd in rounds]
+            cols.append(
+                (
+                    statistics.median(values),
+                    statistics.median(ratios),
+                    min(ratios),
+                    max(ratios),
+                )
+            )
+        (u, ru, ru0, ru1), (s_, rs, rs0, rs1) = cols
+        print(
+            f"{v:<16}{u:>11.1f}{ru:>9.2f} [{ru0:.2f}-{ru1:.2f}]{s_:>19.0f}{rs:>9.2f} [{rs0:.2f}-{rs1:.2f}]"
+        )
     if args.full_run:
         tmp = tempfile.mkdtemp()
         try:
