@@ -56,6 +56,12 @@ class EnvSpec:
         )
 
 
+def linear_schedule(step: float, start: float, end: float, steps: int) -> float:
+    """``start`` moving linearly to ``end`` over ``steps``, then ``end`` (exploration schedules)."""
+    frac = min(step / steps, 1.0)
+    return start + frac * (end - start)
+
+
 class Algorithm(nn.Module, ABC):
     """An algorithm acts and updates; the runner owns the loop.
 

@@ -19,7 +19,7 @@ from typing import ClassVar
 import torch
 import torch.nn.functional as F
 
-from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
 from mira_marl.buffers import Batch
 from mira_marl.models import RunningNorm
 from mira_marl.nn import StackedMLP, polyak_update
@@ -64,6 +64,8 @@ class COMAConfig:
     """... over this many env steps (750 episodes of 25 steps, as in the original)."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
+    advantage_critic: str = "after"
+    """Critic the advantage is taken from: "before" or "after" this rollout's critic passes."""
     standardise_returns: bool = False
     """Train the critic on TD(lambda) returns standardised by running statistics."""
 
@@ -159,8 +161,10 @@ class COMA(Algorithm):
         return {"actor": self.actor_opt, "critic": self.critic_opt}
 
     def epsilon(self) -> float:
-        frac = min(float(self.explore_steps) / self.cfg.epsilon_steps, 1.0)
-        return self.cfg.epsilon_start + frac * (self.cfg.epsilon_end - self.cfg.epsilon_start)
+        c = self.cfg
+        return linear_schedule(
+            float(self.explore_steps), c.epsilon_start, c.epsilon_end, c.epsilon_steps
+        )
 
     def policy(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor:
         """``obs [..., N, D]`` -> action probabilities ``[N, ..., A]`` with the epsilon floor."""
@@ -240,6 +244,9 @@ class COMA(Algorithm):
                 ) / self.return_norm.std.view(n, 1, 1)
 
         x = self.critic_input(batch.state, batch.action)
+        if cfg.advantage_critic == "before":
+            with torch.no_grad():
+                q_adv = self.critic(x).view(n, t_len, e, a)
         for _ in range(cfg.critic_epochs):
             q_all = self.critic(x).view(n, t_len, e, a)
             q_taken = q_all.gather(-1, action_n[..., None]).squeeze(-1)
@@ -251,10 +258,11 @@ class COMA(Algorithm):
         polyak_update(self.critic_target, self.critic, cfg.tau)
 
         # Actors: counterfactual advantage from the updated critic.
-        with torch.no_grad():
-            q_all = self.critic(x).view(n, t_len, e, a)
+        if cfg.advantage_critic == "after":
+            with torch.no_grad():
+                q_adv = self.critic(x).view(n, t_len, e, a)
         pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
-        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
+        adv = counterfactual_advantage(q_adv, pi.detach(), action_n)  # [N, T, E]
         log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
         entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
         actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()

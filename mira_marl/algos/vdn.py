@@ -16,7 +16,7 @@ from typing import ClassVar, Literal
 import torch
 import torch.nn.functional as F
 
-from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
@@ -99,8 +99,10 @@ class VDN(Algorithm):
         return {"q": self.opt}
 
     def epsilon(self) -> float:
-        frac = min(float(self.explore_steps) / self.cfg.epsilon_steps, 1.0)
-        return self.cfg.epsilon_start + frac * (self.cfg.epsilon_end - self.cfg.epsilon_start)
+        c = self.cfg
+        return linear_schedule(
+            float(self.explore_steps), c.epsilon_start, c.epsilon_end, c.epsilon_steps
+        )
 
     @torch.no_grad()
     def act(
