@@ -18,6 +18,7 @@ import tempfile
 import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
@@ -57,6 +58,13 @@ def episode_time(r: Runner, episodes: int) -> float:
         r._collect_step()
         r._learn()
     return (time.perf_counter() - start) / (r.episodes - ep0)
+
+
+def flops(fn) -> float:
+    """Floating-point operations of one call (matmuls and convolutions, as torch counts them)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return float(counter.get_total_flops())
 
 
 def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
@@ -110,7 +118,7 @@ def main() -> None:
         runs = {
             a: runner(a, args.horizon, args.episodes, tmp, args.threads) for a in ("masac", "mira")
         }
-        rows = {}
+        rows, work = {}, {}
         for name, r in runs.items():
             obs, state = r.obs, r.state
             act = time_it(lambda r=r, o=obs, s=state: r.algo.act(o, s), args.repeats)
@@ -123,6 +131,7 @@ def main() -> None:
                     r.algo.update(r.buffer.sample(r.algo.batch_size))
 
             rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
+            work[name] = (flops(lambda r=r, o=obs, s=state: r.algo.act(o, s)), flops(upd))
         print(
             f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, torch threads={args.threads}"
         )
@@ -131,6 +140,17 @@ def main() -> None:
             print(f"{name:<8}{1e3 * a:>10.2f}{1e3 * u:>12.2f}{1e3 * e:>13.1f}")
         (a0, u0, e0), (a1, u1, e1) = rows["masac"], rows["mira"]
         print(f"{'ratio':<8}{a1 / a0:>10.1f}{u1 / u0:>12.2f}{e1 / e0:>13.2f}   (MIRA / MASAC)")
+        (fa0, fu0), (fa1, fu1) = work["masac"], work["mira"]
+        ups = runs["mira"].cfg.schedule.updates_per_step  # per vector step, after one act
+        per_step0, per_step1 = fa0 + ups * fu0, fa1 + ups * fu1
+        print(
+            f"\narithmetic: MASAC update {fu0 / 1e9:.3f} GFLOP, act {fa0 / 1e6:.2f} MFLOP; "
+            f"MIRA update {fu1 / 1e9:.3f} GFLOP, act {fa1 / 1e6:.2f} MFLOP"
+        )
+        print(
+            f"arithmetic per vector step, MIRA / MASAC: {per_step1 / per_step0:.2f}x "
+            "(the wall-time ratio where both are compute-bound)"
+        )
         print("\nMIRA update by part (ms):")
         for k, v in profile_mira_update(runs["mira"], max(args.repeats // 2, 10)).items():
             print(f"  {k:<22}{1e3 * v:8.2f}")
