@@ -21,7 +21,6 @@ import torch.nn.functional as F
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
 from mira_marl.buffers import Batch
-from mira_marl.models import RunningNorm
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
     check_interval,
@@ -64,10 +63,6 @@ class COMAConfig:
     """... over this many env steps (750 episodes of 25 steps, as in the original)."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
-    advantage_critic: str = "after"
-    """Critic the advantage is taken from: "before" or "after" this rollout's critic passes."""
-    standardise_returns: bool = False
-    """Train the critic on TD(lambda) returns standardised by running statistics."""
 
     def validate(self, where: str = "coma.") -> None:
         check_positive(self, where, "lr_actor", "lr_critic")
@@ -148,7 +143,6 @@ class COMA(Algorithm):
             ).reshape(n, n - 1),
         )
         self.register_buffer("explore_steps", torch.zeros((), dtype=torch.long))
-        self.return_norm = RunningNorm(n, 1) if cfg.standardise_returns else None
         self.to(device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
@@ -191,13 +185,6 @@ class COMA(Algorithm):
         self.explore_steps += obs.shape[0]
         return torch.distributions.Categorical(probs=pi).sample().transpose(0, 1)
 
-    def _raw(self, q: torch.Tensor) -> torch.Tensor:
-        """Critic outputs ``[N, ...]`` in return units (undoing the standardisation)."""
-        if self.return_norm is None:
-            return q
-        shape = (-1,) + (1,) * (q.dim() - 1)
-        return q * self.return_norm.std.view(shape) + self.return_norm.mean.view(shape)
-
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         t_len, e = batch.action.shape[:2]
@@ -210,10 +197,8 @@ class COMA(Algorithm):
         # expectation at the reached state, with the others' next actions sampled from their
         # policies (0 after a terminal state).
         with torch.no_grad():
-            q_t_all = self._raw(
-                self.critic_target(self.critic_input(batch.state, batch.action)).view(
-                    n, t_len, e, a
-                )
+            q_t_all = self.critic_target(self.critic_input(batch.state, batch.action)).view(
+                n, t_len, e, a
             )
             q_t_taken = q_t_all.gather(-1, action_n[..., None]).squeeze(-1)  # [N, T, E]
             next_value = torch.cat((q_t_taken[:, 1:], torch.zeros_like(q_t_taken[:, :1])), dim=1)
@@ -221,8 +206,8 @@ class COMA(Algorithm):
             a_next = (
                 torch.distributions.Categorical(probs=pi_next).sample().movedim(0, -1)
             )  # [T, E, N]
-            q_next_all = self._raw(
-                self.critic_target(self.critic_input(batch.next_state, a_next)).view(n, t_len, e, a)
+            q_next_all = self.critic_target(self.critic_input(batch.next_state, a_next)).view(
+                n, t_len, e, a
             )
             v_boundary = (pi_next * q_next_all).sum(-1) * (1.0 - batch.terminated)[
                 None
@@ -237,16 +222,8 @@ class COMA(Algorithm):
                 cfg.gamma,
                 cfg.td_lambda,
             ).movedim(0, 1)  # [N, T, E]
-            if self.return_norm is not None:
-                self.return_norm.update(targets.reshape(n, -1, 1))
-                targets = (
-                    targets - self.return_norm.mean.view(n, 1, 1)
-                ) / self.return_norm.std.view(n, 1, 1)
 
         x = self.critic_input(batch.state, batch.action)
-        if cfg.advantage_critic == "before":
-            with torch.no_grad():
-                q_adv = self.critic(x).view(n, t_len, e, a)
         for _ in range(cfg.critic_epochs):
             q_all = self.critic(x).view(n, t_len, e, a)
             q_taken = q_all.gather(-1, action_n[..., None]).squeeze(-1)
@@ -258,11 +235,10 @@ class COMA(Algorithm):
         polyak_update(self.critic_target, self.critic, cfg.tau)
 
         # Actors: counterfactual advantage from the updated critic.
-        if cfg.advantage_critic == "after":
-            with torch.no_grad():
-                q_adv = self.critic(x).view(n, t_len, e, a)
+        with torch.no_grad():
+            q_all = self.critic(x).view(n, t_len, e, a)
         pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
-        adv = counterfactual_advantage(q_adv, pi.detach(), action_n)  # [N, T, E]
+        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
         log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
         entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
         actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
