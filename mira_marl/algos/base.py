@@ -76,6 +76,15 @@ class Algorithm(nn.Module, ABC):
     #: Transitions per gradient update (the runner samples this many).
     batch_size: int
 
+    def __init__(self, spec: EnvSpec, cfg: Any) -> None:
+        """Check that the env's action kind is covered and ``cfg`` is valid, before any
+        network is built; keep both, and ``cfg.batch_size`` where the config has one."""
+        super().__init__()
+        self.check_spec(spec)
+        cfg.validate()
+        self.cfg, self.spec = cfg, spec
+        self.batch_size = getattr(cfg, "batch_size", 0)
+
     @classmethod
     def build(cls, spec: EnvSpec, cfg: Any) -> Algorithm:
         """Construct from a ``TrainConfig`` (reads the algorithm's own config group)."""

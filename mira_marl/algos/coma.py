@@ -126,10 +126,7 @@ class COMA(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        super().__init__()
-        self.check_spec(spec)
-        cfg.validate()
-        self.cfg, self.spec = cfg, spec
+        super().__init__(spec, cfg)
         self.batch_size = cfg.rollout_steps  # informational: rollouts are used whole
         n, a = spec.num_agents, spec.action_dim
         self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)

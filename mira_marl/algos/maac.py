@@ -123,13 +123,9 @@ class MAAC(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        super().__init__()
-        self.check_spec(spec)
         if spec.num_agents < 2:
             raise ValueError("maac's attention critic needs at least two learning agents")
-        cfg.validate()
-        self.cfg, self.spec = cfg, spec
-        self.batch_size = cfg.batch_size
+        super().__init__(spec, cfg)
         n, a = spec.num_agents, spec.action_dim
         self.actor = StackedMLP(n, spec.obs_dim, (cfg.hidden, cfg.hidden), a)
         self.critic = AttentionCritic(n, spec.obs_dim, a, cfg.hidden, cfg.heads)

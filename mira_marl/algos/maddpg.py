@@ -80,10 +80,7 @@ class MADDPG(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        super().__init__()
-        cfg.validate()
-        self.cfg, self.spec = cfg, spec
-        self.batch_size = cfg.batch_size
+        super().__init__(spec, cfg)
         self.discrete = not spec.continuous_actions
         n, a = spec.num_agents, spec.action_dim  # Discrete: a = number of choices (one-hot width)
         self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)

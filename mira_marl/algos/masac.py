@@ -141,11 +141,7 @@ class MASAC(Algorithm):
         compile: bool = False,
         latent_dim: int = 0,
     ) -> None:
-        super().__init__()
-        self.check_spec(spec)
-        cfg.validate()
-        self.cfg, self.spec = cfg, spec
-        self.batch_size = cfg.batch_size
+        super().__init__(spec, cfg)
         n, a = spec.num_agents, spec.action_dim
         # latent_dim > 0 (MIRA): actors take [o_i, z_i] and critics [s, a_i, a_-i, z_i].
         self.actor = SquashedGaussianActor(

@@ -82,11 +82,7 @@ class VDN(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        super().__init__()
-        self.check_spec(spec)
-        cfg.validate()
-        self.cfg, self.spec = cfg, spec
-        self.batch_size = cfg.batch_size
+        super().__init__(spec, cfg)
         self.q = StackedMLP(spec.num_agents, spec.obs_dim, cfg.hidden, spec.action_dim)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         # Env steps acted with exploration so far (drives epsilon; saved with the module).
