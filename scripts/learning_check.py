@@ -1,6 +1,7 @@
 """Multi-seed learning check: train, then tabulate CR / CD and plot curves over seeds.
 
     python scripts/learning_check.py --algo masac --seeds 0 1 2 --jobs 2 --out results/masac
+    python scripts/learning_check.py --algo mira --out results/mira --compare mira-w=RUNS/masac
 
 Each (scenario, seed) is an ordinary ``mira train`` run under ``RUNS/<env>-s<seed>``;
 finished runs are reused, so an interrupted check picks up where it stopped. Writes
@@ -55,11 +56,29 @@ def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: lis
     return run
 
 
-def curves_figure(env: str, runs: list[Path], path: Path, title: str) -> None:
-    returns = [[r["return"] for r in read_csv(run / "episodes.csv")] for run in runs]
-    plot_curves(
-        path, {f"mean of {len(runs)} seeds (band: min-max)": returns}, paper_sigma(env), title
-    )
+def curves_figure(env: str, groups: dict[str, list[Path]], path: Path, title: str) -> None:
+    """Smoothed curves of each group of runs: mean over seeds, min-max band."""
+    curves = {
+        f"{label}: mean of {len(runs)} seeds (band: min-max)": [
+            [r["return"] for r in read_csv(run / "episodes.csv")] for run in runs
+        ]
+        for label, runs in groups.items()
+    }
+    plot_curves(path, curves, paper_sigma(env), title)
+
+
+def summary_row(sums: list[dict]) -> dict:
+    cr = np.array([x["convergence_reward"] for x in sums])
+    return {"cr_mean": float(cr.mean()), "cr_std": float(cr.std()), "summaries": sums}
+
+
+def table_line(name: str, sums: list[dict]) -> str:
+    cr = np.array([x["convergence_reward"] for x in sums])
+    cds = ", ".join(str(x["convergence_duration"]) for x in sums)
+    evals = ", ".join(f"{x['final_eval_return']:.1f}" for x in sums)
+    walls = ", ".join(f"{x['wall_time_s']:.0f}" for x in sums)
+    crs = ", ".join(f"{c:.1f}" for c in cr)
+    return f"| {name} | {cr.mean():.2f} +- {cr.std():.2f} | {crs} | {cds} | {evals} | {walls} |"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -75,8 +94,22 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument(
         "--runs-dir", type=Path, default=None, help="run directories (default: OUT/runs)"
     )
+    p.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="LABEL=RUNS_DIR",
+        help="another check's run directories (same <env>-s<seed> layout) to tabulate and "
+        "plot alongside, e.g. mira-w=results/masac/runs (repeatable)",
+    )
     p.add_argument("extra", nargs="*", help="extra 'mira train' flags after --")
     args = p.parse_args(argv)
+    compare: dict[str, Path] = {}
+    for item in args.compare:
+        label, sep, where = item.partition("=")
+        if not sep or not label or not Path(where).is_dir():
+            p.error(f"--compare wants LABEL=RUNS_DIR with an existing directory, got {item!r}")
+        compare[label] = Path(where)
     args.out.mkdir(parents=True, exist_ok=True)
     runs_dir = args.runs_dir or args.out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -98,21 +131,28 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     for env in args.envs:
         sums = [json.loads((runs[(env, s)] / "summary.json").read_text()) for s in args.seeds]
-        cr = np.array([x["convergence_reward"] for x in sums])
-        table[env] = {"cr_mean": float(cr.mean()), "cr_std": float(cr.std()), "summaries": sums}
-        cds = ", ".join(str(x["convergence_duration"]) for x in sums)
-        evals = ", ".join(f"{x['final_eval_return']:.1f}" for x in sums)
-        walls = ", ".join(f"{x['wall_time_s']:.0f}" for x in sums)
-        crs = ", ".join(f"{c:.1f}" for c in cr)
-        lines.append(
-            f"| {env} | {cr.mean():.2f} +- {cr.std():.2f} | {crs} | {cds} | {evals} | {walls} |"
-        )
+        table[env] = summary_row(sums)
+        lines.append(table_line(env, sums))
         curves_figure(
             env,
-            [runs[(env, s)] for s in args.seeds],
+            {args.algo: [runs[(env, s)] for s in args.seeds]},
             args.out / f"{env}.png",
             f"{args.algo} on {env}",
         )
+        for label, where in compare.items():
+            other = [where / f"{env}-s{s}" for s in args.seeds]
+            missing = [str(r) for r in other if not (r / "summary.json").exists()]
+            if missing:
+                raise SystemExit(f"--compare {label}: unfinished or missing runs: {missing}")
+            other_sums = [json.loads((r / "summary.json").read_text()) for r in other]
+            table[env][label] = summary_row(other_sums)
+            lines.append(table_line(f"{env} ({label})", other_sums))
+            curves_figure(
+                env,
+                {args.algo: [runs[(env, s)] for s in args.seeds], label: other},
+                args.out / f"{env}_vs_{label}.png",
+                f"{args.algo} and {label} on {env}",
+            )
     (args.out / "learning_check.md").write_text("\n".join(lines) + "\n")
     (args.out / "learning_check.json").write_text(json.dumps(table, indent=2) + "\n")
     print("\n".join(lines))
