@@ -262,6 +262,33 @@ def test_target_z_next_and_previous_rollout_z_run() -> None:
     assert torch.all(algo._prev_z[8] == 0)
 
 
+@pytest.mark.parametrize("target_z", ["current", "next"])
+def test_encoder_input_imagined_trains_the_encoder_from_rollouts(target_z: str) -> None:
+    torch.manual_seed(0)
+    env, buf = env_and_buffer()
+    algo = MIRA(
+        EnvSpec.from_env(env), SMALL_SAC, small_mira(encoder_input="imagined", target_z=target_z)
+    )
+    w = buf.sample_windows(32, algo.window_length, pad=True)
+    seen: list[torch.Tensor] = []
+    real_encode = algo.encode
+    algo.encode = lambda tau, mask=None, sample=True: (  # type: ignore[method-assign]
+        seen.append(tau) or real_encode(tau, mask, sample)
+    )
+    before = algo.encoder.cell.hh_weight.detach().clone()
+    out = algo.update(w.first(), w)
+    assert torch.isfinite(out["losses/critic"]) and torch.isfinite(out["losses/kl"])
+    assert not torch.equal(before, algo.encoder.cell.hh_weight)  # trained through critic + KL
+    # The encoder saw imagined rollouts from the batch's o^t (own real o^t at step 0, then
+    # the model's predictions), not the replay window.
+    n, h1 = algo.spec.num_agents, algo.mcfg.rollout_horizon + 1
+    assert len(seen) == (2 if target_z == "next" else 1)
+    assert seen[0].shape[:3] == (n, 32, h1)
+    d = algo.spec.obs_dim
+    torch.testing.assert_close(seen[0][:, :, 0, :d], w.obs[:, 0].transpose(0, 1))
+    assert not torch.allclose(seen[0][:, :, 1, :d], w.obs[:, 1].transpose(0, 1))
+
+
 def test_mira_config_validation() -> None:
     with pytest.raises(ValueError, match="rollout_horizon must be an integer >= 1, got 0"):
         MIRAConfig(rollout_horizon=0).validate()

@@ -79,6 +79,10 @@ class MIRAConfig:
     """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
     target_z: Literal["current", "next"] = "current"
     """z in the Bellman target: the transition's own (detached), or one encoded from the window starting at t+1."""
+    encoder_input: Literal["real", "imagined"] = "real"
+    """Trajectories z is inferred from in the update: the real replay windows (Algorithm 1,
+    line 11) or rollouts imagined from the batch's o^t, as at act time (the real window
+    shows the critic the next H steps, so it can read the outcome from z; docs/mira.md)."""
     act_z: Literal["sample", "mean"] = "sample"
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
@@ -112,6 +116,7 @@ class MIRAConfig:
         check_choice(self, where, "rollout_z", ("zero", "previous"))
         check_choice(self, where, "target_z", ("current", "next"))
         check_choice(self, where, "act_z", ("sample", "mean"))
+        check_choice(self, where, "encoder_input", ("real", "imagined"))
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
                 f"{where}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
@@ -314,18 +319,34 @@ class MIRA(MASAC):
         if self._updates % cfg.model_every == 0:
             metrics.update(self._model_step(batch))
 
-        # Encoder input: real windows tau_i^t = (o^t, a^t, a_-i^t) .. (o^{t+H}, ...), masked after an episode end.
+        # Encoder input: real windows tau_i^t = (o^t, a^t, a_-i^t) .. (o^{t+H}, ...), masked
+        # after an episode end, or (encoder_input="imagined") rollouts from o^t as at act time.
         tau = self.trajectory_features(windows.obs, windows.action)  # [N, B, L, F]
         self.encoder.in_norm.update(tau[:, :, 0])
         h1 = cfg.rollout_horizon + 1
-        mask = windows.valid[None]  # [1, B, L]
-        z, mean, logvar = self.encode(tau[:, :, :h1], mask[:, :, :h1].expand(tau.shape[0], -1, -1))
-        if cfg.target_z == "next":
-            z_next, _, _ = self.encode(tau[:, :, 1:], mask[:, :, 1:].expand(tau.shape[0], -1, -1))
-            # A transition that ended its episode has no next window: keep its own z.
-            z_next = torch.where(windows.valid[:, 1][None, :, None], z_next, z).detach()
+        if cfg.encoder_input == "imagined":
+            n, b = tau.shape[0], tau.shape[1]
+            z_roll = tau.new_zeros(n, b, cfg.latent_dim)
+            tau_hat = self.imagine(batch.obs.transpose(0, 1), z_roll)  # [N, B, H+1, F]
+            z, mean, logvar = self.encode(tau_hat)
+            if cfg.target_z == "next":
+                z_next, _, _ = self.encode(self.imagine(batch.next_obs.transpose(0, 1), z_roll))
+                z_next = z_next.detach()
+            else:
+                z_next = z.detach()
         else:
-            z_next = z.detach()
+            mask = windows.valid[None]  # [1, B, L]
+            z, mean, logvar = self.encode(
+                tau[:, :, :h1], mask[:, :, :h1].expand(tau.shape[0], -1, -1)
+            )
+            if cfg.target_z == "next":
+                z_next, _, _ = self.encode(
+                    tau[:, :, 1:], mask[:, :, 1:].expand(tau.shape[0], -1, -1)
+                )
+                # A transition that ended its episode has no next window: keep its own z.
+                z_next = torch.where(windows.valid[:, 1][None, :, None], z_next, z).detach()
+            else:
+                z_next = z.detach()
         kl = (
             kl_to_standard_normal(mean, logvar).mean(-1).sum()
             if logvar is not None
