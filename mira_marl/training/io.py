@@ -165,7 +165,8 @@ class Progress:
         rate = (episodes - ep0) / (now - t0) if now > t0 else 0.0  # episodes per second
         eta = (self.total - episodes) / rate if rate > 0 else math.nan
         line = (
-            f"episodes {episodes}/{self.total} ({100 * frac:4.1f}%)  return {ret:8.2f}  "
+            f"episodes {episodes}/{self.total} ({100 * frac:4.1f}%)  return "
+            f"{'--' if math.isnan(ret) else f'{ret:.2f}':>8}  "
             f"{steps_per_s:8.0f} env-steps/s  elapsed {_hms(elapsed)}  eta {_hms(eta)}"
         )
         if self.mode == "bar":
