@@ -122,9 +122,11 @@ def main(argv: list[str] | None = None) -> dict:
             for job in jobs
         }
         runs = {job: f.result() for job, f in futures.items()}
+    label_of_runs = " ".join([args.algo, *args.extra])  # e.g. "mira --encoder-input imagined"
     table = {}
     lines = [
-        f"# {args.algo} learning check ({args.episodes} episodes, seeds {args.seeds})",
+        f"# {args.algo} learning check ({args.episodes} episodes, seeds {args.seeds})"
+        + (f", with `{' '.join(args.extra)}`" if args.extra else ""),
         "",
         "| scenario | CR mean +- std | CR per seed | CD per seed | final eval | wall s per run |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
         lines.append(table_line(env, sums))
         curves_figure(
             env,
-            {args.algo: [runs[(env, s)] for s in args.seeds]},
+            {label_of_runs: [runs[(env, s)] for s in args.seeds]},
             args.out / f"{env}.png",
             f"{args.algo} on {env}",
         )
@@ -149,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
             lines.append(table_line(f"{env} ({label})", other_sums))
             curves_figure(
                 env,
-                {args.algo: [runs[(env, s)] for s in args.seeds], label: other},
+                {label_of_runs: [runs[(env, s)] for s in args.seeds], label: other},
                 args.out / f"{env}_vs_{label}.png",
                 f"{args.algo} and {label} on {env}",
             )
