@@ -266,7 +266,9 @@ class _LSTMFinalState(torch.autograd.Function):
                 h, c = torch.where(m, h_new, h), torch.where(m, c_new, c)
             hs.append(h)
         ctx.steps = steps
-        ctx.save_for_backward(w_hh, mask, torch.stack(hs[1:steps], dim=1), *saved)
+        # h^1 .. h^{L-1}, the recurrent inputs of steps 1 .. L-1 (none for a single step).
+        h_prev = torch.stack(hs[1:steps], dim=1) if steps > 1 else h.new_zeros(g_, 0, b, hid)
+        ctx.save_for_backward(w_hh, mask, h_prev, *saved)
         return h
 
     @staticmethod

@@ -156,6 +156,15 @@ def test_hand_written_lstm_matches_autograd_and_finite_differences(masked: bool)
     mask[0, 2, :] = False
     mask[1, 3, 1] = False
     mask = mask if masked else None
+    # A single step has no recurrent matmul (h^0 = 0) and no dW_hh contribution.
+    mask1 = None if mask is None else mask[:, :, :1]
+    one = lstm_final_state(cell, x[:, :, :1], mask1)
+    torch.testing.assert_close(one, _lstm_by_steps(cell, x[:, :, :1], mask1))
+    if masked:
+        assert torch.all(one[0, 2] == 0)
+    one.sum().backward()
+    assert torch.all(cell.hh_weight.grad == 0)
+    cell.zero_grad()
     out = lstm_final_state(cell, x, mask)
     ref = _lstm_by_steps(cell, x, mask)
     torch.testing.assert_close(out, ref)
