@@ -323,30 +323,21 @@ class MIRA(MASAC):
         # after an episode end, or (encoder_input="imagined") rollouts from o^t as at act time.
         tau = self.trajectory_features(windows.obs, windows.action)  # [N, B, L, F]
         self.encoder.in_norm.update(tau[:, :, 0])
-        h1 = cfg.rollout_horizon + 1
+        z_next = None  # stays None for target_z="current": the transition's own z
         if cfg.encoder_input == "imagined":
-            n, b = tau.shape[0], tau.shape[1]
-            z_roll = tau.new_zeros(n, b, cfg.latent_dim)
-            tau_hat = self.imagine(batch.obs.transpose(0, 1), z_roll)  # [N, B, H+1, F]
-            z, mean, logvar = self.encode(tau_hat)
+            z_roll = tau.new_zeros(tau.shape[0], tau.shape[1], cfg.latent_dim)
+            z, mean, logvar = self.encode(self.imagine(batch.obs.transpose(0, 1), z_roll))
             if cfg.target_z == "next":
                 z_next, _, _ = self.encode(self.imagine(batch.next_obs.transpose(0, 1), z_roll))
-                z_next = z_next.detach()
-            else:
-                z_next = z.detach()
         else:
-            mask = windows.valid[None]  # [1, B, L]
-            z, mean, logvar = self.encode(
-                tau[:, :, :h1], mask[:, :, :h1].expand(tau.shape[0], -1, -1)
-            )
+            h1 = cfg.rollout_horizon + 1
+            mask = windows.valid[None].expand(tau.shape[0], -1, -1)  # [N, B, L]
+            z, mean, logvar = self.encode(tau[:, :, :h1], mask[:, :, :h1])
             if cfg.target_z == "next":
-                z_next, _, _ = self.encode(
-                    tau[:, :, 1:], mask[:, :, 1:].expand(tau.shape[0], -1, -1)
-                )
+                z_next, _, _ = self.encode(tau[:, :, 1:], mask[:, :, 1:])
                 # A transition that ended its episode has no next window: keep its own z.
-                z_next = torch.where(windows.valid[:, 1][None, :, None], z_next, z).detach()
-            else:
-                z_next = z.detach()
+                z_next = torch.where(windows.valid[:, 1][None, :, None], z_next, z)
+        z_next = (z if z_next is None else z_next).detach()
         kl = (
             kl_to_standard_normal(mean, logvar).mean(-1).sum()
             if logvar is not None
