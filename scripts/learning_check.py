@@ -12,6 +12,7 @@ finished runs are reused, so an interrupted check picks up where it stopped. Wri
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import subprocess
 import sys
@@ -56,12 +57,16 @@ def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: lis
     return run
 
 
+@functools.cache
+def episode_returns(run: Path) -> list[float]:
+    """A run's training-episode returns (read once, however many figures show it)."""
+    return [r["return"] for r in read_csv(run / "episodes.csv")]
+
+
 def curves_figure(env: str, groups: dict[str, list[Path]], path: Path, title: str) -> None:
     """Smoothed curves of each group of runs: mean over seeds, min-max band."""
     curves = {
-        f"{label}: mean of {len(runs)} seeds (band: min-max)": [
-            [r["return"] for r in read_csv(run / "episodes.csv")] for run in runs
-        ]
+        f"{label}: mean of {len(runs)} seeds (band: min-max)": [episode_returns(r) for r in runs]
         for label, runs in groups.items()
     }
     plot_curves(path, curves, paper_sigma(env), title)
@@ -72,13 +77,15 @@ def summary_row(sums: list[dict]) -> dict:
     return {"cr_mean": float(cr.mean()), "cr_std": float(cr.std()), "summaries": sums}
 
 
-def table_line(name: str, sums: list[dict]) -> str:
-    cr = np.array([x["convergence_reward"] for x in sums])
+def table_line(name: str, row: dict) -> str:
+    """One Markdown row from ``summary_row``'s result."""
+    sums = row["summaries"]
+    cr = [x["convergence_reward"] for x in sums]
     cds = ", ".join(str(x["convergence_duration"]) for x in sums)
     evals = ", ".join(f"{x['final_eval_return']:.1f}" for x in sums)
     walls = ", ".join(f"{x['wall_time_s']:.0f}" for x in sums)
     crs = ", ".join(f"{c:.1f}" for c in cr)
-    return f"| {name} | {cr.mean():.2f} +- {cr.std():.2f} | {crs} | {cds} | {evals} | {walls} |"
+    return f"| {name} | {row['cr_mean']:.2f} +- {row['cr_std']:.2f} | {crs} | {cds} | {evals} | {walls} |"
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -110,6 +117,16 @@ def main(argv: list[str] | None = None) -> dict:
         if not sep or not label or not Path(where).is_dir():
             p.error(f"--compare wants LABEL=RUNS_DIR with an existing directory, got {item!r}")
         compare[label] = Path(where)
+    # Compared runs must be finished before this check spends hours on its own runs.
+    for label, where in compare.items():
+        missing = [
+            str(where / f"{env}-s{s}")
+            for env in args.envs
+            for s in args.seeds
+            if not (where / f"{env}-s{s}" / "summary.json").exists()
+        ]
+        if missing:
+            p.error(f"--compare {label}: unfinished or missing runs: {missing}")
     args.out.mkdir(parents=True, exist_ok=True)
     runs_dir = args.runs_dir or args.out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -134,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
     for env in args.envs:
         sums = [json.loads((runs[(env, s)] / "summary.json").read_text()) for s in args.seeds]
         table[env] = summary_row(sums)
-        lines.append(table_line(env, sums))
+        lines.append(table_line(env, table[env]))
         curves_figure(
             env,
             {label_of_runs: [runs[(env, s)] for s in args.seeds]},
@@ -143,12 +160,9 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for label, where in compare.items():
             other = [where / f"{env}-s{s}" for s in args.seeds]
-            missing = [str(r) for r in other if not (r / "summary.json").exists()]
-            if missing:
-                raise SystemExit(f"--compare {label}: unfinished or missing runs: {missing}")
             other_sums = [json.loads((r / "summary.json").read_text()) for r in other]
             table[env][label] = summary_row(other_sums)
-            lines.append(table_line(f"{env} ({label})", other_sums))
+            lines.append(table_line(f"{env} ({label})", table[env][label]))
             curves_figure(
                 env,
                 {label_of_runs: [runs[(env, s)] for s in args.seeds], label: other},
