@@ -36,6 +36,11 @@ class Batch:
             *(None if (v := getattr(self, f.name)) is None else v.to(device) for f in fields(self))
         )
 
+    def chunks(self, k: int) -> list[Batch]:
+        """Split the leading ``[k * B]`` dim into ``k`` batches of ``[B]``."""
+        parts = [None if (v := getattr(self, f.name)) is None else v.chunk(k) for f in fields(self)]
+        return [Batch(*(None if p is None else p[i] for p in parts)) for i in range(k)]
+
     def first(self) -> Batch:
         """The first step of every window, as a ``[B]`` batch."""
         return Batch(*(getattr(self, f.name)[:, 0] for f in fields(self) if f.name != "valid"))
@@ -137,15 +142,14 @@ class ReplayBuffer:
             truncated=step.truncated.float(),
         )
 
-    def ordered(self) -> Batch:
-        """Everything stored, oldest step first, as ``[T, E, ...]`` (on-policy rollouts)."""
-        oldest = self.ptr if self.filled == self.steps else 0
-        t = (oldest + torch.arange(self.filled, device=self.device)) % self.steps
+    def latest(self, steps: int) -> Batch:
+        """The last ``steps`` vector steps stored, oldest first, as ``[T, E, ...]``."""
+        if not 0 < steps <= self.filled:
+            raise ValueError(
+                f"buffer holds {self.filled} steps per env, asked for the last {steps}"
+            )
+        t = (self.ptr - steps + torch.arange(steps, device=self.device)) % self.steps
         return Batch(**{name: buf[t] for name, buf in self.data.items()})
-
-    def clear(self) -> None:
-        """Forget everything stored (the storage is reused)."""
-        self.ptr = self.filled = 0
 
     def _gather(self, t: torch.Tensor, e: torch.Tensor) -> Batch:
         return Batch(**{name: buf[t, e] for name, buf in self.data.items()})

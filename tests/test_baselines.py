@@ -231,8 +231,52 @@ def test_lambda_returns_by_hand() -> None:
     torch.testing.assert_close(out2[0], 1 + g * ((1 - lam) * 10 + lam * out2[1]))
 
 
-def test_coma_trains_on_policy_end_to_end(tmp_path) -> None:
+def test_coma_expected_sarsa_target_by_hand() -> None:
+    from mira_marl.algos.coma import expected_sarsa_target
+
+    # Two agents, one transition, 3 actions; team reward 2, gamma 0.9.
+    pi = torch.tensor([[[0.5, 0.25, 0.25]], [[0.0, 1.0, 0.0]]])  # [N=2, B=1, A=3]
+    q = torch.tensor([[[4.0, 8.0, -4.0]], [[1.0, 3.0, 5.0]]])
+    y = expected_sarsa_target(torch.tensor([2.0]), torch.tensor([0.0]), pi, q, 0.9)
+    torch.testing.assert_close(y, torch.tensor([[2 + 0.9 * 3.0], [2 + 0.9 * 3.0]]))
+    # After a terminal state there is nothing to bootstrap.
+    y_end = expected_sarsa_target(torch.tensor([2.0]), torch.tensor([1.0]), pi, q, 0.9)
+    torch.testing.assert_close(y_end, torch.tensor([[2.0], [2.0]]))
+
+
+def test_coma_replay_critic_step_regresses_taken_action_on_expected_sarsa() -> None:
+    from mira_marl.algos.coma import COMA, COMAConfig
+
+    torch.manual_seed(0)
+    env = make_vec_env("predator_prey", 4, seed=0, continuous_actions=False)
+    buf = ReplayBuffer.for_env(env, 4 * 30)
+    fill_random(env, buf, 30)
+    algo = COMA(EnvSpec.from_env(env), COMAConfig(hidden=(16,)))
+    b = buf.sample(32)
+    n, a = 3, 5
+    # By hand, with the same draw of the others' next actions.
+    torch.manual_seed(5)
+    with torch.no_grad():
+        pi2 = algo.policy(b.next_obs, algo.epsilon())
+        a2 = torch.distributions.Categorical(probs=pi2).sample().T
+        q2 = algo.critic_target(algo.critic_input(b.next_state, a2)).view(n, 32, a)
+        y = b.reward.sum(-1) + 0.95 * (1 - b.terminated) * (pi2 * q2).sum(-1)
+        q = algo.critic(algo.critic_input(b.state, b.action)).view(n, 32, a)
+        taken = torch.stack([q[i, torch.arange(32), b.action[:, i]] for i in range(n)])
+        want = ((taken - y) ** 2).mean(1).sum()
+    torch.manual_seed(5)
+    loss = algo.replay_critic_step(b)
+    torch.testing.assert_close(loss, want)
+    # The replay critic refuses to run without its minibatches.
+    with pytest.raises(ValueError, match="critic_data='replay' needs replay minibatches"):
+        algo.update(buf.latest(2))
+
+
+@pytest.mark.parametrize("critic_data", ["replay", "rollout"])
+def test_coma_trains_on_policy_end_to_end(tmp_path, critic_data: str) -> None:
     from mira_marl.algos.coma import COMAConfig
+
+    rollout = 2 if critic_data == "replay" else 5
 
     def cfg(run: Path) -> TrainConfig:
         return TrainConfig(
@@ -243,19 +287,35 @@ def test_coma_trains_on_policy_end_to_end(tmp_path) -> None:
             logging=LoggingConfig(
                 log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
             ),
-            coma=COMAConfig(hidden=(16,)),
+            coma=COMAConfig(
+                hidden=(16,), critic_data=critic_data, rollout_steps=rollout, batch_size=32
+            ),
         )
 
     runner = Runner(cfg(tmp_path / "a"))
-    assert runner.buffer.capacity == 8 * 5  # one rollout
+    if critic_data == "replay":  # the whole run fits: 56 episodes' room, 8 envs x 25 steps each
+        assert runner.replay_batches == 4 and runner.buffer.capacity == 56 * 25
+    else:
+        assert runner.replay_batches == 0 and runner.buffer.capacity == 8 * 5  # one rollout
+    seen: list[tuple[int, int]] = []
+    update = runner.algo.update
+
+    def spy(batch, windows=None, replay=None):
+        seen.append((batch.obs.shape[0], len(replay or [])))
+        return update(batch, windows, replay) if replay else update(batch)
+
+    runner.algo.update = spy
     a = runner.run()
-    assert a["updates"] == 48 * 25 // (8 * 5)  # every rollout once, no warm-up
+    # Every rollout once, from the first step (no warm-up), with the replay when asked for.
+    assert a["updates"] == 48 * 25 // (8 * rollout) == len(seen)
+    assert set(seen) == {(rollout, 4 if critic_data == "replay" else 0)}
     b = Runner(cfg(tmp_path / "b")).run()
     assert a["convergence_reward"] == b["convergence_reward"]
     rows = io.read_csv(tmp_path / "a" / "metrics.csv")
     assert np.isfinite(rows[-1]["losses/critic"]) and "charts/advantage_std" in rows[-1]
     again = Runner(cfg(tmp_path / "a"), resume=True)
     assert again.episodes == 48 and int(again.algo.explore_steps) == 48 * 25
+    assert again.buffer.filled == runner.buffer.filled
 
 
 # ---------------------------------------------------------------------------------- MAAC

@@ -98,6 +98,21 @@ def test_buffer_sample_shapes_and_wraparound() -> None:
     assert b.obs.min() >= 15 and b.obs.max() <= 24
 
 
+def test_buffer_latest_steps_in_time_order_across_wraparound_and_chunks() -> None:
+    buf = ReplayBuffer(40, 4, 2, 3, 4, 5, seed=0)
+    _fill(buf, 3, 5)
+    assert buf.latest(3).obs[:, 0, 0, 0].tolist() == [0.0, 1.0, 2.0]
+    _fill(buf, 22, 5)  # steps 0..21 again, 25 written into 10 slots: ptr wrapped
+    last = buf.latest(4)
+    assert last.obs.shape == (4, 4, 2, 3) and last.obs[:, 0, 0, 0].tolist() == [18, 19, 20, 21]
+    # Env e's row of every step is env e's (the state carries e * 1000).
+    assert last.state[:, 2, 0].tolist() == [2018, 2019, 2020, 2021]
+    with pytest.raises(ValueError, match="holds 10 steps per env, asked for the last 11"):
+        buf.latest(11)
+    parts = buf.sample(12).chunks(3)
+    assert len(parts) == 3 and all(p.obs.shape == (4, 2, 3) and p.valid is None for p in parts)
+
+
 def test_windows_stay_inside_episodes_and_in_time_order() -> None:
     buf = ReplayBuffer(4 * 30, 4, 2, 3, 4, 5, seed=1)
     _fill(buf, 47, 5)  # wrapped; episodes are steps [5k, 5k+4]

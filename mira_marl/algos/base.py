@@ -96,6 +96,13 @@ class Algorithm(nn.Module, ABC):
         return 0
 
     @property
+    def replay_batches(self) -> int:
+        """On-policy algorithms that also learn from the replay of every transition so far
+        (COMA's critic): minibatches of ``batch_size`` the runner draws for each update and
+        hands over as ``update(..., replay=[Batch, ...])``. 0: the rollout only."""
+        return 0
+
+    @property
     def window_length(self) -> int:
         """Steps per replay window the update needs (0: plain transitions only)."""
         return self.capabilities.window_length
@@ -116,7 +123,9 @@ class Algorithm(nn.Module, ABC):
 
         Off-policy: ``batch`` holds ``[B]`` sampled transitions (and ``windows`` ``[B, H]``
         replay windows when ``window_length > 0``). On-policy: ``batch`` is the whole last
-        rollout, ``[T, E]`` in time order, collected with the current policy.
+        rollout, ``[T, E]`` in time order, collected with the current policy, and an
+        algorithm whose ``replay_batches > 0`` takes a third argument, ``replay``, that many
+        ``[batch_size]`` batches sampled uniformly from everything stored.
         """
 
     def check_spec(self, spec: EnvSpec) -> None:

@@ -5,16 +5,18 @@ the original used GRUs) and a centralised critic per agent, Q_i(s, a_-i, .), tha
 outputs a value for every action of agent i given the state and the others' actions.
 The actor's advantage is the counterfactual one,
 A_i(s, a) = Q_i(s, (a_-i, a_i)) - sum_a' pi_i(a' | o_i) Q_i(s, (a_-i, a')),
-and the critic regresses on TD(lambda) returns of the team reward computed with a
-target critic. Discrete actions; every rollout of ``rollout_steps`` vector steps is
-used once.
+computed on every new rollout of ``rollout_steps`` vector steps, which the actors then
+use once. The critic evaluates Q^pi of the current policies in one of two ways
+(``critic_data``): from minibatches of the run's replay buffer with one-step
+expected-SARSA targets (the default), or, as in the original, by TD(lambda) regression
+on each rollout alone. Discrete actions.
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
@@ -23,6 +25,7 @@ from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedu
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
+    check_choice,
     check_interval,
     check_ints,
     check_nonnegative,
@@ -41,20 +44,38 @@ class COMAConfig:
     """Critic learning rate."""
     gamma: float = 0.95
     """Discount factor."""
-    td_lambda: float = 0.8
-    """lambda of the critic's TD(lambda) targets (the original's 0.8)."""
     tau: float = 0.01
-    """Target-critic Polyak rate."""
+    """Target-critic Polyak rate, applied after every critic step (``replay``) or after each
+    rollout's passes (``rollout``)."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layer widths of actors and critics."""
-    rollout_steps: int = 5
-    """Vector steps per on-policy rollout. Short rollouts (5) mean more updates: at the
-    5,000-episode budget, one episode per rollout (25) left COMA below the random policy."""
+    rollout_steps: int = 2
+    """Vector steps per on-policy rollout, i.e. per actor update. Short rollouts mean more
+    actor updates from the same data: with the replay critic (entropy 0.01, seed 0), 2 reached
+    CR 83 on predator_prey where 5 reached 41 and 1 reached 22."""
+    critic_data: Literal["replay", "rollout"] = "replay"
+    """What the critic learns from. ``replay``: ``critic_batches`` minibatches of
+    ``batch_size`` transitions from the run's replay buffer (``--buffer-size``) per rollout,
+    against one-step expected-SARSA targets ``r + gamma sum_a' pi(a'|o') Q'(s', a'_-i, a')``
+    under the current policies, so the critic still evaluates Q^pi of the policy being
+    improved. ``rollout``: the original's TD(``td_lambda``) regression on each rollout alone,
+    ``critic_epochs`` passes. On predator_prey the rollout critic never resolved the effect of
+    an agent's own action (docs/baselines.md), so COMA stayed at the random policy."""
+    batch_size: int = 128
+    """Critic minibatch size with ``critic_data=replay`` (Table 1's b)."""
+    critic_batches: int = 4
+    """Critic gradient steps per rollout with ``critic_data=replay`` (4 minibatches of 128
+    per 16 new transitions: each transition is replayed about 32 times over a run)."""
+    td_lambda: float = 0.8
+    """lambda of the TD(lambda) targets with ``critic_data=rollout`` (the original's 0.8)."""
     critic_epochs: int = 10
-    """Critic passes over each rollout before the actor update (10: the critic must keep up
-    with the policy it evaluates; 1 reached CR -96 on navigation at 1,500 episodes, 10 -72)."""
-    entropy_coef: float = 0.01
-    """Weight of the policy-entropy bonus."""
+    """Critic passes over each rollout with ``critic_data=rollout`` (the original setting
+    that worked best at this budget was ``--coma.rollout-steps 5 --coma.critic-epochs 10``)."""
+    entropy_coef: float = 0.05
+    """Weight of the policy-entropy bonus. 0.05 keeps the policies exploring until the
+    critic can tell actions apart. At 0.01 they turned near-deterministic within ~800
+    episodes on predator_prey and some seeds took off late (CR at 0.01 / 0.05: seed 0
+    83 / 79, seed 1 30 / 116)."""
     epsilon_start: float = 0.5
     """Exploration floor: the policy mixes in this much uniform probability at first ..."""
     epsilon_end: float = 0.02
@@ -69,7 +90,18 @@ class COMAConfig:
         check_interval(self, where, ["gamma", "td_lambda"], 0, 1)
         check_interval(self, where, ["tau"], 0, 1, low_open=True)
         check_widths(self, where)
-        check_ints(self, where, {"rollout_steps": 1, "critic_epochs": 1, "epsilon_steps": 1})
+        check_ints(
+            self,
+            where,
+            {
+                "rollout_steps": 1,
+                "critic_epochs": 1,
+                "critic_batches": 1,
+                "batch_size": 1,
+                "epsilon_steps": 1,
+            },
+        )
+        check_choice(self, where, "critic_data", ("replay", "rollout"))
         check_interval(self, where, ["epsilon_start", "epsilon_end"], 0, 1)
         check_nonnegative(self, where, "entropy_coef", "max_grad_norm")
 
@@ -111,6 +143,23 @@ def lambda_returns(
     return out
 
 
+def expected_sarsa_target(
+    team_reward: torch.Tensor,
+    terminated: torch.Tensor,
+    pi_next: torch.Tensor,
+    q_next: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """One-step target of Q^pi for each agent: ``r + gamma sum_a' pi_i(a'|o'_i) Q'_i(s', a'_-i, a')``.
+
+    ``team_reward, terminated [B]``; ``pi_next, q_next [N, B, A]`` (the others' next actions
+    inside ``q_next`` drawn from their current policies). Expected over the agent's own next
+    action, so transitions from older policies still evaluate the current one. ``[N, B]``.
+    """
+    v_next = (pi_next * q_next).sum(-1)
+    return team_reward + gamma * (1.0 - terminated) * v_next
+
+
 class COMA(Algorithm):
     name: ClassVar[str] = "coma"
     capabilities: ClassVar[Capabilities] = Capabilities(
@@ -127,7 +176,6 @@ class COMA(Algorithm):
         compile: bool = False,
     ) -> None:
         super().__init__(spec, cfg)
-        self.batch_size = cfg.rollout_steps  # informational: rollouts are used whole
         n, a = spec.num_agents, spec.action_dim
         self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)
         # Critic i: state and the other agents' one-hot actions -> a value per own action.
@@ -147,6 +195,10 @@ class COMA(Algorithm):
     @property
     def rollout_length(self) -> int:
         return self.cfg.rollout_steps
+
+    @property
+    def replay_batches(self) -> int:
+        return self.cfg.critic_batches if self.cfg.critic_data == "replay" else 0
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt}
@@ -182,21 +234,82 @@ class COMA(Algorithm):
         self.explore_steps += obs.shape[0]
         return torch.distributions.Categorical(probs=pi).sample().transpose(0, 1)
 
-    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+    def update(
+        self, batch: Batch, windows: Batch | None = None, replay: list[Batch] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Critic steps, then one actor step on ``batch``, the rollout ``[T, E]``.
+
+        ``replay``: with ``critic_data=replay`` the runner's ``replay_batches`` minibatches
+        of ``[B]`` transitions drawn uniformly from the whole replay buffer.
+        """
         cfg = self.cfg
+        t_len, e = batch.action.shape[:2]
+        n, a = self.spec.num_agents, self.spec.action_dim
+        action_n = batch.action.movedim(-1, 0)  # [N, T, E]
+        x = self.critic_input(batch.state, batch.action)
+        if cfg.critic_data == "replay":
+            if not replay:
+                raise ValueError("coma.critic_data='replay' needs replay minibatches; got none")
+            for minibatch in replay:
+                critic_loss = self.replay_critic_step(minibatch)
+        else:
+            critic_loss = self.rollout_critic_passes(batch, x)
+
+        # Actors: counterfactual advantage from the updated critic.
+        with torch.no_grad():
+            q_all = self.critic(x).view(n, t_len, e, a)
+        pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
+        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
+        log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
+        entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
+        actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self._clip(self.actor.parameters())
+        self.actor_opt.step()
+        return {
+            "losses/critic": critic_loss.detach() / n,
+            "losses/actor": actor_loss.detach() / n,
+            "charts/advantage_std": adv.std(),
+            "charts/entropy": entropy.detach().mean(),
+            "charts/epsilon": torch.tensor(self.epsilon()),
+        }
+
+    def replay_critic_step(self, b: Batch) -> torch.Tensor:
+        """One gradient step of every critic on ``[B]`` replayed transitions."""
+        n, a, size = self.spec.num_agents, self.spec.action_dim, b.reward.shape[0]
+        with torch.no_grad():
+            pi_next = self.policy(b.next_obs, self.epsilon())  # [N, B, A]
+            a_next = torch.distributions.Categorical(probs=pi_next).sample().T  # [B, N]
+            q_next = self.critic_target(self.critic_input(b.next_state, a_next)).view(n, size, a)
+            y = expected_sarsa_target(
+                b.reward.sum(-1), b.terminated, pi_next, q_next, self.cfg.gamma
+            )  # [N, B]
+        q = self.critic(self.critic_input(b.state, b.action)).view(n, size, a)
+        q_taken = q.gather(-1, b.action.T[..., None]).squeeze(-1)  # [N, B]
+        loss = ((q_taken - y) ** 2).mean(1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._clip(self.critic.parameters())
+        self.critic_opt.step()
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        return loss.detach()
+
+    def rollout_critic_passes(self, batch: Batch, x: torch.Tensor | None = None) -> torch.Tensor:
+        """The original's critic: ``critic_epochs`` passes of TD(lambda) regression on the
+        rollout ``[T, E]`` (``x``: its critic inputs, when already built)."""
+        cfg = self.cfg
+        if x is None:
+            x = self.critic_input(batch.state, batch.action)
         t_len, e = batch.action.shape[:2]
         n, a = self.spec.num_agents, self.spec.action_dim
         team_r = batch.reward.sum(-1)  # [T, E]
         action_n = batch.action.movedim(-1, 0)  # [N, T, E]
-
-        # TD(lambda) targets from the target critic. Inside the rollout, the value of the next
-        # step is Q'(s_{t+1}, a_{t+1}); where the episode or the rollout stops it is the policy's
-        # expectation at the reached state, with the others' next actions sampled from their
-        # policies (0 after a terminal state).
+        # Inside the rollout, the value of the next step is Q'(s_{t+1}, a_{t+1}); where the
+        # episode or the rollout stops it is the policy's expectation at the reached state,
+        # with the others' next actions sampled from their policies (0 after a terminal state).
         with torch.no_grad():
-            q_t_all = self.critic_target(self.critic_input(batch.state, batch.action)).view(
-                n, t_len, e, a
-            )
+            q_t_all = self.critic_target(x).view(n, t_len, e, a)
             q_t_taken = q_t_all.gather(-1, action_n[..., None]).squeeze(-1)  # [N, T, E]
             next_value = torch.cat((q_t_taken[:, 1:], torch.zeros_like(q_t_taken[:, :1])), dim=1)
             pi_next = self.policy(batch.next_obs, self.epsilon())  # [N, T, E, A]
@@ -219,34 +332,13 @@ class COMA(Algorithm):
                 cfg.gamma,
                 cfg.td_lambda,
             ).movedim(0, 1)  # [N, T, E]
-
-        x = self.critic_input(batch.state, batch.action)
         for _ in range(cfg.critic_epochs):
             q_all = self.critic(x).view(n, t_len, e, a)
             q_taken = q_all.gather(-1, action_n[..., None]).squeeze(-1)
-            critic_loss = ((q_taken - targets) ** 2).mean((1, 2)).sum()
+            loss = ((q_taken - targets) ** 2).mean((1, 2)).sum()
             self.critic_opt.zero_grad(set_to_none=True)
-            critic_loss.backward()
+            loss.backward()
             self._clip(self.critic.parameters())
             self.critic_opt.step()
         polyak_update(self.critic_target, self.critic, cfg.tau)
-
-        # Actors: counterfactual advantage from the updated critic.
-        with torch.no_grad():
-            q_all = self.critic(x).view(n, t_len, e, a)
-        pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
-        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
-        log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
-        entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
-        actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self._clip(self.actor.parameters())
-        self.actor_opt.step()
-        return {
-            "losses/critic": critic_loss.detach() / n,
-            "losses/actor": actor_loss.detach() / n,
-            "charts/advantage_std": adv.std(),
-            "charts/entropy": entropy.detach().mean(),
-            "charts/epsilon": torch.tensor(self.epsilon()),
-        }
+        return loss.detach()

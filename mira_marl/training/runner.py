@@ -179,8 +179,11 @@ class Runner:
         run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
         capacity = max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs)
         self.on_policy = not self.algo.capabilities.off_policy
-        if self.on_policy:  # the buffer holds exactly one rollout
-            capacity = cfg.schedule.num_envs * self.algo.rollout_length
+        self.replay_batches = self.algo.replay_batches if self.on_policy else 0
+        if self.on_policy:
+            rollout = cfg.schedule.num_envs * self.algo.rollout_length
+            # Only the latest rollout, unless the algorithm also learns from a replay.
+            capacity = max(capacity, rollout) if self.replay_batches else rollout
         self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed)
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
 
@@ -299,9 +302,16 @@ class Runner:
     def _learn(self) -> None:
         cfg = self.cfg
         if self.on_policy:
-            if self.buffer.filled == self.buffer.steps:
-                self._record(self.algo.update(self.buffer.ordered()))
-                self.buffer.clear()
+            # On-policy runs have no warm-up, so vector steps so far = env_steps / num_envs.
+            t = self.algo.rollout_length
+            if (self.env_steps // self.env.num_envs) % t == 0:
+                rollout = self.buffer.latest(t)
+                if self.replay_batches:
+                    k = self.replay_batches
+                    replay = self.buffer.sample(k * self.algo.batch_size).chunks(k)
+                    self._record(self.algo.update(rollout, replay=replay))
+                else:
+                    self._record(self.algo.update(rollout))
             return
         if self.env_steps < cfg.schedule.warmup_steps or len(self.buffer) < self.algo.batch_size:
             return
