@@ -8,7 +8,7 @@ Each profile returns sweep groups (``mira_marl.sweep.SweepGroup``):
   comparison's mira run, and mira-w the baseline), the report groups mira runs by H.
 
 ``quick`` is a reduced budget for a 2-core machine (about an hour): 1,000 episodes, 2
-seeds, 2,000 warm-up steps, one update per vector step. ``paper`` is the paper's: 5
+seeds, 2,000 warm-up steps (COMA's actors too), one update per vector step. ``paper`` is the paper's: 5
 seeds, 5x10^4 predator-prey and 4x10^4 navigation episodes, the default schedule.
 """
 
@@ -23,11 +23,22 @@ ABLATIONS = ["mira-w", "mira-q", "mira-i"]
 SCENARIOS = ["predator_prey", "cooperative_navigation"]
 
 
-def _groups(seeds: list[int], episodes: dict[str, int], extra: dict) -> list[SweepGroup]:
+def _groups(
+    seeds: list[int],
+    episodes: dict[str, int],
+    extra: dict,
+    per_algo: dict[str, dict] | None = None,
+) -> list[SweepGroup]:
+    """``extra``: flags for every trial; ``per_algo``: more flags for one algorithm's trials
+    (a group of its own, so the others' command lines stay free of them)."""
+    per_algo = per_algo or {}
     groups = []
     for env in SCENARIOS:
         fixed = {"episodes": episodes[env], **extra}
-        groups.append(SweepGroup(COMPARISON + ABLATIONS, [env], seeds, set=dict(fixed)))
+        shared = [a for a in COMPARISON + ABLATIONS if a not in per_algo]
+        groups.append(SweepGroup(shared, [env], seeds, set=dict(fixed)))
+        for algo, flags in per_algo.items():
+            groups.append(SweepGroup([algo], [env], seeds, set={**fixed, **flags}))
     groups.append(
         SweepGroup(
             ["mira"],
@@ -50,7 +61,11 @@ def quick() -> list[SweepGroup]:
         "checkpoint-every": 250,
         "log-every": 25,
     }
-    return _groups([0, 1], {"predator_prey": 1000, "cooperative_navigation": 1000}, extra)
+    # COMA's default actor warm-up (1,000 episodes) would be the whole quick budget.
+    coma = {"coma.actor-warmup-steps": 2000}
+    return _groups(
+        [0, 1], {"predator_prey": 1000, "cooperative_navigation": 1000}, extra, {"coma": coma}
+    )
 
 
 def paper() -> list[SweepGroup]:

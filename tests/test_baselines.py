@@ -272,6 +272,34 @@ def test_coma_replay_critic_step_regresses_taken_action_on_expected_sarsa() -> N
         algo.update(buf.latest(2))
 
 
+def test_coma_actors_wait_for_the_warmup_while_the_critic_learns() -> None:
+    from mira_marl.algos.coma import COMA, COMAConfig
+
+    torch.manual_seed(0)
+    env = make_vec_env("predator_prey", 8, seed=0, continuous_actions=False)
+    buf = ReplayBuffer.for_env(env, 8 * 30)
+    fill_random(env, buf, 30)
+    algo = COMA(EnvSpec.from_env(env), COMAConfig(hidden=(16,), actor_warmup_steps=16))
+
+    def params(m: torch.nn.Module) -> list[torch.Tensor]:
+        return [p.detach().clone() for p in m.parameters()]
+
+    def step() -> tuple[bool, bool]:
+        actor, critic = params(algo.actor), params(algo.critic)
+        algo.update(buf.latest(2), replay=buf.sample(64).chunks(2))
+        changed = [
+            any(not torch.equal(a, b) for a, b in zip(old, m.parameters(), strict=True))
+            for old, m in ((actor, algo.actor), (critic, algo.critic))
+        ]
+        return changed[0], changed[1]
+
+    obs = buf.latest(1).obs[0]
+    algo.act(obs, buf.latest(1).state[0])  # 8 env steps acted
+    assert step() == (False, True)
+    algo.act(obs, buf.latest(1).state[0])  # 16: the warm-up is over
+    assert step() == (True, True)
+
+
 @pytest.mark.parametrize("critic_data", ["replay", "rollout"])
 def test_coma_trains_on_policy_end_to_end(tmp_path, critic_data: str) -> None:
     from mira_marl.algos.coma import COMAConfig
@@ -288,7 +316,11 @@ def test_coma_trains_on_policy_end_to_end(tmp_path, critic_data: str) -> None:
                 log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
             ),
             coma=COMAConfig(
-                hidden=(16,), critic_data=critic_data, rollout_steps=rollout, batch_size=32
+                hidden=(16,),
+                critic_data=critic_data,
+                rollout_steps=rollout,
+                batch_size=32,
+                actor_warmup_steps=400,
             ),
         )
 

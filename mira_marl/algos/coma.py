@@ -72,10 +72,8 @@ class COMAConfig:
     """Critic passes over each rollout with ``critic_data=rollout`` (the original setting
     that worked best at this budget was ``--coma.rollout-steps 5 --coma.critic-epochs 10``)."""
     entropy_coef: float = 0.05
-    """Weight of the policy-entropy bonus. 0.05 keeps the policies exploring until the
-    critic can tell actions apart. At 0.01 they turned near-deterministic within ~800
-    episodes on predator_prey and some seeds took off late (CR at 0.01 / 0.05: seed 0
-    83 / 79, seed 1 30 / 116)."""
+    """Weight of the policy-entropy bonus (predator_prey, with the actor warm-up, CR at
+    0.01 / 0.05 / 0.1: seed 1 77 / 138 / 119, seed 3 62 / 112 / 141)."""
     epsilon_start: float = 0.5
     """Exploration floor: the policy mixes in this much uniform probability at first ..."""
     epsilon_end: float = 0.02
@@ -84,6 +82,13 @@ class COMAConfig:
     """... over this many env steps (750 episodes of 25 steps, as in the original)."""
     max_grad_norm: float = 10.0
     """Gradient-norm clip (0 disables)."""
+    actor_warmup_steps: int = 25_000
+    """Env steps (summed over envs) before the first actor update. Until then only the critic
+    learns, from the replay, and the actors keep their initial near-uniform policies, so the
+    first policy-gradient steps follow a critic that already tells actions apart. Without
+    it the policies turned near-deterministic within ~800 episodes on predator_prey, before
+    the critic knew anything (CR without / with 25,000: seed 1 39 / 138; 12,500 and 50,000
+    did about as well as 25,000)."""
 
     def validate(self, where: str = "coma.") -> None:
         check_positive(self, where, "lr_actor", "lr_critic")
@@ -97,6 +102,7 @@ class COMAConfig:
                 "rollout_steps": 1,
                 "critic_epochs": 1,
                 "critic_batches": 1,
+                "actor_warmup_steps": 0,
                 "batch_size": 1,
                 "epsilon_steps": 1,
             },
@@ -263,10 +269,12 @@ class COMA(Algorithm):
         log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
         entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
         actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self._clip(self.actor.parameters())
-        self.actor_opt.step()
+        # Before actor_warmup_steps only the critic learns (the loss is still logged).
+        if int(self.explore_steps) >= cfg.actor_warmup_steps:
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self._clip(self.actor.parameters())
+            self.actor_opt.step()
         return {
             "losses/critic": critic_loss.detach() / n,
             "losses/actor": actor_loss.detach() / n,
