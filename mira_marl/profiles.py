@@ -8,8 +8,9 @@ Each profile returns sweep groups (``mira_marl.sweep.SweepGroup``):
   comparison's mira run, and mira-w the baseline), the report groups mira runs by H.
 
 ``quick`` is a reduced budget for a 2-core machine (about an hour): 1,000 episodes, 2
-seeds, 2,000 warm-up steps (COMA's actors too), one update per vector step. ``paper`` is the paper's: 5
-seeds, 5x10^4 predator-prey and 4x10^4 navigation episodes, the default schedule.
+seeds, 2,000 warm-up steps (COMA's actor warm-up too), one update per vector step.
+``paper`` is the paper's: 5 seeds, 5x10^4 predator-prey and 4x10^4 navigation episodes,
+the default schedule.
 """
 
 from __future__ import annotations

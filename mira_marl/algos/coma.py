@@ -156,7 +156,7 @@ def expected_sarsa_target(
     q_next: torch.Tensor,
     gamma: float,
 ) -> torch.Tensor:
-    """One-step target of Q^pi for each agent: ``r + gamma sum_a' pi_i(a'|o'_i) Q'_i(s', a'_-i, a')``.
+    """One-step target of Q^pi per agent, ``r + gamma sum_a' pi_i(a'|o'_i) Q'_i(s', a'_-i, a')``.
 
     ``team_reward, terminated [B]``; ``pi_next, q_next [N, B, A]`` (the others' next actions
     inside ``q_next`` drawn from their current policies). Expected over the agent's own next
