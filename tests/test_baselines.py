@@ -407,3 +407,38 @@ def test_maac_trains_end_to_end(tmp_path) -> None:
     rows = io.read_csv(tmp_path / "a" / "metrics.csv")
     assert np.isfinite(rows[-1]["losses/critic"])
     assert Runner(cfg(tmp_path / "a"), resume=True).episodes == 32
+
+
+def test_coma_critic_probe_scores_and_runs(capsys) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import coma_critic_probe as probe
+
+    q = torch.tensor([[1.0, 3.0, 2.0, 0.0, 0.0], [0.0, 0.0, 5.0, 1.0, 0.0]] * 4)
+    perfect = probe.compare(q, q)
+    assert perfect["corr"] == pytest.approx(1.0) and perfect["best_top"] == 1.0
+    # A critic with the own-action effect reversed is anti-correlated and never picks the best.
+    flipped = probe.compare(-q, q)
+    assert flipped["corr"] == pytest.approx(-1.0) and flipped["best_top"] == 0.0
+    out = probe.main(
+        [
+            "--episodes",
+            "16",
+            "--states",
+            "8",
+            "--rollouts",
+            "2",
+            "--horizon",
+            "5",
+            "--report-every",
+            "8",
+            "--num-envs",
+            "4",
+        ]
+    )
+    assert (
+        [r["episodes"] for r in out["rollout"]] == [8, 16] == [r["episodes"] for r in out["replay"]]
+    )
+    assert all(math.isfinite(r["adv_std"]) for rows in out.values() for r in rows)
+    assert "ground truth: 8 states x 5 actions x 2 rollouts" in capsys.readouterr().out
