@@ -442,3 +442,30 @@ def test_coma_critic_probe_scores_and_runs(capsys) -> None:
     )
     assert all(math.isfinite(r["adv_std"]) for rows in out.values() for r in rows)
     assert "ground truth: 8 states x 5 actions x 2 rollouts" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_coma_compiled_update_matches_eager() -> None:
+    """``compile=True`` (torch.compile fullgraph of both losses; about 20 s to compile)."""
+    from mira_marl.algos.coma import COMA, COMAConfig
+
+    env = make_vec_env("predator_prey", 8, seed=0, continuous_actions=False)
+    buf = ReplayBuffer.for_env(env, 8 * 40)
+    fill_random(env, buf, 40)
+    cfg = COMAConfig(hidden=(32, 32), actor_warmup_steps=0)
+    torch.manual_seed(0)
+    eager = COMA(EnvSpec.from_env(env), cfg)
+    torch.manual_seed(0)
+    compiled = COMA(EnvSpec.from_env(env), cfg, compile=True)
+    for step in range(3):
+        rollout, replay = buf.latest(2), buf.sample(4 * 128).chunks(4)
+        torch.manual_seed(step)
+        want = eager.update(rollout, replay=replay)
+        torch.manual_seed(step)
+        got = compiled.update(rollout, replay=replay)
+        for key in ("losses/critic", "losses/actor", "charts/advantage_std"):
+            torch.testing.assert_close(got[key], want[key], rtol=1e-5, atol=1e-6)
+        for m in (eager, compiled):
+            m.explore_steps += 8  # a new epsilon each step must not need a new graph
+    for p, q in zip(eager.parameters(), compiled.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)

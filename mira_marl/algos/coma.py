@@ -197,6 +197,13 @@ class COMA(Algorithm):
         self.to(device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        # The losses are pure tensor code (sampling and epsilon stay outside, epsilon as a
+        # tensor so its schedule does not recompile), so compile=True hands them to
+        # torch.compile(fullgraph=True); the rollout critic's TD(lambda) stays eager.
+        self._replay_loss_fn, self._actor_loss_fn = self._replay_critic_loss, self._actor_loss
+        if compile:
+            self._replay_loss_fn = torch.compile(self._replay_critic_loss, fullgraph=True)
+            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
 
     @property
     def rollout_length(self) -> int:
@@ -215,7 +222,7 @@ class COMA(Algorithm):
             float(self.explore_steps), c.epsilon_start, c.epsilon_end, c.epsilon_steps
         )
 
-    def policy(self, obs: torch.Tensor, epsilon: float) -> torch.Tensor:
+    def policy(self, obs: torch.Tensor, epsilon: float | torch.Tensor) -> torch.Tensor:
         """``obs [..., N, D]`` -> action probabilities ``[N, ..., A]`` with the epsilon floor."""
         o = obs.movedim(-2, 0)
         n = o.shape[0]
@@ -249,8 +256,7 @@ class COMA(Algorithm):
         of ``[B]`` transitions drawn uniformly from the whole replay buffer.
         """
         cfg = self.cfg
-        t_len, e = batch.action.shape[:2]
-        n, a = self.spec.num_agents, self.spec.action_dim
+        n = self.spec.num_agents
         action_n = batch.action.movedim(-1, 0)  # [N, T, E]
         x = self.critic_input(batch.state, batch.action)
         if cfg.critic_data == "replay":
@@ -262,13 +268,8 @@ class COMA(Algorithm):
             critic_loss = self.rollout_critic_passes(batch, x)
 
         # Actors: counterfactual advantage from the updated critic.
-        with torch.no_grad():
-            q_all = self.critic(x).view(n, t_len, e, a)
-        pi = self.policy(batch.obs, self.epsilon())  # [N, T, E, A]
-        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
-        log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
-        entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
-        actor_loss = (-(log_pi * adv).mean((1, 2)) - cfg.entropy_coef * entropy.mean((1, 2))).sum()
+        eps = torch.tensor(self.epsilon(), device=x.device)
+        actor_loss, adv, entropy = self._actor_loss_fn(batch.obs, x, action_n, eps)
         # Before actor_warmup_steps only the critic learns (the loss is still logged).
         if int(self.explore_steps) >= cfg.actor_warmup_steps:
             self.actor_opt.zero_grad(set_to_none=True)
@@ -279,29 +280,63 @@ class COMA(Algorithm):
             "losses/critic": critic_loss.detach() / n,
             "losses/actor": actor_loss.detach() / n,
             "charts/advantage_std": adv.std(),
-            "charts/entropy": entropy.detach().mean(),
-            "charts/epsilon": torch.tensor(self.epsilon()),
+            "charts/entropy": entropy.mean(),
+            "charts/epsilon": eps,
         }
+
+    def _actor_loss(
+        self, obs: torch.Tensor, x: torch.Tensor, action_n: torch.Tensor, eps: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Counterfactual policy gradient with an entropy bonus on a rollout: ``obs
+        [T, E, N, D]``, critic inputs ``x``, actions ``action_n [N, T, E]``. Returns the loss,
+        the advantages and the entropies (``[N, T, E]``, detached)."""
+        n, t_len, e = action_n.shape
+        with torch.no_grad():
+            q_all = self.critic(x).view(n, t_len, e, self.spec.action_dim)
+        pi = self.policy(obs, eps)  # [N, T, E, A]
+        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
+        log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
+        entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
+        loss = (-(log_pi * adv).mean((1, 2)) - self.cfg.entropy_coef * entropy.mean((1, 2))).sum()
+        return loss, adv, entropy.detach()
 
     def replay_critic_step(self, b: Batch) -> torch.Tensor:
         """One gradient step of every critic on ``[B]`` replayed transitions."""
-        n, a, size = self.spec.num_agents, self.spec.action_dim, b.reward.shape[0]
         with torch.no_grad():
             pi_next = self.policy(b.next_obs, self.epsilon())  # [N, B, A]
             a_next = torch.distributions.Categorical(probs=pi_next).sample().T  # [B, N]
-            q_next = self.critic_target(self.critic_input(b.next_state, a_next)).view(n, size, a)
-            y = expected_sarsa_target(
-                b.reward.sum(-1), b.terminated, pi_next, q_next, self.cfg.gamma
-            )  # [N, B]
-        q = self.critic(self.critic_input(b.state, b.action)).view(n, size, a)
-        q_taken = q.gather(-1, b.action.T[..., None]).squeeze(-1)  # [N, B]
-        loss = ((q_taken - y) ** 2).mean(1).sum()
+        loss = self._replay_loss_fn(
+            b.state, b.action, b.reward, b.next_state, b.terminated, pi_next, a_next
+        )
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
         return loss.detach()
+
+    def _replay_critic_loss(
+        self,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_state: torch.Tensor,
+        terminated: torch.Tensor,
+        pi_next: torch.Tensor,
+        a_next: torch.Tensor,
+    ) -> torch.Tensor:
+        """Squared error of the taken actions' values against the expected-SARSA targets,
+        summed over agents. ``[B]`` transitions; ``pi_next [N, B, A]``, ``a_next [B, N]``:
+        the current policies at the next observations and a draw from them."""
+        n, a, size = self.spec.num_agents, self.spec.action_dim, reward.shape[0]
+        with torch.no_grad():
+            q_next = self.critic_target(self.critic_input(next_state, a_next)).view(n, size, a)
+            y = expected_sarsa_target(
+                reward.sum(-1), terminated, pi_next, q_next, self.cfg.gamma
+            )  # [N, B]
+        q = self.critic(self.critic_input(state, action)).view(n, size, a)
+        q_taken = q.gather(-1, action.T[..., None]).squeeze(-1)  # [N, B]
+        return ((q_taken - y) ** 2).mean(1).sum()
 
     def rollout_critic_passes(self, batch: Batch, x: torch.Tensor | None = None) -> torch.Tensor:
         """The original's critic: ``critic_epochs`` passes of TD(lambda) regression on the
