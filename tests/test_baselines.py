@@ -445,27 +445,44 @@ def test_coma_critic_probe_scores_and_runs(capsys) -> None:
 
 
 @pytest.mark.slow
-def test_coma_compiled_update_matches_eager() -> None:
-    """``compile=True`` (torch.compile fullgraph of both losses; about 20 s to compile)."""
+@pytest.mark.parametrize("algo", ["coma", "maac"])
+def test_compiled_update_matches_eager(algo: str) -> None:
+    """``compile=True`` (torch.compile fullgraph of the losses; about 20 s to compile)."""
     from mira_marl.algos.coma import COMA, COMAConfig
+    from mira_marl.algos.maac import MAAC, MAACConfig
 
     env = make_vec_env("predator_prey", 8, seed=0, continuous_actions=False)
     buf = ReplayBuffer.for_env(env, 8 * 40)
     fill_random(env, buf, 40)
-    cfg = COMAConfig(hidden=(32, 32), actor_warmup_steps=0)
-    torch.manual_seed(0)
-    eager = COMA(EnvSpec.from_env(env), cfg)
-    torch.manual_seed(0)
-    compiled = COMA(EnvSpec.from_env(env), cfg, compile=True)
+    spec = EnvSpec.from_env(env)
+
+    def build(compile: bool):
+        torch.manual_seed(0)
+        if algo == "coma":
+            return COMA(spec, COMAConfig(hidden=(32, 32), actor_warmup_steps=0), compile=compile)
+        return MAAC(spec, MAACConfig(hidden=32, batch_size=64), compile=compile)
+
+    def update(m, step: int) -> dict[str, torch.Tensor]:
+        torch.manual_seed(100 + step)
+        if algo == "coma":
+            rollout, replay = buf.latest(2), buf.sample(4 * 128).chunks(4)
+            torch.manual_seed(step)
+            return m.update(rollout, replay=replay)
+        b = buf.sample(64)
+        torch.manual_seed(step)
+        return m.update(b)
+
+    eager, compiled = build(False), build(True)
     for step in range(3):
-        rollout, replay = buf.latest(2), buf.sample(4 * 128).chunks(4)
-        torch.manual_seed(step)
-        want = eager.update(rollout, replay=replay)
-        torch.manual_seed(step)
-        got = compiled.update(rollout, replay=replay)
-        for key in ("losses/critic", "losses/actor", "charts/advantage_std"):
+        buf.generator.manual_seed(step)
+        want = update(eager, step)
+        buf.generator.manual_seed(step)
+        got = update(compiled, step)
+        assert want.keys() == got.keys()
+        for key in want:
             torch.testing.assert_close(got[key], want[key], rtol=1e-5, atol=1e-6)
-        for m in (eager, compiled):
-            m.explore_steps += 8  # a new epsilon each step must not need a new graph
+        if algo == "coma":
+            for m in (eager, compiled):
+                m.explore_steps += 8  # a new epsilon each step must not need a new graph
     for p, q in zip(eager.parameters(), compiled.parameters(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)

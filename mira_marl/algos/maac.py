@@ -133,6 +133,13 @@ class MAAC(Algorithm):
         self.to(device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        # Sampling stays eager (outside the losses), so compile=True can hand both losses to
+        # torch.compile(fullgraph=True); the actor's log-probs enter the compiled actor loss
+        # as an input that carries its gradient back to the (eager) actor.
+        self._critic_loss_fn, self._actor_loss_fn = self._critic_loss, self._actor_loss
+        if compile:
+            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
+            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt}
@@ -158,21 +165,19 @@ class MAAC(Algorithm):
         return a, F.one_hot(a, self.spec.action_dim).float().transpose(0, 1), logp, logp.exp()
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        n, a = self.spec.num_agents, self.spec.action_dim
-        # Critic: y_i = r_i + gamma (Q'_i(o', a') - alpha log pi_i(a'_i | o'_i)), a' ~ pi.
+        n = self.spec.num_agents
         with torch.no_grad():
             a2, a2_hot, logp2, _ = self._sample(batch.next_obs)
-            q_next, _ = self.critic_target(batch.next_obs, a2_hot)
-            q_next = q_next.gather(-1, a2[..., None]).squeeze(-1)  # [N, B]
-            lp2 = logp2.gather(-1, a2[..., None]).squeeze(-1)
-            y = batch.reward.transpose(0, 1) + cfg.gamma * (1.0 - batch.terminated)[None] * (
-                q_next - cfg.alpha * lp2
-            )
-        act_hot = F.one_hot(batch.action, a).float()  # [B, N, A]
-        q_all, att_logits = self.critic(batch.obs, act_hot)
-        q = q_all.gather(-1, batch.action.transpose(0, 1)[..., None]).squeeze(-1)
-        critic_loss = ((q - y) ** 2).mean(-1).sum() + cfg.attention_reg * (att_logits**2).mean()
+        critic_loss, q_mean = self._critic_loss_fn(
+            batch.obs,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.terminated,
+            a2,
+            a2_hot,
+            logp2,
+        )
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self._clip(self.critic.parameters())
@@ -181,22 +186,64 @@ class MAAC(Algorithm):
         # Actors: every agent samples from its current policy; agent i's advantage marginalises
         # its own action under pi_i with the others' sampled actions fixed.
         a_new, a_hot, logp, probs = self._sample(batch.obs)
-        with torch.no_grad():
-            q_all, _ = self.critic(batch.obs, a_hot)  # [N, B, A]
-            q_taken = q_all.gather(-1, a_new[..., None]).squeeze(-1)
-            baseline = (probs.detach() * q_all).sum(-1)
-        lp = logp.gather(-1, a_new[..., None]).squeeze(-1)  # [N, B]
-        adv = q_taken - baseline
-        actor_loss = (lp * (cfg.alpha * lp.detach() - adv)).mean(-1).sum()
+        actor_loss, entropy = self._actor_loss_fn(batch.obs, a_new, a_hot, logp, probs)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self._clip(self.actor.parameters())
         self.actor_opt.step()
-        polyak_update(self.critic_target, self.critic, cfg.tau)
-        entropy = -(probs * logp).sum(-1).mean()
+        polyak_update(self.critic_target, self.critic, self.cfg.tau)
         return {
             "losses/critic": critic_loss.detach() / n,
             "losses/actor": actor_loss.detach() / n,
-            "charts/q": q.detach().mean(),
-            "charts/entropy": entropy.detach(),
+            "charts/q": q_mean,
+            "charts/entropy": entropy,
         }
+
+    def _critic_loss(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        a2: torch.Tensor,
+        a2_hot: torch.Tensor,
+        logp2: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Soft TD loss ``y_i = r_i + gamma (Q'_i(o', a') - alpha log pi_i(a'_i | o'_i))`` with
+        ``a' ~ pi`` drawn outside (``a2 [N, B]``, one-hot ``[B, N, A]``, ``logp2 [N, B, A]``),
+        plus the attention-logit penalty. Returns it and the mean taken-action value."""
+        cfg = self.cfg
+        with torch.no_grad():
+            q_next, _ = self.critic_target(next_obs, a2_hot)
+            q_next = q_next.gather(-1, a2[..., None]).squeeze(-1)  # [N, B]
+            lp2 = logp2.gather(-1, a2[..., None]).squeeze(-1)
+            y = reward.transpose(0, 1) + cfg.gamma * (1.0 - terminated)[None] * (
+                q_next - cfg.alpha * lp2
+            )
+        act_hot = F.one_hot(action, self.spec.action_dim).float()  # [B, N, A]
+        q_all, att_logits = self.critic(obs, act_hot)
+        q = q_all.gather(-1, action.transpose(0, 1)[..., None]).squeeze(-1)
+        loss = ((q - y) ** 2).mean(-1).sum() + cfg.attention_reg * (att_logits**2).mean()
+        return loss, q.detach().mean()
+
+    def _actor_loss(
+        self,
+        obs: torch.Tensor,
+        a_new: torch.Tensor,
+        a_hot: torch.Tensor,
+        logp: torch.Tensor,
+        probs: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Soft policy gradient with the multi-agent advantage, for actions ``a_new [N, B]``
+        sampled from the current policies (log-probs ``logp [N, B, A]`` with their gradient).
+        Returns it and the mean policy entropy."""
+        with torch.no_grad():
+            q_all, _ = self.critic(obs, a_hot)  # [N, B, A]
+            q_taken = q_all.gather(-1, a_new[..., None]).squeeze(-1)
+            baseline = (probs.detach() * q_all).sum(-1)
+        lp = logp.gather(-1, a_new[..., None]).squeeze(-1)  # [N, B]
+        adv = q_taken - baseline
+        loss = (lp * (self.cfg.alpha * lp.detach() - adv)).mean(-1).sum()
+        entropy = -(probs * logp).sum(-1).mean()
+        return loss, entropy.detach()
