@@ -1,12 +1,13 @@
 """What MIRA's world model costs: act step, update and training episode against MASAC.
 
     python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
+                                   [--encoder-input imagined|real]
 
 Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
 per vector step): one act call (MIRA imagines H steps per agent and env, encodes them
 and samples z), one update (MIRA adds the dynamics ensemble, opponent models and the
-LSTM encoder on real windows), and wall time per training episode of the full loop
-after warm-up. Prints each cost and the MIRA / MASAC ratio, and a per-part profile of
+LSTM encoder, on rollouts imagined from the batch or, with ``--encoder-input real``, on
+the real windows), and wall time per training episode of the full loop after warm-up. Prints each cost and the MIRA / MASAC ratio, and a per-part profile of
 the MIRA update.
 """
 
@@ -24,7 +25,9 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainC
 from mira_marl.training.runner import Runner
 
 
-def runner(algo: str, horizon: int, episodes: int, tmp: str, threads: int) -> Runner:
+def runner(
+    algo: str, horizon: int, episodes: int, tmp: str, threads: int, encoder_input: str
+) -> Runner:
     cfg = TrainConfig(
         algo=algo,
         run_dir=f"{tmp}/{algo}",
@@ -36,6 +39,7 @@ def runner(algo: str, horizon: int, episodes: int, tmp: str, threads: int) -> Ru
     )
     cfg.mira.rollout_horizon = horizon
     cfg.mira.diagnostics_every = 0
+    cfg.mira.encoder_input = encoder_input
     r = Runner(cfg)
     while r.env_steps < 2000:  # past warm-up, with data for windows
         r._collect_step()
@@ -76,8 +80,14 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
     h1 = algo.mcfg.rollout_horizon + 1
     mask = w.valid[None, :, :h1].expand(tau.shape[0], -1, -1)
 
+    z_roll = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
+
     def encoder_fwd_bwd():
         z, _mean, logvar = algo.encode(tau[:, :, :h1], mask)
+        (z.sum() + logvar.sum()).backward()
+
+    def imagined_encoder_fwd_bwd():
+        z, _mean, logvar = algo.encode(algo.imagine(b.obs.transpose(0, 1), z_roll))
         (z.sum() + logvar.sum()).backward()
 
     def critic():
@@ -92,9 +102,12 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
         a, al, _ = algo._actor_loss(b.obs, b.state, b.action, z)
         (a + al).backward()
 
+    imagined = algo.mcfg.encoder_input == "imagined"
     parts = {
         "world model step": lambda: algo._model_step(b),
-        "encoder fwd+bwd": encoder_fwd_bwd,
+        "imagine + encoder fwd+bwd" if imagined else "encoder fwd+bwd": (
+            imagined_encoder_fwd_bwd if imagined else encoder_fwd_bwd
+        ),
         "critic loss fwd+bwd": critic,
         "actor loss fwd+bwd": actor,
         "whole update": lambda: algo.update(b, w),
@@ -110,13 +123,20 @@ def main() -> None:
         "--episodes", type=int, default=160, help="training episodes timed per algorithm"
     )
     p.add_argument("--repeats", type=int, default=100, help="calls per act / update timing")
+    p.add_argument(
+        "--encoder-input",
+        choices=["imagined", "real"],
+        default="imagined",
+        help="what MIRA's update encodes (the default: imagined rollouts)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
         runs = {
-            a: runner(a, args.horizon, args.episodes, tmp, args.threads) for a in ("masac", "mira")
+            a: runner(a, args.horizon, args.episodes, tmp, args.threads, args.encoder_input)
+            for a in ("masac", "mira")
         }
         rows, work = {}, {}
         for name, r in runs.items():
@@ -133,7 +153,8 @@ def main() -> None:
             rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
             work[name] = (flops(lambda r=r, o=obs, s=state: r.algo.act(o, s)), flops(upd))
         print(
-            f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, torch threads={args.threads}"
+            f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, "
+            f"torch threads={args.threads}, MIRA encoder input {args.encoder_input}"
         )
         print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
         for name, (a, u, e) in rows.items():

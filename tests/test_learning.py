@@ -45,15 +45,16 @@ def test_baselines_learn_both_scenarios(tmp_path, algo) -> None:
 
 @pytest.mark.slow
 def test_mira_learns_both_scenarios(tmp_path) -> None:
-    """MIRA on the MASAC check's budget and schedule (about 25 min per run on one core).
-    Measured over seeds 0-2 (results/mira/): CR 61 +- 14 on predator_prey and about -37 on
-    navigation. The thresholds ask for learning clearly above the random policy (the same
-    bar as the baselines'), not for the paper's gain over MASAC, which this budget does
-    not show."""
+    """MIRA on the MASAC check's budget and schedule (about 27 min per run on one core).
+    Measured over seeds 0-2 (results/mira/): CR 98 +- 6 on predator_prey and about -37 on
+    navigation. The predator_prey bar sits between that and the real-window variant's
+    61 +- 14 (results/mira-real-window/), so it also catches a regression to reading z
+    from real windows; neither asks for the paper's gain over MASAC, which this budget
+    does not show."""
     import learning_check
 
     table = learning_check.main(
         ["--algo", "mira", "--seeds", "0", "1", "2", "--jobs", "2", "--out", str(tmp_path)]
     )
-    assert table["predator_prey"]["cr_mean"] >= ABOVE_RANDOM["predator_prey"]
+    assert table["predator_prey"]["cr_mean"] >= 75
     assert table["cooperative_navigation"]["cr_mean"] >= -45

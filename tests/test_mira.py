@@ -221,10 +221,15 @@ def test_ensemble_mean_rollout_follows_the_model() -> None:
     torch.testing.assert_close(tau[:, :, 1, : env.obs_dim], o + mu.mean(0))
 
 
-def test_mira_update_trains_every_part_and_reports_diagnostics() -> None:
+@pytest.mark.parametrize("encoder_input", ["imagined", "real"])
+def test_mira_update_trains_every_part_and_reports_diagnostics(encoder_input: str) -> None:
     torch.manual_seed(0)
     env, buf = env_and_buffer()
-    algo = MIRA(EnvSpec.from_env(env), SMALL_SAC, small_mira(diagnostics_every=1))
+    algo = MIRA(
+        EnvSpec.from_env(env),
+        SMALL_SAC,
+        small_mira(diagnostics_every=1, encoder_input=encoder_input),
+    )
     before = {k: v.clone() for k, v in algo.state_dict().items()}
     history = []
     for _ in range(40):
@@ -257,9 +262,14 @@ def test_mira_update_trains_every_part_and_reports_diagnostics() -> None:
     assert errs[2] >= errs[0]  # open-loop error grows with k
 
 
-def test_target_z_next_and_previous_rollout_z_run() -> None:
+@pytest.mark.parametrize("encoder_input", ["imagined", "real"])
+def test_target_z_next_and_previous_rollout_z_run(encoder_input: str) -> None:
     env, buf = env_and_buffer()
-    algo = MIRA(EnvSpec.from_env(env), SMALL_SAC, small_mira(target_z="next", rollout_z="previous"))
+    algo = MIRA(
+        EnvSpec.from_env(env),
+        SMALL_SAC,
+        small_mira(target_z="next", rollout_z="previous", encoder_input=encoder_input),
+    )
     assert algo.window_length == 5
     w = buf.sample_windows(32, algo.window_length, pad=True)
     out = algo.update(w.first(), w)
@@ -272,11 +282,16 @@ def test_target_z_next_and_previous_rollout_z_run() -> None:
 
 
 @pytest.mark.parametrize("target_z", ["current", "next"])
-def test_encoder_input_imagined_trains_the_encoder_from_rollouts(target_z: str) -> None:
+@pytest.mark.parametrize("encoder_input", ["imagined", "real"])
+def test_encoder_input_decides_what_the_encoder_is_trained_on(
+    encoder_input: str, target_z: str
+) -> None:
     torch.manual_seed(0)
     env, buf = env_and_buffer()
     algo = MIRA(
-        EnvSpec.from_env(env), SMALL_SAC, small_mira(encoder_input="imagined", target_z=target_z)
+        EnvSpec.from_env(env),
+        SMALL_SAC,
+        small_mira(encoder_input=encoder_input, target_z=target_z),
     )
     w = buf.sample_windows(32, algo.window_length, pad=True)
     seen: list[torch.Tensor] = []
@@ -288,14 +303,18 @@ def test_encoder_input_imagined_trains_the_encoder_from_rollouts(target_z: str) 
     out = algo.update(w.first(), w)
     assert torch.isfinite(out["losses/critic"]) and torch.isfinite(out["losses/kl"])
     assert not torch.equal(before, algo.encoder.cell.hh_weight)  # trained through critic + KL
-    # The encoder saw imagined rollouts from the batch's o^t (own real o^t at step 0, then
-    # the model's predictions), not the replay window.
     n, h1 = algo.spec.num_agents, algo.mcfg.rollout_horizon + 1
     assert len(seen) == (2 if target_z == "next" else 1)
     assert seen[0].shape[:3] == (n, 32, h1)
     d = algo.spec.obs_dim
-    torch.testing.assert_close(seen[0][:, :, 0, :d], w.obs[:, 0].transpose(0, 1))
-    assert not torch.allclose(seen[0][:, :, 1, :d], w.obs[:, 1].transpose(0, 1))
+    real = w.obs[:, :h1].permute(2, 0, 1, 3)  # [N, B, H + 1, D]
+    torch.testing.assert_close(seen[0][:, :, 0, :d], real[:, :, 0])  # both start at real o^t
+    if encoder_input == "imagined":
+        # Then the model's predictions from the batch's o^t, not the replay window.
+        assert not torch.allclose(seen[0][:, :, 1, :d], real[:, :, 1])
+    else:
+        # The real window o^t .. o^{t+H} (padding after an episode end is masked, not dropped).
+        torch.testing.assert_close(seen[0][..., :d], real)
 
 
 def test_mira_config_validation() -> None:

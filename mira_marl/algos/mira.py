@@ -79,10 +79,11 @@ class MIRAConfig:
     """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
     target_z: Literal["current", "next"] = "current"
     """z in the Bellman target: the transition's own (detached), or one encoded from the window starting at t+1."""
-    encoder_input: Literal["real", "imagined"] = "real"
-    """Trajectories z is inferred from in the update: the real replay windows (Algorithm 1,
-    line 11) or rollouts imagined from the batch's o^t, as at act time (the real window
-    shows the critic the next H steps, so it can read the outcome from z; docs/mira.md)."""
+    encoder_input: Literal["real", "imagined"] = "imagined"
+    """Trajectories z is inferred from in the update: rollouts imagined from the batch's o^t,
+    as at act time (Algorithm 1, lines 7-8), or the real replay windows stored by line 11.
+    The real window shows the critic the next H steps, so it can read the outcome from z;
+    on predator_prey imagined reached CR 98 +- 6 against 61 +- 14 (3 seeds; docs/mira.md)."""
     act_z: Literal["sample", "mean"] = "sample"
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
