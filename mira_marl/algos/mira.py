@@ -322,8 +322,11 @@ class MIRA(MASAC):
 
         # Encoder input: real windows tau_i^t = (o^t, a^t, a_-i^t) .. (o^{t+H}, ...), masked
         # after an episode end, or (encoder_input="imagined") rollouts from o^t as at act time.
-        tau = self.trajectory_features(windows.obs, windows.action)  # [N, B, L, F]
-        self.encoder.in_norm.update(tau[:, :, 0])
+        # The input normaliser learns from the real step 0 either way, so imagined rollouts
+        # need the features of that step only.
+        steps = 1 if cfg.encoder_input == "imagined" else windows.obs.shape[1]
+        tau = self.trajectory_features(windows.obs[:, :steps], windows.action[:, :steps])
+        self.encoder.in_norm.update(tau[:, :, 0])  # tau: [N, B, steps, F]
         z_next = None  # stays None for target_z="current": the transition's own z
         if cfg.encoder_input == "imagined":
             z_roll = tau.new_zeros(tau.shape[0], tau.shape[1], cfg.latent_dim)
