@@ -7,7 +7,7 @@ window is a strided gather, never a copy of the buffer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
@@ -30,23 +30,38 @@ class Batch:
     valid: torch.Tensor | None = (
         None  # [B, H] bool for padded windows: step k belongs to the episode
     )
+    extra: dict[str, torch.Tensor] = field(default_factory=dict)
+    """Per-transition values an algorithm stored with each step (``ReplayBuffer(extra=...)``),
+    e.g. the latent an action was taken with; same leading dims as the rest."""
+
+    def map(self, fn) -> Batch:
+        """Apply ``fn`` to every tensor (``valid`` and the extras included)."""
+        out = {
+            f.name: None if (v := getattr(self, f.name)) is None else fn(v)
+            for f in fields(self)
+            if f.name != "extra"
+        }
+        return Batch(**out, extra={k: fn(v) for k, v in self.extra.items()})
 
     def to(self, device: torch.device) -> Batch:
-        return Batch(
-            *(None if (v := getattr(self, f.name)) is None else v.to(device) for f in fields(self))
-        )
+        return self.map(lambda v: v.to(device))
 
     def chunks(self, k: int) -> list[Batch]:
         """Split the leading ``[k * B]`` dim into ``k`` batches of ``[B]``."""
-        parts = [None if (v := getattr(self, f.name)) is None else v.chunk(k) for f in fields(self)]
-        return [Batch(*(None if p is None else p[i] for p in parts)) for i in range(k)]
+        return [self.map(lambda v, i=i: v.chunk(k)[i]) for i in range(k)]
+
+    def step(self, k: int) -> Batch:
+        """Step ``k`` of every window, as a ``[B]`` batch (no ``valid`` mask)."""
+        out = self.map(lambda v: v[:, k])
+        out.valid = None
+        return out
 
     def first(self) -> Batch:
         """The first step of every window, as a ``[B]`` batch."""
-        return Batch(*(getattr(self, f.name)[:, 0] for f in fields(self) if f.name != "valid"))
+        return self.step(0)
 
 
-_FIELDS = tuple(f.name for f in fields(Batch) if f.name != "valid")
+_FIELDS = tuple(f.name for f in fields(Batch) if f.name not in ("valid", "extra"))
 
 
 class ReplayBuffer:
@@ -57,6 +72,8 @@ class ReplayBuffer:
         num_envs, num_agents, obs_dim, state_dim, action_dim: layout.
         continuous_actions: Box actions stored as floats, Discrete as longs.
         seed: seeds the buffer's own sampling generator (saved with the buffer).
+        extra: per-transition extras to store, name -> (shape after ``[E]``, dtype); they
+            come back in ``Batch.extra`` (zeros where a step stored none).
     """
 
     def __init__(
@@ -72,6 +89,7 @@ class ReplayBuffer:
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         seed: int = 0,
+        extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
     ) -> None:
         if capacity < num_envs:
             raise ValueError(f"buffer capacity {capacity} must be >= num_envs {num_envs}")
@@ -93,13 +111,23 @@ class ReplayBuffer:
             "terminated": torch.zeros((t, e), **kw),
             "truncated": torch.zeros((t, e), **kw),
         }
+        self.extra: dict[str, torch.Tensor] = {
+            name: torch.zeros((t, e, *shape), device=self.device, dtype=dt)
+            for name, (shape, dt) in (extra or {}).items()
+        }
         self.ptr = 0  # next slot to write
         self.filled = 0  # slots written, <= T
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed)
 
     @classmethod
-    def for_env(cls, env: VecEnv, capacity: int, seed: int = 0) -> ReplayBuffer:
+    def for_env(
+        cls,
+        env: VecEnv,
+        capacity: int,
+        seed: int = 0,
+        extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
+    ) -> ReplayBuffer:
         """A buffer laid out for ``env``'s agents, observations, state and actions."""
         return cls(
             capacity,
@@ -111,27 +139,46 @@ class ReplayBuffer:
             continuous_actions=env.continuous_actions,
             device=env.device,
             seed=seed,
+            extra=extra,
         )
 
     def __len__(self) -> int:
         return self.filled * self.num_envs
 
-    def add(self, **transition: torch.Tensor) -> None:
-        """Store one vector step: every ``Batch`` field with a leading ``[E]`` dim."""
+    def add(self, extra: dict[str, torch.Tensor] | None = None, **transition: torch.Tensor) -> None:
+        """Store one vector step: every ``Batch`` field with a leading ``[E]`` dim, and the
+        declared extras (a missing extra is stored as zeros)."""
         missing = set(_FIELDS) - set(transition)
         if missing:
             raise ValueError(f"transition is missing fields {sorted(missing)}")
+        unknown = set(extra or {}) - set(self.extra)
+        if unknown:
+            raise ValueError(
+                f"extras {sorted(unknown)} were not declared; declared: {sorted(self.extra)}"
+            )
         for name, value in transition.items():
             self.data[name][self.ptr] = value
+        for name, buf in self.extra.items():
+            value = (extra or {}).get(name)
+            if value is None:
+                buf[self.ptr] = 0
+            else:
+                buf[self.ptr] = value
         self.ptr = (self.ptr + 1) % self.steps
         self.filled = min(self.filled + 1, self.steps)
 
     def add_step(
-        self, obs: torch.Tensor, state: torch.Tensor, action: torch.Tensor, step: VecStep
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        step: VecStep,
+        extra: dict[str, torch.Tensor] | None = None,
     ) -> None:
         """Store the transition of one ``VecEnv.step`` taken from ``obs, state`` with ``action``;
         the next observation is the one the step reached (before any automatic reset)."""
         self.add(
+            extra,
             obs=obs,
             state=state,
             action=action,
@@ -149,10 +196,16 @@ class ReplayBuffer:
                 f"buffer holds {self.filled} steps per env, asked for the last {steps}"
             )
         t = (self.ptr - steps + torch.arange(steps, device=self.device)) % self.steps
-        return Batch(**{name: buf[t] for name, buf in self.data.items()})
+        return Batch(
+            **{name: buf[t] for name, buf in self.data.items()},
+            extra={name: buf[t] for name, buf in self.extra.items()},
+        )
 
     def _gather(self, t: torch.Tensor, e: torch.Tensor) -> Batch:
-        return Batch(**{name: buf[t, e] for name, buf in self.data.items()})
+        return Batch(
+            **{name: buf[t, e] for name, buf in self.data.items()},
+            extra={name: buf[t, e] for name, buf in self.extra.items()},
+        )
 
     def sample(self, batch_size: int) -> Batch:
         """``batch_size`` transitions uniformly from everything stored."""
@@ -168,20 +221,35 @@ class ReplayBuffer:
         return self._gather(flat // self.num_envs, flat % self.num_envs)
 
     def sample_windows(
-        self, batch_size: int, length: int, *, pad: bool = False, max_tries: int = 64
+        self,
+        batch_size: int,
+        length: int,
+        *,
+        pad: bool = False,
+        back: int = 0,
+        max_tries: int = 64,
+        generator: torch.Generator | None = None,
     ) -> Batch:
         """``batch_size`` windows of ``length`` consecutive steps of one env each, ``[B, L, ...]``.
 
         ``pad=False``: whole windows only; no window crosses an episode end (a done flag
         may only be on its last step) or the write pointer.
 
-        ``pad=True``: the first steps are uniform over all stored transitions (exactly
-        like ``sample``) and each window runs forward until its episode ends; ``valid
-        [B, L]`` marks the steps that belong to it (the rest is padding to be masked).
-        This keeps the last steps of every episode in the training distribution.
+        ``pad=True``: the sampled transitions are uniform over all stored ones (exactly
+        like ``sample``) and sit at step ``back`` of their window: the window starts
+        ``back`` steps before them (the history) and runs forward to ``length`` steps.
+        ``valid [B, L]`` marks the steps of the sampled transition's own episode; steps
+        of an earlier or later episode, and slots never written, are padding to be masked.
+        This keeps the first and last steps of every episode in the training distribution.
+        ``generator`` (pad=True): draw with it instead of the buffer's own, so that
+        diagnostics do not shift the training batches.
         """
         if length < 1:
             raise ValueError(f"window length must be >= 1, got {length}")
+        if not 0 <= back < length:
+            raise ValueError(f"back must be in [0, length), got back={back}, length={length}")
+        if back and not pad:
+            raise ValueError("back > 0 needs pad=True (history windows are masked, not rejected)")
         if self.filled == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
         oldest = self.ptr if self.filled == self.steps else 0
@@ -196,19 +264,20 @@ class ReplayBuffer:
                 0,
                 self.filled * self.num_envs,
                 (batch_size,),
-                generator=self.generator,
+                generator=self.generator if generator is None else generator,
                 device=self.device,
             )
             rel, e = flat // self.num_envs, flat % self.num_envs
-            steps = (oldest + rel[:, None] + offsets[None, :]) % self.steps  # [B, L]
+            rel_k = rel[:, None] + offsets[None, :] - back  # [B, L] age order, 0 = oldest
+            steps = (oldest + rel_k) % self.steps  # [B, L]
             env = e[:, None].expand(-1, length)
-            # Step k is valid if it was written (not past the newest slot) and no episode
-            # ended at steps 0..k-1 of the window.
-            written = (rel[:, None] + offsets[None, :]) < self.filled
+            written = (rel_k >= 0) & (rel_k < self.filled)
+            # Step k shares the anchor's episode iff no episode ended between them: the
+            # done flags before k (exclusive cumulative sum) match those before the anchor.
             d = done(steps, env).int()  # [B, L]
             ended_before = torch.cumsum(d, dim=1) - d
             batch = self._gather(steps, env)
-            batch.valid = written & (ended_before == 0)
+            batch.valid = written & (ended_before == ended_before[:, back : back + 1])
             return batch
         starts = self.filled - length + 1
         if starts < 1:
@@ -247,6 +316,7 @@ class ReplayBuffer:
         # Only the written slots: a fresh 1e6 buffer does not cost 1e6 rows on disk.
         return {
             "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
+            "extra": {k: v[: self.filled].clone() for k, v in self.extra.items()},
             "ptr": self.ptr,
             "filled": self.filled,
             "generator": self.generator.get_state(),
@@ -256,11 +326,17 @@ class ReplayBuffer:
         filled = int(state["filled"])
         if filled > self.steps:
             raise ValueError(f"saved buffer has {filled} slots, more than capacity {self.steps}")
-        for k, v in state["data"].items():
-            if tuple(v.shape[1:]) != tuple(self.data[k].shape[1:]):
-                raise ValueError(
-                    f"saved buffer field {k!r} has shape {tuple(v.shape)}, expected [*, {tuple(self.data[k].shape[1:])}]"
-                )
-            self.data[k][:filled] = v.to(self.data[k])
+        saved_extra = state.get("extra", {})
+        if set(saved_extra) != set(self.extra):
+            raise ValueError(
+                f"saved buffer has extras {sorted(saved_extra)}, this one declares {sorted(self.extra)}"
+            )
+        for store, saved in ((self.data, state["data"]), (self.extra, saved_extra)):
+            for k, v in saved.items():
+                if tuple(v.shape[1:]) != tuple(store[k].shape[1:]):
+                    raise ValueError(
+                        f"saved buffer field {k!r} has shape {tuple(v.shape)}, expected [*, {tuple(store[k].shape[1:])}]"
+                    )
+                store[k][:filled] = v.to(store[k])
         self.ptr, self.filled = int(state["ptr"]), filled
         self.generator.set_state(state["generator"])

@@ -90,6 +90,13 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         (("latent", "embedding"), ("beta", 0.0)),
         "MIRA with a real-valued LSTM embedding instead of q(z | tau)",
     ),
+    "masac-noise": AlgoEntry(
+        "mira_marl.algos.mira",
+        "MIRA",
+        "mira",
+        (("encoder_input", "noise"), ("beta", 0.0)),
+        "MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
+    ),
 }
 
 
@@ -185,7 +192,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, maddpg, coma, maac, vdn."""
+    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, masac-noise, maddpg, coma, maac, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)

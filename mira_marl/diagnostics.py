@@ -1,4 +1,5 @@
-"""Model-error tools: how far the learned world model's predictions drift from reality."""
+"""Model and latent diagnostics: how far the learned world model's predictions drift from
+reality, and how much information MIRA's latent z carries beyond the observation."""
 
 from __future__ import annotations
 
@@ -35,3 +36,113 @@ def k_step_errors(algo, windows: Batch, horizon: int) -> torch.Tensor:
         )
         errors.append(sq[valid].mean() if bool(valid.any()) else sq.new_tensor(float("nan")))
     return torch.stack(errors)
+
+
+def probe_gain(
+    x: torch.Tensor,
+    z: torch.Tensor,
+    y: torch.Tensor,
+    *,
+    held_out: float = 0.25,
+    features: int = 128,
+    ridge: float = 0.05,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Information in ``z`` about ``y`` beyond ``x``: held-out R^2 of a small regressor fitted
+    on ``(x, z)`` minus that of the same regressor fitted on ``x`` alone.
+
+    ``x [G, B, X]``, ``z [G, B, Z]``, ``y [G, B, Y]``; the G groups (agents) are fitted at
+    once. The regressor is ridge regression on the inputs plus ``features`` random ReLU
+    features of them (a one-hidden-layer network whose hidden layer is drawn, not
+    trained): closed form, so it is cheap and its estimate does not depend on an
+    optimiser's luck; the ridge penalty is ``ridge`` times the number of fitted rows. The (x, z) model holds every feature of the x-only one plus as many
+    drawn from (x, z). Inputs and targets are standardised with the fitted rows'
+    statistics (features centred); the last ``held_out`` of the rows only score. Returns ``[G]``: about 0 when
+    z is independent of y given x, positive when z carries information about y that x
+    does not.
+    """
+    g, b = x.shape[:2]
+    n_fit = int(b * (1 - held_out))
+    if n_fit < 2 or b - n_fit < 2:
+        raise ValueError(f"probe needs at least 4 rows, got {b}")
+
+    def standardise(t: torch.Tensor) -> torch.Tensor:
+        mean = t[:, :n_fit].mean(1, keepdim=True)
+        std = t[:, :n_fit].std(1, keepdim=True).clamp_min(1e-6)
+        return (t - mean) / std
+
+    x, z, y = standardise(x), standardise(z), standardise(y)
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+
+    def relu_features(inp: torch.Tensor) -> torch.Tensor:
+        w = torch.randn(inp.shape[-1], features, generator=gen) / inp.shape[-1] ** 0.5
+        bias = torch.randn(features, generator=gen)
+        return torch.relu(inp @ w.to(inp) + bias.to(inp))
+
+    base = torch.cat((x, relu_features(x)), -1)  # [G, B, X + F]
+    full = torch.cat((base, z, relu_features(torch.cat((x, z), -1))), -1)
+
+    def held_out_r2(phi: torch.Tensor) -> torch.Tensor:
+        # Centred, not scaled: a feature nearly constant on the fitted rows would explode.
+        phi = phi - phi[:, :n_fit].mean(1, keepdim=True)
+        phi = torch.cat((phi, torch.ones_like(phi[..., :1])), -1)
+        fit, test = phi[:, :n_fit], phi[:, n_fit:]
+        eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
+        w = torch.linalg.solve(fit.mT @ fit + ridge * n_fit * eye, fit.mT @ y[:, :n_fit])  # [G, P, Y]
+        resid = test @ w - y[:, n_fit:]
+        var = y[:, n_fit:].var(1, unbiased=False).sum(-1).clamp_min(1e-12)
+        return 1.0 - (resid**2).sum(-1).mean(-1) / var  # [G]
+
+    return held_out_r2(full) - held_out_r2(base)
+
+
+def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
+    """What z should know at step ``back`` of each window, beyond o_i^t, as ``[N, B, *]``:
+
+    * ``others_action``: the other learning agents' actions a_-i^t, which agent i does not
+      see when it acts (what its opponent models predict);
+    * ``future_obs``: o_i^{t+k} - o_i^t, k = H or the steps left in the episode: where the
+      prey (predator_prey), the landmarks and the agent itself will have moved.
+    """
+    h = algo.mcfg.rollout_horizon
+    out = {}
+    others = algo.other_actions(windows.action[:, back])  # [N, B, N-1, A]
+    if others is not None:
+        out["others_action"] = others.flatten(2)
+    last = back + windows.valid[:, back : back + h].sum(1) - 1  # [B] last step still in the episode
+    rows = torch.arange(windows.obs.shape[0], device=last.device)
+    future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
+    out["future_obs"] = future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
+    return out
+
+
+@torch.no_grad()
+def latent_information(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
+    """MIRA's z diagnostics on replay windows whose transitions sit at step ``back``.
+
+    ``z/probe_gain/<target>`` and their mean ``z/probe_gain`` (``probe_gain`` of z, as the
+    critic sees it, over o_i^t); ``z/critic_sensitivity``: mean |Q(s, a, z) - Q(s, a, z')|
+    with z' the batch's z shuffled across rows, and ``z/critic_sensitivity_rel``, the same
+    over the spread of Q across the batch.
+    """
+    # Only steps the policy acted on: random warm-up steps would let z = 0 mark them out.
+    if "acted" in windows.extra:
+        windows = windows.map(lambda v: v[windows.extra["acted"][:, back]])
+    z, _, _ = algo.latent_at(windows, back)  # [N, B, Z]
+    o = windows.obs[:, back].transpose(0, 1)  # [N, B, D]
+    metrics: dict[str, torch.Tensor] = {}
+    gains = []
+    for name, y in probe_targets(algo, windows, back).items():
+        gain = probe_gain(o, z, y).mean()
+        metrics[f"z/probe_gain/{name}"] = gain
+        gains.append(gain)
+    metrics["z/probe_gain"] = torch.stack(gains).mean()
+    state, action = windows.state[:, back], windows.action[:, back]
+    joint = algo.joint(action)
+    q = algo.critic(state, joint, z).min(0).values  # [N, B]
+    perm = torch.randperm(z.shape[1], device=z.device)
+    q_shuffled = algo.critic(state, joint, z[:, perm]).min(0).values
+    sensitivity = (q - q_shuffled).abs().mean()
+    metrics["z/critic_sensitivity"] = sensitivity
+    metrics["z/critic_sensitivity_rel"] = sensitivity / q.std(1).mean().clamp_min(1e-8)
+    return metrics

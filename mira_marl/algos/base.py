@@ -36,6 +36,7 @@ class EnvSpec:
     continuous_actions: bool
     action_low: torch.Tensor | None  # [N, A] Box bounds, None for Discrete
     action_high: torch.Tensor | None
+    max_episode_steps: int = 0  # episode step limit (0: unknown)
 
     @property
     def num_agents(self) -> int:
@@ -53,6 +54,7 @@ class EnvSpec:
             continuous_actions=env.continuous_actions,
             action_low=None if low is None else low.float().cpu(),
             action_high=None if high is None else high.float().cpu(),
+            max_episode_steps=int(getattr(env, "max_cycles", 0) or 0),
         )
 
 
@@ -106,6 +108,38 @@ class Algorithm(nn.Module, ABC):
     def window_length(self) -> int:
         """Steps per replay window the update needs (0: plain transitions only)."""
         return self.capabilities.window_length
+
+    @property
+    def window_back(self) -> int:
+        """Steps of history before each sampled transition in its replay window (0: none);
+        the transition then sits at window step ``window_back``."""
+        return 0
+
+    def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Per-transition values to store with every step, name -> (shape after ``[E]``, dtype);
+        the update gets them back in ``Batch.extra`` (zeros for warm-up steps)."""
+        return {}
+
+    def act_extras(self) -> dict[str, torch.Tensor]:
+        """``[E, ...]`` values of ``replay_extras`` from the last ``act`` call."""
+        return {}
+
+    def act_state(self) -> Any:
+        """A copy of any per-env state ``act`` keeps (held latents, histories); evaluation
+        saves it and puts it back, so evaluating mid-run does not disturb training."""
+        return None
+
+    def load_act_state(self, state: Any) -> None:
+        """Put back what ``act_state`` returned."""
+
+    def diagnostics_request(self) -> tuple[int, int, int] | None:
+        """After an update: ``None``, or ``(windows, back, length)`` that the runner samples
+        from the replay (with a generator of its own) and hands to ``diagnose``."""
+        return None
+
+    def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
+        """Diagnostics on the windows asked for by ``diagnostics_request``."""
+        return {}
 
     def interval_metrics(self) -> dict[str, float]:
         """Metrics accumulated outside ``update`` (e.g. acting time) since the last call."""

@@ -9,19 +9,27 @@ pi_i(a | o_i, z_i), Q_i(s, a_i, a_-i, z_i).
   the actor, the others' from the opponent models, the next observation from a random
   ensemble member), encode the imagined trajectory, sample z ~ q(z | tau_hat), act.
 * Training (Algorithm 1): the dynamics ensemble (Eq. 7) and opponent models (Eq. 9) fit
-  replayed transitions; the encoder sees *real* (H+1)-step windows from the replay buffer
-  and is trained through the critic loss plus beta * KL(q(z | tau) || N(0, I)) (Eq. 10);
-  critic (Eq. 11-12), actor (Eq. 13-14, with z detached) and temperature as in MASAC.
+  replayed transitions; the encoder infers z from the same kind of trajectory as at act
+  time (``encoder_input``: an imagined rollout, the real past window, both, or the real
+  future window) and is trained through the critic loss plus beta * KL(q(z | tau) ||
+  N(0, I)) (Eq. 10); critic (Eq. 11-12), actor (Eq. 13-14, with z detached) and
+  temperature as in MASAC.
+
+What z is inferred from is one small strategy per ``encoder_input`` (``LATENT_INPUTS``),
+used both at act time and in the update. ``z_hold`` keeps a drawn z for K env steps; the
+replay stores its age, so the update re-infers z from the step it was drawn at.
 
 The soft actor-critic losses are MASAC's (``mira_marl.algos.masac``), which take z. The
-ablations are presets of this class: ``mira-i`` (beta = 0) and ``mira-q`` (a
-deterministic LSTM embedding instead of q(z | tau)). All networks are stacked over agents
-(and ensemble members); the only Python loops run over the H rollout steps.
+ablations are presets of this class: ``mira-i`` (beta = 0), ``mira-q`` (a deterministic
+LSTM embedding instead of q(z | tau)) and the null control ``masac-noise`` (z ~ N(0, I),
+no world model). All networks are stacked over agents (and ensemble members); the only
+Python loops run over the H rollout steps.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -44,6 +52,8 @@ from mira_marl.validation import (
     check_positive,
     check_widths,
 )
+
+ENCODER_INPUTS = ("imagined", "real", "history", "history+imagined", "noise")
 
 
 @dataclass
@@ -79,11 +89,29 @@ class MIRAConfig:
     """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
     target_z: Literal["current", "next"] = "current"
     """z in the Bellman target: the transition's own (detached), or one encoded from the window starting at t+1."""
-    encoder_input: Literal["real", "imagined"] = "imagined"
-    """Trajectories z is inferred from in the update: rollouts imagined from the batch's o^t,
-    as at act time (Algorithm 1, lines 7-8), or the real replay windows stored by line 11.
-    The real window shows the critic the next H steps, so it can read the outcome from z;
-    on predator_prey imagined reached CR 98 +- 6 against 61 +- 14 (3 seeds; docs/mira.md)."""
+    encoder_input: Literal["imagined", "real", "history", "history+imagined", "noise"] = "imagined"
+    """What z is inferred from, at act time and in the update alike: ``imagined``, a rollout
+    imagined from o^t (Algorithm 1, lines 7-8); ``history``, the real past window
+    o^{t-H}..o^t with the joint actions before t (masked before the episode start);
+    ``history+imagined``, that past followed by the H steps imagined from o^t; ``real``,
+    the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
+    critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
+    masac-noise control). Measured effects: docs/mira.md."""
+    z_hold: int = 1
+    """Draw a new z every this many env steps of an episode (1: every step, Algorithm 2);
+    0: once per episode, at its first step (PEARL-style posterior sampling). The replay
+    stores the acting z and its age, so the update infers z from the step it was drawn at."""
+    model_warmup_updates: int = 0
+    """Updates in which only the world model trains and z is 0 everywhere (acting, critic
+    and actor); the encoder starts training after them."""
+    beta_anneal_updates: int = 0
+    """Ramp beta linearly from 0 to ``beta`` over this many updates after the model warm-up
+    (0: beta from the start)."""
+    probe_every: int = 2000
+    """Refit the latent probe and measure the critic's sensitivity to z every this many
+    updates (0: never); metrics ``z/probe_gain``, ``z/critic_sensitivity``."""
+    probe_samples: int = 4096
+    """Replay transitions per probe (a quarter held out for scoring)."""
     act_z: Literal["sample", "mean"] = "sample"
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
@@ -104,6 +132,11 @@ class MIRAConfig:
                 "encoder_hidden": 1,
                 "model_every": 1,
                 "diagnostics_every": 0,
+                "z_hold": 0,
+                "model_warmup_updates": 0,
+                "beta_anneal_updates": 0,
+                "probe_every": 0,
+                "probe_samples": 64,
             },
         )
         check_widths(self, where, "model_hidden")
@@ -117,11 +150,82 @@ class MIRAConfig:
         check_choice(self, where, "rollout_z", ("zero", "previous"))
         check_choice(self, where, "target_z", ("current", "next"))
         check_choice(self, where, "act_z", ("sample", "mean"))
-        check_choice(self, where, "encoder_input", ("real", "imagined"))
+        check_choice(self, where, "encoder_input", ENCODER_INPUTS)
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
                 f"{where}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
             )
+
+
+def take_steps(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Per-row steps of windows: ``x [B, L, ...]``, ``idx [B, K]`` (clamped into range) ->
+    ``[B, K, ...]``."""
+    rows = torch.arange(x.shape[0], device=x.device)[:, None]
+    return x[rows, idx.clamp(0, x.shape[1] - 1)]
+
+
+@dataclass
+class Trajectories:
+    """Real steps around the transitions whose z is wanted, ``[B, L, ...]``: replay windows
+    in the update, the recent steps of every env at act time. ``anchor [B]`` is the step
+    z is inferred at; the action stored there is never shown to the encoder (at act time
+    it is not taken yet)."""
+
+    obs: torch.Tensor  # [B, L, N, D]
+    action: torch.Tensor  # [B, L, N, A]
+    valid: torch.Tensor  # [B, L] bool, step belongs to the anchor's episode
+    anchor: torch.Tensor  # [B] long
+
+
+# Each encoder input is one function (algo, trajectories, z_roll) -> (tau [N, B, L, F],
+# mask [N|1, B, L] or None). ``z_roll [N, B, Z]`` is the z the actor uses inside an
+# imagined rollout (None: the prior mean 0).
+
+
+def imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+    """tau_hat: the real o^t and H steps imagined from it (Algorithm 1, lines 7-8)."""
+    o = take_steps(tr.obs, tr.anchor[:, None])[:, 0].transpose(0, 1)  # [N, B, D]
+    if z_roll is None:
+        z_roll = o.new_zeros(o.shape[0], o.shape[1], algo.mcfg.latent_dim)
+    return algo.imagine(o, z_roll), None
+
+
+def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+    """The real past (o^{t-H}, a^{t-H}) .. (o^{t-1}, a^{t-1}), (o^t, 0), masked before the
+    episode start: what an agent has seen by the time it acts."""
+    h = algo.mcfg.rollout_horizon
+    idx = tr.anchor[:, None] + torch.arange(-h, 1, device=tr.anchor.device)  # [B, H+1]
+    obs, action = take_steps(tr.obs, idx), take_steps(tr.action, idx)
+    action = torch.cat((action[:, :-1], torch.zeros_like(action[:, -1:])), dim=1)
+    valid = take_steps(tr.valid, idx) & (idx >= 0) & (idx < tr.obs.shape[1])
+    return algo.trajectory_features(obs, action), valid[None]
+
+
+def history_imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+    """The real past H steps, then o^t and the H steps imagined from it."""
+    past, mask = history_input(algo, tr)
+    ahead, _ = imagined_input(algo, tr, z_roll)
+    keep = torch.ones_like(mask[..., :1]).expand(-1, -1, ahead.shape[2])
+    return torch.cat((past[:, :, :-1], ahead), dim=2), torch.cat((mask[..., :-1], keep), dim=-1)
+
+
+def real_future_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+    """The real window (o^t, a^t) .. (o^{t+H}, a^{t+H}), masked after the episode end."""
+    h = algo.mcfg.rollout_horizon
+    idx = tr.anchor[:, None] + torch.arange(0, h + 1, device=tr.anchor.device)  # [B, H+1]
+    valid = take_steps(tr.valid, idx) & (idx < tr.obs.shape[1])
+    tau = algo.trajectory_features(take_steps(tr.obs, idx), take_steps(tr.action, idx))
+    return tau, valid[None]
+
+
+LATENT_INPUTS: dict[str, Callable[..., tuple[torch.Tensor, torch.Tensor | None]]] = {
+    "imagined": imagined_input,
+    "history": history_input,
+    "history+imagined": history_imagined_input,
+    "real": real_future_input,
+}
+# At act time the real future is unknown; ``real`` then acts on an imagined rollout.
+ACT_INPUTS = {**LATENT_INPUTS, "real": imagined_input}
 
 
 class MIRA(MASAC):
@@ -148,6 +252,10 @@ class MIRA(MASAC):
         compile: bool = False,
     ) -> None:
         cfg.validate()
+        if cfg.z_hold == 0 and spec.max_episode_steps < 1:
+            raise ValueError(
+                "z_hold=0 (one z per episode) needs the env's episode limit; this env spec has none"
+            )
         super().__init__(spec, sac, device=device, compile=False, latent_dim=cfg.latent_dim)
         self.mcfg = cfg
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
@@ -175,30 +283,81 @@ class MIRA(MASAC):
         if compile:  # MASAC's loss functions, which take z
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
-        self._prev_z: dict[int, torch.Tensor] = {}  # rollout_z="previous": per env-batch size
+        # Per-env acting state, keyed by env-batch size: step in episode, age of the held
+        # z, the held z, and (history inputs) the last H + 1 observations and actions.
+        self._act: dict[int, dict[str, torch.Tensor]] = {}
+        self._last_extras: dict[str, torch.Tensor] = {}
         self._timers = {"imagine": 0.0, "policy": 0.0}
         self._z_stats: list[torch.Tensor] = []
         self._updates = 0
 
+    # ------------------------------------------------------------ window layout
+    @property
+    def uses_history(self) -> bool:
+        return self.mcfg.encoder_input.startswith("history")
+
+    @property
+    def max_z_age(self) -> int:
+        """Oldest a held z can be when acting (in env steps)."""
+        hold = self.mcfg.z_hold
+        return hold - 1 if hold >= 1 else self.spec.max_episode_steps - 1
+
     @property
     def window_length(self) -> int:
-        # Real trajectories tau_i^t = (o^t, a^t) ... (o^{t+H}, a^{t+H}); one more for a next-state z.
+        # From the sampled transition on: (o^t, a^t) ... (o^{t+H}, a^{t+H}) for the real
+        # input and the k-step diagnostics, one more for a next-state z.
         return self.mcfg.rollout_horizon + 1 + (self.mcfg.target_z == "next")
+
+    @property
+    def window_back(self) -> int:
+        # Before it: back to the step the acting z was drawn at, and H more for history.
+        if self.mcfg.encoder_input == "noise":
+            return 0  # the stored z itself is used
+        return self.max_z_age + (self.mcfg.rollout_horizon if self.uses_history else 0)
+
+    def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        n, zd = self.spec.num_agents, self.mcfg.latent_dim
+        # acted: 1 where the policy chose the action (0 in the runner's random warm-up,
+        # whose z and z_age are stored as 0).
+        return {
+            "z": ((n, zd), torch.float32),
+            "z_age": ((), torch.long),
+            "acted": ((), torch.bool),
+        }
+
+    def act_extras(self) -> dict[str, torch.Tensor]:
+        return self._last_extras
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {**super().optimizers(), "model": self.model_opt, "encoder": self.encoder_opt}
 
-    def train_state(self) -> dict[str, Any]:
-        return {
-            **super().train_state(),
-            "prev_z": {k: v.clone() for k, v in self._prev_z.items()},
-            "updates": self._updates,
+    def act_state(self) -> dict[int, dict[str, torch.Tensor]]:
+        return {e: {k: v.clone() for k, v in st.items()} for e, st in self._act.items()}
+
+    def load_act_state(self, state: dict[int, dict[str, torch.Tensor]] | None) -> None:
+        self._act = {
+            int(e): {k: v.clone() for k, v in st.items()} for e, st in (state or {}).items()
         }
+
+    def train_state(self) -> dict[str, Any]:
+        return {**super().train_state(), "act": self.act_state(), "updates": self._updates}
 
     def load_train_state(self, state: dict[str, Any]) -> None:
         super().load_train_state(state)
-        self._prev_z = {int(k): v.clone() for k, v in state.get("prev_z", {}).items()}
+        self.load_act_state(state.get("act"))
         self._updates = int(state.get("updates", 0))
+
+    @property
+    def latent_on(self) -> bool:
+        """False during the world-model warm-up, when z is 0 everywhere."""
+        return self._updates >= self.mcfg.model_warmup_updates
+
+    def current_beta(self) -> float:
+        cfg = self.mcfg
+        if cfg.beta_anneal_updates == 0:
+            return cfg.beta
+        done = self._updates - cfg.model_warmup_updates
+        return cfg.beta * min(max(done / cfg.beta_anneal_updates, 0.0), 1.0)
 
     # --------------------------------------------------------------- world model
     def joint_of(self, own: torch.Tensor, others: torch.Tensor | None) -> torch.Tensor:
@@ -270,34 +429,112 @@ class MIRA(MASAC):
         z = mean + (0.5 * logvar).exp() * torch.randn_like(mean) if sample else mean
         return z, mean, logvar
 
+    def infer(
+        self,
+        tr: Trajectories,
+        inputs: dict,
+        sample: bool = True,
+        z_roll: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """z for every row of ``tr`` from the configured encoder input -> (z, mean, logvar),
+        each ``[N, B, Z]``. ``z_roll`` replaces the prior mean inside an imagined rollout."""
+        tau, mask = inputs[self.mcfg.encoder_input](self, tr, z_roll)
+        return self.encode(tau, mask, sample=sample)
+
     # --------------------------------------------------------------------- acting
+    def _env_state(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        e, n, d = obs.shape
+        if e not in self._act:
+            h1, a, zd = self.mcfg.rollout_horizon + 1, self.spec.action_dim, self.mcfg.latent_dim
+            st = {
+                "step": torch.zeros(e, dtype=torch.long, device=obs.device),
+                "age": torch.zeros(e, dtype=torch.long, device=obs.device),
+                "z": obs.new_zeros(n, e, zd),
+            }
+            if self.uses_history:
+                st["obs"] = obs.new_zeros(e, h1, n, d)
+                st["action"] = obs.new_zeros(e, h1, n, a)
+                st["valid"] = torch.zeros(e, h1, dtype=torch.bool, device=obs.device)
+            self._act[e] = st
+        return self._act[e]
+
     @torch.no_grad()
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
         cfg = self.mcfg
         t0 = time.perf_counter()
+        st = self._env_state(obs)
         o = obs.transpose(0, 1)  # [N, E, D]
-        n, e, _ = o.shape
-        z_roll = o.new_zeros(n, e, cfg.latent_dim)
-        if cfg.rollout_z == "previous" and e in self._prev_z:
-            z_roll = self._prev_z[e]
-        tau_hat = self.imagine(o, z_roll)
-        z, _, _ = self.encode(tau_hat, sample=not deterministic and cfg.act_z == "sample")
-        if cfg.rollout_z == "previous":
-            self._prev_z[e] = z
+        e = o.shape[1]
+        if self.uses_history:  # shift in this step's observation; its action is not taken yet
+            st["obs"] = torch.cat((st["obs"][:, 1:], obs[:, None]), dim=1)
+            st["action"] = torch.cat(
+                (st["action"][:, 1:], torch.zeros_like(st["action"][:, :1])), 1
+            )
+            st["valid"] = torch.cat((st["valid"][:, 1:], st["valid"].new_ones(e, 1)), dim=1)
+        # Draw a new z at the episode start and then every z_hold steps (0: never again).
+        draw = st["step"] == 0
+        if cfg.z_hold >= 1:
+            draw = draw | (st["step"] % cfg.z_hold == 0)
+        z = st["z"]
+        if bool(draw.any()):
+            z_new = self._act_latent(st, obs, deterministic)
+            z = torch.where(draw[None, :, None], z_new, z)
+        st["age"] = torch.where(draw, 0, st["age"] + 1)
+        st["z"] = z
         t1 = time.perf_counter()
         action, _ = self.actor.sample(torch.cat((o, z), dim=-1), deterministic)
+        if self.uses_history:
+            st["action"][:, -1] = action.transpose(0, 1)
+        st["step"] = st["step"] + 1
+        self._last_extras = {
+            "z": z.transpose(0, 1).clone(),
+            "z_age": st["age"].clone(),
+            "acted": torch.ones(e, dtype=torch.bool, device=obs.device),
+        }
         self._timers["imagine"] += t1 - t0
         self._timers["policy"] += time.perf_counter() - t1
         if not deterministic:
             self._z_stats.append(torch.stack((z.abs().mean(), z.std())))
         return action.transpose(0, 1)
 
+    def _act_latent(self, st: dict, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
+        """A fresh z ``[N, E, Z]`` for every env (Algorithm 2, lines 2-7)."""
+        cfg = self.mcfg
+        n, e = obs.shape[1], obs.shape[0]
+        if not self.latent_on:
+            return obs.new_zeros(n, e, cfg.latent_dim)
+        if cfg.encoder_input == "noise":
+            return torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)
+        if self.uses_history:
+            tr = Trajectories(
+                st["obs"],
+                st["action"],
+                st["valid"],
+                st["valid"].new_full((e,), cfg.rollout_horizon, dtype=torch.long),
+            )
+        else:
+            tr = Trajectories(
+                obs[:, None],
+                obs.new_zeros(e, 1, n, self.spec.action_dim),
+                obs.new_ones(e, 1, dtype=torch.bool),
+                torch.zeros(e, dtype=torch.long, device=obs.device),
+            )
+        z_roll = st["z"] if cfg.rollout_z == "previous" else None
+        z, _, _ = self.infer(
+            tr, ACT_INPUTS, sample=not deterministic and cfg.act_z == "sample", z_roll=z_roll
+        )
+        return z
+
     def reset_episodes(self, done: torch.Tensor) -> None:
-        e = done.shape[0]
-        if e in self._prev_z and bool(done.any()):
-            self._prev_z[e] = torch.where(done[None, :, None], 0.0, self._prev_z[e])
+        st = self._act.get(done.shape[0])
+        if st is None or not bool(done.any()):
+            return
+        st["step"] = torch.where(done, 0, st["step"])
+        st["z"] = torch.where(done[None, :, None], 0.0, st["z"])
+        if "valid" in st:
+            st["valid"] = st["valid"] & ~done[:, None]
 
     def interval_metrics(self) -> dict[str, float]:
         out = {f"time/{k}_s": round(v, 4) for k, v in self._timers.items()}
@@ -309,44 +546,57 @@ class MIRA(MASAC):
         return out
 
     # --------------------------------------------------------------------- update
+    def latent_at(
+        self, windows: Batch, k: int, sample: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """z of the transitions at window step ``k``, inferred from what the agent acted on:
+        the stored z for ``noise``, else the encoder input at the step the acting z was
+        drawn (``k`` minus the stored age). Returns (z, mean, logvar), each ``[N, B, Z]``."""
+        if self.mcfg.encoder_input == "noise":
+            z = windows.extra["z"][:, k].transpose(0, 1)  # [N, B, Z]
+            # Warm-up steps stored z = 0; fresh noise keeps them indistinguishable.
+            acted = windows.extra["acted"][:, k][None, :, None]
+            return torch.where(acted, z, torch.randn_like(z)), None, None
+        anchor = k - windows.extra["z_age"][:, k]  # [B]
+        tr = Trajectories(windows.obs, windows.action, windows.valid, anchor)
+        return self.infer(tr, LATENT_INPUTS, sample=sample)
+
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         if windows is None or windows.valid is None:
             raise ValueError("mira needs padded replay windows (the runner provides them)")
         cfg = self.mcfg
         metrics: dict[str, torch.Tensor] = {}
         self._updates += 1
+        back = self.window_back
+        learn_z = cfg.encoder_input != "noise" and self.latent_on
 
-        # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss (Eq. 9).
-        if self._updates % cfg.model_every == 0:
+        # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
+        # (Eq. 9). The noise control has no use for one.
+        if cfg.encoder_input != "noise" and self._updates % cfg.model_every == 0:
             metrics.update(self._model_step(batch))
 
-        # Encoder input: real windows tau_i^t = (o^t, a^t, a_-i^t) .. (o^{t+H}, ...), masked
-        # after an episode end, or (encoder_input="imagined") rollouts from o^t as at act time.
-        # The input normaliser learns from the real step 0 either way, so imagined rollouts
-        # need the features of that step only.
-        steps = 1 if cfg.encoder_input == "imagined" else windows.obs.shape[1]
-        tau = self.trajectory_features(windows.obs[:, :steps], windows.action[:, :steps])
-        self.encoder.in_norm.update(tau[:, :, 0])  # tau: [N, B, steps, F]
-        z_next = None  # stays None for target_z="current": the transition's own z
-        if cfg.encoder_input == "imagined":
-            z_roll = tau.new_zeros(tau.shape[0], tau.shape[1], cfg.latent_dim)
-            z, mean, logvar = self.encode(self.imagine(batch.obs.transpose(0, 1), z_roll))
-            if cfg.target_z == "next":
-                z_next, _, _ = self.encode(self.imagine(batch.next_obs.transpose(0, 1), z_roll))
+        # z of each transition from the same kind of trajectory it was acted on with
+        # (LATENT_INPUTS); the input normaliser learns from the real step t.
+        kl = batch.reward.new_zeros(())
+        logvar = None
+        if not self.latent_on:  # world-model warm-up: z is 0, as at act time
+            z = batch.obs.new_zeros(self.spec.num_agents, batch.obs.shape[0], cfg.latent_dim)
+            z_next = z
         else:
-            h1 = cfg.rollout_horizon + 1
-            mask = windows.valid[None].expand(tau.shape[0], -1, -1)  # [N, B, L]
-            z, mean, logvar = self.encode(tau[:, :, :h1], mask[:, :, :h1])
+            if learn_z:
+                self.encoder.in_norm.update(
+                    self.trajectory_features(batch.obs[:, None], batch.action[:, None])[:, :, 0]
+                )
+            z, mean, logvar = self.latent_at(windows, back)
+            if logvar is not None:
+                kl = kl_to_standard_normal(mean, logvar).mean(-1).sum()
+            z_next = z  # target_z="current": the transition's own z
             if cfg.target_z == "next":
-                z_next, _, _ = self.encode(tau[:, :, 1:], mask[:, :, 1:])
-                # A transition that ended its episode has no next window: keep its own z.
-                z_next = torch.where(windows.valid[:, 1][None, :, None], z_next, z)
-        z_next = (z if z_next is None else z_next).detach()
-        kl = (
-            kl_to_standard_normal(mean, logvar).mean(-1).sum()
-            if logvar is not None
-            else z.new_zeros(())
-        )
+                with torch.no_grad():
+                    nxt, _, _ = self.latent_at(windows, back + 1)
+                # A transition that ended its episode has no next step: keep its own z.
+                z_next = torch.where(windows.valid[:, back + 1][None, :, None], nxt, z)
+        z_next = z_next.detach()
 
         # Critic with z (gradient flows into the encoder) plus beta * KL (Eq. 10-12, Algorithm 1 line 19).
         critic_loss, q_mean = self._critic_loss_fn(
@@ -361,10 +611,12 @@ class MIRA(MASAC):
         )
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
-        (critic_loss + cfg.beta * kl).backward()
+        beta = self.current_beta()
+        (critic_loss + beta * kl).backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()
-        self.encoder_opt.step()
+        if learn_z:
+            self.encoder_opt.step()
 
         # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC.
         metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z.detach()))
@@ -376,19 +628,42 @@ class MIRA(MASAC):
                 "losses/critic": critic_loss.detach() / n,
                 "losses/kl": kl.detach() / n,
                 "charts/q": q_mean,
+                "charts/beta": torch.tensor(beta),
                 "charts/z_posterior_std": (0.5 * logvar).exp().mean().detach()
                 if logvar is not None
                 else z.std().detach(),
             }
         )
-        if cfg.diagnostics_every and self._updates % cfg.diagnostics_every == 0:
+        if (
+            cfg.diagnostics_every
+            and cfg.encoder_input != "noise"
+            and self._updates % cfg.diagnostics_every == 0
+        ):
             from mira_marl.diagnostics import k_step_errors
 
+            ahead = windows.map(lambda v: v[:, back:])
             for k, err in enumerate(
-                k_step_errors(self, windows, cfg.rollout_horizon).tolist(), start=1
+                k_step_errors(self, ahead, cfg.rollout_horizon).tolist(), start=1
             ):
                 metrics[f"model/k_step_error/{k}"] = torch.tensor(err)
         return metrics
+
+    # -------------------------------------------------------------- diagnostics
+    def diagnostics_request(self) -> tuple[int, int, int] | None:
+        cfg = self.mcfg
+        if not cfg.probe_every or self._updates % cfg.probe_every:
+            return None
+        back = self.window_back
+        return cfg.probe_samples, back, back + max(self.window_length, cfg.rollout_horizon + 1)
+
+    @torch.no_grad()
+    def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
+        from mira_marl.diagnostics import latent_information
+
+        # Its own random stream: probing never changes what training draws next.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self._updates)
+            return latent_information(self, windows, self.window_back)
 
     def _model_step(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.mcfg

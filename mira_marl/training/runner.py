@@ -126,8 +126,10 @@ def evaluate(
     together, so each batch is exactly one episode per env).
     """
     returns: list[torch.Tensor] = []
+    saved = algo.act_state()  # training's held latents and histories come back afterwards
     while sum(r.numel() for r in returns) < episodes:
         obs, state = env.reset()
+        algo.reset_episodes(torch.ones(env.num_envs, dtype=torch.bool, device=env.device))
         total = torch.zeros(env.num_envs, device=env.device)
         finished = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
         while not bool(finished.all()):
@@ -137,6 +139,7 @@ def evaluate(
             algo.reset_episodes(out.done)
             obs, state = out.obs, out.state
         returns.append(total)
+    algo.load_act_state(saved)
     return torch.cat(returns)[:episodes].cpu()
 
 
@@ -174,7 +177,7 @@ class Runner:
         # Record the preset's effective settings, so config.json says what really ran.
         entry = ALGORITHMS[cfg.algo]
         setattr(cfg, entry.config_field, cfg.algo_config())
-        self.window = self.algo.window_length
+        self.window, self.back = self.algo.window_length, self.algo.window_back
         # The buffer never needs more room than the run can fill.
         run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
         capacity = max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs)
@@ -184,8 +187,13 @@ class Runner:
             rollout = cfg.schedule.num_envs * self.algo.rollout_length
             # Only the latest rollout, unless the algorithm also learns from a replay.
             capacity = max(capacity, rollout) if self.replay_batches else rollout
-        self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed)
+        self.buffer = ReplayBuffer.for_env(
+            self.env, capacity, seed=cfg.seed, extra=self.algo.replay_extras()
+        )
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
+        # Diagnostics draw their replay samples with their own generator, so that
+        # switching them on or off leaves the training batches unchanged.
+        self.diag_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 29)
 
         # Counters and logs (all restored on resume).
         self.env_steps = self.episodes = self.updates = 0
@@ -232,6 +240,7 @@ class Runner:
                 "numpy": np.random.get_state(),
                 "python": random.getstate(),
                 "action": self.action_gen.get_state(),
+                "diagnostics": self.diag_gen.get_state(),
             },
             "counters": {
                 "env_steps": self.env_steps,
@@ -260,6 +269,8 @@ class Runner:
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
         self.action_gen.set_state(rng["action"])
+        if "diagnostics" in rng:
+            self.diag_gen.set_state(rng["diagnostics"])
         for k, v in ck["counters"].items():
             setattr(self, k, v)
         self.ep_return = ck["ep_return"].to(self.ep_return)
@@ -282,11 +293,12 @@ class Runner:
         cfg = self.cfg
         # Warm-up is random play for the replay buffer; on-policy data must come from the policy.
         if self.env_steps < cfg.schedule.warmup_steps and not self.on_policy:
-            actions = random_actions(self.env, self.action_gen)
+            actions, extras = random_actions(self.env, self.action_gen), None
         else:
             actions = self.algo.act(self.obs, self.state)
+            extras = self.algo.act_extras()
         out = self.env.step(actions)
-        self.buffer.add_step(self.obs, self.state, actions, out)
+        self.buffer.add_step(self.obs, self.state, actions, out, extras)
         self.ep_return += out.reward.sum(-1)
         done = out.done
         self.algo.reset_episodes(done)
@@ -321,19 +333,30 @@ class Runner:
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
             if self.window:
-                # Padded windows start uniformly over transitions; their first steps are the batch.
-                windows = self.buffer.sample_windows(self.algo.batch_size, self.window, pad=True)
-                batch = windows.first()
+                # Padded windows around transitions drawn uniformly: the transition sits at
+                # step ``back`` (after its history), and those steps are the batch.
+                windows = self.buffer.sample_windows(
+                    self.algo.batch_size, self.back + self.window, pad=True, back=self.back
+                )
+                batch = windows.step(self.back)
             else:
                 windows, batch = None, self.buffer.sample(self.algo.batch_size)
             self._record(self.algo.update(batch, windows))
+            request = self.algo.diagnostics_request()
+            if request is not None:
+                count, back, length = request
+                probe = self.buffer.sample_windows(
+                    count, length, pad=True, back=back, generator=self.diag_gen
+                )
+                self._record(self.algo.diagnose(probe), count_update=False)
 
-    def _record(self, metrics: dict[str, torch.Tensor]) -> None:
+    def _record(self, metrics: dict[str, torch.Tensor], count_update: bool = True) -> None:
         for k, v in metrics.items():
             self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
             self.interval_counts[k] = self.interval_counts.get(k, 0) + 1
-        self.updates += 1
-        self.interval_updates += 1
+        if count_update:
+            self.updates += 1
+            self.interval_updates += 1
 
     def _log_row(self, eval_returns: torch.Tensor | None) -> dict[str, Any]:
         now, steps0 = time.monotonic(), self.interval_start[1]
