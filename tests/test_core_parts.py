@@ -129,6 +129,58 @@ def test_windows_stay_inside_episodes_and_in_time_order() -> None:
         buf.sample_windows(8, 6, max_tries=4)
 
 
+def test_history_windows_mask_steps_of_other_episodes_and_unwritten_slots() -> None:
+    buf = ReplayBuffer(4 * 30, 4, 2, 3, 4, 5, seed=1, extra={"tag": ((), torch.long)})
+    _fill(buf, 12, 5)  # not wrapped; episodes are steps [5k, 5k+4]
+    back = 4
+    w = buf.sample_windows(400, back + 3, pad=True, back=back)
+    t = w.obs[:, :, 0, 0]  # [B, L] step index of each slot
+    anchor = t[:, back]
+    step = anchor[:, None] + torch.arange(-back, 3)[None]  # the step each slot would hold
+    written = (step >= 0) & (step < 12)
+    assert torch.equal(t[written], step[written].float())  # in time order, one env
+    expected = (step >= 0) & (step < 12) & (step // 5 == anchor[:, None] // 5)
+    assert torch.equal(w.valid, expected)
+    assert bool((~w.valid[:, :back]).any()) and bool(w.valid[:, :back].any())  # both occur
+    assert w.step(back).valid is None and torch.equal(w.step(back).obs, w.obs[:, back])
+    assert w.extra["tag"].shape == (400, back + 3)
+    with pytest.raises(ValueError, match="back must be in"):
+        buf.sample_windows(4, 3, pad=True, back=3)
+    with pytest.raises(ValueError, match="back > 0 needs pad=True"):
+        buf.sample_windows(4, 3, back=1)
+
+
+def test_buffer_extras_are_stored_zero_filled_and_checkpointed() -> None:
+    buf = ReplayBuffer(
+        40, 4, 2, 3, 4, 5, extra={"z_age": ((), torch.long), "z": ((2, 3), torch.float32)}
+    )
+    _fill(buf, 3, 5)  # no extras given: zeros
+    batch = dict(
+        obs=torch.zeros(4, 2, 3),
+        state=torch.zeros(4, 4),
+        action=torch.zeros(4, 2, 5),
+        reward=torch.zeros(4, 2),
+        next_obs=torch.zeros(4, 2, 3),
+        next_state=torch.zeros(4, 4),
+        terminated=torch.zeros(4),
+        truncated=torch.zeros(4),
+    )
+    buf.add({"z_age": torch.arange(4), "z": torch.ones(4, 2, 3)}, **batch)
+    latest = buf.latest(4)
+    assert torch.equal(latest.extra["z_age"][:3], torch.zeros(3, 4, dtype=torch.long))
+    assert torch.equal(latest.extra["z_age"][3], torch.arange(4))
+    assert torch.equal(latest.extra["z"][3], torch.ones(4, 2, 3))
+    with pytest.raises(ValueError, match=r"extras \['bogus'\] were not declared"):
+        buf.add({"bogus": torch.zeros(4)}, **batch)
+    other = ReplayBuffer(
+        40, 4, 2, 3, 4, 5, extra={"z_age": ((), torch.long), "z": ((2, 3), torch.float32)}
+    )
+    other.load_state_dict(buf.state_dict())
+    assert torch.equal(other.latest(4).extra["z_age"], latest.extra["z_age"])
+    with pytest.raises(ValueError, match="saved buffer has extras"):
+        ReplayBuffer(40, 4, 2, 3, 4, 5).load_state_dict(buf.state_dict())
+
+
 def test_buffer_state_round_trip() -> None:
     buf = ReplayBuffer(40, 4, 2, 3, 4, 5, seed=0)
     _fill(buf, 7, 5)

@@ -276,9 +276,9 @@ def test_target_z_next_and_previous_rollout_z_run(encoder_input: str) -> None:
     assert torch.isfinite(out["losses/critic"])
     obs, state = env.reset()
     algo.act(obs, state)
-    assert 8 in algo._prev_z
+    assert 8 in algo._act and bool(algo._act[8]["z"].abs().sum() > 0)
     algo.reset_episodes(torch.ones(8, dtype=torch.bool))
-    assert torch.all(algo._prev_z[8] == 0)
+    assert torch.all(algo._act[8]["z"] == 0)
 
 
 @pytest.mark.parametrize("target_z", ["current", "next"])

@@ -349,7 +349,7 @@ class MIRA(MASAC):
 
     @property
     def latent_on(self) -> bool:
-        """False during the world-model warm-up, when z is 0 everywhere."""
+        """False until the world-model warm-up's updates are done; z is 0 everywhere before."""
         return self._updates >= self.mcfg.model_warmup_updates
 
     def current_beta(self) -> float:
@@ -566,9 +566,10 @@ class MIRA(MASAC):
             raise ValueError("mira needs padded replay windows (the runner provides them)")
         cfg = self.mcfg
         metrics: dict[str, torch.Tensor] = {}
+        latent_on = self.latent_on  # this update is past the world-model warm-up
         self._updates += 1
         back = self.window_back
-        learn_z = cfg.encoder_input != "noise" and self.latent_on
+        learn_z = cfg.encoder_input != "noise" and latent_on
 
         # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
         # (Eq. 9). The noise control has no use for one.
@@ -579,7 +580,7 @@ class MIRA(MASAC):
         # (LATENT_INPUTS); the input normaliser learns from the real step t.
         kl = batch.reward.new_zeros(())
         logvar = None
-        if not self.latent_on:  # world-model warm-up: z is 0, as at act time
+        if not latent_on:  # world-model warm-up: z is 0, as at act time
             z = batch.obs.new_zeros(self.spec.num_agents, batch.obs.shape[0], cfg.latent_dim)
             z_next = z
         else:
@@ -611,7 +612,7 @@ class MIRA(MASAC):
         )
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
-        beta = self.current_beta()
+        beta = self.current_beta() if latent_on else 0.0
         (critic_loss + beta * kl).backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()

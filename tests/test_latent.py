@@ -1,0 +1,259 @@
+"""MIRA's latent variable: encoder inputs, held z, warm-up, anneal, probe, controls."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.mira import MIRA, Trajectories, history_input
+from mira_marl.buffers import ReplayBuffer
+from mira_marl.diagnostics import latent_information, probe_gain
+from mira_marl.envs import make_vec_env
+from mira_marl.training import io
+from mira_marl.training.runner import Runner, evaluate
+from tests.test_mira import SMALL_SAC, small_mira, tiny
+
+# ------------------------------------------------------------------------------- probe
+
+
+def test_probe_finds_a_known_variable_and_nothing_in_noise() -> None:
+    torch.manual_seed(0)
+    g, b = 3, 4096
+    x = torch.randn(g, b, 10)
+    hidden = torch.randn(g, b, 1)  # what y holds beyond x
+    y = torch.cat((torch.sin(x[..., :2]), hidden + 0.3 * torch.randn(g, b, 1)), -1)
+    informative = torch.cat((hidden + 0.3 * torch.randn(g, b, 1), torch.randn(g, b, 7)), -1)
+    noise = torch.randn(g, b, 8)
+    encodes_x = x[..., :8] + 0.1 * torch.randn(g, b, 8)  # z that only repeats o
+    gain_info = probe_gain(x, informative, y)
+    assert gain_info.shape == (g,) and bool((gain_info > 0.2).all())
+    for z in (noise, encodes_x):
+        assert bool((probe_gain(x, z, y).abs() < 0.03).all())
+
+
+def test_probe_needs_rows() -> None:
+    with pytest.raises(ValueError, match="at least 4 rows"):
+        probe_gain(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 3, 1))
+
+
+# --------------------------------------------------------------------- acting and holding
+
+
+def spec_env(num_envs: int = 4, max_cycles: int = 6):
+    env = make_vec_env("predator_prey", num_envs, seed=0, max_cycles=max_cycles)
+    return env, EnvSpec.from_env(env)
+
+
+def play(algo: MIRA, env, steps: int, buf: ReplayBuffer | None = None):
+    """Act ``steps`` vector steps; returns the extras of every step."""
+    obs, state = env.reset(seed=1)
+    extras = []
+    for _ in range(steps):
+        action = algo.act(obs, state)
+        extras.append({k: v.clone() for k, v in algo.act_extras().items()})
+        out = env.step(action)
+        if buf is not None:
+            buf.add_step(obs, state, action, out, algo.act_extras())
+        algo.reset_episodes(out.done)
+        obs, state = out.obs, out.state
+    return extras
+
+
+@pytest.mark.parametrize("hold", [1, 2, 0])
+def test_z_is_held_for_k_steps_and_redrawn_at_episode_starts(hold: int) -> None:
+    env, spec = spec_env(max_cycles=6)
+    algo = MIRA(spec, SMALL_SAC, small_mira(z_hold=hold, encoder_input="history"))
+    extras = play(algo, env, 12)  # two episodes of 6 steps
+    ages = torch.stack([x["z_age"][0] for x in extras]).tolist()
+    expected = {1: [0] * 12, 2: [0, 1] * 6, 0: list(range(6)) * 2}[hold]
+    assert ages == expected
+    zs = torch.stack([x["z"] for x in extras])  # [T, E, N, Z]
+    for t in range(1, 12):
+        same = torch.equal(zs[t], zs[t - 1])
+        assert same == (expected[t] > 0), t  # unchanged exactly while held
+
+
+def test_update_infers_z_from_the_step_it_was_acted_with() -> None:
+    # With the history input and a held z, the update re-infers each transition's z from
+    # the replayed window ending where the acting z was drawn: its posterior mean equals
+    # the one the actor used.
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=4, max_cycles=6)
+    cfg = small_mira(z_hold=3, encoder_input="history", act_z="mean")
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    algo.encoder.in_norm.update(
+        torch.randn(spec.num_agents, 64, algo.encoder.in_norm.mean.shape[-1])
+    )
+    buf = ReplayBuffer.for_env(env, 4 * 30, extra=algo.replay_extras())
+    play(algo, env, 30, buf)
+    windows = buf.sample_windows(
+        256, algo.window_back + algo.window_length, pad=True, back=algo.window_back
+    )
+    _, mean, _ = algo.latent_at(windows, algo.window_back)
+    acted = windows.extra["z"][:, algo.window_back].transpose(0, 1)  # [N, B, Z]
+    torch.testing.assert_close(mean, acted, atol=1e-5, rtol=1e-4)
+    assert bool((windows.extra["z_age"][:, algo.window_back] > 0).any())
+
+
+def test_history_input_masks_steps_before_the_episode_start() -> None:
+    _, spec = spec_env()
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", rollout_horizon=3))
+    b, length, n, d, a = 2, 6, spec.num_agents, spec.obs_dim, spec.action_dim
+    obs = torch.arange(length, dtype=torch.float32)[None, :, None, None].expand(b, length, n, d)
+    action = torch.ones(b, length, n, a)
+    valid = torch.tensor([[False, False, True, True, True, True]] * b)
+    tr = Trajectories(obs, action, valid, torch.tensor([3, 5]))
+    tau, mask = history_input(algo, tr)
+    assert tau.shape[:3] == (n, b, 4)
+    assert mask[0].tolist() == [[False, False, True, True], [True, True, True, True]]
+    assert tau[0, 0, :, 0].tolist() == [0.0, 1.0, 2.0, 3.0] and tau[0, 1, :, 0].tolist() == [
+        2.0,
+        3.0,
+        4.0,
+        5.0,
+    ]
+    assert bool((tau[..., -1, d:] == 0).all())  # the action at t is not taken yet
+    assert bool((tau[..., :-1, d:] == 1).all())
+
+
+def test_act_keeps_history_and_evaluation_leaves_it_alone() -> None:
+    env, spec = spec_env(num_envs=4, max_cycles=6)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history+imagined", z_hold=0))
+    play(algo, env, 4)
+    before = algo.act_state()
+    assert before[4]["valid"].sum(1).tolist() == [4, 4, 4, 4]  # H + 1 = 4 slots, all this episode
+    evaluate(algo, make_vec_env("predator_prey", 4, seed=5, max_cycles=6), 4)
+    after = algo.act_state()
+    for k, v in before[4].items():
+        assert torch.equal(after[4][k], v), k
+
+
+# ------------------------------------------------------------------ warm-up, anneal, noise
+
+
+def test_model_warmup_keeps_z_zero_and_the_encoder_still_then_beta_ramps() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    cfg = small_mira(model_warmup_updates=3, beta_anneal_updates=4, beta=0.1)
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    extras = play(algo, env, 40, buf)
+    assert all(bool((x["z"] == 0).all()) for x in extras)  # acting in the warm-up: z = 0
+    enc = {k: v.clone() for k, v in algo.encoder.state_dict().items()}
+    dyn = algo.dynamics.net.layers[0].weight.detach().clone()
+    betas = []
+    for _ in range(8):
+        w = buf.sample_windows(
+            32, algo.window_back + algo.window_length, pad=True, back=algo.window_back
+        )
+        betas.append(float(algo.update(w.step(algo.window_back), w)["charts/beta"]))
+        if algo._updates == 3:
+            assert all(torch.equal(enc[k], v) for k, v in algo.encoder.state_dict().items())
+            assert not torch.equal(dyn, algo.dynamics.net.layers[0].weight)
+    assert betas == pytest.approx([0, 0, 0, 0.025, 0.05, 0.075, 0.1, 0.1])
+    assert any(not torch.equal(enc[k], v) for k, v in algo.encoder.state_dict().items())
+
+
+def test_noise_control_draws_n01_and_trains_no_world_model() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="noise", beta=0.0))
+    assert algo.window_back == 0
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    extras = play(algo, env, 40, buf)
+    z = torch.stack([x["z"] for x in extras])
+    assert abs(float(z.mean())) < 0.1 and abs(float(z.std()) - 1) < 0.1
+    before = {k: v.clone() for k, v in algo.state_dict().items()}
+    w = buf.sample_windows(64, algo.window_length, pad=True)
+    out = algo.update(w.first(), w)
+    assert "losses/dynamics_nll" not in out and float(out["losses/kl"]) == 0
+    after = algo.state_dict()
+    for prefix, changed in (("dynamics", False), ("encoder", False), ("critic.net", True)):
+        keys = [k for k in after if k.startswith(prefix) and after[k].is_floating_point()]
+        assert any(not torch.equal(before[k], after[k]) for k in keys) == changed, prefix
+    # The critic is handed exactly the z each action was taken with.
+    z_used, _, _ = algo.latent_at(w, 0)
+    torch.testing.assert_close(z_used, w.extra["z"][:, 0].transpose(0, 1))
+
+
+def test_latent_information_reports_probe_and_sensitivity() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history"))
+    buf = ReplayBuffer.for_env(env, 8 * 60, extra=algo.replay_extras())
+    play(algo, env, 60, buf)
+    back = algo.window_back
+    w = buf.sample_windows(512, back + 4, pad=True, back=back)
+    out = latent_information(algo, w, back)
+    for key in (
+        "z/probe_gain",
+        "z/probe_gain/others_action",
+        "z/probe_gain/future_obs",
+        "z/critic_sensitivity",
+    ):
+        assert key in out and torch.isfinite(out[key]), key
+    assert float(out["z/critic_sensitivity"]) > 0
+
+
+# ------------------------------------------------------------------------ runs and resume
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"encoder_input": "history"},
+        {"encoder_input": "history+imagined", "z_hold": 2, "target_z": "next"},
+        {"encoder_input": "imagined", "z_hold": 0},
+    ],
+)
+def test_new_inputs_train_end_to_end_with_probe_metrics(tmp_path, kw) -> None:
+    cfg = tiny(tmp_path / "r")
+    cfg.mira = small_mira(diagnostics_every=5, probe_every=40, probe_samples=256, **kw)
+    summary = Runner(cfg).run()
+    assert np.isfinite(summary["convergence_reward"])
+    rows = io.read_csv(tmp_path / "r" / "metrics.csv")
+    gains = [r["z/probe_gain"] for r in rows if np.isfinite(r.get("z/probe_gain", np.nan))]
+    assert gains and all(np.isfinite(gains))
+    assert any(np.isfinite(r.get("model/k_step_error/3", np.nan)) for r in rows)
+
+
+def test_masac_noise_preset_trains_and_records_its_config(tmp_path) -> None:
+    Runner(tiny(tmp_path / "n", "masac-noise")).run()
+    saved = json.loads((tmp_path / "n" / "config.json").read_text())
+    assert saved["algo"] == "masac-noise" and saved["mira"]["encoder_input"] == "noise"
+    row = io.read_csv(tmp_path / "n" / "metrics.csv")[-1]
+    assert "losses/dynamics_nll" not in row
+
+
+def test_resume_restores_held_z_and_history(tmp_path) -> None:
+    def cfg(d):
+        c = tiny(d, episodes=48)
+        c.mira = small_mira(diagnostics_every=5, z_hold=0, encoder_input="history")
+        return c
+
+    full = Runner(cfg(tmp_path / "full"))
+    full.run()
+    part = Runner(cfg(tmp_path / "part"))
+    part.cfg.schedule.episodes = 32
+    part.run()
+    resumed = Runner(cfg(tmp_path / "part"), resume=True)
+    saved = part.algo.act_state()
+    for k, v in saved[8].items():
+        assert torch.equal(resumed.algo.act_state()[8][k], v), k
+    assert bool(saved[8]["step"].sum() >= 0)
+    resumed.cfg.schedule.episodes = 48
+    resumed.run()
+    a = io.read_csv(tmp_path / "full" / "episodes.csv")
+    b = io.read_csv(tmp_path / "part" / "episodes.csv")
+    assert [r["return"] for r in a] == [r["return"] for r in b]
+
+
+def test_z_hold_zero_needs_an_episode_limit() -> None:
+    _, spec = spec_env()
+    spec = EnvSpec(**{**spec.__dict__, "max_episode_steps": 0})
+    with pytest.raises(ValueError, match="z_hold=0"):
+        MIRA(spec, SMALL_SAC, small_mira(z_hold=0))
