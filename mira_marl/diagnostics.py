@@ -61,7 +61,7 @@ def probe_gain(
     z is independent of y given x, positive when z carries information about y that x
     does not.
     """
-    g, b = x.shape[:2]
+    b = x.shape[1]
     n_fit = int(b * (1 - held_out))
     if n_fit < 2 or b - n_fit < 2:
         raise ValueError(f"probe needs at least 4 rows, got {b}")
@@ -88,7 +88,9 @@ def probe_gain(
         phi = torch.cat((phi, torch.ones_like(phi[..., :1])), -1)
         fit, test = phi[:, :n_fit], phi[:, n_fit:]
         eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
-        w = torch.linalg.solve(fit.mT @ fit + ridge * n_fit * eye, fit.mT @ y[:, :n_fit])  # [G, P, Y]
+        w = torch.linalg.solve(
+            fit.mT @ fit + ridge * n_fit * eye, fit.mT @ y[:, :n_fit]
+        )  # [G, P, Y]
         resid = test @ w - y[:, n_fit:]
         var = y[:, n_fit:].var(1, unbiased=False).sum(-1).clamp_min(1e-12)
         return 1.0 - (resid**2).sum(-1).mean(-1) / var  # [G]
@@ -117,7 +119,9 @@ def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def latent_information(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
+def latent_information(
+    algo, windows: Batch, back: int, min_rows: int = 64
+) -> dict[str, torch.Tensor]:
     """MIRA's z diagnostics on replay windows whose transitions sit at step ``back``.
 
     ``z/probe_gain/<target>`` and their mean ``z/probe_gain`` (``probe_gain`` of z, as the
@@ -128,6 +132,8 @@ def latent_information(algo, windows: Batch, back: int) -> dict[str, torch.Tenso
     # Only steps the policy acted on: random warm-up steps would let z = 0 mark them out.
     if "acted" in windows.extra:
         windows = windows.map(lambda v: v[windows.extra["acted"][:, back]])
+    if windows.obs.shape[0] < min_rows:
+        return {}  # too early: hardly any policy steps in the replay yet
     z, _, _ = algo.latent_at(windows, back)  # [N, B, Z]
     o = windows.obs[:, back].transpose(0, 1)  # [N, B, D]
     metrics: dict[str, torch.Tensor] = {}

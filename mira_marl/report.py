@@ -29,7 +29,12 @@ import numpy as np
 from mira_marl.stats import summarize
 from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
 from mira_marl.training.io import atomic_write_text, read_csv, write_csv
-from mira_marl.training.metrics import convergence_duration, convergence_reward, paper_sigma
+from mira_marl.training.metrics import (
+    convergence_duration,
+    convergence_reward,
+    late_metric_summary,
+    paper_sigma,
+)
 from mira_marl.training.plots import YLABEL, plot_curves, save_figure
 
 ABLATION_ALGOS = ("mira", "mira-w", "masac", "mira-q", "mira-i")
@@ -318,6 +323,50 @@ def build_report(
                     f"{env}: opponent models of {label}, mean over {len(chosen)} seeds",
                 )
                 figs.append(("Opponent-model loss per agent (Figures 7-8)", p))
+
+        # ---- information in z (MIRA's latent probe) ------------------------------------
+        probed = [r for r in env_runs if "z/probe_gain" in _keys(r)]
+        if probed:
+            md += [
+                "### Information in z",
+                "",
+                "Per run: mean of `z/probe_gain` (held-out R^2 of a regressor on (o_i, z) minus "
+                "on o_i alone; docs/mira.md) over the probes of the second half of training; "
+                "per variant: mean +- std over seeds and a 95% bootstrap CI of that mean.",
+                "",
+            ]
+            rows, series = [], {}
+            targets = sorted(k for k in _keys(probed[0]) if k.startswith("z/probe_gain/"))
+            for label, group in _group(probed, lambda r: r.trial.label).items():
+                cells = [label, str(len(group))]
+                for key in ("z/probe_gain", *targets, "z/critic_sensitivity"):
+                    per_run = [late_metric_summary(r.metrics, key) for r in group]
+                    vals = [p["mean"] for p in per_run if p is not None]
+                    c = summarize(vals, bootstrap)
+                    cells.append(
+                        f"{c['mean']:.3f} +- {c['std']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]"
+                        if vals
+                        else "-"
+                    )
+                rows.append(cells)
+                x, y = _mean_metric(group, "z/probe_gain")
+                if x.size:
+                    series[label] = (x, y)
+            md += _md_table(
+                [
+                    "variant",
+                    "seeds",
+                    "z/probe_gain",
+                    *[k.removeprefix("z/probe_gain/") for k in targets],
+                    "critic sensitivity",
+                ],
+                rows,
+            )
+            md += [""]
+            if series:
+                p = out / "figures" / f"z_probe_gain_{env}.png"
+                _lines(p, series, "z/probe_gain (held-out R^2 gain)", f"{env}: information in z")
+                figs.append(("Information in z beyond o_i (probe gain)", p))
 
         # ---- H sweep (Table 5, Figure 9) ------------------------------------------------
         mira_runs = [r for r in env_runs if r.trial.algo == "mira"]

@@ -297,7 +297,14 @@ def test_ray_backend_local_cluster_with_retry(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def tiny_sweep(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("report") / "sweep"
-    mira_set = {**TINY, "episodes": 32, "log-every": 4, "diagnostics-every": 0}
+    mira_set = {
+        **TINY,
+        "episodes": 32,
+        "log-every": 4,
+        "diagnostics-every": 0,
+        "probe-every": 20,
+        "probe-samples": 256,
+    }
     groups = [
         group(algos=["vdn"], seeds=[0, 1]),
         group(algos=["mira", "mira-w"], seeds=[0, 1], set=mira_set),
@@ -315,10 +322,11 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         "Convergence (Tables 2-3)",
         "Rollout horizon H (Table 5)",
         "Ablations (Table 4)",
+        "Information in z",
         "## Cost",
     ):
         assert heading in text
-    for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep"):
+    for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep", "z_probe_gain"):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
     with open(rep / "tables" / "runs.csv") as f:
         runs = list(csv.DictReader(f))

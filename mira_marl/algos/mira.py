@@ -552,12 +552,22 @@ class MIRA(MASAC):
         """z of the transitions at window step ``k``, inferred from what the agent acted on:
         the stored z for ``noise``, else the encoder input at the step the acting z was
         drawn (``k`` minus the stored age). Returns (z, mean, logvar), each ``[N, B, Z]``."""
+        extra = windows.extra
+        if "z_age" not in extra and self.mcfg.z_hold != 1:
+            raise ValueError(
+                f"z_hold={self.mcfg.z_hold} needs replay windows with the stored z_age "
+                "(build the buffer with extra=algo.replay_extras())"
+            )
         if self.mcfg.encoder_input == "noise":
-            z = windows.extra["z"][:, k].transpose(0, 1)  # [N, B, Z]
+            b = windows.obs.shape[0]
+            fresh = windows.obs.new_empty(self.spec.num_agents, b, self.mcfg.latent_dim).normal_()
+            if "z" not in extra:  # a buffer without extras: z drawn anew at every step
+                return fresh, None, None
+            z = extra["z"][:, k].transpose(0, 1)  # [N, B, Z]
             # Warm-up steps stored z = 0; fresh noise keeps them indistinguishable.
-            acted = windows.extra["acted"][:, k][None, :, None]
-            return torch.where(acted, z, torch.randn_like(z)), None, None
-        anchor = k - windows.extra["z_age"][:, k]  # [B]
+            return torch.where(extra["acted"][:, k][None, :, None], z, fresh), None, None
+        age = extra["z_age"][:, k] if "z_age" in extra else 0
+        anchor = k - age + torch.zeros_like(windows.obs[:, 0, 0, 0], dtype=torch.long)  # [B]
         tr = Trajectories(windows.obs, windows.action, windows.valid, anchor)
         return self.infer(tr, LATENT_INPUTS, sample=sample)
 

@@ -58,3 +58,45 @@ def convergence_duration(
     if not outside.any():
         return 0
     return int(np.nonzero(outside)[0][-1] + 1)
+
+
+def late_metric_summary(
+    rows: Sequence[dict], key: str, late: float = 0.5
+) -> dict[str, float] | None:
+    """A sparsely logged metric (e.g. ``z/probe_gain``) over the last ``late`` fraction of a
+    run's episodes: mean of the logged values, a 95% t-interval of that mean (values
+    logged a few thousand updates apart, treated as independent), and their count.
+    ``None`` when the run never logged it there."""
+    if not rows:
+        return None
+    end = max(float(r.get("episodes", 0)) for r in rows)
+    vals = np.array(
+        [
+            float(r[key])
+            for r in rows
+            if key in r
+            and isinstance(r[key], (int, float))
+            and math.isfinite(float(r[key]))
+            and float(r.get("episodes", 0)) > (1 - late) * end
+        ]
+    )
+    if vals.size == 0:
+        return None
+    mean = float(vals.mean())
+    if vals.size < 2:
+        return {"mean": mean, "ci_low": math.nan, "ci_high": math.nan, "n": 1}
+    half = float(t975(vals.size - 1) * vals.std(ddof=1) / math.sqrt(vals.size))
+    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half, "n": int(vals.size)}
+
+
+# Two-sided 95% quantiles of Student's t for 1..30 degrees of freedom.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def t975(df: int) -> float:
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (normal beyond 30)."""
+    if df < 1:
+        raise ValueError(f"df must be >= 1, got {df}")
+    return _T975[df - 1] if df <= len(_T975) else 1.96

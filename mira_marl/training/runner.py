@@ -25,7 +25,11 @@ from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
-from mira_marl.training.metrics import convergence_duration, convergence_reward
+from mira_marl.training.metrics import (
+    convergence_duration,
+    convergence_reward,
+    late_metric_summary,
+)
 
 METRICS_FILE, EPISODES_FILE, SUMMARY_FILE, CONFIG_FILE = (
     "metrics.csv",
@@ -475,6 +479,12 @@ class Runner:
             "final_eval_return": evals[-1]["eval_return"] if evals else math.nan,
             "final_eval_return_std": evals[-1]["eval_return_std"] if evals else math.nan,
         }
+        # Information in MIRA's z over the second half of training (mean of the probes
+        # there, with a 95% t-interval), per run.
+        for key in ("z/probe_gain", "z/critic_sensitivity"):
+            late = late_metric_summary(self.rows, key)
+            if late is not None:
+                summary[key.replace("/", "_")] = late
         io.write_json(self.run_dir / SUMMARY_FILE, summary)
         plot_learning_curve(
             self.run_dir,
