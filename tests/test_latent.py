@@ -180,6 +180,35 @@ def test_noise_control_draws_n01_and_trains_no_world_model() -> None:
     torch.testing.assert_close(z_used, w.extra["z"][:, 0].transpose(0, 1))
 
 
+def test_decoder_trains_the_encoder_to_predict_the_others_actions() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    buf = None
+    grads = {}
+    for dec in ("none", "others_action"):
+        torch.manual_seed(0)
+        algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", decoder=dec))
+        if buf is None:
+            buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+            play(algo, env, 40, buf)
+        torch.manual_seed(1)
+        back = algo.window_back
+        w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+        out = algo.update(w.step(back), w)
+        grads[dec] = algo.encoder.head.weight.grad.clone()
+        if dec == "none":
+            assert algo.decoder is None and "losses/decoder" not in out
+            continue
+        first = float(out["losses/decoder"])
+        for _ in range(60):
+            w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+            last = float(algo.update(w.step(back), w)["losses/decoder"])
+        assert last < first
+    assert not torch.allclose(grads["none"], grads["others_action"])  # it reaches the encoder
+    with pytest.raises(ValueError, match="decoder must be 'none' with encoder_input='noise'"):
+        small_mira(encoder_input="noise", decoder="others_action").validate()
+
+
 def test_latent_information_reports_probe_and_sensitivity() -> None:
     torch.manual_seed(0)
     env, spec = spec_env(num_envs=8, max_cycles=25)

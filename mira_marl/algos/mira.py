@@ -44,7 +44,7 @@ from mira_marl.models import (
     TrajectoryEncoder,
     kl_to_standard_normal,
 )
-from mira_marl.nn import polyak_update
+from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
     check_choice,
     check_ints,
@@ -97,6 +97,14 @@ class MIRAConfig:
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
     masac-noise control). Measured effects: docs/mira.md."""
+    decoder: Literal["none", "others_action"] = "none"
+    """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
+    predict the other learning agents' actions a_-i^t from (o_i^t, z_i), squared error
+    weighted by ``decoder_weight``: the likelihood term of an ELBO whose KL is Eq. 10, in
+    the manner of LIAM (opponent-representation decoders); ``none``: only the critic and
+    the KL shape z, as Algorithm 1 writes."""
+    decoder_weight: float = 1.0
+    """Weight of the decoder's squared error in the encoder loss."""
     z_hold: int = 1
     """Draw a new z every this many env steps of an episode (1: every step, Algorithm 2);
     0: once per episode, at its first step (PEARL-style posterior sampling). The replay
@@ -141,7 +149,12 @@ class MIRAConfig:
         )
         check_widths(self, where, "model_hidden")
         check_positive(self, where, "lr_model", "lr_encoder")
-        check_nonnegative(self, where, "beta", "opponent_rho")
+        check_nonnegative(self, where, "beta", "opponent_rho", "decoder_weight")
+        check_choice(self, where, "decoder", ("none", "others_action"))
+        if self.decoder != "none" and self.encoder_input == "noise":
+            raise ValueError(
+                f"{where}decoder must be 'none' with encoder_input='noise' (no encoder)"
+            )
         check_choice(self, where, "latent", ("gaussian", "embedding"))
         check_choice(
             self, where, "propagation", ("random_member", "random_member_mean", "ensemble_mean")
@@ -272,14 +285,21 @@ class MIRA(MASAC):
         self.encoder = TrajectoryEncoder(
             n, d + n * a, cfg.encoder_hidden, cfg.latent_dim, gaussian=cfg.latent == "gaussian"
         )
+        # Decoder p(a_-i^t | o_i^t, z_i) (``decoder="others_action"``), trained with the encoder.
+        self.decoder = (
+            StackedMLP(n, d + cfg.latent_dim, cfg.model_hidden, (n - 1) * a)
+            if cfg.decoder == "others_action" and n > 1
+            else None
+        )
         self.to(device)
         model_params = list(self.dynamics.parameters()) + (
             list(self.opponent.parameters()) if self.opponent else []
         )
         self.model_opt = torch.optim.Adam(model_params, lr=cfg.lr_model, fused=True)
-        self.encoder_opt = torch.optim.Adam(
-            self.encoder.parameters(), lr=cfg.lr_encoder, fused=True
+        encoder_params = list(self.encoder.parameters()) + (
+            list(self.decoder.parameters()) if self.decoder is not None else []
         )
+        self.encoder_opt = torch.optim.Adam(encoder_params, lr=cfg.lr_encoder, fused=True)
         if compile:  # MASAC's loss functions, which take z
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
@@ -623,7 +643,15 @@ class MIRA(MASAC):
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
         beta = self.current_beta() if latent_on else 0.0
-        (critic_loss + beta * kl).backward()
+        encoder_loss = beta * kl
+        if self.decoder is not None and learn_z:
+            # ELBO likelihood term: z should explain what the others do at t.
+            target = self.other_actions(batch.action).flatten(2)  # [N, B, (N-1) A]
+            pred = self.decoder(torch.cat((batch.obs.transpose(0, 1), z), dim=-1))
+            decoder_loss = ((pred - target) ** 2).mean(-1).mean(-1).sum()
+            encoder_loss = encoder_loss + cfg.decoder_weight * decoder_loss
+            metrics["losses/decoder"] = decoder_loss.detach() / self.spec.num_agents
+        (critic_loss + encoder_loss).backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()
         if learn_z:
