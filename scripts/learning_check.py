@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mira_marl.provenance import provenance
 from mira_marl.training.io import read_csv
 from mira_marl.training.metrics import paper_sigma
 from mira_marl.training.plots import plot_curves
@@ -85,7 +86,16 @@ def table_line(name: str, row: dict) -> str:
     evals = ", ".join(f"{x['final_eval_return']:.1f}" for x in sums)
     walls = ", ".join(f"{x['wall_time_s']:.0f}" for x in sums)
     crs = ", ".join(f"{c:.1f}" for c in cr)
-    return f"| {name} | {row['cr_mean']:.2f} +- {row['cr_std']:.2f} | {crs} | {cds} | {evals} | {walls} |"
+    gains = ", ".join(
+        f"{g['mean']:.3f} [{g['ci_low']:.3f}, {g['ci_high']:.3f}]"
+        if (g := x.get("z_probe_gain"))
+        else "-"
+        for x in sums
+    )
+    return (
+        f"| {name} | {row['cr_mean']:.2f} +- {row['cr_std']:.2f} | {crs} | {cds} | {evals} "
+        f"| {walls} | {gains} |"
+    )
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -145,8 +155,11 @@ def main(argv: list[str] | None = None) -> dict:
         f"# {args.algo} learning check ({args.episodes} episodes, seeds {args.seeds})"
         + (f", with `{' '.join(args.extra)}`" if args.extra else ""),
         "",
-        "| scenario | CR mean +- std | CR per seed | CD per seed | final eval | wall s per run |",
-        "| --- | --- | --- | --- | --- | --- |",
+        f"Code: {provenance()}.",
+        "",
+        "| scenario | CR mean +- std | CR per seed | CD per seed | final eval | wall s per run "
+        "| z/probe_gain per seed (second half, 95% CI) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for env in args.envs:
         sums = [json.loads((runs[(env, s)] / "summary.json").read_text()) for s in args.seeds]

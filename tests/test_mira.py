@@ -324,6 +324,14 @@ def test_mira_config_validation() -> None:
         MIRAConfig(propagation="tsinf").validate()
     with pytest.raises(ValueError, match="beta must be 0 with latent='embedding'"):
         MIRAConfig(latent="embedding").validate()
+    with pytest.raises(ValueError, match="z_hold must be an integer >= 0, got -1"):
+        MIRAConfig(z_hold=-1).validate()
+    with pytest.raises(ValueError, match="encoder_input must be one of"):
+        MIRAConfig(encoder_input="future").validate()
+    with pytest.raises(ValueError, match="decoder must be one of"):
+        MIRAConfig(decoder="state").validate()
+    with pytest.raises(ValueError, match="probe_samples must be an integer >= 64"):
+        MIRAConfig(probe_samples=8).validate()
 
 
 # ------------------------------------------------------------------------ runner / presets

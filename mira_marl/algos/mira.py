@@ -523,7 +523,9 @@ class MIRA(MASAC):
         """A fresh z ``[N, E, Z]`` for every env (Algorithm 2, lines 2-7)."""
         cfg = self.mcfg
         n, e = obs.shape[1], obs.shape[0]
-        if not self.latent_on:
+        # Before the warm-up ends z is 0; the noise control's "posterior" is N(0, I), whose
+        # mean (deterministic acting, as MIRA acts on the posterior mean) is 0 too.
+        if not self.latent_on or (cfg.encoder_input == "noise" and deterministic):
             return obs.new_zeros(n, e, cfg.latent_dim)
         if cfg.encoder_input == "noise":
             return torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)

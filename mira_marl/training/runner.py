@@ -24,6 +24,7 @@ from mira_marl.buffers import ReplayBuffer
 from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.envs.vec_env import VecEnv
+from mira_marl.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.metrics import (
     convergence_duration,
@@ -478,6 +479,7 @@ class Runner:
             "smoothing_sigma": sigma,
             "final_eval_return": evals[-1]["eval_return"] if evals else math.nan,
             "final_eval_return_std": evals[-1]["eval_return_std"] if evals else math.nan,
+            "provenance": provenance(),
         }
         # Information in MIRA's z over the second half of training (mean of the probes
         # there, with a 95% t-interval), per run.
