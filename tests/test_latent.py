@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -207,6 +208,26 @@ def test_decoder_trains_the_encoder_to_predict_the_others_actions() -> None:
     assert not torch.allclose(grads["none"], grads["others_action"])  # it reaches the encoder
     with pytest.raises(ValueError, match="decoder must be 'none' with encoder_input='noise'"):
         small_mira(encoder_input="noise", decoder="others_action").validate()
+
+
+def test_critic_z_mean_hands_the_critic_the_posterior_mean() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", critic_z="mean"))
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    play(algo, env, 40, buf)
+    back = algo.window_back
+    w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+    critic_z, policy_z = [], []
+    for seed in (3, 4):  # the same update under two random streams
+        clone = copy.deepcopy(algo)
+        real_critic, real_actor = clone._critic_loss_fn, clone._actor_loss_fn
+        clone._critic_loss_fn = lambda *a, f=real_critic: critic_z.append(a[6].detach()) or f(*a)
+        clone._actor_loss_fn = lambda *a, f=real_actor: policy_z.append(a[3]) or f(*a)
+        torch.manual_seed(seed)
+        clone.update(w.step(back), w)
+    assert torch.equal(critic_z[0], critic_z[1])  # the mean: no sampling noise
+    assert not torch.allclose(policy_z[0], policy_z[1])  # the policy conditions on samples
 
 
 def test_latent_information_reports_probe_and_sensitivity() -> None:

@@ -206,9 +206,9 @@ class MASAC(Algorithm):
             **metrics,
         }
 
-    def _actor_step(self, obs, state, action, z=None) -> dict[str, torch.Tensor]:
+    def _actor_step(self, obs, state, action, z=None, z_q=None) -> dict[str, torch.Tensor]:
         """Actor and temperature step against the (just updated) critic."""
-        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z)
+        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z, z_q)
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
@@ -253,16 +253,18 @@ class MASAC(Algorithm):
         loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()  # summed over twins and agents
         return loss, q.detach().mean()
 
-    def _actor_loss(self, obs, state, action, z=None):
+    def _actor_loss(self, obs, state, action, z=None, z_q=None):
         """Eq. 13-14 and the temperature loss. Returns (actor loss, alpha loss, entropy).
 
         The actor maximises min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
         reparameterised; the other agents' actions carry no gradient into agent i's critic.
+        MIRA: the policy takes ``z``, the critic ``z_q`` (Eq. 14's z-bar; default ``z``).
         """
+        z_q = z if z_q is None else z_q
         alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
         a_new, logp = self.actor.sample(self._with_z(obs.transpose(0, 1), z))  # [N, B, A], [N, B]
         others = a_new.detach().transpose(0, 1) if self.cfg.actor_others == "policy" else action
-        q_pi = self.critic(state, self.joint_own(a_new, others), z).min(0).values  # [N, B]
+        q_pi = self.critic(state, self.joint_own(a_new, others), z_q).min(0).values  # [N, B]
         actor_loss = (alpha * logp - q_pi).mean(-1).sum()
         # Temperature: drive each policy's entropy -E[log pi] towards the target.
         alpha_loss = (

@@ -120,6 +120,11 @@ class MIRAConfig:
     updates (0: never); metrics ``z/probe_gain``, ``z/critic_sensitivity``."""
     probe_samples: int = 4096
     """Replay transitions per probe (a quarter held out for scoring)."""
+    critic_z: Literal["sample", "mean"] = "sample"
+    """z the critics see (Eq. 11's Q(s, a, z) and Eq. 14's z-bar): a reparameterised sample
+    of q(z | tau) (Algorithm 1), or its mean, so that the critic's value is not blurred by
+    the posterior's noise while the policy still conditions on a sample (posterior
+    sampling for exploration, Section 5.2.2)."""
     act_z: Literal["sample", "mean"] = "sample"
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
@@ -163,6 +168,7 @@ class MIRAConfig:
         check_choice(self, where, "rollout_z", ("zero", "previous"))
         check_choice(self, where, "target_z", ("current", "next"))
         check_choice(self, where, "act_z", ("sample", "mean"))
+        check_choice(self, where, "critic_z", ("sample", "mean"))
         check_choice(self, where, "encoder_input", ENCODER_INPUTS)
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
@@ -614,7 +620,7 @@ class MIRA(MASAC):
         logvar = None
         if not latent_on:  # world-model warm-up: z is 0, as at act time
             z = batch.obs.new_zeros(self.spec.num_agents, batch.obs.shape[0], cfg.latent_dim)
-            z_next = z
+            z_q = z_next = z
         else:
             if learn_z:
                 self.encoder.in_norm.update(
@@ -623,12 +629,14 @@ class MIRA(MASAC):
             z, mean, logvar = self.latent_at(windows, back)
             if logvar is not None:
                 kl = kl_to_standard_normal(mean, logvar).mean(-1).sum()
-            z_next = z  # target_z="current": the transition's own z
+            use_mean = cfg.critic_z == "mean" and mean is not None
+            z_q = mean if use_mean else z  # what the critics see
+            z_next = z_q  # target_z="current": the transition's own z
             if cfg.target_z == "next":
                 with torch.no_grad():
-                    nxt, _, _ = self.latent_at(windows, back + 1)
+                    nxt, _, _ = self.latent_at(windows, back + 1, sample=not use_mean)
                 # A transition that ended its episode has no next step: keep its own z.
-                z_next = torch.where(windows.valid[:, back + 1][None, :, None], nxt, z)
+                z_next = torch.where(windows.valid[:, back + 1][None, :, None], nxt, z_q)
         z_next = z_next.detach()
 
         # Critic with z (gradient flows into the encoder) plus beta * KL (Eq. 10-12, Algorithm 1 line 19).
@@ -639,7 +647,7 @@ class MIRA(MASAC):
             batch.next_obs,
             batch.next_state,
             batch.terminated,
-            z,
+            z_q,
             z_next,
         )
         self.critic_opt.zero_grad(set_to_none=True)
@@ -660,7 +668,9 @@ class MIRA(MASAC):
             self.encoder_opt.step()
 
         # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC.
-        metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z.detach()))
+        metrics.update(
+            self._actor_step(batch.obs, batch.state, batch.action, z.detach(), z_q.detach())
+        )
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
 
         n = self.spec.num_agents
