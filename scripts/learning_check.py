@@ -23,7 +23,7 @@ import numpy as np
 
 from mira_marl.provenance import provenance
 from mira_marl.training.io import read_csv
-from mira_marl.training.metrics import paper_sigma
+from mira_marl.training.metrics import late_metric_summary, paper_sigma
 from mira_marl.training.plots import plot_curves
 
 
@@ -73,7 +73,18 @@ def curves_figure(env: str, groups: dict[str, list[Path]], path: Path, title: st
     plot_curves(path, curves, paper_sigma(env), title)
 
 
-def summary_row(sums: list[dict]) -> dict:
+def summary_row(runs: list[Path]) -> dict:
+    """CR over seeds, and each run's summary with its z probe gain (from metrics.csv, so
+    that runs whose summary predates the probe summary are read the same way)."""
+    sums = []
+    for run in runs:
+        s = json.loads((run / "summary.json").read_text())
+        metrics = read_csv(run / "metrics.csv") if (run / "metrics.csv").exists() else []
+        for key in ("z/probe_gain", "z/critic_sensitivity"):
+            late = late_metric_summary(metrics, key)
+            if late is not None:
+                s[key.replace("/", "_")] = late
+        sums.append(s)
     cr = np.array([x["convergence_reward"] for x in sums])
     return {"cr_mean": float(cr.mean()), "cr_std": float(cr.std()), "summaries": sums}
 
@@ -162,8 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for env in args.envs:
-        sums = [json.loads((runs[(env, s)] / "summary.json").read_text()) for s in args.seeds]
-        table[env] = summary_row(sums)
+        table[env] = summary_row([runs[(env, s)] for s in args.seeds])
         lines.append(table_line(env, table[env]))
         curves_figure(
             env,
@@ -173,8 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for label, where in compare.items():
             other = [where / f"{env}-s{s}" for s in args.seeds]
-            other_sums = [json.loads((r / "summary.json").read_text()) for r in other]
-            table[env][label] = summary_row(other_sums)
+            table[env][label] = summary_row(other)
             lines.append(table_line(f"{env} ({label})", table[env][label]))
             curves_figure(
                 env,
