@@ -307,3 +307,16 @@ def test_z_hold_zero_needs_an_episode_limit() -> None:
     spec = EnvSpec(**{**spec.__dict__, "max_episode_steps": 0})
     with pytest.raises(ValueError, match="z_hold=0"):
         MIRA(spec, SMALL_SAC, small_mira(z_hold=0))
+
+
+def test_probing_does_not_change_training(tmp_path) -> None:
+    returns = []
+    for every in (0, 10):
+        cfg = tiny(tmp_path / f"p{every}")
+        cfg.mira = small_mira(diagnostics_every=0, probe_every=every, probe_samples=128)
+        Runner(cfg).run()
+        rows = io.read_csv(tmp_path / f"p{every}" / "metrics.csv")
+        returns.append([r["return"] for r in io.read_csv(tmp_path / f"p{every}" / "episodes.csv")])
+        probed = any(np.isfinite(r.get("z/probe_gain", np.nan)) for r in rows)
+        assert probed == (every > 0)
+    assert returns[0] == returns[1]
