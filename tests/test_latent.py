@@ -320,3 +320,19 @@ def test_probing_does_not_change_training(tmp_path) -> None:
         probed = any(np.isfinite(r.get("z/probe_gain", np.nan)) for r in rows)
         assert probed == (every > 0)
     assert returns[0] == returns[1]
+
+
+@pytest.mark.parametrize("critic_grad", [True, False])
+def test_critic_grad_decides_whether_the_critic_trains_the_encoder(critic_grad: bool) -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    cfg = small_mira(encoder_input="history", beta=0.0, critic_grad=critic_grad)
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    play(algo, env, 40, buf)
+    before = {k: v.clone() for k, v in algo.encoder.cell.state_dict().items()}
+    back = algo.window_back
+    w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+    algo.update(w.step(back), w)
+    changed = any(not torch.equal(before[k], v) for k, v in algo.encoder.cell.state_dict().items())
+    assert changed == critic_grad  # beta = 0 and no decoder: the critic is the only teacher

@@ -105,6 +105,10 @@ class MIRAConfig:
     the KL shape z, as Algorithm 1 writes."""
     decoder_weight: float = 1.0
     """Weight of the decoder's squared error in the encoder loss."""
+    critic_grad: bool = True
+    """The critic loss trains the encoder through z (Algorithm 1, line 19). False: the
+    critics see z detached, so only the KL and the decoder shape it (the critic cannot
+    make z a noisy copy of features it already has)."""
     z_hold: int = 1
     """Draw a new z every this many env steps of an episode (1: every step, Algorithm 2);
     0: once per episode, at its first step (PEARL-style posterior sampling). The replay
@@ -631,6 +635,8 @@ class MIRA(MASAC):
                 kl = kl_to_standard_normal(mean, logvar).mean(-1).sum()
             use_mean = cfg.critic_z == "mean" and mean is not None
             z_q = mean if use_mean else z  # what the critics see
+            if not cfg.critic_grad:
+                z_q = z_q.detach()
             z_next = z_q  # target_z="current": the transition's own z
             if cfg.target_z == "next":
                 with torch.no_grad():
