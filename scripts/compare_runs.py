@@ -1,0 +1,121 @@
+"""Side-by-side table and curves of run directories, finished or not (screens, pilots).
+
+    python scripts/compare_runs.py --env predator_prey --out results/latent-screen \
+        masac-noise=runs/masac-noise/predator_prey-s0 \
+        "history, target next=runs/mira-history-next/predator_prey-s0" ...
+
+Several runs under one label (repeat the label) are seeds of one variant. For each run:
+episodes done, CR (mean of the last 100 training episodes; only for finished runs), mean
+training return over consecutive windows of ``--window`` episodes (so unfinished runs
+compare at equal episodes), the probe gain and critic sensitivity of z over the second
+half of the episodes it has (``late_metric_summary``), and the code it ran. Writes
+``OUT/compare.md``, ``OUT/compare.json`` and ``OUT/<env>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from mira_marl.provenance import provenance
+from mira_marl.training.io import read_csv
+from mira_marl.training.metrics import convergence_reward, late_metric_summary, paper_sigma
+from mira_marl.training.plots import plot_curves
+
+
+def describe(run: Path, window: int) -> dict:
+    returns = [r["return"] for r in read_csv(run / "episodes.csv")]
+    metrics = read_csv(run / "metrics.csv") if (run / "metrics.csv").exists() else []
+    summary = run / "summary.json"
+    finished = summary.exists()
+    out = {
+        "run": run.name,
+        "episodes": len(returns),
+        "finished": finished,
+        "cr": convergence_reward(returns) if finished else math.nan,
+        "windows": [
+            float(np.mean(returns[i : i + window])) for i in range(0, len(returns), window)
+        ],
+        "returns": returns,
+    }
+    for key in ("z/probe_gain", "z/probe_gain/others_action", "z/probe_gain/future_obs",
+                "z/critic_sensitivity_rel"):  # fmt: skip
+        out[key] = late_metric_summary(metrics, key)
+    if finished:
+        out["provenance"] = json.loads(summary.read_text()).get("provenance")
+    return out
+
+
+def cell(summary: dict | None) -> str:
+    if summary is None:
+        return "-"
+    if math.isnan(summary["ci_low"]):
+        return f"{summary['mean']:.3f}"
+    return f"{summary['mean']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR")
+    p.add_argument("--env", required=True, help="scenario (sets the figure's smoothing)")
+    p.add_argument("--window", type=int, default=500, help="episodes per return window")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    if args.window < 1:
+        p.error(f"--window must be >= 1, got {args.window}")
+    groups: dict[str, list[dict]] = {}
+    for item in args.runs:
+        label, sep, where = item.partition("=")
+        run = Path(where)
+        if not sep or not label or not (run / "episodes.csv").exists():
+            p.error(f"want LABEL=RUN_DIR with a run's episodes.csv, got {item!r}")
+        groups.setdefault(label, []).append(describe(run, args.window))
+    args.out.mkdir(parents=True, exist_ok=True)
+    longest = max(len(r["windows"]) for g in groups.values() for r in g)
+    heads = [f"{i * args.window}-{(i + 1) * args.window}" for i in range(longest)]
+    lines = [
+        f"# {args.env}: runs compared",
+        "",
+        f"Written by `scripts/compare_runs.py` with {provenance()}.",
+        "",
+        "CR: mean of the last 100 training episodes (finished runs only). Windows: mean "
+        f"training return over episodes in each window of {args.window}. z columns: mean "
+        "over the probes in the second half of the run's episodes, with a 95% t-interval.",
+        "",
+        "| variant | run | episodes | CR | "
+        + " | ".join(heads)
+        + " | z/probe_gain | others_action | future_obs | critic sensitivity (rel) |",
+        "| --- " * (8 + longest) + "|",
+    ]
+    for label, runs in groups.items():
+        for r in runs:
+            wins = [f"{w:.0f}" for w in r["windows"]] + ["-"] * (longest - len(r["windows"]))
+            cr = f"{r['cr']:.1f}" if r["finished"] else "(unfinished)"
+            lines.append(
+                f"| {label} | {r['run']} | {r['episodes']} | {cr} | "
+                + " | ".join(wins)
+                + f" | {cell(r['z/probe_gain'])} | {cell(r['z/probe_gain/others_action'])} "
+                f"| {cell(r['z/probe_gain/future_obs'])} | {cell(r['z/critic_sensitivity_rel'])} |"
+            )
+    (args.out / "compare.md").write_text("\n".join(lines) + "\n")
+    table = {
+        label: [{k: v for k, v in r.items() if k != "returns"} for r in runs]
+        for label, runs in groups.items()
+    }
+    (args.out / "compare.json").write_text(json.dumps(table, indent=2) + "\n")
+    plot_curves(
+        args.out / f"{args.env}.png",
+        {label: [r["returns"] for r in runs] for label, runs in groups.items()},
+        paper_sigma(args.env),
+        f"{args.env}: training return (smoothed; curves end where the shortest run ends)",
+    )
+    print("\n".join(lines))
+    return table
+
+
+if __name__ == "__main__":
+    main()
