@@ -128,7 +128,13 @@ class ReplayBuffer:
         seed: int = 0,
         extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
     ) -> ReplayBuffer:
-        """A buffer laid out for ``env``'s agents, observations, state and actions."""
+        """A buffer laid out for ``env``'s agents, observations, state and actions, plus
+        the env's ``info`` entries (hidden types, for analysis) and ``extra``."""
+        declared = dict(env.info_spec())
+        clash = sorted(set(declared) & set(extra or {}))
+        if clash:
+            raise ValueError(f"replay extras {clash} clash with the env's info entries")
+        declared.update(extra or {})
         return cls(
             capacity,
             env.num_envs,
@@ -139,7 +145,7 @@ class ReplayBuffer:
             continuous_actions=env.continuous_actions,
             device=env.device,
             seed=seed,
-            extra=extra,
+            extra=declared or None,
         )
 
     def __len__(self) -> int:
@@ -176,7 +182,11 @@ class ReplayBuffer:
         extra: dict[str, torch.Tensor] | None = None,
     ) -> None:
         """Store the transition of one ``VecEnv.step`` taken from ``obs, state`` with ``action``;
-        the next observation is the one the step reached (before any automatic reset)."""
+        the next observation is the one the step reached (before any automatic reset).
+        The step's declared ``info`` entries are stored alongside ``extra``."""
+        if step.info:
+            info = {k: v for k, v in step.info.items() if k in self.extra}
+            extra = {**info, **(extra or {})}
         self.add(
             extra,
             obs=obs,

@@ -104,7 +104,10 @@ def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
     * ``others_action``: the other learning agents' actions a_-i^t, which agent i does not
       see when it acts (what its opponent models predict);
     * ``future_obs``: o_i^{t+k} - o_i^t, k = H or the steps left in the episode: where the
-      prey (predator_prey), the landmarks and the agent itself will have moved.
+      prey (predator_prey), the landmarks and the agent itself will have moved;
+    * each hidden type the env reports (``EnvSpec.hidden_pools``, e.g. ``prey_type`` with
+      ``prey_policy="mixture"``), one-hot: the opponent's behaviour, which only a window
+      of its past motion reveals.
     """
     h = algo.mcfg.rollout_horizon
     out = {}
@@ -115,6 +118,12 @@ def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
     rows = torch.arange(windows.obs.shape[0], device=last.device)
     future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
     out["future_obs"] = future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
+    n = windows.obs.shape[2]
+    for key, pool in algo.spec.hidden_pools.items():
+        if key in windows.extra:
+            kind = windows.extra[key][:, back].long()  # [B, k]
+            onehot = torch.nn.functional.one_hot(kind, len(pool)).flatten(1).float()  # [B, k*P]
+            out[key] = onehot[None].expand(n, -1, -1).to(windows.obs.dtype)
     return out
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
@@ -37,6 +37,10 @@ class EnvSpec:
     action_low: torch.Tensor | None  # [N, A] Box bounds, None for Discrete
     action_high: torch.Tensor | None
     max_episode_steps: int = 0  # episode step limit (0: unknown)
+    #: Hidden-type info entries (stored in the replay's extras) -> the type names their
+    #: values index, e.g. ``{"prey_type": ("random", "flee", ...)}``. Never an input of the
+    #: learners; diagnostics use them as probe targets.
+    hidden_pools: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def num_agents(self) -> int:
@@ -55,6 +59,7 @@ class EnvSpec:
             action_low=None if low is None else low.float().cpu(),
             action_high=None if high is None else high.float().cpu(),
             max_episode_steps=int(getattr(env, "max_cycles", 0) or 0),
+            hidden_pools=dict(env.hidden_pools()),
         )
 
 

@@ -18,7 +18,13 @@ from mira_marl.envs.core import (
     discrete_directions,
 )
 from mira_marl.envs.scenarios.base import Scenario
-from mira_marl.envs.scripted import ScriptContext, ScriptedPolicy, resolve_scripted_policy
+from mira_marl.envs.scripted import (
+    MIXTURE,
+    SCRIPTED_POLICIES,
+    ScriptContext,
+    ScriptedPolicy,
+    resolve_scripted_policy,
+)
 from mira_marl.envs.vec_env import VecEnv, VecStep
 
 
@@ -75,9 +81,26 @@ class MPEVecEnv(VecEnv):
         self.agents = [a for a in self.possible_agents if a not in scripted]
         if not self.agents:
             raise ValueError("option 'scripted' leaves no learning agent; at least one must learn")
+        # Agents on the scenario's hidden-type mixture form one group of their own.
+        self.mixture = scenario.mixture()
+        mixed = [n for n, spec in scripted.items() if isinstance(spec, str) and spec == MIXTURE]
+        if mixed and self.mixture is None:
+            resolve_scripted_policy(mixed[0], MIXTURE)  # raises the explanatory error
+        self._mix_index = torch.tensor(
+            [self.possible_agents.index(a) for a in self.possible_agents if a in mixed],
+            dtype=torch.long,
+            device=self.device,
+        )
+        self._mix_policies = (
+            [SCRIPTED_POLICIES[p] for p in self.mixture.pool] if mixed and self.mixture else []
+        )
+        if not mixed:
+            self.mixture = None
         # Group scripted agents by policy so each policy runs once per step over its agents.
         groups: dict[int, tuple[ScriptedPolicy, list[int]]] = {}
         for name, spec in scripted.items():
+            if name in mixed:
+                continue
             policy = resolve_scripted_policy(name, spec)
             groups.setdefault(id(policy), (policy, []))[1].append(self.possible_agents.index(name))
         self.scripted = {name: scripted[name] for name in self.possible_agents if name in scripted}
@@ -131,6 +154,10 @@ class MPEVecEnv(VecEnv):
         self.pos = torch.zeros((e, k, 2), device=self.device, dtype=dtype)
         self.vel = torch.zeros_like(self.pos)
         self.t = torch.zeros(e, dtype=torch.long, device=self.device)
+        #: ``[E, k]`` hidden type (index into ``mixture.pool``) of each mixture agent.
+        self.hidden_type = torch.zeros(
+            (e, self._mix_index.numel()), dtype=torch.long, device=self.device
+        )
         # Camera range at each env's reset, for rendering as mpe2 does.
         self.cam_range0 = torch.ones(e, device=self.device, dtype=dtype)
         self._final_pos, self._final_cam = self.pos, self.cam_range0
@@ -208,6 +235,7 @@ class MPEVecEnv(VecEnv):
         self.pos = self._fresh_positions()
         self.vel = torch.zeros_like(self.pos)
         self.t = torch.zeros_like(self.t)
+        self._redraw_types(torch.ones_like(self.t, dtype=torch.bool), switch=False)
         self.cam_range0 = self.pos.abs().amax(dim=(1, 2))
         self._final_pos, self._final_cam = self.pos, self.cam_range0
         self._obs, self._state = self._observe()
@@ -238,12 +266,54 @@ class MPEVecEnv(VecEnv):
             "t": self.t.clone(),
             "cam_range0": self.cam_range0.clone(),
             "generator": self.generator.get_state(),
+            "hidden_type": self.hidden_type.clone(),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
         self.set_world(state["pos"], state["vel"], state["t"])
         self.cam_range0 = state["cam_range0"].to(self.cam_range0).clone()
         self.generator.set_state(state["generator"])
+        if "hidden_type" in state:
+            self.hidden_type = state["hidden_type"].to(self.hidden_type).clone()
+
+    # ------------------------------------------------------------ hidden types
+    def info_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        if self.mixture is None:
+            return {}
+        return {self.mixture.info_key: ((self._mix_index.numel(),), torch.long)}
+
+    def hidden_pools(self) -> dict[str, tuple[str, ...]]:
+        return {} if self.mixture is None else {self.mixture.info_key: self.mixture.pool}
+
+    def _redraw_types(self, new_episode: torch.Tensor, switch: bool) -> None:
+        """Draw the hidden type of envs starting an episode, and (``switch``) switch the
+        type of envs whose step count reached a multiple of ``mixture.switch``."""
+        if self.mixture is None:
+            return
+        e, k, p = self.num_envs, self._mix_index.numel(), len(self.mixture.pool)
+        # Both draws happen every time, whatever the masks, so the env's random stream
+        # does not depend on which envs needed one.
+        fresh = torch.randint(0, p, (e, k), generator=self.generator, device=self.device)
+        kind = self.hidden_type
+        if switch and self.mixture.switch:
+            shift = torch.randint(
+                1, max(p, 2), (e, k), generator=self.generator, device=self.device
+            )
+            due = (self.t % self.mixture.switch == 0) & (self.t > 0) & ~new_episode  # [E]
+            kind = torch.where(due[:, None], (kind + shift) % p, kind)
+        self.hidden_type = torch.where(new_episode[:, None], fresh, kind)
+
+    def _mixture_actions(self) -> torch.Tensor:
+        """Actions of the mixture agents, each from its env's hidden type."""
+        ctx = ScriptContext(
+            self._mix_index, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
+        )
+        # Every type's action for every env ([P, E, k, ...]); then each env's own type.
+        acts = torch.stack([policy(ctx) for policy in self._mix_policies])
+        kind = self.hidden_type[None]  # [1, E, k]
+        if self.continuous_actions:
+            kind = kind[..., None].expand(1, *acts.shape[1:])
+        return torch.gather(acts, 0, kind).squeeze(0)
 
     # ------------------------------------------------------------------- step
     def _directions_of(self, actions: torch.Tensor) -> torch.Tensor:
@@ -254,6 +324,7 @@ class MPEVecEnv(VecEnv):
 
     def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
         a = self.stack_actions(actions)
+        info = {} if self.mixture is None else {self.mixture.info_key: self.hidden_type}
         control = self._directions_of(a)  # [E, N, 2]
         if not self._all_learn:
             full = control.new_zeros((self.num_envs, len(self.possible_agents), 2))
@@ -263,6 +334,8 @@ class MPEVecEnv(VecEnv):
                     idx, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
                 )
                 full[:, idx] = self._directions_of(policy(ctx))
+            if self.mixture is not None:
+                full[:, self._mix_index] = self._directions_of(self._mixture_actions())
             control = full
         force = control * self.accel  # [E, n, 2]
         if self._landmark_pad:
@@ -287,8 +360,9 @@ class MPEVecEnv(VecEnv):
                 truncated, self.pos.abs().amax(dim=(1, 2)), self.cam_range0
             )
             obs, state = self._observe()
+        self._redraw_types(truncated, switch=True)
         self._obs, self._state = obs, state
-        return VecStep(obs, state, reward, terminated, truncated, final_obs, final_state)
+        return VecStep(obs, state, reward, terminated, truncated, final_obs, final_state, info)
 
     # ------------------------------------------------------------- rendering
     def render(self, index: int = 0, final: bool = False) -> np.ndarray:

@@ -93,7 +93,9 @@ class MPEParallelEnv(ParallelEnv):
         term, trunc = bool(out.terminated[0]), bool(out.truncated[0])
         terminations = {a: term for a in self.agents}
         truncations = {a: trunc for a in self.agents}
-        infos = {a: {} for a in self.agents}
+        # Hidden types (e.g. ``prey_type`` of a mixture prey) for analysis, as in VecStep.info.
+        hidden = {k: v[0].tolist() for k, v in out.info.items()}
+        infos = {a: dict(hidden) for a in self.agents}
         if term or trunc:
             self.agents = []
         return obs, rewards, terminations, truncations, infos

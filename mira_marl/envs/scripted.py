@@ -59,12 +59,9 @@ def still_policy(ctx: ScriptContext) -> torch.Tensor:
 
 
 def flee_policy(ctx: ScriptContext) -> torch.Tensor:
-    """Full thrust straight away from the nearest agent of another team.
-
-    Continuous: the push along each axis is proportional to the escape direction, scaled
-    so the larger component is 1. Discrete: the axis with the larger component. With no
-    other team (cooperative tasks) the agent flees the nearest other agent.
-    """
+    """Full thrust straight away from the nearest agent of another team (see
+    ``direction_to_action``). With no other team (cooperative tasks) the agent flees the
+    nearest other agent."""
     n = ctx.teams.numel()
     if n == 1:
         return still_policy(ctx)
@@ -78,7 +75,16 @@ def flee_policy(ctx: ScriptContext) -> torch.Tensor:
     dist = torch.where(rival[None], dist, torch.full_like(dist, float("inf")))
     nearest = dist.argmin(-1)  # [E, k]
     direction = torch.gather(away, 2, nearest[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
-    if ctx.continuous:
+    return direction_to_action(direction, ctx.continuous)
+
+
+def direction_to_action(direction: torch.Tensor, continuous: bool) -> torch.Tensor:
+    """The action that pushes along ``direction [E, k, 2]`` as hard as the action space allows.
+
+    Continuous: the push along each axis is proportional to the direction, scaled so the
+    larger component is 1. Discrete: the axis with the larger component.
+    """
+    if continuous:
         scale = direction.abs().amax(-1, keepdim=True).clamp_min(1e-12)
         d = direction / scale  # [E, k, 2], larger component +-1
         zero = torch.zeros_like(d[..., 0])
@@ -98,11 +104,74 @@ def flee_policy(ctx: ScriptContext) -> torch.Tensor:
     return torch.where(x_major, x_action, y_action).long()
 
 
+def _nearest_landmark_offset(ctx: ScriptContext) -> torch.Tensor:
+    """``[E, k, 2]`` from each driven agent to its nearest landmark (to the origin if none)."""
+    n = ctx.teams.numel()
+    me = ctx.pos[:, ctx.agent_index]  # [E, k, 2]
+    landmarks = ctx.pos[:, n:]  # [E, L, 2]
+    if landmarks.shape[1] == 0:
+        return -me
+    offset = landmarks[:, None] - me[:, :, None]  # [E, k, L, 2]
+    nearest = (offset * offset).sum(-1).argmin(-1)  # [E, k]
+    return torch.gather(offset, 2, nearest[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+
+
+#: Orbit radius of ``circle`` around the centre of its landmark (obstacles have size 0.2).
+CIRCLE_RADIUS = 0.4
+#: Orbit speed of ``circle``, below the prey's top speed (1.3) so it can hold the turn.
+CIRCLE_SPEED = 0.6
+
+
+def circle_policy(ctx: ScriptContext) -> torch.Tensor:
+    """Orbit the nearest landmark counter-clockwise at ``CIRCLE_RADIUS``.
+
+    The agent pushes towards a desired velocity: ``CIRCLE_SPEED`` along the tangent plus
+    ``2 (r - R)`` towards the orbit, so an agent off the orbit spirals onto it. Without
+    landmarks it orbits the origin. Its position and velocity at one step look like any
+    other type's; the turning shows only over several steps.
+    """
+    to_centre = _nearest_landmark_offset(ctx)  # [E, k, 2]
+    r = torch.sqrt((to_centre * to_centre).sum(-1, keepdim=True)).clamp_min(1e-6)  # [E, k, 1]
+    inward = to_centre / r
+    # Counter-clockwise around the centre: the inward unit vector turned by -90 degrees.
+    tangent = torch.stack((inward[..., 1], -inward[..., 0]), dim=-1)
+    wanted = CIRCLE_SPEED * tangent + 2.0 * (r - CIRCLE_RADIUS) * inward  # [E, k, 2]
+    return direction_to_action(wanted - ctx.vel[:, ctx.agent_index], ctx.continuous)
+
+
+def landmark_policy(ctx: ScriptContext) -> torch.Tensor:
+    """Full thrust towards the nearest landmark: the agent ends up pressed against an
+    obstacle (predator_prey) or parked on a landmark (cooperative_navigation)."""
+    return direction_to_action(_nearest_landmark_offset(ctx), ctx.continuous)
+
+
 SCRIPTED_POLICIES: dict[str, ScriptedPolicy] = {
     "random": random_policy,
     "still": still_policy,
     "flee": flee_policy,
+    "circle": circle_policy,
+    "landmark": landmark_policy,
 }
+
+
+#: The scripted-policy name that stands for "a hidden type drawn from the scenario's pool".
+MIXTURE = "mixture"
+
+
+@dataclass(frozen=True)
+class MixtureSpec:
+    """A scripted group whose policy is a hidden type drawn per env from ``pool``.
+
+    Each env draws its type (per driven agent) uniformly from ``pool`` at every episode
+    start; with ``switch = K > 0`` it also switches every K steps within the episode, to a
+    type drawn uniformly from the *other* types, so every switch is a change. The type in
+    force at a step is reported in ``VecStep.info[info_key]`` as ``[E, k]`` indices into
+    ``pool``; it never enters observations or state.
+    """
+
+    pool: tuple[str, ...]
+    switch: int = 0
+    info_key: str = "prey_type"
 
 
 def register_scripted_policy(name: str, policy: ScriptedPolicy) -> None:
@@ -115,6 +184,11 @@ def register_scripted_policy(name: str, policy: ScriptedPolicy) -> None:
 def resolve_scripted_policy(agent: str, spec: str | ScriptedPolicy) -> ScriptedPolicy:
     if callable(spec):
         return spec
+    if spec == MIXTURE:
+        raise ValueError(
+            f"scripted policy {MIXTURE!r} for agent {agent!r} needs a scenario that defines the "
+            f"pool (predator_prey: prey_policy='mixture', prey_pool=...)"
+        )
     if spec not in SCRIPTED_POLICIES:
         raise ValueError(
             f"unknown scripted policy {spec!r} for agent {agent!r}; "

@@ -11,7 +11,7 @@ from __future__ import annotations
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,9 @@ class VecStep:
     """``[E, N, D]`` observations the step reached, before any automatic reset."""
     final_state: torch.Tensor
     """``[E, S]`` global state the step reached, before any automatic reset."""
+    info: dict[str, torch.Tensor] = field(default_factory=dict)
+    """What the learners are not told but analysis may use, e.g. ``prey_type [E, k]``: the
+    hidden type in force at this step (see ``VecEnv.info_spec``)."""
 
     @property
     def done(self) -> torch.Tensor:
@@ -94,6 +97,14 @@ class VecEnv(ABC):
         ``actions`` is ``[E, N, action_dim]`` (Box) or ``[E, N]`` integers (Discrete), or a
         mapping from every learning agent's name to its ``[E, ...]`` slice.
         """
+
+    def info_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """Per-env shape and dtype of every ``VecStep.info`` entry (stored in the replay)."""
+        return {}
+
+    def hidden_pools(self) -> dict[str, tuple[str, ...]]:
+        """For each hidden-type ``info`` entry, the names its integer values index."""
+        return {}
 
     def render(self, index: int = 0) -> np.ndarray:
         """RGB frame ``[H, W, 3]`` uint8 of env ``index``."""

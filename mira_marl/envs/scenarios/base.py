@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 import torch
 
 from mira_marl.envs.core import EntitySpec
+from mira_marl.envs.scripted import MixtureSpec
 
 
 class Scenario(ABC):
@@ -49,6 +50,10 @@ class Scenario(ABC):
     def default_scripted(self) -> dict[str, str]:
         """Agents driven by a scripted policy unless the user says otherwise."""
         return {}
+
+    def mixture(self) -> MixtureSpec | None:
+        """The hidden-type pool behind the ``"mixture"`` scripted policy, if the scenario has one."""
+        return None
 
     @abstractmethod
     def reset_positions(

@@ -4,6 +4,13 @@ Predators (mpe2's ``adversary_*``, size 0.075, accel 3, max speed 1) share +10 f
 every predator-prey contact; each prey (``agent_*``, size 0.05, accel 4, max speed 1.3)
 gets -10 per predator touching it and a boundary penalty. Obstacles (size 0.2) are
 immovable colliders.
+
+Prey behaviour (``prey_policy``): ``random`` (the paper's, a fresh uniform action every
+step), any other scripted policy (``flee``, ``still``, ``circle``, ``landmark``; see
+``mira_marl.envs.scripted``), ``None`` (the prey learns), or ``mixture``: a hidden type
+drawn per env and per prey from ``prey_pool`` at each episode start, and switched every
+``prey_switch`` steps if that is positive (see ``MixtureSpec``). The type in force is in
+``VecStep.info["prey_type"]``, never in observations or state.
 """
 
 from __future__ import annotations
@@ -14,6 +21,10 @@ import torch
 
 from mira_marl.envs.core import EntitySpec
 from mira_marl.envs.scenarios.base import Scenario, check_count, others_index
+from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES, MixtureSpec
+
+#: Prey types a mixture draws from unless ``prey_pool`` says otherwise.
+DEFAULT_PREY_POOL = ("random", "flee", "still", "circle", "landmark")
 
 PREDATOR_COLOR = (0.85, 0.35, 0.35)
 PREY_COLOR = (0.35, 0.85, 0.35)
@@ -36,6 +47,8 @@ class PredatorPrey(Scenario):
         "num_prey": 1,
         "num_obstacles": 2,
         "prey_policy": "random",
+        "prey_pool": None,
+        "prey_switch": 0,
     }
 
     def __init__(
@@ -44,11 +57,14 @@ class PredatorPrey(Scenario):
         num_prey: int = 1,
         num_obstacles: int = 2,
         prey_policy: str | None = "random",
+        prey_pool: tuple[str, ...] | list[str] | str | None = None,
+        prey_switch: int = 0,
     ) -> None:
         self.num_predators = check_count("num_predators", num_predators)
         self.num_prey = check_count("num_prey", num_prey)
         self.num_obstacles = check_count("num_obstacles", num_obstacles, minimum=0)
         self.prey_policy = prey_policy
+        self._mixture = _prey_mixture(prey_policy, prey_pool, prey_switch)
         preds = [
             EntitySpec(f"adversary_{i}", 0.075, True, True, PREDATOR_COLOR, 3.0, 1.0)
             for i in range(num_predators)
@@ -71,6 +87,9 @@ class PredatorPrey(Scenario):
         if self.prey_policy is None:
             return {}
         return {name: self.prey_policy for name in self.prey_names}
+
+    def mixture(self) -> MixtureSpec | None:
+        return self._mixture
 
     def mpe2_kwargs(self) -> dict[str, Any]:
         return {
@@ -124,3 +143,35 @@ class PredatorPrey(Scenario):
         prey_reward = -10.0 * caught.sum(1)  # [E, G]
         prey_reward = prey_reward - boundary_penalty(pos[:, a:n].abs()).sum(-1)
         return torch.cat((pred_reward[:, None].expand(-1, a), prey_reward), dim=1)
+
+
+def _prey_mixture(policy: str | None, pool: Any, switch: Any) -> MixtureSpec | None:
+    """Validate the mixture options; ``None`` unless ``prey_policy="mixture"``."""
+    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 0:
+        raise ValueError(
+            f"option 'prey_switch' must be an integer >= 0 (0: one type per episode), got {switch!r}"
+        )
+    if policy != MIXTURE:
+        if pool is not None or switch:
+            raise ValueError(
+                f"options 'prey_pool' and 'prey_switch' need prey_policy='mixture', "
+                f"got prey_policy={policy!r}"
+            )
+        return None
+    if pool is None:
+        pool = DEFAULT_PREY_POOL
+    if isinstance(pool, str):
+        pool = [p.strip() for p in pool.split(",") if p.strip()]
+    pool = tuple(pool)
+    allowed = sorted(SCRIPTED_POLICIES)
+    bad = [p for p in pool if not isinstance(p, str) or p not in SCRIPTED_POLICIES]
+    if not pool or bad:
+        raise ValueError(
+            f"option 'prey_pool' must name one or more scripted policies from {allowed}, "
+            f"got {pool!r}"
+        )
+    if len(set(pool)) != len(pool):
+        raise ValueError(f"option 'prey_pool' names a type twice: {pool!r}")
+    if switch and len(pool) < 2:
+        raise ValueError(f"option 'prey_switch'={switch} needs at least two types in 'prey_pool'")
+    return MixtureSpec(pool, switch, "prey_type")

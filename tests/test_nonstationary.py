@@ -1,0 +1,229 @@
+"""Non-stationary opponents: prey types, hidden-type mixtures, switches, and the hidden type
+kept out of what the learners see but stored for analysis."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.mira import MIRA
+from mira_marl.buffers import ReplayBuffer
+from mira_marl.diagnostics import probe_targets
+from mira_marl.envs import make_parallel_env, make_vec_env
+from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
+from mira_marl.envs.scripted import CIRCLE_RADIUS
+from mira_marl.training import io
+from mira_marl.training.runner import Runner
+from tests.test_mira import SMALL_SAC, small_mira, tiny
+
+PREY = 3  # index of the prey in the default predator_prey (three predators first)
+
+
+def idle(env) -> torch.Tensor:
+    """Predators that do nothing (continuous no-op)."""
+    return torch.zeros(env.num_envs, env.num_agents, env.action_dim)
+
+
+def place_far(env, prey_offset: tuple[float, float]) -> None:
+    """Predators parked in a far corner; the prey at ``prey_offset`` from landmark 0."""
+    pos = env.pos.clone()
+    pos[:, :3] = torch.tensor([[-0.9, -0.9], [-0.9, -0.75], [-0.75, -0.9]])
+    pos[:, 4] = torch.tensor([0.3, 0.3])  # the one obstacle
+    pos[:, PREY] = pos[:, 4] + torch.tensor(prey_offset)
+    env.set_world(pos, torch.zeros_like(pos))
+
+
+@pytest.mark.parametrize("continuous", [True, False])
+def test_circle_orbits_its_landmark_counter_clockwise(continuous: bool) -> None:
+    env = make_vec_env(
+        "predator_prey",
+        4,
+        seed=0,
+        num_obstacles=1,
+        prey_policy="circle",
+        continuous_actions=continuous,
+    )
+    place_far(env, (CIRCLE_RADIUS, 0.0))
+    angle, turned, radii = 0.0, 0.0, []
+    for _ in range(24):
+        if not continuous:
+            env.step(torch.zeros(4, 3, dtype=torch.long))
+        else:
+            env.step(idle(env))
+        rel = env.pos[0, PREY] - env.pos[0, 4]
+        new = math.atan2(float(rel[1]), float(rel[0]))
+        turned += (new - angle + math.pi) % (2 * math.pi) - math.pi
+        angle = new
+        radii.append(float(rel.norm()))
+    assert turned > 2.0  # counter-clockwise, a third of a turn or more in 24 steps
+    assert min(radii) > 0.3 and max(radii) < 0.55  # on the orbit
+
+
+def test_landmark_heads_for_the_nearest_obstacle() -> None:
+    env = make_vec_env("predator_prey", 2, seed=0, num_obstacles=1, prey_policy="landmark")
+    place_far(env, (0.0, 0.8))
+    start = float((env.pos[0, PREY] - env.pos[0, 4]).norm())
+    for _ in range(20):
+        env.step(idle(env))
+    end = float((env.pos[0, PREY] - env.pos[0, 4]).norm())
+    assert start > 0.7 and end < 0.2 + 0.05 + 0.05  # pressed against the obstacle
+
+
+def test_mixture_agents_act_as_their_hidden_type() -> None:
+    """Each env's prey moves exactly as a pure env of its drawn type would."""
+    e = 32
+    mix = make_vec_env(
+        "predator_prey",
+        e,
+        seed=3,
+        num_obstacles=1,
+        prey_policy="mixture",
+        prey_pool="still,landmark",
+    )
+    pure = {
+        t: make_vec_env("predator_prey", e, seed=3, num_obstacles=1, prey_policy=t)
+        for t in ("still", "landmark")
+    }
+    place_far(mix, (0.0, 0.8))
+    for env in pure.values():
+        place_far(env, (0.0, 0.8))
+    kind = mix.hidden_type[:, 0].clone()
+    assert 0 < int(kind.sum()) < e  # both types drawn
+    for _ in range(5):
+        out = mix.step(idle(mix))
+        assert torch.equal(out.info["prey_type"][:, 0], kind)
+        for env in pure.values():
+            env.step(idle(env))
+    for index, name in enumerate(("still", "landmark")):
+        rows = kind == index
+        assert torch.allclose(mix.pos[rows, PREY], pure[name].pos[rows, PREY])
+    assert torch.all(mix.vel[kind == 0, PREY] == 0)
+
+
+def test_types_hold_for_an_episode_and_are_redrawn_at_its_start() -> None:
+    env = make_vec_env("predator_prey", 16, seed=0, prey_policy="mixture", max_cycles=5)
+    types = []
+    for _ in range(40):
+        types.append(env.step(idle(env)).info["prey_type"][:, 0].clone())
+    types = torch.stack(types).view(8, 5, 16)  # [episode, step, env]
+    assert torch.all(types == types[:, :1])  # constant within an episode
+    assert bool((types[1:, 0] != types[:-1, 0]).any())  # redrawn at some episode starts
+    assert len(set(types.flatten().tolist())) == len(DEFAULT_PREY_POOL)
+
+
+def test_switch_changes_the_type_exactly_every_k_steps() -> None:
+    k = 4
+    env = make_vec_env(
+        "predator_prey", 16, seed=0, prey_policy="mixture", prey_switch=k, max_cycles=25
+    )
+    types = torch.stack([env.step(idle(env)).info["prey_type"][:, 0].clone() for _ in range(25)])
+    for t in range(1, 25):
+        changed = types[t] != types[t - 1]
+        if t % k == 0:
+            assert bool(changed.all()), t  # every switch is a change of type
+        else:
+            assert not bool(changed.any()), t
+
+
+def test_mixture_seeding_and_per_env_independence() -> None:
+    def types(seed: int, num_envs: int = 64) -> torch.Tensor:
+        env = make_vec_env(
+            "predator_prey", num_envs, seed=seed, prey_policy="mixture", max_cycles=3
+        )
+        return torch.stack([env.step(idle(env)).info["prey_type"][:, 0] for _ in range(9)])
+
+    assert torch.equal(types(1), types(1))
+    assert not torch.equal(types(1), types(2))
+    first = types(1)[0]
+    assert len(set(first.tolist())) == len(DEFAULT_PREY_POOL)  # envs draw independently
+    counts = torch.bincount(types(5, 2000)[0], minlength=5).float()
+    assert bool((counts > 300).all()) and bool((counts < 500).all())  # about uniform (400 each)
+
+
+def test_hidden_type_never_reaches_observations_or_state() -> None:
+    env = make_vec_env("predator_prey", 2, seed=0, prey_policy="mixture", prey_pool="flee,circle")
+    plain = make_vec_env("predator_prey", 2, seed=0)
+    assert env.obs_dims == plain.obs_dims and env.state_dim == plain.state_dim
+    pos = env.pos[:1].expand(2, -1, -1).clone()
+    env.set_world(pos, torch.zeros_like(pos))
+    env.hidden_type = torch.tensor([[0], [1]])
+    obs, state = env._observe()
+    assert torch.equal(obs[0], obs[1]) and torch.equal(state[0], state[1])
+    # The learners' spec names the pool, but no input width changes with it.
+    spec = EnvSpec.from_env(env)
+    assert spec.hidden_pools == {"prey_type": ("flee", "circle")}
+    assert (spec.obs_dim, spec.state_dim) == (plain.obs_dim, plain.state_dim)
+
+
+def test_state_round_trip_keeps_the_hidden_type() -> None:
+    env = make_vec_env("predator_prey", 8, seed=0, prey_policy="mixture", prey_switch=3)
+    for _ in range(4):
+        env.step(idle(env))
+    saved = env.get_state()
+    a = [env.step(idle(env)).info["prey_type"].clone() for _ in range(10)]
+    env.set_state(saved)
+    b = [env.step(idle(env)).info["prey_type"].clone() for _ in range(10)]
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_replay_stores_the_hidden_type_and_probe_targets_use_it() -> None:
+    env = make_vec_env("predator_prey", 8, seed=0, prey_policy="mixture", max_cycles=10)
+    spec = EnvSpec.from_env(env)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history"))
+    buf = ReplayBuffer.for_env(env, 8 * 30, extra=algo.replay_extras())
+    assert "prey_type" in buf.extra
+    obs, state = env.reset(seed=1)
+    seen = []
+    for _ in range(30):
+        action = algo.act(obs, state)
+        out = env.step(action)
+        seen.append(out.info["prey_type"].clone())
+        buf.add_step(obs, state, action, out, algo.act_extras())
+        obs, state = out.obs, out.state
+    assert torch.equal(buf.extra["prey_type"][:30], torch.stack(seen))
+    back = algo.window_back
+    w = buf.sample_windows(64, back + 4, pad=True, back=back)
+    y = probe_targets(algo, w, back)["prey_type"]  # [N, B, P] one-hot
+    assert y.shape == (3, 64, len(DEFAULT_PREY_POOL))
+    assert torch.equal(y[0].argmax(-1), w.extra["prey_type"][:, back, 0])
+
+
+def test_runs_on_a_mixture_log_the_probe_of_the_hidden_type(tmp_path) -> None:
+    cfg = tiny(tmp_path / "r")
+    cfg.env_option = ["prey_policy=mixture", "prey_switch=5"]
+    cfg.mira = small_mira(
+        diagnostics_every=5, probe_every=40, probe_samples=256, encoder_input="history"
+    )
+    Runner(cfg).run()
+    rows = io.read_csv(tmp_path / "r" / "metrics.csv")
+    gains = [r.get("z/probe_gain/prey_type", np.nan) for r in rows]
+    assert any(np.isfinite(g) for g in gains)
+
+
+def test_pettingzoo_infos_carry_the_hidden_type() -> None:
+    env = make_parallel_env("predator_prey", seed=0, prey_policy="mixture", prey_pool="still,flee")
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    assert set(infos) == set(env.possible_agents)
+    assert all(info["prey_type"][0] in (0, 1) for info in infos.values())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"prey_pool": "flee"}, "need prey_policy='mixture'"),
+        ({"prey_switch": 3}, "need prey_policy='mixture'"),
+        ({"prey_policy": "mixture", "prey_pool": "flee,dance"}, "'prey_pool' must name"),
+        ({"prey_policy": "mixture", "prey_pool": "flee,flee"}, "names a type twice"),
+        ({"prey_policy": "mixture", "prey_switch": -1}, "'prey_switch' must be an integer >= 0"),
+        ({"prey_policy": "mixture", "prey_pool": "flee", "prey_switch": 2}, "at least two types"),
+        ({"scripted": {"agent_0": "mixture"}}, "needs a scenario that defines the pool"),
+    ],
+)
+def test_bad_mixture_options(kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_vec_env("predator_prey", 2, **kwargs)
