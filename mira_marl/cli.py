@@ -82,6 +82,7 @@ def evaluate(
     backend: Literal["mira", "mpe2"] = "mira",
     stochastic: bool = False,
     render: Path | None = None,
+    env_option: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
 ) -> None:
     """Evaluate a trained run: mean +- std episode return over K episodes.
 
@@ -93,9 +94,11 @@ def evaluate(
         backend: mira (our batched env) or mpe2 (the reference env through PettingZoo).
         stochastic: sample actions instead of taking the deterministic (mean) action.
         render: also write one episode of the policy to this .gif/.mp4 file.
+        env_option: scenario option key=value overriding the run's (repeatable), e.g. prey_policy=flee; it must keep the learners' observation and action shapes.
     """
     from mira_marl.training.evaluation import evaluate_run, load_policy
 
+    overrides = parse_options(env_option)
     res = evaluate_run(
         run_dir,
         checkpoint=checkpoint,
@@ -103,21 +106,60 @@ def evaluate(
         seed=seed,
         backend=backend,
         deterministic=not stochastic,
+        env_options=overrides,
     )
+    against = f" with {overrides}" if overrides else ""
     print(
-        f"{res['algo']} {res['checkpoint']} on {res['backend']}: return {res['mean']:.2f} +- {res['std']:.2f} "
-        f"over {res['episodes']} episodes ({'stochastic' if stochastic else 'deterministic'} actions)"
+        f"{res['algo']} {res['checkpoint']} on {res['backend']}{against}: return {res['mean']:.2f} "
+        f"+- {res['std']:.2f} over {res['episodes']} episodes "
+        f"({'stochastic' if stochastic else 'deterministic'} actions)"
     )
     if render is not None:
         from mira_marl.envs.render import rollout_frames, write_video
         from mira_marl.training.runner import build_envs
 
         cfg, algo, _ = load_policy(run_dir, checkpoint)
-        env = build_envs(cfg, 1, seed)
+        env = build_envs(cfg, 1, seed, overrides)
         frames = rollout_frames(
             env, lambda o, s: algo.act(o, s, deterministic=not stochastic), seed=seed
         )
         print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
+
+
+def crossplay(
+    runs: Annotated[list[str], tyro.conf.Positional],
+    /,
+    prey_types: list[str] = ["random", "flee", "still", "circle", "landmark"],  # noqa: B006
+    episodes: int = 100,
+    seed: int = 0,
+    checkpoint: str | None = None,
+    out: Path = Path("crossplay"),
+    switch: int = 0,
+    pool: list[str] = [],  # noqa: B006
+) -> None:
+    """Trained predator teams against prey types: a return matrix with 95% CIs.
+
+    Args:
+        runs: run directories, as RUN_DIR or LABEL=RUN_DIR; runs sharing a label are one team's seeds (the CI is then over seeds, else over episodes).
+        prey_types: prey types to play against (scripted policies, or mixture); types a team did not meet in training show how it generalises.
+        episodes: evaluation episodes per run and prey type.
+        seed: seeds the evaluation envs.
+        checkpoint: checkpoint file name (default: each run's newest).
+        out: directory for crossplay.md/.csv/.json/.png (and adaptation.* with --switch).
+        switch: also measure adaptation: the prey's hidden type switches every this many steps (0: no adaptation measurement).
+        pool: the types the switching prey draws from (default: prey_types without mixture).
+    """
+    from mira_marl import crossplay as cp
+
+    teams = cp.parse_teams(runs)
+    result = cp.crossplay(teams, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint)
+    print(f"crossplay: {cp.write_crossplay(result, out)}")
+    if switch:
+        chosen = pool or [t for t in prey_types if t != "mixture"]
+        res = cp.adaptation(
+            teams, chosen, switch, episodes=episodes, seed=seed, checkpoint=checkpoint
+        )
+        print(f"adaptation: {cp.write_adaptation(res, out)}")
 
 
 def parse_train_args(argv: Sequence[str]):
@@ -347,6 +389,7 @@ def _flag_value(argv: Sequence[str], flag: str) -> str | None:
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
 COMMANDS = {
     "eval": evaluate,
+    "crossplay": crossplay,
     "render": render,
     "envs": envs,
     "sweep": sweep,
@@ -357,7 +400,7 @@ COMMANDS = {
 
 def _usage() -> str:
     lines = [
-        "usage: mira {train,eval,render,envs,sweep,report,reproduce} ...",
+        "usage: mira {train,eval,crossplay,render,envs,sweep,report,reproduce} ...",
         "",
         "MIRA and multi-agent RL baselines on a batched, mpe2-exact MPE.",
         "",

@@ -227,3 +227,134 @@ def test_pettingzoo_infos_carry_the_hidden_type() -> None:
 def test_bad_mixture_options(kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
         make_vec_env("predator_prey", 2, **kwargs)
+
+
+# ---------------------------------------------------------- evaluation against other prey
+
+
+@pytest.fixture(scope="module")
+def trained_runs(tmp_path_factory) -> list:
+    """Two tiny MASAC runs (seeds 0 and 1) on predator_prey with a random prey."""
+    root = tmp_path_factory.mktemp("teams")
+    runs = []
+    for seed in (0, 1):
+        cfg = tiny(root / f"s{seed}", algo="masac", episodes=16)
+        cfg.seed = seed
+        Runner(cfg).run()
+        runs.append(root / f"s{seed}")
+    return runs
+
+
+def test_eval_overrides_the_prey_and_refuses_shape_changes(trained_runs) -> None:
+    from mira_marl.training.evaluation import (
+        eval_envs,
+        evaluate_run,
+        load_run_config,
+        prey_overrides,
+    )
+
+    run = trained_runs[0]
+    cfg = load_run_config(run)
+    assert eval_envs(cfg, 2, 0, prey_overrides("flee")).scripted == {"agent_0": "flee"}
+    mix = eval_envs(cfg, 2, 0, {"prey_policy": "mixture", "prey_switch": 4})
+    assert mix.hidden_pools() == {"prey_type": DEFAULT_PREY_POOL}
+    res = evaluate_run(run, episodes=8, env_options={"prey_policy": "flee"})
+    assert res["env_options"] == {"prey_policy": "flee"} and len(res["returns"]) == 8
+    with pytest.raises(ValueError, match="change the learners' agents"):
+        evaluate_run(run, episodes=4, env_options={"num_predators": 4})
+    with pytest.raises(ValueError, match="change the learners' obs_dims"):
+        evaluate_run(run, episodes=4, env_options={"num_obstacles": 3})
+
+
+def test_crossplay_matrix_marks_seen_types_and_pools_seeds(trained_runs, tmp_path) -> None:
+    from mira_marl import crossplay as cp
+
+    teams = cp.parse_teams(
+        [f"masac={trained_runs[0]}", f"masac={trained_runs[1]}", str(trained_runs[0])]
+    )
+    assert [(label, len(runs)) for label, runs in teams] == [("masac", 3)]
+    teams = [("two", trained_runs), ("one", trained_runs[:1])]
+    result = cp.crossplay(teams, ["random", "still"], episodes=6)
+    rows = {(r["team"], r["prey"]): r for r in result["rows"]}
+    assert (
+        rows[("two", "random")]["seen_in_training"]
+        and not rows[("two", "still")]["seen_in_training"]
+    )
+    assert (
+        rows[("two", "still")]["ci_over"] == "seeds"
+        and rows[("one", "still")]["ci_over"] == "episodes"
+    )
+    # One run's cell equals its own evaluation against that prey.
+    from mira_marl.training.evaluation import evaluate_run
+
+    direct = evaluate_run(trained_runs[0], episodes=6, env_options={"prey_policy": "still"})
+    assert rows[("one", "still")]["mean"] == pytest.approx(direct["mean"], rel=1e-5)
+    md = cp.write_crossplay(result, tmp_path / "x")
+    assert (
+        "| two (2 runs) |" in md.read_text() and (tmp_path / "x" / "crossplay.png").stat().st_size
+    )
+    with pytest.raises(ValueError, match="prey types must be one or more of"):
+        cp.crossplay(teams, ["dance"], episodes=4)
+
+
+def test_adaptation_curves_and_recovery(trained_runs, tmp_path) -> None:
+    from mira_marl import crossplay as cp
+
+    res = cp.adaptation([("masac", trained_runs)], ["still", "flee"], 5, episodes=8)
+    team = res["teams"][0]
+    assert len(team["curve"]) == 5 == len(team["reference"]) and team["ci_over"] == "seeds"
+    assert 0 <= team["recovery_steps"] <= 5 and math.isfinite(team["deficit"])
+    md = cp.write_adaptation(res, tmp_path / "a")
+    assert "deficit" in md.read_text() and (tmp_path / "a" / "adaptation.png").exists()
+    with pytest.raises(ValueError, match="use switch <= 12"):
+        cp.adaptation([("masac", trained_runs)], ["still", "flee"], 13, episodes=4)
+    with pytest.raises(ValueError, match="two or more distinct prey types"):
+        cp.adaptation([("masac", trained_runs)], ["still"], 5, episodes=4)
+
+
+def test_recovery_steps() -> None:
+    from mira_marl.crossplay import recovery_steps
+
+    ref = np.zeros(6)
+    assert recovery_steps(np.array([-3.0, -2, -1, 0, 0, 0]), ref) == 3
+    assert recovery_steps(np.zeros(6), ref) == 0
+    assert recovery_steps(np.array([0.0, 0, 0, 0, 0, -9]), ref) == 6  # falls behind at the end
+
+
+def test_crossplay_needs_a_prey(tmp_path) -> None:
+    from mira_marl import crossplay as cp
+
+    cfg = tiny(tmp_path / "nav", algo="masac", episodes=8)
+    cfg.env = "cooperative_navigation"
+    Runner(cfg).run()
+    with pytest.raises(ValueError, match="has no prey"):
+        cp.crossplay([("nav", [tmp_path / "nav"])], ["random"], episodes=4)
+
+
+def test_cli_eval_and_crossplay_against_other_prey(trained_runs, tmp_path, capsys) -> None:
+    from mira_marl.cli import main
+
+    main(["eval", str(trained_runs[0]), "--episodes", "4", "--env-option", "prey_policy=circle"])
+    assert "with {'prey_policy': 'circle'}" in capsys.readouterr().out
+    out = tmp_path / "cp"
+    args = ["crossplay", f"m={trained_runs[0]}", f"m={trained_runs[1]}"]
+    main(
+        [
+            *args,
+            "--prey-types",
+            "random",
+            "flee",
+            "--episodes",
+            "4",
+            "--switch",
+            "5",
+            "--out",
+            str(out),
+        ]
+    )
+    assert {"crossplay.md", "crossplay.png", "adaptation.md", "adaptation.png"} <= {
+        p.name for p in out.iterdir()
+    }
+    with pytest.raises(SystemExit):
+        main(["eval", str(trained_runs[0]), "--env-option", "num_predators=5"])
+    assert "change the learners' agents" in capsys.readouterr().err

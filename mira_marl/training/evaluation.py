@@ -46,6 +46,70 @@ def load_policy(
     return cfg, algo, path
 
 
+def eval_envs(
+    cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
+) -> VecEnv:
+    """The run's env, with scenario options ``overrides`` (e.g. another prey type).
+
+    Overrides may change anything but what the trained networks read and write: the
+    learning agents, observation and state widths and the action space must stay as in
+    training, else a clear error names what changed.
+    """
+    env = build_envs(cfg, num_envs, seed, overrides)
+    if not overrides:
+        return env
+    trained = build_envs(cfg, 1, seed)
+    for what in ("agents", "obs_dims", "state_dim", "action_dim", "continuous_actions"):
+        if getattr(env, what) != getattr(trained, what):
+            raise ValueError(
+                f"env options {overrides} change the learners' {what} from "
+                f"{getattr(trained, what)!r} to {getattr(env, what)!r}; evaluation options "
+                f"must keep the trained agents' observation and action shapes"
+            )
+    return env
+
+
+def prey_overrides(prey_policy: str) -> dict[str, Any]:
+    """Scenario options that make the prey act as ``prey_policy`` (one type, or a mixture
+    with the scenario's default pool), whatever the run trained against."""
+    return {"prey_policy": prey_policy, "prey_pool": None, "prey_switch": 0}
+
+
+@torch.no_grad()
+def rollout_steps(
+    algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Per-step rewards ``[episodes, T]`` (summed over learning agents) and each step's
+    ``info`` entries ``[episodes, T, ...]``, from fresh resets, ``env.num_envs`` at a time.
+    Every env of a batch restarts together, so each batch is one episode per env (the
+    env must truncate all episodes at the same step, as MPE does)."""
+    rewards: list[torch.Tensor] = []
+    infos: dict[str, list[torch.Tensor]] = {}
+    saved = algo.act_state()
+    done_rows = 0
+    while done_rows < episodes:
+        obs, state = env.reset()
+        algo.reset_episodes(torch.ones(env.num_envs, dtype=torch.bool, device=env.device))
+        steps, step_info = [], []
+        while True:
+            out = env.step(algo.act(obs, state, deterministic=deterministic))
+            steps.append(out.reward.sum(-1).float())
+            step_info.append(out.info)
+            algo.reset_episodes(out.done)
+            obs, state = out.obs, out.state
+            if bool(out.done.all()):
+                break
+            if bool(out.done.any()):
+                raise ValueError("rollout_steps needs envs whose episodes all end together")
+        rewards.append(torch.stack(steps, 1))  # [E, T]
+        for key in step_info[0]:
+            infos.setdefault(key, []).append(torch.stack([i[key] for i in step_info], 1))
+        done_rows += env.num_envs
+    algo.load_act_state(saved)
+    reward = torch.cat(rewards)[:episodes].cpu()
+    return reward, {k: torch.cat(v)[:episodes].cpu() for k, v in infos.items()}
+
+
 def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
     """The same task inside mpe2, behind our vectorized interface."""
     try:
@@ -80,15 +144,24 @@ def evaluate_run(
     seed: int = 0,
     backend: str = "mira",
     deterministic: bool = True,
+    env_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """Mean and spread of the episode return of a trained run, in its own env (with
+    ``env_options`` overriding scenario options) or in mpe2."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if backend not in ("mira", "mpe2"):
         raise ValueError(f"backend must be 'mira' or 'mpe2', got {backend!r}")
+    if env_options and backend != "mira":
+        raise ValueError("env options apply to backend 'mira' only (mpe2 has no such options)")
     cfg, algo, path = load_policy(run_dir, checkpoint)
     torch.manual_seed(seed)
     batch = min(episodes, 256 if backend == "mira" else 32)
-    env = build_envs(cfg, batch, seed) if backend == "mira" else mpe2_vec_env(cfg, batch, seed)
+    env = (
+        eval_envs(cfg, batch, seed, env_options)
+        if backend == "mira"
+        else mpe2_vec_env(cfg, batch, seed)
+    )
     returns = evaluate(algo, env, episodes, deterministic=deterministic)
     env.close()
     return {
@@ -99,4 +172,5 @@ def evaluate_run(
         "std": float(returns.std(unbiased=False)),
         "returns": returns.tolist(),
         "algo": algorithm_class(cfg.algo).name,
+        "env_options": dict(env_options or {}),
     }

@@ -49,6 +49,16 @@ def plot_curves(
     return save_figure(fig, path)
 
 
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def save_figure(fig, path: Path) -> Path:
     """Write a matplotlib figure as a PNG atomically and close it."""
     import matplotlib.pyplot as plt

@@ -79,8 +79,11 @@ def action_kind(cfg: TrainConfig) -> bool:
     return want
 
 
-def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
-    """The scenario with the action kind the algorithm wants."""
+def build_envs(
+    cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
+) -> VecEnv:
+    """The scenario with the action kind the algorithm wants; ``overrides`` replace the
+    run's own scenario options (evaluation against another opponent, for instance)."""
     from mira_marl.cli import parse_options
 
     return make_vec_env(
@@ -90,7 +93,7 @@ def build_envs(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
         device=cfg.system.device,
         continuous_actions=action_kind(cfg),
         max_cycles=cfg.schedule.max_cycles,
-        **parse_options(cfg.env_option),
+        **{**parse_options(cfg.env_option), **(overrides or {})},
     )
 
 

@@ -1,0 +1,347 @@
+"""Trained predators against other prey: the crossplay matrix and adaptation after a switch.
+
+* ``crossplay``: the mean episode return (95% CI) of each trained team against each prey
+  type, including types it never met in training;
+* ``adaptation``: against a prey whose hidden type switches every K steps, the reward per
+  step over the K steps after a switch, next to the same steps against a prey that keeps
+  its type, and how many steps the team takes to get back to that level.
+
+A *team* is one label with one or more run directories (seeds). With two or more runs
+the CI is a t-interval over the runs' means (seeds are the unit); with one run, over its
+evaluation episodes. Every output records the provenance of the code that made it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mira_marl.envs import scenario_options
+from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
+from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
+from mira_marl.provenance import provenance
+from mira_marl.training import io
+from mira_marl.training.evaluation import eval_envs, load_policy, prey_overrides, rollout_steps
+from mira_marl.training.metrics import t975
+
+
+def parse_teams(items: Sequence[str]) -> list[tuple[str, list[Path]]]:
+    """``["mira=runs/a", "mira=runs/b", "runs/c"]`` -> teams in first-seen order; a bare
+    run directory is labelled with its algorithm."""
+    from mira_marl.training.evaluation import load_run_config
+
+    teams: dict[str, list[Path]] = {}
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep:
+            path, label = item, load_run_config(Path(item)).algo
+        if not label or not path:
+            raise ValueError(f"team {item!r} must be RUN_DIR or LABEL=RUN_DIR")
+        teams.setdefault(label, []).append(Path(path))
+    if not teams:
+        raise ValueError("give at least one run directory")
+    return list(teams.items())
+
+
+def trained_prey(cfg) -> tuple[str, ...]:
+    """The prey types a run met in training (its pool for a mixture)."""
+    from mira_marl.cli import parse_options
+
+    opts = {**scenario_options(cfg.env), **parse_options(cfg.env_option)}
+    policy = opts.get("prey_policy")
+    if policy == MIXTURE:
+        pool = opts.get("prey_pool") or DEFAULT_PREY_POOL
+        return tuple(p.strip() for p in pool.split(",")) if isinstance(pool, str) else tuple(pool)
+    return (str(policy),) if policy is not None else ("learning",)
+
+
+def _check_prey_types(types: Sequence[str]) -> None:
+    allowed = sorted([*SCRIPTED_POLICIES, MIXTURE])
+    bad = [t for t in types if t not in allowed]
+    if not types or bad:
+        raise ValueError(f"prey types must be one or more of {allowed}, got {list(types)}")
+
+
+def _check_prey_run(cfg, run_dir: Path) -> None:
+    if "prey_policy" not in scenario_options(cfg.env):
+        raise ValueError(
+            f"run {str(run_dir)!r} trains on {cfg.env!r}, which has no prey; "
+            f"crossplay and adaptation need predator_prey runs"
+        )
+
+
+def _interval(values: np.ndarray) -> tuple[float, float, float]:
+    """Mean and a two-sided 95% t-interval."""
+    mean = float(values.mean())
+    if values.size < 2:
+        return mean, math.nan, math.nan
+    half = float(t975(values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
+    return mean, mean - half, mean + half
+
+
+def crossplay(
+    teams: Sequence[tuple[str, Sequence[Path]]],
+    prey_types: Sequence[str],
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    checkpoint: str | None = None,
+) -> dict[str, Any]:
+    """Mean return (95% CI) of every team against every prey type."""
+    _check_prey_types(prey_types)
+    if episodes < 2:
+        raise ValueError(f"episodes must be >= 2, got {episodes}")
+    rows = []
+    for label, runs in teams:
+        per_run, seen, all_eps = [], set(), []
+        for run_dir in runs:
+            cfg, algo, _ = load_policy(run_dir, checkpoint)
+            _check_prey_run(cfg, run_dir)
+            seen.update(trained_prey(cfg))
+            means = []
+            for kind in prey_types:
+                torch.manual_seed(seed)
+                env = eval_envs(cfg, min(episodes, 256), seed, prey_overrides(kind))
+                reward, _ = rollout_steps(algo, env, episodes)
+                returns = reward.sum(1).double().numpy()  # [episodes]
+                means.append(returns.mean())
+                all_eps.append(returns)
+            per_run.append(means)
+        per_run_arr = np.array(per_run)  # [runs, types]
+        for j, kind in enumerate(prey_types):
+            if len(runs) >= 2:
+                mean, lo, hi = _interval(per_run_arr[:, j])
+                unit = "seeds"
+            else:
+                mean, lo, hi = _interval(all_eps[j])
+                unit = "episodes"
+            rows.append(
+                {
+                    "team": label,
+                    "prey": kind,
+                    "seen_in_training": kind in seen,
+                    "mean": mean,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                    "runs": len(runs),
+                    "episodes": episodes,
+                    "ci_over": unit,
+                }
+            )
+    return {"kind": "crossplay", "prey_types": list(prey_types), "rows": rows, "seed": seed}
+
+
+def adaptation(
+    teams: Sequence[tuple[str, Sequence[Path]]],
+    pool: Sequence[str],
+    switch: int,
+    *,
+    episodes: int = 256,
+    seed: int = 0,
+    checkpoint: str | None = None,
+) -> dict[str, Any]:
+    """Reward per step after a switch of the prey's hidden type, against a prey that keeps it.
+
+    Each team plays a mixture of ``pool`` switching every ``switch`` steps, and the same
+    mixture without switches (the reference: the same steps of the episode, a prey of a
+    stable type). For every switch at step s with a full window on both sides:
+
+    * ``curve[k]``: mean reward per step at s + k, k = 0..K-1; ``reference[k]`` the same
+      steps without switches; ``pre``: the mean over the K steps before the switch;
+    * ``deficit``: mean of ``reference - curve`` over the K steps (reward lost to the
+      switch per step), with a 95% CI;
+    * ``recovery_steps``: the first k from which the 3-step moving average of ``curve``
+      reaches that of ``reference`` (K: not within the window).
+    """
+    _check_prey_types(pool)
+    if MIXTURE in pool or len(pool) < 2 or len(set(pool)) != len(pool):
+        raise ValueError(f"pool must be two or more distinct prey types, got {list(pool)}")
+    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 1:
+        raise ValueError(f"switch must be an integer >= 1, got {switch!r}")
+    out_teams = []
+    for label, runs in teams:
+        curves, refs, pres, deficits, post_eps, ref_eps = [], [], [], [], [], []
+        for run_dir in runs:
+            cfg, algo, _ = load_policy(run_dir, checkpoint)
+            _check_prey_run(cfg, run_dir)
+            t_len = cfg.schedule.max_cycles
+            starts = [s for s in range(switch, t_len, switch) if s + switch <= t_len]
+            if not starts:
+                raise ValueError(
+                    f"switch={switch} leaves no switch with {switch} steps on both sides in "
+                    f"episodes of {t_len} steps; use switch <= {t_len // 2}"
+                )
+            opts = {"prey_policy": MIXTURE, "prey_pool": tuple(pool)}
+            got = {}
+            for name, k in (("switched", switch), ("reference", 0)):
+                torch.manual_seed(seed)
+                env = eval_envs(cfg, min(episodes, 256), seed, {**opts, "prey_switch": k})
+                got[name], _ = rollout_steps(algo, env, episodes)
+            idx = torch.tensor(starts)[:, None] + torch.arange(switch)[None]  # [S, K]
+            post = got["switched"][:, idx].double()  # [B, S, K]
+            ref = got["reference"][:, idx].double()
+            pre_idx = torch.tensor(starts)[:, None] - torch.arange(1, switch + 1)[None]
+            pres.append(float(got["switched"][:, pre_idx].double().mean()))
+            curves.append(post.mean((0, 1)).numpy())
+            refs.append(ref.mean((0, 1)).numpy())
+            deficits.append(float(ref.mean() - post.mean()))
+            post_eps.append(post.mean((1, 2)).numpy())
+            ref_eps.append(ref.mean((1, 2)).numpy())
+        curve, ref = np.mean(curves, 0), np.mean(refs, 0)
+        if len(runs) >= 2:
+            deficit, lo, hi = _interval(np.array(deficits))
+            unit = "seeds"
+        else:
+            p, q = post_eps[0], ref_eps[0]
+            deficit = float(q.mean() - p.mean())
+            half = 1.96 * math.sqrt(p.var(ddof=1) / p.size + q.var(ddof=1) / q.size)
+            lo, hi, unit = deficit - half, deficit + half, "episodes"
+        out_teams.append(
+            {
+                "team": label,
+                "runs": len(runs),
+                "curve": curve.tolist(),
+                "reference": ref.tolist(),
+                "pre": float(np.mean(pres)),
+                "deficit": deficit,
+                "ci_low": lo,
+                "ci_high": hi,
+                "ci_over": unit,
+                "recovery_steps": recovery_steps(curve, ref),
+            }
+        )
+    return {
+        "kind": "adaptation",
+        "pool": list(pool),
+        "switch": switch,
+        "episodes": episodes,
+        "seed": seed,
+        "teams": out_teams,
+    }
+
+
+def recovery_steps(curve: np.ndarray, reference: np.ndarray, width: int = 3) -> int:
+    """First k from which the ``width``-step moving average of ``curve`` stays at or above
+    that of ``reference``; ``len(curve)`` if it never does."""
+    k = len(curve)
+    w = min(width, k)
+    kernel = np.ones(w) / w
+    gap = np.convolve(np.asarray(curve) - np.asarray(reference), kernel, mode="full")[
+        w - 1 : k + w - 1
+    ]
+    # The moving average over steps k..k+w-1 (truncated at the end).
+    ok = gap >= 0
+    for i in range(k):
+        if ok[i:].all():
+            return i
+    return k
+
+
+def _fmt(mean: float, lo: float, hi: float) -> str:
+    if math.isnan(lo):
+        return f"{mean:.1f}"
+    return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def write_crossplay(result: dict[str, Any], out: Path) -> Path:
+    """``crossplay.md``, ``crossplay.csv``, ``crossplay.json`` and ``crossplay.png`` (heatmap)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, types = result["rows"], result["prey_types"]
+    teams = list(dict.fromkeys(r["team"] for r in rows))
+    cell = {(r["team"], r["prey"]): r for r in rows}
+    io.write_csv(out / "crossplay.csv", rows, tuple(rows[0]))
+    io.write_json(out / "crossplay.json", {**result, "provenance": provenance()})
+    lines = [
+        "# Crossplay: mean episode return (95% CI) against each prey type",
+        "",
+        "`*`: a type the team met in training. CI over "
+        + ", ".join(sorted({f"{r['ci_over']}" for r in rows}))
+        + f"; {rows[0]['episodes']} episodes per run and type, deterministic actions.",
+        "",
+        "| team | " + " | ".join(types) + " |",
+        "| --- | " + " | ".join("---" for _ in types) + " |",
+    ]
+    for team in teams:
+        cells = []
+        for kind in types:
+            r = cell[(team, kind)]
+            mark = "*" if r["seen_in_training"] else ""
+            cells.append(_fmt(r["mean"], r["ci_low"], r["ci_high"]) + mark)
+        lines.append(
+            f"| {team} ({cell[(team, types[0])]['runs']} runs) | " + " | ".join(cells) + " |"
+        )
+    lines += ["", f"Provenance: {json.dumps(provenance())}", ""]
+    (out / "crossplay.md").write_text("\n".join(lines))
+    _heatmap(teams, types, cell, out / "crossplay.png")
+    return out / "crossplay.md"
+
+
+def _heatmap(teams, types, cell, path: Path) -> None:
+    from mira_marl.training.plots import pyplot, save_figure
+
+    plt = pyplot()
+    grid = np.array([[cell[(t, k)]["mean"] for k in types] for t in teams])
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(types), 1.0 + 0.6 * len(teams)))
+    im = ax.imshow(grid, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(types)), types)
+    ax.set_yticks(range(len(teams)), teams)
+    for i, t in enumerate(teams):
+        for j, k in enumerate(types):
+            r = cell[(t, k)]
+            half = (r["ci_high"] - r["ci_low"]) / 2 if not math.isnan(r["ci_low"]) else math.nan
+            text = f"{r['mean']:.0f}" + ("" if math.isnan(half) else f"\n±{half:.0f}")
+            text += "*" if r["seen_in_training"] else ""
+            ax.text(j, i, text, ha="center", va="center", color="w", fontsize=8)
+    ax.set_xlabel("prey type (*: seen in training)")
+    ax.set_title("mean episode return")
+    fig.colorbar(im, ax=ax)
+    save_figure(fig, path)
+
+
+def write_adaptation(result: dict[str, Any], out: Path) -> Path:
+    """``adaptation.md``, ``adaptation.json`` and ``adaptation.png`` (curves)."""
+    from mira_marl.training.plots import pyplot, save_figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    io.write_json(out / "adaptation.json", {**result, "provenance": provenance()})
+    k = result["switch"]
+    lines = [
+        f"# Adaptation after a switch of the prey's type (every {k} steps, pool "
+        f"{', '.join(result['pool'])})",
+        "",
+        "Deficit: reward per step lost over the K steps after a switch, against the same "
+        "steps with a prey that keeps its type (95% CI). Recovery: steps until the 3-step "
+        "moving average is back at the reference (K: not within the window).",
+        "",
+        "| team | runs | reward/step before | deficit | recovery steps |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for i, team in enumerate(result["teams"]):
+        color = f"C{i}"
+        rec = team["recovery_steps"]
+        lines.append(
+            f"| {team['team']} | {team['runs']} | {team['pre']:.2f} | "
+            f"{_fmt(team['deficit'], team['ci_low'], team['ci_high'])} | "
+            f"{rec if rec < k else f'>= {k}'} |"
+        )
+        ax.plot(range(k), team["curve"], color=color, label=f"{team['team']} (switch)")
+        ax.plot(
+            range(k), team["reference"], color=color, ls="--", label=f"{team['team']} (no switch)"
+        )
+    ax.set_xlabel("steps after the switch")
+    ax.set_ylabel("reward per step")
+    ax.legend(fontsize=7)
+    save_figure(fig, out / "adaptation.png")
+    lines += ["", f"Provenance: {json.dumps(provenance())}", ""]
+    (out / "adaptation.md").write_text("\n".join(lines))
+    return out / "adaptation.md"
