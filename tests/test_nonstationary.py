@@ -358,3 +358,37 @@ def test_cli_eval_and_crossplay_against_other_prey(trained_runs, tmp_path, capsy
     with pytest.raises(SystemExit):
         main(["eval", str(trained_runs[0]), "--env-option", "num_predators=5"])
     assert "change the learners' agents" in capsys.readouterr().err
+
+
+# ------------------------------------------------------- cooperative navigation teammate
+
+
+def test_follow_heads_for_the_nearest_other_agent() -> None:
+    env = make_vec_env("cooperative_navigation", 8, seed=0, teammate_policy="follow")
+    assert env.agents == ["agent_0", "agent_1"] and env.scripted == {"agent_2": "follow"}
+
+    def gap() -> torch.Tensor:
+        d = (env.pos[:, 2:3] - env.pos[:, :2]).norm(dim=-1)  # [E, 2]
+        return d.min(-1).values
+
+    start = gap()
+    for _ in range(6):
+        env.step(torch.zeros(8, 2, 5))  # the learners stay put
+    assert bool((gap() < start).all() | (gap() < 0.35).all())
+
+
+def test_navigation_teammate_mixture_reports_its_hidden_type() -> None:
+    env = make_vec_env(
+        "cooperative_navigation", 16, seed=0, teammate_policy="mixture", teammate_switch=5
+    )
+    plain = make_vec_env("cooperative_navigation", 16, seed=0, num_agents=3)
+    assert env.hidden_pools() == {"teammate_type": ("landmark", "still", "follow", "random")}
+    assert env.obs_dims == plain.obs_dims[:2] and env.state_dim == plain.state_dim  # all agents
+    out = env.step(torch.zeros(16, 2, 5))
+    assert out.info["teammate_type"].shape == (16, 1)
+    spec = EnvSpec.from_env(env)
+    assert spec.num_agents == 2 and "teammate_type" in spec.hidden_pools
+    # Default navigation is unchanged: every agent learns and no info is reported.
+    assert plain.agents == ["agent_0", "agent_1", "agent_2"] and plain.info_spec() == {}
+    with pytest.raises(ValueError, match="needs num_agents >= 2"):
+        make_vec_env("cooperative_navigation", 2, num_agents=1, teammate_policy="still")

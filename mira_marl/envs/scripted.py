@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -116,6 +117,23 @@ def _nearest_landmark_offset(ctx: ScriptContext) -> torch.Tensor:
     return torch.gather(offset, 2, nearest[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
 
 
+def follow_policy(ctx: ScriptContext) -> torch.Tensor:
+    """Full thrust towards the nearest other agent, of any team (a teammate that tags
+    along, or a prey that runs into the predators)."""
+    n = ctx.teams.numel()
+    if n == 1:
+        return still_policy(ctx)
+    me = ctx.agent_index  # [k]
+    agents_pos = ctx.pos[:, :n]  # [E, n, 2]
+    toward = agents_pos[:, None, :] - agents_pos[:, me, None]  # [E, k, n, 2]
+    dist = torch.sqrt((toward * toward).sum(-1))  # [E, k, n]
+    self_mask = torch.arange(n, device=me.device)[None, :] == me[:, None]  # [k, n]
+    dist = torch.where(self_mask[None], torch.full_like(dist, float("inf")), dist)
+    nearest = dist.argmin(-1)  # [E, k]
+    direction = torch.gather(toward, 2, nearest[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+    return direction_to_action(direction, ctx.continuous)
+
+
 #: Orbit radius of ``circle`` around the centre of its landmark (obstacles have size 0.2).
 CIRCLE_RADIUS = 0.4
 #: Orbit speed of ``circle``, below the prey's top speed (1.3) so it can hold the turn.
@@ -151,6 +169,7 @@ SCRIPTED_POLICIES: dict[str, ScriptedPolicy] = {
     "flee": flee_policy,
     "circle": circle_policy,
     "landmark": landmark_policy,
+    "follow": follow_policy,
 }
 
 
@@ -172,6 +191,45 @@ class MixtureSpec:
     pool: tuple[str, ...]
     switch: int = 0
     info_key: str = "prey_type"
+
+
+def mixture_option(
+    role: str, policy: str | None, pool: Any, switch: Any, default_pool: tuple[str, ...]
+) -> MixtureSpec | None:
+    """Validate a scenario's ``<role>_policy`` / ``<role>_pool`` / ``<role>_switch`` options;
+    the mixture they describe, or ``None`` unless ``<role>_policy="mixture"``. ``pool`` may
+    be a sequence of names or one comma-separated string (as ``--env-option`` gives it)."""
+    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 0:
+        raise ValueError(
+            f"option '{role}_switch' must be an integer >= 0 (0: one type per episode), "
+            f"got {switch!r}"
+        )
+    if policy != MIXTURE:
+        if pool is not None or switch:
+            raise ValueError(
+                f"options '{role}_pool' and '{role}_switch' need {role}_policy='mixture', "
+                f"got {role}_policy={policy!r}"
+            )
+        return None
+    if pool is None:
+        pool = default_pool
+    if isinstance(pool, str):
+        pool = [p.strip() for p in pool.split(",") if p.strip()]
+    pool = tuple(pool)
+    allowed = sorted(SCRIPTED_POLICIES)
+    bad = [p for p in pool if not isinstance(p, str) or p not in SCRIPTED_POLICIES]
+    if not pool or bad:
+        raise ValueError(
+            f"option '{role}_pool' must name one or more scripted policies from {allowed}, "
+            f"got {pool!r}"
+        )
+    if len(set(pool)) != len(pool):
+        raise ValueError(f"option '{role}_pool' names a type twice: {pool!r}")
+    if switch and len(pool) < 2:
+        raise ValueError(
+            f"option '{role}_switch'={switch} needs at least two types in '{role}_pool'"
+        )
+    return MixtureSpec(pool, switch, f"{role}_type")
 
 
 def register_scripted_policy(name: str, policy: ScriptedPolicy) -> None:

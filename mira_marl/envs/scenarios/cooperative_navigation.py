@@ -4,6 +4,12 @@ N agents (size 0.15, accel 5, no speed limit) and N non-colliding landmarks. Eac
 agent's reward is ``(1 - local_ratio) * global + local_ratio * local`` where the global
 term is minus the sum over landmarks of the nearest agent's distance and the local
 term is -1 per other agent in contact.
+
+``teammate_policy`` (default ``None``: every agent learns) hands the last agent to a
+scripted policy: one type (``landmark``, ``still``, ``follow``, ``random``, ...; see
+``mira_marl.envs.scripted``), or ``mixture``: a hidden type drawn per env from
+``teammate_pool`` at each episode start (and switched every ``teammate_switch`` steps
+if positive), reported in ``VecStep.info["teammate_type"]`` and never observed.
 """
 
 from __future__ import annotations
@@ -14,21 +20,45 @@ import torch
 
 from mira_marl.envs.core import EntitySpec
 from mira_marl.envs.scenarios.base import Scenario, check_count, others_index
+from mira_marl.envs.scripted import MixtureSpec, mixture_option
 
 AGENT_COLOR = (0.35, 0.35, 0.85)
 LANDMARK_COLOR = (0.25, 0.25, 0.25)
 AGENT_SIZE = 0.15
 DIM_C = 2
+#: Teammate behaviours a mixture draws from unless ``teammate_pool`` says otherwise.
+DEFAULT_TEAMMATE_POOL = ("landmark", "still", "follow", "random")
 
 
 class CooperativeNavigation(Scenario):
     name: ClassVar[str] = "cooperative_navigation"
     mpe2_name: ClassVar[str] = "simple_spread_v3"
     linear_observations: ClassVar[bool] = True
-    option_defaults: ClassVar[dict[str, Any]] = {"num_agents": 3, "local_ratio": 0.5}
+    option_defaults: ClassVar[dict[str, Any]] = {
+        "num_agents": 3,
+        "local_ratio": 0.5,
+        "teammate_policy": None,
+        "teammate_pool": None,
+        "teammate_switch": 0,
+    }
 
-    def __init__(self, num_agents: int = 3, local_ratio: float = 0.5) -> None:
+    def __init__(
+        self,
+        num_agents: int = 3,
+        local_ratio: float = 0.5,
+        teammate_policy: str | None = None,
+        teammate_pool: tuple[str, ...] | list[str] | str | None = None,
+        teammate_switch: int = 0,
+    ) -> None:
         self.n = check_count("num_agents", num_agents)
+        if teammate_policy is not None and self.n < 2:
+            raise ValueError(
+                f"option 'teammate_policy' needs num_agents >= 2 (one must learn), got {self.n}"
+            )
+        self.teammate_policy = teammate_policy
+        self._mixture = mixture_option(
+            "teammate", teammate_policy, teammate_pool, teammate_switch, DEFAULT_TEAMMATE_POOL
+        )
         if isinstance(local_ratio, bool) or not isinstance(local_ratio, (int, float)):
             raise ValueError(
                 f"option 'local_ratio' must be a number in [0, 1], got {local_ratio!r}"
@@ -46,6 +76,14 @@ class CooperativeNavigation(Scenario):
         ]
         self.entities = agents + landmarks
         self.teams = [0] * self.n
+
+    def default_scripted(self) -> dict[str, str]:
+        if self.teammate_policy is None:
+            return {}
+        return {f"agent_{self.n - 1}": self.teammate_policy}
+
+    def mixture(self) -> MixtureSpec | None:
+        return self._mixture
 
     def mpe2_kwargs(self) -> dict[str, Any]:
         return {"N": self.n, "local_ratio": self.local_ratio}

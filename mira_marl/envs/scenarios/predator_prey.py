@@ -21,7 +21,7 @@ import torch
 
 from mira_marl.envs.core import EntitySpec
 from mira_marl.envs.scenarios.base import Scenario, check_count, others_index
-from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES, MixtureSpec
+from mira_marl.envs.scripted import MixtureSpec, mixture_option
 
 #: Prey types a mixture draws from unless ``prey_pool`` says otherwise.
 DEFAULT_PREY_POOL = ("random", "flee", "still", "circle", "landmark")
@@ -64,7 +64,9 @@ class PredatorPrey(Scenario):
         self.num_prey = check_count("num_prey", num_prey)
         self.num_obstacles = check_count("num_obstacles", num_obstacles, minimum=0)
         self.prey_policy = prey_policy
-        self._mixture = _prey_mixture(prey_policy, prey_pool, prey_switch)
+        self._mixture = mixture_option(
+            "prey", prey_policy, prey_pool, prey_switch, DEFAULT_PREY_POOL
+        )
         preds = [
             EntitySpec(f"adversary_{i}", 0.075, True, True, PREDATOR_COLOR, 3.0, 1.0)
             for i in range(num_predators)
@@ -143,35 +145,3 @@ class PredatorPrey(Scenario):
         prey_reward = -10.0 * caught.sum(1)  # [E, G]
         prey_reward = prey_reward - boundary_penalty(pos[:, a:n].abs()).sum(-1)
         return torch.cat((pred_reward[:, None].expand(-1, a), prey_reward), dim=1)
-
-
-def _prey_mixture(policy: str | None, pool: Any, switch: Any) -> MixtureSpec | None:
-    """Validate the mixture options; ``None`` unless ``prey_policy="mixture"``."""
-    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 0:
-        raise ValueError(
-            f"option 'prey_switch' must be an integer >= 0 (0: one type per episode), got {switch!r}"
-        )
-    if policy != MIXTURE:
-        if pool is not None or switch:
-            raise ValueError(
-                f"options 'prey_pool' and 'prey_switch' need prey_policy='mixture', "
-                f"got prey_policy={policy!r}"
-            )
-        return None
-    if pool is None:
-        pool = DEFAULT_PREY_POOL
-    if isinstance(pool, str):
-        pool = [p.strip() for p in pool.split(",") if p.strip()]
-    pool = tuple(pool)
-    allowed = sorted(SCRIPTED_POLICIES)
-    bad = [p for p in pool if not isinstance(p, str) or p not in SCRIPTED_POLICIES]
-    if not pool or bad:
-        raise ValueError(
-            f"option 'prey_pool' must name one or more scripted policies from {allowed}, "
-            f"got {pool!r}"
-        )
-    if len(set(pool)) != len(pool):
-        raise ValueError(f"option 'prey_pool' names a type twice: {pool!r}")
-    if switch and len(pool) < 2:
-        raise ValueError(f"option 'prey_switch'={switch} needs at least two types in 'prey_pool'")
-    return MixtureSpec(pool, switch, "prey_type")
