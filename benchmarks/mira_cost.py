@@ -1,14 +1,15 @@
 """What MIRA's world model costs: act step, update and training episode against MASAC.
 
     python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
-                                   [--encoder-input imagined|real]
+        [--encoder-input imagined|real|history|history+imagined|noise] [--target-z current|next]
 
 Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
-per vector step): one act call (MIRA imagines H steps per agent and env, encodes them
-and samples z), one update (MIRA adds the dynamics ensemble, opponent models and the
-LSTM encoder, on rollouts imagined from the batch or, with ``--encoder-input real``, on
-the real windows), and wall time per training episode of the full loop after warm-up. Prints each cost and the MIRA / MASAC ratio, and a per-part profile of
-the MIRA update.
+per vector step): one act call (MIRA encodes what ``--encoder-input`` names, e.g. H
+imagined steps per agent and env, and samples z), one update (MIRA adds the dynamics
+ensemble, opponent models and the LSTM encoder on the same kind of trajectory, from
+replay windows sampled exactly as the runner samples them), and wall time per training
+episode of the full loop after warm-up. Prints each cost and the MIRA / MASAC ratio, and
+a per-part profile of the MIRA update.
 """
 
 from __future__ import annotations
@@ -21,12 +22,13 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from mira_marl.algos.mira import ENCODER_INPUTS, MIRAConfig
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
 
 
 def runner(
-    algo: str, horizon: int, episodes: int, tmp: str, threads: int, encoder_input: str
+    algo: str, horizon: int, tmp: str, threads: int, encoder_input: str, target_z: str
 ) -> Runner:
     cfg = TrainConfig(
         algo=algo,
@@ -40,6 +42,8 @@ def runner(
     cfg.mira.rollout_horizon = horizon
     cfg.mira.diagnostics_every = 0
     cfg.mira.encoder_input = encoder_input
+    cfg.mira.target_z = target_z
+    cfg.mira.probe_every = 0
     r = Runner(cfg)
     while r.env_steps < 2000:  # past warm-up, with data for windows
         r._collect_step()
@@ -73,22 +77,13 @@ def flops(fn) -> float:
 
 def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
     """Wall time of each part of one MIRA update (same work as ``MIRA.update``)."""
-    algo, buf = r.algo, r.buffer
-    w = buf.sample_windows(algo.batch_size, algo.window_length, pad=True)
-    b = w.first()
-    tau = algo.trajectory_features(w.obs, w.action)
-    h1 = algo.mcfg.rollout_horizon + 1
-    mask = w.valid[None, :, :h1].expand(tau.shape[0], -1, -1)
+    algo = r.algo
+    b, w = r.sample_update_batch()
 
-    z_roll = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
-
-    def encoder_fwd_bwd():
-        z, _mean, logvar = algo.encode(tau[:, :, :h1], mask)
-        (z.sum() + logvar.sum()).backward()
-
-    def imagined_encoder_fwd_bwd():
-        z, _mean, logvar = algo.encode(algo.imagine(b.obs.transpose(0, 1), z_roll))
-        (z.sum() + logvar.sum()).backward()
+    def latent_fwd_bwd():
+        z, _mean, logvar = algo.latent_at(w, r.back)
+        if z.requires_grad:
+            (z.sum() + logvar.sum()).backward()
 
     def critic():
         z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
@@ -99,15 +94,12 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
 
     def actor():
         z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
-        a, al, _ = algo._actor_loss(b.obs, b.state, b.action, z)
+        a, al, _ = algo._actor_loss(b.obs, b.state, b.action, z, z)
         (a + al).backward()
 
-    imagined = algo.mcfg.encoder_input == "imagined"
     parts = {
         "world model step": lambda: algo._model_step(b),
-        "imagine + encoder fwd+bwd" if imagined else "encoder fwd+bwd": (
-            imagined_encoder_fwd_bwd if imagined else encoder_fwd_bwd
-        ),
+        f"z from {algo.mcfg.encoder_input} fwd+bwd": latent_fwd_bwd,
         "critic loss fwd+bwd": critic,
         "actor loss fwd+bwd": actor,
         "whole update": lambda: algo.update(b, w),
@@ -125,17 +117,18 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=100, help="calls per act / update timing")
     p.add_argument(
         "--encoder-input",
-        choices=["imagined", "real"],
-        default="imagined",
-        help="what MIRA's update encodes (the default: imagined rollouts)",
+        choices=list(ENCODER_INPUTS),
+        default=MIRAConfig.encoder_input,
+        help="what MIRA's z is inferred from (default: the config's default)",
     )
+    p.add_argument("--target-z", choices=["current", "next"], default=MIRAConfig.target_z)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
         runs = {
-            a: runner(a, args.horizon, args.episodes, tmp, args.threads, args.encoder_input)
+            a: runner(a, args.horizon, tmp, args.threads, args.encoder_input, args.target_z)
             for a in ("masac", "mira")
         }
         rows, work = {}, {}
@@ -144,17 +137,14 @@ def main() -> None:
             act = time_it(lambda r=r, o=obs, s=state: r.algo.act(o, s), args.repeats)
 
             def upd(r=r):
-                if r.window:
-                    w = r.buffer.sample_windows(r.algo.batch_size, r.window, pad=True)
-                    r.algo.update(w.first(), w)
-                else:
-                    r.algo.update(r.buffer.sample(r.algo.batch_size))
+                r.algo.update(*r.sample_update_batch())
 
             rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
             work[name] = (flops(lambda r=r, o=obs, s=state: r.algo.act(o, s)), flops(upd))
         print(
             f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, "
-            f"torch threads={args.threads}, MIRA encoder input {args.encoder_input}"
+            f"torch threads={args.threads}, MIRA encoder input {args.encoder_input}, "
+            f"target z {args.target_z}"
         )
         print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
         for name, (a, u, e) in rows.items():

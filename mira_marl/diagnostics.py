@@ -134,7 +134,8 @@ def latent_information(
     """MIRA's z diagnostics on replay windows whose transitions sit at step ``back``.
 
     ``z/probe_gain/<target>`` and their mean ``z/probe_gain`` (``probe_gain`` of z, as the
-    critic sees it, over o_i^t); ``z/critic_sensitivity``: mean |Q(s, a, z) - Q(s, a, z')|
+    critic sees it, over o_i^t); ``z/probe_null[/<target>]``, the same with z shuffled
+    across rows (the permutation null on the same data); ``z/critic_sensitivity``: mean |Q(s, a, z) - Q(s, a, z')|
     with z' the batch's z shuffled across rows, and ``z/critic_sensitivity_rel``, the same
     over the spread of Q across the batch.
     """
@@ -146,12 +147,20 @@ def latent_information(
     z, _, _ = algo.latent_at(windows, back)  # [N, B, Z]
     o = windows.obs[:, back].transpose(0, 1)  # [N, B, D]
     metrics: dict[str, torch.Tensor] = {}
-    gains = []
+    # The permutation null: the same probe with z shuffled across rows, so z keeps its
+    # distribution but loses any link to the row. What a z that carries nothing scores on
+    # this data (slightly below 0: the extra features only add variance).
+    perm_null = torch.randperm(z.shape[1], generator=torch.Generator().manual_seed(1))
+    gains, nulls = [], []
     for name, y in probe_targets(algo, windows, back).items():
         gain = probe_gain(o, z, y).mean()
+        null = probe_gain(o, z[:, perm_null.to(z.device)], y).mean()
         metrics[f"z/probe_gain/{name}"] = gain
+        metrics[f"z/probe_null/{name}"] = null
         gains.append(gain)
+        nulls.append(null)
     metrics["z/probe_gain"] = torch.stack(gains).mean()
+    metrics["z/probe_null"] = torch.stack(nulls).mean()
     state, action = windows.state[:, back], windows.action[:, back]
     joint = algo.joint(action)
     q = algo.critic(state, joint, z).min(0).values  # [N, B]

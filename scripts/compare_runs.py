@@ -42,8 +42,8 @@ def describe(run: Path, window: int) -> dict:
         ],
         "returns": returns,
     }
-    for key in ("z/probe_gain", "z/probe_gain/others_action", "z/probe_gain/future_obs",
-                "z/critic_sensitivity_rel"):  # fmt: skip
+    logged = sorted({k for row in metrics for k in row if k.startswith("z/")})
+    for key in logged:
         out[key] = late_metric_summary(metrics, key)
     if finished:
         out["provenance"] = json.loads(summary.read_text()).get("provenance")
@@ -77,6 +77,16 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     longest = max(len(r["windows"]) for g in groups.values() for r in g)
     heads = [f"{i * args.window}-{(i + 1) * args.window}" for i in range(longest)]
+    # z columns: the mean gain, each target's gain, the permutation null, the critic.
+    z_keys = sorted({k for g in groups.values() for r in g for k in r if k.startswith("z/")})
+    targets = [k for k in z_keys if k.startswith("z/probe_gain/")]
+    z_cols = [k for k in ("z/probe_gain", *targets, "z/probe_null") if k in z_keys]
+    if "z/critic_sensitivity_rel" in z_keys:
+        z_cols.append("z/critic_sensitivity_rel")
+    z_heads = [
+        k.removeprefix("z/probe_gain/").replace("z/critic_sensitivity_rel", "critic sens. (rel)")
+        for k in z_cols
+    ]
     lines = [
         f"# {args.env}: runs compared",
         "",
@@ -84,22 +94,20 @@ def main(argv: list[str] | None = None) -> dict:
         "",
         "CR: mean of the last 100 training episodes (finished runs only). Windows: mean "
         f"training return over episodes in each window of {args.window}. z columns: mean "
-        "over the probes in the second half of the run's episodes, with a 95% t-interval.",
+        "over the probes in the second half of the run's episodes, with a 95% t-interval; "
+        "`z/probe_null`: the probe with z shuffled across rows (what a z that carries "
+        "nothing scores on the same data).",
         "",
-        "| variant | run | episodes | CR | "
-        + " | ".join(heads)
-        + " | z/probe_gain | others_action | future_obs | critic sensitivity (rel) |",
-        "| --- " * (8 + longest) + "|",
+        "| variant | run | episodes | CR | " + " | ".join(heads + z_heads) + " |",
+        "| --- " * (4 + longest + len(z_cols)) + "|",
     ]
     for label, runs in groups.items():
         for r in runs:
             wins = [f"{w:.0f}" for w in r["windows"]] + ["-"] * (longest - len(r["windows"]))
             cr = f"{r['cr']:.1f}" if r["finished"] else "(unfinished)"
+            zs = [cell(r.get(k)) for k in z_cols]
             lines.append(
-                f"| {label} | {r['run']} | {r['episodes']} | {cr} | "
-                + " | ".join(wins)
-                + f" | {cell(r['z/probe_gain'])} | {cell(r['z/probe_gain/others_action'])} "
-                f"| {cell(r['z/probe_gain/future_obs'])} | {cell(r['z/critic_sensitivity_rel'])} |"
+                f"| {label} | {r['run']} | {r['episodes']} | {cr} | " + " | ".join(wins + zs) + " |"
             )
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {

@@ -243,10 +243,13 @@ def test_latent_information_reports_probe_and_sensitivity() -> None:
         "z/probe_gain",
         "z/probe_gain/others_action",
         "z/probe_gain/future_obs",
+        "z/probe_null",
+        "z/probe_null/others_action",
         "z/critic_sensitivity",
     ):
         assert key in out and torch.isfinite(out[key]), key
     assert float(out["z/critic_sensitivity"]) > 0
+    assert abs(float(out["z/probe_null"])) < 0.05  # shuffled z: no information
 
 
 # ------------------------------------------------------------------------ runs and resume

@@ -198,10 +198,13 @@ def test_runs_on_a_mixture_log_the_probe_of_the_hidden_type(tmp_path) -> None:
     cfg.mira = small_mira(
         diagnostics_every=5, probe_every=40, probe_samples=256, encoder_input="history"
     )
-    Runner(cfg).run()
+    summary = Runner(cfg).run()
     rows = io.read_csv(tmp_path / "r" / "metrics.csv")
     gains = [r.get("z/probe_gain/prey_type", np.nan) for r in rows]
     assert any(np.isfinite(g) for g in gains)
+    # Per run and target, with the permutation null beside it.
+    assert "prey_type" in summary["z_probe_gain_targets"]
+    assert "prey_type" in summary["z_probe_null_targets"]
 
 
 def test_pettingzoo_infos_carry_the_hidden_type() -> None:

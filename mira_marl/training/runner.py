@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from mira_marl.algos.base import Algorithm, EnvSpec
-from mira_marl.buffers import ReplayBuffer
+from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.envs.vec_env import VecEnv
@@ -340,15 +340,7 @@ class Runner:
         self.update_credit += cfg.schedule.updates_per_step
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
-            if self.window:
-                # Padded windows around transitions drawn uniformly: the transition sits at
-                # step ``back`` (after its history), and those steps are the batch.
-                windows = self.buffer.sample_windows(
-                    self.algo.batch_size, self.back + self.window, pad=True, back=self.back
-                )
-                batch = windows.step(self.back)
-            else:
-                windows, batch = None, self.buffer.sample(self.algo.batch_size)
+            batch, windows = self.sample_update_batch()
             self._record(self.algo.update(batch, windows))
             request = self.algo.diagnostics_request()
             if request is not None:
@@ -357,6 +349,17 @@ class Runner:
                     count, length, pad=True, back=back, generator=self.diag_gen
                 )
                 self._record(self.algo.diagnose(probe), count_update=False)
+
+    def sample_update_batch(self) -> tuple[Batch, Batch | None]:
+        """One update's data: the batch, and the padded replay windows around it for
+        algorithms that need windows (the transition sits at step ``back``, after its
+        history, and those steps are the batch)."""
+        if self.window:
+            windows = self.buffer.sample_windows(
+                self.algo.batch_size, self.back + self.window, pad=True, back=self.back
+            )
+            return windows.step(self.back), windows
+        return self.buffer.sample(self.algo.batch_size), None
 
     def _record(self, metrics: dict[str, torch.Tensor], count_update: bool = True) -> None:
         for k, v in metrics.items():
@@ -486,10 +489,22 @@ class Runner:
         }
         # Information in MIRA's z over the second half of training (mean of the probes
         # there, with a 95% t-interval), per run.
-        for key in ("z/probe_gain", "z/critic_sensitivity"):
+        for key in ("z/probe_gain", "z/probe_null", "z/critic_sensitivity"):
             late = late_metric_summary(self.rows, key)
             if late is not None:
                 summary[key.replace("/", "_")] = late
+        # Per probe target (e.g. prey_type on a mixture prey), with its permutation null.
+        logged = {k for row in self.rows for k in row}
+        for kind in ("gain", "null"):
+            prefix = f"z/probe_{kind}/"
+            per_target = {
+                k.removeprefix(prefix): late_metric_summary(self.rows, k)
+                for k in sorted(logged)
+                if k.startswith(prefix)
+            }
+            per_target = {k: v for k, v in per_target.items() if v is not None}
+            if per_target:
+                summary[f"z_probe_{kind}_targets"] = per_target
         io.write_json(self.run_dir / SUMMARY_FILE, summary)
         plot_learning_curve(
             self.run_dir,
