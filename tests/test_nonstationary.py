@@ -395,3 +395,37 @@ def test_navigation_teammate_mixture_reports_its_hidden_type() -> None:
     assert plain.agents == ["agent_0", "agent_1", "agent_2"] and plain.info_spec() == {}
     with pytest.raises(ValueError, match="needs num_agents >= 2"):
         make_vec_env("cooperative_navigation", 2, num_agents=1, teammate_policy="still")
+
+
+# ------------------------------------------------------------------------- learning prey
+
+
+def test_learning_prey_logs_both_teams_and_resumes(tmp_path) -> None:
+    def cfg(d, episodes):
+        c = tiny(d, algo="masac", episodes=episodes)
+        c.env_option = ["prey_policy=None"]
+        return c
+
+    summary = Runner(cfg(tmp_path / "full", 48)).run()
+    assert set(summary["teams"]) == {"predators", "prey"}
+    rows = io.read_csv(tmp_path / "full" / "episodes.csv")
+    assert len(rows) == 48
+    for r in rows:
+        assert r["return"] == pytest.approx(r["return/predators"] + r["return/prey"], abs=1e-3)
+    # Every capture pays the three predators +10 each and costs the prey -10.
+    assert any(r["return/predators"] > 0 for r in rows) and all(r["return/prey"] <= 0 for r in rows)
+    metrics = io.read_csv(tmp_path / "full" / "metrics.csv")
+    assert all(np.isfinite(m["train_return/prey"]) for m in metrics)
+    # A run stopped at 32 episodes and resumed ends exactly where the uninterrupted one does.
+    Runner(cfg(tmp_path / "part", 32)).run()
+    resumed = Runner(cfg(tmp_path / "part", 48), resume=True)
+    resumed.run()
+    again = io.read_csv(tmp_path / "part" / "episodes.csv")
+    assert [r["return/prey"] for r in again] == [r["return/prey"] for r in rows]
+    assert [r["return/predators"] for r in again] == [r["return/predators"] for r in rows]
+
+
+def test_single_team_runs_keep_the_plain_tables(tmp_path) -> None:
+    Runner(tiny(tmp_path / "r", algo="masac", episodes=16)).run()
+    row = io.read_csv(tmp_path / "r" / "episodes.csv")[0]
+    assert set(row) == {"episode", "env_steps", "return"}

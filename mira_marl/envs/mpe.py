@@ -276,6 +276,10 @@ class MPEVecEnv(VecEnv):
         if "hidden_type" in state:
             self.hidden_type = state["hidden_type"].to(self.hidden_type).clone()
 
+    def learner_teams(self) -> list[str]:
+        names = self.scenario.team_names
+        return [names[self.scenario.teams[i]] for i in self.learn_index.tolist()]
+
     # ------------------------------------------------------------ hidden types
     def info_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         if self.mixture is None:

@@ -98,6 +98,11 @@ class VecEnv(ABC):
         mapping from every learning agent's name to its ``[E, ...]`` slice.
         """
 
+    def learner_teams(self) -> list[str]:
+        """Team name of every learning agent; the runner logs a return per team when the
+        learners span more than one (a learning prey against learning predators)."""
+        return ["agents"] * self.num_agents
+
     def info_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         """Per-env shape and dtype of every ``VecStep.info`` entry (stored in the replay)."""
         return {}

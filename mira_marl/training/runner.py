@@ -210,6 +210,20 @@ class Runner:
         self.rows: list[dict[str, Any]] = []
         self.episode_log: list[tuple[int, int, float]] = []  # (episode, env_steps, return)
         self.ep_return = torch.zeros(cfg.schedule.num_envs, device=self.env.device)
+        # Competitive runs (learners on several teams) also log each team's return.
+        learner_teams = self.env.learner_teams()
+        self.team_names = list(dict.fromkeys(learner_teams))
+        if len(self.team_names) > 1:
+            index = torch.tensor([self.team_names.index(t) for t in learner_teams])
+            self.team_matrix = torch.nn.functional.one_hot(index, len(self.team_names)).to(
+                device=self.env.device, dtype=torch.float32
+            )  # [N, teams]: sums each agent's reward into its team
+        else:
+            self.team_names, self.team_matrix = [], None
+        self.ep_team_return = torch.zeros(
+            cfg.schedule.num_envs, len(self.team_names), device=self.env.device
+        )
+        self.team_log: list[tuple[float, ...]] = []  # per episode, aligned with episode_log
         self.obs, self.state = self.env.reset(seed=cfg.seed)
         self._reset_interval()
         self.next_log = cfg.logging.log_every
@@ -261,8 +275,10 @@ class Runner:
                 "next_ckpt": self.next_ckpt,
             },
             "ep_return": self.ep_return.clone(),
+            "ep_team_return": self.ep_team_return.clone(),
             "rows": list(self.rows),
             "episode_log": list(self.episode_log),
+            "team_log": list(self.team_log),
         }
 
     def _restore(self) -> None:
@@ -283,6 +299,9 @@ class Runner:
             setattr(self, k, v)
         self.ep_return = ck["ep_return"].to(self.ep_return)
         self.rows, self.episode_log = list(ck["rows"]), list(ck["episode_log"])
+        if "team_log" in ck:
+            self.ep_team_return = ck["ep_team_return"].to(self.ep_team_return)
+            self.team_log = list(ck["team_log"])
         # Rows a crashed run wrote after this checkpoint are dropped; they will be redone.
         self._write_tables()
         self._reset_interval()
@@ -290,10 +309,15 @@ class Runner:
 
     def _write_tables(self) -> None:
         io.write_csv(self.run_dir / METRICS_FILE, self.rows, ROW_COLUMNS)
+        team_cols = tuple(f"return/{t}" for t in self.team_names)
+        rows = []
+        for i, (e, s, r) in enumerate(self.episode_log):
+            row = {"episode": e, "env_steps": s, "return": r}
+            if team_cols:
+                row.update(zip(team_cols, self.team_log[i], strict=True))
+            rows.append(row)
         io.write_csv(
-            self.run_dir / EPISODES_FILE,
-            [{"episode": e, "env_steps": s, "return": r} for e, s, r in self.episode_log],
-            ("episode", "env_steps", "return"),
+            self.run_dir / EPISODES_FILE, rows, ("episode", "env_steps", "return", *team_cols)
         )
 
     # ----------------------------------------------------------------------- loop
@@ -308,6 +332,8 @@ class Runner:
         out = self.env.step(actions)
         self.buffer.add_step(self.obs, self.state, actions, out, extras)
         self.ep_return += out.reward.sum(-1)
+        if self.team_matrix is not None:
+            self.ep_team_return += out.reward.float() @ self.team_matrix  # [E, teams]
         done = out.done
         self.algo.reset_episodes(done)
         self.env_steps += self.env.num_envs
@@ -317,6 +343,11 @@ class Runner:
                 self.episode_log.append((self.episodes, self.env_steps, r))
                 self.interval_returns.append(r)
             self.ep_return = torch.where(done, torch.zeros_like(self.ep_return), self.ep_return)
+            if self.team_matrix is not None:
+                self.team_log.extend(tuple(t) for t in self.ep_team_return[done].tolist())
+                self.ep_team_return = torch.where(
+                    done[:, None], torch.zeros_like(self.ep_team_return), self.ep_team_return
+                )
         self.obs, self.state = out.obs, out.state
 
     def _learn(self) -> None:
@@ -384,6 +415,10 @@ class Runner:
             "eval_return_std": math.nan,
             "env_steps_per_s": (self.env_steps - steps0) / dt,
         }
+        if self.team_names and rets.size:
+            per_team = np.asarray(self.team_log[len(self.team_log) - rets.size :])  # [n, teams]
+            for j, name in enumerate(self.team_names):
+                row[f"train_return/{name}"] = float(per_team[:, j].mean())
         if eval_returns is not None:
             row["eval_return"] = float(eval_returns.mean())
             row["eval_return_std"] = float(eval_returns.std(unbiased=False))
@@ -397,8 +432,15 @@ class Runner:
             if k not in ("episodes", "env_steps") and isinstance(v, float) and math.isfinite(v):
                 key = k if "/" in k else f"charts/{k}"
                 self.tb.add_scalar(key, v, step)
-        for _ep, s, r in self.episode_log[len(self.episode_log) - rets.size :] if rets.size else []:
+        fresh = len(self.episode_log) - rets.size
+        for _ep, s, r in self.episode_log[fresh:] if rets.size else []:
             self.tb.add_scalar("charts/episode_return", r, s)
+        if self.team_names and rets.size:
+            for (_ep, s, _r), teams in zip(
+                self.episode_log[fresh:], self.team_log[fresh:], strict=True
+            ):
+                for name, value in zip(self.team_names, teams, strict=True):
+                    self.tb.add_scalar(f"charts/episode_return/{name}", value, s)
         self.rows.append(row)
         return row
 
@@ -487,6 +529,20 @@ class Runner:
             "final_eval_return_std": evals[-1]["eval_return_std"] if evals else math.nan,
             "provenance": provenance(),
         }
+        if self.team_names:
+            # Competitive runs: "return" sums both sides, which means little; each team's CR and CD.
+            team_returns = np.asarray(self.team_log, dtype=np.float64).reshape(
+                -1, len(self.team_names)
+            )
+            summary["teams"] = {
+                name: {
+                    "convergence_reward": convergence_reward(team_returns[:, j].tolist()),
+                    "convergence_duration": convergence_duration(
+                        team_returns[:, j].tolist(), sigma=sigma
+                    ),
+                }
+                for j, name in enumerate(self.team_names)
+            }
         # Information in MIRA's z over the second half of training (mean of the probes
         # there, with a 95% t-interval), per run.
         for key in ("z/probe_gain", "z/probe_null", "z/critic_sensitivity"):
@@ -515,7 +571,11 @@ class Runner:
         print(
             f"done: {self.episodes} episodes, {self.env_steps} env steps in {summary['wall_time_s']:.0f}s | "
             f"CR {summary['convergence_reward']:.2f}  CD {summary['convergence_duration']} episodes | "
-            f"eval {summary['final_eval_return']:.2f} +- {summary['final_eval_return_std']:.2f} | {self.run_dir}",
+            + "".join(
+                f"{name} CR {t['convergence_reward']:.2f} | "
+                for name, t in summary.get("teams", {}).items()
+            )
+            + f"eval {summary['final_eval_return']:.2f} +- {summary['final_eval_return_std']:.2f} | {self.run_dir}",
             flush=True,
         )
         return summary

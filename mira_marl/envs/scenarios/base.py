@@ -34,6 +34,8 @@ class Scenario(ABC):
     entities: list[EntitySpec]
     #: Team id of every agent; the ``flee`` policy runs from the nearest agent of another team.
     teams: list[int]
+    #: Name of each team id (per-team returns are logged under these names).
+    team_names: ClassVar[tuple[str, ...]] = ("agents",)
 
     @property
     def agent_names(self) -> list[str]:

@@ -42,6 +42,7 @@ class PredatorPrey(Scenario):
     name: ClassVar[str] = "predator_prey"
     mpe2_name: ClassVar[str] = "simple_tag_v3"
     linear_observations: ClassVar[bool] = True
+    team_names: ClassVar[tuple[str, ...]] = ("predators", "prey")
     option_defaults: ClassVar[dict[str, Any]] = {
         "num_predators": 3,
         "num_prey": 1,
