@@ -435,6 +435,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     except (ValueError, TypeError, ImportError, FileNotFoundError) as exc:
         print(f"mira: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+    except RuntimeError as exc:
+        from mira_marl.training.runner import NonFiniteError
+
+        if not isinstance(exc, NonFiniteError):
+            raise
+        print(f"mira: error: {exc}", file=sys.stderr)
+        raise SystemExit(3) from None
 
 
 if __name__ == "__main__":

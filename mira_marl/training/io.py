@@ -66,13 +66,17 @@ def write_csv(
 
 
 def _fmt(v: Any) -> Any:
+    """Floats with 6 significant digits; NaN and inf literally (``nan``, ``inf``, ``-inf``),
+    so a diverged value is never mistaken for one that was not logged (a blank cell)."""
+    if v is None:
+        return ""
     if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.6g}"
+        return repr(v) if not math.isfinite(v) else f"{v:.6g}"
     return v
 
 
 def read_csv(path: Path) -> list[dict[str, float]]:
-    """Read a table written by ``write_csv`` back as floats (empty cells: NaN)."""
+    """Read a table written by ``write_csv`` back as floats (empty cells, not logged: NaN)."""
     with open(path, newline="") as f:
         return [
             {k: (float(v) if v != "" else math.nan) for k, v in row.items()}

@@ -79,6 +79,10 @@ def action_kind(cfg: TrainConfig) -> bool:
     return want
 
 
+class NonFiniteError(RuntimeError):
+    """An update produced NaN or inf; the run stopped and kept its last good checkpoint."""
+
+
 def build_envs(
     cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
 ) -> VecEnv:
@@ -392,7 +396,41 @@ class Runner:
             return windows.step(self.back), windows
         return self.buffer.sample(self.algo.batch_size), None
 
+    def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
+        """Stop at the first update whose losses or parameters are NaN or inf.
+
+        One fused check per update: every ``losses/*`` metric, and the norm of every
+        parameter tensor (a NaN or inf gradient reaches the parameters through the
+        optimiser step, so this also catches the gradient)."""
+        losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}
+        params = [p.detach() for p in self.algo.parameters()]
+        norms = torch._foreach_norm(params) if params else []
+        values = [v.detach().float().reshape(-1) for v in losses.values()]
+        values += [n.float().reshape(1) for n in norms]
+        if not values or bool(torch.isfinite(torch.cat(values)).all()):
+            return
+        bad = next(
+            (f"{k} = {v.detach().float().reshape(-1)[0].item()}" for k, v in losses.items()
+             if not bool(torch.isfinite(v).all())),
+            None,
+        )  # fmt: skip
+        if bad is None:
+            names = [n for n, _ in self.algo.named_parameters()]
+            bad = next(
+                f"parameter {n}" for n, x in zip(names, norms, strict=True) if not torch.isfinite(x)
+            )
+        ckpts = io.checkpoint_paths(self.run_dir)
+        self._write_tables()
+        self.tb.flush()
+        raise NonFiniteError(
+            f"{self.cfg.algo}: non-finite {bad} at update {self.updates + 1}, episode "
+            f"{self.episodes}; the run stopped. Last good checkpoint: "
+            + (f"{ckpts[-1]} (resume with --resume {self.run_dir})" if ckpts else "none")
+        )
+
     def _record(self, metrics: dict[str, torch.Tensor], count_update: bool = True) -> None:
+        if count_update:
+            self._check_finite(metrics)
         for k, v in metrics.items():
             self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
             self.interval_counts[k] = self.interval_counts.get(k, 0) + 1
@@ -409,12 +447,13 @@ class Runner:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "wall_time": round(self.wall_time, 3),
-            "train_return": float(rets.mean()) if rets.size else math.nan,
-            "train_return_std": float(rets.std()) if rets.size else math.nan,
-            "eval_return": math.nan,
-            "eval_return_std": math.nan,
             "env_steps_per_s": (self.env_steps - steps0) / dt,
         }
+        # What was not measured this interval is left out (a blank cell in metrics.csv);
+        # a NaN that was measured is written as nan.
+        if rets.size:
+            row["train_return"] = float(rets.mean())
+            row["train_return_std"] = float(rets.std())
         if self.team_names and rets.size:
             per_team = np.asarray(self.team_log[len(self.team_log) - rets.size :])  # [n, teams]
             for j, name in enumerate(self.team_names):
@@ -498,7 +537,7 @@ class Runner:
         progress.update(
             self.episodes,
             self.env_steps,
-            self.rows[-1]["train_return"] if self.rows else math.nan,
+            self.rows[-1].get("train_return", math.nan) if self.rows else math.nan,
             0.0,
             self.wall_time,
             force=True,
