@@ -109,3 +109,50 @@ def test_metrics_write_nan_and_inf_literally(tmp_path) -> None:
     assert lines[1] == "nan,inf,1.5" and lines[2] == ",,2"  # blank: not logged
     rows = io.read_csv(path)
     assert math.isnan(rows[0]["a"]) and rows[0]["b"] == math.inf and math.isnan(rows[1]["a"])
+
+
+# ------------------------------------------------------------------------ one writer per run
+
+
+def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path) -> None:
+    import os
+
+    first = Runner(small(tmp_path / "r", "masac"))  # holds the lock until it runs or dies
+    with pytest.raises(io.RunDirBusy, match=rf"in use by another process \(PID {os.getpid()}\)"):
+        Runner(small(tmp_path / "r", "masac"), resume=True)
+    first.run()
+    # Released after the run: resuming (with nothing left to do) is allowed again.
+    Runner(small(tmp_path / "r", "masac"), resume=True).lock.release()
+
+
+def test_a_live_run_in_another_process_blocks_resume(tmp_path) -> None:
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "r"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from mira_marl.training.io import RunLock;"
+         f" lock = RunLock({str(run)!r}).acquire(); print('locked', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(io.RunDirBusy, match=rf"PID {holder.pid}"):
+            io.RunLock(run).acquire()
+    finally:
+        holder.kill()
+        holder.wait()
+    time.sleep(0.1)
+    io.RunLock(run).acquire().release()  # the kernel dropped the dead holder's lock
+
+
+def test_train_into_a_non_empty_dir_without_checkpoint_is_refused(tmp_path) -> None:
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "episodes.csv").write_text("episode,env_steps,return\n1,25,3.0\n")
+    with pytest.raises(ValueError, match=r"is not empty \(episodes.csv\) and has no checkpoint"):
+        Runner(small(run, "masac"))
+    assert (run / "episodes.csv").read_text().endswith("3.0\n")  # untouched
+    io.RunLock(run).acquire().release()  # the refused runner let go of the lock

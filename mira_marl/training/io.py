@@ -34,6 +34,53 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
+# ----------------------------------------------------------------------------- run lock
+LOCK_FILE = ".lock"
+
+
+class RunDirBusy(ValueError):
+    """Another live process holds the run directory."""
+
+
+class RunLock:
+    """An exclusive OS lock (``flock``) on ``run_dir/.lock``, held until ``release`` or
+    until the process dies (the kernel drops it then, so a killed run never leaves a
+    stale lock). The holder's PID is written into the file for the refusal message."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / LOCK_FILE
+        self._fd: int | None = None
+
+    def acquire(self) -> RunLock:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no OS lock available, run unguarded
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirBusy(
+                f"run_dir {str(self.path.parent)!r} is in use by another process (PID "
+                f"{holder}); wait for it to finish, or pick another directory"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    def __del__(self) -> None:
+        self.release()
+
+
 def write_json(path: Path, obj: Any) -> None:
     atomic_write_text(
         path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n"

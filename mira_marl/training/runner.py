@@ -172,10 +172,27 @@ class Runner:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             cfg.run_dir = Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}-{stamp}"
         self.run_dir = Path(cfg.run_dir)
+        # One writer per run directory, taken before anything is written.
+        self.lock = io.RunLock(self.run_dir).acquire()
+        try:
+            self._setup(cfg, resume)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _setup(self, cfg: TrainConfig, resume: bool) -> None:
         if not resume and io.checkpoint_paths(self.run_dir):
             raise ValueError(
                 f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
             )
+        if not resume:
+            left = sorted(p.name for p in self.run_dir.iterdir() if p.name != io.LOCK_FILE)
+            if left:
+                raise ValueError(
+                    f"run_dir {str(self.run_dir)!r} is not empty ({', '.join(left[:4])}"
+                    f"{', ...' if len(left) > 4 else ''}) and has no checkpoint to resume; "
+                    "pick another directory or remove it"
+                )
         torch.set_num_threads(cfg.system.threads)
         torch.set_flush_denormal(cfg.system.flush_denormal)
         torch.manual_seed(cfg.seed)
@@ -484,6 +501,14 @@ class Runner:
         return row
 
     def run(self) -> dict[str, Any]:
+        """Train to the episode budget and write the summary; the run directory's lock is
+        released when this returns or raises."""
+        try:
+            return self._run()
+        finally:
+            self.lock.release()
+
+    def _run(self) -> dict[str, Any]:
         cfg = self.cfg
         progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
         last_eval: torch.Tensor | None = None
