@@ -38,7 +38,7 @@ def k_step_errors(algo, windows: Batch, horizon: int) -> torch.Tensor:
     return torch.stack(errors)
 
 
-def probe_gain(
+def probe_r2(
     x: torch.Tensor,
     z: torch.Tensor,
     y: torch.Tensor,
@@ -47,19 +47,19 @@ def probe_gain(
     features: int = 128,
     ridge: float = 0.05,
     seed: int = 0,
-) -> torch.Tensor:
-    """Information in ``z`` about ``y`` beyond ``x``: held-out R^2 of a small regressor fitted
-    on ``(x, z)`` minus that of the same regressor fitted on ``x`` alone.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Held-out R^2 ``[G]`` of a small regressor of ``y`` on ``x`` alone and on ``(x, z)``.
 
     ``x [G, B, X]``, ``z [G, B, Z]``, ``y [G, B, Y]``; the G groups (agents) are fitted at
     once. The regressor is ridge regression on the inputs plus ``features`` random ReLU
     features of them (a one-hidden-layer network whose hidden layer is drawn, not
     trained): closed form, so it is cheap and its estimate does not depend on an
-    optimiser's luck; the ridge penalty is ``ridge`` times the number of fitted rows. The (x, z) model holds every feature of the x-only one plus as many
-    drawn from (x, z). Inputs and targets are standardised with the fitted rows'
-    statistics (features centred); the last ``held_out`` of the rows only score. Returns ``[G]``: about 0 when
-    z is independent of y given x, positive when z carries information about y that x
-    does not.
+    optimiser's luck; the ridge penalty is ``ridge`` times the number of fitted rows. The
+    (x, z) model holds every feature of the x-only one plus z and as many features drawn
+    from (x, z), so it has more capacity: even a z of pure noise changes its R^2 (see
+    ``probe_gain``). Inputs and targets are standardised with the fitted rows' statistics
+    (features centred); the last ``held_out`` of the rows only score. ``seed`` fixes the
+    drawn features, so two calls with the same seed fit the same function class.
     """
     b = x.shape[1]
     n_fit = int(b * (1 - held_out))
@@ -95,7 +95,34 @@ def probe_gain(
         var = y[:, n_fit:].var(1, unbiased=False).sum(-1).clamp_min(1e-12)
         return 1.0 - (resid**2).sum(-1).mean(-1) / var  # [G]
 
-    return held_out_r2(full) - held_out_r2(base)
+    return held_out_r2(base), held_out_r2(full)
+
+
+def probe_scores(
+    x: torch.Tensor, z: torch.Tensor, y: torch.Tensor, *, seed: int = 0, perm_seed: int = 1, **kw
+) -> dict[str, torch.Tensor]:
+    """The information in ``z`` about ``y`` beyond ``x``, against a permutation null.
+
+    * ``gain``: R^2(x, z) - R^2(x, z shuffled across rows), the same regressor class (same
+      drawn features) fitted twice; shuffling keeps z's distribution and breaks its link
+      with each row, so the difference is about 0 for a z that carries nothing about y
+      beyond x (pure noise, or a copy of x) and positive for one that does;
+    * ``capacity``: R^2(x, z shuffled) - R^2(x alone), what the extra inputs and features
+      alone change. It is not information: for a target that is a non-linear function of
+      x (a prey's hidden type from its position and velocity) the extra random features of
+      x raise the fit even when z is noise, and for others they cost a little variance.
+    Each ``[G]``.
+    """
+    perm = torch.randperm(z.shape[1], generator=torch.Generator().manual_seed(perm_seed))
+    _, r2_z = probe_r2(x, z, y, seed=seed, **kw)
+    r2_x, r2_null = probe_r2(x, z[:, perm.to(z.device)], y, seed=seed, **kw)
+    return {"gain": r2_z - r2_null, "capacity": r2_null - r2_x}
+
+
+def probe_gain(x: torch.Tensor, z: torch.Tensor, y: torch.Tensor, **kw) -> torch.Tensor:
+    """``[G]`` held-out R^2 gain of z about y beyond x, against z shuffled across rows
+    (``probe_scores``'s ``gain``)."""
+    return probe_scores(x, z, y, **kw)["gain"]
 
 
 def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
@@ -109,15 +136,12 @@ def probe_targets(algo, windows: Batch, back: int) -> dict[str, torch.Tensor]:
       ``prey_policy="mixture"``), one-hot: the opponent's behaviour, which only a window
       of its past motion reveals.
     """
-    h = algo.mcfg.rollout_horizon
+    from mira_marl.algos.mira import future_obs_target, others_action_target
+
     out = {}
-    others = algo.other_actions(windows.action[:, back])  # [N, B, N-1, A]
-    if others is not None:
-        out["others_action"] = others.flatten(2)
-    last = back + windows.valid[:, back : back + h].sum(1) - 1  # [B] last step still in the episode
-    rows = torch.arange(windows.obs.shape[0], device=last.device)
-    future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
-    out["future_obs"] = future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
+    if algo.spec.num_agents > 1:
+        out["others_action"] = others_action_target(algo, windows, back)
+    out["future_obs"] = future_obs_target(algo, windows, back)
     n = windows.obs.shape[2]
     for key, pool in algo.spec.hidden_pools.items():
         if key in windows.extra:
@@ -133,9 +157,10 @@ def latent_information(
 ) -> dict[str, torch.Tensor]:
     """MIRA's z diagnostics on replay windows whose transitions sit at step ``back``.
 
-    ``z/probe_gain/<target>`` and their mean ``z/probe_gain`` (``probe_gain`` of z, as the
-    critic sees it, over o_i^t); ``z/probe_null[/<target>]``, the same with z shuffled
-    across rows (the permutation null on the same data); ``z/critic_sensitivity``: mean |Q(s, a, z) - Q(s, a, z')|
+    ``z/probe_gain/<target>`` and their mean ``z/probe_gain`` (``probe_scores``' gain of
+    z, as the critic sees it, over o_i^t, against z shuffled across rows);
+    ``z/probe_capacity[/<target>]``, what the probe's extra inputs change with z shuffled
+    (a property of the probe, not information); ``z/critic_sensitivity``: mean |Q(s, a, z) - Q(s, a, z')|
     with z' the batch's z shuffled across rows, and ``z/critic_sensitivity_rel``, the same
     over the spread of Q across the batch.
     """
@@ -147,20 +172,16 @@ def latent_information(
     z, _, _ = algo.latent_at(windows, back)  # [N, B, Z]
     o = windows.obs[:, back].transpose(0, 1)  # [N, B, D]
     metrics: dict[str, torch.Tensor] = {}
-    # The permutation null: the same probe with z shuffled across rows, so z keeps its
-    # distribution but loses any link to the row. What a z that carries nothing scores on
-    # this data (slightly below 0: the extra features only add variance).
-    perm_null = torch.randperm(z.shape[1], generator=torch.Generator().manual_seed(1))
     gains, nulls = [], []
     for name, y in probe_targets(algo, windows, back).items():
-        gain = probe_gain(o, z, y).mean()
-        null = probe_gain(o, z[:, perm_null.to(z.device)], y).mean()
+        scores = probe_scores(o, z, y)
+        gain, null = scores["gain"].mean(), scores["capacity"].mean()
         metrics[f"z/probe_gain/{name}"] = gain
-        metrics[f"z/probe_null/{name}"] = null
+        metrics[f"z/probe_capacity/{name}"] = null
         gains.append(gain)
         nulls.append(null)
     metrics["z/probe_gain"] = torch.stack(gains).mean()
-    metrics["z/probe_null"] = torch.stack(nulls).mean()
+    metrics["z/probe_capacity"] = torch.stack(nulls).mean()
     state, action = windows.state[:, back], windows.action[:, back]
     joint = algo.joint(action)
     q = algo.critic(state, joint, z).min(0).values  # [N, B]

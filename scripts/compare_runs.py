@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> dict:
     # z columns: the mean gain, each target's gain, the permutation null, the critic.
     z_keys = sorted({k for g in groups.values() for r in g for k in r if k.startswith("z/")})
     targets = [k for k in z_keys if k.startswith("z/probe_gain/")]
-    z_cols = [k for k in ("z/probe_gain", *targets, "z/probe_null") if k in z_keys]
+    z_cols = [k for k in ("z/probe_gain", *targets, "z/probe_capacity") if k in z_keys]
     if "z/critic_sensitivity_rel" in z_keys:
         z_cols.append("z/critic_sensitivity_rel")
     z_heads = [
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> dict:
         "CR: mean of the last 100 training episodes (finished runs only). Windows: mean "
         f"training return over episodes in each window of {args.window}. z columns: mean "
         "over the probes in the second half of the run's episodes, with a 95% t-interval; "
-        "`z/probe_null`: the probe with z shuffled across rows (what a z that carries "
-        "nothing scores on the same data).",
+        "gains are R^2(o, z) - R^2(o, z shuffled across rows); `z/probe_capacity`: "
+        "R^2(o, z shuffled) - R^2(o), what the probe's extra inputs alone change.",
         "",
         "| variant | run | episodes | CR | " + " | ".join(heads + z_heads) + " |",
         "| --- " * (4 + longest + len(z_cols)) + "|",

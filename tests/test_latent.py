@@ -36,6 +36,28 @@ def test_probe_finds_a_known_variable_and_nothing_in_noise() -> None:
         assert bool((probe_gain(x, z, y).abs() < 0.03).all())
 
 
+def test_probe_gain_is_measured_against_z_shuffled() -> None:
+    """A one-hot target that is a non-linear function of x (a hidden type that x partly
+    reveals): the (x, z) regressor has more random features than the x-only one, which
+    alone changes its fit (``capacity``); the gain compares it with the same regressor on
+    z shuffled across rows, so noise scores about 0 and a z that knows the type clearly
+    more. (On a mixture prey, noise z once "gained" 0.019 against o alone.)"""
+    from mira_marl.diagnostics import probe_r2, probe_scores
+
+    torch.manual_seed(0)
+    g, b = 2, 4096
+    x = torch.randn(g, b, 6)
+    kind = (x[..., 0] * x[..., 1] > 0).long() + 2 * (x[..., 2].abs() > 1).long()  # 4 types
+    y = torch.nn.functional.one_hot(kind, 4).float()
+    noise = torch.randn(g, b, 8)
+    scores = probe_scores(x, noise, y)
+    r2_x, r2_xz = probe_r2(x, noise, y)
+    assert torch.allclose(scores["gain"] + scores["capacity"], r2_xz - r2_x, atol=1e-5)
+    assert bool((scores["gain"].abs() < 0.03).all())
+    knows = torch.nn.functional.one_hot(kind, 4).float() + 0.3 * torch.randn(g, b, 4)
+    assert bool((probe_gain(x, knows, y) > 0.2).all())
+
+
 def test_probe_needs_rows() -> None:
     with pytest.raises(ValueError, match="at least 4 rows"):
         probe_gain(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 3, 1))
@@ -181,12 +203,12 @@ def test_noise_control_draws_n01_and_trains_no_world_model() -> None:
     torch.testing.assert_close(z_used, w.extra["z"][:, 0].transpose(0, 1))
 
 
-def test_decoder_trains_the_encoder_to_predict_the_others_actions() -> None:
+def test_decoders_train_the_encoder_to_predict_their_targets() -> None:
     torch.manual_seed(0)
     env, spec = spec_env(num_envs=8, max_cycles=25)
     buf = None
     grads = {}
-    for dec in ("none", "others_action"):
+    for dec in ("none", "others_action", "future_obs"):
         torch.manual_seed(0)
         algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", decoder=dec))
         if buf is None:
@@ -205,7 +227,8 @@ def test_decoder_trains_the_encoder_to_predict_the_others_actions() -> None:
             w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
             last = float(algo.update(w.step(back), w)["losses/decoder"])
         assert last < first
-    assert not torch.allclose(grads["none"], grads["others_action"])  # it reaches the encoder
+    for dec in ("others_action", "future_obs"):
+        assert not torch.allclose(grads["none"], grads[dec])  # it reaches the encoder
     with pytest.raises(ValueError, match="decoder must be 'none' with encoder_input='noise'"):
         small_mira(encoder_input="noise", decoder="others_action").validate()
 
@@ -243,13 +266,13 @@ def test_latent_information_reports_probe_and_sensitivity() -> None:
         "z/probe_gain",
         "z/probe_gain/others_action",
         "z/probe_gain/future_obs",
-        "z/probe_null",
-        "z/probe_null/others_action",
+        "z/probe_capacity",
+        "z/probe_capacity/others_action",
         "z/critic_sensitivity",
     ):
         assert key in out and torch.isfinite(out[key]), key
     assert float(out["z/critic_sensitivity"]) > 0
-    assert abs(float(out["z/probe_null"])) < 0.05  # shuffled z: no information
+    assert abs(float(out["z/probe_capacity"])) < 0.05
 
 
 # ------------------------------------------------------------------------ runs and resume

@@ -204,7 +204,7 @@ def test_runs_on_a_mixture_log_the_probe_of_the_hidden_type(tmp_path) -> None:
     assert any(np.isfinite(g) for g in gains)
     # Per run and target, with the permutation null beside it.
     assert "prey_type" in summary["z_probe_gain_targets"]
-    assert "prey_type" in summary["z_probe_null_targets"]
+    assert "prey_type" in summary["z_probe_capacity_targets"]
 
 
 def test_pettingzoo_infos_carry_the_hidden_type() -> None:

@@ -97,12 +97,14 @@ class MIRAConfig:
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
     masac-noise control). Measured effects: docs/mira.md."""
-    decoder: Literal["none", "others_action"] = "none"
+    decoder: Literal["none", "others_action", "future_obs"] = "none"
     """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
     predict the other learning agents' actions a_-i^t from (o_i^t, z_i), squared error
     weighted by ``decoder_weight``: the likelihood term of an ELBO whose KL is Eq. 10, in
-    the manner of LIAM (opponent-representation decoders); ``none``: only the critic and
-    the KL shape z, as Algorithm 1 writes."""
+    the manner of LIAM (opponent-representation decoders); ``future_obs`` predicts
+    o_i^{t+H} - o_i^t (to the episode end if sooner) instead: where the opponents and the
+    agent will be, which a non-stationary opponent's type decides; ``none``: only the
+    critic and the KL shape z, as Algorithm 1 writes."""
     decoder_weight: float = 1.0
     """Weight of the decoder's squared error in the encoder loss."""
     critic_grad: bool = True
@@ -159,7 +161,7 @@ class MIRAConfig:
         check_widths(self, where, "model_hidden")
         check_positive(self, where, "lr_model", "lr_encoder")
         check_nonnegative(self, where, "beta", "opponent_rho", "decoder_weight")
-        check_choice(self, where, "decoder", ("none", "others_action"))
+        check_choice(self, where, "decoder", (*DECODER_TARGETS, "none"))
         if self.decoder != "none" and self.encoder_input == "noise":
             raise ValueError(
                 f"{where}decoder must be 'none' with encoder_input='noise' (no encoder)"
@@ -247,7 +249,26 @@ LATENT_INPUTS: dict[str, Callable[..., tuple[torch.Tensor, torch.Tensor | None]]
     "history+imagined": history_imagined_input,
     "real": real_future_input,
 }
+
+
 # At act time the real future is unknown; ``real`` then acts on an imagined rollout.
+def others_action_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
+    """``[N, B, (N-1) A]`` the other learning agents' actions a_-i^t."""
+    return algo.other_actions(windows.action[:, back]).flatten(2)
+
+
+def future_obs_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
+    """``[N, B, D]`` o_i^{t+k} - o_i^t with k = H, or the steps left in the episode."""
+    h = algo.mcfg.rollout_horizon
+    last = back + windows.valid[:, back : back + h].sum(1) - 1  # [B] last step in the episode
+    rows = torch.arange(windows.obs.shape[0], device=last.device)
+    future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
+    return future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
+
+
+#: What a decoder of (o_i^t, z_i) predicts (``decoder``); also the probe's targets.
+DECODER_TARGETS = {"others_action": others_action_target, "future_obs": future_obs_target}
+
 ACT_INPUTS = {**LATENT_INPUTS, "real": imagined_input}
 
 
@@ -295,11 +316,10 @@ class MIRA(MASAC):
         self.encoder = TrajectoryEncoder(
             n, d + n * a, cfg.encoder_hidden, cfg.latent_dim, gaussian=cfg.latent == "gaussian"
         )
-        # Decoder p(a_-i^t | o_i^t, z_i) (``decoder="others_action"``), trained with the encoder.
+        # Decoder p(target | o_i^t, z_i) (``decoder``; DECODER_TARGETS), trained with the encoder.
+        width = {"others_action": (n - 1) * a, "future_obs": d}.get(cfg.decoder, 0)
         self.decoder = (
-            StackedMLP(n, d + cfg.latent_dim, cfg.model_hidden, (n - 1) * a)
-            if cfg.decoder == "others_action" and n > 1
-            else None
+            StackedMLP(n, d + cfg.latent_dim, cfg.model_hidden, width) if width > 0 else None
         )
         self.to(device)
         model_params = list(self.dynamics.parameters()) + (
@@ -661,8 +681,8 @@ class MIRA(MASAC):
         beta = self.current_beta() if latent_on else 0.0
         encoder_loss = beta * kl
         if self.decoder is not None and learn_z:
-            # ELBO likelihood term: z should explain what the others do at t.
-            target = self.other_actions(batch.action).flatten(2)  # [N, B, (N-1) A]
+            # ELBO likelihood term: z should explain what the others do (will do).
+            target = DECODER_TARGETS[cfg.decoder](self, windows, back)  # [N, B, width]
             pred = self.decoder(torch.cat((batch.obs.transpose(0, 1), z), dim=-1))
             decoder_loss = ((pred - target) ** 2).mean(-1).mean(-1).sum()
             encoder_loss = encoder_loss + cfg.decoder_weight * decoder_loss

@@ -609,13 +609,13 @@ class Runner:
             }
         # Information in MIRA's z over the second half of training (mean of the probes
         # there, with a 95% t-interval), per run.
-        for key in ("z/probe_gain", "z/probe_null", "z/critic_sensitivity"):
+        for key in ("z/probe_gain", "z/probe_capacity", "z/critic_sensitivity"):
             late = late_metric_summary(self.rows, key)
             if late is not None:
                 summary[key.replace("/", "_")] = late
-        # Per probe target (e.g. prey_type on a mixture prey), with its permutation null.
+        # Per probe target (e.g. prey_type on a mixture prey), with the probe's capacity effect.
         logged = {k for row in self.rows for k in row}
-        for kind in ("gain", "null"):
+        for kind in ("gain", "capacity"):
             prefix = f"z/probe_{kind}/"
             per_target = {
                 k.removeprefix(prefix): late_metric_summary(self.rows, k)
