@@ -76,6 +76,14 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "mira",
         summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
     ),
+    "mira-literal": AlgoEntry(
+        "mira_marl.algos.mira",
+        "MIRA",
+        "mira",
+        (("encoder_input", "imagined"), ("target_z", "current"), ("z_hold", 1)),
+        "MIRA as Algorithms 1-2 read literally: z from imagined rollouts, redrawn every step, "
+        "the transition's own z in the Bellman target",
+    ),
     "mira-i": AlgoEntry(
         "mira_marl.algos.mira",
         "MIRA",
@@ -94,7 +102,9 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "mira_marl.algos.mira",
         "MIRA",
         "mira",
-        (("encoder_input", "noise"), ("beta", 0.0)),
+        # target_z fixed as in every measured run of the control (for noise either is a
+        # draw independent of the state).
+        (("encoder_input", "noise"), ("beta", 0.0), ("target_z", "current")),
         "MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
     ),
 }
@@ -192,7 +202,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-i, mira-q, masac-noise, maddpg, coma, maac, vdn."""
+    """Algorithm: masac (= mira-w), mira, mira-literal, mira-i, mira-q, masac-noise, maddpg, coma, maac, vdn."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
@@ -220,7 +230,7 @@ class TrainConfig:
     masac: MASACConfig = field(default_factory=MASACConfig)
     """Soft actor-critic hyperparameters, shared by masac and every MIRA variant."""
     mira: Annotated[MIRAConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=MIRAConfig)
-    """World model, imagined rollouts and latent variable (mira, mira-i, mira-q)."""
+    """World model, imagined rollouts and latent variable (mira, mira-literal, mira-i, mira-q, masac-noise)."""
     maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
     """MADDPG hyperparameters."""
     vdn: VDNConfig = field(default_factory=VDNConfig)

@@ -297,6 +297,31 @@ def test_new_inputs_train_end_to_end_with_probe_metrics(tmp_path, kw) -> None:
     assert any(np.isfinite(r.get("model/k_step_error/3", np.nan)) for r in rows)
 
 
+def test_defaults_read_the_real_past_and_the_next_z_and_literal_is_one_flag_away(
+    tmp_path,
+) -> None:
+    from mira_marl.algos.mira import MIRAConfig
+
+    default = MIRAConfig()
+    assert (default.encoder_input, default.target_z, default.z_hold) == ("history", "next", 1)
+    cfg = tiny(tmp_path / "d")
+    cfg.mira = MIRAConfig(
+        model_hidden=(32, 32), encoder_hidden=16, latent_dim=4, rollout_horizon=3
+    )  # every latent-variable field at its default
+    Runner(cfg).run()
+    saved = json.loads((tmp_path / "d" / "config.json").read_text())["mira"]
+    assert (saved["encoder_input"], saved["target_z"]) == ("history", "next")
+    lit = tiny(tmp_path / "l", "mira-literal")
+    lit.mira = MIRAConfig(model_hidden=(32, 32), encoder_hidden=16, latent_dim=4, rollout_horizon=3)
+    Runner(lit).run()
+    saved = json.loads((tmp_path / "l" / "config.json").read_text())["mira"]
+    assert (saved["encoder_input"], saved["target_z"], saved["z_hold"]) == (
+        "imagined",
+        "current",
+        1,
+    )
+
+
 def test_masac_noise_preset_trains_and_records_its_config(tmp_path) -> None:
     Runner(tiny(tmp_path / "n", "masac-noise")).run()
     saved = json.loads((tmp_path / "n" / "config.json").read_text())

@@ -32,7 +32,12 @@ SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
 
 
 def small_mira(**kw) -> MIRAConfig:
+    """A small MIRA in Algorithms 1-2's literal reading (imagined rollouts, the
+    transition's own z in the target), which most of these tests are about; the
+    defaults (real past window, next z in the target) are tested in test_latent.py."""
     base = dict(
+        encoder_input="imagined",
+        target_z="current",
         model_hidden=(32, 32),
         encoder_hidden=16,
         latent_dim=4,
@@ -346,7 +351,14 @@ def tiny(run_dir: Path, algo: str = "mira", episodes: int = 32) -> TrainConfig:
             log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
         ),
         masac=SMALL_SAC,
-        mira=small_mira(diagnostics_every=5),
+        # Presets fix their own reading; only plain "mira" gets the literal one pinned.
+        mira=small_mira(diagnostics_every=5)
+        if algo == "mira"
+        else small_mira(
+            diagnostics_every=5,
+            encoder_input=MIRAConfig.encoder_input,
+            target_z=MIRAConfig.target_z,
+        ),
     )
 
 

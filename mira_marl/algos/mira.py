@@ -5,9 +5,11 @@ own observation and opponent models predicting the other agents' actions from o_
 LSTM encoder q_phi(z | tau) and a soft actor-critic conditioned on z:
 pi_i(a | o_i, z_i), Q_i(s, a_i, a_-i, z_i).
 
-* Acting (Algorithm 2): from the real o_i^t, imagine H steps with W_i (own action from
-  the actor, the others' from the opponent models, the next observation from a random
-  ensemble member), encode the imagined trajectory, sample z ~ q(z | tau_hat), act.
+* Acting (Algorithm 2): encode a trajectory and sample z ~ q(z | tau), act. By default
+  the trajectory is the real past window (``encoder_input="history"``); Algorithm 2's
+  literal reading (preset ``mira-literal``) imagines H steps from the real o_i^t with W_i
+  (own action from the actor, the others' from the opponent models, the next
+  observation from a random ensemble member) and encodes that.
 * Training (Algorithm 1): the dynamics ensemble (Eq. 7) and opponent models (Eq. 9) fit
   replayed transitions; the encoder infers z from the same kind of trajectory as at act
   time (``encoder_input``: an imagined rollout, the real past window, both, or the real
@@ -20,7 +22,8 @@ used both at act time and in the update. ``z_hold`` keeps a drawn z for K env st
 replay stores its age, so the update re-infers z from the step it was drawn at.
 
 The soft actor-critic losses are MASAC's (``mira_marl.algos.masac``), which take z. The
-ablations are presets of this class: ``mira-i`` (beta = 0), ``mira-q`` (a deterministic
+ablations are presets of this class: ``mira-literal`` (Algorithms 1-2 as written),
+``mira-i`` (beta = 0), ``mira-q`` (a deterministic
 LSTM embedding instead of q(z | tau)) and the null control ``masac-noise`` (z ~ N(0, I),
 no world model). All networks are stacked over agents (and ensemble members); the only
 Python loops run over the H rollout steps.
@@ -87,12 +90,16 @@ class MIRAConfig:
     """Other agents' imagined actions: samples of the opponent models, or their means."""
     rollout_z: Literal["zero", "previous"] = "zero"
     """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
-    target_z: Literal["current", "next"] = "current"
-    """z in the Bellman target: the transition's own (detached), or one encoded from the window starting at t+1."""
-    encoder_input: Literal["imagined", "real", "history", "history+imagined", "noise"] = "imagined"
-    """What z is inferred from, at act time and in the update alike: ``imagined``, a rollout
-    imagined from o^t (Algorithm 1, lines 7-8); ``history``, the real past window
-    o^{t-H}..o^t with the joint actions before t (masked before the episode start);
+    target_z: Literal["current", "next"] = "next"
+    """z in the Bellman target: ``next``, inferred at t+1 from the same kind of trajectory
+    (default: a z that encodes o^t paired with s^{t+1} is an input the target critic never
+    trains on; docs/mira.md, "Learning check"), or ``current``, the transition's own z
+    (detached), as Algorithm 1 reads literally (preset ``mira-literal``)."""
+    encoder_input: Literal["imagined", "real", "history", "history+imagined", "noise"] = "history"
+    """What z is inferred from, at act time and in the update alike: ``history`` (default),
+    the real past window o^{t-H}..o^t with the joint actions before t (masked before the
+    episode start); ``imagined``, a rollout imagined from o^t (Algorithm 1, lines 7-8;
+    preset ``mira-literal``);
     ``history+imagined``, that past followed by the H steps imagined from o^t; ``real``,
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
