@@ -46,7 +46,7 @@ def reprobe(run_dir: Path, draws: int, samples: int, seed: int = 0) -> dict:
         algo._updates = d  # diagnose seeds its own stream with the update count
         for k, v in algo.diagnose(windows).items():
             per_key.setdefault(k, []).append(float(v))
-    out = {"run": str(run_dir), "checkpoint": path.name, "draws": draws, "samples": samples}
+    out = {"run": Path(run_dir).name, "checkpoint": path.name, "draws": draws, "samples": samples}
     for k, vals in sorted(per_key.items()):
         x = np.asarray(vals)
         half = t975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size) if x.size > 1 else math.nan

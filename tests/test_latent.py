@@ -387,3 +387,26 @@ def test_critic_grad_decides_whether_the_critic_trains_the_encoder(critic_grad: 
     algo.update(w.step(back), w)
     changed = any(not torch.equal(before[k], v) for k, v in algo.encoder.cell.state_dict().items())
     assert changed == critic_grad  # beta = 0 and no decoder: the critic is the only teacher
+
+
+def test_reprobe_and_compare_scripts_read_a_finished_run(tmp_path) -> None:
+    import importlib.util
+
+    def load(name):
+        spec = importlib.util.spec_from_file_location(name, f"scripts/{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    run = tmp_path / "r"
+    cfg = tiny(run)
+    cfg.mira = small_mira(diagnostics_every=5, probe_every=40, probe_samples=256)
+    Runner(cfg).run()
+    before = sorted(p.name for p in run.rglob("*"))
+    res = load("reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
+    assert res["run"] == "r" and "z/probe_gain/others_action" in res
+    assert sorted(p.name for p in run.rglob("*")) == before  # only read
+    table = load("compare_runs").main(
+        ["--env", "predator_prey", "--out", str(tmp_path / "c"), "--window", "16", f"m={run}"]
+    )
+    assert table["m"][0]["finished"] and (tmp_path / "c" / "compare.md").exists()
