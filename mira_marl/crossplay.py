@@ -28,7 +28,7 @@ from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
 from mira_marl.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.evaluation import eval_envs, load_policy, prey_overrides, rollout_steps
-from mira_marl.training.metrics import t975
+from mira_marl.training.metrics import t_interval
 
 
 def parse_teams(items: Sequence[str]) -> list[tuple[str, list[Path]]]:
@@ -76,15 +76,6 @@ def _check_prey_run(cfg, run_dir: Path) -> None:
         )
 
 
-def _interval(values: np.ndarray) -> tuple[float, float, float]:
-    """Mean and a two-sided 95% t-interval."""
-    mean = float(values.mean())
-    if values.size < 2:
-        return mean, math.nan, math.nan
-    half = float(t975(values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
-    return mean, mean - half, mean + half
-
-
 def crossplay(
     teams: Sequence[tuple[str, Sequence[Path]]],
     prey_types: Sequence[str],
@@ -116,10 +107,10 @@ def crossplay(
         per_run_arr = np.array(per_run)  # [runs, types]
         for j, kind in enumerate(prey_types):
             if len(runs) >= 2:
-                mean, lo, hi = _interval(per_run_arr[:, j])
+                mean, lo, hi = t_interval(per_run_arr[:, j])
                 unit = "seeds"
             else:
-                mean, lo, hi = _interval(all_eps[j])
+                mean, lo, hi = t_interval(all_eps[j])
                 unit = "episodes"
             rows.append(
                 {
@@ -195,7 +186,7 @@ def adaptation(
             ref_eps.append(ref.mean((1, 2)).numpy())
         curve, ref = np.mean(curves, 0), np.mean(refs, 0)
         if len(runs) >= 2:
-            deficit, lo, hi = _interval(np.array(deficits))
+            deficit, lo, hi = t_interval(np.array(deficits))
             unit = "seeds"
         else:
             p, q = post_eps[0], ref_eps[0]

@@ -14,17 +14,15 @@ training for a finished run), not over the run's second half as ``summary.json``
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.evaluation import load_policy
-from mira_marl.training.metrics import t975
+from mira_marl.training.metrics import t_interval
 from mira_marl.training.runner import build_envs
 
 
@@ -48,13 +46,8 @@ def reprobe(run_dir: Path, draws: int, samples: int, seed: int = 0) -> dict:
             per_key.setdefault(k, []).append(float(v))
     out = {"run": Path(run_dir).name, "checkpoint": path.name, "draws": draws, "samples": samples}
     for k, vals in sorted(per_key.items()):
-        x = np.asarray(vals)
-        half = t975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size) if x.size > 1 else math.nan
-        out[k] = {
-            "mean": float(x.mean()),
-            "ci_low": float(x.mean() - half),
-            "ci_high": float(x.mean() + half),
-        }
+        mean, lo, hi = t_interval(vals)
+        out[k] = {"mean": mean, "ci_low": lo, "ci_high": hi}
     return out
 
 

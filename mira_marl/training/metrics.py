@@ -82,11 +82,18 @@ def late_metric_summary(
     )
     if vals.size == 0:
         return None
-    mean = float(vals.mean())
-    if vals.size < 2:
-        return {"mean": mean, "ci_low": math.nan, "ci_high": math.nan, "n": 1}
-    half = float(t975(vals.size - 1) * vals.std(ddof=1) / math.sqrt(vals.size))
-    return {"mean": mean, "ci_low": mean - half, "ci_high": mean + half, "n": int(vals.size)}
+    mean, lo, hi = t_interval(vals)
+    return {"mean": mean, "ci_low": lo, "ci_high": hi, "n": int(vals.size)}
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """Mean of ``values`` and its two-sided 95% Student-t interval (NaN bounds for one value)."""
+    x = np.asarray(values, dtype=np.float64)
+    mean = float(x.mean())
+    if x.size < 2:
+        return mean, math.nan, math.nan
+    half = float(t975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return mean, mean - half, mean + half
 
 
 # Two-sided 95% quantiles of Student's t for 1..30 degrees of freedom.

@@ -420,8 +420,9 @@ class Runner:
         parameter tensor (a NaN or inf gradient reaches the parameters through the
         optimiser step, so this also catches the gradient)."""
         losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}
-        params = [p.detach() for p in self.algo.parameters()]
-        norms = torch._foreach_norm(params) if params else []
+        if not hasattr(self, "_params"):  # the parameter list is fixed: gather it once
+            self._params = [p.detach() for p in self.algo.parameters()]
+        norms = torch._foreach_norm(self._params) if self._params else []
         values = [v.detach().float().reshape(-1) for v in losses.values()]
         values += [n.float().reshape(1) for n in norms]
         if not values or bool(torch.isfinite(torch.cat(values)).all()):
