@@ -427,21 +427,32 @@ def main(argv: Sequence[str] | None = None) -> None:
             file=sys.stderr,
         )
         raise SystemExit(2)
+    from mira_marl.training.errors import NonFiniteError, RunInterrupted
+
     try:
         if cmd == "train":
             train(rest)
         else:
             tyro.cli(COMMANDS[cmd], args=rest, prog=f"mira {cmd}")
-    except (ValueError, TypeError, ImportError, FileNotFoundError) as exc:
-        print(f"mira: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except RuntimeError as exc:
-        from mira_marl.training.runner import NonFiniteError
-
-        if not isinstance(exc, NonFiniteError):
-            raise
+    except RunInterrupted as exc:  # SIGINT / SIGTERM: checkpointed, resumable
+        print(f"mira: {exc}", file=sys.stderr)
+        raise SystemExit(exc.exit_code) from None
+    except KeyboardInterrupt:  # before the loop started, or a second Ctrl-C
+        print("mira: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+    except NonFiniteError as exc:
         print(f"mira: error: {exc}", file=sys.stderr)
         raise SystemExit(3) from None
+    except (ValueError, TypeError, ImportError, OSError) as exc:
+        # OSError: disk full, read-only or permission (FileNotFoundError among them).
+        print(f"mira: error: {_one_line(exc)}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        return f"{exc.strerror}: {exc.filename!r}"
+    return str(exc)
 
 
 if __name__ == "__main__":

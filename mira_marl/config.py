@@ -216,7 +216,11 @@ class TrainConfig:
     config: Path | None = None
     """Load settings from this JSON or TOML file first; flags given as well override it."""
     resume: Path | None = None
-    """Continue the interrupted run in this directory (its saved config is used)."""
+    """Continue the interrupted run in this directory (its saved config is used), from its
+    newest intact checkpoint."""
+    checkpoint: str | None = None
+    """With --resume: continue from this checkpoint instead (a file name in
+    RUN/checkpoints, or a path); the newer ones are set aside as ``*.superseded``."""
     schedule: Annotated[ScheduleConfig, tyro.conf.OmitArgPrefixes] = field(
         default_factory=ScheduleConfig
     )
@@ -259,6 +263,11 @@ class TrainConfig:
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
+        if self.checkpoint is not None and self.resume is None:
+            raise ValueError(
+                f"checkpoint={self.checkpoint!r} needs --resume RUN (it picks the checkpoint "
+                "a resumed run continues from)"
+            )
         scenario_class(self.env)
         opts = parse_options(self.env_option)
         allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}

@@ -156,3 +156,208 @@ def test_train_into_a_non_empty_dir_without_checkpoint_is_refused(tmp_path) -> N
         Runner(small(run, "masac"))
     assert (run / "episodes.csv").read_text().endswith("3.0\n")  # untouched
     io.RunLock(run).acquire().release()  # the refused runner let go of the lock
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _finished(run_dir: Path, algo: str = "masac", episodes: int = 32) -> TrainConfig:
+    cfg = small(run_dir, algo)
+    cfg.schedule.episodes = episodes
+    Runner(cfg).run()
+    return cfg
+
+
+def _resume(cfg: TrainConfig, episodes: int, checkpoint: str | None = None) -> Runner:
+    again = small(cfg.run_dir, cfg.algo)
+    again.schedule.episodes = episodes
+    again.resume, again.checkpoint = cfg.run_dir, checkpoint
+    return Runner(again, resume=True)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "flip"])
+def test_a_damaged_newest_checkpoint_falls_back_with_a_warning(tmp_path, capsys, damage) -> None:
+    cfg = _finished(tmp_path / "r")
+    older, newest = io.checkpoint_paths(cfg.run_dir)
+    data = newest.read_bytes()
+    if damage == "truncate":
+        newest.write_bytes(data[: len(data) // 2])
+    elif damage == "garbage":
+        newest.write_bytes(b"not a checkpoint at all" * 10)
+    else:  # one flipped bit deep in the payload, where torch itself would not notice
+        i = len(data) * 3 // 4
+        newest.write_bytes(data[:i] + bytes([data[i] ^ 0x10]) + data[i + 1 :])
+    with pytest.raises(io.CheckpointError, match=newest.name):
+        io.read_checkpoint(newest)
+    runner = _resume(cfg, 40)
+    err = capsys.readouterr().err
+    assert f"mira: warning: checkpoint {str(newest)!r}" in err and f"using {older.name}" in err
+    assert runner.episodes == io.checkpoint_episode(older)
+    # Kept for inspection, out of the rotation.
+    assert (newest.parent / f"{newest.name}.corrupt").exists() and not newest.exists()
+    runner.run()
+    assert runner.episodes == 40
+
+
+def test_no_intact_checkpoint_names_every_file(tmp_path) -> None:
+    cfg = _finished(tmp_path / "r")
+    paths = io.checkpoint_paths(cfg.run_dir)
+    for p in paths:
+        p.write_bytes(p.read_bytes()[:100])
+    with pytest.raises(io.CheckpointError, match="no intact checkpoint") as info:
+        _resume(cfg, 40)
+    assert all(p.name in str(info.value) for p in paths)
+    io.RunLock(cfg.run_dir).acquire().release()
+
+
+def test_resume_from_a_chosen_checkpoint_sets_the_newer_aside(tmp_path) -> None:
+    cfg = _finished(tmp_path / "r")
+    older, newest = io.checkpoint_paths(cfg.run_dir)
+    runner = _resume(cfg, 32, checkpoint=older.name)
+    assert runner.episodes == io.checkpoint_episode(older)
+    assert (newest.parent / f"{newest.name}.superseded").exists()
+    runner.run()  # re-runs to 32 and writes its own newest checkpoint again
+    assert [p.name for p in io.checkpoint_paths(cfg.run_dir)][-1] == newest.name
+    with pytest.raises(ValueError, match="needs --resume"):
+        TrainConfig(checkpoint="ckpt_00000008.pt").validate()
+
+
+def test_checkpoints_verify_themselves_and_stale_tmp_files_go(tmp_path) -> None:
+    cfg = _finished(tmp_path / "r")
+    newest = io.checkpoint_paths(cfg.run_dir)[-1]
+    assert newest.read_bytes().startswith(io.CKPT_MAGIC)
+    assert io.read_checkpoint(newest)["counters"]["episodes"] == 32
+    stale = cfg.run_dir / "checkpoints" / ".ckpt_00000040.pt.tmp"
+    stale.write_bytes(b"half")
+    _resume(cfg, 32).run()
+    assert not stale.exists()
+
+
+# ------------------------------------------------------------------------------ signals
+def _interrupt_at(runner: Runner, step: int, sig: int) -> None:
+    """Send ``sig`` to this process during the ``step``-th vector step (mid-interval)."""
+    import os
+
+    real, calls = runner._collect_step, {"n": 0}
+
+    def collect() -> None:
+        real()
+        calls["n"] += 1
+        if calls["n"] == step:
+            os.kill(os.getpid(), sig)
+
+    runner._collect_step = collect
+
+
+def _tables(run_dir: Path) -> tuple[list[dict], list[dict]]:
+    rows = [
+        {k: v for k, v in r.items() if not k.startswith("time/") and k not in ("wall_time", "env_steps_per_s")}
+        for r in io.read_csv(run_dir / "metrics.csv")
+    ]  # fmt: skip
+    return rows, io.read_csv(run_dir / "episodes.csv")
+
+
+@pytest.mark.parametrize(("algo", "sig"), [("masac", "SIGINT"), ("mira", "SIGTERM")])
+def test_a_signal_checkpoints_the_step_and_resume_is_the_uninterrupted_run(
+    tmp_path, capsys, algo, sig
+) -> None:
+    import signal
+
+    from mira_marl.training.runner import RunInterrupted
+
+    signum = getattr(signal, sig)
+    cfg = small(tmp_path / "cut", algo)
+    cfg.schedule.episodes = 40
+    runner = Runner(cfg)
+    _interrupt_at(runner, 3 * 25 + 7, signum)  # inside episode batch 4, mid-interval
+    with pytest.raises(RunInterrupted, match=rf"{sig}: stopped at episode 24") as info:
+        runner.run()
+    assert info.value.exit_code == 128 + signum
+    assert f"mira train --resume {cfg.run_dir}" in str(info.value)
+    assert "finishing the current step" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    resumed = _resume(cfg, 40)
+    assert resumed.env_steps == (3 * 25 + 7) * 8
+    resumed.run()
+
+    ref = small(tmp_path / "straight", algo)
+    ref.schedule.episodes = 40
+    Runner(ref).run()
+    (rows, eps), (ref_rows, ref_eps) = _tables(cfg.run_dir), _tables(ref.run_dir)
+    assert eps == ref_eps
+    assert len(rows) == len(ref_rows) == 5
+    for got, want in zip(rows, ref_rows, strict=True):
+        assert got.keys() == want.keys()
+        torch.testing.assert_close(
+            torch.tensor(list(got.values())), torch.tensor(list(want.values())), equal_nan=True
+        )
+
+
+def test_sigint_to_mira_train_exits_130_with_the_resume_command(tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "r"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mira_marl.cli", "train", "--run-dir", str(run),
+         "--episodes", "100000", "--warmup-steps", "100000", "--eval-every", "0",
+         "--log-every", "8", "--progress", "off", "--masac.hidden", "16"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 120
+    while not (run / "metrics.csv").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert f"continue with: mira train --resume {run}" in err.strip().splitlines()[-1]
+    assert io.checkpoint_paths(run)
+
+
+# ----------------------------------------------------------------------------- I/O errors
+def test_an_unwritable_run_dir_is_one_line_before_any_setup(tmp_path, monkeypatch, capsys) -> None:
+    import errno
+
+    import mira_marl.training.runner as runner_mod
+
+    built = []
+    monkeypatch.setattr(runner_mod, "build_envs", lambda *a, **k: built.append(1))
+    real_open = open
+
+    def full_disk(path, mode="r", *args, **kwargs):
+        if "w" in mode and str(tmp_path) in str(path):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_open(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", full_disk)
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--run-dir", str(tmp_path / "r"), "--progress", "off"])
+    assert info.value.code == 2 and not built  # refused before the env was built
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mira: error: run_dir")
+    assert "No space left on device" in err[0]
+
+
+def test_disk_full_during_a_write_is_one_line_and_leaves_no_tmp(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    import errno
+    import os
+
+    cfg = small(tmp_path / "r", "masac")
+    runner = Runner(cfg)
+    real_fsync = os.fsync
+
+    def failing_fsync(fd: int) -> None:
+        target = os.readlink(f"/proc/self/fd/{fd}")  # what this descriptor writes
+        if "ckpt_" in target and target.endswith(".tmp"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    with pytest.raises(io.RunDirError, match=r"cannot write .*ckpt_00000008.pt.*No space left"):
+        runner.run()
+    left = [p.name for p in (cfg.run_dir / "checkpoints").iterdir()]
+    assert not [n for n in left if n.endswith(".tmp")]
+    assert (cfg.run_dir / "metrics.csv").exists()  # the rows written before are kept

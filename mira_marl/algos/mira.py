@@ -397,12 +397,20 @@ class MIRA(MASAC):
         }
 
     def train_state(self) -> dict[str, Any]:
-        return {**super().train_state(), "act": self.act_state(), "updates": self._updates}
+        return {
+            **super().train_state(),
+            "act": self.act_state(),
+            "updates": self._updates,
+            # z statistics of the logging interval in progress (a checkpoint taken at an
+            # interrupt falls inside one)
+            "z_stats": [t.clone() for t in self._z_stats],
+        }
 
     def load_train_state(self, state: dict[str, Any]) -> None:
         super().load_train_state(state)
         self.load_act_state(state.get("act"))
         self._updates = int(state.get("updates", 0))
+        self._z_stats = list(state.get("z_stats", []))
 
     @property
     def latent_on(self) -> bool:

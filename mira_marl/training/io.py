@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
+import hashlib
 import io
 import json
 import math
@@ -19,15 +21,81 @@ import torch
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and rename, so a crash never leaves half a file."""
+    """Write via a temporary file and rename, so a crash never leaves half a file.
+
+    The file is fsynced before the rename and the directory after it, so that once this
+    returns the new content survives a power cut. A failed write (disk full, for
+    instance) removes its temporary file and raises ``RunDirError`` naming the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}{TMP_SUFFIX}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RunDirError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from exc
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems refuse fsync on a directory; the rename itself is atomic
+    finally:
+        os.close(fd)
+
+
+TMP_SUFFIX = ".tmp"
+
+
+class RunDirError(ValueError):
+    """The run directory cannot be written (disk full, read-only, no permission)."""
+
+
+def remove_stale_tmp(run_dir: Path) -> list[Path]:
+    """Delete temporary files a killed writer left behind (call with the run's lock held)."""
+    run_dir = Path(run_dir)
+    found = [
+        p
+        for d in (run_dir, run_dir / "checkpoints")
+        if d.is_dir()
+        for p in d.iterdir()
+        if p.name.startswith(".") and p.name.endswith(TMP_SUFFIX)
+    ]
+    for p in found:
+        p.unlink(missing_ok=True)
+    return found
+
+
+def probe_writable(run_dir: Path, size: int = 1 << 16) -> None:
+    """Fail early, before an env or a network is built, if ``run_dir`` cannot take a file:
+    write, fsync and delete ``size`` bytes there. Raises ``RunDirError`` in one line."""
+    run_dir = Path(run_dir)
+    probe = run_dir / f".write-probe{TMP_SUFFIX}"
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(probe, "wb") as f:
+            f.write(b"\0" * size)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        raise RunDirError(
+            f"run_dir {str(run_dir)!r} is not writable: {exc.strerror or exc}; "
+            "free space, fix its permissions or pick another directory"
+        ) from exc
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink(missing_ok=True)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -56,8 +124,14 @@ class RunLock:
             import fcntl
         except ImportError:  # not POSIX: no OS lock available, run unguarded
             return self
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise RunDirError(
+                f"run_dir {str(self.path.parent)!r} is not writable: {exc.strerror or exc}; "
+                "fix its permissions or pick another directory"
+            ) from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -144,19 +218,93 @@ def checkpoint_paths(run_dir: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+# A checkpoint verifies itself: a header line, the SHA-256 of the payload, then the payload
+# (a ``torch.save`` archive). Truncation, garbage and flipped bytes all fail the hash, so a
+# damaged file is never loaded as if it were good. ``read_checkpoint`` is the way to open
+# one outside the runner.
+CKPT_MAGIC = b"MIRA-CHECKPOINT 1\n"
+_HASH_LEN = 64  # hex digits of SHA-256
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is damaged (truncated, garbage, failed hash), or none is intact."""
+
+
+def checkpoint_episode(path: Path) -> int:
+    """The episode count a checkpoint was written at (from its file name)."""
+    m = _CKPT.match(Path(path).name)
+    if m is None:
+        raise ValueError(f"{Path(path).name!r} is not a checkpoint name (ckpt_<episode>.pt)")
+    return int(m.group(1))
+
+
+def set_aside(path: Path, tag: str) -> Path:
+    """Rename ``path`` to ``<name>.<tag>`` (``.<tag>.1``, ... if taken): out of the
+    checkpoint rotation, but never deleted."""
+    path = Path(path)
+    target = path.with_name(f"{path.name}.{tag}")
+    n = 0
+    while target.exists():
+        n += 1
+        target = path.with_name(f"{path.name}.{tag}.{n}")
+    path.replace(target)
+    return target
+
+
 def save_checkpoint(run_dir: Path, episode: int, state: Mapping[str, Any], keep: int) -> Path:
-    """Write ``checkpoints/ckpt_<episode>.pt`` atomically; keep the newest ``keep``."""
+    """Write ``checkpoints/ckpt_<episode>.pt`` atomically with its hash; keep the newest ``keep``."""
     buf = io.BytesIO()
     torch.save(dict(state), buf)
+    payload = buf.getvalue()
+    digest = hashlib.sha256(payload).hexdigest().encode()
     path = Path(run_dir) / "checkpoints" / f"ckpt_{episode:08d}.pt"
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, CKPT_MAGIC + digest + b"\n" + payload)
     for old in checkpoint_paths(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
 
 
-def load_checkpoint(run_dir: Path, name: str | None = None) -> tuple[Path, dict[str, Any]]:
-    """Load the newest checkpoint, or the one called ``name`` (file name or path)."""
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """Load one checkpoint after checking its hash; ``CheckpointError`` names the file and
+    what is wrong. Files written before checkpoints carried a hash load unverified."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read: {exc.strerror}") from exc
+    if data.startswith(CKPT_MAGIC):
+        head = len(CKPT_MAGIC)
+        digest, payload = data[head : head + _HASH_LEN], data[head + _HASH_LEN + 1 :]
+        if (
+            len(data) < head + _HASH_LEN + 1
+            or data[head + _HASH_LEN : head + _HASH_LEN + 1] != b"\n"
+        ):
+            raise CheckpointError(f"checkpoint {str(path)!r} is truncated (no hash)")
+        if hashlib.sha256(payload).hexdigest().encode() != digest:
+            raise CheckpointError(
+                f"checkpoint {str(path)!r} fails its SHA-256 check (truncated or corrupted)"
+            )
+    else:
+        payload = data  # an older checkpoint without a hash: torch's own checks only
+    try:
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many kinds on a damaged archive
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} cannot be loaded: {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {str(path)!r} does not hold a training state")
+    return state
+
+
+def load_checkpoint(
+    run_dir: Path, name: str | None = None, *, warn: bool = True
+) -> tuple[Path, dict[str, Any]]:
+    """Load the checkpoint called ``name`` (file name or path), or else the newest intact one.
+
+    Damaged newer checkpoints are skipped, each named in a warning on stderr (see
+    ``load_newest_intact`` for the list); an explicitly named one is never replaced by
+    another."""
     if name is not None:
         path = Path(name)
         if not path.exists():
@@ -166,12 +314,34 @@ def load_checkpoint(run_dir: Path, name: str | None = None) -> tuple[Path, dict[
             raise FileNotFoundError(
                 f"checkpoint {name!r} not found in {run_dir}; available: {have}"
             )
-    else:
-        paths = checkpoint_paths(run_dir)
-        if not paths:
-            raise FileNotFoundError(f"no checkpoints in {Path(run_dir) / 'checkpoints'}")
-        path = paths[-1]
-    return path, torch.load(path, map_location="cpu", weights_only=False)
+        return path, read_checkpoint(path)
+    path, state, skipped = load_newest_intact(run_dir)
+    if warn:
+        warn_skipped(skipped, path)
+    return path, state
+
+
+def load_newest_intact(run_dir: Path) -> tuple[Path, dict[str, Any], list[tuple[Path, str]]]:
+    """The newest checkpoint that passes its check, and ``(path, reason)`` for each newer
+    one that did not. Raises ``CheckpointError`` naming every file when none is intact."""
+    paths = checkpoint_paths(run_dir)
+    if not paths:
+        raise FileNotFoundError(f"no checkpoints in {Path(run_dir) / 'checkpoints'}")
+    skipped: list[tuple[Path, str]] = []
+    for path in reversed(paths):
+        try:
+            return path, read_checkpoint(path), skipped
+        except CheckpointError as exc:
+            skipped.append((path, str(exc)))
+    raise CheckpointError(
+        f"no intact checkpoint in {Path(run_dir) / 'checkpoints'}: "
+        + "; ".join(reason for _, reason in skipped)
+    )
+
+
+def warn_skipped(skipped: Sequence[tuple[Path, str]], used: Path) -> None:
+    for _path, reason in skipped:
+        print(f"mira: warning: {reason}; skipped it, using {used.name}", file=sys.stderr)
 
 
 # ------------------------------------------------------------------------------ progress

@@ -10,6 +10,9 @@ from __future__ import annotations
 import importlib
 import math
 import random
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -26,6 +29,7 @@ from mira_marl.envs import make_vec_env
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.provenance import provenance
 from mira_marl.training import io
+from mira_marl.training.errors import NonFiniteError, RunInterrupted
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,
@@ -79,8 +83,39 @@ def action_kind(cfg: TrainConfig) -> bool:
     return want
 
 
-class NonFiniteError(RuntimeError):
-    """An update produced NaN or inf; the run stopped and kept its last good checkpoint."""
+class StopOnSignal:
+    """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set);
+    a second signal aborts at once. Outside the main thread (where Python cannot take
+    signals) it does nothing. The previous handlers come back on exit."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, what: str = "training") -> None:
+        self.what = what
+        self.signum = 0
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum:  # asked twice: stop now, without the checkpoint
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(
+            f"\nmira: {signal.Signals(signum).name}: finishing the current step of {self.what}, "
+            "then checkpointing (send it again to abort without a checkpoint)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
 
 
 def build_envs(
@@ -181,6 +216,9 @@ class Runner:
             raise
 
     def _setup(self, cfg: TrainConfig, resume: bool) -> None:
+        if resume:
+            # Files a killed writer left half-written; ours now, as we hold the lock.
+            io.remove_stale_tmp(self.run_dir)
         if not resume and io.checkpoint_paths(self.run_dir):
             raise ValueError(
                 f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
@@ -193,6 +231,8 @@ class Runner:
                     f"{', ...' if len(left) > 4 else ''}) and has no checkpoint to resume; "
                     "pick another directory or remove it"
                 )
+        # Disk full, read-only or not ours: one line now, not a traceback after the setup.
+        io.probe_writable(self.run_dir)
         torch.set_num_threads(cfg.system.threads)
         torch.set_flush_denormal(cfg.system.flush_denormal)
         torch.manual_seed(cfg.seed)
@@ -300,10 +340,34 @@ class Runner:
             "rows": list(self.rows),
             "episode_log": list(self.episode_log),
             "team_log": list(self.team_log),
+            # The logging interval in progress (empty at the regular checkpoints, which follow
+            # a row; partial at an interrupt), so the resumed run's next row is the same.
+            "interval": {
+                "returns": list(self.interval_returns),
+                "metrics": {k: v.clone() for k, v in self.interval_metrics.items()},
+                "counts": dict(self.interval_counts),
+                "updates": self.interval_updates,
+            },
         }
 
+    def _load_interval(self, state: dict[str, Any] | None) -> None:
+        if not state:
+            return
+        self.interval_returns = list(state["returns"])
+        self.interval_metrics = dict(state["metrics"])
+        self.interval_counts = dict(state["counts"])
+        self.interval_updates = int(state["updates"])
+
     def _restore(self) -> None:
-        path, ck = io.load_checkpoint(self.run_dir)
+        if self.cfg.checkpoint is not None:
+            path, ck = io.load_checkpoint(self.run_dir, self.cfg.checkpoint)
+        else:
+            path, ck, skipped = io.load_newest_intact(self.run_dir)
+            io.warn_skipped(skipped, path)
+            # A damaged file is kept for inspection, but out of the rotation: the resumed run
+            # writes its own checkpoint of that episode again.
+            for bad, _ in skipped:
+                io.set_aside(bad, "corrupt")
         self.algo.load_train_state(ck["algo"])
         self.buffer.load_state_dict(ck["buffer"])
         self.env.set_state(ck["env"])
@@ -318,6 +382,13 @@ class Runner:
             self.diag_gen.set_state(rng["diagnostics"])
         for k, v in ck["counters"].items():
             setattr(self, k, v)
+        if self.cfg.checkpoint is not None:
+            # A checkpoint picked by hand: the newer ones belong to a future this run no
+            # longer has. They leave the rotation (kept, renamed), so that the resumed run
+            # neither overwrites them nor prunes its own checkpoints in their favour.
+            for newer in io.checkpoint_paths(self.run_dir):
+                if io.checkpoint_episode(newer) > io.checkpoint_episode(path):
+                    io.set_aside(newer, "superseded")
         self.ep_return = ck["ep_return"].to(self.ep_return)
         self.rows, self.episode_log = list(ck["rows"]), list(ck["episode_log"])
         if "team_log" in ck:
@@ -326,6 +397,7 @@ class Runner:
         # Rows a crashed run wrote after this checkpoint are dropped; they will be redone.
         self._write_tables()
         self._reset_interval()
+        self._load_interval(ck.get("interval"))
         print(f"resumed {self.run_dir} from {path.name} at episode {self.episodes}", flush=True)
 
     def _write_tables(self) -> None:
@@ -503,9 +575,11 @@ class Runner:
 
     def run(self) -> dict[str, Any]:
         """Train to the episode budget and write the summary; the run directory's lock is
-        released when this returns or raises."""
+        released when this returns or raises. SIGINT or SIGTERM stops it after the current
+        step with a checkpoint of that step (``RunInterrupted``)."""
         try:
-            return self._run()
+            with StopOnSignal() as self._stop:
+                return self._run()
         finally:
             self.lock.release()
 
@@ -549,17 +623,15 @@ class Runner:
                 self._write_tables()
                 if self.on_log is not None:
                     self.on_log(row)
+                self._reset_interval()
                 if self.episodes >= self.next_ckpt or self.episodes >= cfg.schedule.episodes:
                     while self.next_ckpt <= self.episodes:
                         self.next_ckpt += cfg.logging.checkpoint_every
-                    io.save_checkpoint(
-                        self.run_dir,
-                        self.episodes,
-                        self._checkpoint_state(),
-                        cfg.logging.keep_checkpoints,
-                    )
-                self._reset_interval()
+                    self._save_checkpoint()
                 tick = time.monotonic()
+            if self._stop.signum and self.episodes < cfg.schedule.episodes:
+                progress.close()
+                self._interrupt(self._stop.signum)
         progress.update(
             self.episodes,
             self.env_steps,
@@ -571,6 +643,23 @@ class Runner:
         progress.close()
         self.tb.close()
         return self.finish(last_eval)
+
+    def _save_checkpoint(self) -> Path:
+        return io.save_checkpoint(
+            self.run_dir, self.episodes, self._checkpoint_state(), self.cfg.logging.keep_checkpoints
+        )
+
+    def _interrupt(self, signum: int) -> None:
+        """Checkpoint the step just finished (and the tables up to it), then stop."""
+        self._write_tables()
+        path = self._save_checkpoint()
+        self.tb.close()
+        name = signal.Signals(signum).name
+        raise RunInterrupted(
+            f"{name}: stopped at episode {self.episodes} (env step {self.env_steps}); "
+            f"checkpoint {path.name} written; continue with: mira train --resume {self.run_dir}",
+            signum,
+        )
 
     def finish(self, last_eval: torch.Tensor | None = None) -> dict[str, Any]:
         """Write summary.json and the learning-curve PNG; print CR and CD."""
