@@ -431,6 +431,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     try:
         if cmd == "train":
+            from mira_marl.sweep import die_with_parent
+
+            die_with_parent()  # a sweep's trial never outlives the sweep
             train(rest)
         else:
             tyro.cli(COMMANDS[cmd], args=rest, prog=f"mira {cmd}")

@@ -38,7 +38,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import redirect_stderr
+from contextlib import redirect_stderr, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,7 +46,7 @@ from typing import Any
 from mira_marl.training import io
 
 #: Flags a sweep sets itself on every trial.
-RESERVED = {"run-dir", "resume", "config", "algo", "env", "seed"}
+RESERVED = {"run-dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
 
 
 # ------------------------------------------------------------------------- spec
@@ -269,7 +269,7 @@ def _parse_value(raw: str) -> Any:
 # -------------------------------------------------------------------- running
 @dataclass
 class TrialStatus:
-    state: str = "pending"  # pending | running | done | failed
+    state: str = "pending"  # pending | running | done | failed | interrupted
     attempts: int = 0
     wall_s: float = 0.0
     error: str = ""
@@ -311,18 +311,123 @@ def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     return [*base, *trial.args(), "--run-dir", str(run), *tail]
 
 
+#: Set in a trial's environment: the trial asks the kernel for SIGTERM when the sweep
+#: process that started it dies (``die_with_parent``), so no trial outlives its sweep.
+PARENT_ENV = "MIRA_SWEEP_PARENT_PID"
+
+
+def die_with_parent() -> None:
+    """In a trial started by a sweep (``PARENT_ENV`` set): SIGTERM this process when its
+    parent dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``; a no-op elsewhere). The
+    trial then checkpoints and exits like any interrupted run."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the sweep died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+class SweepStop:
+    """SIGINT or SIGTERM to a sweep: no new attempt starts, every running trial gets the
+    same signal (it checkpoints its current step and exits), the sweep waits for them,
+    marks them ``interrupted`` and exits 128 + signal.
+
+    Trials run in their own process groups, so a terminal's Ctrl-C reaches only the sweep,
+    which forwards it once (a trial that got two would abort without its checkpoint)."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._procs: set[subprocess.Popen] = set()
+        self._lock = threading.Lock()
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        import signal
+
+        first = not self.signum
+        self.signum = self.signum or signum
+        if first:
+            print(
+                f"\nmira: {signal.Signals(signum).name}: stopping the sweep; running trials "
+                "checkpoint and stop (resume with mira sweep --resume)",
+                file=sys.stderr,
+                flush=True,
+            )
+        self.forward(signum)
+
+    def forward(self, signum: int) -> None:
+        with self._lock:
+            procs = list(self._procs)
+        for proc in procs:
+            with suppress(ProcessLookupError, PermissionError):  # it had just ended
+                os.killpg(proc.pid, signum)
+
+    def spawn(self, command: list[str], **kwargs: Any) -> subprocess.Popen | None:
+        """Start a trial process unless the sweep is stopping (then None)."""
+        with self._lock:
+            if self.signum:
+                return None
+            proc = subprocess.Popen(command, process_group=0, **kwargs)
+            self._procs.add(proc)
+            return proc
+
+    def done(self, proc: subprocess.Popen) -> None:
+        with self._lock:
+            self._procs.discard(proc)
+
+    def __enter__(self) -> SweepStop:
+        import signal
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+
+#: The stop of the sweep running in this process (local trials register with it).
+_STOP = SweepStop()
+
+
 def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, str]:
     """Run one attempt, appending its output to ``log_path``. Returns (exit code, wall
-    seconds, last lines of output)."""
+    seconds, last lines of output); exit code ``-SIGINT`` or ``-SIGTERM`` (negative) when the
+    sweep was already stopping and the attempt never started."""
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
     with open(log_path, "a") as log:
         log.write(f"\n$ {' '.join(command)}\n")
         log.flush()
-        rc = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        proc = _STOP.spawn(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        if proc is None:
+            return -_STOP.signum, 0.0, "not started: the sweep was interrupted"
+        try:
+            rc = proc.wait()
+        finally:
+            _STOP.done(proc)
     tail = Path(log_path).read_text().strip().splitlines()[-5:]
     return rc, time.time() - start, "\n".join(tail)
+
+
+def stopping() -> int:
+    """The signal that is stopping this process's sweep (0: none)."""
+    return _STOP.signum
 
 
 @dataclass
@@ -399,14 +504,28 @@ def run_sweep(
         f"sweep {sweep_dir}: {len(trials)} trials, {len(skipped)} finished, {len(todo)} to run "
         f"({backend} backend, {threads} torch thread(s) per trial, up to {max_retries} retries)"
     )
-    if backend == "ray":
-        from mira_marl.sweep_ray import run_ray
+    _STOP.signum = 0
+    with _STOP:
+        if backend == "ray":
+            from mira_marl.sweep_ray import run_ray
 
-        failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, echo)
-    else:
-        workers = jobs or max(1, (os.cpu_count() or 1) // threads)
-        failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, echo)
+            failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, echo)
+        else:
+            workers = jobs or max(1, (os.cpu_count() or 1) // threads)
+            failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, echo)
     done = [t.name for t in trials if state.status[t.name].state == "done"]
+    if _STOP.signum:
+        import signal
+
+        from mira_marl.training.errors import RunInterrupted
+
+        stopped = [t.name for t in trials if state.status[t.name].state == "interrupted"]
+        raise RunInterrupted(
+            f"{signal.Signals(_STOP.signum).name}: sweep {sweep_dir} stopped; {len(done)} "
+            f"trial(s) done, {len(stopped)} interrupted (checkpointed); continue with: "
+            f"mira sweep --resume {sweep_dir}",
+            _STOP.signum,
+        )
     if failed:
         echo(f"{len(failed)} trial(s) failed; logs under {sweep_dir / 'logs'}:")
         for name, err in failed.items():
@@ -429,6 +548,11 @@ def _attempt_loop(
     log = str(Path(sweep_dir) / "logs" / f"{trial.name}.log")
     err = ""
     for attempt in range(1, max_retries + 2):
+        if stopping():  # interrupted before this attempt: leave the trial as it is
+            return None
+        # The trial of a sweep that was killed may still be writing its last checkpoint
+        # (it got SIGTERM when that sweep died): let it finish rather than fail on its lock.
+        io.wait_unlocked(trial_dir(sweep_dir, trial), timeout=60)
         state.update(trial.name, state="running", attempts=state.status[trial.name].attempts + 1)
         rc, wall, tail = launch(trial_command(sweep_dir, trial, threads), log)
         finished = rc == 0 and is_finished(trial_dir(sweep_dir, trial))
@@ -436,6 +560,12 @@ def _attempt_loop(
         if finished:
             state.update(trial.name, state="done", wall_s=total, error="")
             echo(f"done   {trial.name} ({wall:.0f} s)")
+            return None
+        if stopping():  # the trial checkpointed and stopped on the sweep's signal
+            # A Ray trial may still be writing its checkpoint: its lock says when it is done.
+            io.wait_unlocked(trial_dir(sweep_dir, trial), timeout=300)
+            state.update(trial.name, state="interrupted", wall_s=total, error="")
+            echo(f"interrupted {trial.name} (exit code {rc})")
             return None
         err = f"exit code {rc}\n{tail}"
         state.update(trial.name, state="failed", wall_s=total, error=err)

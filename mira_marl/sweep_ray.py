@@ -49,7 +49,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from mira_marl.sweep import SweepState, Trial, run_pool, run_trial_process
+from mira_marl.sweep import SweepState, Trial, run_pool, run_trial_process, stopping
 
 # Logging stays the sweep's, and no dashboard unless the cluster already has one.
 _INIT_KWARGS: dict[str, Any] = dict(
@@ -158,8 +158,15 @@ def run_ray(
         remote = ray.remote(num_cpus=threads, max_retries=0)(run_trial_process)
 
         def launch(command: list[str], log: str) -> tuple[int, float, str]:
+            ref = remote.remote(command, str(Path(log).resolve()))
             try:
-                return ray.get(remote.remote(command, str(Path(log).resolve())))
+                while not ray.wait([ref], timeout=0.5)[0]:
+                    if stopping():
+                        # Killing the task's worker SIGTERMs its trial (the trial asked the
+                        # kernel for that: sweep.die_with_parent), which checkpoints and stops.
+                        ray.cancel(ref, force=True)
+                        return -stopping(), 0.0, "interrupted with the sweep"
+                return ray.get(ref)
             except ray.exceptions.RayError as exc:  # worker died, node lost, ...
                 return -1, 0.0, f"ray task failed: {exc}"
 

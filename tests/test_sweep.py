@@ -387,3 +387,68 @@ def test_cli_dry_runs_list_valid_trials(capsys, tmp_path):
     main(["reproduce", "--profile", "quick", "--dry-run"])
     assert f"{len(sw.expand(PROFILES['quick']()))} trials (valid)" in capsys.readouterr().out
     assert not (tmp_path / "sweeps").exists()
+
+
+# ------------------------------------------------------------------------------ signals
+def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for a reaper counts as ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _trial_pids(out: Path, names: list[str], timeout: float = 120) -> list[int]:
+    """The PIDs holding the trials' run-dir locks, once every trial has logged a row."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        dirs = [out / "trials" / n for n in names]
+        if all((d / "metrics.csv").exists() for d in dirs):
+            return [int((d / ".lock").read_text().split()[0]) for d in dirs]
+        time.sleep(0.1)
+    raise AssertionError(f"trials did not start: {list((out / 'trials').glob('*'))}")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_path):
+    out = tmp_path / "sweep"
+    long = ["--set", "episodes=100000", "--set", "warmup-steps=100000", "--set", "eval-every=0"]
+    cmd = [sys.executable, "-m", "mira_marl.cli", "sweep", "--algos", "masac", "--envs",
+           "predator_prey", "--seeds", "0", "1", *long, "--set", "log-every=8",
+           "--set", "masac.hidden=[16]", "--jobs", "2", "--out", str(out), "--no-report"]  # fmt: skip
+    names = ["predator_prey__masac__s0", "predator_prey__masac__s1"]
+    sweep = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids = _trial_pids(out, names)
+    assert all(_alive(p) for p in pids)
+    sweep.send_signal(signal.SIGTERM)
+    _, err = sweep.communicate(timeout=180)
+    assert sweep.returncode == 143, err
+    assert f"continue with: mira sweep --resume {out}" in err.strip().splitlines()[-1]
+    assert not any(_alive(p) for p in pids)  # the trials ended with the sweep
+    status = json.loads((out / "status.json").read_text())
+    assert [status[n]["state"] for n in names] == ["interrupted", "interrupted"]
+    for n in names:  # each checkpointed the step it was stopped at
+        assert list((out / "trials" / n / "checkpoints").glob("ckpt_*.pt"))
+        assert "SIGTERM: stopped at episode" in (out / "logs" / f"{n}.log").read_text()
+
+    # SIGKILL cannot be caught: the trials still end, because they asked the kernel for
+    # SIGTERM when their sweep dies, and they checkpoint then too.
+    again = subprocess.Popen(
+        [sys.executable, "-m", "mira_marl.cli", "sweep", "--resume", str(out), "--no-report"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        logs = [(out / "logs" / f"{n}.log").read_text() for n in names]
+        if all(log.count("resumed") >= 1 for log in logs):
+            break
+        time.sleep(0.1)
+    pids = [int((out / "trials" / n / ".lock").read_text().split()[0]) for n in names]
+    again.kill()
+    again.wait()
+    deadline = time.time() + 60
+    while time.time() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids)

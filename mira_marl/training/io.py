@@ -155,6 +155,22 @@ class RunLock:
         self.release()
 
 
+def wait_unlocked(run_dir: Path, timeout: float) -> bool:
+    """Wait until no process holds ``run_dir``'s lock; False if one still does at
+    ``timeout`` seconds. A directory that does not exist is free."""
+    if not (Path(run_dir) / LOCK_FILE).exists():
+        return True
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            RunLock(run_dir).acquire().release()
+            return True
+        except RunDirBusy:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.2)
+
+
 def write_json(path: Path, obj: Any) -> None:
     atomic_write_text(
         path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n"
