@@ -114,6 +114,8 @@ def evaluate(
         f"+- {res['std']:.2f} over {res['episodes']} episodes "
         f"({'stochastic' if stochastic else 'deterministic'} actions)"
     )
+    for name, t in res["teams"].items():
+        print(f"  {name}: {t['mean']:.2f} +- {t['std']:.2f}")
     if render is not None:
         from mira_marl.envs.render import rollout_frames, write_video
         from mira_marl.training.runner import build_envs

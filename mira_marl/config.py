@@ -7,6 +7,8 @@ file with the same nesting can be loaded and then overridden by flags.
 
 from __future__ import annotations
 
+import ast
+import copy
 import dataclasses
 import importlib
 import json
@@ -207,6 +209,12 @@ class TrainConfig:
     """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
+    team_algo: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """A team that learns with its own algorithm, as TEAM=ALGO, e.g. prey=masac with
+    prey_policy=None (repeatable); the other learners use --algo. Off-policy algorithms only."""
+    team_set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """A setting for one team's own algorithm, as TEAM:group.field=value, e.g.
+    prey:masac.lr_actor=0.001 (repeatable); the team starts from this run's settings."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""
     actions: Literal["auto", "continuous", "discrete"] = "auto"
@@ -248,6 +256,62 @@ class TrainConfig:
         """The algorithm's own config with its preset applied."""
         entry = ALGORITHMS[self.algo]
         return dataclasses.replace(getattr(self, entry.config_field), **dict(entry.preset))
+
+    def team_algos(self) -> dict[str, str]:
+        """``team_algo`` as {team: algorithm}; ValueError naming a malformed entry."""
+        out: dict[str, str] = {}
+        for item in self.team_algo:
+            team, sep, algo = item.partition("=")
+            if not sep or not team or algo not in ALGORITHMS:
+                raise ValueError(
+                    f"team_algo {item!r} must be TEAM=ALGO with ALGO one of {sorted(ALGORITHMS)}"
+                )
+            out[team] = algo
+        return out
+
+    def team_config(self, team: str) -> TrainConfig:
+        """This run's config as ``team`` learns with it: its own algorithm (``team_algo``)
+        and settings (``team_set``) on top of everything else."""
+        cfg = copy.deepcopy(self)
+        cfg.algo = self.team_algos().get(team, self.algo)
+        cfg.team_algo, cfg.team_set = [], []
+        for item in self.team_set:
+            who, sep, assignment = item.partition(":")
+            key, eq, raw = assignment.partition("=")
+            if not sep or not eq or "." not in key:
+                raise ValueError(
+                    f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
+                    "prey:masac.lr_actor=0.001"
+                )
+            if who != team:
+                continue
+            group_name, _, name = key.replace("-", "_").partition(".")
+            group = getattr(cfg, group_name, None)
+            if not dataclasses.is_dataclass(group) or not hasattr(group, name):
+                raise ValueError(
+                    f"team_set {item!r}: no setting {key!r}; groups: "
+                    f"{sorted(f.name for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name)))}"
+                )
+            default = getattr(group, name)
+            try:
+                value = ast.literal_eval(raw)
+            except (ValueError, SyntaxError):
+                value = raw
+            if isinstance(default, tuple) and isinstance(value, list | int):
+                value = tuple(value) if isinstance(value, list) else (value,)
+            elif (
+                isinstance(default, float)
+                and isinstance(value, int)
+                and not isinstance(value, bool)
+            ):
+                value = float(value)
+            if type(value) is not type(default) and default is not None:
+                raise ValueError(
+                    f"team_set {item!r}: {key} must be {type(default).__name__} like "
+                    f"{default!r}, got {value!r}"
+                )
+            setattr(group, name, value)
+        return cfg
 
     def sigma(self) -> float:
         if self.logging.smoothing_sigma > 0:
@@ -307,6 +371,33 @@ class TrainConfig:
                     f"drop that setting or pick another --algo (e.g. mira)"
                 )
         self.schedule.validate()
+        teams = self.team_algos()
+        for item in self.team_set:  # the form first, then the team it names
+            who, sep, assignment = item.partition(":")
+            if (
+                not who
+                or not sep
+                or "=" not in assignment
+                or "." not in assignment.partition("=")[0]
+            ):
+                raise ValueError(
+                    f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
+                    "prey:masac.lr_actor=0.001"
+                )
+        for team in sorted({t.partition(":")[0] for t in self.team_set} - set(teams)):
+            raise ValueError(
+                f"team_set names team {team!r}, which has no team_algo; give --team-algo "
+                f"{team}=ALGO (teams without one share --algo with the other learners)"
+            )
+        for team, algo in teams.items():
+            for name in (algo, self.algo):
+                if not _off_policy(ALGORITHMS[name]):
+                    allowed = sorted(a for a, e in ALGORITHMS.items() if _off_policy(e))
+                    raise ValueError(
+                        f"team_algo {team}={algo} with --algo {self.algo}: teams with their own "
+                        f"algorithm must all learn off-policy; {name} does not (allowed: {allowed})"
+                    )
+            self.team_config(team).validate()
         self.logging.validate()
         self.system.validate()
         # MIRA's variants train with the masac group too; each config knows its flag prefix.
@@ -354,6 +445,10 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
         else:
             kwargs[key] = value
     return cls(**kwargs)
+
+
+def _off_policy(entry: Any) -> bool:
+    return getattr(importlib.import_module(entry.module), entry.cls).capabilities.off_policy
 
 
 def load_config_file(path: Path) -> TrainConfig:

@@ -429,3 +429,73 @@ def test_single_team_runs_keep_the_plain_tables(tmp_path) -> None:
     Runner(tiny(tmp_path / "r", algo="masac", episodes=16)).run()
     row = io.read_csv(tmp_path / "r" / "episodes.csv")[0]
     assert set(row) == {"episode", "env_steps", "return"}
+
+
+# ----------------------------------------------------------- teams with their own algorithm
+def _teams_cfg(d, episodes: int, encoder_input: str = "history"):
+    c = tiny(d, algo="mira", episodes=episodes)
+    c.mira.encoder_input, c.mira.probe_every, c.mira.probe_samples = encoder_input, 10, 256
+    c.env_option = ["prey_policy=None"]
+    c.team_algo = ["prey=masac"]
+    c.team_set = ["prey:masac.lr_actor=0.002", "prey:masac.hidden=[16]"]
+    return c
+
+
+def test_a_prey_with_its_own_algorithm_and_settings_trains_and_resumes(tmp_path) -> None:
+    from mira_marl.algos.masac import MASAC
+    from mira_marl.algos.teams import Teams
+
+    runner = Runner(_teams_cfg(tmp_path / "full", 48))
+    algo = runner.algo
+    assert isinstance(algo, Teams) and algo.team_names == ["predators", "prey"]
+    predators, prey = algo.members
+    assert isinstance(predators, MIRA) and type(prey) is MASAC
+    assert predators.spec.agents == ("adversary_0", "adversary_1", "adversary_2")
+    assert prey.spec.agents == ("agent_0",) and prey.spec.state_dim == runner.spec.state_dim
+    assert prey.cfg.lr_actor == 0.002 and prey.cfg.hidden == (16,)
+    assert predators.cfg.lr_actor == SMALL_SAC.lr_actor  # the other team keeps the run's
+    summary = runner.run()
+    assert summary["teams"]["predators"]["algo"] == "mira"
+    assert summary["teams"]["prey"]["algo"] == "masac"
+    assert math.isfinite(summary["teams"]["prey"]["final_eval_return"])
+    rows = io.read_csv(tmp_path / "full" / "metrics.csv")
+    last = rows[-1]
+    # The first team's keys are the plain ones; the prey's carry its name.
+    assert {"losses/critic", "losses/kl", "prey/losses/critic", "prey/losses/actor"} <= set(last)
+    assert "prey/losses/kl" not in last and any(k.startswith("z/probe_gain") for k in last)
+    assert {"eval_return/predators", "eval_return/prey"} <= set(last)
+    assert last["eval_return"] == pytest.approx(
+        last["eval_return/predators"] + last["eval_return/prey"], abs=1e-3
+    )
+    # Stopped at 32 and resumed: both sides continue exactly.
+    Runner(_teams_cfg(tmp_path / "part", 32)).run()
+    Runner(_teams_cfg(tmp_path / "part", 48), resume=True).run()
+    again = io.read_csv(tmp_path / "part" / "metrics.csv")
+    for key in ("train_return/prey", "prey/losses/critic", "losses/critic", "eval_return/prey"):
+        assert [r[key] for r in again] == [r[key] for r in rows], key
+
+
+@pytest.mark.parametrize(
+    ("team_algo", "team_set", "options", "message"),
+    [
+        (["cats=masac"], [], ["prey_policy=None"], r"team\(s\) \['predators', 'prey'\]"),
+        (["prey=masac"], [], [], r"learners .* form the team\(s\) \['predators'\]"),
+        (["prey=coma"], [], ["prey_policy=None"], "must all learn off-policy; coma"),
+        (["prey=nope"], [], ["prey_policy=None"], "must be TEAM=ALGO"),
+        (["prey=masac"], ["prey:masac.nope=1"], ["prey_policy=None"], "no setting 'masac.nope'"),
+        (["prey=masac"], ["prey:masac.lr_actor=fast"], ["prey_policy=None"], "must be float"),
+        (["prey=masac"], ["prey-masac.lr_actor=1"], ["prey_policy=None"], "TEAM:group.field"),
+        ([], ["prey:masac.lr_actor=0.1"], ["prey_policy=None"], "has no team_algo"),
+        (["prey=vdn"], [], ["prey_policy=None"], "share no action kind"),
+    ],
+)
+def test_bad_team_settings_are_one_line_errors(tmp_path, team_algo, team_set, options, message):
+    from mira_marl.config import TrainConfig
+
+    cfg = TrainConfig(
+        algo="masac", team_algo=team_algo, team_set=team_set, env_option=options,
+        run_dir=tmp_path / "r",
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+        cfg.validate()
+        Runner(cfg)

@@ -41,6 +41,8 @@ class EnvSpec:
     #: values index, e.g. ``{"prey_type": ("random", "flee", ...)}``. Never an input of the
     #: learners; diagnostics use them as probe targets.
     hidden_pools: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Team of every learning agent (``VecEnv.learner_teams``), e.g. predators and prey.
+    teams: tuple[str, ...] = ()
 
     @property
     def num_agents(self) -> int:
@@ -60,6 +62,7 @@ class EnvSpec:
             action_high=None if high is None else high.float().cpu(),
             max_episode_steps=int(getattr(env, "max_cycles", 0) or 0),
             hidden_pools=dict(env.hidden_pools()),
+            teams=tuple(env.learner_teams()),
         )
 
 

@@ -18,7 +18,8 @@ from mira_marl.training.runner import (
     algorithm_class,
     build_algorithm,
     build_envs,
-    evaluate,
+    evaluate_agents,
+    team_returns,
 )
 
 
@@ -162,8 +163,16 @@ def evaluate_run(
         if backend == "mira"
         else mpe2_vec_env(cfg, batch, seed)
     )
-    returns = evaluate(algo, env, episodes, deterministic=deterministic)
+    per_agent = evaluate_agents(algo, env, episodes, deterministic=deterministic)  # [K, N]
+    teams = env.learner_teams()
     env.close()
+    returns = per_agent.sum(-1)
+    out_teams = {}
+    if len(set(teams)) > 1:  # competitive: each team's own return
+        out_teams = {
+            name: {"mean": float(r.mean()), "std": float(r.std(unbiased=False))}
+            for name, r in team_returns(per_agent, teams).items()
+        }
     return {
         "checkpoint": path.name,
         "backend": backend,
@@ -173,4 +182,5 @@ def evaluate_run(
         "returns": returns.tolist(),
         "algo": algorithm_class(cfg.algo).name,
         "env_options": dict(env_options or {}),
+        "teams": out_teams,
     }

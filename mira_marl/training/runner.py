@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from mira_marl.algos.base import Algorithm, EnvSpec
+from mira_marl.algos.teams import Teams, team_spec
 from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.envs import make_vec_env
@@ -63,24 +64,26 @@ def algorithm_class(name: str) -> type[Algorithm]:
 
 
 def action_kind(cfg: TrainConfig) -> bool:
-    """True for Box actions: what ``cfg.actions`` asks for, checked against the algorithm."""
-    caps = algorithm_class(cfg.algo).capabilities
-    if cfg.actions == "auto":
-        return caps.continuous_actions
-    want = cfg.actions == "continuous"
-    if (want and not caps.continuous_actions) or (not want and not caps.discrete_actions):
-        kinds = [
-            k
-            for k, ok in (
-                ("continuous", caps.continuous_actions),
-                ("discrete", caps.discrete_actions),
-            )
-            if ok
-        ]
-        raise ValueError(
-            f"actions={cfg.actions!r} is not supported by {cfg.algo}; allowed: {kinds}"
+    """True for Box actions: what ``cfg.actions`` asks for, checked against the algorithm
+    (against every team's, when teams learn with their own)."""
+    names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
+    caps = [algorithm_class(n).capabilities for n in names]
+    kinds = [
+        k
+        for k, ok in (
+            ("continuous", all(c.continuous_actions for c in caps)),
+            ("discrete", all(c.discrete_actions for c in caps)),
         )
-    return want
+        if ok
+    ]
+    who = " and ".join(names)
+    if not kinds:
+        raise ValueError(f"{who} share no action kind (one needs Box, another Discrete actions)")
+    if cfg.actions == "auto":
+        return kinds[0] == "continuous"
+    if cfg.actions not in kinds:
+        raise ValueError(f"actions={cfg.actions!r} is not supported by {who}; allowed: {kinds}")
+    return cfg.actions == "continuous"
 
 
 class StopOnSignal:
@@ -137,7 +140,26 @@ def build_envs(
 
 
 def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
-    return algorithm_class(cfg.algo).build(spec, cfg)
+    """``cfg.algo`` for every learner, or, with ``team_algo``, one member algorithm per
+    learning team (``Teams``), each with its own settings (``TrainConfig.team_config``)."""
+    own = cfg.team_algos()
+    if not own:
+        return algorithm_class(cfg.algo).build(spec, cfg)
+    names = list(dict.fromkeys(spec.teams))
+    unknown = sorted(set(own) - set(names))
+    if unknown or len(names) < 2:
+        raise ValueError(
+            f"team_algo names team(s) {unknown or sorted(own)}, but the learners of {cfg.env} "
+            f"with these options form the team(s) {names}; a team of its own needs learners on "
+            "several teams (e.g. predator_prey with prey_policy=None)"
+        )
+    members = []
+    for name in names:
+        index = [i for i, t in enumerate(spec.teams) if t == name]
+        team_cfg = cfg.team_config(name)
+        algo = algorithm_class(team_cfg.algo).build(team_spec(spec, index), team_cfg)
+        members.append((name, index, algo))
+    return Teams(spec, members)
 
 
 def random_actions(env: VecEnv, generator: torch.Generator) -> torch.Tensor:
@@ -164,30 +186,45 @@ def fill_random(env: VecEnv, buffer: ReplayBuffer, steps: int, seed: int = 0) ->
 
 
 @torch.no_grad()
-def evaluate(
+def evaluate_agents(
     algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
 ) -> torch.Tensor:
-    """Returns ``[episodes]`` of episode returns summed over learning agents.
+    """Returns ``[episodes, N]``: each learning agent's return in each episode.
 
     Runs ``env.num_envs`` episodes at a time from a fresh reset (every env restarts
     together, so each batch is exactly one episode per env).
     """
     returns: list[torch.Tensor] = []
     saved = algo.act_state()  # training's held latents and histories come back afterwards
-    while sum(r.numel() for r in returns) < episodes:
+    while sum(r.shape[0] for r in returns) < episodes:
         obs, state = env.reset()
         algo.reset_episodes(torch.ones(env.num_envs, dtype=torch.bool, device=env.device))
-        total = torch.zeros(env.num_envs, device=env.device)
+        total = torch.zeros(env.num_envs, env.num_agents, device=env.device)
         finished = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
         while not bool(finished.all()):
             out = env.step(algo.act(obs, state, deterministic=deterministic))
-            total += torch.where(finished, 0.0, out.reward.sum(-1).float())
+            total += torch.where(finished[:, None], 0.0, out.reward.float())
             finished |= out.done
             algo.reset_episodes(out.done)
             obs, state = out.obs, out.state
         returns.append(total)
     algo.load_act_state(saved)
     return torch.cat(returns)[:episodes].cpu()
+
+
+def evaluate(
+    algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
+) -> torch.Tensor:
+    """Returns ``[episodes]`` of episode returns summed over learning agents."""
+    return evaluate_agents(algo, env, episodes, deterministic).sum(-1)
+
+
+def team_returns(returns: torch.Tensor, teams: list[str]) -> dict[str, torch.Tensor]:
+    """``[..., N]`` per-agent returns -> {team: ``[...]`` summed over its agents}."""
+    return {
+        name: returns[..., [i for i, t in enumerate(teams) if t == name]].sum(-1)
+        for name in dict.fromkeys(teams)
+    }
 
 
 class Runner:
@@ -491,7 +528,7 @@ class Runner:
         One fused check per update: every ``losses/*`` metric, and the norm of every
         parameter tensor (a NaN or inf gradient reaches the parameters through the
         optimiser step, so this also catches the gradient)."""
-        losses = {k: v for k, v in metrics.items() if k.startswith("losses/")}
+        losses = {k: v for k, v in metrics.items() if k.startswith("losses/") or "/losses/" in k}
         if not hasattr(self, "_params"):  # the parameter list is fixed: gather it once
             self._params = [p.detach() for p in self.algo.parameters()]
         norms = torch._foreach_norm(self._params) if self._params else []
@@ -548,9 +585,13 @@ class Runner:
             per_team = np.asarray(self.team_log[len(self.team_log) - rets.size :])  # [n, teams]
             for j, name in enumerate(self.team_names):
                 row[f"train_return/{name}"] = float(per_team[:, j].mean())
-        if eval_returns is not None:
-            row["eval_return"] = float(eval_returns.mean())
-            row["eval_return_std"] = float(eval_returns.std(unbiased=False))
+        if eval_returns is not None:  # [episodes, N]
+            total = eval_returns.sum(-1)
+            row["eval_return"] = float(total.mean())
+            row["eval_return_std"] = float(total.std(unbiased=False))
+            if self.team_names:
+                for name, ret in team_returns(eval_returns, self.env.learner_teams()).items():
+                    row[f"eval_return/{name}"] = float(ret.mean())
         for k, v in self.interval_metrics.items():
             row[k] = float(v) / self.interval_counts[k]
         row["time/collect_s"] = round(self.time_collect, 4)
@@ -612,9 +653,9 @@ class Runner:
             if self.episodes >= self.next_log or self.episodes >= cfg.schedule.episodes:
                 eval_returns = None
                 if self.episodes >= self.next_eval or self.episodes >= cfg.schedule.episodes:
-                    eval_returns = last_eval = evaluate(
+                    eval_returns = last_eval = evaluate_agents(
                         self.algo, self.eval_env, cfg.logging.eval_episodes
-                    )
+                    )  # [episodes, N]
                     while self.next_eval <= self.episodes:
                         self.next_eval += cfg.logging.eval_every
                 row = self._log_row(eval_returns)
@@ -685,15 +726,17 @@ class Runner:
         }
         if self.team_names:
             # Competitive runs: "return" sums both sides, which means little; each team's CR and CD.
-            team_returns = np.asarray(self.team_log, dtype=np.float64).reshape(
-                -1, len(self.team_names)
-            )
+            per_team = np.asarray(self.team_log, dtype=np.float64).reshape(-1, len(self.team_names))
             summary["teams"] = {
                 name: {
-                    "convergence_reward": convergence_reward(team_returns[:, j].tolist()),
+                    "algo": self.cfg.team_config(name).algo,
+                    "convergence_reward": convergence_reward(per_team[:, j].tolist()),
                     "convergence_duration": convergence_duration(
-                        team_returns[:, j].tolist(), sigma=sigma
+                        per_team[:, j].tolist(), sigma=sigma
                     ),
+                    "final_eval_return": evals[-1].get(f"eval_return/{name}", math.nan)
+                    if evals
+                    else math.nan,
                 }
                 for j, name in enumerate(self.team_names)
             }

@@ -1,0 +1,225 @@
+"""Teams that learn with different algorithms in one run (MIRA predators against a MASAC
+prey, for instance).
+
+``Teams`` is an ``Algorithm`` made of one member algorithm per team. Each member is built
+for the env as its own agents see it (``team_spec``: their observations, actions and
+rewards; the global state stays whole, as a centralised critic sees it) and treats the
+other teams as part of the environment, as independent learners in a competitive game
+do. The runner drives ``Teams`` like any algorithm: ``act`` stitches the members' actions
+back into agent order, ``update`` hands each member its own slice of the batch.
+
+Metric keys: the first team's are unchanged (``losses/critic``), so reports read a
+competitive run like any other; every other team's get its name in front
+(``prey/losses/critic``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.buffers import Batch
+
+
+def team_spec(spec: EnvSpec, index: Sequence[int]) -> EnvSpec:
+    """The env as the agents at ``index`` see it (the state stays the whole global state)."""
+    idx = list(index)
+    return replace(
+        spec,
+        agents=tuple(spec.agents[i] for i in idx),
+        obs_dims=tuple(spec.obs_dims[i] for i in idx),
+        action_low=None if spec.action_low is None else spec.action_low[idx],
+        action_high=None if spec.action_high is None else spec.action_high[idx],
+    )
+
+
+class Teams(Algorithm):
+    """One member algorithm per team; see the module docstring."""
+
+    name = "teams"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=True, discrete_actions=True
+    )
+    config_cls = type(None)
+
+    def __init__(
+        self, spec: EnvSpec, members: Sequence[tuple[str, Sequence[int], Algorithm]]
+    ) -> None:
+        nn.Module.__init__(self)  # the members validated their own configs
+        self.spec, self.cfg = spec, None
+        covered = sorted(i for _, idx, _ in members for i in idx)
+        if covered != list(range(spec.num_agents)):
+            raise ValueError(
+                f"teams must cover every learning agent exactly once; got agent indices {covered} "
+                f"for {spec.num_agents} agents"
+            )
+        for team, _, algo in members:
+            if not algo.capabilities.off_policy:
+                raise ValueError(
+                    f"team {team!r}: {algo.name} is on-policy; teams with their own algorithm "
+                    "must all learn off-policy from the shared replay"
+                )
+        self.team_names = [t for t, _, _ in members]
+        self.members = nn.ModuleList([a for _, _, a in members])
+        for k, (_, idx, _) in enumerate(members):
+            self.register_buffer(f"_index{k}", torch.as_tensor(list(idx)), persistent=False)
+        # The runner samples one batch for everyone: the largest any member asks for (a
+        # member that wants fewer takes a prefix, itself a uniform sample).
+        self.batch_size = max(a.batch_size for a in self.members)
+        self._pending: dict[int, tuple[int, int, int]] = {}
+
+    # ----------------------------------------------------------------- layout
+    def _index(self, k: int) -> torch.Tensor:
+        return getattr(self, f"_index{k}")
+
+    def _prefix(self, k: int) -> str:
+        """Key prefix of member ``k``'s replay extras and metrics (none for the first)."""
+        return "" if k == 0 else f"{self.team_names[k]}/"
+
+    @property
+    def window_back(self) -> int:
+        return max(a.window_back for a in self.members)
+
+    @property
+    def window_length(self) -> int:
+        # The runner samples windows of window_back + window_length steps with the
+        # transition at step window_back; member k's own span (its window_back steps
+        # before the transition, its window_length from it) is cut out of them.
+        return max(a.window_length for a in self.members)
+
+    def _member_batch(
+        self, k: int, batch: Batch, env_keys: set[str], rows: int | None = None
+    ) -> Batch:
+        """Member ``k``'s agents' slice of ``batch`` (its first ``rows``, by default its
+        batch size): its own extras (unprefixed) and the env's info entries; the global
+        state whole."""
+        idx = self._index(k)
+        b = self.members[k].batch_size if rows is None else rows
+        pre = self._prefix(k)
+        own = {
+            key[len(pre) :]: v
+            for key, v in batch.extra.items()
+            if key not in env_keys and (key.startswith(pre) if pre else "/" not in key)
+        }
+        env = {key: v for key, v in batch.extra.items() if key in env_keys}
+        agent_dim = batch.reward.dim() - 1  # [B, N] or [B, H, N]
+        return Batch(
+            obs=batch.obs.index_select(agent_dim, idx)[:b],
+            state=batch.state[:b],
+            action=batch.action.index_select(agent_dim, idx)[:b],
+            reward=batch.reward.index_select(agent_dim, idx)[:b],
+            next_obs=batch.next_obs.index_select(agent_dim, idx)[:b],
+            next_state=batch.next_state[:b],
+            terminated=batch.terminated[:b],
+            truncated=batch.truncated[:b],
+            valid=None if batch.valid is None else batch.valid[:b],
+            extra={key: v[:b] for key, v in {**env, **own}.items()},
+        )
+
+    def _env_keys(self) -> set[str]:
+        return set(self.spec.hidden_pools)
+
+    def _member_windows(self, k: int, windows: Batch, env_keys: set[str]) -> Batch:
+        member = self.members[k]
+        start = self.window_back - member.window_back
+        span = member.window_back + member.window_length
+        cut = windows.map(lambda v: v[:, start : start + span])
+        return self._member_batch(k, cut, env_keys)
+
+    # -------------------------------------------------------------- interface
+    def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        return {
+            self._prefix(k) + name: spec
+            for k, a in enumerate(self.members)
+            for name, spec in a.replay_extras().items()
+        }
+
+    def act_extras(self) -> dict[str, torch.Tensor]:
+        return {
+            self._prefix(k) + name: v
+            for k, a in enumerate(self.members)
+            for name, v in a.act_extras().items()
+        }
+
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
+    ) -> torch.Tensor:
+        parts = [
+            a.act(obs.index_select(1, self._index(k)), state, deterministic=deterministic)
+            for k, a in enumerate(self.members)
+        ]
+        out = parts[0].new_empty((obs.shape[0], self.spec.num_agents, *parts[0].shape[2:]))
+        for k, part in enumerate(parts):
+            out[:, self._index(k)] = part  # back into agent order
+        return out
+
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        env_keys = self._env_keys()
+        metrics: dict[str, torch.Tensor] = {}
+        for k, member in enumerate(self.members):
+            if member.window_length:
+                assert windows is not None, "a member needs replay windows"
+                w = self._member_windows(k, windows, env_keys)
+                out = member.update(w.step(member.window_back), w)
+            else:
+                out = member.update(self._member_batch(k, batch, env_keys))
+            metrics.update({self._prefix(k) + key: v for key, v in out.items()})
+            request = member.diagnostics_request()
+            if request is not None:
+                self._pending[k] = request
+        return metrics
+
+    def diagnostics_request(self) -> tuple[int, int, int] | None:
+        if not self._pending:
+            return None
+        count = max(c for c, _, _ in self._pending.values())
+        back = max(b for _, b, _ in self._pending.values())
+        length = max(back - b + n for _, b, n in self._pending.values())
+        return count, back, length
+
+    def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
+        env_keys = self._env_keys()
+        back = max(b for _, b, _ in self._pending.values())
+        metrics: dict[str, torch.Tensor] = {}
+        for k, (count, b, n) in sorted(self._pending.items()):
+            start = back - b
+            cut = windows.map(lambda v, s=start, n=n, c=count: v[:c, s : s + n])
+            out = self.members[k].diagnose(self._member_batch(k, cut, env_keys, rows=count))
+            metrics.update({self._prefix(k) + key: v for key, v in out.items()})
+        self._pending.clear()
+        return metrics
+
+    def interval_metrics(self) -> dict[str, float]:
+        return {
+            self._prefix(k) + key: v
+            for k, a in enumerate(self.members)
+            for key, v in a.interval_metrics().items()
+        }
+
+    def reset_episodes(self, done: torch.Tensor) -> None:
+        for a in self.members:
+            a.reset_episodes(done)
+
+    def act_state(self) -> list[Any]:
+        return [a.act_state() for a in self.members]
+
+    def load_act_state(self, state: list[Any] | None) -> None:
+        for a, st in zip(self.members, state or [None] * len(self.members), strict=True):
+            a.load_act_state(st)
+
+    def train_state(self) -> dict[str, Any]:
+        return {"teams": self.team_names, "members": [a.train_state() for a in self.members]}
+
+    def load_train_state(self, state: dict[str, Any]) -> None:
+        if state.get("teams") != self.team_names:
+            raise ValueError(
+                f"checkpoint holds teams {state.get('teams')}, this run has {self.team_names}"
+            )
+        for a, st in zip(self.members, state["members"], strict=True):
+            a.load_train_state(st)
