@@ -329,7 +329,7 @@ def report(
 
 
 def reproduce(
-    profile: Literal["quick", "paper"] = "quick",
+    profile: Literal["quick", "paper", "nonstationary", "nonstationary-full"] = "quick",
     out: Path | None = None,
     backend: Literal["local", "ray"] = "local",
     address: str | None = None,
@@ -342,10 +342,13 @@ def reproduce(
 
     quick: a reduced budget that fits a 2-core machine in about an hour (trends, not the
     paper's numbers). paper: 5 seeds at the paper's episode counts (5x10^4 predator-prey,
-    4x10^4 navigation), for a cluster or a long night. Re-running resumes.
+    4x10^4 navigation), for a cluster or a long night. nonstationary: MIRA, MIRA-w, MADDPG
+    and the noise control against a mixture, a switching and a learning prey, with
+    crossplay against a held-out type (quick budget: 1,000 episodes, 2 seeds;
+    nonstationary-full: 5,000 episodes, 3 seeds). Re-running resumes.
 
     Args:
-        profile: quick or paper (see docs/sweeps.md for what each runs).
+        profile: quick, paper, nonstationary or nonstationary-full (see docs/sweeps.md for what each runs).
         out: sweep directory (default: sweeps/reproduce-<profile>).
         backend: local or ray.
         address: Ray cluster to join (default: a local one).
@@ -361,7 +364,7 @@ def reproduce(
     if dry_run:
         _list_trials(groups)
         return
-    if profile == "quick":
+    if profile in ("quick", "nonstationary"):
         print(
             "reproduce --profile quick: a REDUCED budget (see docs/sweeps.md); its numbers show "
             "trends and are not comparable with the paper's tables"

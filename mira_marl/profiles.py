@@ -7,6 +7,14 @@ Each profile returns sweep groups (``mira_marl.sweep.SweepGroup``):
 - the H sweep of Table 5 / Figure 9: mira with H in 1, 3, 10 on predator_prey (H = 5 is the
   comparison's mira run, and mira-w the baseline), the report groups mira runs by H.
 
+``nonstationary`` (quick budget) and ``nonstationary-full`` test the paper's claim where it
+could hold, against opponents that change (``NONSTATIONARY``): MIRA (the default reading
+and Algorithms 1-2's literal one), MIRA-w, MADDPG and the masac-noise control on
+predator-prey against a mixture prey of hidden type, a prey whose type switches within
+the episode, and a prey that learns (MASAC, the same for every predator algorithm); the
+report plays the mixture-trained teams against every type, the held-out one included
+(crossplay), and measures adaptation after a switch.
+
 ``quick`` is a reduced budget for a 2-core machine (about an hour): 1,000 episodes, 2
 seeds, 2,000 warm-up steps (COMA's actor warm-up too), one update per vector step.
 ``paper`` is the paper's: 5 seeds, 5x10^4 predator-prey and 4x10^4 navigation episodes,
@@ -77,4 +85,61 @@ def paper() -> list[SweepGroup]:
     )
 
 
-PROFILES: dict[str, Callable[[], list[SweepGroup]]] = {"quick": quick, "paper": paper}
+# --------------------------------------------------------------------- non-stationarity
+NONSTATIONARY_ALGOS = ["mira", "mira-literal", "mira-w", "maddpg", "masac-noise"]
+#: The prey types the mixture and switching settings train against; HELD_OUT is never
+#: met in training, and crossplay plays it.
+TRAIN_POOL = ("random", "flee", "still", "circle")
+HELD_OUT = "landmark"
+#: Steps between switches of the switching prey (an episode has 25).
+SWITCH_EVERY = 10
+
+
+def nonstationary_settings() -> dict[str, dict]:
+    """Setting tag -> the fixed flags that make it."""
+    pool = f"prey_pool={TRAIN_POOL!r}"
+    return {
+        "mixture": {"env-option": ["prey_policy=mixture", pool]},
+        "switching": {"env-option": ["prey_policy=mixture", pool, f"prey_switch={SWITCH_EVERY}"]},
+        "learning": {"env-option": ["prey_policy=None"], "team-algo": ["prey=masac"]},
+    }
+
+
+def _nonstationary(seeds: list[int], episodes: int, extra: dict) -> list[SweepGroup]:
+    return [
+        SweepGroup(
+            list(NONSTATIONARY_ALGOS),
+            ["predator_prey"],
+            seeds,
+            set={"episodes": episodes, **extra, **flags},
+            tag=tag,
+        )
+        for tag, flags in nonstationary_settings().items()
+    ]
+
+
+def nonstationary() -> list[SweepGroup]:
+    """The non-stationarity suite on the quick profile's reduced budget."""
+    extra = {
+        "warmup-steps": 2000,
+        "updates-per-step": 1.0,
+        "eval-every": 500,
+        "eval-episodes": 16,
+        "checkpoint-every": 250,
+        "log-every": 25,
+    }
+    return _nonstationary([0, 1], 1000, extra)
+
+
+def nonstationary_full() -> list[SweepGroup]:
+    """The non-stationarity suite on the issue budget: 3 seeds x 5,000 episodes, the
+    default schedule."""
+    return _nonstationary([0, 1, 2], 5000, {})
+
+
+PROFILES: dict[str, Callable[[], list[SweepGroup]]] = {
+    "quick": quick,
+    "paper": paper,
+    "nonstationary": nonstationary,
+    "nonstationary-full": nonstationary_full,
+}

@@ -59,6 +59,10 @@ class SweepGroup:
     seeds: list[int]
     set: dict[str, Any] = field(default_factory=dict)
     grid: dict[str, list[Any]] = field(default_factory=dict)
+    tag: str = ""
+    """Names the group's setting (e.g. ``mixture`` for a mixture prey): it goes into each
+    trial's name and label, so groups of the same algorithms under different fixed
+    settings stay apart (and the report can tell them apart)."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "group") -> SweepGroup:
@@ -79,6 +83,10 @@ class SweepGroup:
         for s in group.seeds:
             if isinstance(s, bool) or not isinstance(s, int):
                 raise ValueError(f"{where}.seeds must be integers, got {s!r}")
+        if not isinstance(group.tag, str) or group.tag != _safe(group.tag):
+            raise ValueError(
+                f"{where}.tag must be a string of letters, digits and -_.=+, got {group.tag!r}"
+            )
         if not isinstance(group.set, dict) or not isinstance(group.grid, dict):
             raise ValueError(f"{where}: 'set' and 'grid' must be tables of flag = value(s)")
         for key, values in group.grid.items():
@@ -102,6 +110,8 @@ class Trial:
     """Variant: the algorithm plus its grid values (what the report groups seeds by)."""
     overrides: tuple[tuple[str, Any], ...]
     """Every override (set and grid), in flag-name form."""
+    tag: str = ""
+    """The group's setting name (``SweepGroup.tag``), or empty."""
 
     def args(self) -> list[str]:
         """``mira train`` arguments, without the run directory."""
@@ -120,6 +130,10 @@ class Trial:
         return cls(**{**d, "overrides": tuple(tuple(kv) for kv in d["overrides"])})
 
 
+#: ``mira train`` flags given once per value (``--env-option a=1 --env-option b=2``).
+REPEATED_FLAGS = {"env-option", "team-algo", "team-set"}
+
+
 def flag_args(key: str, value: Any) -> list[str]:
     """One override as ``mira train`` arguments (booleans as ``--x`` / ``--no-x``)."""
     if isinstance(value, bool):
@@ -127,6 +141,9 @@ def flag_args(key: str, value: Any) -> list[str]:
             return [f"--{key}"]
         prefix, _, name = key.rpartition(".")
         return [f"--{prefix + '.' if prefix else ''}no-{name}"]
+    if key in REPEATED_FLAGS:
+        values = value if isinstance(value, (list, tuple)) else [value]
+        return [arg for v in values for arg in (f"--{key}", str(v))]
     if isinstance(value, (list, tuple)):
         return [f"--{key}", *(str(v) for v in value)]
     return [f"--{key}", str(value)]
@@ -151,10 +168,12 @@ def expand(groups: Sequence[SweepGroup]) -> list[Trial]:
             group.algos, group.envs, itertools.product(*group.grid.values()), group.seeds
         ):
             grid = dict(zip(keys, combo, strict=True))
-            label = algo + "".join(f" {k}={_value_label(v)}" for k, v in grid.items())
+            variant = algo + "".join(f" {k}={_value_label(v)}" for k, v in grid.items())
+            label = f"{variant} @{group.tag}" if group.tag else variant
             overrides = tuple({**group.set, **grid}.items())
-            name = _safe(f"{env}__{label.replace(' ', '__')}__s{seed}")
-            trial = Trial(name, algo, env, seed, label, overrides)
+            tag = f"{group.tag}__" if group.tag else ""
+            name = _safe(f"{env}__{tag}{variant.replace(' ', '__')}__s{seed}")
+            trial = Trial(name, algo, env, seed, label, overrides, group.tag)
             if name in trials and trials[name] != trial:
                 raise ValueError(
                     f"two trials named {name!r} differ in their fixed settings; "

@@ -137,7 +137,7 @@ def test_sweep_file_and_group_errors(tmp_path):
 
 
 def test_reproduce_profiles_cover_the_paper():
-    for make in PROFILES.values():
+    for make in (PROFILES["quick"], PROFILES["paper"]):
         trials = sw.expand(make())
         sw.validate_trials(trials)
         algos = {t.algo for t in trials}
@@ -149,6 +149,33 @@ def test_reproduce_profiles_cover_the_paper():
     assert {t.seed for t in paper} == set(range(5))
     eps = {t.env: dict(t.overrides)["episodes"] for t in paper}
     assert eps == {"predator_prey": 50_000, "cooperative_navigation": 40_000}
+
+
+def test_nonstationary_profiles_tag_their_settings():
+    from mira_marl.profiles import HELD_OUT, TRAIN_POOL
+
+    for name, seeds, episodes in (("nonstationary", 2, 1000), ("nonstationary-full", 3, 5000)):
+        trials = sw.expand(PROFILES[name]())
+        sw.validate_trials(trials)
+        assert len(trials) == 3 * 5 * seeds
+        assert {t.tag for t in trials} == {"mixture", "switching", "learning"}
+        assert {t.algo for t in trials} == {
+            "mira",
+            "mira-literal",
+            "mira-w",
+            "maddpg",
+            "masac-noise",
+        }
+        assert {dict(t.overrides)["episodes"] for t in trials} == {episodes}
+        assert len({t.name for t in trials}) == len(trials)  # settings never share a directory
+    mix = next(t for t in trials if t.tag == "mixture" and t.algo == "mira")
+    assert mix.label == "mira @mixture" and mix.name == "predator_prey__mixture__mira__s0"
+    args = mix.args()
+    # Repeatable flags are given once per value, as mira train takes them.
+    assert args.count("--env-option") == 2 and "prey_policy=mixture" in args
+    assert HELD_OUT not in str(dict(mix.overrides)) and all(t in str(args) for t in TRAIN_POOL)
+    learning = next(t for t in trials if t.tag == "learning")
+    assert learning.args()[-4:] == ["--env-option", "prey_policy=None", "--team-algo", "prey=masac"]
 
 
 def test_cli_sweep_errors_exit_2(capsys, tmp_path):
