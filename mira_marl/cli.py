@@ -2,28 +2,14 @@
 
 from __future__ import annotations
 
-import ast
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import tyro
 
-
-def parse_options(items: Sequence[str]) -> dict[str, Any]:
-    """``["num_predators=4", "scripted={}"]`` -> ``{"num_predators": 4, "scripted": {}}``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"env option {item!r} must look like key=value")
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw  # bare strings such as prey_policy=flee
-        out[key.strip()] = value
-    return out
+from mira_marl.config_options import parse_options
 
 
 def render(
@@ -311,6 +297,7 @@ def report(
     sigma: float = 0.0,
     last: int = 100,
     bootstrap: int = 10_000,
+    crossplay_episodes: int = 64,
 ) -> None:
     """Write a sweep's Markdown report with PNG figures and CSV tables.
 
@@ -320,12 +307,21 @@ def report(
         sigma: Gaussian smoothing of the curves in episodes (0: the paper's 35 predator_prey, 15 otherwise).
         last: episodes at the end of training that CR and the box plots use.
         bootstrap: resamples of the 95% bootstrap confidence intervals.
+        crossplay_episodes: evaluation episodes per run and prey type for the crossplay and adaptation sections of a non-stationarity sweep.
     """
     from mira_marl.report import build_report
 
-    print(
-        f"report: {build_report(sweep_dir, out=out, sigma=sigma, last=last, bootstrap=bootstrap)}"
+    if crossplay_episodes < 2:
+        raise ValueError(f"crossplay_episodes must be >= 2, got {crossplay_episodes}")
+    path = build_report(
+        sweep_dir,
+        out=out,
+        sigma=sigma,
+        last=last,
+        bootstrap=bootstrap,
+        crossplay_episodes=crossplay_episodes,
     )
+    print(f"report: {path}")
 
 
 def reproduce(
@@ -366,7 +362,7 @@ def reproduce(
         return
     if profile in ("quick", "nonstationary"):
         print(
-            "reproduce --profile quick: a REDUCED budget (see docs/sweeps.md); its numbers show "
+            f"reproduce --profile {profile}: a REDUCED budget (see docs/sweeps.md); its numbers show "
             "trends and are not comparable with the paper's tables"
         )
     _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries)

@@ -322,7 +322,7 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""
-        from mira_marl.cli import parse_options
+        from mira_marl.config_options import parse_options
         from mira_marl.envs import scenario_class, scenario_options
 
         if self.algo not in ALGORITHMS:

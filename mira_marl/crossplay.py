@@ -51,7 +51,7 @@ def parse_teams(items: Sequence[str]) -> list[tuple[str, list[Path]]]:
 
 def trained_prey(cfg) -> tuple[str, ...]:
     """The prey types a run met in training (its pool for a mixture)."""
-    from mira_marl.cli import parse_options
+    from mira_marl.config_options import parse_options
 
     opts = {**scenario_options(cfg.env), **parse_options(cfg.env_option)}
     policy = opts.get("prey_policy")

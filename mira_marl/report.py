@@ -55,7 +55,11 @@ class RunRecord:
     summary: dict[str, Any]
     config: dict[str, Any]
     returns: np.ndarray
+    """Every training episode's return: the learners' sum, or in a competitive run (a
+    learning prey) the first team's, the predators'."""
     metrics: list[dict[str, float]]
+    team_returns: dict[str, np.ndarray]
+    """Competitive runs: each team's return per episode (empty otherwise)."""
 
     @property
     def horizon(self) -> int:
@@ -75,15 +79,26 @@ def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
         if not is_finished(d):
             missing.append(t.name)
             continue
-        returns = np.array([r["return"] for r in read_csv(d / "episodes.csv")], dtype=np.float64)
+        episodes = read_csv(d / "episodes.csv")
+        summary = json.loads((d / "summary.json").read_text())
+        teams = {
+            name: np.array([r[f"return/{name}"] for r in episodes], dtype=np.float64)
+            for name in summary.get("teams", {})
+        }
+        returns = (
+            next(iter(teams.values()))
+            if teams
+            else np.array([r["return"] for r in episodes], dtype=np.float64)
+        )
         runs.append(
             RunRecord(
                 t,
                 d,
-                json.loads((d / "summary.json").read_text()),
+                summary,
                 json.loads((d / "config.json").read_text()),
                 returns,
                 read_csv(d / "metrics.csv") if (d / "metrics.csv").exists() else [],
+                teams,
             )
         )
     return runs, missing
@@ -145,9 +160,12 @@ def build_report(
     sigma: float = 0.0,
     last: int = 100,
     bootstrap: int = 10_000,
+    crossplay_episodes: int = 64,
 ) -> Path:
     """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
-    returns the path of ``report.md``."""
+    returns the path of ``report.md``. Sweeps with tagged settings (``mira reproduce
+    --profile nonstationary``) also get crossplay and adaptation, evaluated here with
+    ``crossplay_episodes`` episodes per run and prey type."""
     if sigma < 0:
         raise ValueError(f"sigma must be >= 0 (0: the paper's per scenario), got {sigma}")
     if last < 1:
@@ -369,7 +387,7 @@ def build_report(
                 figs.append(("Information in z beyond o_i (probe gain)", p))
 
         # ---- H sweep (Table 5, Figure 9) ------------------------------------------------
-        mira_runs = [r for r in env_runs if r.trial.algo == "mira"]
+        mira_runs = [r for r in env_runs if r.trial.algo == "mira" and not r.trial.tag]
         by_h = _group(mira_runs, lambda r: r.horizon)
         if len(by_h) > 1:
             md += ["### Rollout horizon H (Table 5)", ""]
@@ -469,11 +487,156 @@ def build_report(
         ["scenario", "variant", "runs", "episodes", "env steps", "wall s", "env steps/s"], rows
     )
     md += ["", f"Total wall time of all runs: {sum(x['wall_time_s'] for x in run_rows):.0f} s.", ""]
+    tagged = [r for r in runs if r.trial.tag]
+    if tagged:
+        md += nonstationary_section(tagged, by_name, out, bootstrap, crossplay_episodes)
     if missing:
         md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(md))
     return path
+
+
+# ------------------------------------------------------------------ non-stationarity
+def nonstationary_section(
+    runs: Sequence[RunRecord],
+    by_name: dict[str, dict[str, Any]],
+    out: Path,
+    bootstrap: int,
+    episodes: int,
+) -> list[str]:
+    """Tables per setting (the predators' CR, and the prey's where it learns), the
+    crossplay of the mixture-trained teams against every prey type, and adaptation of
+    the switching-trained teams after a switch."""
+    from mira_marl import crossplay as cp
+    from mira_marl.config_options import parse_options
+    from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
+
+    tags = list(dict.fromkeys(r.trial.tag for r in runs))
+    algos = list(dict.fromkeys(r.trial.algo for r in runs))
+    md = [
+        "## Non-stationary opponents",
+        "",
+        "Settings (docs/environments.md): "
+        + "; ".join(f"`{t}`: {_setting_text(t, runs)}" for t in tags)
+        + ". CR of the predators (the learning team), mean +- std over seeds and a 95% "
+        "bootstrap CI of the mean; where the prey learns, its own CR too.",
+        "",
+    ]
+    header = ["algorithm"]
+    for t in tags:
+        header.append(f"CR {t}")
+        if any(r.team_returns for r in runs if r.trial.tag == t):
+            header.append(f"prey CR {t}")
+    rows, table = [], []
+    for algo in algos:
+        cells = [algo]
+        for t in tags:
+            group = [r for r in runs if r.trial.tag == t and r.trial.algo == algo]
+            crs = [by_name[r.trial.name]["cr"] for r in group]
+            cells.append(_cr_cell(crs, bootstrap))
+            table.append(
+                {"algo": algo, "setting": t, "team": "predators", **_stats(crs, bootstrap)}
+            )
+            if any(r.team_returns for r in runs if r.trial.tag == t):
+                prey = [
+                    convergence_reward(r.team_returns["prey"])
+                    for r in group
+                    if "prey" in r.team_returns
+                ]
+                cells.append(_cr_cell(prey, bootstrap))
+                table.append(
+                    {"algo": algo, "setting": t, "team": "prey", **_stats(prey, bootstrap)}
+                )
+        rows.append(cells)
+    md += _md_table(header, rows)
+    md.append("")
+    write_csv(out / "tables" / "nonstationary.csv", table)
+
+    def teams_of(tag: str) -> list[tuple[str, list[Path]]]:
+        group = [r for r in runs if r.trial.tag == tag]
+        return [
+            (algo, [r.run_dir for r in group if r.trial.algo == algo])
+            for algo in algos
+            if any(r.trial.algo == algo for r in group)
+        ]
+
+    if "mixture" in tags:
+        result = cp.crossplay(teams_of("mixture"), list(DEFAULT_PREY_POOL), episodes=episodes)
+        cp.write_crossplay(result, out / "crossplay")
+        types = result["prey_types"]
+        cell = {(r["team"], r["prey"]): r for r in result["rows"]}
+        held = [
+            k
+            for k in types
+            if not any(cell[(a, k)]["seen_in_training"] for a, _ in teams_of("mixture"))
+        ]
+        md += [
+            "### Crossplay: mixture-trained predators against each prey type",
+            "",
+            f"Mean episode return, 95% CI over seeds; {episodes} evaluation episodes per run and "
+            f"type, deterministic actions; `*`: met in training"
+            + (f"; never met: {', '.join(held)}" if held else "")
+            + " (`crossplay/`).",
+            "",
+        ]
+        md += _md_table(
+            ["algorithm", *types],
+            [
+                [a] + [cp._fmt(cell[(a, k)]["mean"], cell[(a, k)]["ci_low"], cell[(a, k)]["ci_high"])
+                       + ("*" if cell[(a, k)]["seen_in_training"] else "") for k in types]
+                for a, _ in teams_of("mixture")
+            ],
+        )  # fmt: skip
+        md += ["", "![crossplay](crossplay/crossplay.png)", ""]
+    if "switching" in tags:
+        sample = next(r for r in runs if r.trial.tag == "switching")
+        opts = parse_options(sample.config.get("env_option", []))
+        pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
+        switch = int(opts.get("prey_switch", 0)) or 10
+        result = cp.adaptation(teams_of("switching"), pool, switch, episodes=max(episodes, 64))
+        cp.write_adaptation(result, out / "adaptation")
+        md += [
+            f"### Adaptation after a switch (switching-trained predators, every {switch} steps)",
+            "",
+            "Deficit: reward per step lost over the K steps after a switch of the prey's type, "
+            "against the same steps with a prey that keeps its type (95% CI over seeds); "
+            "recovery: steps until the 3-step moving average is back at that reference "
+            "(`adaptation/`).",
+            "",
+        ]
+        md += _md_table(
+            ["algorithm", "reward/step before", "deficit", "recovery steps"],
+            [
+                [
+                    t["team"],
+                    f"{t['pre']:.2f}",
+                    cp._fmt(t["deficit"], t["ci_low"], t["ci_high"]),
+                    str(t["recovery_steps"]) if t["recovery_steps"] < switch else f">= {switch}",
+                ]
+                for t in result["teams"]
+            ],
+        )
+        md += ["", "![adaptation](adaptation/adaptation.png)", ""]
+    return md
+
+
+def _setting_text(tag: str, runs: Sequence[RunRecord]) -> str:
+    cfg = next(r.config for r in runs if r.trial.tag == tag)
+    parts = list(cfg.get("env_option", [])) + [f"team {t}" for t in cfg.get("team_algo", [])]
+    return ", ".join(parts) or "defaults"
+
+
+def _stats(values: Sequence[float], bootstrap: int) -> dict[str, float]:
+    c = summarize(list(values), bootstrap)
+    return {k: float(v) for k, v in c.items()}
+
+
+def _cr_cell(values: Sequence[float], bootstrap: int) -> str:
+    if not values:
+        return "-"
+    c = summarize(list(values), bootstrap)
+    return f"{_fmt(c['mean'])} +- {_fmt(c['std'])} [{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}] (n={c['n']})"
 
 
 def _settled(group: Sequence[RunRecord], cds: Sequence[int]) -> str:

@@ -479,3 +479,39 @@ def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_pat
     while time.time() < deadline and any(_alive(p) for p in pids):
         time.sleep(0.1)
     assert not any(_alive(p) for p in pids)
+
+
+def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
+    from mira_marl.profiles import nonstationary_settings
+
+    out = tmp_path / "ns"
+    tiny = {**TINY, "episodes": 24, "masac.hidden": [16], "masac.batch-size": 32}
+    groups = [
+        sw.SweepGroup(["mira-w", "maddpg"], ["predator_prey"], [0], {**tiny, **flags}, tag=tag)
+        for tag, flags in nonstationary_settings().items()
+    ]
+    assert sw.run_sweep(out, groups, jobs=2, echo=lambda s: None).ok
+    path = build_report(out, bootstrap=200, crossplay_episodes=4)
+    text = path.read_text()
+    rep = path.parent
+    assert "## Non-stationary opponents" in text
+    assert "| algorithm | CR mixture | CR switching | CR learning | prey CR learning |" in text
+    # Crossplay marks the held-out type as never met; adaptation has its table and figure.
+    assert "never met: landmark" in text and (rep / "crossplay" / "crossplay.png").exists()
+    assert "Adaptation after a switch" in text and (rep / "adaptation" / "adaptation.png").exists()
+    table = list(csv.DictReader((rep / "tables" / "nonstationary.csv").read_text().splitlines()))
+    assert {(r["setting"], r["team"]) for r in table} >= {
+        ("learning", "prey"),
+        ("mixture", "predators"),
+    }
+    # A learning-prey run's CR is the predators' (the sum of both sides means little).
+    learn = json.loads(
+        (out / "trials" / "predator_prey__learning__mira-w__s0" / "summary.json").read_text()
+    )
+    runs_csv = {
+        r["trial"]: r
+        for r in csv.DictReader((rep / "tables" / "runs.csv").read_text().splitlines())
+    }
+    assert float(runs_csv["predator_prey__learning__mira-w__s0"]["cr"]) == pytest.approx(
+        learn["teams"]["predators"]["convergence_reward"], abs=1e-4
+    )

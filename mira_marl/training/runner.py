@@ -126,7 +126,7 @@ def build_envs(
 ) -> VecEnv:
     """The scenario with the action kind the algorithm wants; ``overrides`` replace the
     run's own scenario options (evaluation against another opponent, for instance)."""
-    from mira_marl.cli import parse_options
+    from mira_marl.config_options import parse_options
 
     return make_vec_env(
         cfg.env,
