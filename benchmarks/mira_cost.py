@@ -2,6 +2,7 @@
 
     python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
         [--encoder-input imagined|real|history|history+imagined|noise] [--target-z current|next]
+        [--world-model auto|always]
 
 Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
 per vector step): one act call (MIRA encodes what ``--encoder-input`` names, e.g. H
@@ -28,7 +29,13 @@ from mira_marl.training.runner import Runner
 
 
 def runner(
-    algo: str, horizon: int, tmp: str, threads: int, encoder_input: str, target_z: str
+    algo: str,
+    horizon: int,
+    tmp: str,
+    threads: int,
+    encoder_input: str,
+    target_z: str,
+    world_model: str = "auto",
 ) -> Runner:
     cfg = TrainConfig(
         algo=algo,
@@ -43,6 +50,7 @@ def runner(
     cfg.mira.diagnostics_every = 0
     cfg.mira.encoder_input = encoder_input
     cfg.mira.target_z = target_z
+    cfg.mira.world_model = world_model
     cfg.mira.probe_every = 0
     r = Runner(cfg)
     while r.env_steps < 2000:  # past warm-up, with data for windows
@@ -122,13 +130,27 @@ def main() -> None:
         help="what MIRA's z is inferred from (default: the config's default)",
     )
     p.add_argument("--target-z", choices=["current", "next"], default=MIRAConfig.target_z)
+    p.add_argument(
+        "--world-model",
+        choices=["auto", "always"],
+        default=MIRAConfig.world_model,
+        help="train the world model only where z reads it (auto), or always",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
         runs = {
-            a: runner(a, args.horizon, tmp, args.threads, args.encoder_input, args.target_z)
+            a: runner(
+                a,
+                args.horizon,
+                tmp,
+                args.threads,
+                args.encoder_input,
+                args.target_z,
+                args.world_model,
+            )
             for a in ("masac", "mira")
         }
         rows, work = {}, {}

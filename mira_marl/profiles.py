@@ -28,6 +28,9 @@ from collections.abc import Callable
 from mira_marl.sweep import SweepGroup
 
 COMPARISON = ["mira", "maddpg", "coma", "maac", "vdn"]
+#: MIRA variants that have a world model, and the flag that keeps it training.
+MODEL_VARIANTS = ["mira", "mira-q", "mira-i"]
+PAPER_WORLD_MODEL = {"world-model": "always"}
 ABLATIONS = ["mira-w", "mira-q", "mira-i"]
 SCENARIOS = ["predator_prey", "cooperative_navigation"]
 
@@ -40,7 +43,9 @@ def _groups(
 ) -> list[SweepGroup]:
     """``extra``: flags for every trial; ``per_algo``: more flags for one algorithm's trials
     (a group of its own, so the others' command lines stay free of them)."""
-    per_algo = per_algo or {}
+    # The paper trains every MIRA variant's world model and plots its opponent-model loss
+    # (Figures 7-8); under the default history input nothing else reads it, so it is asked for.
+    per_algo = {**{a: dict(PAPER_WORLD_MODEL) for a in MODEL_VARIANTS}, **(per_algo or {})}
     groups = []
     for env in SCENARIOS:
         fixed = {"episodes": episodes[env], **extra}
@@ -53,7 +58,7 @@ def _groups(
             ["mira"],
             ["predator_prey"],
             seeds,
-            set={"episodes": episodes["predator_prey"], **extra},
+            set={"episodes": episodes["predator_prey"], **extra, **PAPER_WORLD_MODEL},
             grid={"rollout-horizon": [1, 3, 10]},
         )
     )

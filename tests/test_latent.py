@@ -294,7 +294,33 @@ def test_new_inputs_train_end_to_end_with_probe_metrics(tmp_path, kw) -> None:
     rows = io.read_csv(tmp_path / "r" / "metrics.csv")
     gains = [r["z/probe_gain"] for r in rows if np.isfinite(r.get("z/probe_gain", np.nan))]
     assert gains and all(np.isfinite(gains))
-    assert any(np.isfinite(r.get("model/k_step_error/3", np.nan)) for r in rows)
+    # The world model trains (and its k-step error is logged) only where z reads it.
+    reads_model = kw["encoder_input"] != "history"
+    assert any(np.isfinite(r.get("model/k_step_error/3", np.nan)) for r in rows) == reads_model
+    assert ("losses/dynamics_nll" in rows[-1]) == reads_model
+
+
+def test_world_model_trains_only_where_read_unless_asked(tmp_path) -> None:
+    from mira_marl.envs import make_vec_env
+    from mira_marl.training.runner import fill_random
+
+    env = make_vec_env("predator_prey", 4, seed=0)
+    spec = EnvSpec.from_env(env)
+    for world_model, trains in (("auto", False), ("always", True)):
+        algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", world_model=world_model))
+        buf = ReplayBuffer.for_env(env, 2000, seed=0)
+        fill_random(env, buf, 120)
+        before = [p.clone() for p in algo.dynamics.parameters()]
+        w = buf.sample_windows(
+            64, algo.window_back + algo.window_length, pad=True, back=algo.window_back
+        )
+        out = algo.update(w.step(algo.window_back), w)
+        moved = any(
+            not torch.equal(a, b) for a, b in zip(before, algo.dynamics.parameters(), strict=True)
+        )
+        assert moved == trains and ("losses/dynamics_nll" in out) == trains
+    # Imagined inputs read the model, so auto trains it there.
+    assert MIRA(spec, SMALL_SAC, small_mira(encoder_input="imagined")).trains_world_model
 
 
 def test_defaults_read_the_real_past_and_the_next_z_and_literal_is_one_flag_away(

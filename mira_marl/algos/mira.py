@@ -142,6 +142,14 @@ class MIRAConfig:
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
     """Train the world model once every this many RL updates."""
+    world_model: Literal["auto", "always"] = "auto"
+    """Whether the dynamics ensemble and opponent models train: ``auto`` only where
+    something reads them, i.e. z comes from imagined rollouts (``encoder_input`` imagined,
+    history+imagined, or real, which imagines at act time); with ``history`` nothing does,
+    so they are neither trained nor probed for their k-step error (the update's cost
+    without them: docs/mira.md, "Cost"). ``always`` trains them whatever the input (for
+    the k-step diagnostics; what every run before this option did). The noise control
+    has no world model either way."""
     bootstrap: bool = True
     """Give each ensemble member its own bootstrap resample of every model batch."""
     diagnostics_every: int = 50
@@ -183,6 +191,7 @@ class MIRAConfig:
         check_choice(self, where, "act_z", ("sample", "mean"))
         check_choice(self, where, "critic_z", ("sample", "mean"))
         check_choice(self, where, "encoder_input", ENCODER_INPUTS)
+        check_choice(self, where, "world_model", ("auto", "always"))
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
                 f"{where}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
@@ -411,6 +420,15 @@ class MIRA(MASAC):
         self.load_act_state(state.get("act"))
         self._updates = int(state.get("updates", 0))
         self._z_stats = list(state.get("z_stats", []))
+
+    @property
+    def trains_world_model(self) -> bool:
+        """The world model trains (``world_model``): never for the noise control; with
+        ``auto`` only when z is read from imagined rollouts."""
+        cfg = self.mcfg
+        if cfg.encoder_input == "noise":
+            return False
+        return cfg.world_model == "always" or cfg.encoder_input != "history"
 
     @property
     def latent_on(self) -> bool:
@@ -649,8 +667,8 @@ class MIRA(MASAC):
         learn_z = cfg.encoder_input != "noise" and latent_on
 
         # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
-        # (Eq. 9). The noise control has no use for one.
-        if cfg.encoder_input != "noise" and self._updates % cfg.model_every == 0:
+        # (Eq. 9), where anything reads it (``trains_world_model``).
+        if self.trains_world_model and self._updates % cfg.model_every == 0:
             metrics.update(self._model_step(batch))
 
         # z of each transition from the same kind of trajectory it was acted on with
@@ -728,7 +746,7 @@ class MIRA(MASAC):
         )
         if (
             cfg.diagnostics_every
-            and cfg.encoder_input != "noise"
+            and self.trains_world_model
             and self._updates % cfg.diagnostics_every == 0
         ):
             from mira_marl.diagnostics import k_step_errors
