@@ -49,8 +49,11 @@ class MPEPhysics:
     Contacts are evaluated only on the pairs ``a < b`` that can exert a force (both
     collide, at least one movable). Gathering pair offsets and scattering pair forces
     back onto entities are both written as matmuls with fixed 0/+-1 matrices on the
-    flat ``[E, 2K]`` state: exact (every output is a single signed term plus zeros) and
-    far faster on CPU than broadcasting over a trailing dimension of 2.
+    flat ``[E, 2K]`` state: exact for finite values (every output is a single signed
+    term plus zeros) and far faster on CPU than broadcasting over a trailing dimension
+    of 2. A non-finite value would leak through them (``0 * NaN = NaN``) to every entity
+    of its env, so the envs whose contact forces are not all finite are recomputed pair
+    by pair (see ``contact_forces``).
 
     Args:
         entities: the entities in mpe2 order (agents first, then landmarks).
@@ -97,30 +100,68 @@ class MPEPhysics:
                 if self.entities[b].movable:
                     scatter[c * p + j, 2 * b + c] = -1.0
         self.pair_gather, self.pair_scatter = gather, scatter
+        # The same pairs as indices, for the pair-by-pair path: pair j pushes +f onto
+        # entity a and -f onto entity b, each only if that entity is movable.
+        idx = {"device": device, "dtype": torch.long}
+        self.pair_a = torch.tensor([a for a, _ in pairs], **idx)  # [P]
+        self.pair_b = torch.tensor([b for _, b in pairs], **idx)  # [P]
+        push_a = [(j, a) for j, (a, _) in enumerate(pairs) if self.entities[a].movable]
+        push_b = [(j, b) for j, (_, b) in enumerate(pairs) if self.entities[b].movable]
+        pushes = push_a + push_b
+        self.push_pair = torch.tensor([j for j, _ in pushes], **idx)  # [M]
+        self.push_entity = torch.tensor([i for _, i in pushes], **idx)  # [M]
+        signs = [1.0] * len(push_a) + [-1.0] * len(push_b)
+        self.push_sign = torch.tensor(signs, **kw)[:, None]  # [M, 1]
         self.pair_dist_min = torch.tensor(
             [self.entities[a].size + self.entities[b].size for a, b in pairs], **kw
         )  # [P]
-        # [2K, K] sums x^2 + y^2 of each entity.
-        self.sum_xy = torch.repeat_interleave(torch.eye(k, **kw), 2, dim=0)
         max_speed = [e.max_speed if e.max_speed is not None else math.inf for e in self.entities]
         self.max_speed = torch.tensor(max_speed, **kw)  # [K]
         self.max_speed_xy = self.max_speed.repeat_interleave(2)  # [2K]
         self.has_max_speed = bool(torch.isfinite(self.max_speed).any())
 
-    def contact_forces(self, pos: torch.Tensor) -> torch.Tensor:
-        """Softplus contact force on every entity. ``pos [E, K, 2]`` -> ``[E, K, 2]``."""
+    def _pair_scale(self, dist: torch.Tensor) -> torch.Tensor:
+        """``penetration / dist`` of each pair, ``[E, P]``.
+
+        mpe2: ``np.logaddexp(0, -(dist - dist_min) / k) * k``, no distance cutoff, then
+        ``force = contact_force * delta / dist * penetration``. Coincident entities give
+        ``0 / 0 = NaN`` there, and so here.
+        """
+        k_m = self.contact_margin
+        penetration = F.softplus(-(dist - self.pair_dist_min) / k_m) * k_m
+        return penetration / dist
+
+    def _contact_forces_dense(self, pos: torch.Tensor) -> torch.Tensor:
+        """The matmul path; exact while every value is finite. ``[E, K, 2]``."""
         e, k, _ = pos.shape
         p = self.num_pairs
         delta = pos.reshape(e, 2 * k) @ self.pair_gather  # [E, 2P] = (dx..., dy...)
         dx, dy = delta[:, :p], delta[:, p:]
         dist = torch.sqrt(dx * dx + dy * dy)  # [E, P]
-        k_m = self.contact_margin
-        # mpe2: np.logaddexp(0, -(dist - dist_min) / k) * k, no distance cutoff, then
-        # force = contact_force * delta / dist * penetration.
-        penetration = F.softplus(-(dist - self.pair_dist_min) / k_m) * k_m
-        scale = penetration / dist
-        force = self.contact_force * delta * scale.repeat(1, 2)  # [E, 2P]
+        force = self.contact_force * delta * self._pair_scale(dist).repeat(1, 2)  # [E, 2P]
         return (force @ self.pair_scatter).reshape(e, k, 2)
+
+    def _contact_forces_pairwise(self, pos: torch.Tensor) -> torch.Tensor:
+        """Gathers and scatters by index, so a NaN pair reaches only its own movable
+        entities, as mpe2's pair loop does. ``[E, K, 2]``."""
+        delta = pos[:, self.pair_a] - pos[:, self.pair_b]  # [E, P, 2]
+        dx, dy = delta[..., 0], delta[..., 1]
+        dist = torch.sqrt(dx * dx + dy * dy)  # [E, P]
+        force = self.contact_force * delta * self._pair_scale(dist)[..., None]  # [E, P, 2]
+        push = force[:, self.push_pair] * self.push_sign  # [E, M, 2]
+        return torch.zeros_like(pos).index_add_(1, self.push_entity, push)
+
+    def contact_forces(self, pos: torch.Tensor) -> torch.Tensor:
+        """Softplus contact force on every entity. ``pos [E, K, 2]`` -> ``[E, K, 2]``."""
+        force = self._contact_forces_dense(pos)
+        # A non-finite pair force (coincident entities, or a world already NaN) turns the
+        # whole env NaN through the matmuls, obstacles included; mpe2 confines it to the
+        # pair. One sum tells whether any env is affected; only those are then recomputed
+        # pair by pair.
+        if not math.isfinite(force.sum()):
+            bad = (~torch.isfinite(force).flatten(1).all(dim=1)).nonzero().squeeze(1)  # [B]
+            force[bad] = self._contact_forces_pairwise(pos[bad])
+        return force
 
     def step(
         self, pos: torch.Tensor, vel: torch.Tensor, action_force: torch.Tensor
@@ -147,7 +188,10 @@ class MPEPhysics:
         if self.has_max_speed:
             e, k, _ = vel.shape
             flat = vel.reshape(e, 2 * k)
-            speed = torch.sqrt((flat * flat) @ self.sum_xy)  # [E, K]
+            # Elementwise, not a matmul: one entity's NaN velocity must not reach the
+            # others' speeds. A NaN speed compares False and stays unclipped, as in mpe2.
+            sq = vel * vel  # [E, K, 2]
+            speed = torch.sqrt(sq[..., 0] + sq[..., 1])  # [E, K]
             speed_xy = speed.repeat_interleave(2, dim=1)  # [E, 2K]
             clipped = flat / speed_xy * self.max_speed_xy
             vel = torch.where(speed_xy > self.max_speed_xy, clipped, flat).reshape(e, k, 2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -23,6 +24,7 @@ from mira_marl.envs.scripted import (
     SCRIPTED_POLICIES,
     ScriptContext,
     ScriptedPolicy,
+    check_scripted_option,
     resolve_scripted_policy,
 )
 from mira_marl.envs.vec_env import VecEnv, VecStep
@@ -72,7 +74,9 @@ class MPEVecEnv(VecEnv):
         self.possible_agents = scenario.agent_names
         n = scenario.num_agents
 
-        scripted = scenario.default_scripted() if scripted is None else dict(scripted)
+        scripted = (
+            scenario.default_scripted() if scripted is None else check_scripted_option(scripted)
+        )
         unknown = sorted(set(scripted) - set(self.possible_agents))
         if unknown:
             raise ValueError(
@@ -224,7 +228,14 @@ class MPEVecEnv(VecEnv):
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self._obs_maps is None:
             return self._observe_direct(self.pos, self.vel)
-        return self._observe_linear(self.pos, self.vel, self._obs_maps)
+        obs, state = self._observe_linear(self.pos, self.vel, self._obs_maps)
+        # The matmul spreads one non-finite input (0 * NaN = NaN) over its whole env, so a
+        # NaN world (e.g. after coincident entities, see ``MPEPhysics.contact_forces``)
+        # shows as a non-finite state; the definition keeps each NaN where mpe2 has it.
+        if not math.isfinite(state.sum()):
+            bad = (~torch.isfinite(state).all(dim=1)).nonzero().squeeze(1)  # [B]
+            obs[bad], state[bad] = self._observe_direct(self.pos[bad], self.vel[bad])
+        return obs, state
 
     def _fresh_positions(self) -> torch.Tensor:
         return self.scenario.reset_positions(self.num_envs, self.generator, self.device, self.dtype)

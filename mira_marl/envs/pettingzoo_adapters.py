@@ -84,6 +84,8 @@ class MPEParallelEnv(ParallelEnv):
         if self.vec.continuous_actions:
             batch = {a: np.asarray(actions[a], dtype=np.float32)[None] for a in actions}
         else:
+            for a in actions:
+                self._check_discrete(a, actions[a])
             batch = {a: np.asarray(actions[a], dtype=np.int64).reshape(1) for a in actions}
         out = self.vec.step({a: torch.from_numpy(v) for a, v in batch.items()})
         obs = self._obs_dict(out.final_obs)
@@ -99,6 +101,22 @@ class MPEParallelEnv(ParallelEnv):
         if term or trunc:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
+
+    def _check_discrete(self, agent: str, action: Any) -> None:
+        """Accept exactly what mpe2 accepts (its ``AssertOutOfBoundsWrapper`` asks
+        gymnasium's ``Discrete.contains``): a Python int (bool included) or a NumPy integer
+        scalar / 0-d array in range; not 2.7, 3.0, "2", [2] or a torch tensor, which a
+        plain cast would silently turn into an action."""
+        space = self.action_spaces.get(agent)
+        if not isinstance(space, spaces.Discrete) or space.contains(action):
+            return  # unknown agents are reported by the vectorized env
+        lo, hi = int(space.start), int(space.start + space.n - 1)
+        shown = " ".join(repr(action).split())  # one line, even for an array
+        raise ValueError(
+            f"action of agent {agent!r} must be an integer in [{lo}, {hi}] "
+            f"(a Python int or a NumPy integer scalar), got {shown} of type "
+            f"{type(action).__name__}"
+        )
 
     def state(self) -> np.ndarray:
         return self._state.copy()
@@ -165,17 +183,24 @@ class PettingZooVecEnv(VecEnv):
         self.num_envs = num_envs
         self.device, self.dtype = torch.device(device), dtype
         self.possible_agents = list(first.possible_agents)
-        scripted = dict(scripted or {})
+        allowed = "'random', 'still' or a callable(agent, obs, action_space)"
+        if scripted is None:
+            scripted = {}
+        if not isinstance(scripted, Mapping):
+            raise ValueError(
+                f"scripted must map agent names to scripted policies ({allowed}), "
+                f"e.g. {{{self.possible_agents[-1]!r}: 'random'}}; got {scripted!r}"
+            )
+        scripted = dict(scripted)
         unknown = sorted(set(scripted) - set(self.possible_agents))
         if unknown:
             raise ValueError(
                 f"scripted names unknown agents {unknown}; agents are {self.possible_agents}"
             )
         for name, spec in scripted.items():
-            if not callable(spec) and spec not in ("random", "still"):
+            if not callable(spec) and not (isinstance(spec, str) and spec in ("random", "still")):
                 raise ValueError(
-                    f"unknown scripted policy {spec!r} for agent {name!r}; "
-                    "allowed: 'random', 'still' or a callable(agent, obs, action_space)"
+                    f"unknown scripted policy for agent {name!r}; allowed: {allowed}; got {spec!r}"
                 )
         self.scripted = scripted
         self.agents = [a for a in self.possible_agents if a not in scripted]

@@ -8,7 +8,7 @@ drives. Register your own with ``register_scripted_policy``.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -239,6 +239,25 @@ def register_scripted_policy(name: str, policy: ScriptedPolicy) -> None:
     SCRIPTED_POLICIES[name] = policy
 
 
+def check_scripted_option(scripted: Any) -> dict[str, str | ScriptedPolicy]:
+    """Validate the ``scripted`` env option: a mapping from agent name to a scripted policy
+    name or callable. Returns it as a dict; agent names are checked by the env."""
+    allowed = f"a name from {sorted(SCRIPTED_POLICIES)} or a callable"
+    if not isinstance(scripted, Mapping):
+        raise ValueError(
+            f"option 'scripted' must map agent names to scripted policies ({allowed}), "
+            f"e.g. {{'agent_0': 'random'}}; got {scripted!r}"
+        )
+    for agent, spec in scripted.items():
+        known = isinstance(spec, str) and (spec in SCRIPTED_POLICIES or spec == MIXTURE)
+        if not (known or callable(spec)):
+            raise ValueError(
+                f"option 'scripted': unknown scripted policy for agent {agent!r}; "
+                f"allowed: {allowed}; got {spec!r}"
+            )
+    return dict(scripted)
+
+
 def resolve_scripted_policy(agent: str, spec: str | ScriptedPolicy) -> ScriptedPolicy:
     if callable(spec):
         return spec
@@ -247,7 +266,7 @@ def resolve_scripted_policy(agent: str, spec: str | ScriptedPolicy) -> ScriptedP
             f"scripted policy {MIXTURE!r} for agent {agent!r} needs a scenario that defines the "
             f"pool (predator_prey: prey_policy='mixture', prey_pool=...)"
         )
-    if spec not in SCRIPTED_POLICIES:
+    if not isinstance(spec, str) or spec not in SCRIPTED_POLICIES:
         raise ValueError(
             f"unknown scripted policy {spec!r} for agent {agent!r}; "
             f"allowed: {sorted(SCRIPTED_POLICIES)} or a callable"

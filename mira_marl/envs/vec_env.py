@@ -131,6 +131,23 @@ class VecEnv(ABC):
             bounds = self._bounds = self.action_bounds()
         return bounds
 
+    def _agent_actions(self, agent: str, value: Any) -> torch.Tensor:
+        """One learning agent's ``[E]`` (Discrete) or ``[E, action_dim]`` (Box) slice of a
+        mapping of actions, checked before stacking so that a scalar or a wrong shape
+        names the agent and the shape instead of failing inside ``torch.stack``."""
+        if self.continuous_actions:
+            dims, want = "[envs, action_dim]", (self.num_envs, self.action_dim)
+            kind = "continuous"
+        else:
+            dims, want, kind = "[envs]", (self.num_envs,), "discrete"
+        part = _as_tensor(value, f"actions of agent {agent!r} (shape {list(want)})")
+        if tuple(part.shape) != want:
+            raise ValueError(
+                f"{kind} actions of agent {agent!r} must have shape {dims} = {list(want)}, "
+                f"got {list(part.shape)}"
+            )
+        return part
+
     def stack_actions(self, actions: torch.Tensor | Mapping[str, Any]) -> torch.Tensor:
         """Validate ``actions`` and return them as one tensor (see ``step``)."""
         if isinstance(actions, Mapping):
@@ -141,10 +158,11 @@ class VecEnv(ABC):
                     f"actions must have exactly the learning agents {self.agents}; "
                     f"missing {missing}, unexpected {extra}"
                 )
-            actions = torch.stack([torch.as_tensor(actions[a]) for a in self.agents], dim=1)
-        if not isinstance(actions, torch.Tensor):
-            actions = torch.as_tensor(actions)
+            actions = torch.stack([self._agent_actions(a, actions[a]) for a in self.agents], dim=1)
         e, n = self.num_envs, self.num_agents
+        if not isinstance(actions, torch.Tensor):
+            want = [e, n, self.action_dim] if self.continuous_actions else [e, n]
+            actions = _as_tensor(actions, f"actions (shape {want})")
         if self.continuous_actions:
             want_shape = (e, n, self.action_dim)
             if tuple(actions.shape) != want_shape:
@@ -185,3 +203,14 @@ class VecEnv(ABC):
                 f"discrete actions must be in [0, {self.action_dim - 1}], got values in [{lo}, {hi}]"
             )
         return actions
+
+
+def _as_tensor(value: Any, what: str) -> torch.Tensor:
+    """``torch.as_tensor`` with a one-line error naming what was expected (ragged lists and
+    strings fail inside it with messages that do not say which input was wrong)."""
+    try:
+        return torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(
+            f"{what} must be a tensor or an array of numbers, got {type(value).__name__}"
+        ) from None

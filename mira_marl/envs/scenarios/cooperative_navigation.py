@@ -14,6 +14,7 @@ if positive), reported in ``VecStep.info["teammate_type"]`` and never observed.
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import torch
@@ -110,6 +111,16 @@ class CooperativeNavigation(Scenario):
         to_landmark = p[:, :, None] - pos[:, None, n:]  # [E, agents, landmarks, 2]
         dist_landmark = torch.sqrt((to_landmark * to_landmark).sum(-1))
         global_reward = -dist_landmark.min(dim=1).values.sum(-1)  # [E]
+        if not math.isfinite(global_reward.sum()):
+            # mpe2 takes Python's ``min`` over the agents in order, which is NaN only if
+            # the first agent's distance is NaN and otherwise skips NaN distances (a NaN
+            # world comes e.g. from coincident agents); ``torch.min`` is NaN if any is.
+            skip_nan = torch.nan_to_num(
+                dist_landmark, nan=math.inf, posinf=math.inf, neginf=-math.inf
+            )
+            first = dist_landmark[:, 0]  # [E, landmarks]
+            nearest = torch.where(first.isnan(), first, skip_nan.min(dim=1).values)
+            global_reward = -nearest.sum(-1)  # [E]
         delta = p[:, :, None] - p[:, None, :]  # [E, n, n, 2]
         dist = torch.sqrt((delta * delta).sum(-1))
         eye = torch.eye(n, dtype=torch.bool, device=pos.device)
