@@ -268,12 +268,13 @@ def test_a_signal_checkpoints_the_step_and_resume_is_the_uninterrupted_run(
     cfg.schedule.episodes = 40
     runner = Runner(cfg)
     _interrupt_at(runner, 3 * 25 + 7, signum)  # inside episode batch 4, mid-interval
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with pytest.raises(RunInterrupted, match=rf"{sig}: stopped at episode 24") as info:
         runner.run()
     assert info.value.exit_code == 128 + signum
     assert f"mira train --resume {cfg.run_dir}" in str(info.value)
     assert "finishing the current step" in capsys.readouterr().err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
     resumed = _resume(cfg, 40)
     assert resumed.env_steps == (3 * 25 + 7) * 8
     resumed.run()

@@ -331,6 +331,7 @@ def tiny_sweep(tmp_path_factory) -> Path:
         "diagnostics-every": 0,
         "probe-every": 20,
         "probe-samples": 256,
+        "world-model": "always",  # as the reproduce profiles: the opponent-loss figure
     }
     groups = [
         group(algos=["vdn"], seeds=[0, 1]),
