@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from mira_marl.provenance import provenance
 from mira_marl.stats import summarize
 from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
 from mira_marl.training.io import atomic_write_text, read_csv, write_csv
@@ -492,6 +493,23 @@ def build_report(
         md += nonstationary_section(tagged, by_name, out, bootstrap, crossplay_episodes)
     if missing:
         md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
+    trained = sorted(
+        {
+            f"{p.get('version', '?')} at {str(p.get('commit', '?'))[:12]}"
+            + (" (dirty)" if p.get("dirty") else "")
+            for r in runs
+            if (p := r.summary.get("provenance"))
+        }
+    )
+    me = provenance()
+    md += [
+        "## Provenance",
+        "",
+        f"Report written by mira-marl {me['version']} at commit {str(me['commit'])[:12]}"
+        + (" (dirty)" if me.get("dirty") else "")
+        + f"; runs trained by {', '.join(trained) or 'unrecorded code'}.",
+        "",
+    ]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(md))
     return path

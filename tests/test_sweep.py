@@ -352,8 +352,10 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         "Ablations (Table 4)",
         "Information in z",
         "## Cost",
+        "## Provenance",
     ):
         assert heading in text
+    assert "runs trained by 0.1.0 at " in text
     for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep", "z_probe_gain"):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
     with open(rep / "tables" / "runs.csv") as f:
