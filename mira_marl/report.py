@@ -226,7 +226,12 @@ def build_report(
                 "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
                 "cr": cr,
                 "cd": cd,
-                "final_eval_return": float(s.get("final_eval_return", float("nan"))),
+                # In a competitive run, the predators' (first team's) return, as the CR.
+                "final_eval_return": float(
+                    next(iter(s["teams"].values())).get("final_eval_return", float("nan"))
+                    if s.get("teams")
+                    else s.get("final_eval_return", float("nan"))
+                ),
             }
         )
     write_csv(out / "tables" / "runs.csv", run_rows)
