@@ -276,13 +276,7 @@ class TrainConfig:
         cfg.algo = self.team_algos().get(team, self.algo)
         cfg.team_algo, cfg.team_set = [], []
         for item in self.team_set:
-            who, sep, assignment = item.partition(":")
-            key, eq, raw = assignment.partition("=")
-            if not sep or not eq or "." not in key:
-                raise ValueError(
-                    f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
-                    "prey:masac.lr_actor=0.001"
-                )
+            who, key, raw = _team_setting(item)
             if who != team:
                 continue
             group_name, _, name = key.replace("-", "_").partition(".")
@@ -344,9 +338,7 @@ class TrainConfig:
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.actions not in ("auto", "continuous", "discrete"):
             raise ValueError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
-        caps = getattr(
-            importlib.import_module(ALGORITHMS[self.algo].module), ALGORITHMS[self.algo].cls
-        ).capabilities
+        caps = _algo_class(ALGORITHMS[self.algo]).capabilities
         supported = [
             k
             for k, ok in (
@@ -372,19 +364,8 @@ class TrainConfig:
                 )
         self.schedule.validate()
         teams = self.team_algos()
-        for item in self.team_set:  # the form first, then the team it names
-            who, sep, assignment = item.partition(":")
-            if (
-                not who
-                or not sep
-                or "=" not in assignment
-                or "." not in assignment.partition("=")[0]
-            ):
-                raise ValueError(
-                    f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
-                    "prey:masac.lr_actor=0.001"
-                )
-        for team in sorted({t.partition(":")[0] for t in self.team_set} - set(teams)):
+        set_teams = {_team_setting(item)[0] for item in self.team_set}  # the form first
+        for team in sorted(set_teams - set(teams)):
             raise ValueError(
                 f"team_set names team {team!r}, which has no team_algo; give --team-algo "
                 f"{team}=ALGO (teams without one share --algo with the other learners)"
@@ -447,8 +428,24 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
     return cls(**kwargs)
 
 
-def _off_policy(entry: Any) -> bool:
-    return getattr(importlib.import_module(entry.module), entry.cls).capabilities.off_policy
+def _algo_class(entry: AlgoEntry) -> type:
+    return getattr(importlib.import_module(entry.module), entry.cls)
+
+
+def _off_policy(entry: AlgoEntry) -> bool:
+    return _algo_class(entry).capabilities.off_policy
+
+
+def _team_setting(item: str) -> tuple[str, str, str]:
+    """``"prey:masac.lr_actor=0.001"`` -> ``("prey", "masac.lr_actor", "0.001")``."""
+    who, sep, assignment = item.partition(":")
+    key, eq, raw = assignment.partition("=")
+    if not who or not sep or not eq or "." not in key:
+        raise ValueError(
+            f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
+            "prey:masac.lr_actor=0.001"
+        )
+    return who, key, raw
 
 
 def load_config_file(path: Path) -> TrainConfig:

@@ -65,16 +65,20 @@ def _groups(
     return groups
 
 
+#: The reduced schedule of the quick budgets (``quick``, ``nonstationary``).
+QUICK_SCHEDULE = {
+    "warmup-steps": 2000,
+    "updates-per-step": 1.0,
+    "eval-every": 500,
+    "eval-episodes": 16,
+    "checkpoint-every": 250,
+    "log-every": 25,
+}
+
+
 def quick() -> list[SweepGroup]:
     """Reduced budget: trends on a laptop in about an hour, not the paper's numbers."""
-    extra = {
-        "warmup-steps": 2000,
-        "updates-per-step": 1.0,
-        "eval-every": 500,
-        "eval-episodes": 16,
-        "checkpoint-every": 250,
-        "log-every": 25,
-    }
+    extra = dict(QUICK_SCHEDULE)
     # COMA's default actor warm-up (1,000 episodes) would be the whole quick budget.
     coma = {"coma.actor-warmup-steps": 2000}
     return _groups(
@@ -125,15 +129,7 @@ def _nonstationary(seeds: list[int], episodes: int, extra: dict) -> list[SweepGr
 
 def nonstationary() -> list[SweepGroup]:
     """The non-stationarity suite on the quick profile's reduced budget."""
-    extra = {
-        "warmup-steps": 2000,
-        "updates-per-step": 1.0,
-        "eval-every": 500,
-        "eval-episodes": 16,
-        "checkpoint-every": 250,
-        "log-every": 25,
-    }
-    return _nonstationary([0, 1], 1000, extra)
+    return _nonstationary([0, 1], 1000, dict(QUICK_SCHEDULE))
 
 
 def nonstationary_full() -> list[SweepGroup]:

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from mira_marl.training import io
+from mira_marl.training.errors import RunInterrupted, SignalScope
 
 #: Flags a sweep sets itself on every trial.
 RESERVED = {"run-dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
@@ -355,7 +356,7 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-class SweepStop:
+class SweepStop(SignalScope):
     """SIGINT or SIGTERM to a sweep: no new attempt starts, every running trial gets the
     same signal (it checkpoints its current step and exits), the sweep waits for them,
     marks them ``interrupted`` and exits 128 + signal.
@@ -364,10 +365,9 @@ class SweepStop:
     which forwards it once (a trial that got two would abort without its checkpoint)."""
 
     def __init__(self) -> None:
-        self.signum = 0
+        super().__init__()
         self._procs: set[subprocess.Popen] = set()
         self._lock = threading.Lock()
-        self._old: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: Any) -> None:
         import signal
@@ -402,21 +402,6 @@ class SweepStop:
     def done(self, proc: subprocess.Popen) -> None:
         with self._lock:
             self._procs.discard(proc)
-
-    def __enter__(self) -> SweepStop:
-        import signal
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        import signal
-
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        self._old.clear()
 
 
 #: The stop of the sweep running in this process (local trials register with it).
@@ -535,8 +520,6 @@ def run_sweep(
     done = [t.name for t in trials if state.status[t.name].state == "done"]
     if _STOP.signum:
         import signal
-
-        from mira_marl.training.errors import RunInterrupted
 
         stopped = [t.name for t in trials if state.status[t.name].state == "interrupted"]
         raise RunInterrupted(

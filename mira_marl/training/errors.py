@@ -1,6 +1,11 @@
-"""Why a run stopped early (importable without torch, for the command line)."""
+"""Why a run stopped early, and the signal scope that stops it (importable without
+torch, for the command line and sweeps)."""
 
 from __future__ import annotations
+
+import signal
+import threading
+from typing import Any
 
 
 class NonFiniteError(RuntimeError):
@@ -20,4 +25,31 @@ class RunInterrupted(RuntimeError):
         return 128 + self.signum  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
 
 
-__all__ = ["NonFiniteError", "RunInterrupted"]
+class SignalScope:
+    """While active (``with``), SIGINT and SIGTERM call ``_handle`` instead of their
+    handlers; outside the main thread (where Python cannot take signals) it does nothing.
+    The previous handlers come back on exit. ``signum``: the first signal received (0:
+    none). Subclasses say what a signal does (``_handle``)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> SignalScope:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+
+
+__all__ = ["NonFiniteError", "RunInterrupted", "SignalScope"]

@@ -12,7 +12,6 @@ import math
 import random
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -30,7 +29,7 @@ from mira_marl.envs import make_vec_env
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.provenance import provenance
 from mira_marl.training import io
-from mira_marl.training.errors import NonFiniteError, RunInterrupted
+from mira_marl.training.errors import NonFiniteError, RunInterrupted, SignalScope
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,
@@ -86,17 +85,13 @@ def action_kind(cfg: TrainConfig) -> bool:
     return cfg.actions == "continuous"
 
 
-class StopOnSignal:
+class StopOnSignal(SignalScope):
     """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set);
-    a second signal aborts at once. Outside the main thread (where Python cannot take
-    signals) it does nothing. The previous handlers come back on exit."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    a second signal aborts at once."""
 
     def __init__(self, what: str = "training") -> None:
+        super().__init__()
         self.what = what
-        self.signum = 0
-        self._old: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.signum:  # asked twice: stop now, without the checkpoint
@@ -108,17 +103,6 @@ class StopOnSignal:
             file=sys.stderr,
             flush=True,
         )
-
-    def __enter__(self) -> StopOnSignal:
-        if threading.current_thread() is threading.main_thread():
-            for sig in self.SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-        self._old.clear()
 
 
 def build_envs(
@@ -729,7 +713,7 @@ class Runner:
             per_team = np.asarray(self.team_log, dtype=np.float64).reshape(-1, len(self.team_names))
             summary["teams"] = {
                 name: {
-                    "algo": self.cfg.team_config(name).algo,
+                    "algo": self.cfg.team_algos().get(name, self.cfg.algo),
                     "convergence_reward": convergence_reward(per_team[:, j].tolist()),
                     "convergence_duration": convergence_duration(
                         per_team[:, j].tolist(), sigma=sigma
