@@ -18,11 +18,7 @@ def render(
     seed: int = 0,
     steps: int | None = None,
     discrete: bool = False,
-    option: Annotated[
-        list[str],
-        tyro.conf.UseAppendAction,
-        tyro.conf.arg(help="scenario option key=value (repeatable)"),
-    ] = [],  # noqa: B006
+    env_option: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
     fps: int = 10,
 ) -> None:
     """Write one episode of random actions as a GIF (or MP4 with the video extra).
@@ -33,7 +29,7 @@ def render(
         seed: seeds the reset and the random actions.
         steps: steps to draw (default: the episode length).
         discrete: use Discrete(5) actions instead of continuous ones.
-        option: scenario option as key=value, e.g. num_predators=4 (repeatable).
+        env_option: scenario option as key=value, e.g. num_predators=4, as mira train takes it.
         fps: frames per second of the video.
     """
     from mira_marl.envs import make_vec_env
@@ -43,7 +39,9 @@ def render(
         raise ValueError(f"fps must be >= 1, got {fps}")
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"out must end in .gif or .mp4, got {str(out)!r}")
-    vec = make_vec_env(env, 1, seed=seed, continuous_actions=not discrete, **parse_options(option))
+    vec = make_vec_env(
+        env, 1, seed=seed, continuous_actions=not discrete, **parse_options(env_option)
+    )
     frames = rollout_frames(vec, steps=steps, seed=seed)
     path = write_video(frames, out, fps=fps)
     print(f"wrote {len(frames)} frames to {path}")
@@ -73,14 +71,14 @@ def evaluate(
     """Evaluate a trained run: mean +- std episode return over K episodes.
 
     Args:
-        run_dir: the run directory written by ``mira train``.
+        run_dir: the run directory written by mira train.
         checkpoint: checkpoint file name in run_dir/checkpoints (default: the newest).
         episodes: number of evaluation episodes K.
         seed: seeds the evaluation envs.
         backend: mira (our batched env) or mpe2 (the reference env through PettingZoo).
         stochastic: sample actions instead of taking the deterministic (mean) action.
         render: also write one episode of the policy to this .gif/.mp4 file.
-        env_option: scenario option key=value overriding the run's (repeatable), e.g. prey_policy=flee; it must keep the learners' observation and action shapes.
+        env_option: scenario option key=value overriding the run's, e.g. prey_policy=flee; it must keep the learners' observation and action shapes.
     """
     from mira_marl.training.evaluation import evaluate_run, load_policy
 
@@ -150,33 +148,9 @@ def crossplay(
         print(f"adaptation: {cp.write_adaptation(res, out)}")
 
 
-def parse_train_args(argv: Sequence[str]):
-    """``mira train`` arguments -> the ``TrainConfig`` they describe (not yet validated).
-
-    ``--resume DIR`` starts from the run's saved config, ``--config FILE`` from the file;
-    other flags override either."""
-    from mira_marl.config import TrainConfig, load_config_file
-    from mira_marl.training.evaluation import load_run_config
-
-    resume = _flag_value(argv, "--resume")
-    config = _flag_value(argv, "--config")
-    base = TrainConfig()
-    if resume is not None:
-        base = load_run_config(Path(resume))
-        base.resume = Path(resume)
-    elif config is not None:
-        base = load_config_file(Path(config))
-        base.config = Path(config)
-    cfg = tyro.cli(
-        TrainConfig, default=base, args=list(argv), prog="mira train", description=_TRAIN_HELP
-    )
-    if cfg.resume is not None:
-        cfg.run_dir = Path(cfg.resume)
-    return cfg
-
-
 def train(argv: Sequence[str]) -> None:
-    """Train an algorithm on a scenario (``mira train --help`` for every option)."""
+    """Train an algorithm on a scenario (mira train --help for every option)."""
+    from mira_marl.train_args import parse_train_args
     from mira_marl.training.runner import train as run_training
 
     cfg = parse_train_args(argv)
@@ -229,6 +203,9 @@ def sweep(
 
     from mira_marl import sweep as sw
 
+    # Key=value forms first: "--set episodes 100" would otherwise read 100 as a sweep file.
+    fixed = sw.parse_assignments(set, "set", as_list=False)
+    swept = sw.parse_assignments(grid, "grid", as_list=True)
     if resume is not None:
         if file is not None or algos or envs or set or grid:
             raise ValueError(
@@ -248,8 +225,8 @@ def sweep(
                 algos=list(algos),
                 envs=list(envs),
                 seeds=list(seeds),
-                set=sw.parse_assignments(set, "set", as_list=False),
-                grid=sw.parse_assignments(grid, "grid", as_list=True),
+                set=fixed,
+                grid=swept,
             )
         ]
     if dry_run:
@@ -283,7 +260,10 @@ def _run_and_report(out, groups, report, backend, address, jobs, threads, max_re
 def _list_trials(groups) -> None:
     from mira_marl import sweep as sw
 
-    trials = sw.expand(groups)
+    notes: list[str] = []
+    trials = sw.expand(groups, notes)
+    for note in notes:
+        print(f"mira sweep: {note}", file=sys.stderr)
     sw.validate_trials(trials)
     for t in trials:
         print(f"{t.name}: mira train {' '.join(t.args())}")
@@ -298,6 +278,7 @@ def report(
     last: int = 100,
     bootstrap: int = 10_000,
     crossplay_episodes: int = 64,
+    random_episodes: int = 2000,
 ) -> None:
     """Write a sweep's Markdown report with PNG figures and CSV tables.
 
@@ -308,11 +289,14 @@ def report(
         last: episodes at the end of training that CR and the box plots use.
         bootstrap: resamples of the 95% bootstrap confidence intervals.
         crossplay_episodes: evaluation episodes per run and prey type for the crossplay and adaptation sections of a non-stationarity sweep.
+        random_episodes: episodes of the uniform random policy measured per setting, the reference row of every table and the dashed line of every learning-curve figure.
     """
     from mira_marl.report import build_report
 
     if crossplay_episodes < 2:
         raise ValueError(f"crossplay_episodes must be >= 2, got {crossplay_episodes}")
+    if random_episodes < 2:
+        raise ValueError(f"random_episodes must be >= 2, got {random_episodes}")
     path = build_report(
         sweep_dir,
         out=out,
@@ -320,6 +304,7 @@ def report(
         last=last,
         bootstrap=bootstrap,
         crossplay_episodes=crossplay_episodes,
+        random_episodes=random_episodes,
     )
     print(f"report: {path}")
 
@@ -368,25 +353,6 @@ def reproduce(
     _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries)
 
 
-_TRAIN_HELP = """Train one algorithm on one scenario.
-
-Examples:
-  mira train --algo masac --env predator_prey --seed 0
-  mira train --env cooperative_navigation --episodes 20000 --masac.lr-actor 3e-4
-  mira train --config exp.toml --seed 3        # file first, flags override
-  mira train --resume runs/predator_prey-masac-s0-...   # continue a crashed run
-"""
-
-
-def _flag_value(argv: Sequence[str], flag: str) -> str | None:
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(flag + "="):
-            return arg.split("=", 1)[1]
-    return None
-
-
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
 COMMANDS = {
     "eval": evaluate,
@@ -399,9 +365,19 @@ COMMANDS = {
 }
 
 
+def version_line() -> str:
+    """``mira --version``: the package version, its git commit where known, and torch's."""
+    from mira_marl.provenance import provenance
+
+    p = provenance()
+    commit = p.get("git_commit") or "unknown commit"
+    dirty = " (modified)" if p.get("dirty") else ""
+    return f"mira-marl {p['version']} ({commit}{dirty}), torch {p.get('torch', '?')}"
+
+
 def _usage() -> str:
     lines = [
-        "usage: mira {train,eval,crossplay,render,envs,sweep,report,reproduce} ...",
+        "usage: mira [--version] {train,eval,crossplay,render,envs,sweep,report,reproduce} ...",
         "",
         "MIRA and multi-agent RL baselines on a batched, mpe2-exact MPE.",
         "",
@@ -417,10 +393,19 @@ def _usage() -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
-    if not args or args[0] in ("-h", "--help"):
+    if not args:  # a command is required: usage on stderr, exit 2 (as argparse does)
+        print(_usage(), file=sys.stderr)
+        raise SystemExit(2)
+    if args[0] in ("-h", "--help"):
         print(_usage())
         return
+    if args[0] in ("-V", "--version"):
+        print(version_line())
+        return
     cmd, rest = args[0], args[1:]
+    if cmd == "render" and "--option" in rest:  # the old name of render's --env_option
+        print("mira: note: render --option is deprecated; write --env_option", file=sys.stderr)
+        rest = ["--env_option" if a == "--option" else a for a in rest]
     if cmd != "train" and cmd not in COMMANDS:
         print(_usage(), file=sys.stderr)
         print(

@@ -10,9 +10,13 @@ from __future__ import annotations
 import ast
 import copy
 import dataclasses
+import difflib
+import functools
 import importlib
 import json
 import math
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -122,23 +126,43 @@ class ScheduleConfig:
     """Parallel training envs (episodes run in lockstep batches of this size)."""
     max_cycles: int = 25
     """Episode length in steps."""
-    warmup_steps: int = 5000
-    """Env steps (summed over envs) of uniformly random actions before learning starts."""
+    warmup_steps: int | None = None
+    """Env steps (summed over envs) of uniformly random actions before learning starts;
+    None: 5,000, but at most a fifth of the run's env steps, so that a short run still
+    trains (the run's config.json records the number used)."""
     updates_per_step: float = 2.0
     """Gradient updates per vector env step (fractions spread updates over steps); the
     default, with 8 envs, is one update per 4 transitions."""
     buffer_size: int = 1_000_000
     """Replay capacity in transitions (Table 1), capped at what the run can fill."""
 
+    #: The warm-up when ``warmup_steps`` is None, and its cap as a share of the budget.
+    DEFAULT_WARMUP_STEPS: typing.ClassVar[int] = 5000
+    DEFAULT_WARMUP_SHARE: typing.ClassVar[float] = 0.2
+
+    def rounded_episodes(self) -> int:
+        """The episodes the run trains: ``episodes`` rounded up to a multiple of
+        ``num_envs``, as the envs finish their episodes together."""
+        return -(-self.episodes // self.num_envs) * self.num_envs
+
+    def effective_warmup(self) -> int:
+        """``warmup_steps``, or the default capped at a fifth of the budget's env steps."""
+        if self.warmup_steps is not None:
+            return self.warmup_steps
+        budget = self.rounded_episodes() * self.max_cycles
+        return min(self.DEFAULT_WARMUP_STEPS, int(self.DEFAULT_WARMUP_SHARE * budget))
+
     def validate(self) -> None:
         check_ints(
             self,
-            "",
-            {"episodes": 1, "num_envs": 1, "max_cycles": 1, "warmup_steps": 0, "buffer_size": 1},
+            "schedule.",
+            {"episodes": 1, "num_envs": 1, "max_cycles": 1, "buffer_size": 1},
         )
+        if self.warmup_steps is not None:
+            check_ints(self, "schedule.", {"warmup_steps": 0})
         if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
             raise ValueError(
-                f"updates_per_step must be a positive number, got {self.updates_per_step!r}"
+                f"schedule.updates_per_step must be a positive number, got {self.updates_per_step!r}"
             )
 
 
@@ -164,7 +188,7 @@ class LoggingConfig:
     def validate(self) -> None:
         check_ints(
             self,
-            "",
+            "logging.",
             {
                 "eval_every": 0,
                 "eval_episodes": 1,
@@ -174,9 +198,11 @@ class LoggingConfig:
             },
         )
         if self.smoothing_sigma < 0:
-            raise ValueError(f"smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
+            raise ValueError(f"logging.smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
         if self.progress not in ("auto", "bar", "lines", "off"):
-            raise ValueError(f"progress must be auto, bar, lines or off, got {self.progress!r}")
+            raise ValueError(
+                f"logging.progress must be auto, bar, lines or off, got {self.progress!r}"
+            )
 
 
 @dataclass
@@ -194,9 +220,33 @@ class SystemConfig:
     training by 10-20%; values below 1e-38 carry nothing for RL)."""
 
     def validate(self) -> None:
-        check_ints(self, "", {"threads": 1})
+        check_ints(self, "system.", {"threads": 1})
         if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
-            raise ValueError(f"device must be cpu, cuda[:i] or mps, got {self.device!r}")
+            raise ValueError(f"system.device must be cpu, cuda[:i] or mps, got {self.device!r}")
+        if self.device != "cpu":
+            available = device_available(self.device)
+            if available is not True:
+                raise ValueError(
+                    f"system.device={self.device!r} is not available: {available}; "
+                    "allowed on this machine: cpu"
+                )
+
+
+def device_available(device: str) -> bool | str:
+    """True, or why this torch cannot use ``device`` (checked before any work starts)."""
+    import torch
+
+    if device.startswith("mps"):
+        mps = getattr(torch.backends, "mps", None)
+        return True if mps is not None and mps.is_available() else "torch sees no MPS device"
+    if torch.version.cuda is None:
+        return f"torch {torch.__version__} is a CPU-only build"
+    if not torch.cuda.is_available():
+        return f"torch {torch.__version__} sees no CUDA device"
+    _, _, index = device.partition(":")
+    if index and (not index.isdigit() or int(index) >= torch.cuda.device_count()):
+        return f"this machine has {torch.cuda.device_count()} CUDA device(s)"
+    return True
 
 
 @dataclass
@@ -206,7 +256,9 @@ class TrainConfig:
     algo: str = "masac"
     """Algorithm: masac (= mira-w), mira, mira-literal, mira-i, mira-q, masac-noise, maddpg, coma, maac, vdn."""
     env: str = "predator_prey"
-    """Scenario: predator_prey or cooperative_navigation (see ``mira envs``)."""
+    """Scenario: predator_prey or cooperative_navigation (see mira envs), or any PettingZoo
+    ParallelEnv factory as MODULE:FACTORY (e.g. mpe2.simple_spread_v3:parallel_env),
+    called with env_option as keyword arguments."""
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
     team_algo: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
@@ -229,19 +281,15 @@ class TrainConfig:
     checkpoint: str | None = None
     """With --resume: continue from this checkpoint instead (a file name in
     RUN/checkpoints, or a path); the newer ones are set aside as ``*.superseded``."""
-    schedule: Annotated[ScheduleConfig, tyro.conf.OmitArgPrefixes] = field(
-        default_factory=ScheduleConfig
-    )
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     """Budget and schedule."""
-    logging: Annotated[LoggingConfig, tyro.conf.OmitArgPrefixes] = field(
-        default_factory=LoggingConfig
-    )
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
     """Evaluation, metrics, checkpoints, progress."""
-    system: Annotated[SystemConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=SystemConfig)
+    system: SystemConfig = field(default_factory=SystemConfig)
     """Device and speed."""
     masac: MASACConfig = field(default_factory=MASACConfig)
     """Soft actor-critic hyperparameters, shared by masac and every MIRA variant."""
-    mira: Annotated[MIRAConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=MIRAConfig)
+    mira: MIRAConfig = field(default_factory=MIRAConfig)
     """World model, imagined rollouts and latent variable (mira, mira-literal, mira-i, mira-q, masac-noise)."""
     maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
     """MADDPG hyperparameters."""
@@ -251,6 +299,33 @@ class TrainConfig:
     """COMA hyperparameters."""
     maac: MAACConfig = field(default_factory=MAACConfig)
     """MAAC hyperparameters."""
+
+    @classmethod
+    def from_settings(cls, settings: dict[str, Any]) -> TrainConfig:
+        """A config from settings by their dotted names, as the CLI, config files and
+        sweeps name them: ``TrainConfig.from_settings({"env": "cooperative_navigation",
+        "schedule.episodes": 2000, "mira.rollout_horizon": 3})``. Unknown names and
+        ill-typed values are all reported at once."""
+        nested: dict[str, Any] = {}
+        errors = []
+        for key, value in settings.items():
+            try:
+                name, _ = resolve_setting(key)
+            except ValueError as exc:
+                errors.append(str(exc))
+                continue
+            *groups, leaf = name.split(".")
+            node = nested
+            for g in groups:
+                node = node.setdefault(g, {})
+            node[leaf] = value
+        try:
+            cfg = from_dict(cls, nested)
+        except ValueError as exc:
+            errors.append(str(exc))
+        if errors:
+            raise ValueError("; ".join(errors))
+        return cfg
 
     def algo_config(self) -> Any:
         """The algorithm's own config with its preset applied."""
@@ -317,7 +392,7 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""
         from mira_marl.config_options import parse_options
-        from mira_marl.envs import scenario_class, scenario_options
+        from mira_marl.envs import env_factory, is_factory_name, scenario_class, scenario_options
 
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
@@ -326,14 +401,17 @@ class TrainConfig:
                 f"checkpoint={self.checkpoint!r} needs --resume RUN (it picks the checkpoint "
                 "a resumed run continues from)"
             )
-        scenario_class(self.env)
         opts = parse_options(self.env_option)
-        allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
-        unknown = sorted(set(opts) - allowed)
-        if unknown:
-            raise ValueError(
-                f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
-            )
+        if is_factory_name(self.env):  # a PettingZoo factory takes env_option as kwargs
+            env_factory(self.env)
+        else:
+            scenario_class(self.env)
+            allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
+            unknown = sorted(set(opts) - allowed)
+            if unknown:
+                raise ValueError(
+                    f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
+                )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
         if self.actions not in ("auto", "continuous", "discrete"):
@@ -399,32 +477,192 @@ def _asdict(obj: Any) -> Any:
     return obj
 
 
-def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
-    """Build dataclass ``cls`` from nested ``data``, rejecting unknown keys by name."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ValueError(
-            f"unknown config key(s) {[where + k for k in unknown]}; allowed: {sorted(names)}"
-        )
-    kwargs = {}
+# --------------------------------------------------------------- the settings tree
+#
+# Every setting has one dotted name: its path in ``TrainConfig`` (``seed``,
+# ``schedule.episodes``, ``masac.lr_actor``, ``mira.rollout_horizon``). The same name is
+# the command-line flag (``--schedule.episodes``; hyphens are accepted for underscores),
+# the config file's key (``[schedule] episodes = ...``) and a sweep override key
+# (``schedule.episodes = 2000``).
+
+#: Groups whose fields were flat flags before every group took its prefix
+#: (``--episodes``, ``--rollout-horizon``); those spellings still work, with a
+#: deprecation line (``legacy_name``).
+_ONCE_FLAT_GROUPS = ("schedule", "logging", "system", "mira")
+
+
+def _walk(cls: type, prefix: str = "") -> dict[str, Any]:
+    hints = typing.get_type_hints(cls, include_extras=True)
+    out: dict[str, Any] = {}
     defaults = cls()
-    for key, value in data.items():
+    for f in dataclasses.fields(cls):
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(_walk(type(value), f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = hints[f.name]
+    return out
+
+
+@functools.cache
+def setting_types() -> dict[str, Any]:
+    """Every setting's dotted name -> its type annotation."""
+    return _walk(TrainConfig)
+
+
+@functools.cache
+def _legacy_names() -> dict[str, str]:
+    return {
+        name.split(".", 1)[1]: name
+        for name in setting_types()
+        if name.split(".", 1)[0] in _ONCE_FLAT_GROUPS
+    }
+
+
+def setting_group(name: str) -> str:
+    """The group a dotted name belongs to ("" for a top-level setting)."""
+    return name.split(".", 1)[0] if "." in name else ""
+
+
+def legacy_name(key: str) -> str | None:
+    """The dotted name an old flat spelling (``warmup-steps``) stands for, else None."""
+    return _legacy_names().get(key.replace("-", "_"))
+
+
+def resolve_setting(key: str, where: str = "setting") -> tuple[str, str | None]:
+    """``key`` (dotted, hyphens or underscores) -> (its dotted name, a deprecation note or
+    None); ``ValueError`` naming the key with the closest names for an unknown one."""
+    name = key.replace("-", "_")
+    if name in setting_types():
+        return name, None
+    old = legacy_name(name)
+    if old is not None:
+        return old, f"{where} {key!r} is deprecated; write {old!r} (every group takes its prefix)"
+    raise ValueError(f"unknown {where} {key!r}{did_you_mean(name)}")
+
+
+def did_you_mean(name: str) -> str:
+    """``"; did you mean 'schedule.episodes'?"`` for the closest setting names, or ""."""
+    names = setting_types()
+    close = [legacy_name(name)] if legacy_name(name) else []
+    close += difflib.get_close_matches(name, list(names), n=3, cutoff=0.6)
+    # The leaf alone too: "episods" is close to "schedule.episodes" by its last part.
+    leaves: dict[str, list[str]] = {}
+    for n in names:
+        leaves.setdefault(n.rsplit(".", 1)[-1], []).append(n)
+    for leaf in difflib.get_close_matches(name.rsplit(".", 1)[-1], list(leaves), n=3, cutoff=0.75):
+        close += leaves[leaf]
+    close = list(dict.fromkeys(close))[:3]
+    return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+
+
+def algo_groups(algo: str) -> set[str]:
+    """The algorithm-specific setting groups ``algo`` reads (MIRA's variants read masac's
+    soft actor-critic settings besides their own)."""
+    entry = ALGORITHMS[algo]
+    groups = {entry.config_field}
+    if entry.module == "mira_marl.algos.mira":
+        groups.add("masac")
+    return groups
+
+
+def setting_applies(name: str, algo: str) -> bool:
+    """Whether the dotted setting ``name`` can change a run of ``algo``: the run's own
+    settings (top level, schedule, logging, system) always; an algorithm group only for
+    the algorithms that read it, and not where ``algo``'s preset fixes the field."""
+    group = setting_group(name)
+    if group in ("", "schedule", "logging", "system"):
+        return True
+    if group not in algo_groups(algo):
+        return False
+    entry = ALGORITHMS[algo]
+    return not (group == entry.config_field and name.split(".", 1)[1] in dict(entry.preset))
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    """``value`` as the type ``hint`` describes, or ValueError naming the setting."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Annotated:
+        return _coerce(value, args[0], name)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arm in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, arm, name)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(errors[0])
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{name} must be one of {list(args)}, got {value!r}")
+        return value
+    if origin in (tuple, list):
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{name} must be a list, got {value!r}")
+        item = args[0] if args else Any
+        items = [_coerce(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if hint is Any:
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r}")
+        return value
+    if hint is Path:
+        if not isinstance(value, str | Path):
+            raise ValueError(f"{name} must be a path (a string), got {value!r}")
+        return Path(value)
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build dataclass ``cls`` from nested ``data`` (a config file, a saved config.json).
+
+    Keys may use hyphens for underscores. Every unknown key and every ill-typed value is
+    reported at once, in one ``ValueError`` line, unknown keys with the closest names."""
+    errors: list[str] = []
+    obj = _from_dict(cls, data, where, errors)
+    if errors:
+        raise ValueError("; ".join(errors))
+    return obj
+
+
+def _from_dict(cls: type, data: dict[str, Any], where: str, errors: list[str]) -> Any:
+    hints = typing.get_type_hints(cls, include_extras=True)
+    names = {f.name for f in dataclasses.fields(cls)}
+    defaults = cls()
+    kwargs = {}
+    for raw_key, value in data.items():
+        key = str(raw_key).replace("-", "_")
+        name = where + key
+        if key not in names:
+            errors.append(f"unknown config key {where + str(raw_key)!r}{did_you_mean(name)}")
+            continue
         default = getattr(defaults, key)
         if dataclasses.is_dataclass(default):
             if not isinstance(value, dict):
-                raise ValueError(
-                    f"config key {where + key!r} must be a table of settings, got {value!r}"
-                )
-            kwargs[key] = from_dict(type(default), value, f"{where}{key}.")
-        elif isinstance(default, tuple):
-            kwargs[key] = tuple(value)
-        elif isinstance(default, Path) or key in ("run_dir", "config", "resume"):
-            kwargs[key] = None if value is None else Path(value)
-        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-            kwargs[key] = float(value)
-        else:
-            kwargs[key] = value
+                errors.append(f"config key {name!r} must be a table of settings, got {value!r}")
+                continue
+            kwargs[key] = _from_dict(type(default), value, f"{name}.", errors)
+            continue
+        try:
+            kwargs[key] = _coerce(value, hints[key], name)
+        except ValueError as exc:
+            errors.append(str(exc))
     return cls(**kwargs)
 
 
@@ -448,17 +686,39 @@ def _team_setting(item: str) -> tuple[str, str, str]:
     return who, key, raw
 
 
-def load_config_file(path: Path) -> TrainConfig:
-    """Read a JSON (``.json``) or TOML (``.toml``) config file."""
+def read_table_file(path: Path, what: str) -> dict[str, Any]:
+    """A JSON or TOML file's top-level table; ValueError naming the file (and, for a
+    syntax error, the line) for a missing, unreadable or malformed file."""
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"config file {str(path)!r} does not exist")
+        raise ValueError(f"{what} {str(path)!r} does not exist")
+    if path.suffix not in (".json", ".toml"):
+        raise ValueError(f"{what} must be .json or .toml, got {str(path)!r}")
+    text = path.read_text()
     if path.suffix == ".json":
-        data = json.loads(path.read_text())
-    elif path.suffix == ".toml":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(
+                f"{what} {str(path)!r}, line {exc.lineno}, column {exc.colno}: {exc.msg}"
+            ) from None
+    else:
         import tomllib
 
-        data = tomllib.loads(path.read_text())
-    else:
-        raise ValueError(f"config file must be .json or .toml, got {str(path)!r}")
-    return from_dict(TrainConfig, data)
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            # tomllib's message ends "(at line L, column C)".
+            raise ValueError(f"{what} {str(path)!r}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} {str(path)!r} must hold a table, got {type(data).__name__}")
+    return data
+
+
+def load_config_file(path: Path) -> TrainConfig:
+    """Read a JSON (``.json``) or TOML (``.toml``) config file."""
+    data = read_table_file(path, "config file")
+    try:
+        return from_dict(TrainConfig, data)
+    except ValueError as exc:
+        raise ValueError(f"config file {str(path)!r}: {exc}") from None

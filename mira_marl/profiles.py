@@ -30,7 +30,7 @@ from mira_marl.sweep import SweepGroup
 COMPARISON = ["mira", "maddpg", "coma", "maac", "vdn"]
 #: MIRA variants that have a world model, and the flag that keeps it training.
 MODEL_VARIANTS = ["mira", "mira-q", "mira-i"]
-PAPER_WORLD_MODEL = {"world-model": "always"}
+PAPER_WORLD_MODEL = {"mira.world_model": "always"}
 ABLATIONS = ["mira-w", "mira-q", "mira-i"]
 SCENARIOS = ["predator_prey", "cooperative_navigation"]
 
@@ -48,7 +48,7 @@ def _groups(
     per_algo = {**{a: dict(PAPER_WORLD_MODEL) for a in MODEL_VARIANTS}, **(per_algo or {})}
     groups = []
     for env in SCENARIOS:
-        fixed = {"episodes": episodes[env], **extra}
+        fixed = {"schedule.episodes": episodes[env], **extra}
         shared = [a for a in COMPARISON + ABLATIONS if a not in per_algo]
         groups.append(SweepGroup(shared, [env], seeds, set=dict(fixed)))
         for algo, flags in per_algo.items():
@@ -58,8 +58,8 @@ def _groups(
             ["mira"],
             ["predator_prey"],
             seeds,
-            set={"episodes": episodes["predator_prey"], **extra, **PAPER_WORLD_MODEL},
-            grid={"rollout-horizon": [1, 3, 10]},
+            set={"schedule.episodes": episodes["predator_prey"], **extra, **PAPER_WORLD_MODEL},
+            grid={"mira.rollout_horizon": [1, 3, 10]},
         )
     )
     return groups
@@ -67,12 +67,12 @@ def _groups(
 
 #: The reduced schedule of the quick budgets (``quick``, ``nonstationary``).
 QUICK_SCHEDULE = {
-    "warmup-steps": 2000,
-    "updates-per-step": 1.0,
-    "eval-every": 500,
-    "eval-episodes": 16,
-    "checkpoint-every": 250,
-    "log-every": 25,
+    "schedule.warmup_steps": 2000,
+    "schedule.updates_per_step": 1.0,
+    "logging.eval_every": 500,
+    "logging.eval_episodes": 16,
+    "logging.checkpoint_every": 250,
+    "logging.log_every": 25,
 }
 
 
@@ -80,7 +80,7 @@ def quick() -> list[SweepGroup]:
     """Reduced budget: trends on a laptop in about an hour, not the paper's numbers."""
     extra = dict(QUICK_SCHEDULE)
     # COMA's default actor warm-up (1,000 episodes) would be the whole quick budget.
-    coma = {"coma.actor-warmup-steps": 2000}
+    coma = {"coma.actor_warmup_steps": 2000}
     return _groups(
         [0, 1], {"predator_prey": 1000, "cooperative_navigation": 1000}, extra, {"coma": coma}
     )
@@ -88,7 +88,7 @@ def quick() -> list[SweepGroup]:
 
 def paper() -> list[SweepGroup]:
     """The paper's budget: 5 seeds, 5x10^4 (predator-prey) / 4x10^4 (navigation) episodes."""
-    extra = {"eval-every": 2500, "checkpoint-every": 2500}
+    extra = {"logging.eval_every": 2500, "logging.checkpoint_every": 2500}
     return _groups(
         [0, 1, 2, 3, 4], {"predator_prey": 50_000, "cooperative_navigation": 40_000}, extra
     )
@@ -108,9 +108,9 @@ def nonstationary_settings() -> dict[str, dict]:
     """Setting tag -> the fixed flags that make it."""
     pool = f"prey_pool={TRAIN_POOL!r}"
     return {
-        "mixture": {"env-option": ["prey_policy=mixture", pool]},
-        "switching": {"env-option": ["prey_policy=mixture", pool, f"prey_switch={SWITCH_EVERY}"]},
-        "learning": {"env-option": ["prey_policy=None"], "team-algo": ["prey=masac"]},
+        "mixture": {"env_option": ["prey_policy=mixture", pool]},
+        "switching": {"env_option": ["prey_policy=mixture", pool, f"prey_switch={SWITCH_EVERY}"]},
+        "learning": {"env_option": ["prey_policy=None"], "team_algo": ["prey=masac"]},
     }
 
 
@@ -120,7 +120,7 @@ def _nonstationary(seeds: list[int], episodes: int, extra: dict) -> list[SweepGr
             list(NONSTATIONARY_ALGOS),
             ["predator_prey"],
             seeds,
-            set={"episodes": episodes, **extra, **flags},
+            set={"schedule.episodes": episodes, **extra, **flags},
             tag=tag,
         )
         for tag, flags in nonstationary_settings().items()

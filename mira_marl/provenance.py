@@ -11,7 +11,9 @@ from mira_marl import __version__
 
 @functools.cache
 def provenance() -> dict[str, str | bool | None]:
-    """``{"version", "commit", "dirty"}``; commit and dirty are None outside a git checkout."""
+    """``{"version", "git_commit", "dirty", "torch"}``: the package version, the checkout's
+    commit and whether tracked files differ from it (both None outside a git checkout),
+    and the torch version."""
     root = Path(__file__).resolve().parent.parent
     commit, dirty = None, None
     try:
@@ -32,4 +34,15 @@ def provenance() -> dict[str, str | bool | None]:
             dirty = bool(status.strip())
     except (OSError, subprocess.SubprocessError):
         pass
-    return {"version": __version__, "commit": commit, "dirty": dirty}
+    try:
+        from importlib.metadata import version
+
+        torch_version = version("torch")
+    except Exception:  # torch not installed (the torch-free parts of the package)
+        torch_version = None
+    return {"version": __version__, "git_commit": commit, "dirty": dirty, "torch": torch_version}
+
+
+def commit_of(record: dict) -> str | None:
+    """The commit a provenance record names (``commit`` in records written before 0.1.1)."""
+    return record.get("git_commit", record.get("commit"))

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from mira_marl.provenance import provenance
-from mira_marl.stats import summarize
+from mira_marl.provenance import commit_of, provenance
+from mira_marl.stats import indistinguishable, summarize
 from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
 from mira_marl.training.io import atomic_write_text, read_csv, write_csv
 from mira_marl.training.metrics import (
@@ -69,6 +69,54 @@ class RunRecord:
     @property
     def gridded(self) -> bool:
         return self.trial.label != self.trial.algo
+
+
+class RandomReferences:
+    """The uniform random policy's return in each setting the runs trained in (measured
+    once per setting: scenario, options, episode length, action kind)."""
+
+    def __init__(self, episodes: int = 2000) -> None:
+        self.episodes = episodes
+        self._cache: dict[str, dict[str, float]] = {}
+
+    @staticmethod
+    def _setting(config: dict[str, Any]) -> dict[str, Any]:
+        keep = ("algo", "env", "env_option", "team_algo", "actions")
+        return {
+            **{k: config[k] for k in keep if k in config},
+            "schedule": {"max_cycles": config.get("schedule", {}).get("max_cycles", 25)},
+        }
+
+    def of(self, run: RunRecord) -> dict[str, float]:
+        from mira_marl.config import TrainConfig, from_dict
+        from mira_marl.training.evaluation import random_reference
+
+        setting = self._setting(run.config)
+        key = json.dumps({k: v for k, v in setting.items() if k != "algo"}, sort_keys=True)
+        if key not in self._cache:
+            self._cache[key] = random_reference(
+                from_dict(TrainConfig, setting), episodes=self.episodes
+            )
+        return self._cache[key]
+
+
+#: Fewer seeds than this: confidence intervals are flagged as unreliable.
+MIN_SEEDS_FOR_CI = 3
+CI_FLAG = " (n<3)"
+
+
+def _ci_cell(c: dict[str, float], digits: int = 1) -> str:
+    cell = f"[{_fmt(c['ci_low'], digits)}, {_fmt(c['ci_high'], digits)}]"
+    return cell + (CI_FLAG if c["n"] < MIN_SEEDS_FOR_CI else "")
+
+
+def vs_random(crs: Sequence[float], ref: dict[str, float]) -> str:
+    """ "random" when the CRs cannot be told from the random policy's (the difference of
+    the means is within 1.96 standard errors: the seeds' spread plus the random CR's own
+    spread over a 100-episode window), else "above" or "below"."""
+    if not crs:
+        return "-"
+    return indistinguishable(crs, ref["mean"], ref["cr_se"])
 
 
 def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
@@ -162,6 +210,7 @@ def build_report(
     last: int = 100,
     bootstrap: int = 10_000,
     crossplay_episodes: int = 64,
+    random_episodes: int = 2000,
 ) -> Path:
     """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
     returns the path of ``report.md``. Sweeps with tagged settings (``mira reproduce
@@ -175,6 +224,7 @@ def build_report(
     runs, missing = load_runs(sweep_dir)
     if not runs:
         raise ValueError(f"{sweep_dir} has no finished trials to report on")
+    random_refs = RandomReferences(random_episodes)
     out = Path(out) if out is not None else sweep_dir / "report"
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
@@ -242,12 +292,18 @@ def build_report(
     for env, env_runs in _group(runs, lambda r: r.trial.env).items():
         md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
         rows = []
+        refs: dict[str, dict[str, float]] = {}  # setting name -> random policy there
         for label, group in _group(env_runs, lambda r: r.trial.label).items():
             crs = [by_name[r.trial.name]["cr"] for r in group]
             cds = [by_name[r.trial.name]["cd"] for r in group]
             evals = [by_name[r.trial.name]["final_eval_return"] for r in group]
             c, d = summarize(crs, bootstrap), summarize(cds, bootstrap)
             e = summarize(evals, bootstrap)
+            ref = random_refs.of(group[0])
+            refs[
+                f"random policy @{group[0].trial.tag}" if group[0].trial.tag else "random policy"
+            ] = ref
+            verdict = vs_random(crs, ref)
             conv_rows.append(
                 {
                     "env": env,
@@ -257,6 +313,8 @@ def build_report(
                     **{f"cd_{k}": v for k, v in d.items() if k != "n"},
                     "eval_mean": e["mean"],
                     "eval_std": e["std"],
+                    "random_cr": ref["mean"],
+                    "vs_random": verdict,
                 }
             )
             rows.append(
@@ -264,11 +322,26 @@ def build_report(
                     label,
                     str(c["n"]),
                     f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
-                    f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
+                    _ci_cell(c),
                     _fmt(c["iqm"]),
                     f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, cds)})",
-                    f"[{_fmt(d['ci_low'], 0)}, {_fmt(d['ci_high'], 0)}]",
+                    _ci_cell(d, 0),
                     f"{_fmt(e['mean'])} +- {_fmt(e['std'])}",
+                    "**= random**" if verdict == "random" else verdict,
+                ]
+            )
+        for name, ref in refs.items():
+            rows.append(
+                [
+                    name,
+                    "-",
+                    f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])}",
+                    "-",
+                    "-",
+                    "-",
+                    "-",
+                    f"{_fmt(ref['mean'])} +- {_fmt(ref['std'])}",
+                    "-",
                 ]
             )
         md += _md_table(
@@ -281,10 +354,21 @@ def build_report(
                 "CD mean +- std",
                 "CD 95% CI",
                 "final eval",
+                "vs random",
             ],
             rows,
         )
-        md.append("")
+        md += [
+            "",
+            f"Random policy: uniform random actions, {random_refs.episodes} episodes; its CR "
+            "row gives the mean and the standard error of a 100-episode mean, its eval "
+            "column the per-episode std. **= random**: the variant's CR cannot be told from "
+            "the random policy's (difference of means within 1.96 standard errors, seeds' "
+            f"spread and the random CR's together). `{CI_FLAG.strip()}`: fewer than "
+            f"{MIN_SEEDS_FOR_CI} seeds, the interval is not reliable.",
+            "",
+        ]
+        default_ref = {k: v["mean"] for k, v in refs.items()}
 
         # ---- curves ------------------------------------------------------------------
         plain = [r for r in env_runs if not r.gridded]
@@ -303,6 +387,7 @@ def build_report(
                 {k: [r.returns for r in v] for k, v in comparison.items()},
                 sig(env),
                 f"{env}: learning curves (band: min-max over seeds)",
+                reference=default_ref,
             )
             figs.append(("Learning curves (Figures 4-5)", p))
         if len(ablation) > 1:
@@ -312,6 +397,7 @@ def build_report(
                 {k: [r.returns for r in v] for k, v in ablation.items()},
                 sig(env),
                 f"{env}: ablations (band: min-max over seeds)",
+                reference=default_ref,
             )
             figs.append(("Ablations (Figure 6a-b)", p))
         if plain:
@@ -434,7 +520,13 @@ def build_report(
             )
             md.append("")
             p = out / "figures" / f"h_sweep_{env}.png"
-            plot_curves(p, curves, sig(env), f"{env}: MIRA for several rollout horizons H")
+            plot_curves(
+                p,
+                curves,
+                sig(env),
+                f"{env}: MIRA for several rollout horizons H",
+                reference=default_ref,
+            )
             figs.append(("Rollout horizon (Figure 9)", p))
 
         for title, p in figs:
@@ -495,29 +587,57 @@ def build_report(
     md += ["", f"Total wall time of all runs: {sum(x['wall_time_s'] for x in run_rows):.0f} s.", ""]
     tagged = [r for r in runs if r.trial.tag]
     if tagged:
-        md += nonstationary_section(tagged, by_name, out, bootstrap, crossplay_episodes)
+        md += nonstationary_section(
+            tagged, by_name, out, bootstrap, crossplay_episodes, random_refs
+        )
     if missing:
         md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
-    trained = sorted(
-        {
-            f"{p.get('version', '?')} at {str(p.get('commit', '?'))[:12]}"
-            + (" (dirty)" if p.get("dirty") else "")
-            for r in runs
-            if (p := r.summary.get("provenance"))
-        }
-    )
-    me = provenance()
-    md += [
-        "## Provenance",
-        "",
-        f"Report written by mira-marl {me['version']} at commit {str(me['commit'])[:12]}"
-        + (" (dirty)" if me.get("dirty") else "")
-        + f"; runs trained by {', '.join(trained) or 'unrecorded code'}.",
-        "",
-    ]
+    md += provenance_lines(runs)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(md))
     return path
+
+
+def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
+    """The report's provenance section: the code that wrote it, the code each run was
+    trained with, and a warning when the runs come from different commits."""
+    trained: dict[str, int] = {}
+    unrecorded = 0
+    for r in runs:
+        p = r.summary.get("provenance")
+        if not p:
+            unrecorded += 1
+            continue
+        key = (
+            f"{p.get('version', '?')} at {str(commit_of(p) or 'no commit')[:12]}"
+            + (" (dirty)" if p.get("dirty") else "")
+            + (f", torch {p['torch']}" if p.get("torch") else "")
+        )
+        trained[key] = trained.get(key, 0) + 1
+    me = provenance()
+    lines = [
+        "## Provenance",
+        "",
+        f"Report written by mira-marl {me['version']} at commit "
+        f"{str(commit_of(me) or 'unknown')[:12]}"
+        + (" (dirty)" if me.get("dirty") else "")
+        + f", torch {me.get('torch')}.",
+        "",
+        "Runs trained by: "
+        + "; ".join(f"{k} ({n} runs)" for k, n in sorted(trained.items()))
+        + (f"; {unrecorded} runs without a record" if unrecorded else "")
+        + ".",
+        "",
+    ]
+    commits = {k.split(" at ")[1].split(" ")[0].rstrip(",") for k in trained}
+    if len(commits) > 1 or (unrecorded and trained):
+        lines += [
+            f"**Warning: the runs come from {len(commits) + bool(unrecorded)} different "
+            "code versions** (commits above); rows of different commits may not be "
+            "comparable.",
+            "",
+        ]
+    return lines
 
 
 # ------------------------------------------------------------------ non-stationarity
@@ -527,6 +647,7 @@ def nonstationary_section(
     out: Path,
     bootstrap: int,
     episodes: int,
+    random_refs: RandomReferences | None = None,
 ) -> list[str]:
     """Tables per setting (the predators' CR, and the prey's where it learns), the
     crossplay of the mixture-trained teams against every prey type, and adaptation of
@@ -571,6 +692,14 @@ def nonstationary_section(
                 table.append(
                     {"algo": algo, "setting": t, "team": "prey", **_stats(prey, bootstrap)}
                 )
+        rows.append(cells)
+    if random_refs is not None:  # the random policy in each setting (both teams random)
+        cells = ["random policy"]
+        for t in tags:
+            ref = random_refs.of(next(r for r in runs if r.trial.tag == t))
+            cells.append(f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)")
+            if any(r.team_returns for r in runs if r.trial.tag == t):
+                cells.append("-")
         rows.append(cells)
     md += _md_table(header, rows)
     md.append("")
@@ -659,7 +788,7 @@ def _cr_cell(values: Sequence[float], bootstrap: int) -> str:
     if not values:
         return "-"
     c = summarize(list(values), bootstrap)
-    return f"{_fmt(c['mean'])} +- {_fmt(c['std'])} [{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}] (n={c['n']})"
+    return f"{_fmt(c['mean'])} +- {_fmt(c['std'])} {_ci_cell(c)} (n={c['n']})"
 
 
 def _settled(group: Sequence[RunRecord], cds: Sequence[int]) -> str:

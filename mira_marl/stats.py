@@ -71,3 +71,16 @@ def summarize(values: Sequence[float], resamples: int = 10_000) -> dict[str, flo
         "ci_high": hi,
         "iqm": iqm(x),
     }
+
+
+def indistinguishable(values: Sequence[float], ref_mean: float, ref_se: float) -> str:
+    """ "random" if the mean of ``values`` is within 1.96 standard errors of ``ref_mean``
+    (the values' own standard error, 0 for a single value, combined with ``ref_se``),
+    else "above" or "below"."""
+    x = np.asarray(values, dtype=np.float64)
+    se_x = float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
+    se = float(np.hypot(se_x, ref_se))
+    diff = float(x.mean()) - ref_mean
+    if abs(diff) <= 1.96 * se:
+        return "random"
+    return "above" if diff > 0 else "below"

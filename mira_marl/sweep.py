@@ -4,16 +4,17 @@ A sweep is a list of groups; a group is a cartesian product
 
     algos x envs x seeds x grid (every combination of the grid's values)
 
-with fixed ``set`` overrides on top. Overrides use ``mira train``'s flag names without
-the leading dashes (``episodes``, ``rollout-horizon``, ``masac.lr-actor``). A sweep file
-(TOML or JSON) holds one or more groups::
+with fixed ``set`` overrides on top. Overrides are settings' dotted names, as ``mira
+train`` flags without the dashes and as config-file keys (``schedule.episodes``,
+``mira.rollout_horizon``, ``masac.lr_actor``). A key applies only to the algorithms that
+have the setting. A sweep file (TOML or JSON) holds one or more groups::
 
     [[group]]
     algos = ["mira", "mira-w"]
     envs = ["predator_prey"]
     seeds = [0, 1, 2]
-    set = { episodes = 2000 }
-    grid = { rollout-horizon = [1, 3, 5, 10] }
+    set = { "schedule.episodes" = 2000 }
+    grid = { "mira.rollout_horizon" = [1, 3, 5, 10] }
 
 Every trial is validated (names and values, exactly as ``mira train`` would) before any
 runs. ``SWEEP_DIR/sweep.json`` records the trials; ``SWEEP_DIR/status.json`` their state.
@@ -26,11 +27,12 @@ interrupted ones from their last checkpoint and retries failed ones; a trial tha
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import io as _io
 import itertools
 import json
+import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -43,11 +45,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mira_marl.training import io
 from mira_marl.training.errors import RunInterrupted, SignalScope
 
-#: Flags a sweep sets itself on every trial.
-RESERVED = {"run-dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
+#: Settings a sweep sets itself on every trial.
+RESERVED = {"run_dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
+
+_NOTED: set[str] = set()
+
+
+def canonical_key(key: str, where: str) -> str:
+    """An override key (a setting's dotted name; hyphens work for underscores; the old
+    flat spellings with a deprecation line) -> its dotted name; ValueError naming the key,
+    where it was given and the closest names."""
+    from mira_marl.config import resolve_setting
+
+    if key.startswith("-"):
+        raise ValueError(f"{where}: override {key!r}: write setting names without dashes")
+    name, note = resolve_setting(key, f"override ({where})")
+    if note and key not in _NOTED:
+        _NOTED.add(key)
+        print(f"mira: note: {note}", file=sys.stderr)
+    if name in RESERVED:
+        raise ValueError(
+            f"{where}: override {key!r} is set by the sweep itself (use the group's "
+            "algos/envs/seeds)"
+        )
+    return name
 
 
 # ------------------------------------------------------------------------- spec
@@ -131,18 +157,18 @@ class Trial:
         return cls(**{**d, "overrides": tuple(tuple(kv) for kv in d["overrides"])})
 
 
-#: ``mira train`` flags given once per value (``--env-option a=1 --env-option b=2``).
-REPEATED_FLAGS = {"env-option", "team-algo", "team-set"}
+#: ``mira train`` settings given once per value (``--env_option a=1 --env_option b=2``).
+REPEATED_FLAGS = {"env_option", "team_algo", "team_set"}
 
 
 def flag_args(key: str, value: Any) -> list[str]:
-    """One override as ``mira train`` arguments (booleans as ``--x`` / ``--no-x``)."""
+    """One override as ``mira train`` arguments (booleans as ``--x`` / ``--no_x``)."""
     if isinstance(value, bool):
         if value:
             return [f"--{key}"]
         prefix, _, name = key.rpartition(".")
-        return [f"--{prefix + '.' if prefix else ''}no-{name}"]
-    if key in REPEATED_FLAGS:
+        return [f"--{prefix + '.' if prefix else ''}no_{name}"]
+    if key.replace("-", "_") in REPEATED_FLAGS:
         values = value if isinstance(value, (list, tuple)) else [value]
         return [arg for v in values for arg in (f"--{key}", str(v))]
     if isinstance(value, (list, tuple)):
@@ -160,18 +186,50 @@ def _safe(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_.=+" else "_" for c in text)
 
 
-def expand(groups: Sequence[SweepGroup]) -> list[Trial]:
-    """Every trial of every group, in order; a trial listed twice is kept once."""
+def expand(groups: Sequence[SweepGroup], notes: list[str] | None = None) -> list[Trial]:
+    """Every trial of every group, in order; a trial listed twice is kept once.
+
+    A set or grid key applies only to the algorithms that have the setting
+    (``config.setting_applies``): ``--algos mira mira-w --grid
+    mira.rollout_horizon=1,3,5,10`` runs four MIRA trials per seed and one MIRA-w trial,
+    and says so in ``notes``. Overrides are stored by their dotted names; names and
+    labels keep the keys as written, so a sweep recorded earlier resumes unchanged."""
+    from mira_marl.config import ALGORITHMS, setting_applies
+
     trials: dict[str, Trial] = {}
-    for group in groups:
-        keys = list(group.grid)
+    for gi, group in enumerate(groups):
+        where = f"group[{gi}]"
+        names = {k: canonical_key(k, f"{where}.set") for k in group.set}
+        names |= {k: canonical_key(k, f"{where}.grid") for k in group.grid}
+        seen: dict[str, str] = {}
+        for key, name in names.items():
+            if name in seen:
+                raise ValueError(
+                    f"{where}: {seen[name]!r} and {key!r} both set {name!r}; give it once"
+                )
+            seen[name] = key
+        for algo in group.algos:
+            if algo not in ALGORITHMS:
+                continue  # validate_trials names it
+            skipped = [k for k in group.grid if not setting_applies(names[k], algo)]
+            if skipped and notes is not None:
+                notes.append(
+                    f"{where}: grid key(s) {skipped} do not apply to {algo}: "
+                    f"it runs once per seed and env for them"
+                )
         for algo, env, combo, seed in itertools.product(
             group.algos, group.envs, itertools.product(*group.grid.values()), group.seeds
         ):
-            grid = dict(zip(keys, combo, strict=True))
+            # An unknown algorithm keeps every key (validate_trials then names it).
+            applies = {
+                k: algo not in ALGORITHMS or setting_applies(name, algo)
+                for k, name in names.items()
+            }
+            grid = {k: v for k, v in zip(group.grid, combo, strict=True) if applies[k]}
             variant = algo + "".join(f" {k}={_value_label(v)}" for k, v in grid.items())
             label = f"{variant} @{group.tag}" if group.tag else variant
-            overrides = tuple({**group.set, **grid}.items())
+            fixed = {k: v for k, v in group.set.items() if applies[k]}
+            overrides = tuple((names[k], v) for k, v in {**fixed, **grid}.items())
             tag = f"{group.tag}__" if group.tag else ""
             name = _safe(f"{env}__{tag}{variant.replace(' ', '__')}__s{seed}")
             trial = Trial(name, algo, env, seed, label, overrides, group.tag)
@@ -184,55 +242,20 @@ def expand(groups: Sequence[SweepGroup]) -> list[Trial]:
     return list(trials.values())
 
 
-def train_flag_names() -> set[str]:
-    """Every flag ``mira train`` accepts, without dashes (``masac.lr-actor``, ``episodes``)."""
-    from mira_marl.config import TrainConfig
-
-    names: set[str] = set()
-
-    def walk(cls: type, prefix: str) -> None:
-        defaults = cls()
-        for f in dataclasses.fields(cls):
-            value = getattr(defaults, f.name)
-            flag = f.name.replace("_", "-")
-            if dataclasses.is_dataclass(value):
-                # Groups shown without a prefix (OmitArgPrefixes) vs prefixed ones.
-                omit = "OmitArgPrefixes" in str(f.type)
-                walk(type(value), prefix if omit else f"{prefix}{f.name}.")
-            else:
-                names.add(prefix + flag)
-
-    walk(TrainConfig, "")
-    return names
-
-
 def validate_trials(trials: Sequence[Trial]) -> None:
     """Raise ``ValueError`` naming the trial and the override or value ``mira train`` would
     reject, before anything runs."""
-    from mira_marl.cli import parse_train_args
+    from mira_marl.train_args import parse_train_args
 
     if not trials:
         raise ValueError("the sweep has no trials")
-    known = train_flag_names()
     for trial in trials:
         for key, _ in trial.overrides:
-            if key.startswith("-"):
-                raise ValueError(f"override {key!r}: write flag names without dashes")
-            if key in RESERVED:
-                raise ValueError(
-                    f"override {key!r} is set by the sweep itself (use the group's algos/envs/seeds)"
-                )
-            if key not in known:
-                close = difflib.get_close_matches(key, sorted(known), n=3)
-                hint = f"; did you mean {close}?" if close else ""
-                raise ValueError(
-                    f"unknown override {key!r} (trial {trial.name}){hint} "
-                    "Overrides are `mira train` flag names without the dashes."
-                )
+            canonical_key(key, f"trial {trial.name}")
         err = _io.StringIO()
         try:
             with redirect_stderr(err):
-                cfg = parse_train_args(trial.args())
+                cfg = parse_train_args(trial.args(), quiet=True)
             cfg.validate()
         except SystemExit:
             msg = err.getvalue().strip().splitlines()
@@ -273,7 +296,10 @@ def parse_assignments(items: Sequence[str], what: str, as_list: bool) -> dict[st
     for item in items:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"--{what} expects key=value, got {item!r}")
+            raise ValueError(
+                f"--{what} expects key=value with no spaces around '=', got {item!r} "
+                f"(e.g. --{what} schedule.episodes={'1000,2000' if as_list else '2000'})"
+            )
         values = [_parse_value(v) for v in raw.split(",")] if as_list else _parse_value(raw)
         out[key.strip()] = values
     return out
@@ -323,7 +349,7 @@ def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     exists; otherwise a fresh start (a half-made directory without one is cleared)."""
     run = trial_dir(sweep_dir, trial)
     base = [sys.executable, "-m", "mira_marl.cli", "train"]
-    tail = ["--threads", str(threads), "--progress", "lines"]
+    tail = ["--system.threads", str(threads), "--logging.progress", "lines"]
     if io.checkpoint_paths(run) and (run / "config.json").exists():
         return [*base, "--resume", str(run), *tail]
     if run.exists():
@@ -449,9 +475,12 @@ def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[Sw
     """Record the sweep; a directory already holding a different sweep is refused."""
     sweep_dir = Path(sweep_dir)
     path = sweep_dir / "sweep.json"
+    from mira_marl.provenance import provenance
+
     data = {
         "groups": [dataclasses.asdict(g) for g in groups],
         "trials": [t.to_dict() for t in trials],
+        "provenance": provenance(),  # of the code that (last) launched the sweep
     }
     if path.exists():
         old = json.loads(path.read_text())
@@ -474,6 +503,159 @@ def load_manifest(sweep_dir: Path) -> tuple[list[SweepGroup], list[Trial]]:
     return groups, [Trial.from_dict(t) for t in data["trials"]]
 
 
+# ------------------------------------------------------------------ live status
+_PROGRESS = re.compile(r"episodes (\d+)/(\d+)")
+
+
+def trial_progress(log: Path) -> tuple[int, int] | None:
+    """(episodes done, budget) from the last progress line of a trial's log, or None."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 4096))
+            tail = f.read().decode("utf-8", "replace")
+    except OSError:
+        return None
+    found = _PROGRESS.findall(tail)
+    return (int(found[-1][0]), int(found[-1][1])) if found else None
+
+
+@dataclass
+class SweepStatus:
+    """A snapshot of a running sweep, for the status display."""
+
+    counts: dict[str, int]
+    """Trials per state (pending, running, done, failed, interrupted)."""
+    running: list[tuple[str, float, float]]
+    """(trial, fraction done, seconds running) per running trial."""
+    eta_s: float
+    """Seconds until every trial is done (nan while nothing is measured)."""
+
+
+def sweep_status(
+    sweep_dir: Path,
+    trials: Sequence[Trial],
+    state: SweepState,
+    workers: int,
+    started: dict[str, float],
+    now: float,
+) -> SweepStatus:
+    """Counts, the running trials' progress (their logs' last progress lines) and an ETA:
+    each running trial's remaining time extrapolated from its own rate, plus the pending
+    trials at the mean duration of the trials measured so far, over ``workers``."""
+    counts = dict.fromkeys(("pending", "running", "done", "failed", "interrupted"), 0)
+    running, totals = [], []
+    for t in trials:
+        st = state.status[t.name].state
+        counts[st] = counts.get(st, 0) + 1
+        if st == "done" and state.status[t.name].wall_s > 0:
+            totals.append(state.status[t.name].wall_s)
+        if st != "running":
+            started.pop(t.name, None)
+            continue
+        since = now - started.setdefault(t.name, now)
+        prog = trial_progress(Path(sweep_dir) / "logs" / f"{t.name}.log")
+        frac = prog[0] / prog[1] if prog and prog[1] else 0.0
+        running.append((t.name, frac, since))
+        if frac > 0.02 and since > 0:
+            totals.append(since / frac)  # this trial's projected duration
+    typical = float(np.mean(totals)) if totals else math.nan
+    remaining = sum(
+        since / frac - since if frac > 0.02 and since > 0 else max(typical - since, 0.0)
+        for _, frac, since in running
+    )
+    pending = counts["pending"] + counts["failed"] + counts["interrupted"]
+    eta = (remaining + pending * typical) / max(workers, 1)
+    return SweepStatus(counts, running, eta)
+
+
+def format_status(status: SweepStatus, table: bool) -> str:
+    """One line (logs, pipes) or a small table (a terminal)."""
+    c = status.counts
+    eta = "--:--" if not math.isfinite(status.eta_s) else _hms(status.eta_s)
+    line = (
+        f"sweep: {c['running']} running, {c['done']} done, {c['failed']} failed, "
+        f"{c['pending'] + c['interrupted']} to run; eta {eta}"
+    )
+    if not table:
+        return line
+    rows = [line] + [
+        f"  {name[:60]:<60} {100 * frac:5.1f}%  {_hms(since)}"
+        for name, frac, since in status.running
+    ]
+    return "\n".join(rows)
+
+
+def _hms(seconds: float) -> str:
+    s = int(max(seconds, 0))
+    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class SweepMonitor:
+    """Shows the sweep's status while it runs: on a terminal a table redrawn every
+    ``tty_every_s`` (the trials' own done/failed lines print above it), otherwise one
+    status line every ``every_s``."""
+
+    def __init__(
+        self,
+        sweep_dir: Path,
+        trials: Sequence[Trial],
+        state: SweepState,
+        workers: int,
+        echo: Callable[[str], None],
+        *,
+        stream=None,
+        every_s: float = 60.0,
+        tty_every_s: float = 2.0,
+    ) -> None:
+        self.sweep_dir, self.trials, self.state, self.workers = sweep_dir, trials, state, workers
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every_s = tty_every_s if self.tty else every_s
+        self._echo, self._lock, self._drawn = echo, threading.Lock(), 0
+        self._started: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def echo(self, line: str) -> None:
+        """A line of the sweep's own (done, failed) printed above the live table."""
+        with self._lock:
+            self._clear()
+            self._echo(line)
+            self._draw()
+
+    def _clear(self) -> None:
+        if self.tty and self._drawn:
+            self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
+            self._drawn = 0
+
+    def _draw(self) -> None:
+        status = sweep_status(
+            self.sweep_dir, self.trials, self.state, self.workers, self._started, time.time()
+        )
+        text = format_status(status, self.tty)
+        self.stream.write(text + "\n")
+        self.stream.flush()
+        if self.tty:
+            self._drawn = text.count("\n") + 1
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.every_s):
+            with self._lock:
+                self._clear()
+                self._draw()
+
+    def __enter__(self) -> SweepMonitor:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        with self._lock:
+            self._clear()
+
+
 def run_sweep(
     sweep_dir: Path,
     groups: Sequence[SweepGroup],
@@ -484,6 +666,7 @@ def run_sweep(
     max_retries: int = 1,
     address: str | None = None,
     echo: Callable[[str], None] = print,
+    status_every_s: float = 60.0,
 ) -> SweepResult:
     """Validate, record and run every trial; returns what finished and what failed."""
     if backend not in ("local", "ray"):
@@ -494,7 +677,10 @@ def run_sweep(
         raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
         raise ValueError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
-    trials = expand(groups)
+    notes: list[str] = []
+    trials = expand(groups, notes)
+    for note in notes:
+        print(f"mira sweep: {note}", file=sys.stderr)
     validate_trials(trials)
     sweep_dir = Path(sweep_dir)
     write_manifest(sweep_dir, trials, groups)
@@ -509,14 +695,15 @@ def run_sweep(
         f"({backend} backend, {threads} torch thread(s) per trial, up to {max_retries} retries)"
     )
     _STOP.signum = 0
-    with _STOP:
+    workers = jobs or max(1, (os.cpu_count() or 1) // threads)
+    monitor = SweepMonitor(sweep_dir, todo, state, workers, echo, every_s=status_every_s)
+    with _STOP, monitor:
         if backend == "ray":
             from mira_marl.sweep_ray import run_ray
 
-            failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, echo)
+            failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, monitor.echo)
         else:
-            workers = jobs or max(1, (os.cpu_count() or 1) // threads)
-            failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, echo)
+            failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, monitor.echo)
     done = [t.name for t in trials if state.status[t.name].state == "done"]
     if _STOP.signum:
         import signal

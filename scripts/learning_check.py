@@ -42,9 +42,9 @@ def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: lis
         env,
         "--seed",
         str(seed),
-        "--episodes",
+        "--schedule.episodes",
         str(episodes),
-        "--progress",
+        "--logging.progress",
         "lines",
         *extra,
     ]

@@ -95,8 +95,26 @@ def test_an_infinite_loss_is_named(tmp_path) -> None:
 def test_cli_exits_nonzero_with_the_message(tmp_path, capsys) -> None:
     # A huge learning rate makes VDN's Q-values overflow (the run once exited 0 with a CR).
     with pytest.raises(SystemExit) as info:
-        args = ["train", "--algo", "vdn", "--run-dir", str(tmp_path / "v"), "--episodes", "200"]
-        main([*args, "--warmup-steps", "200", "--vdn.lr", "1e12", "--progress", "off"])
+        args = [
+            "train",
+            "--algo",
+            "vdn",
+            "--run-dir",
+            str(tmp_path / "v"),
+            "--schedule.episodes",
+            "200",
+        ]
+        main(
+            [
+                *args,
+                "--schedule.warmup_steps",
+                "200",
+                "--vdn.lr",
+                "1e12",
+                "--logging.progress",
+                "off",
+            ]
+        )
     assert info.value.code == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mira: error: vdn: non-finite ")
@@ -301,8 +319,8 @@ def test_sigint_to_mira_train_exits_130_with_the_resume_command(tmp_path) -> Non
     run = tmp_path / "r"
     proc = subprocess.Popen(
         [sys.executable, "-m", "mira_marl.cli", "train", "--run-dir", str(run),
-         "--episodes", "100000", "--warmup-steps", "100000", "--eval-every", "0",
-         "--log-every", "8", "--progress", "off", "--masac.hidden", "16"],
+         "--schedule.episodes", "100000", "--schedule.warmup_steps", "100000", "--logging.eval_every", "0",
+         "--logging.log_every", "8", "--logging.progress", "off", "--masac.hidden", "16"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.time() + 120
@@ -333,7 +351,7 @@ def test_an_unwritable_run_dir_is_one_line_before_any_setup(tmp_path, monkeypatc
 
     monkeypatch.setattr("builtins.open", full_disk)
     with pytest.raises(SystemExit) as info:
-        main(["train", "--run-dir", str(tmp_path / "r"), "--progress", "off"])
+        main(["train", "--run-dir", str(tmp_path / "r"), "--logging.progress", "off"])
     assert info.value.code == 2 and not built  # refused before the env was built
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("mira: error: run_dir")

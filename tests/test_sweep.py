@@ -24,13 +24,13 @@ from mira_marl.stats import bootstrap_ci, iqm, summarize
 
 # A trial small enough for tests: a few seconds of VDN (or MIRA) training.
 TINY = {
-    "episodes": 40,
-    "warmup-steps": 200,
-    "eval-every": 0,
-    "eval-episodes": 4,
-    "log-every": 8,
-    "checkpoint-every": 8,
-    "progress": "off",
+    "schedule.episodes": 40,
+    "schedule.warmup_steps": 200,
+    "logging.eval_every": 0,
+    "logging.eval_episodes": 4,
+    "logging.log_every": 8,
+    "logging.checkpoint_every": 8,
+    "logging.progress": "off",
 }
 
 
@@ -45,34 +45,55 @@ def test_expand_products_labels_and_arguments():
         algos=["mira", "vdn"],
         envs=["predator_prey", "cooperative_navigation"],
         seeds=[0, 1, 2],
-        grid={"rollout-horizon": [1, 3], "masac.lr-actor": [1e-3, 3e-4]},
+        grid={"mira.rollout_horizon": [1, 3], "masac.lr_actor": [1e-3, 3e-4]},
     )
-    trials = sw.expand([g])
-    assert len(trials) == 2 * 2 * 3 * 2 * 2
+    notes: list[str] = []
+    trials = sw.expand([g], notes)
+    # MIRA reads both grid keys (masac's group too); VDN neither: one trial per seed and env.
+    assert len(trials) == 2 * 3 * (2 * 2 + 1)
+    assert notes == [
+        "group[0]: grid key(s) ['mira.rollout_horizon', 'masac.lr_actor'] do not apply to "
+        "vdn: it runs once per seed and env for them"
+    ]
     names = [t.name for t in trials]
     assert len(set(names)) == len(names)
+    assert sorted(t.label for t in trials if t.algo == "vdn") == ["vdn"] * 6
     t = next(t for t in trials if t.algo == "mira" and t.seed == 2 and "=3_" in t.name + "_")
-    assert t.label.startswith("mira rollout-horizon=3 masac.lr-actor=")
+    assert t.label.startswith("mira mira.rollout_horizon=3 masac.lr_actor=")
     args = t.args()
     assert args[:6] == ["--algo", "mira", "--env", t.env, "--seed", "2"]
-    assert args[args.index("--rollout-horizon") + 1] == "3"
-    assert args[args.index("--episodes") + 1] == "40"
+    assert args[args.index("--mira.rollout_horizon") + 1] == "3"
+    assert args[args.index("--schedule.episodes") + 1] == "40"
     # The same trial listed by two groups runs once.
     assert len(sw.expand([group(), group()])) == 1
 
 
+def test_old_flat_override_keys_still_work_with_a_note(capsys):
+    sw._NOTED.clear()
+    old = group(algos=["mira"], set={"episodes": 40, "warmup-steps": 200})
+    (trial,) = sw.expand([old])
+    assert trial.overrides == (("schedule.episodes", 40), ("schedule.warmup_steps", 200))
+    err = capsys.readouterr().err
+    assert "'episodes' is deprecated; write 'schedule.episodes'" in err
+    # A preset fixes encoder_input for masac-noise: the key does not apply to it.
+    g = group(algos=["mira", "masac-noise"], grid={"mira.encoder_input": ["history", "imagined"]})
+    assert sorted(t.label for t in sw.expand([g])) == [
+        "masac-noise",
+        "mira mira.encoder_input=history",
+        "mira mira.encoder_input=imagined",
+    ]
+
+
 def test_flag_args_booleans_and_lists():
-    assert sw.flag_args("coma.normalize", True) == ["--coma.normalize"]
-    assert sw.flag_args("coma.normalize", False) == ["--coma.no-normalize"]
-    assert sw.flag_args("bootstrap", False) == ["--no-bootstrap"]
-    assert sw.flag_args("hidden", [64, 64]) == ["--hidden", "64", "64"]
-
-
-def test_train_flag_names_match_the_cli():
-    names = sw.train_flag_names()
-    for flag in ("episodes", "rollout-horizon", "masac.lr-actor", "coma.td-lambda", "threads"):
-        assert flag in names
-    assert "schedule.episodes" not in names
+    assert sw.flag_args("mira.bootstrap", True) == ["--mira.bootstrap"]
+    assert sw.flag_args("mira.bootstrap", False) == ["--mira.no_bootstrap"]
+    assert sw.flag_args("masac.hidden", [64, 64]) == ["--masac.hidden", "64", "64"]
+    assert sw.flag_args("env_option", ["a=1", "b=2"]) == [
+        "--env_option",
+        "a=1",
+        "--env_option",
+        "b=2",
+    ]
 
 
 @pytest.mark.parametrize(
@@ -80,9 +101,12 @@ def test_train_flag_names_match_the_cli():
     [
         ({"algos": ["mira-x"]}, "algo must be one of"),
         ({"envs": ["simple_spreadd"]}, "simple_spreadd"),
-        ({"grid": {"rollout-horizn": [1, 2]}}, "unknown override 'rollout-horizn'"),
-        ({"set": {**TINY, "episodes": -5}}, "episodes"),
-        ({"set": {**TINY, "rollout-horizon": "five"}}, "rollout-horizon"),
+        ({"grid": {"rollout-horizn": [1, 2]}}, "unknown override.*'rollout-horizn'"),
+        ({"set": {**TINY, "schedule.episodes": -5}}, "schedule.episodes"),
+        (
+            {"algos": ["mira"], "set": {**TINY, "mira.rollout_horizon": "five"}},
+            "rollout_horizon",
+        ),
         ({"set": {**TINY, "seed": 3}}, "set by the sweep itself"),
         ({"set": {**TINY, "--episodes": 3}}, "without dashes"),
     ],
@@ -107,8 +131,8 @@ def test_sweep_file_and_group_errors(tmp_path):
             algos = ["mira", "mira-w"]
             envs = ["predator_prey"]
             seeds = [0, 1]
-            set = { episodes = 100 }
-            grid = { rollout-horizon = [1, 5] }
+            set = { "schedule.episodes" = 100 }
+            grid = { "mira.rollout_horizon" = [1, 5] }
 
             [[group]]
             algos = "vdn"
@@ -118,7 +142,8 @@ def test_sweep_file_and_group_errors(tmp_path):
         )
     )
     groups = sw.load_sweep_file(f)
-    assert len(sw.expand(groups)) == 2 * 2 * 2 + 1
+    # mira: 2 seeds x 2 horizons; mira-w has no rollout horizon: 2; vdn: 1.
+    assert len(sw.expand(groups)) == 2 * 2 + 2 + 1
     f.write_text('algos = ["vdn"]\nenvs = ["predator_prey"]\nseeds = [0]\nseed = 1\n')
     with pytest.raises(ValueError, match="unknown key"):
         sw.load_sweep_file(f)
@@ -143,11 +168,13 @@ def test_reproduce_profiles_cover_the_paper():
         algos = {t.algo for t in trials}
         assert {"mira", "maddpg", "coma", "maac", "vdn", "mira-w", "mira-q", "mira-i"} <= algos
         assert {t.env for t in trials} == {"predator_prey", "cooperative_navigation"}
-        horizons = {dict(t.overrides).get("rollout-horizon", 5) for t in trials if t.algo == "mira"}
+        horizons = {
+            dict(t.overrides).get("mira.rollout_horizon", 5) for t in trials if t.algo == "mira"
+        }
         assert horizons == {1, 3, 5, 10}
     paper = sw.expand(PROFILES["paper"]())
     assert {t.seed for t in paper} == set(range(5))
-    eps = {t.env: dict(t.overrides)["episodes"] for t in paper}
+    eps = {t.env: dict(t.overrides)["schedule.episodes"] for t in paper}
     assert eps == {"predator_prey": 50_000, "cooperative_navigation": 40_000}
 
 
@@ -166,16 +193,16 @@ def test_nonstationary_profiles_tag_their_settings():
             "maddpg",
             "masac-noise",
         }
-        assert {dict(t.overrides)["episodes"] for t in trials} == {episodes}
+        assert {dict(t.overrides)["schedule.episodes"] for t in trials} == {episodes}
         assert len({t.name for t in trials}) == len(trials)  # settings never share a directory
     mix = next(t for t in trials if t.tag == "mixture" and t.algo == "mira")
     assert mix.label == "mira @mixture" and mix.name == "predator_prey__mixture__mira__s0"
     args = mix.args()
     # Repeatable flags are given once per value, as mira train takes them.
-    assert args.count("--env-option") == 2 and "prey_policy=mixture" in args
+    assert args.count("--env_option") == 2 and "prey_policy=mixture" in args
     assert HELD_OUT not in str(dict(mix.overrides)) and all(t in str(args) for t in TRAIN_POOL)
     learning = next(t for t in trials if t.tag == "learning")
-    assert learning.args()[-4:] == ["--env-option", "prey_policy=None", "--team-algo", "prey=masac"]
+    assert learning.args()[-4:] == ["--env_option", "prey_policy=None", "--team_algo", "prey=masac"]
 
 
 def test_cli_sweep_errors_exit_2(capsys, tmp_path):
@@ -231,7 +258,7 @@ def _rows(run: Path) -> list[int]:
 
 def test_sweep_runs_skips_and_resumes_an_interrupted_trial(tmp_path):
     out = tmp_path / "sweep"
-    g = group(seeds=[0, 1], set={**TINY, "episodes": 160})
+    g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})
     code = (
         "from mira_marl import sweep as sw; import json, sys; "
         "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
@@ -326,17 +353,17 @@ def tiny_sweep(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("report") / "sweep"
     mira_set = {
         **TINY,
-        "episodes": 32,
-        "log-every": 4,
-        "diagnostics-every": 0,
-        "probe-every": 20,
-        "probe-samples": 256,
-        "world-model": "always",  # as the reproduce profiles: the opponent-loss figure
+        "schedule.episodes": 32,
+        "logging.log_every": 4,
+        "mira.diagnostics_every": 0,
+        "mira.probe_every": 20,
+        "mira.probe_samples": 256,
+        "mira.world_model": "always",  # as the reproduce profiles: the opponent-loss figure
     }
     groups = [
         group(algos=["vdn"], seeds=[0, 1]),
         group(algos=["mira", "mira-w"], seeds=[0, 1], set=mira_set),
-        group(algos=["mira"], seeds=[0, 1], set=mira_set, grid={"rollout-horizon": [2]}),
+        group(algos=["mira"], seeds=[0, 1], set=mira_set, grid={"mira.rollout_horizon": [2]}),
     ]
     assert sw.run_sweep(out, groups, echo=lambda s: None).ok
     return out
@@ -355,7 +382,7 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         "## Provenance",
     ):
         assert heading in text
-    assert "runs trained by 0.1.0 at " in text
+    assert "Runs trained by: 0.1.0 at " in text
     for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep", "z_probe_gain"):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
     with open(rep / "tables" / "runs.csv") as f:
@@ -367,7 +394,7 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         "vdn",
         "mira",
         "mira-w",
-        "mira rollout-horizon=2",
+        "mira mira.rollout_horizon=2",
         "mira H=2 (H sweep)",
         "mira H=5 (H sweep)",
     } <= set(conv)
@@ -406,14 +433,15 @@ def test_cli_dry_runs_list_valid_trials(capsys, tmp_path):
             "0",
             "1",
             "--grid",
-            "rollout-horizon=1,3",
+            "mira.rollout_horizon=1,3",
             "--set",
-            "episodes=100",
+            "schedule.episodes=100",
             "--dry-run",
         ]
     )
     out = capsys.readouterr().out
-    assert "4 trials (valid)" in out and "--rollout-horizon 3" in out and "--episodes 100" in out
+    assert "4 trials (valid)" in out and "--mira.rollout_horizon 3" in out
+    assert "--schedule.episodes 100" in out
     main(["reproduce", "--profile", "quick", "--dry-run"])
     assert f"{len(sw.expand(PROFILES['quick']()))} trials (valid)" in capsys.readouterr().out
     assert not (tmp_path / "sweeps").exists()
@@ -443,9 +471,10 @@ def _trial_pids(out: Path, names: list[str], timeout: float = 120) -> list[int]:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_path):
     out = tmp_path / "sweep"
-    long = ["--set", "episodes=100000", "--set", "warmup-steps=100000", "--set", "eval-every=0"]
+    long = ["--set", "schedule.episodes=100000", "--set", "schedule.warmup_steps=100000",
+            "--set", "logging.eval_every=0"]  # fmt: skip
     cmd = [sys.executable, "-m", "mira_marl.cli", "sweep", "--algos", "masac", "--envs",
-           "predator_prey", "--seeds", "0", "1", *long, "--set", "log-every=8",
+           "predator_prey", "--seeds", "0", "1", *long, "--set", "logging.log_every=8",
            "--set", "masac.hidden=[16]", "--jobs", "2", "--out", str(out), "--no-report"]  # fmt: skip
     names = ["predator_prey__masac__s0", "predator_prey__masac__s1"]
     sweep = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -488,7 +517,7 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
     from mira_marl.profiles import nonstationary_settings
 
     out = tmp_path / "ns"
-    tiny = {**TINY, "episodes": 24, "masac.hidden": [16], "masac.batch-size": 32}
+    tiny = {**TINY, "schedule.episodes": 24, "masac.hidden": [16], "masac.batch_size": 32}
     groups = [
         sw.SweepGroup(["mira-w", "maddpg"], ["predator_prey"], [0], {**tiny, **flags}, tag=tag)
         for tag, flags in nonstationary_settings().items()

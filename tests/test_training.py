@@ -197,21 +197,21 @@ def _cli_train(args: list[str]) -> subprocess.Popen:
 
 def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path) -> None:
     args = [
-        "--episodes",
+        "--schedule.episodes",
         "160",
-        "--num-envs",
+        "--schedule.num_envs",
         "8",
-        "--warmup-steps",
+        "--schedule.warmup_steps",
         "200",
-        "--log-every",
+        "--logging.log_every",
         "8",
-        "--checkpoint-every",
+        "--logging.checkpoint_every",
         "16",
-        "--eval-every",
+        "--logging.eval_every",
         "80",
-        "--eval-episodes",
+        "--logging.eval_episodes",
         "8",
-        "--progress",
+        "--logging.progress",
         "off",
         "--masac.hidden",
         "32",
@@ -292,10 +292,10 @@ def test_config_file_then_flags(tmp_path, monkeypatch) -> None:
             "algo must be one of ['coma', 'maac', 'maddpg', 'masac', 'masac-noise', 'mira', 'mira-i', 'mira-literal', 'mira-q', 'mira-w', 'vdn'], got 'ppo'",
         ),
         (["--env", "simple_adversary"], "unknown scenario 'simple_adversary'"),
-        (["--episodes", "0"], "episodes must be an integer >= 1, got 0"),
+        (["--schedule.episodes", "0"], "episodes must be an integer >= 1, got 0"),
         (["--masac.gamma", "1.5"], "masac.gamma must be in [0, 1), got 1.5"),
         (["--masac.lr-actor", "-1"], "masac.lr_actor must be > 0, got -1.0"),
-        (["--updates-per-step", "0"], "updates_per_step must be a positive number"),
+        (["--schedule.updates_per_step", "0"], "updates_per_step must be a positive number"),
         (["--env-option", "num_wolves=3"], "env_option ['num_wolves'] unknown for 'predator_prey'"),
     ],
 )
@@ -310,7 +310,7 @@ def test_invalid_config_rejected_before_running(tmp_path, capsys, args, message)
 def test_bad_config_file_keys(tmp_path) -> None:
     f = tmp_path / "bad.json"
     f.write_text(json.dumps({"seed": 1, "masac": {"learning_rate": 1}}))
-    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['masac.learning_rate'\]"):
+    with pytest.raises(ValueError, match=r"bad.json.*unknown config key 'masac.learning_rate'"):
         load_config_file(f)
 
 

@@ -155,7 +155,7 @@ class MIRAConfig:
     diagnostics_every: int = 50
     """Compute the k-step prediction error every this many updates (0: never)."""
 
-    def validate(self, where: str = "") -> None:
+    def validate(self, where: str = "mira.") -> None:
         check_ints(
             self,
             where,

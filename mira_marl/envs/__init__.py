@@ -39,9 +39,40 @@ def scenario_class(name: str) -> type[Scenario]:
     key = ALIASES.get(name, name)
     if key not in SCENARIOS:
         raise ValueError(
-            f"unknown scenario {name!r}; allowed: {sorted(SCENARIOS)} (aliases {sorted(ALIASES)})"
+            f"unknown scenario {name!r}; allowed: {sorted(SCENARIOS)} (aliases "
+            f"{sorted(ALIASES)}), or a PettingZoo ParallelEnv factory as MODULE:FACTORY, "
+            "e.g. mpe2.simple_spread_v3:parallel_env"
         )
     return SCENARIOS[key]
+
+
+def is_factory_name(name: str) -> bool:
+    """``MODULE:FACTORY`` names a PettingZoo ParallelEnv factory rather than a scenario."""
+    return ":" in name
+
+
+def env_factory(name: str):
+    """The callable ``MODULE:FACTORY`` names (``mpe2.simple_spread_v3:parallel_env``), with
+    a one-line error when the module or the attribute is missing."""
+    import importlib
+
+    module, _, attr = name.partition(":")
+    if not module or not attr:
+        raise ValueError(
+            f"env {name!r} must be MODULE:FACTORY, e.g. mpe2.simple_spread_v3:parallel_env"
+        )
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"env {name!r}: cannot import module {module!r} ({exc})") from None
+    fn = mod
+    for part in attr.split("."):
+        fn = getattr(fn, part, None)
+        if fn is None:
+            raise ValueError(f"env {name!r}: module {module!r} has no {attr!r}")
+    if not callable(fn):
+        raise ValueError(f"env {name!r}: {attr!r} is not callable")
+    return fn
 
 
 def scenario_options(name: str) -> dict[str, Any]:

@@ -270,6 +270,9 @@ class MPEVecEnv(VecEnv):
         self._obs, self._state = self._observe()
         return self._obs, self._state
 
+    def current(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._obs, self._state
+
     def get_state(self) -> dict[str, Any]:
         return {
             "pos": self.pos.clone(),

@@ -353,3 +353,31 @@ class PettingZooVecEnv(VecEnv):
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+    # Checkpointing: the wrapped envs, their last observations and every RNG, pickled, so
+    # that a resumed run continues each copy's episode exactly where it was.
+    def _picklable(self) -> tuple:
+        return (self.envs, self._last_obs, self._rng, self._script_spaces, self._first_reset)
+
+    def current(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._pack_obs(self._last_obs), self._states(self._last_obs)
+
+    def get_state(self) -> dict[str, Any]:
+        import pickle
+
+        try:
+            blob = pickle.dumps(self._picklable())
+        except Exception as exc:  # a wrapped env holding a window, a socket, a lambda...
+            raise TypeError(
+                f"cannot checkpoint {type(self.envs[0]).__name__}: the env does not pickle ({exc})"
+            ) from None
+        return {"pickle": blob}
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        import pickle
+
+        envs, last_obs, rng, script_spaces, first_reset = pickle.loads(state["pickle"])
+        if len(envs) != self.num_envs:
+            raise ValueError(f"the saved state holds {len(envs)} envs, this one {self.num_envs}")
+        self.envs, self._last_obs, self._rng = envs, last_obs, rng
+        self._script_spaces, self._first_reset = script_spaces, first_reset

@@ -118,6 +118,10 @@ class VecEnv(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources."""
 
+    def current(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(obs [E, N, D], state [E, S])`` the envs are at now (after ``set_state``)."""
+        raise NotImplementedError(f"{type(self).__name__} does not report its observation")
+
     # Checkpointing: a crashed run resumes with the envs exactly where they were.
     def get_state(self) -> dict[str, Any]:
         raise NotImplementedError(f"{type(self).__name__} cannot save its state")

@@ -27,7 +27,9 @@ def load_run_config(run_dir: Path) -> TrainConfig:
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():
         raise FileNotFoundError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
-    cfg = from_dict(TrainConfig, json.loads(path.read_text()))
+    data = json.loads(path.read_text())
+    data.pop("provenance", None)  # which code wrote the run, not a setting
+    cfg = from_dict(TrainConfig, data)
     cfg.run_dir = Path(run_dir)
     return cfg
 
@@ -183,4 +185,50 @@ def evaluate_run(
         "algo": algorithm_class(cfg.algo).name,
         "env_options": dict(env_options or {}),
         "teams": out_teams,
+    }
+
+
+class RandomPolicy:
+    """Uniform random actions over the action space (the warm-up's), as an ``Algorithm``
+    for ``evaluate_agents``: the reference every learning curve is read against."""
+
+    def __init__(self, env: VecEnv, seed: int = 0) -> None:
+        from mira_marl.training.runner import random_actions
+
+        self._env, self._random = env, random_actions
+        self._gen = torch.Generator(device=env.device).manual_seed(seed)
+
+    def act(self, obs, state, deterministic: bool = True) -> torch.Tensor:
+        return self._random(self._env, self._gen)
+
+    def act_state(self) -> None:
+        return None
+
+    def load_act_state(self, saved) -> None:
+        pass
+
+    def reset_episodes(self, done) -> None:
+        pass
+
+
+def random_reference(
+    cfg: TrainConfig, episodes: int = 2000, window: int = 100, seed: int = 12345
+) -> dict[str, float]:
+    """The uniform random policy in ``cfg``'s setting (scenario, its options, episode
+    length, action kind; a learning team plays randomly too).
+
+    Returns the mean and std of the episode return (the first team's in a competitive
+    setting, as the CR is), and ``cr_se``: the standard error of a ``window``-episode
+    mean, i.e. the spread of the CR a policy that has learned nothing would show."""
+    env = build_envs(cfg, min(episodes, 1000), seed)
+    per_agent = evaluate_agents(RandomPolicy(env, seed), env, episodes)  # [episodes, N]
+    teams = team_returns(per_agent, env.learner_teams())
+    ret = next(iter(teams.values())) if len(teams) > 1 else per_agent.sum(-1)
+    ret = ret.double()
+    std = float(ret.std(unbiased=True))
+    return {
+        "mean": float(ret.mean()),
+        "std": std,
+        "cr_se": std / window**0.5,
+        "episodes": episodes,
     }

@@ -378,6 +378,7 @@ class Progress:
         # (time, episodes) of recent updates: the ETA uses the recent episode rate, as the
         # average since the start is inflated by the fast random warm-up (and by a resume).
         self._recent: collections.deque[tuple[float, int]] = collections.deque()
+        self._warmup = False
 
     def update(
         self,
@@ -387,24 +388,33 @@ class Progress:
         steps_per_s: float,
         elapsed: float,
         force: bool = False,
+        warmup: bool = False,
     ) -> None:
+        """``warmup``: the run still takes random actions. Its episodes are far faster
+        than training ones, so no ETA is extrapolated from them, and the rate window
+        restarts when learning starts."""
         if self.mode == "off":
             return
         now = time.monotonic()
+        if self._warmup and not warmup:
+            self._recent.clear()
+        self._warmup = warmup
         self._recent.append((now, episodes))
         while len(self._recent) > 2 and now - self._recent[1][0] >= self.rate_window_s:
             self._recent.popleft()
         if not force and now - self._last < (0.5 if self.mode == "bar" else self.every_s):
             return
         self._last = now
-        frac = episodes / max(self.total, 1)
+        shown = min(episodes, self.total)  # a display never passes the budget
+        frac = shown / max(self.total, 1)
         t0, ep0 = self._recent[0]
         rate = (episodes - ep0) / (now - t0) if now > t0 else 0.0  # episodes per second
-        eta = (self.total - episodes) / rate if rate > 0 else math.nan
+        eta = max(self.total - episodes, 0) / rate if rate > 0 and not warmup else math.nan
         line = (
-            f"episodes {episodes}/{self.total} ({100 * frac:4.1f}%)  return "
+            f"episodes {shown}/{self.total} ({100 * frac:4.1f}%)  return "
             f"{'--' if math.isnan(ret) else f'{ret:.2f}':>8}  "
             f"{steps_per_s:8.0f} env-steps/s  elapsed {_hms(elapsed)}  eta {_hms(eta)}"
+            + ("  (warm-up: random actions)" if warmup else "")
         )
         if self.mode == "bar":
             self.stream.write("\r" + line + "\x1b[K")

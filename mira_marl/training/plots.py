@@ -20,6 +20,7 @@ def plot_curves(
     sigma: float,
     title: str = "",
     raw: bool = False,
+    reference: Mapping[str, float] | None = None,
 ) -> Path:
     """Write a PNG of Gaussian-smoothed curves: for each label, the mean over its runs
     (seeds) with a min-max band. ``raw=True`` also draws a single run's unsmoothed returns."""
@@ -41,6 +42,11 @@ def plot_curves(
         (line,) = ax.plot(x, smooth.mean(0), linewidth=1.8, label=label)
         if len(runs) > 1:
             ax.fill_between(x, smooth.min(0), smooth.max(0), color=line.get_color(), alpha=0.25)
+    # Reference levels (the random policy's mean return) as dashed horizontal lines.
+    for i, (label, level) in enumerate((reference or {}).items()):
+        ax.axhline(
+            level, color="0.35", linestyle=("--", ":", "-.")[i % 3], linewidth=1.2, label=label
+        )
     ax.set_xlabel("episode")
     ax.set_ylabel(YLABEL)
     ax.set_title(title)

@@ -25,7 +25,7 @@ from mira_marl.algos.base import Algorithm, EnvSpec
 from mira_marl.algos.teams import Teams, team_spec
 from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import ALGORITHMS, TrainConfig
-from mira_marl.envs import make_vec_env
+from mira_marl.envs import is_factory_name, make_vec_env
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.provenance import provenance
 from mira_marl.training import io
@@ -35,6 +35,9 @@ from mira_marl.training.metrics import (
     convergence_reward,
     late_metric_summary,
 )
+
+#: A run with fewer gradient updates is reported as not trained (summary "trained": false).
+MIN_TRAINED_UPDATES = 1000
 
 METRICS_FILE, EPISODES_FILE, SUMMARY_FILE, CONFIG_FILE = (
     "metrics.csv",
@@ -112,6 +115,8 @@ def build_envs(
     run's own scenario options (evaluation against another opponent, for instance)."""
     from mira_marl.config_options import parse_options
 
+    if is_factory_name(cfg.env):
+        return pettingzoo_envs(cfg, num_envs, seed, overrides)
     return make_vec_env(
         cfg.env,
         num_envs,
@@ -121,6 +126,34 @@ def build_envs(
         max_cycles=cfg.schedule.max_cycles,
         **{**parse_options(cfg.env_option), **(overrides or {})},
     )
+
+
+def pettingzoo_envs(
+    cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
+) -> VecEnv:
+    """``num_envs`` copies of the PettingZoo ParallelEnv that ``cfg.env`` (MODULE:FACTORY)
+    builds, called with the run's ``env_option`` as keyword arguments; the env decides the
+    action kind, which the algorithm must support."""
+    from mira_marl.config_options import parse_options
+    from mira_marl.envs import env_factory
+    from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
+
+    factory = env_factory(cfg.env)
+    options = {**parse_options(cfg.env_option), **(overrides or {})}
+    env = PettingZooVecEnv(
+        lambda: factory(**options), num_envs, seed=seed, device=cfg.system.device
+    )
+    names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
+    for name in names:
+        caps = algorithm_class(name).capabilities
+        ok = caps.continuous_actions if env.continuous_actions else caps.discrete_actions
+        if not ok:
+            kind = "Box" if env.continuous_actions else "Discrete"
+            raise ValueError(f"env {cfg.env!r} has {kind} actions, which {name} does not support")
+    if cfg.actions != "auto" and (cfg.actions == "continuous") != env.continuous_actions:
+        kind = "continuous" if env.continuous_actions else "discrete"
+        raise ValueError(f"actions={cfg.actions!r}, but env {cfg.env!r} has {kind} actions")
+    return env
 
 
 def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
@@ -254,6 +287,7 @@ class Runner:
                 )
         # Disk full, read-only or not ours: one line now, not a traceback after the setup.
         io.probe_writable(self.run_dir)
+        self._resolve_schedule(cfg, announce=not resume)
         torch.set_num_threads(cfg.system.threads)
         torch.set_flush_denormal(cfg.system.flush_denormal)
         torch.manual_seed(cfg.seed)
@@ -315,13 +349,38 @@ class Runner:
             self._restore()
         else:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            io.write_json(self.run_dir / CONFIG_FILE, cfg.to_dict())
+            io.write_json(self.run_dir / CONFIG_FILE, {**cfg.to_dict(), "provenance": provenance()})
         from torch.utils.tensorboard import SummaryWriter
 
         # purge_step drops events a crashed run logged after its last checkpoint.
         self.tb = SummaryWriter(
             str(self.run_dir / "tb"), purge_step=self.env_steps if resume else None
         )
+
+    @staticmethod
+    def _resolve_schedule(cfg: TrainConfig, announce: bool) -> None:
+        """Fix the numbers the run will really use, so that config.json records them: the
+        episode budget rounded up to whole batches of envs, and the warm-up."""
+        sched = cfg.schedule
+        rounded = sched.rounded_episodes()
+        if announce and rounded != sched.episodes:
+            print(
+                f"mira: note: schedule.episodes={sched.episodes} is not a multiple of "
+                f"schedule.num_envs={sched.num_envs} (the envs finish their episodes "
+                f"together): training {rounded} episodes",
+                file=sys.stderr,
+            )
+        sched.episodes = rounded
+        warmup = sched.effective_warmup()
+        budget = rounded * sched.max_cycles
+        if announce and warmup >= budget:
+            print(
+                f"mira: note: the warm-up ({warmup} env steps of random actions) covers the "
+                f"whole budget ({budget} env steps): nothing will be learned; lower "
+                "schedule.warmup_steps or raise schedule.episodes",
+                file=sys.stderr,
+            )
+        sched.warmup_steps = warmup
 
     # ---------------------------------------------------------------- bookkeeping
     def _reset_interval(self) -> None:
@@ -393,7 +452,7 @@ class Runner:
         self.buffer.load_state_dict(ck["buffer"])
         self.env.set_state(ck["env"])
         self.eval_env.set_state(ck["eval_env"])
-        self.obs, self.state = self.env._obs, self.env._state
+        self.obs, self.state = self.env.current()
         rng = ck["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
@@ -463,6 +522,9 @@ class Runner:
                     done[:, None], torch.zeros_like(self.ep_team_return), self.ep_team_return
                 )
         self.obs, self.state = out.obs, out.state
+
+    def _warming_up(self) -> bool:
+        return not self.on_policy and self.env_steps < self.cfg.schedule.warmup_steps
 
     def _learn(self) -> None:
         cfg = self.cfg
@@ -632,7 +694,12 @@ class Runner:
                 now - self.interval_start[0], 1e-9
             )
             progress.update(
-                self.episodes, self.env_steps, float(np.mean(recent)), rate, self.wall_time
+                self.episodes,
+                self.env_steps,
+                float(np.mean(recent)),
+                rate,
+                self.wall_time,
+                warmup=self._warming_up(),
             )
             if self.episodes >= self.next_log or self.episodes >= cfg.schedule.episodes:
                 eval_returns = None
@@ -706,6 +773,9 @@ class Runner:
             "smoothing_sigma": sigma,
             "final_eval_return": evals[-1]["eval_return"] if evals else math.nan,
             "final_eval_return_std": evals[-1]["eval_return_std"] if evals else math.nan,
+            # Below MIN_TRAINED_UPDATES the policy is (nearly) the untrained one: CR and eval
+            # say so little that the summary flags it, and so does the last line.
+            "trained": self.updates >= MIN_TRAINED_UPDATES,
             "provenance": provenance(),
         }
         if self.team_names:
@@ -756,12 +826,40 @@ class Runner:
                 f"{name} CR {t['convergence_reward']:.2f} | "
                 for name, t in summary.get("teams", {}).items()
             )
-            + f"eval {summary['final_eval_return']:.2f} +- {summary['final_eval_return_std']:.2f} | {self.run_dir}",
+            + f"eval {summary['final_eval_return']:.2f} +- {summary['final_eval_return_std']:.2f} | {self.run_dir}"
+            + (
+                ""
+                if summary["trained"]
+                else f"\nNOT TRAINED: only {self.updates} gradient updates (fewer than "
+                f"{MIN_TRAINED_UPDATES}); CR and eval describe a nearly untrained policy. "
+                "Raise schedule.episodes (or lower schedule.warmup_steps)."
+            ),
             flush=True,
         )
         return summary
 
 
-def train(cfg: TrainConfig, *, resume: bool = False) -> dict[str, Any]:
-    """Run (or resume) one training run; returns its summary."""
+def train(
+    cfg: TrainConfig, *, resume: bool = False, env_fn: Callable[..., Any] | None = None
+) -> dict[str, Any]:
+    """Run (or resume) one training run; returns its summary.
+
+    ``env_fn``: a PettingZoo ParallelEnv factory to train on instead of ``cfg.env``
+    (called with ``cfg.env_option`` as keyword arguments). It must be a module-level
+    function, since the run records it as ``MODULE:FACTORY`` so that ``mira eval`` and
+    ``--resume`` can rebuild the env."""
+    if env_fn is not None:
+        from mira_marl.envs import env_factory
+
+        name = f"{env_fn.__module__}:{env_fn.__qualname__}"
+        try:
+            same = env_factory(name) is env_fn
+        except ValueError:
+            same = False
+        if not same:
+            raise ValueError(
+                f"env_fn {name!r} must be importable by that name (a module-level function), "
+                "so that eval and resume can rebuild the env"
+            )
+        cfg.env = name
     return Runner(cfg, resume=resume).run()

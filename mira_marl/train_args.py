@@ -1,0 +1,210 @@
+"""``mira train``'s arguments -> a ``TrainConfig``: below the command line, so that the
+CLI, sweeps (which validate every trial exactly as ``mira train`` would) and the Python
+API share one parser.
+
+Every flag is a setting's dotted name (``--schedule.episodes``, ``--mira.rollout_horizon``,
+``--masac.lr_actor``; hyphens work for underscores). The spellings from before every
+group took its prefix (``--episodes``, ``--rollout-horizon``) are translated, with one
+deprecation line each on stderr.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from mira_marl.config import legacy_name, setting_types
+
+TRAIN_HELP = """Train one algorithm on one scenario.
+
+Every option is a setting's dotted name, the same in a config file ([schedule]
+episodes = 2000) and in a sweep (schedule.episodes = 2000); hyphens work for underscores.
+
+Examples:
+  mira train --algo masac --env predator_prey --seed 0
+  mira train --env cooperative_navigation --schedule.episodes 20000 --masac.lr_actor 3e-4
+  mira train --algo mira --mira.rollout_horizon 10
+  mira train --config exp.toml --seed 3        # the file first, flags override it
+  mira train --resume runs/RUN                 # continue an interrupted run
+"""
+
+
+def translate_legacy(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Old flat flags -> their dotted names; returns (argv, one note per old flag)."""
+    out, notes = [], []
+    known = setting_types()
+    for arg in argv:
+        if not arg.startswith("--") or arg == "--":
+            out.append(arg)
+            continue
+        flag, eq, value = arg[2:].partition("=")
+        name = flag.replace("-", "_")
+        negated = name.startswith("no_") and name not in known
+        base = name[3:] if negated else name
+        dotted = None if base in known else legacy_name(base)
+        if dotted is None:
+            out.append(arg)
+            continue
+        group, _, leaf = dotted.partition(".")
+        new = f"--{group}.no_{leaf}" if negated else f"--{dotted}"
+        notes.append(f"--{flag} is deprecated; write {new} (every group takes its prefix)")
+        out.append(new + (eq + value if eq else ""))
+    return out, notes
+
+
+def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
+    """``mira train`` arguments -> the ``TrainConfig`` they describe (not yet validated).
+
+    ``--resume DIR`` starts from the run's saved config, ``--config FILE`` from the file;
+    other flags override either. Deprecation notes go to stderr unless ``quiet``."""
+    import tyro
+
+    from mira_marl.config import TrainConfig, load_config_file
+    from mira_marl.training.evaluation import load_run_config
+
+    argv, notes = translate_legacy(argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(train_help(), end="")
+        raise SystemExit(0)
+    if not quiet:
+        for note in dict.fromkeys(notes):
+            print(f"mira: note: {note}", file=sys.stderr)
+    resume = _flag_value(argv, "--resume")
+    config = _flag_value(argv, "--config")
+    base = TrainConfig()
+    if resume is not None:
+        base = load_run_config(Path(resume))
+        base.resume = Path(resume)
+    elif config is not None:
+        base = load_config_file(Path(config))
+        base.config = Path(config)
+    cfg = tyro.cli(
+        TrainConfig,
+        default=base,
+        args=list(argv),
+        prog="mira train",
+        description=TRAIN_HELP,
+        use_underscores=True,
+    )
+    if cfg.resume is not None:
+        cfg.run_dir = Path(cfg.resume)
+    return cfg
+
+
+def _flag_value(argv: Sequence[str], flag: str) -> str | None:
+    alt = flag.replace("-", "_")
+    for i, arg in enumerate(argv):
+        if arg in (flag, alt) and i + 1 < len(argv):
+            return argv[i + 1]
+        for f in (flag, alt):
+            if arg.startswith(f + "="):
+                return arg.split("=", 1)[1]
+    return None
+
+
+# ------------------------------------------------------------------------ help text
+def field_docs(cls: type) -> dict[str, str]:
+    """A dataclass's attribute docstrings (the string literal under each field), as one
+    plain-text paragraph each: single line breaks joined, RST double backticks dropped."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # the class body
+    docs = {}
+    for stmt, nxt in itertools.pairwise(body):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[stmt.target.id] = plain_text(nxt.value.value)
+    return docs
+
+
+def plain_text(doc: str) -> str:
+    """Docstring -> one plain paragraph (no RST markup, no hard line breaks)."""
+    return " ".join(doc.replace("``", "").split())
+
+
+def _metavar(hint) -> str:
+    import types
+    import typing
+    from typing import Literal
+
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Annotated:
+        return _metavar(args[0])
+    if origin in (typing.Union, types.UnionType):
+        arms = [_metavar(a) for a in args if a is not type(None)]
+        return "|".join(arms) + ("|None" if type(None) in args else "")
+    if origin is Literal:
+        return "{" + ",".join(str(a) for a in args) + "}"
+    if origin in (tuple, list):
+        item = _metavar(args[0]) if args else "VALUE"
+        return f"{item} [{item} ...]"
+    return {int: "INT", float: "FLOAT", str: "STR", Path: "PATH"}.get(hint, "VALUE")
+
+
+def train_help(width: int = 88) -> str:
+    """``mira train --help``: every setting by its dotted name, with its type or choices,
+    its default and its docstring, in plain text."""
+    import dataclasses
+    import textwrap
+    import typing
+
+    from mira_marl.config import ALGORITHMS, TrainConfig
+    from mira_marl.envs import SCENARIOS
+
+    choices = {
+        "algo": "{" + ",".join(ALGORITHMS) + "}",
+        "env": "{" + ",".join(SCENARIOS) + ",MODULE:FACTORY}",
+    }
+    lines = ["usage: mira train [OPTIONS]", "", TRAIN_HELP.rstrip(), ""]
+
+    def section(cls: type, obj, prefix: str, title: str, doc: str = "") -> None:
+        hints = typing.get_type_hints(cls, include_extras=True)
+        docs = field_docs(cls)
+        lines.append(title)
+        if doc:
+            lines.extend(textwrap.wrap(doc, width, initial_indent="  ", subsequent_indent="  "))
+        groups = []
+        for f in dataclasses.fields(cls):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                groups.append((f.name, value, docs.get(f.name, "")))
+                continue
+            name = prefix + f.name
+            doc = docs.get(f.name, "")
+            hint = hints[f.name]
+            repeated = typing.get_origin(hint) is typing.Annotated and any(
+                "UseAppendAction" in repr(m) for m in typing.get_args(hint)[1:]
+            )
+            if hint is bool:
+                head = f"--{name}, --{prefix}no_{f.name}"
+            elif repeated:  # one value per flag, the flag given once per value
+                head = f"--{name} {_metavar(typing.get_args(typing.get_args(hint)[0])[0])}"
+                if "(repeatable)" not in doc:
+                    doc += " (repeatable)"
+            else:
+                head = f"--{name} {choices.get(name, _metavar(hint))}"
+            if "(default" not in doc and not repeated:
+                shown = value if not isinstance(value, Path) else str(value)
+                doc += f" (default: {shown})"
+            lines.append(f"  {head}")
+            lines.extend(
+                textwrap.wrap(doc, width, initial_indent="      ", subsequent_indent="      ")
+            )
+        lines.append("")
+        for gname, gvalue, gdoc in groups:
+            section(type(gvalue), gvalue, f"{prefix}{gname}.", f"{gname} options:", gdoc)
+
+    section(TrainConfig, TrainConfig(), "", "options:")
+    lines.append("  -h, --help")
+    lines.append("      show this help and exit")
+    return "\n".join(lines).rstrip() + "\n"
