@@ -318,6 +318,8 @@ def reproduce(
     threads: int = 1,
     max_retries: int = 1,
     dry_run: bool = False,
+    estimate: bool = False,
+    calibration_episodes: int = 48,
 ) -> None:
     """Run the paper's comparison, ablations and H sweep, then write the report.
 
@@ -337,6 +339,8 @@ def reproduce(
         threads: torch threads per trial.
         max_retries: further attempts of a failed trial.
         dry_run: list the trials and exit.
+        estimate: print the predicted core-hours and wall time from a short calibration run of each distinct trial shape, and exit (runs nothing of the sweep).
+        calibration_episodes: training episodes timed per trial shape for --estimate.
     """
     from mira_marl.profiles import PROFILES
 
@@ -344,6 +348,14 @@ def reproduce(
     out = out or Path("sweeps") / f"reproduce-{profile}"
     if dry_run:
         _list_trials(groups)
+        return
+    if estimate:
+        from mira_marl.estimate import estimate as run_estimate
+        from mira_marl.estimate import format_estimate
+
+        costs = run_estimate(groups, calibration_episodes=calibration_episodes, threads=threads)
+        print(f"reproduce --profile {profile}: estimated cost")
+        print(format_estimate(costs, threads))
         return
     if profile in ("quick", "nonstationary"):
         print(

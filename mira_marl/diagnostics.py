@@ -184,6 +184,10 @@ def latent_information(
     metrics["z/probe_capacity"] = torch.stack(nulls).mean()
     state, action = windows.state[:, back], windows.action[:, back]
     joint = algo.joint(action)
+    if algo.mcfg.critic_z == "none":  # the critics see z = 0: they cannot depend on it
+        metrics["z/critic_sensitivity"] = z.new_zeros(())
+        metrics["z/critic_sensitivity_rel"] = z.new_zeros(())
+        return metrics
     q = algo.critic(state, joint, z).min(0).values  # [N, B]
     perm = torch.randperm(z.shape[1], device=z.device)
     q_shuffled = algo.critic(state, joint, z[:, perm]).min(0).values

@@ -337,3 +337,41 @@ def test_a_discrete_only_algorithm_needs_a_discrete_env(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["train", "--env", "nosuchmodule:make", "--run_dir", str(tmp_path / "q")])
     assert "cannot import module 'nosuchmodule'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------ cost estimate
+def test_the_estimate_calibrates_each_shape_once_and_extrapolates(capsys):
+    from mira_marl.estimate import estimate, format_estimate
+    from mira_marl.profiles import PROFILES
+
+    calls = []
+
+    def fake(trial, episodes, threads):
+        calls.append(trial.algo)
+        return 0.5 if trial.algo.startswith("mira") else 0.1
+
+    groups = PROFILES["paper"]()
+    costs = estimate(groups, calibration_episodes=8, threads=2, echo=lambda s: None, measure=fake)
+    trials = sw.expand(groups)
+    assert sum(c.trials for c in costs) == len(trials) and len(calls) == len(costs)
+    assert len(costs) < len(trials)  # seeds share a calibration
+    mira = next(c for c in costs if c.key == "mira predator_prey mira.world_model=always")
+    assert mira.trials == 5 and mira.episodes == 5 * 50_000
+    assert mira.core_hours == pytest.approx(5 * 50_000 * 0.5 * 2 / 3600)
+    text = format_estimate(costs, threads=2, cores=16)
+    total = sum(c.core_hours for c in costs)
+    assert f"total: {total:.1f} core-hours" in text and "8 trials at a time" in text
+
+
+def test_a_real_calibration_measures_a_positive_rate():
+    from mira_marl.estimate import calibrate
+
+    (trial,) = sw.expand(
+        [
+            sw.SweepGroup(
+                ["masac"], ["predator_prey"], [0], {"masac.hidden": [16], "schedule.episodes": 5000}
+            )
+        ]
+    )
+    rate = calibrate(trial, episodes=16, threads=1)
+    assert 0 < rate < 5

@@ -253,6 +253,33 @@ def test_critic_z_mean_hands_the_critic_the_posterior_mean() -> None:
     assert not torch.allclose(policy_z[0], policy_z[1])  # the policy conditions on samples
 
 
+def test_critic_z_none_gives_the_critics_zeros_and_the_actors_z() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    cfg = small_mira(encoder_input="history", critic_z="none", decoder="others_action")
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    play(algo, env, 40, buf)
+    back = algo.window_back
+    w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+    seen = {}
+    real_critic, real_actor = algo._critic_loss_fn, algo._actor_loss_fn
+    algo._critic_loss_fn = lambda *a: seen.update(q=a[6], q_next=a[7]) or real_critic(*a)
+    algo._actor_loss_fn = lambda *a: seen.update(pi=a[3], pi_q=a[4]) or real_actor(*a)
+    enc = [p.detach().clone() for p in algo.encoder.parameters()]
+    algo.update(w.step(back), w)
+    for key in ("q", "q_next", "pi_q"):
+        assert torch.count_nonzero(seen[key]) == 0, key  # the critics never see z
+    assert torch.count_nonzero(seen["pi"]) > 0  # the policy does
+    # The decoder (and the KL) still train the encoder.
+    assert any(not torch.equal(a, b) for a, b in zip(enc, algo.encoder.parameters(), strict=True))
+    from mira_marl.diagnostics import latent_information
+
+    probe = buf.sample_windows(256, back + algo.window_length, pad=True, back=back)
+    out = latent_information(algo, probe, back)
+    assert float(out["z/critic_sensitivity"]) == 0.0
+
+
 def test_latent_information_reports_probe_and_sensitivity() -> None:
     torch.manual_seed(0)
     env, spec = spec_env(num_envs=8, max_cycles=25)

@@ -133,11 +133,13 @@ class MIRAConfig:
     updates (0: never); metrics ``z/probe_gain``, ``z/critic_sensitivity``."""
     probe_samples: int = 4096
     """Replay transitions per probe (a quarter held out for scoring)."""
-    critic_z: Literal["sample", "mean"] = "sample"
+    critic_z: Literal["sample", "mean", "none"] = "sample"
     """z the critics see (Eq. 11's Q(s, a, z) and Eq. 14's z-bar): a reparameterised sample
     of q(z | tau) (Algorithm 1), or its mean, so that the critic's value is not blurred by
     the posterior's noise while the policy still conditions on a sample (posterior
-    sampling for exploration, Section 5.2.2)."""
+    sampling for exploration, Section 5.2.2); ``none``: the critics get z = 0, so only the
+    actors condition on z (the centralised critic already sees the global state) and
+    only the KL and the decoder shape it."""
     act_z: Literal["sample", "mean"] = "sample"
     """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
     model_every: int = 1
@@ -189,7 +191,7 @@ class MIRAConfig:
         check_choice(self, where, "rollout_z", ("zero", "previous"))
         check_choice(self, where, "target_z", ("current", "next"))
         check_choice(self, where, "act_z", ("sample", "mean"))
-        check_choice(self, where, "critic_z", ("sample", "mean"))
+        check_choice(self, where, "critic_z", ("sample", "mean", "none"))
         check_choice(self, where, "encoder_input", ENCODER_INPUTS)
         check_choice(self, where, "world_model", ("auto", "always"))
         if self.latent == "embedding" and self.beta != 0:
@@ -691,7 +693,9 @@ class MIRA(MASAC):
             if not cfg.critic_grad:
                 z_q = z_q.detach()
             z_next = z_q  # target_z="current": the transition's own z
-            if cfg.target_z == "next":
+            if cfg.critic_z == "none":  # z for the actors only; a constant for the critics
+                z_q = z_next = torch.zeros_like(z)
+            elif cfg.target_z == "next":
                 with torch.no_grad():
                     nxt, _, _ = self.latent_at(windows, back + 1, sample=not use_mean)
                 # A transition that ended its episode has no next step: keep its own z.
