@@ -444,6 +444,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     except NonFiniteError as exc:
         print(f"mira: error: {exc}", file=sys.stderr)
         raise SystemExit(3) from None
+    except BrokenPipeError:  # `mira train --help | head`: the reader left, nothing is wrong
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        raise SystemExit(0) from None
     except (ValueError, TypeError, ImportError, OSError) as exc:
         # OSError: disk full, read-only or permission (FileNotFoundError among them).
         print(f"mira: error: {_one_line(exc)}", file=sys.stderr)
