@@ -14,6 +14,8 @@ calibrated there.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import tempfile
 import time
@@ -74,7 +76,8 @@ def calibrate(trial: Trial, episodes: int, threads: int) -> float:
         cfg.run_dir = Path(tmp) / "run"
         cfg.validate()
         runner = Runner(cfg, on_log=rows.append)
-        runner.run()
+        with contextlib.redirect_stdout(io.StringIO()):  # its "done:" line is not the user's
+            runner.run()
     timed = [r for r in rows if r["episodes"] > warm_episodes]
     first, last = timed[0], timed[-1]
     if last["episodes"] == first["episodes"]:
