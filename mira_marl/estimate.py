@@ -78,10 +78,9 @@ def calibrate(trial: Trial, episodes: int, threads: int) -> float:
         runner = Runner(cfg, on_log=rows.append)
         with contextlib.redirect_stdout(io.StringIO()):  # its "done:" line is not the user's
             runner.run()
+    # At least two rows follow the warm-up (its budget is two or more logging intervals).
     timed = [r for r in rows if r["episodes"] > warm_episodes]
     first, last = timed[0], timed[-1]
-    if last["episodes"] == first["episodes"]:
-        return (last["wall_time"] - rows[0]["wall_time"]) / max(last["episodes"] - warm_episodes, 1)
     return (last["wall_time"] - first["wall_time"]) / (last["episodes"] - first["episodes"])
 
 

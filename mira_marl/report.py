@@ -602,12 +602,14 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
     """The report's provenance section: the code that wrote it, the code each run was
     trained with, and a warning when the runs come from different commits."""
     trained: dict[str, int] = {}
+    commits: set[str | None] = set()
     unrecorded = 0
     for r in runs:
         p = r.summary.get("provenance")
         if not p:
             unrecorded += 1
             continue
+        commits.add(commit_of(p))
         key = (
             f"{p.get('version', '?')} at {str(commit_of(p) or 'no commit')[:12]}"
             + (" (dirty)" if p.get("dirty") else "")
@@ -629,7 +631,6 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
         + ".",
         "",
     ]
-    commits = {k.split(" at ")[1].split(" ")[0].rstrip(",") for k in trained}
     if len(commits) > 1 or (unrecorded and trained):
         lines += [
             f"**Warning: the runs come from {len(commits) + bool(unrecorded)} different "
