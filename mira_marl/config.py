@@ -86,7 +86,13 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "mira_marl.algos.mira",
         "MIRA",
         "mira",
-        (("encoder_input", "imagined"), ("target_z", "current"), ("z_hold", 1)),
+        (
+            ("encoder_input", "imagined"),
+            ("target_z", "current"),
+            ("z_hold", 1),
+            ("critic_z", "sample"),
+            ("decoder", "none"),
+        ),
         "MIRA as Algorithms 1-2 read literally: z from imagined rollouts, redrawn every step, "
         "the transition's own z in the Bellman target",
     ),
@@ -110,7 +116,13 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "mira",
         # target_z fixed as in every measured run of the control (for noise either is a
         # draw independent of the state).
-        (("encoder_input", "noise"), ("beta", 0.0), ("target_z", "current")),
+        (
+            ("encoder_input", "noise"),
+            ("beta", 0.0),
+            ("target_z", "current"),
+            ("critic_z", "sample"),
+            ("decoder", "none"),
+        ),
         "MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
     ),
 }

@@ -33,11 +33,14 @@ SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
 
 def small_mira(**kw) -> MIRAConfig:
     """A small MIRA in Algorithms 1-2's literal reading (imagined rollouts, the
-    transition's own z in the target), which most of these tests are about; the
-    defaults (real past window, next z in the target) are tested in test_latent.py."""
+    transition's own z in the target, z in the critic, no decoder), which most of these
+    tests are about; the defaults (real past window, next z in the target, z for the
+    actors only with a decoder of the others' actions) are tested in test_latent.py."""
     base = dict(
         encoder_input="imagined",
         target_z="current",
+        critic_z="sample",
+        decoder="none",
         model_hidden=(32, 32),
         encoder_hidden=16,
         latent_dim=4,

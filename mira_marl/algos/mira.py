@@ -104,15 +104,17 @@ class MIRAConfig:
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
     masac-noise control). Measured effects: docs/mira.md."""
-    decoder: Literal["none", "others_action", "future_obs"] = "none"
+    decoder: Literal["none", "others_action", "future_obs"] = "others_action"
     """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
     predict the other learning agents' actions a_-i^t from (o_i^t, z_i), squared error
     weighted by ``decoder_weight``: the likelihood term of an ELBO whose KL is Eq. 10, in
     the manner of LIAM (opponent-representation decoders); ``future_obs`` predicts
     o_i^{t+H} - o_i^t (to the episode end if sooner) instead: where the opponents and the
     agent will be, which a non-stationary opponent's type decides; ``none``: only the
-    critic and the KL shape z, as Algorithm 1 writes."""
-    decoder_weight: float = 1.0
+    critic and the KL shape z, as Algorithm 1 writes (preset ``mira-literal``). Default
+    ``others_action`` at weight 100: without it the posterior holds nothing the probe can
+    find beyond o_i^t (docs/mira.md, "Learning check")."""
+    decoder_weight: float = 100.0
     """Weight of the decoder's squared error in the encoder loss."""
     critic_grad: bool = True
     """The critic loss trains the encoder through z (Algorithm 1, line 19). False: the
@@ -133,15 +135,18 @@ class MIRAConfig:
     updates (0: never); metrics ``z/probe_gain``, ``z/critic_sensitivity``."""
     probe_samples: int = 4096
     """Replay transitions per probe (a quarter held out for scoring)."""
-    critic_z: Literal["sample", "mean", "none"] = "sample"
+    critic_z: Literal["sample", "mean", "none"] = "none"
     """z the critics see (Eq. 11's Q(s, a, z) and Eq. 14's z-bar): a reparameterised sample
     of q(z | tau) (Algorithm 1), or its mean, so that the critic's value is not blurred by
     the posterior's noise while the policy still conditions on a sample (posterior
-    sampling for exploration, Section 5.2.2); ``none``: the critics get z = 0, so only the
-    actors condition on z (the centralised critic already sees the global state) and
-    only the KL and the decoder shape it."""
+    sampling for exploration, Section 5.2.2); ``none`` (default): the critics get z = 0,
+    so only the actors condition on z (the centralised critic already sees the global
+    state) and only the KL and the decoder shape it; a critic that sees z fits it as if it
+    were state and learns worse (docs/mira.md). ``sample`` is Algorithm 1's reading
+    (preset ``mira-literal``)."""
     act_z: Literal["sample", "mean"] = "sample"
-    """z for stochastic acting: sampled from q(z | tau_hat) (Algorithm 2) or its mean (evaluation always uses the mean)."""
+    """z the actors act and train with: a sample of q(z | tau) (Algorithm 2) or its mean, a
+    deterministic function of the trajectory (evaluation always uses the mean)."""
     model_every: int = 1
     """Train the world model once every this many RL updates."""
     world_model: Literal["auto", "always"] = "auto"
@@ -181,7 +186,8 @@ class MIRAConfig:
         check_choice(self, where, "decoder", (*DECODER_TARGETS, "none"))
         if self.decoder != "none" and self.encoder_input == "noise":
             raise ValueError(
-                f"{where}decoder must be 'none' with encoder_input='noise' (no encoder)"
+                f"{where}decoder must be 'none' with encoder_input='noise' (no encoder to "
+                f"shape), got {self.decoder!r}; set {where}decoder=none, or use --algo masac-noise"
             )
         check_choice(self, where, "latent", ("gaussian", "embedding"))
         check_choice(
@@ -676,7 +682,7 @@ class MIRA(MASAC):
         # z of each transition from the same kind of trajectory it was acted on with
         # (LATENT_INPUTS); the input normaliser learns from the real step t.
         kl = batch.reward.new_zeros(())
-        logvar = None
+        mean = logvar = None
         if not latent_on:  # world-model warm-up: z is 0, as at act time
             z = batch.obs.new_zeros(self.spec.num_agents, batch.obs.shape[0], cfg.latent_dim)
             z_q = z_next = z
@@ -730,9 +736,11 @@ class MIRA(MASAC):
         if learn_z:
             self.encoder_opt.step()
 
-        # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC.
+        # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC. The actor
+        # trains on the z it acts with: a posterior sample, or its mean under act_z="mean".
+        z_pi = mean if cfg.act_z == "mean" and mean is not None else z
         metrics.update(
-            self._actor_step(batch.obs, batch.state, batch.action, z.detach(), z_q.detach())
+            self._actor_step(batch.obs, batch.state, batch.action, z_pi.detach(), z_q.detach())
         )
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
 
