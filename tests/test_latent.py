@@ -253,6 +253,28 @@ def test_critic_z_mean_hands_the_critic_the_posterior_mean() -> None:
     assert not torch.allclose(policy_z[0], policy_z[1])  # the policy conditions on samples
 
 
+def test_act_z_mean_trains_the_actor_on_the_posterior_mean() -> None:
+    torch.manual_seed(0)
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    cfg = small_mira(encoder_input="history", critic_z="none", act_z="mean")
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    buf = ReplayBuffer.for_env(env, 8 * 40, extra=algo.replay_extras())
+    play(algo, env, 40, buf)
+    back = algo.window_back
+    w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
+    policy_z = []
+    for seed in (3, 4):  # the same update under two random streams
+        clone = copy.deepcopy(algo)
+        real_actor = clone._actor_loss_fn
+        clone._actor_loss_fn = lambda *a, f=real_actor: policy_z.append(a[3]) or f(*a)
+        torch.manual_seed(seed)
+        clone.update(w.step(back), w)
+    assert torch.count_nonzero(policy_z[0]) > 0
+    # The mean the actor acts with: the same under any random stream (a sample is not;
+    # test_critic_z_mean_hands_the_critic_the_posterior_mean checks that side).
+    assert torch.equal(policy_z[0], policy_z[1])
+
+
 def test_critic_z_none_gives_the_critics_zeros_and_the_actors_z() -> None:
     torch.manual_seed(0)
     env, spec = spec_env(num_envs=8, max_cycles=25)
@@ -357,6 +379,12 @@ def test_defaults_read_the_real_past_and_the_next_z_and_literal_is_one_flag_away
 
     default = MIRAConfig()
     assert (default.encoder_input, default.target_z, default.z_hold) == ("history", "next", 1)
+    # z for the actors only, shaped by a decoder of the others' actions (docs/mira.md).
+    assert (default.critic_z, default.decoder, default.decoder_weight) == (
+        "none",
+        "others_action",
+        100.0,
+    )
     cfg = tiny(tmp_path / "d")
     cfg.mira = MIRAConfig(
         model_hidden=(32, 32), encoder_hidden=16, latent_dim=4, rollout_horizon=3
@@ -368,11 +396,13 @@ def test_defaults_read_the_real_past_and_the_next_z_and_literal_is_one_flag_away
     lit.mira = MIRAConfig(model_hidden=(32, 32), encoder_hidden=16, latent_dim=4, rollout_horizon=3)
     Runner(lit).run()
     saved = json.loads((tmp_path / "l" / "config.json").read_text())["mira"]
-    assert (saved["encoder_input"], saved["target_z"], saved["z_hold"]) == (
-        "imagined",
-        "current",
-        1,
-    )
+    assert (
+        saved["encoder_input"],
+        saved["target_z"],
+        saved["z_hold"],
+        saved["critic_z"],
+        saved["decoder"],
+    ) == ("imagined", "current", 1, "sample", "none")
 
 
 def test_masac_noise_preset_trains_and_records_its_config(tmp_path) -> None:
