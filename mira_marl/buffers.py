@@ -62,6 +62,8 @@ class Batch:
 
 
 _FIELDS = tuple(f.name for f in fields(Batch) if f.name not in ("valid", "extra"))
+#: The tensor fields of one transition (``Batch`` without ``valid`` and ``extra``).
+TRANSITION_FIELDS = _FIELDS
 
 
 class ReplayBuffer:
@@ -217,15 +219,16 @@ class ReplayBuffer:
             extra={name: buf[t, e] for name, buf in self.extra.items()},
         )
 
-    def sample(self, batch_size: int) -> Batch:
-        """``batch_size`` transitions uniformly from everything stored."""
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        """``batch_size`` transitions uniformly from everything stored (drawn with the
+        buffer's own generator unless ``generator`` is given)."""
         if self.filled == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
         flat = torch.randint(
             0,
             self.filled * self.num_envs,
             (batch_size,),
-            generator=self.generator,
+            generator=self.generator if generator is None else generator,
             device=self.device,
         )
         return self._gather(flat // self.num_envs, flat % self.num_envs)
@@ -350,3 +353,98 @@ class ReplayBuffer:
                 store[k][:filled] = v.to(store[k])
         self.ptr, self.filled = int(state["ptr"]), filled
         self.generator.set_state(state["generator"])
+
+
+class ModelBuffer:
+    """First-in first-out store of model-generated transitions, ``[capacity]`` flat rows.
+
+    Branched rollouts arrive as flat batches of any size (``add``); the oldest rows are
+    overwritten first, so the store holds the most recent ``capacity`` model transitions,
+    made by recent policies and a recent model (MBPO's and MAMBPO's model buffer).
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        num_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        action_dim: int,
+        *,
+        continuous_actions: bool = True,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        seed: int = 0,
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"model buffer capacity must be >= 1, got {capacity}")
+        self.capacity, self.device = capacity, torch.device(device)
+        c, n, kw = capacity, num_agents, {"device": self.device, "dtype": dtype}
+        act_shape = (c, n, action_dim) if continuous_actions else (c, n)
+        act_dtype = dtype if continuous_actions else torch.long
+        self.data: dict[str, torch.Tensor] = {
+            "obs": torch.zeros((c, n, obs_dim), **kw),
+            "state": torch.zeros((c, state_dim), **kw),
+            "action": torch.zeros(act_shape, device=self.device, dtype=act_dtype),
+            "reward": torch.zeros((c, n), **kw),
+            "next_obs": torch.zeros((c, n, obs_dim), **kw),
+            "next_state": torch.zeros((c, state_dim), **kw),
+            "terminated": torch.zeros(c, **kw),
+            "truncated": torch.zeros(c, **kw),
+        }
+        self.ptr = self.filled = 0
+        self.added = 0  # rows ever added (a diagnostic)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def __len__(self) -> int:
+        return self.filled
+
+    def add(self, batch: Batch) -> None:
+        """Store the ``[B]`` rows of ``batch`` (its extras are not kept)."""
+        b = batch.obs.shape[0]
+        if b > self.capacity:  # only the newest rows fit
+            batch = batch.map(lambda v: v[b - self.capacity :])
+            b = self.capacity
+        slots = (self.ptr + torch.arange(b, device=self.device)) % self.capacity
+        for name in _FIELDS:
+            self.data[name][slots] = getattr(batch, name).to(self.data[name])
+        self.ptr = (self.ptr + b) % self.capacity
+        self.filled = min(self.filled + b, self.capacity)
+        self.added += b
+
+    def sample(self, batch_size: int) -> Batch:
+        """``batch_size`` rows uniformly from everything stored."""
+        if self.filled == 0:
+            raise RuntimeError("cannot sample from an empty model buffer")
+        i = torch.randint(
+            0, self.filled, (batch_size,), generator=self.generator, device=self.device
+        )
+        return Batch(**{name: self.data[name][i] for name in _FIELDS})
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
+            "ptr": self.ptr,
+            "filled": self.filled,
+            "added": self.added,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        filled = int(state["filled"])
+        if filled > self.capacity:
+            raise ValueError(
+                f"saved model buffer has {filled} rows, more than capacity {self.capacity}"
+            )
+        for k, v in state["data"].items():
+            self.data[k][:filled] = v.to(self.data[k])
+        self.ptr, self.filled, self.added = int(state["ptr"]), filled, int(state["added"])
+        self.generator.set_state(state["generator"])
+
+
+def mix_batches(real: Batch, model: Batch) -> Batch:
+    """One update batch: the ``real`` rows, then the ``model`` rows (extras dropped, as
+    model transitions have none)."""
+    return Batch(
+        **{name: torch.cat((getattr(real, name), getattr(model, name))) for name in _FIELDS}
+    )

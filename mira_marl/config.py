@@ -26,6 +26,7 @@ import tyro
 from mira_marl.algos.coma import COMAConfig
 from mira_marl.algos.maac import MAACConfig
 from mira_marl.algos.maddpg import MADDPGConfig
+from mira_marl.algos.mambpo import MAMBPOConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
 from mira_marl.algos.vdn import VDNConfig
@@ -75,6 +76,12 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         "VDN",
         "vdn",
         summary="value decomposition, sum of per-agent Q (Sunehag et al. 2018)",
+    ),
+    "mambpo": AlgoEntry(
+        "mira_marl.algos.mambpo",
+        "MAMBPO",
+        "mambpo",
+        summary="MASAC on a learned world model's transitions (Willemsen et al. 2021)",
     ),
     "mira": AlgoEntry(
         "mira_marl.algos.mira",
@@ -266,7 +273,7 @@ class TrainConfig:
     """Train one algorithm on one scenario."""
 
     algo: str = "masac"
-    """Algorithm: masac (= mira-w), mira, mira-literal, mira-i, mira-q, masac-noise, maddpg, coma, maac, vdn."""
+    """Algorithm to train (masac and mira-w are the same: MIRA without world model or z)."""
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see mira envs), or any PettingZoo
     ParallelEnv factory as MODULE:FACTORY (e.g. mpe2.simple_spread_v3:parallel_env),
@@ -311,6 +318,8 @@ class TrainConfig:
     """COMA hyperparameters."""
     maac: MAACConfig = field(default_factory=MAACConfig)
     """MAAC hyperparameters."""
+    mambpo: MAMBPOConfig = field(default_factory=MAMBPOConfig)
+    """MAMBPO's world model and model data (its soft actor-critic settings are masac's)."""
 
     @classmethod
     def from_settings(cls, settings: dict[str, Any]) -> TrainConfig:
@@ -573,7 +582,7 @@ def algo_groups(algo: str) -> set[str]:
     soft actor-critic settings besides their own)."""
     entry = ALGORITHMS[algo]
     groups = {entry.config_field}
-    if entry.module == "mira_marl.algos.mira":
+    if entry.module in ("mira_marl.algos.mira", "mira_marl.algos.mambpo"):
         groups.add("masac")
     return groups
 

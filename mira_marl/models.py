@@ -127,6 +127,15 @@ class DynamicsEnsemble(nn.Module):
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean.view(m, n, b, self.d), logvar.view(m, n, b, self.d)
 
+    def predict_delta_members(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Like ``predict_delta`` but member m predicts only its own rows ``x [M, N, B, in]``
+        (a rollout that uses one member per row computes M times less)."""
+        mean, logvar = self._forward_members(x)
+        std_out = self.out_norm.std[None, :, None]
+        mask = self.obs_mask[None, :, None]
+        mu = mean * std_out + self.out_norm.mean[None, :, None]
+        return mu * mask, (0.5 * logvar).exp() * std_out * mask
+
     def predict_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]``."""
         mean, logvar = self(x)

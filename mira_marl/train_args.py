@@ -193,6 +193,9 @@ def train_help(width: int = 88) -> str:
                     doc += " (repeatable)"
             else:
                 head = f"--{name} {choices.get(name, _metavar(hint))}"
+                if len(head) + 2 > width and name in choices:  # too many to list in the head
+                    head = f"--{name} {f.name.upper()}"
+                    doc = f"One of {', '.join(choices[name].strip('{}').split(','))}. {doc}"
             if "(default" not in doc and not repeated:
                 shown = value if not isinstance(value, Path) else str(value)
                 doc += f" (default: {shown})"

@@ -118,8 +118,11 @@ def test_train_help_is_plain_text_with_every_choice(capsys):
     assert "``" not in text and "(repeatable). (repeatable)" not in text
     for line in text.splitlines():
         assert line.count("(default:") <= 1 and len(line) <= 90
-    algo_line = next(line for line in text.splitlines() if line.startswith("  --algo "))
-    assert all(name in algo_line for name in ALGORITHMS)
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("  --algo "))
+    end = next(i for i in range(at + 1, len(lines)) if lines[i].startswith("  --"))
+    algo_entry = " ".join(lines[at:end])
+    assert all(f" {name}," in algo_entry or f" {name}." in algo_entry for name in ALGORITHMS)
     assert "predator_prey,cooperative_navigation" in text
     with pytest.raises(SystemExit) as exc:
         main(["train", "--help"])

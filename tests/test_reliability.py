@@ -273,7 +273,9 @@ def _tables(run_dir: Path) -> tuple[list[dict], list[dict]]:
     return rows, io.read_csv(run_dir / "episodes.csv")
 
 
-@pytest.mark.parametrize(("algo", "sig"), [("masac", "SIGINT"), ("mira", "SIGTERM")])
+@pytest.mark.parametrize(
+    ("algo", "sig"), [("masac", "SIGINT"), ("mira", "SIGTERM"), ("mambpo", "SIGTERM")]
+)
 def test_a_signal_checkpoints_the_step_and_resume_is_the_uninterrupted_run(
     tmp_path, capsys, algo, sig
 ) -> None:

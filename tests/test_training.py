@@ -289,7 +289,7 @@ def test_config_file_then_flags(tmp_path, monkeypatch) -> None:
     [
         (
             ["--algo", "ppo"],
-            "algo must be one of ['coma', 'maac', 'maddpg', 'masac', 'masac-noise', 'mira', 'mira-i', 'mira-literal', 'mira-q', 'mira-w', 'vdn'], got 'ppo'",
+            "algo must be one of ['coma', 'maac', 'maddpg', 'mambpo', 'masac', 'masac-noise', 'mira', 'mira-i', 'mira-literal', 'mira-q', 'mira-w', 'vdn'], got 'ppo'",
         ),
         (["--env", "simple_adversary"], "unknown scenario 'simple_adversary'"),
         (["--schedule.episodes", "0"], "episodes must be an integer >= 1, got 0"),

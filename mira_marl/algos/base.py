@@ -22,6 +22,28 @@ class Capabilities:
     off_policy: bool = True
     #: Length of the H-step replay windows the update needs (0: none).
     window_length: int = 0
+    #: The algorithm trains a world model and hands the runner model-generated
+    #: transitions (``model_data_spec``, ``model_update``, ``model_transitions``).
+    model_data: bool = False
+
+
+@dataclass(frozen=True)
+class ModelDataSpec:
+    """How the runner interleaves world-model training, branched rollouts and mixed
+    batches for an algorithm with ``Capabilities.model_data`` (MAMBPO-style)."""
+
+    #: Vector steps between world-model training rounds.
+    train_every: int
+    #: Gradient steps per training round, each on ``train_batch`` real transitions.
+    train_steps: int
+    train_batch: int
+    #: Vector steps between branched rollouts, and start states per rollout.
+    rollout_every: int
+    rollout_batch: int
+    #: Model transitions kept (oldest dropped first).
+    buffer_size: int
+    #: Fraction of every update batch drawn from the real replay; the rest is model data.
+    real_ratio: float
 
 
 @dataclass(frozen=True)
@@ -43,6 +65,14 @@ class EnvSpec:
     hidden_pools: dict[str, tuple[str, ...]] = field(default_factory=dict)
     #: Team of every learning agent (``VecEnv.learner_teams``), e.g. predators and prey.
     teams: tuple[str, ...] = ()
+    #: ``[N, D]`` index of each learner's observation entry in the global state (-1:
+    #: padding), where the state is the agents' observations side by side
+    #: (``VecEnv.state_obs_index``); None where it is not. Model-based data needs it to
+    #: read the observations of a predicted state.
+    state_obs_index: torch.Tensor | None = None
+    #: The scenario's reward rule on a reached state, ``next_state [B, S] -> [B, N]``
+    #: (``VecEnv.reward_rule``), or None where the env has none to offer.
+    reward_rule: Any = None
 
     @property
     def num_agents(self) -> int:
@@ -63,6 +93,8 @@ class EnvSpec:
             max_episode_steps=int(getattr(env, "max_cycles", 0) or 0),
             hidden_pools=dict(env.hidden_pools()),
             teams=tuple(env.learner_teams()),
+            state_obs_index=env.state_obs_index(),
+            reward_rule=env.reward_rule(),
         )
 
 
@@ -148,6 +180,21 @@ class Algorithm(nn.Module, ABC):
     def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
         """Diagnostics on the windows asked for by ``diagnostics_request``."""
         return {}
+
+    def model_data_spec(self) -> ModelDataSpec | None:
+        """For ``Capabilities.model_data``: how the runner schedules model training,
+        rollouts and batch mixing."""
+        return None
+
+    def model_update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One world-model gradient step on ``[B]`` real transitions."""
+        raise NotImplementedError(f"{self.name} has no world model to train")
+
+    def model_transitions(self, start: Batch) -> Batch | None:
+        """Branched rollouts from ``[B]`` real replay transitions under the current
+        policies -> a flat batch of model transitions (None until the model is ready).
+        ``start.extra["episode_step"]`` holds each start's step in its episode."""
+        raise NotImplementedError(f"{self.name} generates no model data")
 
     def interval_metrics(self) -> dict[str, float]:
         """Metrics accumulated outside ``update`` (e.g. acting time) since the last call."""

@@ -300,6 +300,61 @@ class MPEVecEnv(VecEnv):
             return {}
         return {self.mixture.info_key: ((self._mix_index.numel(),), torch.long)}
 
+    def state_obs_index(self) -> torch.Tensor | None:
+        # Matched column by column on the linear observation maps (the scenario's own
+        # definition): an observation entry is the state column with the same map.
+        if self._obs_maps is None:
+            return None
+        w_op, w_ov, w_sp, w_sv = self._obs_maps
+        w_obs = torch.cat((w_op, w_ov))  # [4K, N*D]
+        w_state = torch.cat((w_sp, w_sv))  # [4K, S]
+        index = torch.full((w_obs.shape[1],), -1, dtype=torch.long)
+        for j in range(w_obs.shape[1]):
+            col = w_obs[:, j : j + 1]
+            if not bool(col.any()):
+                continue  # padding (or an entry that is always 0)
+            hits = (w_state == col).all(0).nonzero()
+            if hits.numel() == 0:
+                return None
+            index[j] = int(hits[0])
+        return index.view(self.num_agents, self.obs_dim)
+
+    def world_from_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Positions and velocities ``[B, K, 2]`` of the world a global state ``[B, S]``
+        describes, read back by least squares on the linear observation map (exact where
+        the state observes every position, as in both MPE scenarios here; unobserved
+        velocities, e.g. of landmarks, come back 0). None without a linear map."""
+        if self._obs_maps is None:
+            return None
+        if not hasattr(self, "_state_inverse"):
+            _, _, w_sp, w_sv = self._obs_maps
+            w = torch.cat((w_sp, w_sv)).double()  # [4K, S]
+            self._state_inverse = torch.linalg.pinv(w).to(self.dtype)  # [S, 4K]
+        k = len(self.scenario.entities)
+        x = state.to(self._state_inverse.dtype) @ self._state_inverse  # [B, 4K]
+        b = x.shape[0]
+        return x[:, : 2 * k].reshape(b, k, 2), x[:, 2 * k :].reshape(b, k, 2)
+
+    def reward_rule(self):
+        """The scenario's reward of the world a reached state describes
+        (``world_from_state``, then ``scenario.rewards``), checked against the scenario on
+        random worlds; None where that read-back does not give the scenario's rewards."""
+        if self._obs_maps is None:
+            return None
+        scenario, learn, read = self.scenario, self.learn_index, self.world_from_state
+
+        def rule(next_state: torch.Tensor) -> torch.Tensor:
+            pos, vel = read(next_state)
+            return scenario.rewards(pos, vel)[:, learn].to(next_state.dtype)
+
+        k = len(self.scenario.entities)
+        gen = torch.Generator(device=self.device).manual_seed(1)
+        kw = {"device": self.device, "dtype": self.dtype, "generator": gen}
+        pos, vel = torch.rand((256, k, 2), **kw) * 2 - 1, torch.randn((256, k, 2), **kw)
+        _, state = self._observe_direct(pos, vel)
+        want = self.scenario.rewards(pos, vel)[:, learn]
+        return rule if torch.allclose(rule(state), want, atol=1e-4) else None
+
     def hidden_pools(self) -> dict[str, tuple[str, ...]]:
         return {} if self.mixture is None else {self.mixture.info_key: self.mixture.pool}
 

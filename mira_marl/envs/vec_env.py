@@ -118,6 +118,17 @@ class VecEnv(ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources."""
 
+    def state_obs_index(self) -> torch.Tensor | None:
+        """``[N, D]`` long: where each learner's (padded) observation entry sits in the
+        global state, -1 for padding; None where the state is not the observations side
+        by side. Model-based data reads the learners' observations off a predicted state."""
+        return None
+
+    def reward_rule(self):
+        """The task's reward as a function of the reached state, ``next_state [B, S] ->
+        reward [B, N]`` for the learners, or None where the env cannot offer one."""
+        return None
+
     def current(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(obs [E, N, D], state [E, S])`` the envs are at now (after ``set_state``)."""
         raise NotImplementedError(f"{type(self).__name__} does not report its observation")

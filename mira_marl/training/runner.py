@@ -23,7 +23,7 @@ import torch
 
 from mira_marl.algos.base import Algorithm, EnvSpec
 from mira_marl.algos.teams import Teams, team_spec
-from mira_marl.buffers import Batch, ReplayBuffer
+from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
 from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.envs import is_factory_name, make_vec_env
 from mira_marl.envs.vec_env import VecEnv
@@ -174,7 +174,14 @@ def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
     for name in names:
         index = [i for i, t in enumerate(spec.teams) if t == name]
         team_cfg = cfg.team_config(name)
-        algo = algorithm_class(team_cfg.algo).build(team_spec(spec, index), team_cfg)
+        cls = algorithm_class(team_cfg.algo)
+        if cls.capabilities.model_data:
+            raise ValueError(
+                f"team_algo {name}={team_cfg.algo}: an algorithm that trains on model data "
+                "cannot be one team's algorithm (its model covers the whole state); use it "
+                "as --algo"
+            )
+        algo = cls.build(team_spec(spec, index), team_cfg)
         members.append((name, index, algo))
     return Teams(spec, members)
 
@@ -311,9 +318,34 @@ class Runner:
             rollout = cfg.schedule.num_envs * self.algo.rollout_length
             # Only the latest rollout, unless the algorithm also learns from a replay.
             capacity = max(capacity, rollout) if self.replay_batches else rollout
-        self.buffer = ReplayBuffer.for_env(
-            self.env, capacity, seed=cfg.seed, extra=self.algo.replay_extras()
-        )
+        # Model-based data (MAMBPO-style): the runner schedules model training, branched
+        # rollouts and mixed batches; the replay also keeps each step's index in its
+        # episode, so that rollouts stop at the step limit.
+        self.model_spec = self.algo.model_data_spec() if self.algo.capabilities.model_data else None
+        extras = dict(self.algo.replay_extras())
+        if self.model_spec is not None:
+            if self.on_policy or self.window:
+                raise ValueError(
+                    f"{cfg.algo}: model data needs an off-policy update without windows"
+                )
+            extras["episode_step"] = ((), torch.long)
+        self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed, extra=extras)
+        self.ep_step = torch.zeros(cfg.schedule.num_envs, dtype=torch.long, device=self.env.device)
+        self.model_buffer = None
+        if self.model_spec is not None:
+            self.model_buffer = ModelBuffer(
+                self.model_spec.buffer_size,
+                self.env.num_agents,
+                self.env.obs_dim,
+                self.env.state_dim,
+                self.env.action_dim,
+                continuous_actions=self.env.continuous_actions,
+                device=self.env.device,
+                seed=cfg.seed + 41,
+            )
+        # Start states and model batches have their own stream: the real replay's
+        # sampling is the same with model data on or off.
+        self.model_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 43)
         self.action_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 17)
         # Diagnostics draw their replay samples with their own generator, so that
         # switching them on or off leaves the training batches unchanged.
@@ -404,6 +436,7 @@ class Runner:
                 "python": random.getstate(),
                 "action": self.action_gen.get_state(),
                 "diagnostics": self.diag_gen.get_state(),
+                "model": self.model_gen.get_state(),
             },
             "counters": {
                 "env_steps": self.env_steps,
@@ -416,6 +449,8 @@ class Runner:
                 "next_ckpt": self.next_ckpt,
             },
             "ep_return": self.ep_return.clone(),
+            "ep_step": self.ep_step.clone(),
+            "model_buffer": None if self.model_buffer is None else self.model_buffer.state_dict(),
             "ep_team_return": self.ep_team_return.clone(),
             "rows": list(self.rows),
             "episode_log": list(self.episode_log),
@@ -460,6 +495,16 @@ class Runner:
         self.action_gen.set_state(rng["action"])
         if "diagnostics" in rng:
             self.diag_gen.set_state(rng["diagnostics"])
+        if "model" in rng:
+            self.model_gen.set_state(rng["model"])
+        if "ep_step" in ck:
+            self.ep_step = ck["ep_step"].to(self.ep_step)
+        if self.model_buffer is not None:
+            if ck.get("model_buffer") is None:
+                raise ValueError(
+                    f"checkpoint {path.name} holds no model buffer to resume {self.cfg.algo} with"
+                )
+            self.model_buffer.load_state_dict(ck["model_buffer"])
         for k, v in ck["counters"].items():
             setattr(self, k, v)
         if self.cfg.checkpoint is not None:
@@ -502,12 +547,15 @@ class Runner:
         else:
             actions = self.algo.act(self.obs, self.state)
             extras = self.algo.act_extras()
+        if self.model_spec is not None:
+            extras = {**(extras or {}), "episode_step": self.ep_step}
         out = self.env.step(actions)
         self.buffer.add_step(self.obs, self.state, actions, out, extras)
         self.ep_return += out.reward.sum(-1)
         if self.team_matrix is not None:
             self.ep_team_return += out.reward.float() @ self.team_matrix  # [E, teams]
         done = out.done
+        self.ep_step = torch.where(done, 0, self.ep_step + 1)
         self.algo.reset_episodes(done)
         self.env_steps += self.env.num_envs
         if bool(done.any()):
@@ -544,6 +592,8 @@ class Runner:
             return
         if self.window and self.buffer.filled < self.window:
             return
+        if self.model_spec is not None:
+            self._model_data()
         self.update_credit += cfg.schedule.updates_per_step
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
@@ -557,10 +607,44 @@ class Runner:
                 )
                 self._record(self.algo.diagnose(probe), count_update=False)
 
+    def _model_data(self) -> None:
+        """Train the world model and roll it out when their vector step comes round."""
+        spec, vstep = self.model_spec, self.env_steps // self.env.num_envs
+        if vstep % spec.train_every == 0:
+            for _ in range(spec.train_steps):
+                real = self.buffer.sample(spec.train_batch, generator=self.model_gen)
+                metrics = self.algo.model_update(real)
+                self._check_finite(metrics)
+                self._record(metrics, count_update=False)
+        if vstep % spec.rollout_every == 0:
+            start = self.buffer.sample(spec.rollout_batch, generator=self.model_gen)
+            made = self.algo.model_transitions(start)
+            if made is not None:
+                if not bool(
+                    torch.isfinite(made.next_state).all() & torch.isfinite(made.reward).all()
+                ):
+                    raise NonFiniteError(
+                        f"model transitions hold NaN or inf at env step {self.env_steps} "
+                        f"(episode {self.episodes}); the world model diverged"
+                    )
+                self.model_buffer.add(made)
+            self._record(
+                {"charts/model_buffer": torch.tensor(float(len(self.model_buffer)))},
+                count_update=False,
+            )
+
     def sample_update_batch(self) -> tuple[Batch, Batch | None]:
         """One update's data: the batch, and the padded replay windows around it for
         algorithms that need windows (the transition sits at step ``back``, after its
-        history, and those steps are the batch)."""
+        history, and those steps are the batch). With model data: ``real_ratio`` of the
+        batch from the replay and the rest from the model buffer, once it holds any."""
+        if self.model_buffer is not None and len(self.model_buffer) > 0:
+            b = self.algo.batch_size
+            n_real = min(b, max(0, round(self.model_spec.real_ratio * b)))
+            real = self.buffer.sample(n_real)
+            if n_real == b:
+                return real, None
+            return mix_batches(real, self.model_buffer.sample(b - n_real)), None
         if self.window:
             windows = self.buffer.sample_windows(
                 self.algo.batch_size, self.back + self.window, pad=True, back=self.back

@@ -1,0 +1,291 @@
+"""MAMBPO: MASAC trained mostly on a learned world model's transitions (Willemsen,
+Coppola and de Croon 2021, "MAMBPO: Sample-efficient multi-robot reinforcement
+learning using learned world models").
+
+MASAC's actors and critics (``mira_marl.algos.masac``, unchanged), plus:
+
+* a centralised dynamics ensemble over the global state, ``p(s' - s | s, a)``: M
+  Gaussian networks, each member trained on its own bootstrap resample (the state here
+  is every agent's observation side by side, so the learners' observations are read
+  off a predicted state with ``EnvSpec.state_obs_index``);
+* a reward model per agent, ``r_i(s, a, s')`` (squared error), or, with
+  ``reward="rule"``, the scenario's own reward rule applied to the predicted state;
+* branched rollouts: from real replay states, ``rollout_length`` steps under the current
+  actors (every action a sample of the policy), each next state drawn from one member
+  picked at random per row (PETS' TS1), cut at the episode's step limit. The runner
+  stores them in a model buffer and builds every update batch from ``real_ratio`` real
+  transitions and the rest model transitions (``ModelDataSpec``).
+
+The runner owns the schedule: it trains the model every ``model_train_every`` vector
+steps, rolls out every ``rollout_every``, and mixes the batches; this class only says
+how (``model_data_spec``) and does each step (``model_update``, ``model_transitions``).
+Defaults follow MAMBPO's published MPE configuration where it gives one; where ours
+differs, the field says why (docs/baselines.md, "MAMBPO").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
+
+import torch
+
+from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec
+from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.buffers import TRANSITION_FIELDS, Batch
+from mira_marl.models import DynamicsEnsemble
+from mira_marl.nn import StackedMLP
+from mira_marl.validation import (
+    check_choice,
+    check_ints,
+    check_nonnegative,
+    check_positive,
+    check_widths,
+)
+
+
+@dataclass
+class MAMBPOConfig:
+    """MAMBPO's world-model and model-data settings (the soft actor-critic ones are the
+    masac group's)."""
+
+    ensemble_size: int = 10
+    """Dynamics networks in the ensemble (MAMBPO: 10)."""
+    model_hidden: tuple[int, ...] = (200, 200, 200, 200)
+    """Hidden widths of every dynamics network (MAMBPO: 4 x 200)."""
+    reward_hidden: tuple[int, ...] = (200, 200)
+    """Hidden widths of each agent's reward network."""
+    lr_model: float = 1e-2
+    """Adam learning rate of the dynamics and reward models (MAMBPO: 0.01)."""
+    weight_decay: float = 1e-3
+    """L2 penalty of the model optimiser (MAMBPO's l2_norm: 0.001)."""
+    model_train_every: int = 32
+    """Vector steps between model training rounds (MAMBPO retrains every 250 env steps;
+    32 vector steps of 8 envs are 256)."""
+    model_train_steps: int = 64
+    """Gradient steps per training round, each on ``model_batch`` real transitions: 2 per
+    vector step on average, MIRA's model rate (MAMBPO trains up to 15 epochs over the
+    whole replay with early stopping, thousands of steps per round; a fixed budget keeps
+    the cost bounded on a CPU)."""
+    model_batch: int = 256
+    """Real transitions per model gradient step (MAMBPO: 256)."""
+    rollout_every: int = 1
+    """Vector steps between branched rollouts (MAMBPO: before every update step)."""
+    rollout_batch: int = 256
+    """Start states per branched rollout, drawn uniformly from the real replay."""
+    rollout_length: int = 1
+    """Model steps per branched rollout (MAMBPO's MPE configuration: 1)."""
+    model_buffer_size: int = 20_000
+    """Model transitions kept, newest first (MAMBPO keeps only its latest rollouts,
+    2,000 per update step)."""
+    real_ratio: float = 0.1
+    """Fraction of real transitions in every update batch (MAMBPO on MPE: 0.1)."""
+    reward: Literal["model", "rule"] = "model"
+    """Rewards of model transitions: ``model``, the learned ``r_i(s, a, s')`` (MAMBPO
+    learns its reward, and it needs nothing from the env); ``rule``, the scenario's
+    reward rule applied to the predicted state (exact, so that only dynamics error
+    remains; needs ``VecEnv.reward_rule``)."""
+    first_action: Literal["policy", "replay"] = "policy"
+    """The first action of a branched rollout: a sample of the current policy (MAMBPO's
+    ``diverse=True``) or the replayed one (later steps always use the policy)."""
+    bootstrap: bool = True
+    """Give each ensemble member its own bootstrap resample of every model batch."""
+
+    def validate(self, where: str = "mambpo.") -> None:
+        check_ints(
+            self,
+            where,
+            {
+                "ensemble_size": 1,
+                "model_train_every": 1,
+                "model_train_steps": 1,
+                "model_batch": 1,
+                "rollout_every": 1,
+                "rollout_batch": 1,
+                "rollout_length": 1,
+                "model_buffer_size": 1,
+            },
+        )
+        check_widths(self, where, "model_hidden")
+        check_widths(self, where, "reward_hidden")
+        check_positive(self, where, "lr_model")
+        check_nonnegative(self, where, "weight_decay")
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"{where}real_ratio must be in [0, 1], got {self.real_ratio}")
+        check_choice(self, where, "reward", ("model", "rule"))
+        check_choice(self, where, "first_action", ("policy", "replay"))
+
+
+class MAMBPO(MASAC):
+    name: ClassVar[str] = "mambpo"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        continuous_actions=True, discrete_actions=False, model_data=True
+    )
+    config_cls: ClassVar[type] = MAMBPOConfig
+
+    @classmethod
+    def build(cls, spec: EnvSpec, cfg: Any) -> MAMBPO:
+        return cls(
+            spec, cfg.masac, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile
+        )
+
+    def __init__(
+        self,
+        spec: EnvSpec,
+        sac: MASACConfig,
+        cfg: MAMBPOConfig,
+        *,
+        device: str | torch.device = "cpu",
+        compile: bool = False,
+    ) -> None:
+        cfg.validate()
+        if spec.state_obs_index is None:
+            raise ValueError(
+                "mambpo needs an env whose global state holds the agents' observations side "
+                "by side (VecEnv.state_obs_index), to read observations off a predicted state"
+            )
+        if cfg.reward == "rule" and spec.reward_rule is None:
+            raise ValueError(
+                "mambpo.reward='rule' needs an env with a reward rule (VecEnv.reward_rule); "
+                "allowed here: model"
+            )
+        super().__init__(spec, sac, device=device, compile=False)
+        self.mcfg = cfg
+        n, a, s = spec.num_agents, spec.action_dim, spec.state_dim
+        # One "agent" group: the model is centralised over the global state.
+        self.dynamics = DynamicsEnsemble(
+            cfg.ensemble_size, 1, s, n * a, cfg.model_hidden, torch.ones(1, s)
+        )
+        self.reward_model = StackedMLP(n, 2 * s + n * a, cfg.reward_hidden, 1)  # r_i(s, a, s')
+        self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
+        self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
+        self.reward_rule = spec.reward_rule if cfg.reward == "rule" else None
+        self.register_buffer("model_rounds", torch.zeros((), dtype=torch.long))
+        self.to(device)
+        params = list(self.dynamics.parameters()) + list(self.reward_model.parameters())
+        self.model_opt = torch.optim.Adam(
+            params, lr=cfg.lr_model, weight_decay=cfg.weight_decay, fused=True
+        )
+        if compile:
+            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
+            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
+        self._model_steps = 0
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {**super().optimizers(), "model": self.model_opt}
+
+    def model_data_spec(self) -> ModelDataSpec:
+        c = self.mcfg
+        return ModelDataSpec(
+            train_every=c.model_train_every,
+            train_steps=c.model_train_steps,
+            train_batch=c.model_batch,
+            rollout_every=c.rollout_every,
+            rollout_batch=c.rollout_batch,
+            buffer_size=c.model_buffer_size,
+            real_ratio=c.real_ratio,
+        )
+
+    # ------------------------------------------------------------------ the model
+    def observations_of(self, state: torch.Tensor) -> torch.Tensor:
+        """The learners' (padded) observations ``[B, N, D]`` in a global state ``[B, S]``."""
+        return state[:, self.obs_index] * self.obs_mask  # [B, N, D]
+
+    def _model_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.cat((state, action.flatten(1)), dim=-1)[None]  # [1, B, S + N*A]
+
+    def predict(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
+        of one ensemble member per row (TS1). Rows are dealt to the members by a random
+        permutation, so each member computes only its own share of the batch."""
+        x = self._model_input(state, action)[0]  # [B, in]
+        b, m = x.shape[0], self.mcfg.ensemble_size
+        share = -(-b // m)
+        perm = torch.randperm(b, device=x.device)
+        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
+        mu, std = self.dynamics.predict_delta_members(x[deal][:, None])  # [M, 1, share, S]
+        delta = mu[:, 0] + std[:, 0] * torch.randn_like(mu[:, 0])  # [M, share, S]
+        out = torch.empty_like(state)
+        out[deal.reshape(-1)] = delta.reshape(-1, state.shape[1])  # a padded row: last write wins
+        return state + out
+
+    def rewards(self, state, action, next_state) -> torch.Tensor:
+        """``[B, N]`` rewards of model transitions (reward model or the scenario's rule)."""
+        if self.reward_rule is not None:
+            return self.reward_rule(next_state)
+        x = torch.cat((state, action.flatten(1), next_state), dim=-1)  # [B, 2S + N*A]
+        n = self.spec.num_agents
+        return self.reward_model(x[None].expand(n, -1, -1))[..., 0].transpose(0, 1)  # [B, N]
+
+    def model_update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One step of the dynamics NLL (Eq. 7's form, summed over members, each on its own
+        bootstrap resample) and the reward models' squared error, on real transitions."""
+        x = self._model_input(batch.state, batch.action)  # [1, B, in]
+        delta = (batch.next_state - batch.state)[None]  # [1, B, S]
+        self.dynamics.in_norm.update(x)
+        self.dynamics.out_norm.update(delta)
+        b = x.shape[1]
+        index = (
+            torch.randint(0, b, (self.mcfg.ensemble_size, b), device=x.device)
+            if self.mcfg.bootstrap
+            else None
+        )  # [M, B]: each member's bootstrap resample
+        dyn_loss, nll = self.dynamics.loss(x, delta, index)
+        n = self.spec.num_agents
+        rx = torch.cat((batch.state, batch.action.flatten(1), batch.next_state), dim=-1)
+        r_pred = self.reward_model(rx[None].expand(n, -1, -1))[..., 0]  # [N, B]
+        reward_loss = ((r_pred - batch.reward.transpose(0, 1)) ** 2).mean(-1).sum()
+        self.model_opt.zero_grad(set_to_none=True)
+        (dyn_loss + reward_loss).backward()
+        self.model_opt.step()
+        self._model_steps += 1
+        if self._model_steps % self.mcfg.model_train_steps == 0:
+            self.model_rounds += 1
+        with torch.no_grad():
+            mu, _ = self.dynamics.predict_delta(x)
+            state_err = (mu.mean(0)[0] - delta[0]).pow(2).mean().sqrt()
+        return {
+            "losses/dynamics_nll": nll.mean(),
+            "losses/reward_model": reward_loss.detach() / n,
+            "model/state_rmse": state_err,
+        }
+
+    @torch.no_grad()
+    def model_transitions(self, start: Batch) -> Batch | None:
+        """``rollout_length`` model steps from each real start state under the current
+        actors; rows past the episode's step limit are dropped, the last step of an
+        episode is marked truncated. None before the first full training round."""
+        if int(self.model_rounds) == 0:
+            return None
+        cfg, limit = self.mcfg, self.spec.max_episode_steps
+        state = start.state  # [B, S]
+        t = start.extra.get("episode_step")
+        t = torch.zeros_like(state[:, 0], dtype=torch.long) if t is None else t  # [B]
+        rows = []
+        for j in range(cfg.rollout_length):
+            obs = self.observations_of(state) if j > 0 else start.obs  # [B, N, D]
+            if j == 0 and cfg.first_action == "replay":
+                action = start.action
+            else:
+                action = self.act(obs, state)  # a sample of every current policy
+            next_state = self.predict(state, action)
+            reward = self.rewards(state, action, next_state)
+            step = t + j  # the env step this transition would be in its episode
+            keep = step < limit if limit else torch.ones_like(step, dtype=torch.bool)
+            truncated = (step == limit - 1).float() if limit else torch.zeros_like(reward[:, 0])
+            rows.append(
+                Batch(
+                    obs=obs,
+                    state=state,
+                    action=action,
+                    reward=reward,
+                    next_obs=self.observations_of(next_state),
+                    next_state=next_state,
+                    terminated=torch.zeros_like(truncated),
+                    truncated=truncated,
+                ).map(lambda v, k=keep: v[k])
+            )
+            state = next_state
+        if len(rows) == 1:
+            return rows[0]
+        return Batch(**{f: torch.cat([getattr(r, f) for r in rows]) for f in TRANSITION_FIELDS})

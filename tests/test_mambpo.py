@@ -1,0 +1,239 @@
+"""MAMBPO and model-based data: the state read-back, the reward rule, an oracle model,
+truncation, batch mixing, the models' learning, and runs end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.mambpo import MAMBPO, MAMBPOConfig
+from mira_marl.algos.masac import MASACConfig
+from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer
+from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.envs import make_vec_env
+from mira_marl.training import io
+from mira_marl.training.runner import Runner
+
+SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
+
+
+def small_mambpo(**kw) -> MAMBPOConfig:
+    base = dict(ensemble_size=4, model_hidden=(32, 32), reward_hidden=(32,), rollout_batch=64)
+    return MAMBPOConfig(**{**base, **kw})
+
+
+def play(env, steps: int, seed: int = 0) -> ReplayBuffer:
+    """Random play stored with each step's index in its episode, as the runner stores it."""
+    buf = ReplayBuffer.for_env(env, env.num_envs * steps, extra={"episode_step": ((), torch.long)})
+    gen = torch.Generator().manual_seed(seed)
+    obs, state = env.reset(seed=seed)
+    t = torch.zeros(env.num_envs, dtype=torch.long)
+    for _ in range(steps):
+        a = torch.rand(env.num_envs, env.num_agents, env.action_dim, generator=gen)
+        out = env.step(a)
+        buf.add_step(obs, state, a, out, {"episode_step": t})
+        t = torch.where(out.done, 0, t + 1)
+        obs, state = out.obs, out.state
+    return buf
+
+
+@pytest.mark.parametrize("scenario", ["predator_prey", "cooperative_navigation"])
+def test_observations_and_rewards_read_off_the_state_match_the_env(scenario) -> None:
+    env = make_vec_env(scenario, num_envs=256, seed=0)
+    index, rule = env.state_obs_index(), env.reward_rule()
+    assert index is not None and rule is not None
+    buf = play(env, 40)
+    b = buf.sample(4096)
+    mask = index >= 0
+    obs = b.next_state[:, index.clamp(min=0)] * mask
+    assert torch.equal(obs, b.next_obs)
+    torch.testing.assert_close(rule(b.next_state), b.reward, atol=1e-4, rtol=0)
+    assert b.reward.abs().sum() > 0  # rewards that are not all 0 were compared
+    if scenario == "predator_prey":
+        assert (b.reward > 0).any()  # captures included
+
+
+def oracle_step(env_template):
+    """The true env step standing in for the model: set an MPE world to each state and step it."""
+
+    def step(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        env = make_vec_env("cooperative_navigation", num_envs=state.shape[0], seed=0)
+        env.pos, env.vel = env_template.world_from_state(state)
+        return env.step(action).final_state
+
+    return step
+
+
+def test_an_oracle_model_makes_exactly_the_real_transitions() -> None:
+    # Cooperative navigation has no scripted agents and no noise: the env step is a
+    # function of (state, action), so an oracle model must reproduce the replay.
+    env = make_vec_env("cooperative_navigation", num_envs=16, seed=3)
+    buf = play(env, 60, seed=3)
+    spec = EnvSpec.from_env(env)
+    algo = MAMBPO(spec, SMALL_SAC, small_mambpo(first_action="replay", reward="rule"))
+    algo.predict = oracle_step(env)
+    algo.model_rounds += 1  # the model counts as trained
+    real = buf.sample(512)
+    made = algo.model_transitions(real)
+    assert made.obs.shape[0] == 512  # rollout_length 1: one row per start, none cut
+    for name in ("obs", "state", "action", "next_obs", "next_state", "reward", "truncated"):
+        torch.testing.assert_close(getattr(made, name), getattr(real, name), atol=1e-4, rtol=0)
+
+
+def test_rollouts_stop_at_the_episode_limit() -> None:
+    env = make_vec_env("cooperative_navigation", num_envs=8, seed=0, max_cycles=25)
+    buf = play(env, 30)
+    spec = EnvSpec.from_env(env)
+    algo = MAMBPO(spec, SMALL_SAC, small_mambpo(rollout_length=3))
+    algo.model_rounds += 1
+    start = buf.sample(200)
+    t = start.extra["episode_step"]
+    made = algo.model_transitions(start)
+    # A start at step t yields min(3, 25 - t) rows; the one at step 24 is truncated.
+    assert made.obs.shape[0] == int((25 - t).clamp(max=3).sum())
+    assert int(made.truncated.sum()) == int((t >= 22).sum())
+    assert (made.terminated == 0).all()
+    # Before the model's first training round there is no model data.
+    assert MAMBPO(spec, SMALL_SAC, small_mambpo()).model_transitions(start) is None
+
+
+def test_the_models_learn_the_dynamics_and_the_rewards() -> None:
+    torch.manual_seed(0)
+    env = make_vec_env("cooperative_navigation", num_envs=32, seed=0)
+    buf = play(env, 100)
+    spec = EnvSpec.from_env(env)
+    cfg = small_mambpo(lr_model=3e-3, model_batch=256, model_hidden=(64, 64))
+    algo = MAMBPO(spec, SMALL_SAC, cfg)
+    held = play(make_vec_env("cooperative_navigation", num_envs=32, seed=9), 30, seed=9).sample(
+        1024
+    )
+    first = algo.model_update(buf.sample(256))
+    for _ in range(400):
+        last = algo.model_update(buf.sample(256))
+    assert float(last["losses/dynamics_nll"]) < float(first["losses/dynamics_nll"]) - 1.0
+    assert float(last["losses/reward_model"]) < 0.2 * float(first["losses/reward_model"])
+    # On held-out play, the ensemble's mean step explains most of the state's change.
+    with torch.no_grad():
+        mu, _ = algo.dynamics.predict_delta(algo._model_input(held.state, held.action))
+    change = held.next_state - held.state
+    assert (mu.mean(0)[0] - change).pow(2).sum() < 0.5 * change.pow(2).sum()
+
+
+def test_batches_mix_real_and_model_transitions_by_the_real_ratio(tmp_path) -> None:
+    cfg = tiny(tmp_path / "r", real_ratio=0.25)
+    runner = Runner(cfg)
+    try:
+        while len(runner.buffer) < 400:
+            runner._collect_step()
+        b = runner.algo.batch_size
+        # Mark model rows so that they can be counted.
+        fake = runner.buffer.sample(300)
+        fake.reward = torch.full_like(fake.reward, 1e6)
+        runner.model_buffer.add(fake)
+        batch, windows = runner.sample_update_batch()
+        assert windows is None and batch.obs.shape[0] == b
+        n_model = int((batch.reward[:, 0] == 1e6).sum())
+        assert n_model == b - round(0.25 * b)
+    finally:
+        runner.lock.release()
+
+
+def test_model_buffer_keeps_the_newest_rows_and_round_trips() -> None:
+    env = make_vec_env("cooperative_navigation", num_envs=4, seed=0)
+    buf = play(env, 20)
+    mb = ModelBuffer(50, env.num_agents, env.obs_dim, env.state_dim, env.action_dim)
+    rows = [buf.sample(30) for _ in range(3)]
+    for i, r in enumerate(rows):
+        r.reward = torch.full_like(r.reward, float(i))
+        mb.add(r)
+    assert len(mb) == 50 and mb.added == 90
+    # The oldest 40 rows are gone: 10 of batch 1 and all 30 of batch 2 remain... newest 50.
+    kept = mb.data["reward"][:, 0]
+    assert int((kept == 0).sum()) == 0 and int((kept == 1).sum()) == 20
+    again = ModelBuffer(50, env.num_agents, env.obs_dim, env.state_dim, env.action_dim)
+    again.load_state_dict(mb.state_dict())
+    assert torch.equal(again.sample(64).reward, mb.sample(64).reward)
+
+
+def tiny(run_dir: Path, episodes: int = 48, **kw) -> TrainConfig:
+    return TrainConfig(
+        algo="mambpo",
+        env="cooperative_navigation",
+        run_dir=run_dir,
+        schedule=ScheduleConfig(episodes=episodes, warmup_steps=200, updates_per_step=1.0),
+        logging=LoggingConfig(
+            log_every=16, eval_every=16, eval_episodes=4, checkpoint_every=16, progress="off"
+        ),
+        masac=SMALL_SAC,
+        mambpo=small_mambpo(model_train_every=8, model_train_steps=4, **kw),
+    )
+
+
+def test_mambpo_trains_end_to_end_logs_its_model_and_is_deterministic(tmp_path) -> None:
+    a = Runner(tiny(tmp_path / "a")).run()
+    b = Runner(tiny(tmp_path / "b")).run()
+    assert a["convergence_reward"] == b["convergence_reward"]
+    rows = io.read_csv(tmp_path / "a" / "metrics.csv")
+    last = rows[-1]
+    for key in ("losses/dynamics_nll", "losses/reward_model", "model/state_rmse"):
+        assert key in last and last[key] == last[key], key  # logged, not NaN
+    assert last["charts/model_buffer"] > 0
+    saved = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert saved["mambpo"]["real_ratio"] == 0.1 and saved["masac"]["hidden"] == [32, 32]
+
+
+def test_mambpo_resume_restores_the_model_buffer(tmp_path) -> None:
+    src = Runner(tiny(tmp_path / "c", episodes=32))
+    src.run()
+    again = Runner(tiny(tmp_path / "c", episodes=32), resume=True)
+    try:
+        assert len(src.model_buffer) > 0
+        assert again.model_buffer.ptr == src.model_buffer.ptr
+        for k, v in src.model_buffer.data.items():
+            assert torch.equal(
+                again.model_buffer.data[k][: len(src.model_buffer)], v[: len(src.model_buffer)]
+            ), k
+        assert torch.equal(again.ep_step, src.ep_step)
+        for k, v in src.algo.state_dict().items():
+            torch.testing.assert_close(again.algo.state_dict()[k], v, msg=k)
+    finally:
+        again.lock.release()
+
+
+def test_mambpo_says_what_it_needs(tmp_path) -> None:
+    env = make_vec_env("cooperative_navigation", num_envs=2, seed=0)
+    spec = EnvSpec.from_env(env)
+    no_index = EnvSpec(**{**spec.__dict__, "state_obs_index": None})
+    with pytest.raises(ValueError, match="state holds the agents' observations"):
+        MAMBPO(no_index, SMALL_SAC, small_mambpo())
+    no_rule = EnvSpec(**{**spec.__dict__, "reward_rule": None})
+    with pytest.raises(ValueError, match="reward='rule' needs an env with a reward rule"):
+        MAMBPO(no_rule, SMALL_SAC, small_mambpo(reward="rule"))
+    with pytest.raises(ValueError, match="real_ratio must be in"):
+        small_mambpo(real_ratio=1.5).validate()
+    cfg = TrainConfig.from_settings(
+        {
+            "algo": "masac",
+            "env_option": ["prey_policy=None"],
+            "team_algo": ["prey=mambpo"],
+            "run_dir": str(tmp_path / "t"),
+        }
+    )
+    with pytest.raises(ValueError, match="cannot be one team's algorithm"):
+        Runner(cfg)
+
+
+def test_a_batch_without_model_data_is_plain_replay(tmp_path) -> None:
+    cfg = tiny(tmp_path / "p")
+    runner = Runner(cfg)
+    try:
+        while len(runner.buffer) < 200:
+            runner._collect_step()
+        batch, _ = runner.sample_update_batch()  # the model buffer is still empty
+        assert isinstance(batch, Batch) and "episode_step" in batch.extra
+    finally:
+        runner.lock.release()
