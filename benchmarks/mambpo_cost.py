@@ -1,0 +1,118 @@
+"""What MAMBPO's model data costs, against MASAC, measured in one process.
+
+    python benchmarks/mambpo_cost.py [--threads 1] [--env predator_prey] [--episodes 80]
+        [--ensemble-size 10] [--rollout-length 1] [--rollout-batch 256]
+
+On the default schedule (8 envs, 2 updates per vector step), after warm-up: one model
+gradient step (the centralised ensemble and the reward models, on 256 real
+transitions), one branched rollout, one SAC update on a mixed batch, the model work
+amortised per vector step (``model_train_steps / model_train_every`` model steps, one
+rollout every ``rollout_every``), and wall time per training episode of the full loop.
+Prints each cost and the MAMBPO / MASAC ratio per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+
+import torch
+
+from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+from mira_marl.training.runner import Runner
+
+
+def runner(algo: str, env: str, tmp: str, threads: int, **mambpo) -> Runner:
+    cfg = TrainConfig(
+        algo=algo,
+        env=env,
+        run_dir=f"{tmp}/{algo}",
+        schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
+        logging=LoggingConfig(
+            eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
+        ),
+        system=SystemConfig(threads=threads),
+    )
+    for k, v in mambpo.items():
+        setattr(cfg.mambpo, k, v)
+    r = Runner(cfg)
+    while r.env_steps < 2000 or (r.model_buffer is not None and len(r.model_buffer) == 0):
+        r._collect_step()
+        r._learn()
+    return r
+
+
+def per_call(fn, repeats: int) -> float:
+    fn()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t) / repeats
+
+
+def episode_time(r: Runner, episodes: int) -> float:
+    """Wall seconds per training episode of the full loop (collect + learn)."""
+    start, t = r.episodes, time.perf_counter()
+    while r.episodes < start + episodes:
+        r._collect_step()
+        r._learn()
+    return (time.perf_counter() - t) / (r.episodes - start)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--env", default="predator_prey")
+    p.add_argument("--episodes", type=int, default=80)
+    p.add_argument("--ensemble-size", type=int, default=10)
+    p.add_argument("--rollout-length", type=int, default=1)
+    p.add_argument("--rollout-batch", type=int, default=256)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    tmp = tempfile.mkdtemp()
+    try:
+        base = runner("masac", args.env, tmp, args.threads)
+        mb = runner(
+            "mambpo",
+            args.env,
+            tmp,
+            args.threads,
+            ensemble_size=args.ensemble_size,
+            rollout_length=args.rollout_length,
+            rollout_batch=args.rollout_batch,
+        )
+        algo, spec = mb.algo, mb.model_spec
+        real = mb.buffer.sample(spec.train_batch)
+        start = mb.buffer.sample(spec.rollout_batch)
+        model_step = per_call(lambda: algo.model_update(real), 20)
+        rollout = per_call(lambda: algo.model_transitions(start), 20)
+        sac_mixed = per_call(lambda: algo.update(*mb.sample_update_batch()), 50)
+        sac_real = per_call(lambda: base.algo.update(*base.sample_update_batch()), 50)
+        amortised = model_step * spec.train_steps / spec.train_every + rollout / spec.rollout_every
+        print(
+            f"{args.env}, {args.threads} thread(s), ensemble {args.ensemble_size}, "
+            f"rollout length {args.rollout_length} x {args.rollout_batch} starts"
+        )
+        print(f"  model gradient step     {model_step * 1e3:8.2f} ms")
+        print(f"  branched rollout        {rollout * 1e3:8.2f} ms")
+        print(f"  SAC update, mixed batch {sac_mixed * 1e3:8.2f} ms (MASAC: {sac_real * 1e3:.2f} ms)")
+        print(
+            f"  model work per vector step {amortised * 1e3:8.2f} ms "
+            f"({spec.train_steps}/{spec.train_every} model steps + 1/{spec.rollout_every} rollouts)"
+        )
+        t_base = episode_time(base, args.episodes)
+        t_mb = episode_time(mb, args.episodes)
+        print(
+            f"  per training episode: MASAC {t_base * 1e3:.1f} ms, MAMBPO {t_mb * 1e3:.1f} ms, "
+            f"ratio {t_mb / t_base:.2f}x"
+        )
+        base.lock.release()
+        mb.lock.release()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
