@@ -71,7 +71,12 @@ def probe_r2(
         std = t[:, :n_fit].std(1, keepdim=True).clamp_min(1e-6)
         return (t - mean) / std
 
-    x, z, y = standardise(x), standardise(z), standardise(y)
+    # A target entry (nearly) constant on the fitted rows says nothing, and standardising
+    # it would blow its held-out values up by 1 / std: such entries are left out of the
+    # score (padding, or a coordinate that did not move in the fitted rows).
+    y_std = y[:, :n_fit].std(1, keepdim=True)  # [G, 1, Y]
+    informative = (y_std > 1e-3 * y_std.amax(-1, keepdim=True)).to(y)
+    x, z, y = standardise(x), standardise(z), standardise(y) * informative
     gen = torch.Generator(device="cpu").manual_seed(seed)
 
     def relu_features(inp: torch.Tensor) -> torch.Tensor:

@@ -36,6 +36,22 @@ def test_probe_finds_a_known_variable_and_nothing_in_noise() -> None:
         assert bool((probe_gain(x, z, y).abs() < 0.03).all())
 
 
+def test_a_target_entry_constant_on_the_fitted_rows_cannot_blow_the_probe_up() -> None:
+    """An entry that did not move in the fitted rows (std ~1e-9) but moves in the held-out
+    ones would be standardised by 1e-9 and swamp the score (a probe once read -6.4)."""
+    from mira_marl.diagnostics import probe_r2
+
+    torch.manual_seed(0)
+    g, b = 2, 4096
+    x = torch.randn(g, b, 6)
+    y = torch.cat((x[..., :2] + 0.1 * torch.randn(g, b, 2), torch.zeros(g, b, 1)), -1)
+    n_fit = int(b * 0.75)
+    y[:, :n_fit, 2] = 1e-9 * torch.randn(g, n_fit)
+    y[:, n_fit:, 2] = torch.randn(g, b - n_fit)  # moves only where the probe scores
+    r2_x, r2_xz = probe_r2(x, torch.randn(g, b, 4), y)
+    assert bool((r2_x > 0.9).all() & (r2_xz > 0.9).all())
+
+
 def test_probe_gain_is_measured_against_z_shuffled() -> None:
     """A one-hot target that is a non-linear function of x (a hidden type that x partly
     reveals): the (x, z) regressor has more random features than the x-only one, which
