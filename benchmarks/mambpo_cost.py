@@ -97,7 +97,9 @@ def main() -> None:
         )
         print(f"  model gradient step     {model_step * 1e3:8.2f} ms")
         print(f"  branched rollout        {rollout * 1e3:8.2f} ms")
-        print(f"  SAC update, mixed batch {sac_mixed * 1e3:8.2f} ms (MASAC: {sac_real * 1e3:.2f} ms)")
+        print(
+            f"  SAC update, mixed batch {sac_mixed * 1e3:8.2f} ms (MASAC: {sac_real * 1e3:.2f} ms)"
+        )
         print(
             f"  model work per vector step {amortised * 1e3:8.2f} ms "
             f"({spec.train_steps}/{spec.train_every} model steps + 1/{spec.rollout_every} rollouts)"

@@ -9,13 +9,14 @@ from mira_marl.buffers import Batch
 
 
 @torch.no_grad()
-def k_step_errors(algo, windows: Batch, horizon: int) -> torch.Tensor:
+def k_step_errors(algo, windows: Batch, horizon: int, per_agent: bool = False) -> torch.Tensor:
     """Open-loop k-step prediction error of the dynamics ensemble, k = 1..horizon.
 
     From the real ``o^t`` of each replay window, the model is rolled forward under the
     *real* joint actions (ensemble-mean prediction), and ``o_hat^{t+k}`` is compared with
     the real ``o^{t+k}``. Returns ``[horizon]`` mean squared errors per real observation
-    entry, over windows whose step k is still in the same episode (NaN where none is).
+    entry, over windows whose step k is still in the same episode (NaN where none is);
+    ``per_agent``: ``[horizon, N]``, each agent's own.
     """
     dyn = algo.dynamics
     obs = windows.obs.movedim(2, 0)  # [N, B, L, D]
@@ -34,8 +35,33 @@ def k_step_errors(algo, windows: Batch, horizon: int) -> torch.Tensor:
             if windows.valid is not None
             else torch.ones_like(sq, dtype=torch.bool)
         )
-        errors.append(sq[valid].mean() if bool(valid.any()) else sq.new_tensor(float("nan")))
+        if per_agent:
+            count = valid.sum(1)  # [N]
+            mean = (sq * valid).sum(1) / count.clamp_min(1)
+            errors.append(torch.where(count > 0, mean, torch.full_like(mean, float("nan"))))
+        else:
+            errors.append(sq[valid].mean() if bool(valid.any()) else sq.new_tensor(float("nan")))
     return torch.stack(errors)
+
+
+def observation_scale(obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``[N]`` each agent's observation variance over the batch ``obs [B, N, D]``, averaged
+    over its real entries (``mask [N, D]``): the scale k-step errors are judged against."""
+    var = obs.var(0, unbiased=False)  # [N, D]
+    return (var * mask).sum(-1) / mask.sum(-1).clamp_min(1)
+
+
+def select_horizon(
+    errors: torch.Tensor, scale: torch.Tensor, threshold: float, longest: int | None = None
+) -> torch.Tensor:
+    """Each agent's rollout length from its k-step errors ``[K, N]`` (k = 1..K): the largest
+    k such that every error up to k is at most ``threshold * scale`` (``scale [N]``), at
+    least 1 and at most ``longest`` (default K). A NaN error (no window that long) ends
+    the run of good steps, as a too-large one does. Returns ``[N]`` long."""
+    ok = (errors <= threshold * scale[None]) & torch.isfinite(errors)  # [K, N]
+    run = torch.cumprod(ok.long(), dim=0).sum(0)  # [N] leading good steps
+    cap = errors.shape[0] if longest is None else min(longest, errors.shape[0])
+    return run.clamp(min=1, max=cap)
 
 
 def probe_r2(

@@ -63,8 +63,10 @@ class RunRecord:
     """Competitive runs: each team's return per episode (empty otherwise)."""
 
     @property
-    def horizon(self) -> int:
-        return int(self.config.get("mira", {}).get("rollout_horizon", 0))
+    def horizon(self) -> int | str:
+        """The run's rollout horizon H, or ``"auto"``."""
+        h = self.config.get("mira", {}).get("rollout_horizon", 0)
+        return h if h == "auto" else int(h)
 
     @property
     def gridded(self) -> bool:
@@ -484,7 +486,9 @@ def build_report(
         if len(by_h) > 1:
             md += ["### Rollout horizon H (Table 5)", ""]
             h_rows, curves = [], {}
-            for h in sorted(by_h):
+            for h in sorted(
+                by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)
+            ):
                 group = by_h[h]
                 c = summarize([by_name[r.trial.name]["cr"] for r in group], bootstrap)
                 d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
@@ -528,6 +532,27 @@ def build_report(
                 reference=default_ref,
             )
             figs.append(("Rollout horizon (Figure 9)", p))
+            # The self-adjusted H of every auto run: each agent's choice over training.
+            trace = {}
+            for r in by_h.get("auto", []):
+                keys = sorted(
+                    {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
+                )
+                for key in keys:
+                    pts = [
+                        (row["episodes"], row[key])
+                        for row in r.metrics
+                        if isinstance(row.get(key), int | float) and row[key] == row[key]
+                    ]
+                    if pts:
+                        x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
+                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
+            if trace:
+                p = out / "figures" / f"h_auto_{env}.png"
+                _lines(
+                    p, trace, "H chosen (rollout_horizon=auto)", f"{env}: self-adjusted H per agent"
+                )
+                figs.append(("Self-adjusted rollout horizon", p))
 
         for title, p in figs:
             md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]

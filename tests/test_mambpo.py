@@ -237,3 +237,29 @@ def test_a_batch_without_model_data_is_plain_replay(tmp_path) -> None:
         assert isinstance(batch, Batch) and "episode_step" in batch.extra
     finally:
         runner.lock.release()
+
+
+def test_auto_rollout_length_follows_the_models_error(tmp_path) -> None:
+    with pytest.raises(ValueError, match="rollout_length must be an integer >= 1 or 'auto'"):
+        small_mambpo(rollout_length=0).validate()
+    env = make_vec_env("cooperative_navigation", num_envs=8, seed=0)
+    buf = play(env, 60)
+    spec = EnvSpec.from_env(env)
+    algo = MAMBPO(spec, SMALL_SAC, small_mambpo(rollout_length="auto", max_rollout_length=4))
+    assert int(algo.rollout_steps) == 1
+    for _ in range(50):
+        algo.model_update(buf.sample(256))
+    w = buf.sample_windows(256, 5, pad=True)
+    for threshold, want in ((1e-12, 1), (1e12, 4)):
+        algo.mcfg.horizon_threshold = threshold
+        out = algo.diagnose(w)
+        assert int(algo.rollout_steps) == want and "model/k_step_error/4" in out
+    algo.model_rounds += 1
+    start = buf.sample(100)
+    far = (start.extra["episode_step"] <= 25 - 4).sum()
+    assert algo.model_transitions(start).obs.shape[0] >= 4 * int(far)  # 4 steps per start
+    # End to end: the runner asks for the windows, and the length is logged.
+    cfg = tiny(tmp_path / "auto", rollout_length="auto", max_rollout_length=3, horizon_every=10)
+    Runner(cfg).run()
+    last = io.read_csv(tmp_path / "auto" / "metrics.csv")[-1]
+    assert 1 <= last["model/horizon"] <= 3 and "model/k_step_error/3" in last

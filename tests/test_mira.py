@@ -11,7 +11,7 @@ import torch
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASACConfig
-from mira_marl.algos.mira import MIRA, MIRAConfig
+from mira_marl.algos.mira import MIRA, MIRAConfig, Trajectories
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.cli import main
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
@@ -457,3 +457,84 @@ def test_mira_same_seed_same_results_and_resume_restores_everything(tmp_path) ->
             == opt.state_dict()["state"].keys()
         ), opt_name
     assert first.episodes == 32
+
+
+# ------------------------------------------------------------ self-adjusting horizon
+def test_select_horizon_on_known_error_curves() -> None:
+    from mira_marl.diagnostics import select_horizon
+
+    nan = float("nan")
+    errors = torch.tensor(
+        [
+            # agent 0: good to k=3; agent 1: bad from k=1; agent 2: good throughout;
+            # agent 3: good at k=1, 2, then no window that long (NaN), then "good" again
+            [0.01, 0.50, 0.01, 0.01],
+            [0.05, 0.60, 0.02, 0.02],
+            [0.09, 0.70, 0.03, nan],
+            [0.20, 0.80, 0.04, 0.01],
+            [0.05, 0.90, 0.05, 0.01],  # below the threshold again, but after a bad step
+        ]
+    )  # [K=5, N=4]
+    scale = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    assert select_horizon(errors, scale, 0.1).tolist() == [3, 1, 5, 2]
+    assert select_horizon(errors, scale, 0.1, longest=4).tolist() == [3, 1, 4, 2]
+    # The threshold is relative to each agent's observation scale.
+    assert select_horizon(errors, torch.tensor([0.1, 10.0, 1.0, 1.0]), 0.1).tolist() == [1, 5, 5, 2]
+
+
+def test_auto_horizon_picks_per_agent_lengths_and_masks_the_rest(tmp_path) -> None:
+    env = make_vec_env("predator_prey", 4, seed=0)
+    spec = EnvSpec.from_env(env)
+    with pytest.raises(ValueError, match="rollout_horizon='auto' picks"):
+        small_mira(encoder_input="history", rollout_horizon="auto").validate()
+    with pytest.raises(ValueError, match="rollout_horizon must be an integer >= 1 or 'auto'"):
+        small_mira(rollout_horizon=0).validate()
+    cfg = small_mira(rollout_horizon="auto", max_rollout_horizon=4, horizon_every=3)
+    algo = MIRA(spec, SMALL_SAC, cfg)
+    assert algo.horizon == 4 and algo.window_length == 5
+    assert algo.agent_horizon.tolist() == [1, 1, 1]  # until the model has been measured
+    buf = ReplayBuffer.for_env(env, 2000, seed=0)
+    fill_random(env, buf, 120)
+    w = buf.sample_windows(64, algo.window_back + algo.window_length, pad=True, back=0)
+    for _ in range(3):
+        out = algo.update(w.step(0), w)
+    assert {f"model/horizon/{a}" for a in spec.agents} <= set(out)
+    # The choice is select_horizon on this update's windows; a threshold nothing meets
+    # gives 1 and one everything meets gives the cap.
+    algo.mcfg.horizon_threshold = 1e-12
+    algo._choose_horizons(w)
+    assert algo.agent_horizon.tolist() == [1, 1, 1]
+    algo.mcfg.horizon_threshold = 1e12
+    algo._choose_horizons(w)
+    assert algo.agent_horizon.tolist() == [4, 4, 4]
+    # Steps past an agent's H are masked out of its encoder input.
+    from mira_marl.algos.mira import imagined_input
+
+    algo.agent_horizon.copy_(torch.tensor([1, 2, 4]))
+    tr = Trajectories(w.obs, w.action, w.valid, torch.zeros(64, dtype=torch.long))
+    tau, mask = imagined_input(algo, tr)
+    assert tau.shape[2] == 5 and mask.shape == (3, 64, 5)
+    assert mask[:, 0].sum(-1).tolist() == [2, 3, 5]
+
+    # A run end to end, resumed with its choices.
+    def auto_run() -> TrainConfig:
+        run = tiny(tmp_path / "auto")
+        run.mira = small_mira(
+            rollout_horizon="auto", max_rollout_horizon=3, horizon_every=20, horizon_threshold=0.3
+        )
+        return run
+
+    src = Runner(auto_run())
+    src.run()
+    rows = io.read_csv(tmp_path / "auto" / "metrics.csv")
+    assert all(1 <= rows[-1][f"model/horizon/{a}"] <= 3 for a in spec.agents)
+    assert (
+        json.loads((tmp_path / "auto" / "config.json").read_text())["mira"]["rollout_horizon"]
+        == "auto"
+    )
+    again = Runner(auto_run(), resume=True)
+    try:
+        assert again.algo.horizon == 3
+        assert torch.equal(again.algo.agent_horizon, src.algo.agent_horizon)
+    finally:
+        again.lock.release()

@@ -73,8 +73,18 @@ class MAMBPOConfig:
     """Vector steps between branched rollouts (MAMBPO: before every update step)."""
     rollout_batch: int = 256
     """Start states per branched rollout, drawn uniformly from the real replay."""
-    rollout_length: int = 1
-    """Model steps per branched rollout (MAMBPO's MPE configuration: 1)."""
+    rollout_length: int | Literal["auto"] = 1
+    """Model steps per branched rollout (MAMBPO's MPE configuration: 1); ``auto``: the
+    largest k whose open-loop k-step error of the state model stays at most
+    ``horizon_threshold`` of the state's variance, at most ``max_rollout_length``,
+    re-chosen every ``horizon_every`` updates on real replay windows (1 until then)."""
+    max_rollout_length: int = 10
+    """With ``rollout_length=auto``: the longest rollout."""
+    horizon_threshold: float = 0.1
+    """With ``rollout_length=auto``: the k-step error allowed, as a fraction of the
+    state's variance (``diagnostics.select_horizon``)."""
+    horizon_every: int = 500
+    """With ``rollout_length=auto``: updates between two choices of the length."""
     model_buffer_size: int = 20_000
     """Model transitions kept, newest first (MAMBPO keeps only its latest rollouts,
     2,000 per update step)."""
@@ -102,10 +112,15 @@ class MAMBPOConfig:
                 "model_batch": 1,
                 "rollout_every": 1,
                 "rollout_batch": 1,
-                "rollout_length": 1,
                 "model_buffer_size": 1,
+                "max_rollout_length": 1,
+                "horizon_every": 1,
             },
         )
+        r = self.rollout_length
+        if r != "auto" and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
+            raise ValueError(f"{where}rollout_length must be an integer >= 1 or 'auto', got {r!r}")
+        check_positive(self, where, "horizon_threshold")
         check_widths(self, where, "model_hidden")
         check_widths(self, where, "reward_hidden")
         check_positive(self, where, "lr_model")
@@ -161,6 +176,11 @@ class MAMBPO(MASAC):
         self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
         self.reward_rule = spec.reward_rule if cfg.reward == "rule" else None
         self.register_buffer("model_rounds", torch.zeros((), dtype=torch.long))
+        # The rollout length in use: fixed, or (auto) chosen from the model's k-step error.
+        self.auto_length = cfg.rollout_length == "auto"
+        length = 1 if self.auto_length else int(cfg.rollout_length)
+        self.register_buffer("rollout_steps", torch.tensor(length))
+        self._updates = 0
         self.to(device)
         params = list(self.dynamics.parameters()) + list(self.reward_model.parameters())
         self.model_opt = torch.optim.Adam(
@@ -185,6 +205,40 @@ class MAMBPO(MASAC):
             buffer_size=c.model_buffer_size,
             real_ratio=c.real_ratio,
         )
+
+    def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        self._updates += 1
+        metrics = super().update(batch, windows)
+        if self.auto_length:
+            metrics["model/horizon"] = self.rollout_steps.float()
+        return metrics
+
+    def diagnostics_request(self) -> tuple[int, int, int] | None:
+        if not self.auto_length or self._updates % self.mcfg.horizon_every:
+            return None
+        return 1024, 0, self.mcfg.max_rollout_length + 1
+
+    @torch.no_grad()
+    def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
+        """``rollout_length=auto``: the open-loop k-step error of the state model under the
+        real joint actions, judged against the state's variance, picks the length."""
+        from mira_marl.diagnostics import select_horizon
+
+        state, valid = windows.state, windows.valid  # [B, L, S], [B, L]
+        s_hat, errors = state[:, 0], []
+        for k in range(1, state.shape[1]):
+            s_hat = self._mean_step(s_hat, windows.action[:, k - 1])
+            sq = (s_hat - state[:, k]).pow(2).mean(-1)  # [B]
+            ok = valid[:, k]
+            errors.append(sq[ok].mean() if bool(ok.any()) else sq.new_tensor(float("nan")))
+        err = torch.stack(errors)[:, None]  # [K, 1]
+        scale = state[:, 0].var(0, unbiased=False).mean()[None]  # [1]
+        self.rollout_steps.copy_(select_horizon(err, scale, self.mcfg.horizon_threshold)[0])
+        return {f"model/k_step_error/{k}": e for k, e in enumerate(err[:, 0], start=1)}
+
+    def _mean_step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        mu, _ = self.dynamics.predict_delta(self._model_input(state, action))  # [M, 1, B, S]
+        return state + mu.mean(0)[0]
 
     # ------------------------------------------------------------------ the model
     def observations_of(self, state: torch.Tensor) -> torch.Tensor:
@@ -262,7 +316,7 @@ class MAMBPO(MASAC):
         t = start.extra.get("episode_step")
         t = torch.zeros_like(state[:, 0], dtype=torch.long) if t is None else t  # [B]
         rows = []
-        for j in range(cfg.rollout_length):
+        for j in range(int(self.rollout_steps)):
             obs = self.observations_of(state) if j > 0 else start.obs  # [B, N, D]
             if j == 0 and cfg.first_action == "replay":
                 action = start.action

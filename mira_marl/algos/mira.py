@@ -63,8 +63,23 @@ ENCODER_INPUTS = ("imagined", "real", "history", "history+imagined", "noise")
 class MIRAConfig:
     """MIRA's own settings (the soft actor-critic ones are the masac group's)."""
 
-    rollout_horizon: int = 5
-    """H: imagined steps per rollout; trajectories hold the real o^t plus H imagined steps."""
+    rollout_horizon: int | Literal["auto"] = 5
+    """H: imagined steps per rollout; trajectories hold the real o^t plus H imagined steps
+    (with ``history``, the past window's length). ``auto``: each agent picks its own H
+    from its dynamics model's measured k-step error (``horizon_threshold``), at most
+    ``max_rollout_horizon`` (Section 6's "self-adjusting the rollout length H")."""
+    max_rollout_horizon: int = 10
+    """With ``rollout_horizon=auto``: the longest H an agent may pick (rollouts, windows
+    and the history part of ``history+imagined`` are this long; steps past an agent's H
+    are masked out of its encoder input)."""
+    horizon_threshold: float = 0.1
+    """With ``rollout_horizon=auto``: an agent's H is the largest k whose open-loop k-step
+    error (mean square over its real observation entries, ensemble mean under the real
+    actions), and every shorter one's, stays at most this fraction of its observations'
+    variance (``diagnostics.select_horizon``)."""
+    horizon_every: int = 500
+    """With ``rollout_horizon=auto``: updates between two choices of H (from the update's
+    replay windows); until the first, every agent uses H = 1."""
     ensemble_size: int = 5
     """M: dynamics networks per agent (Table 1)."""
     model_hidden: tuple[int, ...] = (128, 128)
@@ -167,8 +182,9 @@ class MIRAConfig:
             self,
             where,
             {
-                "rollout_horizon": 1,
                 "ensemble_size": 1,
+                "max_rollout_horizon": 1,
+                "horizon_every": 1,
                 "latent_dim": 1,
                 "encoder_hidden": 1,
                 "model_every": 1,
@@ -180,8 +196,23 @@ class MIRAConfig:
                 "probe_samples": 64,
             },
         )
+        if self.rollout_horizon == "auto":
+            if self.encoder_input in ("history", "noise"):
+                raise ValueError(
+                    f"{where}rollout_horizon='auto' picks the imagined rollout's length from the "
+                    f"model's error, but encoder_input={self.encoder_input!r} imagines nothing; "
+                    "allowed with imagined, history+imagined or real"
+                )
+        elif (
+            isinstance(self.rollout_horizon, bool)
+            or not isinstance(self.rollout_horizon, int)
+            or self.rollout_horizon < 1
+        ):
+            raise ValueError(
+                f"{where}rollout_horizon must be an integer >= 1 or 'auto', got {self.rollout_horizon!r}"
+            )
         check_widths(self, where, "model_hidden")
-        check_positive(self, where, "lr_model", "lr_encoder")
+        check_positive(self, where, "lr_model", "lr_encoder", "horizon_threshold")
         check_nonnegative(self, where, "beta", "opponent_rho", "decoder_weight")
         check_choice(self, where, "decoder", (*DECODER_TARGETS, "none"))
         if self.decoder != "none" and self.encoder_input == "noise":
@@ -232,17 +263,23 @@ class Trajectories:
 
 
 def imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
-    """tau_hat: the real o^t and H steps imagined from it (Algorithm 1, lines 7-8)."""
+    """tau_hat: the real o^t and H steps imagined from it (Algorithm 1, lines 7-8); with
+    ``rollout_horizon=auto`` the steps past each agent's own H are masked out."""
     o = take_steps(tr.obs, tr.anchor[:, None])[:, 0].transpose(0, 1)  # [N, B, D]
     if z_roll is None:
         z_roll = o.new_zeros(o.shape[0], o.shape[1], algo.mcfg.latent_dim)
-    return algo.imagine(o, z_roll), None
+    tau = algo.imagine(o, z_roll)  # [N, B, H+1, F]
+    if not algo.auto_horizon:
+        return tau, None
+    steps = torch.arange(tau.shape[2], device=tau.device)
+    mask = steps[None, None, :] <= algo.agent_horizon[:, None, None]  # [N, 1, H+1]
+    return tau, mask.expand(-1, tau.shape[1], -1)
 
 
 def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
     """The real past (o^{t-H}, a^{t-H}) .. (o^{t-1}, a^{t-1}), (o^t, 0), masked before the
     episode start: what an agent has seen by the time it acts."""
-    h = algo.mcfg.rollout_horizon
+    h = algo.horizon
     idx = tr.anchor[:, None] + torch.arange(-h, 1, device=tr.anchor.device)  # [B, H+1]
     obs, action = take_steps(tr.obs, idx), take_steps(tr.action, idx)
     action = torch.cat((action[:, :-1], torch.zeros_like(action[:, -1:])), dim=1)
@@ -253,14 +290,19 @@ def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = No
 def history_imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
     """The real past H steps, then o^t and the H steps imagined from it."""
     past, mask = history_input(algo, tr)
-    ahead, _ = imagined_input(algo, tr, z_roll)
-    keep = torch.ones_like(mask[..., :1]).expand(-1, -1, ahead.shape[2])
-    return torch.cat((past[:, :, :-1], ahead), dim=2), torch.cat((mask[..., :-1], keep), dim=-1)
+    ahead, keep = imagined_input(algo, tr, z_roll)
+    n = ahead.shape[0]
+    if keep is None:
+        keep = torch.ones_like(mask[..., :1]).expand(-1, -1, ahead.shape[2])
+    mask = mask[..., :-1].expand(n, -1, -1)
+    return torch.cat((past[:, :, :-1], ahead), dim=2), torch.cat(
+        (mask, keep.expand(n, -1, -1)), dim=-1
+    )
 
 
 def real_future_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
     """The real window (o^t, a^t) .. (o^{t+H}, a^{t+H}), masked after the episode end."""
-    h = algo.mcfg.rollout_horizon
+    h = algo.horizon
     idx = tr.anchor[:, None] + torch.arange(0, h + 1, device=tr.anchor.device)  # [B, H+1]
     valid = take_steps(tr.valid, idx) & (idx < tr.obs.shape[1])
     tau = algo.trajectory_features(take_steps(tr.obs, idx), take_steps(tr.action, idx))
@@ -283,7 +325,7 @@ def others_action_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
 
 def future_obs_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
     """``[N, B, D]`` o_i^{t+k} - o_i^t with k = H, or the steps left in the episode."""
-    h = algo.mcfg.rollout_horizon
+    h = algo.horizon
     last = back + windows.valid[:, back : back + h].sum(1) - 1  # [B] last step in the episode
     rows = torch.arange(windows.obs.shape[0], device=last.device)
     future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
@@ -327,6 +369,12 @@ class MIRA(MASAC):
         super().__init__(spec, sac, device=device, compile=False, latent_dim=cfg.latent_dim)
         self.mcfg = cfg
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
+        # Each agent's imagined rollout length: H, or with rollout_horizon=auto its own
+        # choice from its model's error (1 until the first choice); checkpointed.
+        self.auto_horizon = cfg.rollout_horizon == "auto"
+        self.horizon = cfg.max_rollout_horizon if self.auto_horizon else int(cfg.rollout_horizon)
+        start = 1 if self.auto_horizon else self.horizon
+        self.register_buffer("agent_horizon", torch.full((n,), start, dtype=torch.long))
         obs_mask = torch.zeros(n, d)
         for i, width in enumerate(spec.obs_dims):
             obs_mask[i, :width] = 1.0
@@ -380,14 +428,14 @@ class MIRA(MASAC):
     def window_length(self) -> int:
         # From the sampled transition on: (o^t, a^t) ... (o^{t+H}, a^{t+H}) for the real
         # input and the k-step diagnostics, one more for a next-state z.
-        return self.mcfg.rollout_horizon + 1 + (self.mcfg.target_z == "next")
+        return self.horizon + 1 + (self.mcfg.target_z == "next")
 
     @property
     def window_back(self) -> int:
         # Before it: back to the step the acting z was drawn at, and H more for history.
         if self.mcfg.encoder_input == "noise":
             return 0  # the stored z itself is used
-        return self.max_z_age + (self.mcfg.rollout_horizon if self.uses_history else 0)
+        return self.max_z_age + (self.horizon if self.uses_history else 0)
 
     def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         n, zd = self.spec.num_agents, self.mcfg.latent_dim
@@ -486,7 +534,7 @@ class MIRA(MASAC):
         n, e, _ = obs.shape
         o = obs
         steps = []
-        for k in range(cfg.rollout_horizon + 1):
+        for k in range(self.horizon + 1):
             own, _ = self.actor.sample(torch.cat((o, z_roll), dim=-1))  # [N, E, A]
             others = (
                 None
@@ -495,7 +543,7 @@ class MIRA(MASAC):
             )
             joint = self.joint_of(own, others)  # [N, E, N*A]
             steps.append(torch.cat((o, joint), dim=-1))
-            if k == cfg.rollout_horizon:
+            if k == self.horizon:
                 break
             mu, std = self.dynamics.predict_delta(torch.cat((o, joint), dim=-1))  # [M, N, E, D]
             if cfg.propagation == "ensemble_mean":
@@ -536,7 +584,7 @@ class MIRA(MASAC):
     def _env_state(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
         e, n, d = obs.shape
         if e not in self._act:
-            h1, a, zd = self.mcfg.rollout_horizon + 1, self.spec.action_dim, self.mcfg.latent_dim
+            h1, a, zd = self.horizon + 1, self.spec.action_dim, self.mcfg.latent_dim
             st = {
                 "step": torch.zeros(e, dtype=torch.long, device=obs.device),
                 "age": torch.zeros(e, dtype=torch.long, device=obs.device),
@@ -605,7 +653,7 @@ class MIRA(MASAC):
                 st["obs"],
                 st["action"],
                 st["valid"],
-                st["valid"].new_full((e,), cfg.rollout_horizon, dtype=torch.long),
+                st["valid"].new_full((e,), self.horizon, dtype=torch.long),
             )
         else:
             tr = Trajectories(
@@ -756,6 +804,11 @@ class MIRA(MASAC):
                 else z.std().detach(),
             }
         )
+        if self.auto_horizon:
+            if self._updates % cfg.horizon_every == 0:
+                self._choose_horizons(windows.map(lambda v: v[:, back:]))
+            for name, h in zip(self.spec.agents, self.agent_horizon.tolist(), strict=True):
+                metrics[f"model/horizon/{name}"] = torch.tensor(float(h))
         if (
             cfg.diagnostics_every
             and self.trains_world_model
@@ -764,11 +817,20 @@ class MIRA(MASAC):
             from mira_marl.diagnostics import k_step_errors
 
             ahead = windows.map(lambda v: v[:, back:])
-            for k, err in enumerate(
-                k_step_errors(self, ahead, cfg.rollout_horizon).tolist(), start=1
-            ):
+            for k, err in enumerate(k_step_errors(self, ahead, self.horizon).tolist(), start=1):
                 metrics[f"model/k_step_error/{k}"] = torch.tensor(err)
         return metrics
+
+    @torch.no_grad()
+    def _choose_horizons(self, ahead: Batch) -> None:
+        """``rollout_horizon=auto``: each agent's H from its k-step error on the real
+        windows ``ahead`` (starting at the sampled transitions), judged against its
+        observations' variance (``diagnostics.select_horizon``)."""
+        from mira_marl.diagnostics import k_step_errors, observation_scale, select_horizon
+
+        errors = k_step_errors(self, ahead, self.horizon, per_agent=True)  # [H, N]
+        scale = observation_scale(ahead.obs[:, 0], self.dynamics.obs_mask)  # [N]
+        self.agent_horizon.copy_(select_horizon(errors, scale, self.mcfg.horizon_threshold))
 
     # -------------------------------------------------------------- diagnostics
     def diagnostics_request(self) -> tuple[int, int, int] | None:
@@ -776,7 +838,7 @@ class MIRA(MASAC):
         if not cfg.probe_every or self._updates % cfg.probe_every:
             return None
         back = self.window_back
-        return cfg.probe_samples, back, back + max(self.window_length, cfg.rollout_horizon + 1)
+        return cfg.probe_samples, back, back + max(self.window_length, self.horizon + 1)
 
     @torch.no_grad()
     def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
