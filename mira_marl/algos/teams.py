@@ -35,6 +35,10 @@ def team_spec(spec: EnvSpec, index: Sequence[int]) -> EnvSpec:
         obs_dims=tuple(spec.obs_dims[i] for i in idx),
         action_low=None if spec.action_low is None else spec.action_low[idx],
         action_high=None if spec.action_high is None else spec.action_high[idx],
+        state_obs_index=None if spec.state_obs_index is None else spec.state_obs_index[idx],
+        reward_rule=None
+        if spec.reward_rule is None
+        else (lambda next_state, rule=spec.reward_rule: rule(next_state)[:, idx]),
     )
 
 
