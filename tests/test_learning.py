@@ -45,16 +45,31 @@ def test_baselines_learn_both_scenarios(tmp_path, algo) -> None:
 
 @pytest.mark.slow
 def test_mira_learns_both_scenarios(tmp_path) -> None:
-    """MIRA on the MASAC check's budget and schedule (about 27 min per run on one core).
-    Measured over seeds 0-2 (results/mira/): CR 98 +- 6 on predator_prey and about -37 on
-    navigation. The predator_prey bar sits between that and the real-window variant's
-    61 +- 14 (results/mira-real-window/), so it also catches a regression to reading z
-    from real windows; neither asks for the paper's gain over MASAC, which this budget
-    does not show."""
+    """MIRA's default reading (z from the real past window, for the actors only, shaped by
+    a decoder of the others' actions) on the MASAC check's budget and schedule. Measured
+    over seeds 0-2 (results/mira/, docs/mira.md "Learning check"): CR 165.4 on
+    predator_prey (157.8-178.5) and about -37 on navigation. The predator_prey bar sits
+    above every earlier reading (z in the critic: 128 at best), so it catches a
+    regression to one; it does not ask for MASAC's 184, which no reading reaches here."""
     import learning_check
 
     table = learning_check.main(
         ["--algo", "mira", "--seeds", "0", "1", "2", "--jobs", "2", "--out", str(tmp_path)]
+    )
+    assert table["predator_prey"]["cr_mean"] >= 140
+    assert table["cooperative_navigation"]["cr_mean"] >= -45
+
+
+@pytest.mark.slow
+def test_mira_literal_learns_both_scenarios(tmp_path) -> None:
+    """Algorithms 1-2 read literally, the earlier default: CR 98 +- 6 on predator_prey and
+    about -37 on navigation (results/mira-literal/). The bar sits between that and the
+    real-window variant's 61 +- 14 (results/mira-real-window/), so it also catches a
+    regression to reading z from real future windows."""
+    import learning_check
+
+    table = learning_check.main(
+        ["--algo", "mira-literal", "--seeds", "0", "1", "2", "--jobs", "2", "--out", str(tmp_path)]
     )
     assert table["predator_prey"]["cr_mean"] >= 75
     assert table["cooperative_navigation"]["cr_mean"] >= -45

@@ -326,7 +326,9 @@ def test_encoder_input_decides_what_the_encoder_is_trained_on(
 
 
 def test_mira_config_validation() -> None:
-    with pytest.raises(ValueError, match="rollout_horizon must be an integer >= 1, got 0"):
+    with pytest.raises(
+        ValueError, match="rollout_horizon must be an integer >= 1 or 'auto', got 0"
+    ):
         MIRAConfig(rollout_horizon=0).validate()
     with pytest.raises(ValueError, match="propagation must be one of"):
         MIRAConfig(propagation="tsinf").validate()
