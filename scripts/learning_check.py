@@ -58,6 +58,18 @@ def run_one(algo: str, env: str, seed: int, episodes: int, out: Path, extra: lis
     return run
 
 
+def run_commits(runs) -> list[str]:
+    """The code commits the runs record (short hashes, "+dirty" where they were), once each."""
+    seen = []
+    for run in runs:
+        prov = json.loads((Path(run) / "config.json").read_text()).get("provenance", {})
+        commit = str(prov.get("git_commit") or prov.get("commit") or "unknown")[:7]
+        tag = commit + ("+dirty" if prov.get("dirty") else "")
+        if tag not in seen:
+            seen.append(tag)
+    return seen
+
+
 @functools.cache
 def episode_returns(run: Path) -> list[float]:
     """A run's training-episode returns (read once, however many figures show it)."""
@@ -167,6 +179,8 @@ def main(argv: list[str] | None = None) -> dict:
         + (f", with `{' '.join(args.extra)}`" if args.extra else ""),
         "",
         f"Code: {provenance()}.",
+        "",
+        f"Runs: code {', '.join(run_commits(runs.values()))} (from each run's config.json).",
         "",
         "| scenario | CR mean +- std | CR per seed | CD per seed | final eval | wall s per run "
         "| z/probe_gain per seed (second half, 95% CI) |",
