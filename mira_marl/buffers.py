@@ -66,6 +66,33 @@ _FIELDS = tuple(f.name for f in fields(Batch) if f.name not in ("valid", "extra"
 TRANSITION_FIELDS = _FIELDS
 
 
+def transition_storage(
+    lead: tuple[int, ...],
+    num_agents: int,
+    obs_dim: int,
+    state_dim: int,
+    action_dim: int,
+    continuous_actions: bool,
+    device: torch.device,
+    dtype: torch.dtype,
+) -> dict[str, torch.Tensor]:
+    """Zeroed storage for every ``Batch`` field with leading dims ``lead`` (``[T, E]`` for
+    the replay, ``[C]`` for the model buffer); Box actions as floats, Discrete as longs."""
+    n, kw = num_agents, {"device": device, "dtype": dtype}
+    act_shape = (*lead, n, action_dim) if continuous_actions else (*lead, n)
+    act_dtype = dtype if continuous_actions else torch.long
+    return {
+        "obs": torch.zeros((*lead, n, obs_dim), **kw),
+        "state": torch.zeros((*lead, state_dim), **kw),
+        "action": torch.zeros(act_shape, device=device, dtype=act_dtype),
+        "reward": torch.zeros((*lead, n), **kw),
+        "next_obs": torch.zeros((*lead, n, obs_dim), **kw),
+        "next_state": torch.zeros((*lead, state_dim), **kw),
+        "terminated": torch.zeros(lead, **kw),
+        "truncated": torch.zeros(lead, **kw),
+    }
+
+
 class ReplayBuffer:
     """Circular buffer of ``capacity`` transitions from ``num_envs`` parallel envs.
 
@@ -99,20 +126,17 @@ class ReplayBuffer:
         self.steps = -(-capacity // num_envs)  # T, slots along time
         self.capacity = self.steps * num_envs
         self.device = torch.device(device)
-        t, e, n = self.steps, num_envs, num_agents
-        kw = {"device": self.device, "dtype": dtype}
-        act_shape = (t, e, n, action_dim) if continuous_actions else (t, e, n)
-        act_dtype = dtype if continuous_actions else torch.long
-        self.data: dict[str, torch.Tensor] = {
-            "obs": torch.zeros((t, e, n, obs_dim), **kw),
-            "state": torch.zeros((t, e, state_dim), **kw),
-            "action": torch.zeros(act_shape, device=self.device, dtype=act_dtype),
-            "reward": torch.zeros((t, e, n), **kw),
-            "next_obs": torch.zeros((t, e, n, obs_dim), **kw),
-            "next_state": torch.zeros((t, e, state_dim), **kw),
-            "terminated": torch.zeros((t, e), **kw),
-            "truncated": torch.zeros((t, e), **kw),
-        }
+        t, e = self.steps, num_envs
+        self.data = transition_storage(
+            (t, e),
+            num_agents,
+            obs_dim,
+            state_dim,
+            action_dim,
+            continuous_actions,
+            self.device,
+            dtype,
+        )
         self.extra: dict[str, torch.Tensor] = {
             name: torch.zeros((t, e, *shape), device=self.device, dtype=dt)
             for name, (shape, dt) in (extra or {}).items()
@@ -379,19 +403,16 @@ class ModelBuffer:
         if capacity < 1:
             raise ValueError(f"model buffer capacity must be >= 1, got {capacity}")
         self.capacity, self.device = capacity, torch.device(device)
-        c, n, kw = capacity, num_agents, {"device": self.device, "dtype": dtype}
-        act_shape = (c, n, action_dim) if continuous_actions else (c, n)
-        act_dtype = dtype if continuous_actions else torch.long
-        self.data: dict[str, torch.Tensor] = {
-            "obs": torch.zeros((c, n, obs_dim), **kw),
-            "state": torch.zeros((c, state_dim), **kw),
-            "action": torch.zeros(act_shape, device=self.device, dtype=act_dtype),
-            "reward": torch.zeros((c, n), **kw),
-            "next_obs": torch.zeros((c, n, obs_dim), **kw),
-            "next_state": torch.zeros((c, state_dim), **kw),
-            "terminated": torch.zeros(c, **kw),
-            "truncated": torch.zeros(c, **kw),
-        }
+        self.data = transition_storage(
+            (capacity,),
+            num_agents,
+            obs_dim,
+            state_dim,
+            action_dim,
+            continuous_actions,
+            self.device,
+            dtype,
+        )
         self.ptr = self.filled = 0
         self.added = 0  # rows ever added (a diagnostic)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
