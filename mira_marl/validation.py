@@ -18,6 +18,15 @@ def check_ints(obj: Any, where: str, minimums: Mapping[str, int]) -> None:
             raise ValueError(f"{where}{name} must be an integer >= {minimum}, got {value!r}")
 
 
+def check_int_or_auto(obj: Any, where: str, name: str, minimum: int = 1) -> None:
+    """An integer field with a lower bound that may also be the string ``"auto"``."""
+    value = getattr(obj, name)
+    if value == "auto":
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{where}{name} must be an integer >= {minimum} or 'auto', got {value!r}")
+
+
 def check_positive(obj: Any, where: str, *names: str) -> None:
     for name in names:
         if not getattr(obj, name) > 0:

@@ -37,6 +37,7 @@ from mira_marl.models import DynamicsEnsemble
 from mira_marl.nn import StackedMLP
 from mira_marl.validation import (
     check_choice,
+    check_int_or_auto,
     check_ints,
     check_nonnegative,
     check_positive,
@@ -117,9 +118,7 @@ class MAMBPOConfig:
                 "horizon_every": 1,
             },
         )
-        r = self.rollout_length
-        if r != "auto" and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
-            raise ValueError(f"{where}rollout_length must be an integer >= 1 or 'auto', got {r!r}")
+        check_int_or_auto(self, where, "rollout_length")
         check_positive(self, where, "horizon_threshold")
         check_widths(self, where, "model_hidden")
         check_widths(self, where, "reward_hidden")

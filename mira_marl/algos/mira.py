@@ -50,6 +50,7 @@ from mira_marl.models import (
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
     check_choice,
+    check_int_or_auto,
     check_ints,
     check_nonnegative,
     check_positive,
@@ -196,20 +197,12 @@ class MIRAConfig:
                 "probe_samples": 64,
             },
         )
-        if self.rollout_horizon == "auto":
-            if self.encoder_input in ("history", "noise"):
-                raise ValueError(
-                    f"{where}rollout_horizon='auto' picks the imagined rollout's length from the "
-                    f"model's error, but encoder_input={self.encoder_input!r} imagines nothing; "
-                    "allowed with imagined, history+imagined or real"
-                )
-        elif (
-            isinstance(self.rollout_horizon, bool)
-            or not isinstance(self.rollout_horizon, int)
-            or self.rollout_horizon < 1
-        ):
+        check_int_or_auto(self, where, "rollout_horizon")
+        if self.rollout_horizon == "auto" and self.encoder_input in ("history", "noise"):
             raise ValueError(
-                f"{where}rollout_horizon must be an integer >= 1 or 'auto', got {self.rollout_horizon!r}"
+                f"{where}rollout_horizon='auto' picks the imagined rollout's length from the "
+                f"model's error, but encoder_input={self.encoder_input!r} imagines nothing; "
+                "allowed with imagined, history+imagined or real"
             )
         check_widths(self, where, "model_hidden")
         check_positive(self, where, "lr_model", "lr_encoder", "horizon_threshold")
