@@ -555,7 +555,8 @@ class Runner:
         if self.team_matrix is not None:
             self.ep_team_return += out.reward.float() @ self.team_matrix  # [E, teams]
         done = out.done
-        self.ep_step = torch.where(done, 0, self.ep_step + 1)
+        if self.model_spec is not None:  # only model data reads the step in the episode
+            self.ep_step = torch.where(done, 0, self.ep_step + 1)
         self.algo.reset_episodes(done)
         self.env_steps += self.env.num_envs
         if bool(done.any()):
