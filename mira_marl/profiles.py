@@ -4,8 +4,10 @@ Each profile returns sweep groups (``mira_marl.sweep.SweepGroup``):
 
 - the comparison of Tables 2-3 / Figures 4-5: mira, maddpg, coma, maac, vdn on both scenarios;
 - the ablations of Table 4 / Figure 6: mira-w, mira-q, mira-i (with mira from the comparison);
-- the H sweep of Table 5 / Figure 9: mira with H in 1, 3, 10 on predator_prey (H = 5 is the
-  comparison's mira run, and mira-w the baseline), the report groups mira runs by H.
+- the H sweep of Table 5 / Figure 9: ``mira-literal`` (whose z encodes an imagined H-step
+  rollout, as Table 5's H means) with H in 1, 3, 5, 10 and ``auto`` on predator_prey, mira-w
+  the baseline; the report groups its runs by H. (The comparison's ``mira`` reads z from the
+  real past window, where H is that window's length, not an imagination horizon.)
 
 ``nonstationary`` (quick budget) and ``nonstationary-full`` test the paper's claim where it
 could hold, against opponents that change (``NONSTATIONARY``): MIRA (the default reading
@@ -33,6 +35,10 @@ MODEL_VARIANTS = ["mira", "mira-q", "mira-i"]
 PAPER_WORLD_MODEL = {"mira.world_model": "always"}
 ABLATIONS = ["mira-w", "mira-q", "mira-i"]
 SCENARIOS = ["predator_prey", "cooperative_navigation"]
+#: Table 5's grid, and the self-adjusted H (Section 6's future work).
+H_SWEEP: list[int | str] = [1, 3, 5, 10, "auto"]
+#: The preset whose H is an imagination horizon (its z encodes an imagined rollout).
+H_SWEEP_ALGO = "mira-literal"
 
 
 def _groups(
@@ -55,11 +61,11 @@ def _groups(
             groups.append(SweepGroup([algo], [env], seeds, set={**fixed, **flags}))
     groups.append(
         SweepGroup(
-            ["mira"],
+            [H_SWEEP_ALGO],
             ["predator_prey"],
             seeds,
-            set={"schedule.episodes": episodes["predator_prey"], **extra, **PAPER_WORLD_MODEL},
-            grid={"mira.rollout_horizon": [1, 3, 10]},
+            set={"schedule.episodes": episodes["predator_prey"], **extra},
+            grid={"mira.rollout_horizon": H_SWEEP},
         )
     )
     return groups

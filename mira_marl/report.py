@@ -7,7 +7,8 @@ Writes ``report.md`` with PNGs under ``figures/`` and CSVs under ``tables/``:
 - learning curves (Figures 4-5, 6a-b): Gaussian-smoothed, mean and min-max band over seeds;
 - box plots of the end-of-training episode returns (Figure 6c-d);
 - opponent-model loss per agent (Figures 7-8);
-- the H sweep (Table 5, Figure 9): every ``mira`` run grouped by its rollout horizon;
+- the H sweep (Table 5, Figure 9): every ``mira-literal`` (and ``mira``) run grouped by its
+  rollout horizon;
 - the ablation table (Table 4) and the wall-clock and env-step cost of every run.
 
 CR and CD are recomputed from each run's ``episodes.csv`` (so ``sigma`` and ``last``
@@ -481,78 +482,91 @@ def build_report(
                 figs.append(("Information in z beyond o_i (probe gain)", p))
 
         # ---- H sweep (Table 5, Figure 9) ------------------------------------------------
-        mira_runs = [r for r in env_runs if r.trial.algo == "mira" and not r.trial.tag]
-        by_h = _group(mira_runs, lambda r: r.horizon)
-        if len(by_h) > 1:
-            md += ["### Rollout horizon H (Table 5)", ""]
-            h_rows, curves = [], {}
-            for h in sorted(
-                by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)
-            ):
-                group = by_h[h]
-                c = summarize([by_name[r.trial.name]["cr"] for r in group], bootstrap)
-                d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
-                w = np.mean([r.summary["wall_time_s"] for r in group])
-                h_rows.append(
+        # Grouped per MIRA preset: under the default (history) input H is the past window's
+        # length, under mira-literal's the imagined rollout's (Table 5's H).
+        for algo in ("mira-literal", "mira"):
+            mira_runs = [r for r in env_runs if r.trial.algo == algo and not r.trial.tag]
+            by_h = _group(mira_runs, lambda r: r.horizon)
+            if len(by_h) > 1:
+                md += [f"### Rollout horizon H of {algo} (Table 5)", ""]
+                h_rows, curves = [], {}
+                for h in sorted(
+                    by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)
+                ):
+                    group = by_h[h]
+                    c = summarize([by_name[r.trial.name]["cr"] for r in group], bootstrap)
+                    d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
+                    w = np.mean([r.summary["wall_time_s"] for r in group])
+                    h_rows.append(
+                        [
+                            str(h),
+                            str(c["n"]),
+                            f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+                            f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
+                            f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, [by_name[r.trial.name]['cd'] for r in group])})",
+                            f"{w:.0f}",
+                        ]
+                    )
+                    conv_rows.append(
+                        {
+                            "env": env,
+                            "variant": f"{algo} H={h} (H sweep)",
+                            "seeds": c["n"],
+                            **{f"cr_{k}": v for k, v in c.items() if k != "n"},
+                            **{f"cd_{k}": v for k, v in d.items() if k != "n"},
+                            "eval_mean": float("nan"),
+                            "eval_std": float("nan"),
+                        }
+                    )
+                    curves[f"{algo} H={h}"] = [r.returns for r in group]
+                base = [r for r in plain if r.trial.algo in ("mira-w", "masac")]
+                if base:
+                    curves[base[0].trial.label] = [r.returns for r in base]
+                md += _md_table(
                     [
-                        str(h),
-                        str(c["n"]),
-                        f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
-                        f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
-                        f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, [by_name[r.trial.name]['cd'] for r in group])})",
-                        f"{w:.0f}",
-                    ]
+                        "H",
+                        "seeds",
+                        "CR mean +- std",
+                        "CR 95% CI",
+                        "CD mean +- std",
+                        "wall s per run",
+                    ],
+                    h_rows,
                 )
-                conv_rows.append(
-                    {
-                        "env": env,
-                        "variant": f"mira H={h} (H sweep)",
-                        "seeds": c["n"],
-                        **{f"cr_{k}": v for k, v in c.items() if k != "n"},
-                        **{f"cd_{k}": v for k, v in d.items() if k != "n"},
-                        "eval_mean": float("nan"),
-                        "eval_std": float("nan"),
-                    }
+                md.append("")
+                p = out / "figures" / f"h_sweep_{algo}_{env}.png"
+                plot_curves(
+                    p,
+                    curves,
+                    sig(env),
+                    f"{env}: {algo} for several rollout horizons H",
+                    reference=default_ref,
                 )
-                curves[f"mira H={h}"] = [r.returns for r in group]
-            base = [r for r in plain if r.trial.algo in ("mira-w", "masac")]
-            if base:
-                curves[base[0].trial.label] = [r.returns for r in base]
-            md += _md_table(
-                ["H", "seeds", "CR mean +- std", "CR 95% CI", "CD mean +- std", "wall s per run"],
-                h_rows,
-            )
-            md.append("")
-            p = out / "figures" / f"h_sweep_{env}.png"
-            plot_curves(
-                p,
-                curves,
-                sig(env),
-                f"{env}: MIRA for several rollout horizons H",
-                reference=default_ref,
-            )
-            figs.append(("Rollout horizon (Figure 9)", p))
-            # The self-adjusted H of every auto run: each agent's choice over training.
-            trace = {}
-            for r in by_h.get("auto", []):
-                keys = sorted(
-                    {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
-                )
-                for key in keys:
-                    pts = [
-                        (row["episodes"], row[key])
-                        for row in r.metrics
-                        if isinstance(row.get(key), int | float) and row[key] == row[key]
-                    ]
-                    if pts:
-                        x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
-                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
-            if trace:
-                p = out / "figures" / f"h_auto_{env}.png"
-                _lines(
-                    p, trace, "H chosen (rollout_horizon=auto)", f"{env}: self-adjusted H per agent"
-                )
-                figs.append(("Self-adjusted rollout horizon", p))
+                figs.append((f"Rollout horizon of {algo} (Figure 9)", p))
+                # The self-adjusted H of every auto run: each agent's choice over training.
+                trace = {}
+                for r in by_h.get("auto", []):
+                    keys = sorted(
+                        {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
+                    )
+                    for key in keys:
+                        pts = [
+                            (row["episodes"], row[key])
+                            for row in r.metrics
+                            if isinstance(row.get(key), int | float) and row[key] == row[key]
+                        ]
+                        if pts:
+                            x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
+                            trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
+                if trace:
+                    p = out / "figures" / f"h_auto_{algo}_{env}.png"
+                    _lines(
+                        p,
+                        trace,
+                        "H chosen (rollout_horizon=auto)",
+                        f"{env}: self-adjusted H per agent",
+                    )
+                    figs.append((f"Self-adjusted rollout horizon of {algo}", p))
 
         for title, p in figs:
             md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]

@@ -168,10 +168,14 @@ def test_reproduce_profiles_cover_the_paper():
         algos = {t.algo for t in trials}
         assert {"mira", "maddpg", "coma", "maac", "vdn", "mira-w", "mira-q", "mira-i"} <= algos
         assert {t.env for t in trials} == {"predator_prey", "cooperative_navigation"}
-        horizons = {
-            dict(t.overrides).get("mira.rollout_horizon", 5) for t in trials if t.algo == "mira"
-        }
-        assert horizons == {1, 3, 5, 10}
+        # Table 5's H is an imagination horizon: the sweep runs the preset that imagines, on
+        # predator-prey only, with every H of the paper's grid and the self-adjusted one.
+        sweep = [t for t in trials if t.algo == "mira-literal"]
+        assert {dict(t.overrides)["mira.rollout_horizon"] for t in sweep} == {1, 3, 5, 10, "auto"}
+        assert {t.env for t in sweep} == {"predator_prey"}
+        assert not any(
+            "mira.rollout_horizon" in dict(t.overrides) for t in trials if t.algo == "mira"
+        )
     paper = sw.expand(PROFILES["paper"]())
     assert {t.seed for t in paper} == set(range(5))
     eps = {t.env: dict(t.overrides)["schedule.episodes"] for t in paper}
@@ -364,6 +368,13 @@ def tiny_sweep(tmp_path_factory) -> Path:
         group(algos=["vdn"], seeds=[0, 1]),
         group(algos=["mira", "mira-w"], seeds=[0, 1], set=mira_set),
         group(algos=["mira"], seeds=[0, 1], set=mira_set, grid={"mira.rollout_horizon": [2]}),
+        # The profiles' Table 5 sweep: the imagining preset, a fixed H and the self-adjusted one.
+        group(
+            algos=["mira-literal"],
+            seeds=[0],
+            set={**mira_set, "mira.horizon_every": 4, "mira.max_rollout_horizon": 3},
+            grid={"mira.rollout_horizon": [2, "auto"]},
+        ),
     ]
     assert sw.run_sweep(out, groups, echo=lambda s: None).ok
     return out
@@ -375,7 +386,9 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
     rep = path.parent
     for heading in (
         "Convergence (Tables 2-3)",
-        "Rollout horizon H (Table 5)",
+        "Rollout horizon H of mira (Table 5)",
+        "Rollout horizon H of mira-literal (Table 5)",
+        "Self-adjusted rollout horizon of mira-literal",
         "Ablations (Table 4)",
         "Information in z",
         "## Cost",
@@ -383,11 +396,24 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
     ):
         assert heading in text
     assert "Runs trained by: 0.1.0 at " in text
-    for fig in ("curves", "ablation_curves", "box", "opponent_loss", "h_sweep", "z_probe_gain"):
+    for fig in (
+        "curves",
+        "ablation_curves",
+        "box",
+        "opponent_loss",
+        "h_sweep_mira",
+        "z_probe_gain",
+    ):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
+    for fig in ("h_sweep_mira-literal", "h_auto_mira-literal"):
+        assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
+    # The literal sweep's table lists the fixed H first and auto last.
+    section = text.split("Rollout horizon H of mira-literal (Table 5)")[1]
+    rows = [line.split("|")[1].strip() for line in section.split("\n\n")[1].splitlines()[2:]]
+    assert rows == ["2", "auto"]
     with open(rep / "tables" / "runs.csv") as f:
         runs = list(csv.DictReader(f))
-    assert len(runs) == 8
+    assert len(runs) == 10
     with open(rep / "tables" / "convergence.csv") as f:
         conv = {r["variant"]: r for r in csv.DictReader(f)}
     assert {
@@ -397,6 +423,8 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         "mira mira.rollout_horizon=2",
         "mira H=2 (H sweep)",
         "mira H=5 (H sweep)",
+        "mira-literal H=2 (H sweep)",
+        "mira-literal H=auto (H sweep)",
     } <= set(conv)
     # The table's CR is the mean over seeds of each run's last-100-episode mean.
     crs = []
