@@ -1,14 +1,16 @@
-"""What MAMBPO's model data costs, against MASAC, measured in one process.
+"""What model data costs (MAMBPO's, and MIRA's with ``mira.model_data``), against MASAC,
+measured in one process.
 
     python benchmarks/mambpo_cost.py [--threads 1] [--env predator_prey] [--episodes 80]
-        [--ensemble-size 10] [--rollout-length 1] [--rollout-batch 256]
+        [--ensemble-size 10] [--rollout-length 1] [--rollout-batch 256] [--mira]
 
 On the default schedule (8 envs, 2 updates per vector step), after warm-up: one model
 gradient step (the centralised ensemble and the reward models, on 256 real
 transitions), one branched rollout, one SAC update on a mixed batch, the model work
 amortised per vector step (``model_train_steps / model_train_every`` model steps, one
 rollout every ``rollout_every``), and wall time per training episode of the full loop.
-Prints each cost and the MAMBPO / MASAC ratio per episode.
+Prints each cost and the MAMBPO / MASAC ratio per episode; with ``--mira``, also MIRA's
+model-data rollout and its episode cost with and without model data.
 """
 
 from __future__ import annotations
@@ -24,19 +26,21 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainC
 from mira_marl.training.runner import Runner
 
 
-def runner(algo: str, env: str, tmp: str, threads: int, **mambpo) -> Runner:
+def runner(
+    algo: str, env: str, tmp: str, threads: int, group: str = "mambpo", **settings
+) -> Runner:
     cfg = TrainConfig(
         algo=algo,
         env=env,
-        run_dir=f"{tmp}/{algo}",
+        run_dir=f"{tmp}/{algo}-{len(settings)}",
         schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
         logging=LoggingConfig(
             eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
         ),
         system=SystemConfig(threads=threads),
     )
-    for k, v in mambpo.items():
-        setattr(cfg.mambpo, k, v)
+    for k, v in settings.items():
+        setattr(getattr(cfg, group), k, v)
     r = Runner(cfg)
     while r.env_steps < 2000 or (r.model_buffer is not None and len(r.model_buffer) == 0):
         r._collect_step()
@@ -69,6 +73,11 @@ def main() -> None:
     p.add_argument("--ensemble-size", type=int, default=10)
     p.add_argument("--rollout-length", type=int, default=1)
     p.add_argument("--rollout-batch", type=int, default=256)
+    p.add_argument(
+        "--mira",
+        action="store_true",
+        help="also MIRA (default reading) with and without model data",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     tmp = tempfile.mkdtemp()
@@ -112,6 +121,25 @@ def main() -> None:
         )
         base.lock.release()
         mb.lock.release()
+        if args.mira:
+            # MIRA's own world model as data (mira.model_data): its per-agent ensembles
+            # train inside its update, so the extra work is the rollout and the mixed batch.
+            plain = runner("mira", args.env, tmp, args.threads, group="mira")
+            md = runner("mira", args.env, tmp, args.threads, group="mira", model_data=True)
+            md.algo._model_steps = max(md.algo._model_steps, md.algo.mcfg.model_data_warmup)
+            start = md.buffer.sample_windows(
+                md.model_spec.rollout_batch, md.back + md.window, pad=True, back=md.back
+            )
+            rollout = per_call(lambda: md.algo.model_transitions(start), 20)
+            t_plain = episode_time(plain, args.episodes)
+            t_md = episode_time(md, args.episodes)
+            print(f"  MIRA model-data rollout {rollout * 1e3:8.2f} ms")
+            print(
+                f"  per training episode: MIRA {t_plain * 1e3:.1f} ms, MIRA with model data "
+                f"{t_md * 1e3:.1f} ms: {t_md / t_plain:.2f}x MIRA, {t_md / t_base:.2f}x MASAC"
+            )
+            plain.lock.release()
+            md.lock.release()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -399,6 +399,7 @@ class ModelBuffer:
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         seed: int = 0,
+        extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"model buffer capacity must be >= 1, got {capacity}")
@@ -413,6 +414,12 @@ class ModelBuffer:
             self.device,
             dtype,
         )
+        # Per-row values the algorithm makes with each model transition (``extra``: name ->
+        # (per-row shape, dtype)), e.g. MIRA's z of the rollout; [C, *shape].
+        self.extra = {
+            k: torch.zeros((capacity, *shape), dtype=dt, device=self.device)
+            for k, (shape, dt) in (extra or {}).items()
+        }
         self.ptr = self.filled = 0
         self.added = 0  # rows ever added (a diagnostic)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
@@ -421,7 +428,10 @@ class ModelBuffer:
         return self.filled
 
     def add(self, batch: Batch) -> None:
-        """Store the ``[B]`` rows of ``batch`` (its extras are not kept)."""
+        """Store the ``[B]`` rows of ``batch`` (of its extras, those named at construction)."""
+        missing = sorted(set(self.extra) - set(batch.extra))
+        if missing:
+            raise KeyError(f"model transitions lack the extra field(s) {missing}")
         b = batch.obs.shape[0]
         if b > self.capacity:  # only the newest rows fit
             batch = batch.map(lambda v: v[b - self.capacity :])
@@ -429,6 +439,8 @@ class ModelBuffer:
         slots = (self.ptr + torch.arange(b, device=self.device)) % self.capacity
         for name in _FIELDS:
             self.data[name][slots] = getattr(batch, name).to(self.data[name])
+        for name, store in self.extra.items():
+            store[slots] = batch.extra[name].to(store)
         self.ptr = (self.ptr + b) % self.capacity
         self.filled = min(self.filled + b, self.capacity)
         self.added += b
@@ -440,11 +452,15 @@ class ModelBuffer:
         i = torch.randint(
             0, self.filled, (batch_size,), generator=self.generator, device=self.device
         )
-        return Batch(**{name: self.data[name][i] for name in _FIELDS})
+        return Batch(
+            **{name: self.data[name][i] for name in _FIELDS},
+            extra={k: v[i] for k, v in self.extra.items()},
+        )
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
+            "extra": {k: v[: self.filled].clone() for k, v in self.extra.items()},
             "ptr": self.ptr,
             "filled": self.filled,
             "added": self.added,
@@ -459,13 +475,26 @@ class ModelBuffer:
             )
         for k, v in state["data"].items():
             self.data[k][:filled] = v.to(self.data[k])
+        saved = state.get("extra", {})
+        if set(saved) != set(self.extra):
+            raise ValueError(
+                f"saved model buffer has extra fields {sorted(saved)}, this run's has "
+                f"{sorted(self.extra)}"
+            )
+        for k, v in saved.items():
+            self.extra[k][:filled] = v.to(self.extra[k])
         self.ptr, self.filled, self.added = int(state["ptr"]), filled, int(state["added"])
         self.generator.set_state(state["generator"])
 
 
 def mix_batches(real: Batch, model: Batch) -> Batch:
-    """One update batch: the ``real`` rows, then the ``model`` rows (extras dropped, as
-    model transitions have none)."""
+    """One update batch: the ``real`` rows, then the ``model`` rows. The extras both carry
+    are kept, and ``extra["from_model"]`` (``[B]`` bool) marks the model rows."""
+    b_real, b_model = real.obs.shape[0], model.obs.shape[0]
+    extra = {k: torch.cat((v, model.extra[k])) for k, v in real.extra.items() if k in model.extra}
+    flag = torch.zeros(b_real + b_model, dtype=torch.bool, device=real.obs.device)
+    flag[b_real:] = True
     return Batch(
-        **{name: torch.cat((getattr(real, name), getattr(model, name))) for name in _FIELDS}
+        **{name: torch.cat((getattr(real, name), getattr(model, name))) for name in _FIELDS},
+        extra={**extra, "from_model": flag},
     )

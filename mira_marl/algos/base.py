@@ -44,6 +44,9 @@ class ModelDataSpec:
     buffer_size: int
     #: Fraction of every update batch drawn from the real replay; the rest is model data.
     real_ratio: float
+    #: Per-row values stored with each model transition (name -> (shape, dtype)), which
+    #: ``model_transitions`` puts in its batch's extras (e.g. MIRA's z of the rollout).
+    extra: dict[str, tuple[tuple[int, ...], torch.dtype]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,9 @@ class EnvSpec:
     #: The scenario's reward rule on a reached state, ``next_state [B, S] -> [B, N]``
     #: (``VecEnv.reward_rule``), or None where the env has none to offer.
     reward_rule: Any = None
+    #: The global state of the world the learners' observations describe, ``obs [B, N,
+    #: D] -> [B, S]`` (``VecEnv.state_from_obs``), or None.
+    state_from_obs: Any = None
 
     @property
     def num_agents(self) -> int:
@@ -95,6 +101,7 @@ class EnvSpec:
             teams=tuple(env.learner_teams()),
             state_obs_index=env.state_obs_index(),
             reward_rule=env.reward_rule(),
+            state_from_obs=env.state_from_obs(),
         )
 
 
@@ -191,9 +198,11 @@ class Algorithm(nn.Module, ABC):
         raise NotImplementedError(f"{self.name} has no world model to train")
 
     def model_transitions(self, start: Batch) -> Batch | None:
-        """Branched rollouts from ``[B]`` real replay transitions under the current
-        policies -> a flat batch of model transitions (None until the model is ready).
-        ``start.extra["episode_step"]`` holds each start's step in its episode."""
+        """Branched rollouts from ``[B]`` real replay transitions (for an algorithm with
+        replay windows: ``[B, L]`` padded windows whose step ``window_back`` is the start)
+        under the current policies -> a flat batch of model transitions (None until the
+        model is ready). ``start.extra["episode_step"]`` holds each step's index in its
+        episode."""
         raise NotImplementedError(f"{self.name} generates no model data")
 
     def interval_metrics(self) -> dict[str, float]:
@@ -251,3 +260,29 @@ class Algorithm(nn.Module, ABC):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {}
+
+
+def check_model_data_spec(
+    spec: EnvSpec, where: str, reward_field: str, reward: str, assemble: bool
+) -> None:
+    """Model data reads the learners' observations off a predicted global state, so the
+    state must be the observations side by side; per-agent models (``assemble``, MIRA's)
+    also build the state from the predicted observations (``state_from_obs``); a
+    ``reward_field`` of ``rule`` needs the scenario's reward rule."""
+    index = spec.state_obs_index
+    if index is None:
+        raise ValueError(
+            f"{where}model data needs an env whose global state holds the agents' "
+            "observations side by side (VecEnv.state_obs_index), to read observations off "
+            "a predicted state"
+        )
+    if reward == "rule" and spec.reward_rule is None:
+        raise ValueError(
+            f"{where}{reward_field}='rule' needs an env with a reward rule (VecEnv.reward_rule); "
+            "allowed here: model"
+        )
+    if assemble and spec.state_from_obs is None:
+        raise ValueError(
+            f"{where}model data from per-agent models needs an env whose learners' "
+            "observations determine the global state (VecEnv.state_from_obs)"
+        )

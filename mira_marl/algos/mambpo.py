@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Literal
 
 import torch
 
-from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec
+from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import TRANSITION_FIELDS, Batch
 from mira_marl.models import DynamicsEnsemble
@@ -153,16 +153,7 @@ class MAMBPO(MASAC):
         compile: bool = False,
     ) -> None:
         cfg.validate()
-        if spec.state_obs_index is None:
-            raise ValueError(
-                "mambpo needs an env whose global state holds the agents' observations side "
-                "by side (VecEnv.state_obs_index), to read observations off a predicted state"
-            )
-        if cfg.reward == "rule" and spec.reward_rule is None:
-            raise ValueError(
-                "mambpo.reward='rule' needs an env with a reward rule (VecEnv.reward_rule); "
-                "allowed here: model"
-            )
+        check_model_data_spec(spec, "mambpo.", "reward", cfg.reward, assemble=False)
         super().__init__(spec, sac, device=device, compile=False)
         self.mcfg = cfg
         n, a, s = spec.num_agents, spec.action_dim, spec.state_dim

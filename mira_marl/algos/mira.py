@@ -33,14 +33,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
 
 import torch
 
-from mira_marl.algos.base import Capabilities, EnvSpec
+from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import Batch
+from mira_marl.buffers import TRANSITION_FIELDS, Batch
 from mira_marl.models import (
     DynamicsEnsemble,
     OpponentModel,
@@ -177,6 +177,41 @@ class MIRAConfig:
     """Give each ensemble member its own bootstrap resample of every model batch."""
     diagnostics_every: int = 50
     """Compute the k-step prediction error every this many updates (0: never)."""
+    model_data: bool = False
+    """The world model also makes training data (MAMBPO-style, docs/mira.md "Model
+    data"): branched rollouts from real replay windows under the current actors (each
+    acting with the z it infers from the start's past), each agent's next observation
+    from its own dynamics ensemble (one member per row, a sample) under the rollout's
+    joint action, the agents' predictions reconciled into one world (least squares,
+    ``VecEnv.state_from_obs``) whose state and observations the transition holds, rewards
+    from ``model_reward``; the soft actor-critic then trains on ``real_ratio`` real rows
+    and the rest model rows. The world model and the encoder keep training on real
+    windows only (so the world model trains whatever ``world_model`` says)."""
+    real_ratio: float = 0.1
+    """With ``model_data``: fraction of real transitions in every actor-critic batch
+    (MAMBPO on MPE: 0.1)."""
+    model_rollout_every: int = 1
+    """With ``model_data``: vector steps between branched rollouts."""
+    model_rollout_batch: int = 256
+    """With ``model_data``: start windows per branched rollout, drawn from the replay."""
+    model_rollout_length: int = 1
+    """With ``model_data``: model steps per branched rollout (MAMBPO's MPE setting: 1);
+    z stays the one inferred at the start (a held z), cut at the episode's step limit."""
+    model_buffer_size: int = 20_000
+    """With ``model_data``: model transitions kept, newest first."""
+    model_reward: Literal["model", "rule"] = "model"
+    """With ``model_data``: rewards of model transitions from a learned reward model per
+    agent, ``r_i(o_i, a, o_i')``, trained with the world model (``model``; it needs nothing
+    from the env), or the scenario's reward rule applied to the assembled state (``rule``,
+    exact; needs ``VecEnv.reward_rule``)."""
+    reward_hidden: tuple[int, ...] = (128, 128)
+    """With ``model_data`` and ``model_reward=model``: hidden widths of the reward models."""
+    model_first_action: Literal["policy", "replay"] = "policy"
+    """With ``model_data``: a branched rollout's first action, a sample of the current
+    policy (MAMBPO's default) or the replayed one (later steps always use the policy)."""
+    model_data_warmup: int = 64
+    """With ``model_data``: world-model gradient steps before the first rollout (an
+    untrained model's transitions would fill the model buffer; MAMBPO's first round)."""
 
     def validate(self, where: str = "mira.") -> None:
         check_ints(
@@ -195,8 +230,23 @@ class MIRAConfig:
                 "beta_anneal_updates": 0,
                 "probe_every": 0,
                 "probe_samples": 64,
+                "model_rollout_every": 1,
+                "model_rollout_batch": 1,
+                "model_rollout_length": 1,
+                "model_buffer_size": 1,
+                "model_data_warmup": 0,
             },
         )
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"{where}real_ratio must be in [0, 1], got {self.real_ratio}")
+        check_choice(self, where, "model_reward", ("model", "rule"))
+        check_choice(self, where, "model_first_action", ("policy", "replay"))
+        check_widths(self, where, "reward_hidden")
+        if self.model_data and self.encoder_input == "noise":
+            raise ValueError(
+                f"{where}model_data needs a world model, but encoder_input='noise' has none; "
+                "allowed with history, imagined, history+imagined or real"
+            )
         check_int_or_auto(self, where, "rollout_horizon")
         if self.rollout_horizon == "auto" and self.encoder_input in ("history", "noise"):
             raise ValueError(
@@ -359,8 +409,12 @@ class MIRA(MASAC):
             raise ValueError(
                 "z_hold=0 (one z per episode) needs the env's episode limit; this env spec has none"
             )
+        if cfg.model_data:
+            check_model_data_spec(spec, "mira.", "model_reward", cfg.model_reward, assemble=True)
         super().__init__(spec, sac, device=device, compile=False, latent_dim=cfg.latent_dim)
         self.mcfg = cfg
+        if cfg.model_data:  # this instance makes model data; the runner reads its capabilities
+            self.capabilities = replace(type(self).capabilities, model_data=True)
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
         # Each agent's imagined rollout length: H, or with rollout_horizon=auto its own
         # choice from its model's error (1 until the first choice); checkpointed.
@@ -386,9 +440,24 @@ class MIRA(MASAC):
         self.decoder = (
             StackedMLP(n, d + cfg.latent_dim, cfg.model_hidden, width) if width > 0 else None
         )
+        # Model data: r_i(o_i, a, o_i') per agent (``model_reward=model``), and where each
+        # observation entry sits in the global state, to assemble a predicted state.
+        self.reward_model = (
+            StackedMLP(n, 2 * d + n * a, cfg.reward_hidden, 1)
+            if cfg.model_data and cfg.model_reward == "model"
+            else None
+        )
+        self.reward_rule = spec.reward_rule if cfg.model_data else None
+        self.assemble_state = spec.state_from_obs if cfg.model_data else None
+        if cfg.model_data:
+            self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
+            self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
+        self._model_steps = 0
         self.to(device)
-        model_params = list(self.dynamics.parameters()) + (
-            list(self.opponent.parameters()) if self.opponent else []
+        model_params = (
+            list(self.dynamics.parameters())
+            + (list(self.opponent.parameters()) if self.opponent else [])
+            + (list(self.reward_model.parameters()) if self.reward_model is not None else [])
         )
         self.model_opt = torch.optim.Adam(model_params, lr=cfg.lr_model, fused=True)
         encoder_params = list(self.encoder.parameters()) + (
@@ -459,6 +528,7 @@ class MIRA(MASAC):
             **super().train_state(),
             "act": self.act_state(),
             "updates": self._updates,
+            "model_steps": self._model_steps,
             # z statistics of the logging interval in progress (a checkpoint taken at an
             # interrupt falls inside one)
             "z_stats": [t.clone() for t in self._z_stats],
@@ -468,16 +538,17 @@ class MIRA(MASAC):
         super().load_train_state(state)
         self.load_act_state(state.get("act"))
         self._updates = int(state.get("updates", 0))
+        self._model_steps = int(state.get("model_steps", 0))
         self._z_stats = list(state.get("z_stats", []))
 
     @property
     def trains_world_model(self) -> bool:
         """The world model trains (``world_model``): never for the noise control; with
-        ``auto`` only when z is read from imagined rollouts."""
+        ``auto`` only when z is read from imagined rollouts or it makes model data."""
         cfg = self.mcfg
         if cfg.encoder_input == "noise":
             return False
-        return cfg.world_model == "always" or cfg.encoder_input != "history"
+        return cfg.world_model == "always" or cfg.encoder_input != "history" or cfg.model_data
 
     @property
     def latent_on(self) -> bool:
@@ -714,23 +785,29 @@ class MIRA(MASAC):
         self._updates += 1
         back = self.window_back
         learn_z = cfg.encoder_input != "noise" and latent_on
+        # ``real``: the windows' own transitions, on which the world model and the encoder
+        # train. ``batch`` is the actor-critic's: the same rows, or (model data) the first
+        # of them followed by model rows, which carry the z they were rolled out with.
+        real = windows.step(back)
+        from_model = batch.extra.get("from_model")
+        n_real = batch.obs.shape[0] if from_model is None else int((~from_model).sum())
 
         # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
         # (Eq. 9), where anything reads it (``trains_world_model``).
         if self.trains_world_model and self._updates % cfg.model_every == 0:
-            metrics.update(self._model_step(batch))
+            metrics.update(self._model_step(real))
 
         # z of each transition from the same kind of trajectory it was acted on with
         # (LATENT_INPUTS); the input normaliser learns from the real step t.
         kl = batch.reward.new_zeros(())
         mean = logvar = None
         if not latent_on:  # world-model warm-up: z is 0, as at act time
-            z = batch.obs.new_zeros(self.spec.num_agents, batch.obs.shape[0], cfg.latent_dim)
+            z = real.obs.new_zeros(self.spec.num_agents, real.obs.shape[0], cfg.latent_dim)
             z_q = z_next = z
         else:
             if learn_z:
                 self.encoder.in_norm.update(
-                    self.trajectory_features(batch.obs[:, None], batch.action[:, None])[:, :, 0]
+                    self.trajectory_features(real.obs[:, None], real.action[:, None])[:, :, 0]
                 )
             z, mean, logvar = self.latent_at(windows, back)
             if logvar is not None:
@@ -748,6 +825,15 @@ class MIRA(MASAC):
                 # A transition that ended its episode has no next step: keep its own z.
                 z_next = torch.where(windows.valid[:, back + 1][None, :, None], nxt, z_q)
         z_next = z_next.detach()
+        z_pi = mean if cfg.act_z == "mean" and mean is not None else z  # what the actors use
+        if from_model is not None:
+            # Model rows: the z their rollout acted with, held over the step (so also the
+            # target's); the critics see it unless critic_z=none.
+            z_m = batch.extra["z"][n_real:].transpose(0, 1)  # [N, B_model, Z]
+            z_m_q = torch.zeros_like(z_m) if cfg.critic_z == "none" else z_m
+            z_q = torch.cat((z_q[:, :n_real], z_m_q), dim=1)
+            z_next = torch.cat((z_next[:, :n_real], z_m_q), dim=1)
+            z_pi = torch.cat((z_pi[:, :n_real], z_m), dim=1)
 
         # Critic with z (gradient flows into the encoder) plus beta * KL (Eq. 10-12, Algorithm 1 line 19).
         critic_loss, q_mean = self._critic_loss_fn(
@@ -767,7 +853,7 @@ class MIRA(MASAC):
         if self.decoder is not None and learn_z:
             # ELBO likelihood term: z should explain what the others do (will do).
             target = DECODER_TARGETS[cfg.decoder](self, windows, back)  # [N, B, width]
-            pred = self.decoder(torch.cat((batch.obs.transpose(0, 1), z), dim=-1))
+            pred = self.decoder(torch.cat((real.obs.transpose(0, 1), z), dim=-1))
             decoder_loss = ((pred - target) ** 2).mean(-1).mean(-1).sum()
             encoder_loss = encoder_loss + cfg.decoder_weight * decoder_loss
             metrics["losses/decoder"] = decoder_loss.detach() / self.spec.num_agents
@@ -779,7 +865,6 @@ class MIRA(MASAC):
 
         # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC. The actor
         # trains on the z it acts with: a posterior sample, or its mean under act_z="mean".
-        z_pi = mean if cfg.act_z == "mean" and mean is not None else z
         metrics.update(
             self._actor_step(batch.obs, batch.state, batch.action, z_pi.detach(), z_q.detach())
         )
@@ -864,7 +949,119 @@ class MIRA(MASAC):
             out["losses/opponent"] = per_agent.mean()
             for name, value in zip(self.spec.agents, per_agent, strict=True):
                 out[f"losses/opponent/{name}"] = value
+        if self.reward_model is not None:  # r_i(o_i, a, o_i'), squared error
+            r_pred = self.reward_model(torch.cat((x, batch.next_obs.transpose(0, 1)), dim=-1))
+            reward_loss = ((r_pred[..., 0] - batch.reward.transpose(0, 1)) ** 2).mean(-1).sum()
+            loss = loss + reward_loss
+            out["losses/reward_model"] = reward_loss.detach() / self.spec.num_agents
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.model_opt.step()
+        self._model_steps += 1
         return out
+
+    # -------------------------------------------------------------- model data
+    def model_data_spec(self) -> ModelDataSpec:
+        c = self.mcfg
+        n, zd = self.spec.num_agents, c.latent_dim
+        # The world model trains inside ``update`` at MIRA's own rate (``model_every``), so
+        # the runner schedules no training rounds of its own (train_steps=0).
+        return ModelDataSpec(
+            train_every=1,
+            train_steps=0,
+            train_batch=1,
+            rollout_every=c.model_rollout_every,
+            rollout_batch=c.model_rollout_batch,
+            buffer_size=c.model_buffer_size,
+            real_ratio=c.real_ratio,
+            extra={"z": ((n, zd), torch.float32)},
+        )
+
+    def state_of(self, obs: torch.Tensor) -> torch.Tensor:
+        """The global state ``[B, S]`` of the world the agents' observations ``obs [B, N, D]``
+        describe (``EnvSpec.state_from_obs``: least squares where they disagree)."""
+        return self.assemble_state(obs)
+
+    def observations_of(self, state: torch.Tensor) -> torch.Tensor:
+        """The learners' (padded) observations ``[B, N, D]`` in a global state ``[B, S]``."""
+        return state[:, self.obs_index] * self.obs_mask
+
+    def predict_next_obs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Every agent's next observation ``[B, N, D]`` from its own dynamics ensemble, under
+        the joint ``action [B, N, A]``: a sample of one member per row (TS1, the same member
+        for every agent of a row). Rows are dealt to members by a random permutation, so
+        each member computes only its share."""
+        o = obs.transpose(0, 1)  # [N, B, D]
+        x = torch.cat((o, self.joint_of(action.transpose(0, 1), self.other_actions(action))), -1)
+        b, m = x.shape[1], self.mcfg.ensemble_size
+        share = -(-b // m)
+        perm = torch.randperm(b, device=x.device)
+        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
+        mu, std = self.dynamics.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
+        delta = mu + std * torch.randn_like(mu)
+        out = torch.empty_like(o)
+        out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
+        return obs + out.transpose(0, 1)
+
+    def model_rewards(self, obs, action, next_obs, next_state) -> torch.Tensor:
+        """``[B, N]`` rewards of model transitions (``model_reward``)."""
+        if self.reward_model is None:
+            return self.reward_rule(next_state)
+        o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
+        joint = self.joint_of(action.transpose(0, 1), self.other_actions(action))
+        return self.reward_model(torch.cat((o, joint, o2), dim=-1))[..., 0].transpose(0, 1)
+
+    @torch.no_grad()
+    def model_transitions(self, start: Batch) -> Batch | None:
+        """``model_rollout_length`` model steps from the real windows ``start`` (the start
+        at step ``window_back``) under the current actors, each agent acting with the z it
+        infers from the start's trajectory (held over the rollout). Rows past the
+        episode's step limit are dropped; its last step is marked truncated. None until
+        the world model has taken ``model_data_warmup`` steps."""
+        cfg, limit = self.mcfg, self.spec.max_episode_steps
+        if self._model_steps < max(cfg.model_data_warmup, 1):
+            return None
+        back = self.window_back
+        first = start.step(back)  # [B]
+        if self.latent_on:
+            z, mean, _ = self.latent_at(start, back)  # [N, B, Z]
+            z = mean if cfg.act_z == "mean" and mean is not None else z
+        else:
+            z = first.obs.new_zeros(self.spec.num_agents, first.obs.shape[0], cfg.latent_dim)
+        t = first.extra["episode_step"]  # [B]
+        obs, state, rows = first.obs, first.state, []
+        for j in range(cfg.model_rollout_length):
+            if j == 0 and cfg.model_first_action == "replay":
+                action = first.action
+            else:  # [B, N, A]: a sample of every current policy
+                action = self.actor.sample(torch.cat((obs.transpose(0, 1), z), dim=-1))[0]
+                action = action.transpose(0, 1)
+            # Each agent predicts its own next observation; they overlap (every predator
+            # sees the prey), so they are reconciled into one world, whose state the
+            # critic gets and whose observations the actors get: consistent, as real data.
+            next_state = self.state_of(self.predict_next_obs(obs, action))
+            next_obs = self.observations_of(next_state)
+            reward = self.model_rewards(obs, action, next_obs, next_state)
+            step = t + j  # the env step this transition would be in its episode
+            keep = step < limit if limit else torch.ones_like(step, dtype=torch.bool)
+            truncated = (step == limit - 1).float() if limit else torch.zeros_like(reward[:, 0])
+            rows.append(
+                Batch(
+                    obs=obs,
+                    state=state,
+                    action=action,
+                    reward=reward,
+                    next_obs=next_obs,
+                    next_state=next_state,
+                    terminated=torch.zeros_like(truncated),
+                    truncated=truncated,
+                    extra={"z": z.transpose(0, 1)},
+                ).map(lambda v, k=keep: v[k])
+            )
+            obs, state = next_obs, next_state
+        if len(rows) == 1:
+            return rows[0]
+        return Batch(
+            **{f: torch.cat([getattr(r, f) for r in rows]) for f in TRANSITION_FIELDS},
+            extra={"z": torch.cat([r.extra["z"] for r in rows])},
+        )

@@ -39,6 +39,7 @@ def team_spec(spec: EnvSpec, index: Sequence[int]) -> EnvSpec:
         reward_rule=None
         if spec.reward_rule is None
         else (lambda next_state, rule=spec.reward_rule: rule(next_state)[:, idx]),
+        state_from_obs=None,  # one team's observations do not determine the state
     )
 
 

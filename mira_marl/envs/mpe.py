@@ -335,6 +335,29 @@ class MPEVecEnv(VecEnv):
         b = x.shape[0]
         return x[:, : 2 * k].reshape(b, k, 2), x[:, 2 * k :].reshape(b, k, 2)
 
+    def state_from_obs(self):
+        """``obs [B, N, D] -> state [B, S]``: the world that best explains the learners'
+        observations (least squares on the linear observation map), observed as the
+        global state. Observations that disagree (each agent's own prediction of where
+        the others are) are reconciled into one world. Checked on random worlds; None
+        where the learners' observations do not determine the state (or no linear map)."""
+        if self._obs_maps is None:
+            return None
+        w_op, w_ov, w_sp, w_sv = self._obs_maps
+        w_obs = torch.cat((w_op, w_ov)).double()  # [4K, N*D]: world -> observations
+        w_state = torch.cat((w_sp, w_sv)).double()  # [4K, S]: world -> state
+        read = (torch.linalg.pinv(w_obs) @ w_state).to(self.dtype)  # [N*D, S]
+
+        def assemble(obs: torch.Tensor) -> torch.Tensor:
+            return obs.flatten(1).to(read.dtype) @ read
+
+        k = len(self.scenario.entities)
+        gen = torch.Generator(device=self.device).manual_seed(2)
+        kw = {"device": self.device, "dtype": self.dtype, "generator": gen}
+        pos, vel = torch.rand((256, k, 2), **kw) * 2 - 1, torch.randn((256, k, 2), **kw)
+        obs, state = self._observe_direct(pos, vel)
+        return assemble if torch.allclose(assemble(obs), state, atol=1e-4) else None
+
     def reward_rule(self):
         """The scenario's reward of the world a reached state describes
         (``world_from_state``, then ``scenario.rewards``), checked against the scenario on

@@ -129,6 +129,12 @@ class VecEnv(ABC):
         reward [B, N]`` for the learners, or None where the env cannot offer one."""
         return None
 
+    def state_from_obs(self):
+        """The global state of the world the learners' observations describe, ``obs [B,
+        N, D] -> state [B, S]``, or None where they do not determine it. Per-agent world
+        models (MIRA's model data) assemble a predicted state with it."""
+        return None
+
     def current(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(obs [E, N, D], state [E, S])`` the envs are at now (after ``set_state``)."""
         raise NotImplementedError(f"{type(self).__name__} does not report its observation")

@@ -175,7 +175,8 @@ def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
         index = [i for i, t in enumerate(spec.teams) if t == name]
         team_cfg = cfg.team_config(name)
         cls = algorithm_class(team_cfg.algo)
-        if cls.capabilities.model_data:
+        # MAMBPO always makes model data, MIRA with mira.model_data.
+        if cls.capabilities.model_data or getattr(team_cfg.algo_config(), "model_data", False):
             raise ValueError(
                 f"team_algo {name}={team_cfg.algo}: an algorithm that trains on model data "
                 "cannot be one team's algorithm (its model covers the whole state); use it "
@@ -324,10 +325,8 @@ class Runner:
         self.model_spec = self.algo.model_data_spec() if self.algo.capabilities.model_data else None
         extras = dict(self.algo.replay_extras())
         if self.model_spec is not None:
-            if self.on_policy or self.window:
-                raise ValueError(
-                    f"{cfg.algo}: model data needs an off-policy update without windows"
-                )
+            if self.on_policy:
+                raise ValueError(f"{cfg.algo}: model data needs an off-policy update")
             extras["episode_step"] = ((), torch.long)
         self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed, extra=extras)
         self.ep_step = torch.zeros(cfg.schedule.num_envs, dtype=torch.long, device=self.env.device)
@@ -342,6 +341,7 @@ class Runner:
                 continuous_actions=self.env.continuous_actions,
                 device=self.env.device,
                 seed=cfg.seed + 41,
+                extra=self.model_spec.extra,
             )
         # Start states and model batches have their own stream: the real replay's
         # sampling is the same with model data on or off.
@@ -618,7 +618,16 @@ class Runner:
                 self._check_finite(metrics)
                 self._record(metrics, count_update=False)
         if vstep % spec.rollout_every == 0:
-            start = self.buffer.sample(spec.rollout_batch, generator=self.model_gen)
+            if self.window:  # the starts with their past (MIRA infers z from it)
+                start = self.buffer.sample_windows(
+                    spec.rollout_batch,
+                    self.back + self.window,
+                    pad=True,
+                    back=self.back,
+                    generator=self.model_gen,
+                )
+            else:
+                start = self.buffer.sample(spec.rollout_batch, generator=self.model_gen)
             made = self.algo.model_transitions(start)
             if made is not None:
                 if not bool(
@@ -638,20 +647,26 @@ class Runner:
         """One update's data: the batch, and the padded replay windows around it for
         algorithms that need windows (the transition sits at step ``back``, after its
         history, and those steps are the batch). With model data: ``real_ratio`` of the
-        batch from the replay and the rest from the model buffer, once it holds any."""
-        if self.model_buffer is not None and len(self.model_buffer) > 0:
-            b = self.algo.batch_size
-            n_real = min(b, max(0, round(self.model_spec.real_ratio * b)))
-            real = self.buffer.sample(n_real)
-            if n_real == b:
-                return real, None
-            return mix_batches(real, self.model_buffer.sample(b - n_real)), None
+        batch from the replay and the rest from the model buffer, once it holds any; the
+        real rows come first (``mix_batches``). With windows too, ``windows`` stays a whole
+        batch of real windows (for the world model and the encoder) and the batch's real
+        rows are its first ones."""
+        b = self.algo.batch_size
+        mixed = self.model_buffer is not None and len(self.model_buffer) > 0
+        n_real = min(b, max(0, round(self.model_spec.real_ratio * b))) if mixed else b
+        windows = None
         if self.window:
             windows = self.buffer.sample_windows(
-                self.algo.batch_size, self.back + self.window, pad=True, back=self.back
+                b, self.back + self.window, pad=True, back=self.back
             )
-            return windows.step(self.back), windows
-        return self.buffer.sample(self.algo.batch_size), None
+            real = windows.step(self.back)
+            if n_real < b:
+                real = real.map(lambda v: v[:n_real])
+        else:
+            real = self.buffer.sample(n_real)
+        if n_real == b:
+            return real, windows
+        return mix_batches(real, self.model_buffer.sample(b - n_real)), windows
 
     def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
         """Stop at the first update whose losses or parameters are NaN or inf.
