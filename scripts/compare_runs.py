@@ -8,7 +8,9 @@ Several runs under one label (repeat the label) are seeds of one variant. For ea
 episodes done, CR (mean of the last 100 training episodes; only for finished runs), mean
 training return over consecutive windows of ``--window`` episodes (so unfinished runs
 compare at equal episodes), the probe gain and critic sensitivity of z over the second
-half of the episodes it has (``late_metric_summary``), and the code it ran. Writes
+half of the episodes it has (``late_metric_summary``), and the code it ran; with
+``--reach R``, the episodes each run's smoothed curve (the figure's smoothing) took to
+first reach a return of R, and per variant their mean. Writes
 ``OUT/compare.md``, ``OUT/compare.json`` and ``OUT/<env>.png``.
 """
 
@@ -23,11 +25,16 @@ import numpy as np
 
 from mira_marl.provenance import provenance
 from mira_marl.training.io import read_csv
-from mira_marl.training.metrics import convergence_reward, late_metric_summary, paper_sigma
+from mira_marl.training.metrics import (
+    convergence_reward,
+    episodes_to_reach,
+    late_metric_summary,
+    paper_sigma,
+)
 from mira_marl.training.plots import plot_curves
 
 
-def describe(run: Path, window: int) -> dict:
+def describe(run: Path, window: int, reach: float | None = None, sigma: float = 0.0) -> dict:
     returns = [r["return"] for r in read_csv(run / "episodes.csv")]
     metrics = read_csv(run / "metrics.csv") if (run / "metrics.csv").exists() else []
     summary = run / "summary.json"
@@ -42,6 +49,8 @@ def describe(run: Path, window: int) -> dict:
         ],
         "returns": returns,
     }
+    if reach is not None:
+        out["reach"] = episodes_to_reach(returns, reach, sigma=sigma)
     logged = sorted({k for row in metrics for k in row if k.startswith("z/")})
     for key in logged:
         out[key] = late_metric_summary(metrics, key)
@@ -64,6 +73,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--env", required=True, help="scenario (sets the figure's smoothing)")
     p.add_argument("--window", type=int, default=500, help="episodes per return window")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument(
+        "--reach",
+        type=float,
+        default=None,
+        metavar="R",
+        help="also the episodes until the smoothed curve first reaches return R",
+    )
     args = p.parse_args(argv)
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
@@ -73,7 +89,9 @@ def main(argv: list[str] | None = None) -> dict:
         run = Path(where)
         if not sep or not label or not (run / "episodes.csv").exists():
             p.error(f"want LABEL=RUN_DIR with a run's episodes.csv, got {item!r}")
-        groups.setdefault(label, []).append(describe(run, args.window))
+        groups.setdefault(label, []).append(
+            describe(run, args.window, args.reach, paper_sigma(args.env))
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     longest = max(len(r["windows"]) for g in groups.values() for r in g)
     heads = [f"{i * args.window}-{(i + 1) * args.window}" for i in range(longest)]
@@ -109,6 +127,21 @@ def main(argv: list[str] | None = None) -> dict:
             lines.append(
                 f"| {label} | {r['run']} | {r['episodes']} | {cr} | " + " | ".join(wins + zs) + " |"
             )
+    if args.reach is not None:
+        lines += [
+            "",
+            f"Episodes until the smoothed curve (sigma {paper_sigma(args.env):g}) first reaches "
+            f"a return of {args.reach:g} (`-`: not reached in the episodes run):",
+            "",
+            "| variant | per run | mean (runs that reached it) | reached |",
+            "| --- | --- | --- | --- |",
+        ]
+        for label, runs in groups.items():
+            hits = [r["reach"] for r in runs]
+            got = [h for h in hits if h is not None]
+            mean = f"{np.mean(got):.0f}" if got else "-"
+            cells = ", ".join("-" if h is None else str(h) for h in hits)
+            lines.append(f"| {label} | {cells} | {mean} | {len(got)}/{len(hits)} |")
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {
         label: [{k: v for k, v in r.items() if k != "returns"} for r in runs]

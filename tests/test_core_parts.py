@@ -10,7 +10,12 @@ import torch
 
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.nn import SquashedGaussianActor, StackedLinear, StackedMLP, polyak_update
-from mira_marl.training.metrics import convergence_duration, convergence_reward, gaussian_smooth
+from mira_marl.training.metrics import (
+    convergence_duration,
+    convergence_reward,
+    episodes_to_reach,
+    gaussian_smooth,
+)
 
 # ------------------------------------------------------------------------------ networks
 
@@ -232,6 +237,18 @@ def test_convergence_duration_on_known_curves() -> None:
     spike[3500] = -1000.0
     assert convergence_duration(spike, sigma=0) == 3501
     assert convergence_duration(np.full(10, 5.0)) == 0
+
+
+def test_episodes_to_reach_a_fixed_return_on_known_curves() -> None:
+    ramp = np.arange(1000, dtype=float)  # episode k (1-based) returns k - 1
+    assert episodes_to_reach(ramp, 150, sigma=0) == 151
+    assert episodes_to_reach(ramp, 0, sigma=0) == 1
+    assert episodes_to_reach(ramp, 5000, sigma=0) is None
+    # Smoothing delays a lone spike's crossing out of existence.
+    spike = np.zeros(500)
+    spike[100] = 200.0
+    assert episodes_to_reach(spike, 150, sigma=0) == 101
+    assert episodes_to_reach(spike, 150, sigma=35) is None
 
 
 def test_padded_windows_start_uniformly_and_mask_after_episode_end() -> None:

@@ -505,7 +505,11 @@ def test_reprobe_and_compare_scripts_read_a_finished_run(tmp_path) -> None:
     res = load("reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
     assert res["run"] == "r" and "z/probe_gain/others_action" in res
     assert sorted(p.name for p in run.rglob("*")) == before  # only read
-    table = load("compare_runs").main(
-        ["--env", "predator_prey", "--out", str(tmp_path / "c"), "--window", "16", f"m={run}"]
-    )
+    out = ["--env", "predator_prey", "--out", str(tmp_path / "c"), "--window", "16"]
+    table = load("compare_runs").main([*out, "--reach=-1e9", f"m={run}", f"m={run}"])
     assert table["m"][0]["finished"] and (tmp_path / "c" / "compare.md").exists()
+    # Every curve is above -1e9 from its first episode; none reaches 1e9.
+    assert [r["reach"] for r in table["m"]] == [1, 1]
+    assert "| m | 1, 1 | 1 | 2/2 |" in (tmp_path / "c" / "compare.md").read_text()
+    table = load("compare_runs").main([*out, "--reach", "1e9", f"m={run}"])
+    assert table["m"][0]["reach"] is None

@@ -60,6 +60,15 @@ def convergence_duration(
     return int(np.nonzero(outside)[0][-1] + 1)
 
 
+def episodes_to_reach(returns: Sequence[float], target: float, *, sigma: float) -> int | None:
+    """Sample efficiency at a fixed return: the number of episodes after which the
+    smoothed curve (``gaussian_smooth``, ``sigma``) first reaches ``target`` (so 1 if its
+    first value does), or None if it never does."""
+    smooth = gaussian_smooth(np.asarray(returns, dtype=np.float64), sigma)
+    hit = np.nonzero(smooth >= target)[0]
+    return int(hit[0] + 1) if hit.size else None
+
+
 def late_metric_summary(
     rows: Sequence[dict], key: str, late: float = 0.5
 ) -> dict[str, float] | None:
