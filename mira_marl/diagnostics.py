@@ -226,3 +226,39 @@ def latent_information(
     metrics["z/critic_sensitivity"] = sensitivity
     metrics["z/critic_sensitivity_rel"] = sensitivity / q.std(1).mean().clamp_min(1e-8)
     return metrics
+
+
+def r2(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Coefficient of determination over the rows of ``[B, ...]`` (all entries pooled):
+    1 - SSE / SST around the target's mean; 1 is a perfect model, 0 the mean's."""
+    sse = (pred - target).pow(2).sum()
+    sst = (target - target.mean(0, keepdim=True)).pow(2).sum()
+    return 1.0 - sse / sst.clamp_min(1e-12)
+
+
+@torch.no_grad()
+def state_model_errors(algo, batch: Batch, blocks: dict[str, torch.Tensor]) -> dict[str, float]:
+    """How well a centralised model-data algorithm (MAMBPO) predicts real transitions
+    ``batch [B]``: the R^2 of its ensemble-mean one-step state change (and RMSE), per
+    block of state entries (``blocks``: name -> index, e.g. each agent's observation),
+    and of its rewards (model or rule), overall and on the rows where a reward is not 0
+    (MPE's sparse capture rewards). Model data is only as good as these."""
+    mu, _ = algo.dynamics.predict_delta(algo._model_input(batch.state, batch.action))
+    pred, change = mu.mean(0)[0], batch.next_state - batch.state  # [B, S]
+    out = {
+        "state_change_r2": float(r2(pred, change)),
+        "state_change_rmse": float((pred - change).pow(2).mean().sqrt()),
+        "state_change_rms": float(change.pow(2).mean().sqrt()),
+    }
+    for name, idx in blocks.items():
+        out[f"state_change_r2/{name}"] = float(r2(pred[:, idx], change[:, idx]))
+    reward = algo.rewards(batch.state, batch.action, batch.next_state)  # [B, N]
+    out["reward_r2"] = float(r2(reward, batch.reward))
+    out["reward_rmse"] = float((reward - batch.reward).pow(2).mean().sqrt())
+    hit = batch.reward != 0
+    out["reward_nonzero_fraction"] = float(hit.float().mean())
+    if bool(hit.any()):
+        out["reward_on_nonzero_rows"] = float(reward[hit].mean())
+        out["true_reward_on_nonzero_rows"] = float(batch.reward[hit].mean())
+        out["reward_on_zero_rows"] = float(reward[~hit].mean())
+    return out

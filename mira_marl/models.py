@@ -74,9 +74,11 @@ class DynamicsEnsemble(nn.Module):
         joint_action_dim: int,
         hidden: Sequence[int],
         obs_mask: torch.Tensor,
+        nll_beta: float = 0.0,
     ) -> None:
         super().__init__()
         self.m, self.n, self.d = members, num_agents, obs_dim
+        self.nll_beta = float(nll_beta)  # 0: the plain Gaussian NLL (Eq. 7)
         in_dim = obs_dim + joint_action_dim
         self.net = StackedMLP(members * num_agents, in_dim, hidden, 2 * obs_dim)
         self.in_norm = RunningNorm(num_agents, in_dim)
@@ -113,6 +115,10 @@ class DynamicsEnsemble(nn.Module):
             target = target.unsqueeze(0)
         mask = self.obs_mask[None, :, None, :]  # [1, N, 1, D]
         nll = (((mean - target) ** 2) * torch.exp(-logvar) + logvar) * mask
+        if self.nll_beta:
+            # beta-NLL (Seitzer et al. 2022): each entry's NLL weighted by sigma^(2 beta),
+            # detached, so that entries the variance explains away still train the mean.
+            nll = nll * torch.exp(self.nll_beta * logvar.detach())
         per_agent = nll.sum(-1).mean(-1)  # [M, N]
         bound = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
         return per_agent.sum() + bound, per_agent.mean(0).detach() / self.obs_mask.sum(-1)

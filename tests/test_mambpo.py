@@ -263,3 +263,22 @@ def test_auto_rollout_length_follows_the_models_error(tmp_path) -> None:
     Runner(cfg).run()
     last = io.read_csv(tmp_path / "auto" / "metrics.csv")[-1]
     assert 1 <= last["model/horizon"] <= 3 and "model/k_step_error/3" in last
+
+
+def test_beta_nll_weights_each_entry_by_its_predicted_variance() -> None:
+    from mira_marl.models import DynamicsEnsemble
+
+    torch.manual_seed(0)
+    plain = DynamicsEnsemble(2, 1, 3, 2, (8,), torch.ones(1, 3))
+    beta = DynamicsEnsemble(2, 1, 3, 2, (8,), torch.ones(1, 3), nll_beta=0.5)
+    beta.load_state_dict(plain.state_dict())
+    x, delta = torch.randn(1, 16, 5), torch.randn(1, 16, 3)
+    mean, logvar = plain(x)
+    target = plain.out_norm.normalize(delta)[None]
+    per_entry = ((mean - target) ** 2) * torch.exp(-logvar) + logvar  # [M, 1, B, D]
+    bound = 0.01 * (plain.max_logvar.sum() - plain.min_logvar.sum())
+    want = (per_entry * torch.exp(0.5 * logvar)).sum(-1).mean(-1).sum() + bound
+    torch.testing.assert_close(beta.loss(x, delta)[0], want)
+    torch.testing.assert_close(plain.loss(x, delta)[0], per_entry.sum(-1).mean(-1).sum() + bound)
+    with pytest.raises(ValueError, match="nll_beta"):
+        small_mambpo(nll_beta=-1.0).validate()

@@ -101,6 +101,11 @@ class MAMBPOConfig:
     ``diverse=True``) or the replayed one (later steps always use the policy)."""
     bootstrap: bool = True
     """Give each ensemble member its own bootstrap resample of every model batch."""
+    nll_beta: float = 0.0
+    """beta-NLL (Seitzer et al. 2022): weight each state entry's Gaussian NLL by its
+    predicted variance to the power ``nll_beta`` (detached); 0 is the plain NLL (MAMBPO,
+    PETS). Under the plain NLL the ensemble explains away the predators' own velocity
+    change as variance (docs/baselines.md, "MAMBPO")."""
 
     def validate(self, where: str = "mambpo.") -> None:
         check_ints(
@@ -123,7 +128,7 @@ class MAMBPOConfig:
         check_widths(self, where, "model_hidden")
         check_widths(self, where, "reward_hidden")
         check_positive(self, where, "lr_model")
-        check_nonnegative(self, where, "weight_decay")
+        check_nonnegative(self, where, "weight_decay", "nll_beta")
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"{where}real_ratio must be in [0, 1], got {self.real_ratio}")
         check_choice(self, where, "reward", ("model", "rule"))
@@ -159,7 +164,7 @@ class MAMBPO(MASAC):
         n, a, s = spec.num_agents, spec.action_dim, spec.state_dim
         # One "agent" group: the model is centralised over the global state.
         self.dynamics = DynamicsEnsemble(
-            cfg.ensemble_size, 1, s, n * a, cfg.model_hidden, torch.ones(1, s)
+            cfg.ensemble_size, 1, s, n * a, cfg.model_hidden, torch.ones(1, s), cfg.nll_beta
         )
         self.reward_model = StackedMLP(n, 2 * s + n * a, cfg.reward_hidden, 1)  # r_i(s, a, s')
         self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
