@@ -323,7 +323,7 @@ def reproduce(
 ) -> None:
     """Run the paper's comparison, ablations and H sweep, then write the report.
 
-    quick: a reduced budget that fits a 2-core machine in about an hour (trends, not the
+    quick: a reduced budget that fits a 2-core machine in about 1.5 hours (trends, not the
     paper's numbers). paper: 5 seeds at the paper's episode counts (5x10^4 predator-prey,
     4x10^4 navigation), for a cluster or a long night. nonstationary: MIRA, MIRA-w, MADDPG
     and the noise control against a mixture, a switching and a learning prey, with

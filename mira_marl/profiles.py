@@ -17,7 +17,7 @@ the episode, and a prey that learns (MASAC, the same for every predator algorith
 report plays the mixture-trained teams against every type, the held-out one included
 (crossplay), and measures adaptation after a switch.
 
-``quick`` is a reduced budget for a 2-core machine (about an hour): 1,000 episodes, 2
+``quick`` is a reduced budget for a 2-core machine (about 1.5 hours): 1,000 episodes, 2
 seeds, 2,000 warm-up steps (COMA's actor warm-up too), one update per vector step.
 ``paper`` is the paper's: 5 seeds, 5x10^4 predator-prey and 4x10^4 navigation episodes,
 the default schedule.
@@ -83,7 +83,7 @@ QUICK_SCHEDULE = {
 
 
 def quick() -> list[SweepGroup]:
-    """Reduced budget: trends on a laptop in about an hour, not the paper's numbers."""
+    """Reduced budget: trends on a laptop in about 1.5 hours, not the paper's numbers."""
     extra = dict(QUICK_SCHEDULE)
     # COMA's default actor warm-up (1,000 episodes) would be the whole quick budget.
     coma = {"coma.actor_warmup_steps": 2000}
