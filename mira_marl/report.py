@@ -494,7 +494,9 @@ def build_report(
                     by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)
                 ):
                     group = by_h[h]
-                    c = summarize([by_name[r.trial.name]["cr"] for r in group], bootstrap)
+                    crs = [by_name[r.trial.name]["cr"] for r in group]
+                    c = summarize(crs, bootstrap)
+                    verdict = vs_random(crs, random_refs.of(group[0]))
                     d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
                     w = np.mean([r.summary["wall_time_s"] for r in group])
                     h_rows.append(
@@ -505,6 +507,7 @@ def build_report(
                             f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
                             f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, [by_name[r.trial.name]['cd'] for r in group])})",
                             f"{w:.0f}",
+                            "**= random**" if verdict == "random" else verdict,
                         ]
                     )
                     conv_rows.append(
@@ -530,6 +533,7 @@ def build_report(
                         "CR 95% CI",
                         "CD mean +- std",
                         "wall s per run",
+                        "vs random",
                     ],
                     h_rows,
                 )

@@ -409,6 +409,7 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
     # The literal sweep's table lists the fixed H first and auto last.
     section = text.split("Rollout horizon H of mira-literal (Table 5)")[1]
+    assert "| wall s per run | vs random |" in section.split("\n\n")[1]
     rows = [line.split("|")[1].strip() for line in section.split("\n\n")[1].splitlines()[2:]]
     assert rows == ["2", "auto"]
     with open(rep / "tables" / "runs.csv") as f:
