@@ -487,6 +487,45 @@ class ModelBuffer:
         self.generator.set_state(state["generator"])
 
 
+def rollout_step(
+    obs: torch.Tensor,
+    state: torch.Tensor,
+    action: torch.Tensor,
+    reward: torch.Tensor,
+    next_obs: torch.Tensor,
+    next_state: torch.Tensor,
+    step: torch.Tensor,
+    limit: int,
+    extra: dict[str, torch.Tensor] | None = None,
+) -> Batch:
+    """One step of branched model rollouts as ``[B]`` transitions. ``step [B]`` is the env
+    step each row would be in its episode: rows past the step limit ``limit`` are dropped
+    (0: no limit) and the limit's last step is marked truncated; nothing terminates (MPE)."""
+    keep = step < limit if limit else torch.ones_like(step, dtype=torch.bool)
+    truncated = (step == limit - 1).float() if limit else torch.zeros_like(reward[:, 0])
+    return Batch(
+        obs=obs,
+        state=state,
+        action=action,
+        reward=reward,
+        next_obs=next_obs,
+        next_state=next_state,
+        terminated=torch.zeros_like(truncated),
+        truncated=truncated,
+        extra=dict(extra or {}),
+    ).map(lambda v: v[keep])
+
+
+def cat_batches(batches: list[Batch]) -> Batch:
+    """``[B_1] ... [B_k]`` batches -> one ``[B_1 + ... + B_k]`` batch (extras all share)."""
+    if len(batches) == 1:
+        return batches[0]
+    return Batch(
+        **{f: torch.cat([getattr(b, f) for b in batches]) for f in _FIELDS},
+        extra={k: torch.cat([b.extra[k] for b in batches]) for k in batches[0].extra},
+    )
+
+
 def mix_batches(real: Batch, model: Batch) -> Batch:
     """One update batch: the ``real`` rows, then the ``model`` rows. The extras both carry
     are kept, and ``extra["from_model"]`` (``[B]`` bool) marks the model rows."""

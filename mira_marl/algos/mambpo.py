@@ -32,7 +32,7 @@ import torch
 
 from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import TRANSITION_FIELDS, Batch
+from mira_marl.buffers import Batch, cat_batches, rollout_step
 from mira_marl.models import DynamicsEnsemble
 from mira_marl.nn import StackedMLP
 from mira_marl.validation import (
@@ -319,22 +319,10 @@ class MAMBPO(MASAC):
                 action = self.act(obs, state)  # a sample of every current policy
             next_state = self.predict(state, action)
             reward = self.rewards(state, action, next_state)
-            step = t + j  # the env step this transition would be in its episode
-            keep = step < limit if limit else torch.ones_like(step, dtype=torch.bool)
-            truncated = (step == limit - 1).float() if limit else torch.zeros_like(reward[:, 0])
+            next_obs = self.observations_of(next_state)
+            # t + j: the env step this transition would be in its episode
             rows.append(
-                Batch(
-                    obs=obs,
-                    state=state,
-                    action=action,
-                    reward=reward,
-                    next_obs=self.observations_of(next_state),
-                    next_state=next_state,
-                    terminated=torch.zeros_like(truncated),
-                    truncated=truncated,
-                ).map(lambda v, k=keep: v[k])
+                rollout_step(obs, state, action, reward, next_obs, next_state, t + j, limit)
             )
             state = next_state
-        if len(rows) == 1:
-            return rows[0]
-        return Batch(**{f: torch.cat([getattr(r, f) for r in rows]) for f in TRANSITION_FIELDS})
+        return cat_batches(rows)

@@ -40,7 +40,7 @@ import torch
 
 from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import TRANSITION_FIELDS, Batch
+from mira_marl.buffers import Batch, cat_batches, rollout_step
 from mira_marl.models import (
     DynamicsEnsemble,
     OpponentModel,
@@ -1042,26 +1042,18 @@ class MIRA(MASAC):
             next_state = self.state_of(self.predict_next_obs(obs, action))
             next_obs = self.observations_of(next_state)
             reward = self.model_rewards(obs, action, next_obs, next_state)
-            step = t + j  # the env step this transition would be in its episode
-            keep = step < limit if limit else torch.ones_like(step, dtype=torch.bool)
-            truncated = (step == limit - 1).float() if limit else torch.zeros_like(reward[:, 0])
             rows.append(
-                Batch(
-                    obs=obs,
-                    state=state,
-                    action=action,
-                    reward=reward,
-                    next_obs=next_obs,
-                    next_state=next_state,
-                    terminated=torch.zeros_like(truncated),
-                    truncated=truncated,
+                rollout_step(
+                    obs,
+                    state,
+                    action,
+                    reward,
+                    next_obs,
+                    next_state,
+                    t + j,
+                    limit,
                     extra={"z": z.transpose(0, 1)},
-                ).map(lambda v, k=keep: v[k])
+                )
             )
             obs, state = next_obs, next_state
-        if len(rows) == 1:
-            return rows[0]
-        return Batch(
-            **{f: torch.cat([getattr(r, f) for r in rows]) for f in TRANSITION_FIELDS},
-            extra={"z": torch.cat([r.extra["z"] for r in rows])},
-        )
+        return cat_batches(rows)
