@@ -93,6 +93,43 @@ def transition_storage(
     }
 
 
+def extra_storage(
+    lead: tuple[int, ...],
+    extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None,
+    device: torch.device,
+) -> dict[str, torch.Tensor]:
+    """Zeroed storage for per-transition extras (name -> (shape, dtype)) with leading dims
+    ``lead``, as ``transition_storage`` for the transition fields."""
+    return {
+        name: torch.zeros((*lead, *shape), device=device, dtype=dt)
+        for name, (shape, dt) in (extra or {}).items()
+    }
+
+
+def restore_rows(
+    what: str,
+    data: dict[str, torch.Tensor],
+    extra: dict[str, torch.Tensor],
+    state: dict[str, Any],
+    filled: int,
+) -> None:
+    """Copy a checkpoint's first ``filled`` rows into ``data`` and ``extra`` (a buffer's
+    storage), after checking that it holds the same extras and shapes; ``what`` names
+    the buffer in the errors."""
+    saved_extra = state.get("extra", {})
+    if set(saved_extra) != set(extra):
+        raise ValueError(
+            f"saved {what} has extras {sorted(saved_extra)}, this one declares {sorted(extra)}"
+        )
+    for store, saved in ((data, state["data"]), (extra, saved_extra)):
+        for k, v in saved.items():
+            if tuple(v.shape[1:]) != tuple(store[k].shape[1:]):
+                raise ValueError(
+                    f"saved {what} field {k!r} has shape {tuple(v.shape)}, expected [*, {tuple(store[k].shape[1:])}]"
+                )
+            store[k][:filled] = v.to(store[k])
+
+
 class ReplayBuffer:
     """Circular buffer of ``capacity`` transitions from ``num_envs`` parallel envs.
 
@@ -137,10 +174,7 @@ class ReplayBuffer:
             self.device,
             dtype,
         )
-        self.extra: dict[str, torch.Tensor] = {
-            name: torch.zeros((t, e, *shape), device=self.device, dtype=dt)
-            for name, (shape, dt) in (extra or {}).items()
-        }
+        self.extra = extra_storage((t, e), extra, self.device)
         self.ptr = 0  # next slot to write
         self.filled = 0  # slots written, <= T
         self.generator = torch.Generator(device=self.device)
@@ -363,18 +397,7 @@ class ReplayBuffer:
         filled = int(state["filled"])
         if filled > self.steps:
             raise ValueError(f"saved buffer has {filled} slots, more than capacity {self.steps}")
-        saved_extra = state.get("extra", {})
-        if set(saved_extra) != set(self.extra):
-            raise ValueError(
-                f"saved buffer has extras {sorted(saved_extra)}, this one declares {sorted(self.extra)}"
-            )
-        for store, saved in ((self.data, state["data"]), (self.extra, saved_extra)):
-            for k, v in saved.items():
-                if tuple(v.shape[1:]) != tuple(store[k].shape[1:]):
-                    raise ValueError(
-                        f"saved buffer field {k!r} has shape {tuple(v.shape)}, expected [*, {tuple(store[k].shape[1:])}]"
-                    )
-                store[k][:filled] = v.to(store[k])
+        restore_rows("buffer", self.data, self.extra, state, filled)
         self.ptr, self.filled = int(state["ptr"]), filled
         self.generator.set_state(state["generator"])
 
@@ -416,10 +439,7 @@ class ModelBuffer:
         )
         # Per-row values the algorithm makes with each model transition (``extra``: name ->
         # (per-row shape, dtype)), e.g. MIRA's z of the rollout; [C, *shape].
-        self.extra = {
-            k: torch.zeros((capacity, *shape), dtype=dt, device=self.device)
-            for k, (shape, dt) in (extra or {}).items()
-        }
+        self.extra = extra_storage((capacity,), extra, self.device)
         self.ptr = self.filled = 0
         self.added = 0  # rows ever added (a diagnostic)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
@@ -473,16 +493,7 @@ class ModelBuffer:
             raise ValueError(
                 f"saved model buffer has {filled} rows, more than capacity {self.capacity}"
             )
-        for k, v in state["data"].items():
-            self.data[k][:filled] = v.to(self.data[k])
-        saved = state.get("extra", {})
-        if set(saved) != set(self.extra):
-            raise ValueError(
-                f"saved model buffer has extra fields {sorted(saved)}, this run's has "
-                f"{sorted(self.extra)}"
-            )
-        for k, v in saved.items():
-            self.extra[k][:filled] = v.to(self.extra[k])
+        restore_rows("model buffer", self.data, self.extra, state, filled)
         self.ptr, self.filled, self.added = int(state["ptr"]), filled, int(state["added"])
         self.generator.set_state(state["generator"])
 
