@@ -142,6 +142,20 @@ class DynamicsEnsemble(nn.Module):
         mu = mean * std_out + self.out_norm.mean[None, :, None]
         return mu * mask, (0.5 * logvar).exp() * std_out * mask
 
+    def sample_one_member(self, x: torch.Tensor) -> torch.Tensor:
+        """A sample of ``delta o`` ``[N, B, D]`` for ``x [N, B, in]`` from one member per row
+        (PETS' TS1; the same member for every group of a row). Rows are dealt to the members
+        by a random permutation, so each member computes only its own share of the batch."""
+        b, m = x.shape[1], self.m
+        share = -(-b // m)
+        perm = torch.randperm(b, device=x.device)
+        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
+        mu, std = self.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
+        delta = mu + std * torch.randn_like(mu)
+        out = x.new_empty(x.shape[0], b, self.d)
+        out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
+        return out
+
     def predict_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]``."""
         mean, logvar = self(x)

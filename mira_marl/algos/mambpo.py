@@ -247,16 +247,7 @@ class MAMBPO(MASAC):
         """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
         of one ensemble member per row (TS1). Rows are dealt to the members by a random
         permutation, so each member computes only its own share of the batch."""
-        x = self._model_input(state, action)[0]  # [B, in]
-        b, m = x.shape[0], self.mcfg.ensemble_size
-        share = -(-b // m)
-        perm = torch.randperm(b, device=x.device)
-        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
-        mu, std = self.dynamics.predict_delta_members(x[deal][:, None])  # [M, 1, share, S]
-        delta = mu[:, 0] + std[:, 0] * torch.randn_like(mu[:, 0])  # [M, share, S]
-        out = torch.empty_like(state)
-        out[deal.reshape(-1)] = delta.reshape(-1, state.shape[1])  # a padded row: last write wins
-        return state + out
+        return state + self.dynamics.sample_one_member(self._model_input(state, action))[0]
 
     def rewards(self, state, action, next_state) -> torch.Tensor:
         """``[B, N]`` rewards of model transitions (reward model or the scenario's rule)."""

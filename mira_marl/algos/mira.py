@@ -447,8 +447,6 @@ class MIRA(MASAC):
             if cfg.model_data and cfg.model_reward == "model"
             else None
         )
-        self.reward_rule = spec.reward_rule if cfg.model_data else None
-        self.assemble_state = spec.state_from_obs if cfg.model_data else None
         if cfg.model_data:
             self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
             self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
@@ -980,7 +978,7 @@ class MIRA(MASAC):
     def state_of(self, obs: torch.Tensor) -> torch.Tensor:
         """The global state ``[B, S]`` of the world the agents' observations ``obs [B, N, D]``
         describe (``EnvSpec.state_from_obs``: least squares where they disagree)."""
-        return self.assemble_state(obs)
+        return self.spec.state_from_obs(obs)
 
     def observations_of(self, state: torch.Tensor) -> torch.Tensor:
         """The learners' (padded) observations ``[B, N, D]`` in a global state ``[B, S]``."""
@@ -988,25 +986,16 @@ class MIRA(MASAC):
 
     def predict_next_obs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every agent's next observation ``[B, N, D]`` from its own dynamics ensemble, under
-        the joint ``action [B, N, A]``: a sample of one member per row (TS1, the same member
-        for every agent of a row). Rows are dealt to members by a random permutation, so
-        each member computes only its share."""
+        the joint ``action [B, N, A]``: a sample of one member per row, the same member for
+        every agent of a row (``DynamicsEnsemble.sample_one_member``)."""
         o = obs.transpose(0, 1)  # [N, B, D]
         x = torch.cat((o, self.joint_of(action.transpose(0, 1), self.other_actions(action))), -1)
-        b, m = x.shape[1], self.mcfg.ensemble_size
-        share = -(-b // m)
-        perm = torch.randperm(b, device=x.device)
-        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
-        mu, std = self.dynamics.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
-        delta = mu + std * torch.randn_like(mu)
-        out = torch.empty_like(o)
-        out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
-        return obs + out.transpose(0, 1)
+        return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
 
     def model_rewards(self, obs, action, next_obs, next_state) -> torch.Tensor:
         """``[B, N]`` rewards of model transitions (``model_reward``)."""
         if self.reward_model is None:
-            return self.reward_rule(next_state)
+            return self.spec.reward_rule(next_state)
         o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
         joint = self.joint_of(action.transpose(0, 1), self.other_actions(action))
         return self.reward_model(torch.cat((o, joint, o2), dim=-1))[..., 0].transpose(0, 1)
