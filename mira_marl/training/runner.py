@@ -619,13 +619,7 @@ class Runner:
                 self._record(metrics, count_update=False)
         if vstep % spec.rollout_every == 0:
             if self.window:  # the starts with their past (MIRA infers z from it)
-                start = self.buffer.sample_windows(
-                    spec.rollout_batch,
-                    self.back + self.window,
-                    pad=True,
-                    back=self.back,
-                    generator=self.model_gen,
-                )
+                start = self._update_windows(spec.rollout_batch, self.model_gen)
             else:
                 start = self.buffer.sample(spec.rollout_batch, generator=self.model_gen)
             made = self.algo.model_transitions(start)
@@ -643,6 +637,13 @@ class Runner:
                 count_update=False,
             )
 
+    def _update_windows(self, count: int, generator: torch.Generator | None = None) -> Batch:
+        """``count`` padded replay windows as the update reads them: ``back`` steps of
+        history, then the transition and the ``window`` steps after it."""
+        return self.buffer.sample_windows(
+            count, self.back + self.window, pad=True, back=self.back, generator=generator
+        )
+
     def sample_update_batch(self) -> tuple[Batch, Batch | None]:
         """One update's data: the batch, and the padded replay windows around it for
         algorithms that need windows (the transition sits at step ``back``, after its
@@ -656,9 +657,7 @@ class Runner:
         n_real = min(b, max(0, round(self.model_spec.real_ratio * b))) if mixed else b
         windows = None
         if self.window:
-            windows = self.buffer.sample_windows(
-                b, self.back + self.window, pad=True, back=self.back
-            )
+            windows = self._update_windows(b)
             real = windows.step(self.back)
             if n_real < b:
                 real = real.map(lambda v: v[:n_real])
