@@ -46,6 +46,21 @@ class Batch:
     def to(self, device: torch.device) -> Batch:
         return self.map(lambda v: v.to(device))
 
+    @staticmethod
+    def stack(batches: list[Batch]) -> Batch:
+        """Batches of the same shapes (one per seed of a seed-batched run) -> one batch
+        with a new leading dimension, ``[S, B, ...]``."""
+        first = batches[0]
+        out = {
+            f.name: None
+            if getattr(first, f.name) is None
+            else torch.stack([getattr(b, f.name) for b in batches])
+            for f in fields(first)
+            if f.name != "extra"
+        }
+        extra = {k: torch.stack([b.extra[k] for b in batches]) for k in first.extra}
+        return Batch(**out, extra=extra)
+
     def chunks(self, k: int) -> list[Batch]:
         """Split the leading ``[k * B]`` dim into ``k`` batches of ``[B]``."""
         return [self.map(lambda v, i=i: v.chunk(k)[i]) for i in range(k)]

@@ -155,6 +155,11 @@ def train(argv: Sequence[str]) -> None:
 
     cfg = parse_train_args(argv)
     cfg.validate()
+    if cfg.seeds:  # seed-batched: every seed in this one process
+        from mira_marl.training.seed_batch import train_seeds
+
+        train_seeds(cfg, resume=cfg.resume is not None)
+        return
     run_training(cfg, resume=cfg.resume is not None)
 
 

@@ -288,6 +288,10 @@ class TrainConfig:
     prey:masac.lr_actor=0.001 (repeatable); the team starts from this run's settings."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""
+    seeds: list[int] = field(default_factory=list)
+    """Seed-batched training: train these seeds in one process, stacked in every network,
+    optimiser and env batch (replaces --seed); each writes the ordinary run directory
+    RUN_DIR/s<seed>. For algorithms with the seed_batch capability (masac, mira-w)."""
     actions: Literal["auto", "continuous", "discrete"] = "auto"
     """Action space: auto takes continuous (Box) when the algorithm supports it, else discrete."""
     run_dir: Path | None = None
@@ -435,6 +439,25 @@ class TrainConfig:
                 )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.seeds:
+            bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int)]
+            if bad:
+                raise ValueError(f"seeds must be integers, got {bad[0]!r}")
+            if len(set(self.seeds)) != len(self.seeds):
+                raise ValueError(f"seeds must differ from one another, got {self.seeds}")
+            if not _algo_class(ALGORITHMS[self.algo]).capabilities.seed_batch:
+                able = sorted(
+                    n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch
+                )
+                raise ValueError(
+                    f"seeds: seed-batched training is built for {', '.join(able)}; got "
+                    f"algo={self.algo!r} (train its seeds as separate runs, e.g. mira sweep)"
+                )
+            if self.team_algo:
+                raise ValueError(
+                    "seeds: seed-batched training takes one algorithm for every learner; "
+                    f"got team_algo {self.team_algo}"
+                )
         if self.actions not in ("auto", "continuous", "discrete"):
             raise ValueError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
         caps = _algo_class(ALGORITHMS[self.algo]).capabilities

@@ -64,6 +64,9 @@ class SquashedGaussianActor(nn.Module):
         in_features: policy input width (observation, plus z for MIRA).
         action_dim: Box dimension.
         low, high: ``[N, action_dim]`` bounds.
+        seeds: independent runs stacked in front of the agents (seed-batched training):
+            the MLP has ``seeds * N`` groups, inputs are ``[S, N, B, in]``; the bounds are
+            the same for every seed.
     """
 
     def __init__(
@@ -74,26 +77,33 @@ class SquashedGaussianActor(nn.Module):
         hidden: Sequence[int],
         low: torch.Tensor,
         high: torch.Tensor,
+        seeds: int = 1,
     ) -> None:
         super().__init__()
-        self.net = StackedMLP(num_agents, in_features, hidden, 2 * action_dim)
+        self.net = StackedMLP(seeds * num_agents, in_features, hidden, 2 * action_dim)
         self.action_dim = action_dim
         self.register_buffer("scale", ((high - low) / 2)[:, None, :].clone())  # [N, 1, A]
         self.register_buffer("center", ((high + low) / 2)[:, None, :].clone())
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x [N, B, in]`` -> mean and log-std ``[N, B, A]`` of the pre-tanh Gaussian."""
-        mean, log_std = self.net(x).chunk(2, dim=-1)
+        """``x [N, B, in]`` (seed-batched: ``[S, N, B, in]``) -> mean and log-std
+        ``[..., N, B, A]`` of the pre-tanh Gaussian."""
+        out = self.net(x.reshape(-1, *x.shape[-2:])).view(*x.shape[:-1], -1)
+        mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(
-        self, x: torch.Tensor, deterministic: bool = False
+        self, x: torch.Tensor, deterministic: bool = False, eps: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reparameterised action ``[N, B, A]`` and the log-density ``[N, B]`` of its squashed
-        form ``tanh(u)`` in ``[-1, 1]^A``."""
+        """Reparameterised action ``[..., N, B, A]`` and the log-density ``[..., N, B]`` of
+        its squashed form ``tanh(u)`` in ``[-1, 1]^A``. ``eps``: the standard-normal draw to
+        use (seed-batched runs draw it from each seed's own generator); default a fresh
+        ``randn`` from the global generator."""
         mean, log_std = self(x)
         std = log_std.exp()
-        u = mean if deterministic else mean + std * torch.randn_like(mean)
+        # A deterministic action draws nothing (the generator's stream stays where it was).
+        noise = None if deterministic else (torch.randn_like(mean) if eps is None else eps)
+        u = mean if noise is None else mean + std * noise
         y = torch.tanh(u)
         # log N(u; mean, std) - log|dy/du| with the tanh term written stably. The density is
         # that of y = tanh(u) in [-1, 1]^A, not of the rescaled action: entropy targets then

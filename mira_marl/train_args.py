@@ -28,6 +28,7 @@ Examples:
   mira train --algo mira --mira.rollout_horizon 10
   mira train --config exp.toml --seed 3        # the file first, flags override it
   mira train --resume runs/RUN                 # continue an interrupted run
+  mira train --seeds 0 1 2 3 4 --run-dir runs/B # 5 seeds in one process: runs/B/s0 ...
 """
 
 
@@ -75,7 +76,12 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     config = _flag_value(argv, "--config")
     base = TrainConfig()
     if resume is not None:
-        base = load_run_config(Path(resume))
+        from mira_marl.training.seed_batch import is_seed_batch_dir, load_seed_batch_config
+
+        if is_seed_batch_dir(Path(resume)):  # a seed-batched run: all its seeds
+            base = load_seed_batch_config(Path(resume))
+        else:
+            base = load_run_config(Path(resume))
         base.resume = Path(resume)
     elif config is not None:
         base = load_config_file(Path(config))

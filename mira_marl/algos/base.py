@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -25,6 +27,10 @@ class Capabilities:
     #: The algorithm trains a world model and hands the runner model-generated
     #: transitions (``model_data_spec``, ``model_update``, ``model_transitions``).
     model_data: bool = False
+    #: Seed-batched training (``mira train --seeds``): built with ``seeds=S``, the
+    #: algorithm runs S independent runs stacked in front of every network's groups, takes
+    #: ``[S, ...]`` inputs and returns ``[S]`` metrics (``Algorithm.seeds``).
+    seed_batch: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,6 +130,13 @@ class Algorithm(nn.Module, ABC):
 
     #: Transitions per gradient update (the runner samples this many).
     batch_size: int
+    #: Seed-batched (``Capabilities.seed_batch``): the number S of independent runs stacked
+    #: in this one module; 0 for an ordinary run. Every per-seed parameter, buffer and
+    #: optimiser-state tensor then holds the seeds in its leading dimension, as ``[S * G,
+    #: ...]`` (folded into a stacked network's groups) or ``[S, ...]``; a tensor shaped as in
+    #: the ordinary algorithm is shared by the seeds (index buffers). ``seed_train_state``
+    #: and ``load_seed_train_states`` convert to and from the ordinary runs' states.
+    seeds: int = 0
 
     def __init__(self, spec: EnvSpec, cfg: Any) -> None:
         """Check that the env's action kind is covered and ``cfg`` is valid, before any
@@ -133,6 +146,7 @@ class Algorithm(nn.Module, ABC):
         cfg.validate()
         self.cfg, self.spec = cfg, spec
         self.batch_size = getattr(cfg, "batch_size", 0)
+        self._seed_generators: list[torch.Generator] | None = None
 
     @classmethod
     def build(cls, spec: EnvSpec, cfg: Any) -> Algorithm:
@@ -239,9 +253,103 @@ class Algorithm(nn.Module, ABC):
             )
 
     def _clip(self, params) -> None:
-        """Clip the gradient norm of ``params`` to ``cfg.max_grad_norm`` (0: no clipping)."""
-        if self.cfg.max_grad_norm > 0:
+        """Clip the gradient norm of ``params`` to ``cfg.max_grad_norm`` (0: no clipping);
+        seed-batched, each seed's own norm over its slices."""
+        if self.cfg.max_grad_norm <= 0:
+            return
+        if not self.seeds:
             nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+            return
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        s = self.seeds
+        sq = sum(g.reshape(s, -1).pow(2).sum(-1) for g in grads)  # [S]
+        coef = (self.cfg.max_grad_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+        for g in grads:
+            g.view(s, -1).mul_(coef[:, None])
+
+    # ------------------------------------------------------------- seed batching
+    def adam(self, params, lr: float) -> torch.optim.Optimizer:
+        """Adam for this algorithm's parameters: fused for an ordinary run; seed-batched,
+        the foreach kernel, which is exact per element wherever it sits in the tensor (the
+        fused CPU kernel rounds a tensor's last few elements differently, so a seed's
+        update would depend on how many seeds share the weights)."""
+        if self.seeds:
+            return torch.optim.Adam(params, lr=lr, foreach=True)
+        return torch.optim.Adam(params, lr=lr, fused=True)
+
+    def set_seed_generators(self, generators: list[torch.Generator]) -> None:
+        """Seed-batched: one generator per seed for every random draw of the algorithm, so
+        that a seed's run does not depend on which seeds share its process."""
+        if len(generators) != self.seeds:
+            raise ValueError(f"{self.name}: {len(generators)} generators for {self.seeds} seeds")
+        self._seed_generators = list(generators)
+
+    def seed_generators(self) -> list[torch.Generator]:
+        if self._seed_generators is None:
+            raise RuntimeError(f"{self.name}: seed-batched without set_seed_generators")
+        return self._seed_generators
+
+    def seed_noise(self, shape: tuple[int, ...]) -> torch.Tensor | None:
+        """Standard-normal noise ``[S, *shape[1:]]`` with seed s's rows from seed s's own
+        generator (seed-batched); None for an ordinary run, whose draws stay where they
+        were (the global generator)."""
+        if not self.seeds:
+            return None
+        device = next(self.parameters()).device
+        return torch.stack(
+            [torch.randn(shape[1:], generator=g, device=device) for g in self.seed_generators()]
+        )
+
+    def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
+        """Seed ``index``'s ``train_state`` in the layout of ``like``, an ordinary instance
+        of the same algorithm and settings (its own run directory resumes and evaluates
+        from it as from any run's)."""
+        own = self.train_state()
+        ref = like.train_state()
+        return {
+            "module": {
+                k: _seed_slice(v, ref["module"][k], self.seeds, index)
+                for k, v in own["module"].items()
+            },
+            "optimizers": {
+                name: _map_optimizer_state(
+                    own["optimizers"][name],
+                    _param_shapes(like.optimizers()[name]),
+                    lambda x, shape: _seed_slice(x, shape, self.seeds, index),
+                    ref["optimizers"][name]["param_groups"],
+                )
+                for name in own["optimizers"]
+            },
+        }
+
+    def load_seed_train_states(self, states: list[dict[str, Any]]) -> None:
+        """Stack the ordinary runs' ``train_state`` s, one per seed in order, into this
+        seed-batched instance (its shared tensors from the first)."""
+        if len(states) != self.seeds:
+            raise ValueError(f"{self.name}: {len(states)} states for {self.seeds} seeds")
+        mine = self.train_state()
+        module = {
+            k: _seed_stack([st["module"][k] for st in states], v) for k, v in mine["module"].items()
+        }
+        self.load_state_dict(module)
+        for name, opt in self.optimizers().items():
+            shapes = _param_shapes(opt)
+            per_seed = [st["optimizers"][name] for st in states]
+            steps = {
+                tuple(float(e["step"]) for e in st["state"].values() if "step" in e)
+                for st in per_seed
+            }
+            if len(steps) > 1:
+                raise ValueError(
+                    f"{self.name}: the seeds' {name} optimisers took different numbers of "
+                    "steps; seed-batched runs must be in lockstep"
+                )
+            stacked = _map_optimizer_states(
+                per_seed, shapes, _seed_stack, mine["optimizers"][name]["param_groups"]
+            )
+            opt.load_state_dict(stacked)
 
     def reset_episodes(self, done: torch.Tensor) -> None:
         """Called with the ``[E]`` done mask after every env step (for stateful actors)."""
@@ -286,3 +394,62 @@ def check_model_data_spec(
             f"{where}model data from per-agent models needs an env whose learners' "
             "observations determine the global state (VecEnv.state_from_obs)"
         )
+
+
+# ----------------------------------------------------------------- seed batching
+def _seed_slice(x: Any, like: Any, seeds: int, index: int) -> Any:
+    """Seed ``index``'s part of a seed-batched tensor ``x``, shaped as ``like`` (a tensor or
+    a shape): the whole of ``x`` when it has that shape already (shared by the seeds)."""
+    if not isinstance(x, torch.Tensor):
+        return x
+    shape = tuple(like.shape) if isinstance(like, torch.Tensor) else tuple(like)
+    if tuple(x.shape) == shape:
+        return x.clone()
+    if x.numel() != seeds * math.prod(shape):
+        raise ValueError(
+            f"seed-batched tensor {tuple(x.shape)} holds no {seeds} seeds of shape {shape}"
+        )
+    return x.reshape(seeds, *shape)[index].clone()
+
+
+def _seed_stack(parts: list[Any], like: Any) -> Any:
+    """The seeds' tensors ``parts`` stacked into the seed-batched layout of ``like``."""
+    if not isinstance(parts[0], torch.Tensor):
+        return parts[0]
+    shape = tuple(like.shape) if isinstance(like, torch.Tensor) else tuple(like)
+    if tuple(parts[0].shape) == shape:  # shared by the seeds
+        return parts[0].clone()
+    return torch.stack(parts).reshape(shape).clone()
+
+
+def _param_shapes(opt: torch.optim.Optimizer) -> list[tuple[int, ...]]:
+    """The shapes of an optimiser's parameters, in its state_dict's numbering."""
+    return [tuple(p.shape) for group in opt.param_groups for p in group["params"]]
+
+
+def _map_optimizer_state(state: dict[str, Any], shapes, fn, groups) -> dict[str, Any]:
+    """``state`` with every per-parameter tensor ``x`` of parameter i replaced by
+    ``fn(x, shapes[i])`` (Adam's moments; its step count is the same for every seed), under
+    the target optimiser's own ``groups`` (its hyperparameters and kernel choice)."""
+    return {
+        "state": {
+            i: {k: fn(v, shapes[i]) if v.dim() > 0 else v.clone() for k, v in st.items()}
+            for i, st in state["state"].items()
+        },
+        "param_groups": copy.deepcopy(groups),
+    }
+
+
+def _map_optimizer_states(states: list[dict[str, Any]], shapes, fn, groups) -> dict[str, Any]:
+    """One optimiser state from the seeds' ``states``: ``fn([x_s ...], shape)`` per tensor."""
+    first = states[0]
+    return {
+        "state": {
+            i: {
+                k: fn([st["state"][i][k] for st in states], shapes[i]) if v.dim() > 0 else v.clone()
+                for k, v in entry.items()
+            }
+            for i, entry in first["state"].items()
+        },
+        "param_groups": copy.deepcopy(groups),
+    }

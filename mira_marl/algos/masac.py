@@ -74,29 +74,30 @@ def own_first_index(n: int) -> torch.Tensor:
 
 
 def joint_actions(actions: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
-    """Joint actions ``[B, N, A]`` -> per-critic inputs ``[N, B, N*A]``, own action first
-    (``perm = own_first_index(N)``)."""
-    n, b = perm.shape[0], actions.shape[0]
-    return actions[:, perm].permute(1, 0, 2, 3).reshape(n, b, -1)
+    """Joint actions ``[..., B, N, A]`` -> per-critic inputs ``[..., N, B, N*A]``, own action
+    first (``perm = own_first_index(N)``); ``...`` is empty, or the seeds of a seed-batched
+    run."""
+    n, b = perm.shape[0], actions.shape[-3]
+    picked = actions[..., perm, :]  # [..., B, N (critic), N (agent), A]
+    return picked.transpose(-4, -3).reshape(*actions.shape[:-3], n, b, -1)
 
 
 def joint_with_own(own: torch.Tensor, others: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
-    """Critic i sees agent i's ``own [N, B, A]`` and every other agent's ``others [B, N, A]``,
-    as ``[N, B, N*A]`` with the own action first."""
+    """Critic i sees agent i's ``own [..., N, B, A]`` and every other agent's ``others [...,
+    B, N, A]``, as ``[..., N, B, N*A]`` with the own action first."""
     n = perm.shape[0]
     eye = torch.eye(n, dtype=torch.bool, device=own.device)
     mixed = torch.where(
-        eye[:, None, :, None], own.transpose(0, 1)[None], others[None]
-    )  # [N, B, N, A]
-    b = mixed.shape[1]
-    return torch.gather(mixed, 2, perm[:, None, :, None].expand(n, b, n, mixed.shape[-1])).reshape(
-        n, b, -1
-    )
+        eye[:, None, :, None], own.transpose(-3, -2).unsqueeze(-4), others.unsqueeze(-4)
+    )  # [..., N, B, N, A]
+    index = perm[:, None, :, None].expand(mixed.shape)
+    return torch.gather(mixed, -2, index).reshape(*mixed.shape[:-2], -1)
 
 
 class CentralCritic(nn.Module):
     """``twins`` critics per agent, ``Q_i(s, a_i, a_-i [, extra])``, as one stacked MLP of
-    ``twins * N`` groups (MASAC: twin critics; MADDPG: one)."""
+    ``seeds * twins * N`` groups (MASAC: twin critics; MADDPG: one; ``seeds`` > 1: the
+    independent runs of seed-batched training, outermost)."""
 
     def __init__(
         self,
@@ -106,29 +107,33 @@ class CentralCritic(nn.Module):
         hidden,
         extra_dim: int = 0,
         twins: int = 2,
+        seeds: int = 1,
     ) -> None:
         super().__init__()
         self.n, self.twins = num_agents, twins
         in_dim = state_dim + num_agents * action_dim + extra_dim
-        self.net = StackedMLP(twins * num_agents, in_dim, hidden, 1)
+        self.net = StackedMLP(seeds * twins * num_agents, in_dim, hidden, 1)
 
     def forward(
         self, state: torch.Tensor, joint: torch.Tensor, extra: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """``state [B, S]``, ``joint [N, B, N*A]`` (own action first) -> ``Q [twins, N, B]``."""
-        n, b = joint.shape[0], joint.shape[1]
-        parts = [state.unsqueeze(0).expand(n, -1, -1), joint]
+        """``state [..., B, S]``, ``joint [..., N, B, N*A]`` (own action first) -> ``Q [...,
+        twins, N, B]``; ``...`` is empty or the seeds."""
+        lead, (n, b) = joint.shape[:-3], joint.shape[-3:-1]
+        parts = [state.unsqueeze(-3).expand(*lead, n, b, state.shape[-1]), joint]
         if extra is not None:
-            parts.append(extra)  # [N, B, extra]
-        x = torch.cat(parts, dim=-1)  # [N, B, in]
-        q = self.net(x.repeat(self.twins, 1, 1) if self.twins > 1 else x)  # [twins*N, B, 1]
-        return q.view(self.twins, n, b)
+            parts.append(extra)  # [..., N, B, extra]
+        x = torch.cat(parts, dim=-1)  # [..., N, B, in]
+        if self.twins > 1:  # [..., twins, N, B, in]: every twin sees the same input
+            x = x.unsqueeze(-4).expand(*lead, self.twins, n, b, x.shape[-1])
+        q = self.net(x.reshape(-1, b, x.shape[-1]))  # [seeds*twins*N, B, 1]
+        return q.view(*lead, self.twins, n, b)
 
 
 class MASAC(Algorithm):
     name: ClassVar[str] = "masac"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=True, discrete_actions=False
+        continuous_actions=True, discrete_actions=False, seed_batch=True
     )
     config_cls: ClassVar[type] = MASACConfig
 
@@ -140,21 +145,35 @@ class MASAC(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
         latent_dim: int = 0,
+        seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
         n, a = spec.num_agents, spec.action_dim
+        # seeds > 0: seed-batched, S independent runs stacked in front of every network's
+        # agents (``Algorithm.seeds``); every input and output then has a leading [S].
+        self.seeds = seeds
+        stack = max(seeds, 1)
         # latent_dim > 0 (MIRA): actors take [o_i, z_i] and critics [s, a_i, a_-i, z_i].
         self.actor = SquashedGaussianActor(
-            n, spec.obs_dim + latent_dim, a, cfg.hidden, spec.action_low, spec.action_high
+            n,
+            spec.obs_dim + latent_dim,
+            a,
+            cfg.hidden,
+            spec.action_low,
+            spec.action_high,
+            seeds=stack,
         )
-        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden, extra_dim=latent_dim)
+        self.critic = CentralCritic(
+            n, spec.state_dim, a, cfg.hidden, extra_dim=latent_dim, seeds=stack
+        )
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = nn.Parameter(torch.full((n,), float(cfg.init_alpha)).log())
+        alpha_shape = (seeds, n) if seeds else (n,)  # [S, N] seed-batched, else [N]
+        self.log_alpha = nn.Parameter(torch.full(alpha_shape, float(cfg.init_alpha)).log())
         self.register_buffer("perm", own_first_index(n))  # [N, N]
         self.to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha, fused=True)
+        self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
+        self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
+        self.alpha_opt = self.adam([self.log_alpha], cfg.lr_alpha)
         self._critic_loss_fn = self._critic_loss
         self._actor_loss_fn = self._actor_loss
         if compile:
@@ -166,25 +185,32 @@ class MASAC(Algorithm):
 
     # ----------------------------------------------------------------- helpers
     def joint(self, actions: torch.Tensor) -> torch.Tensor:
-        """Joint actions ``[B, N, A]`` -> per-critic inputs ``[N, B, N*A]``, own action first."""
+        """Joint actions ``[..., B, N, A]`` -> per-critic inputs ``[..., N, B, N*A]``, own
+        action first."""
         return joint_actions(actions, self.perm)
 
     def joint_own(self, own: torch.Tensor, others: torch.Tensor) -> torch.Tensor:
-        """Critic i sees its agent's ``own [N, B, A]`` and everyone else's ``others [B, N, A]``."""
+        """Critic i sees its agent's ``own [..., N, B, A]`` and everyone else's ``others
+        [..., B, N, A]``."""
         return joint_with_own(own, others, self.perm)
 
     @torch.no_grad()
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
-        action, _ = self.actor.sample(obs.transpose(0, 1), deterministic)  # [N, E, A]
-        return action.transpose(0, 1)
+        x = obs.transpose(-3, -2)  # [..., N, E, D]
+        eps = None if deterministic else self.seed_noise((*x.shape[:-1], self.spec.action_dim))
+        action, _ = self.actor.sample(x, deterministic, eps)  # [..., N, E, A]
+        return action.transpose(-3, -2)
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         # Critic step, then actor and temperature against the updated critic. The loss
         # functions are pure tensor code, so ``compile=True`` hands each of them (forward
-        # and backward) to torch.compile(fullgraph=True); optimiser steps are fused Adam.
+        # and backward) to torch.compile(fullgraph=True); optimiser steps are Adam (``Algorithm.adam``).
+        # Seed-batched, every field has a leading [S] and the losses are per seed ([S]):
+        # their sum has each seed's own gradient in that seed's slice of the weights.
+        eps_next = self.seed_noise(self._noise_shape(batch.next_obs))
         critic_loss, q_mean = self._critic_loss_fn(
             batch.state,
             batch.action,
@@ -192,9 +218,10 @@ class MASAC(Algorithm):
             batch.next_obs,
             batch.next_state,
             batch.terminated,
+            eps=eps_next,
         )
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.sum().backward()
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
@@ -206,15 +233,21 @@ class MASAC(Algorithm):
             **metrics,
         }
 
+    def _noise_shape(self, obs: torch.Tensor) -> tuple[int, ...]:
+        """``obs [..., B, N, D]`` -> the shape of the actors' noise on it, ``[..., N, B, A]``."""
+        *lead, b, n, _ = obs.shape
+        return (*lead, n, b, self.spec.action_dim)
+
     def _actor_step(self, obs, state, action, z=None, z_q=None) -> dict[str, torch.Tensor]:
         """Actor and temperature step against the (just updated) critic."""
-        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z, z_q)
+        eps = self.seed_noise(self._noise_shape(obs))
+        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z, z_q, eps=eps)
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
         # Only actor and temperature gradients: the critic's weight gradients from this
         # loss would be discarded anyway, so autograd skips computing them.
-        (actor_loss + alpha_loss).backward(inputs=[*self.actor.parameters(), self.log_alpha])
+        (actor_loss + alpha_loss).sum().backward(inputs=[*self.actor.parameters(), self.log_alpha])
         self._clip(self.actor.parameters())
         self.actor_opt.step()
         self.alpha_opt.step()
@@ -222,7 +255,7 @@ class MASAC(Algorithm):
         return {
             "losses/actor": actor_loss.detach() / n,
             "losses/alpha": alpha_loss.detach() / n,
-            "charts/alpha": self.log_alpha.detach().exp().mean(),
+            "charts/alpha": self.log_alpha.detach().exp().mean(-1),
             "charts/entropy": entropy,
         }
 
@@ -232,42 +265,50 @@ class MASAC(Algorithm):
         return x if z is None else torch.cat((x, z), dim=-1)
 
     def _critic_loss(
-        self, state, action, reward, next_obs, next_state, terminated, z=None, z_next=None
+        self, state, action, reward, next_obs, next_state, terminated, z=None, z_next=None, eps=None
     ):
         """Eq. 11-12: y_i = r_i + gamma * (min_k Q'_k(s', a') - alpha_i log pi_i(a'_i | o'_i)),
-        every agent's next action a' drawn from its current policy. MIRA passes its latent
-        ``z`` (and ``z_next`` for the target), which both networks then also take.
-        Returns (loss, mean Q)."""
-        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
+        every agent's next action a' drawn from its current policy (with noise ``eps``, if
+        given). MIRA passes its latent ``z`` (and ``z_next`` for the target), which both
+        networks then also take. Shapes as in ``Batch`` (``state [..., B, S]``, ...), with a
+        leading ``[S]`` when seed-batched. Returns (loss, mean Q), scalars or ``[S]``."""
+        alpha = self.log_alpha.exp().detach()[..., None]  # [..., N, 1]
         with torch.no_grad():
             a2, logp2 = self.actor.sample(
-                self._with_z(next_obs.transpose(0, 1), z_next)
-            )  # [N, B, A], [N, B]
+                self._with_z(next_obs.transpose(-3, -2), z_next), eps=eps
+            )  # [..., N, B, A], [..., N, B]
             q_next = (
-                self.critic_target(next_state, self.joint(a2.transpose(0, 1)), z_next).min(0).values
-            )  # [N, B]
-            y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * (
+                self.critic_target(next_state, self.joint(a2.transpose(-3, -2)), z_next)
+                .min(-3)
+                .values
+            )  # [..., N, B]
+            y = reward.transpose(-2, -1) + self.cfg.gamma * (1.0 - terminated).unsqueeze(-2) * (
                 q_next - alpha * logp2
             )
-        q = self.critic(state, self.joint(action), z)  # [2, N, B]
-        loss = 0.5 * ((q - y[None]) ** 2).mean(-1).sum()  # summed over twins and agents
-        return loss, q.detach().mean()
+        q = self.critic(state, self.joint(action), z)  # [..., 2, N, B]
+        loss = 0.5 * ((q - y.unsqueeze(-3)) ** 2).mean(-1).sum((-2, -1))  # over twins, agents
+        return loss, q.detach().mean((-3, -2, -1))
 
-    def _actor_loss(self, obs, state, action, z=None, z_q=None):
-        """Eq. 13-14 and the temperature loss. Returns (actor loss, alpha loss, entropy).
+    def _actor_loss(self, obs, state, action, z=None, z_q=None, eps=None):
+        """Eq. 13-14 and the temperature loss. Returns (actor loss, alpha loss, entropy),
+        scalars or ``[S]``.
 
         The actor maximises min_k Q_k(s, a_i, a_-i) - alpha_i log pi_i(a_i | o_i) with a_i
         reparameterised; the other agents' actions carry no gradient into agent i's critic.
         MIRA: the policy takes ``z``, the critic ``z_q`` (Eq. 14's z-bar; default ``z``).
         """
         z_q = z if z_q is None else z_q
-        alpha = self.log_alpha.exp().detach()[:, None]  # [N, 1]
-        a_new, logp = self.actor.sample(self._with_z(obs.transpose(0, 1), z))  # [N, B, A], [N, B]
-        others = a_new.detach().transpose(0, 1) if self.cfg.actor_others == "policy" else action
-        q_pi = self.critic(state, self.joint_own(a_new, others), z_q).min(0).values  # [N, B]
-        actor_loss = (alpha * logp - q_pi).mean(-1).sum()
+        alpha = self.log_alpha.exp().detach()[..., None]  # [..., N, 1]
+        a_new, logp = self.actor.sample(
+            self._with_z(obs.transpose(-3, -2), z), eps=eps
+        )  # [..., N, B, A], [..., N, B]
+        others = a_new.detach().transpose(-3, -2) if self.cfg.actor_others == "policy" else action
+        q_pi = self.critic(state, self.joint_own(a_new, others), z_q).min(-3).values  # [..., N, B]
+        actor_loss = (alpha * logp - q_pi).mean(-1).sum(-1)
         # Temperature: drive each policy's entropy -E[log pi] towards the target.
         alpha_loss = (
-            -(self.log_alpha[:, None] * (logp.detach() + self.cfg.target_entropy)).mean(-1).sum()
+            -(self.log_alpha[..., None] * (logp.detach() + self.cfg.target_entropy))
+            .mean(-1)
+            .sum(-1)
         )
-        return actor_loss, alpha_loss, -logp.detach().mean()
+        return actor_loss, alpha_loss, -logp.detach().mean((-2, -1))

@@ -261,10 +261,19 @@ class Runner:
         *,
         resume: bool = False,
         on_log: Callable[[dict], None] | None = None,
+        provenance_extra: dict[str, Any] | None = None,
     ) -> None:
+        """``provenance_extra``: more to record under config.json's provenance (a
+        seed-batched run's seeds)."""
         cfg.validate()
+        self.provenance_extra = dict(provenance_extra or {})
         self.cfg = cfg
         self.on_log = on_log
+        self.last_eval: torch.Tensor | None = None
+        #: Seed-batched runs (``training.seed_batch``): what the run adds to each of its
+        #: checkpoints, and what it finds there on resume.
+        self.seed_batch_state: Callable[[], Any] | None = None
+        self.restored_seed_batch: Any = None
         if cfg.run_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             cfg.run_dir = Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}-{stamp}"
@@ -381,7 +390,10 @@ class Runner:
             self._restore()
         else:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            io.write_json(self.run_dir / CONFIG_FILE, {**cfg.to_dict(), "provenance": provenance()})
+            io.write_json(
+                self.run_dir / CONFIG_FILE,
+                {**cfg.to_dict(), "provenance": {**provenance(), **self.provenance_extra}},
+            )
         from torch.utils.tensorboard import SummaryWriter
 
         # purge_step drops events a crashed run logged after its last checkpoint.
@@ -452,6 +464,8 @@ class Runner:
             "ep_step": self.ep_step.clone(),
             "model_buffer": None if self.model_buffer is None else self.model_buffer.state_dict(),
             "ep_team_return": self.ep_team_return.clone(),
+            # A seed-batched run's own state of this seed (its algorithm's generator).
+            "seed_batch": self.seed_batch_state() if self.seed_batch_state else None,
             "rows": list(self.rows),
             "episode_log": list(self.episode_log),
             "team_log": list(self.team_log),
@@ -484,6 +498,7 @@ class Runner:
             for bad, _ in skipped:
                 io.set_aside(bad, "corrupt")
         self.algo.load_train_state(ck["algo"])
+        self.restored_seed_batch = ck.get("seed_batch")
         self.buffer.load_state_dict(ck["buffer"])
         self.env.set_state(ck["env"])
         self.eval_env.set_state(ck["eval_env"])
@@ -539,11 +554,16 @@ class Runner:
         )
 
     # ----------------------------------------------------------------------- loop
-    def _collect_step(self) -> None:
+    def _collect_step(self, actions: torch.Tensor | None = None) -> None:
+        """One vector step: act (or take ``actions``, a seed-batched run's for this seed),
+        step the envs, store, count episodes."""
         cfg = self.cfg
+        extras = None
         # Warm-up is random play for the replay buffer; on-policy data must come from the policy.
-        if self.env_steps < cfg.schedule.warmup_steps and not self.on_policy:
-            actions, extras = random_actions(self.env, self.action_gen), None
+        if actions is not None:
+            pass
+        elif self.env_steps < cfg.schedule.warmup_steps and not self.on_policy:
+            actions = random_actions(self.env, self.action_gen)
         else:
             actions = self.algo.act(self.obs, self.state)
             extras = self.algo.act_extras()
@@ -700,8 +720,12 @@ class Runner:
             + (f"{ckpts[-1]} (resume with --resume {self.run_dir})" if ckpts else "none")
         )
 
-    def _record(self, metrics: dict[str, torch.Tensor], count_update: bool = True) -> None:
-        if count_update:
+    def _record(
+        self, metrics: dict[str, torch.Tensor], count_update: bool = True, check: bool = True
+    ) -> None:
+        """Add an update's (or, with ``count_update=False``, a diagnostic's) metrics to the
+        interval; ``check=False``: the caller has checked them for NaN already."""
+        if count_update and check:
             self._check_finite(metrics)
         for k, v in metrics.items():
             self.interval_metrics[k] = self.interval_metrics.get(k, 0.0) + v.detach()
@@ -772,7 +796,6 @@ class Runner:
     def _run(self) -> dict[str, Any]:
         cfg = self.cfg
         progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
-        last_eval: torch.Tensor | None = None
         tick = time.monotonic()
         while self.episodes < cfg.schedule.episodes:
             t0 = time.monotonic()
@@ -780,45 +803,23 @@ class Runner:
             t1 = time.monotonic()
             self._learn()
             now = time.monotonic()
-            self.time_collect += t1 - t0
-            self.time_update += now - t1
-            self.wall_time += now - tick
+            self._add_time(t1 - t0, now - t1, now - tick)
             tick = now
             recent = (
                 self.interval_returns[-20:]
                 or [r for _, _, r in self.episode_log[-20:]]
                 or [math.nan]
             )
-            rate = (self.env_steps - self.interval_start[1]) / max(
-                now - self.interval_start[0], 1e-9
-            )
             progress.update(
                 self.episodes,
                 self.env_steps,
                 float(np.mean(recent)),
-                rate,
+                self.interval_rate(now),
                 self.wall_time,
                 warmup=self._warming_up(),
             )
-            if self.episodes >= self.next_log or self.episodes >= cfg.schedule.episodes:
-                eval_returns = None
-                if self.episodes >= self.next_eval or self.episodes >= cfg.schedule.episodes:
-                    eval_returns = last_eval = evaluate_agents(
-                        self.algo, self.eval_env, cfg.logging.eval_episodes
-                    )  # [episodes, N]
-                    while self.next_eval <= self.episodes:
-                        self.next_eval += cfg.logging.eval_every
-                row = self._log_row(eval_returns)
-                while self.next_log <= self.episodes:
-                    self.next_log += cfg.logging.log_every
-                self._write_tables()
-                if self.on_log is not None:
-                    self.on_log(row)
-                self._reset_interval()
-                if self.episodes >= self.next_ckpt or self.episodes >= cfg.schedule.episodes:
-                    while self.next_ckpt <= self.episodes:
-                        self.next_ckpt += cfg.logging.checkpoint_every
-                    self._save_checkpoint()
+            if self.periodic_due():
+                self._periodic()
                 tick = time.monotonic()
             if self._stop.signum and self.episodes < cfg.schedule.episodes:
                 progress.close()
@@ -833,7 +834,49 @@ class Runner:
         )
         progress.close()
         self.tb.close()
-        return self.finish(last_eval)
+        return self.finish(self.last_eval)
+
+    def _add_time(self, collect: float, update: float, wall: float) -> None:
+        self.time_collect += collect
+        self.time_update += update
+        self.wall_time += wall
+
+    def interval_rate(self, now: float) -> float:
+        """Env steps per second over the logging interval so far."""
+        return (self.env_steps - self.interval_start[1]) / max(now - self.interval_start[0], 1e-9)
+
+    def periodic_due(self) -> bool:
+        """Whether a logging row (and maybe evaluation and a checkpoint) is due now."""
+        return self.episodes >= self.next_log or self.episodes >= self.cfg.schedule.episodes
+
+    def _periodic(self) -> None:
+        """The logging row, with an evaluation and a checkpoint when theirs are due."""
+        cfg = self.cfg
+        eval_returns = None
+        if self.episodes >= self.next_eval or self.episodes >= cfg.schedule.episodes:
+            eval_returns = self.last_eval = evaluate_agents(
+                self.algo, self.eval_env, cfg.logging.eval_episodes
+            )  # [episodes, N]
+            while self.next_eval <= self.episodes:
+                self.next_eval += cfg.logging.eval_every
+        row = self._log_row(eval_returns)
+        while self.next_log <= self.episodes:
+            self.next_log += cfg.logging.log_every
+        self._write_tables()
+        if self.on_log is not None:
+            self.on_log(row)
+        self._reset_interval()
+        if self.episodes >= self.next_ckpt or self.episodes >= cfg.schedule.episodes:
+            while self.next_ckpt <= self.episodes:
+                self.next_ckpt += cfg.logging.checkpoint_every
+            self._save_checkpoint()
+
+    def _stop_with_checkpoint(self) -> Path:
+        """The tables, a checkpoint of the step just finished, and TensorBoard closed."""
+        self._write_tables()
+        path = self._save_checkpoint()
+        self.tb.close()
+        return path
 
     def _save_checkpoint(self) -> Path:
         return io.save_checkpoint(
@@ -842,9 +885,7 @@ class Runner:
 
     def _interrupt(self, signum: int) -> None:
         """Checkpoint the step just finished (and the tables up to it), then stop."""
-        self._write_tables()
-        path = self._save_checkpoint()
-        self.tb.close()
+        path = self._stop_with_checkpoint()
         name = signal.Signals(signum).name
         raise RunInterrupted(
             f"{name}: stopped at episode {self.episodes} (env step {self.env_steps}); "

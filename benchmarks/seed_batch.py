@@ -1,0 +1,100 @@
+"""Seed-batched training speed: S seeds in one process against one ordinary run.
+
+    python benchmarks/seed_batch.py [--algo masac] [--seeds 1 5] [--steps 200] [--rounds 3] [--threads 1]
+
+Every variant runs the full training loop (act, env step, store, sample, update, per-seed
+bookkeeping) of the default configuration (Table 1 sizes, 8 envs per seed, predator_prey)
+in this process, after its warm-up, for ``--steps`` vector steps:
+
+- ``ordinary``: ``mira train --seed 0``'s ``Runner``, one seed (fused Adam). The baseline.
+- ``batched S=k``: ``mira train --seeds 0 .. k-1``'s ``SeedBatchRunner``.
+
+Printed: env steps per second summed over the seeds, and each variant's ratio to the
+ordinary run, as medians over interleaved rounds (the machine's load moves them all
+alike). The issue's bar: at S=5, >= 2x the ordinary run's env-steps/s (5 seeds in <= 2.5x
+the time of one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+from mira_marl.training.runner import Runner
+from mira_marl.training.seed_batch import SeedBatchRunner
+
+
+def config(algo: str, env: str, run_dir: Path, threads: int, seeds: list[int]) -> TrainConfig:
+    return TrainConfig(
+        algo=algo,
+        env=env,
+        seeds=seeds,
+        run_dir=run_dir,
+        # Warm-up short, budget large: only steady training steps are timed.
+        schedule=ScheduleConfig(episodes=100_000, warmup_steps=1_000),
+        logging=LoggingConfig(progress="off", eval_every=0, log_every=100_000),
+        system=SystemConfig(threads=threads),
+    )
+
+
+def steps_per_s(variant: str, args, root: Path) -> float:
+    """Env steps per second (all seeds) of ``--steps`` vector steps after the warm-up."""
+    run_dir = Path(tempfile.mkdtemp(dir=root))
+    if variant == "ordinary":
+        cfg = config(args.algo, args.env, run_dir, args.threads, [])
+        runner = Runner(cfg)
+        step = lambda: (runner._collect_step(), runner._learn())  # noqa: E731
+        lead, seeds = runner, 1
+    else:
+        seeds = int(variant.split("=")[1])
+        cfg = config(args.algo, args.env, run_dir, args.threads, list(range(seeds)))
+        batch = SeedBatchRunner(cfg)
+        step = lambda: (batch._collect(), batch._learn())  # noqa: E731
+        lead = batch.runners[0]
+    while lead.env_steps < cfg.schedule.warmup_steps + 16 * cfg.schedule.num_envs:
+        step()  # the warm-up, then a few training steps before the clock starts
+    t0 = time.perf_counter()
+    for _ in range(args.steps):
+        step()
+    dt = time.perf_counter() - t0
+    return seeds * args.steps * cfg.schedule.num_envs / dt
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--algo", default="masac")
+    p.add_argument("--env", default="predator_prey")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 5], help="S values to time")
+    p.add_argument("--steps", type=int, default=200, help="timed vector steps per variant")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    variants = ["ordinary", *[f"batched S={s}" for s in args.seeds]]
+    rates: dict[str, list[float]] = {v: [] for v in variants}
+    ratios: dict[str, list[float]] = {v: [] for v in variants}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(args.rounds):
+            got = {v: steps_per_s(v, args, Path(tmp)) for v in variants}
+            for v in variants:
+                rates[v].append(got[v])
+                ratios[v].append(got[v] / got["ordinary"])
+    print(
+        f"{args.algo} on {args.env}, {args.threads} thread(s), {args.steps} vector steps of "
+        f"8 envs per seed, median of {args.rounds} rounds"
+    )
+    print(f"{'variant':<16} {'env steps/s':>12} {'x ordinary':>11} {'time of S seeds':>16}")
+    for v in variants:
+        s = 1 if v == "ordinary" else int(v.split("=")[1])
+        ratio = statistics.median(ratios[v])
+        print(f"{v:<16} {statistics.median(rates[v]):>12.0f} {ratio:>10.2f}x {s / ratio:>15.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,296 @@
+"""Seed-batched training: S runs of one configuration in one process, ``mira train --seeds``.
+
+The seeds share every kernel launch: one algorithm instance holds all of them, stacked
+in front of each network's groups (``Algorithm.seeds``), so that an update, an action
+draw and an optimiser step are one call for all seeds. Everything else stays per seed:
+each seed is an ordinary ``Runner`` (its env batch, replay buffer, random streams,
+counters, logs, TensorBoard and checkpoints) writing the ordinary run directory
+``RUN_DIR/s<seed>``, so that ``mira eval``, ``mira report`` and even a single-seed
+``--resume`` read it like any run. Before each evaluation and checkpoint the seed's
+slice of the stacked algorithm is copied into that runner's own (unstacked) instance.
+
+Independence: a seed's random draws come from its own generators only (the env's, the
+buffer's, the warm-up's and, in the algorithm, one per seed), and every stacked kernel
+computes each seed's slice exactly as it would alone (Adam uses the foreach kernel for
+that, see ``Algorithm.adam``), so a seed's run is bit for bit the same whichever seeds
+share its process (tests). It is not the same run as ``mira train --seed s``: there the
+algorithm draws from the process's global generator.
+
+The seeds move in lockstep (the same budget, env count and schedule), so every one of
+them logs, evaluates and checkpoints at the same step. The parent directory holds
+``seed_batch.json`` (the configuration and the seeds) and its own lock; ``mira train
+--resume RUN_DIR`` continues all seeds from the newest checkpoint they all have.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import signal
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mira_marl.buffers import Batch
+from mira_marl.config import TrainConfig, from_dict
+from mira_marl.provenance import provenance
+from mira_marl.training import io
+from mira_marl.training.errors import NonFiniteError, RunInterrupted
+from mira_marl.training.runner import Runner, StopOnSignal, algorithm_class
+
+MANIFEST = "seed_batch.json"
+#: Offset of the algorithm's per-seed generator from the seed (the runner's own streams
+#: use +17, +29, +41, +43).
+GENERATOR_OFFSET = 59
+
+
+def seed_dir(parent: Path, seed: int) -> Path:
+    return Path(parent) / f"s{seed}"
+
+
+def seed_config(cfg: TrainConfig, seed: int, parent: Path) -> TrainConfig:
+    """The ordinary run configuration of one seed of a seed-batched run."""
+    one = copy.deepcopy(cfg)
+    one.seed, one.seeds = seed, []
+    one.run_dir = seed_dir(parent, seed)
+    one.resume = one.run_dir if cfg.resume is not None else None
+    return one
+
+
+def is_seed_batch_dir(path: Path) -> bool:
+    return (Path(path) / MANIFEST).is_file()
+
+
+def load_seed_batch_config(parent: Path) -> TrainConfig:
+    """The configuration a seed-batched run recorded in ``parent``."""
+    data = json.loads((Path(parent) / MANIFEST).read_text())
+    cfg = from_dict(TrainConfig, data["config"])
+    cfg.run_dir = Path(parent)
+    return cfg
+
+
+def common_checkpoint(parent: Path, seeds: list[int]) -> int:
+    """The newest checkpoint episode every seed has (a kill between two seeds' checkpoints
+    leaves the first seeds one checkpoint ahead)."""
+    per_seed = []
+    for seed in seeds:
+        paths = io.checkpoint_paths(seed_dir(parent, seed))
+        per_seed.append({io.checkpoint_episode(p) for p in paths})
+    common = set.intersection(*per_seed) if per_seed else set()
+    if not common:
+        raise FileNotFoundError(
+            f"{str(parent)!r}: no checkpoint episode that every seed {seeds} has; "
+            "resume the seeds one by one (mira train --resume RUN_DIR/s<seed>)"
+        )
+    return max(common)
+
+
+class SeedBatchRunner:
+    """Runs ``cfg`` (with ``cfg.seeds``) to completion under ``cfg.run_dir``."""
+
+    def __init__(self, cfg: TrainConfig, *, resume: bool = False) -> None:
+        cfg.validate()
+        if not cfg.seeds:
+            raise ValueError("seeds: a seed-batched run needs at least one seed")
+        self.cfg = cfg
+        self.seeds = list(cfg.seeds)
+        cls = algorithm_class(cfg.algo)
+        if cfg.run_dir is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            cfg.run_dir = Path("runs") / f"{cfg.env}-{cfg.algo}-seeds-{stamp}"
+        self.run_dir = Path(cfg.run_dir)
+        self.lock = io.RunLock(self.run_dir).acquire()
+        self.runners: list[Runner] = []
+        try:
+            self._setup(cfg, cls, resume)
+        except BaseException:
+            self._release()
+            raise
+
+    def _setup(self, cfg: TrainConfig, cls, resume: bool) -> None:
+        if resume:
+            if not is_seed_batch_dir(self.run_dir):
+                raise ValueError(f"{str(self.run_dir)!r} holds no seed-batched run ({MANIFEST})")
+            episode = common_checkpoint(self.run_dir, self.seeds)
+        else:
+            left = sorted(p.name for p in self.run_dir.iterdir() if p.name != io.LOCK_FILE)
+            if left:
+                raise ValueError(
+                    f"run_dir {str(self.run_dir)!r} is not empty ({', '.join(left[:4])}); "
+                    "pick another directory, or resume it with --resume"
+                )
+            io.write_json(
+                self.run_dir / MANIFEST,
+                {"seeds": self.seeds, "config": cfg.to_dict(), "provenance": provenance()},
+            )
+        note = {"seed_batch": {"seeds": self.seeds, "parent": ".."}}
+        for seed in self.seeds:
+            one = seed_config(cfg, seed, self.run_dir)
+            if resume:
+                paths = io.checkpoint_paths(one.run_dir)
+                if io.checkpoint_episode(paths[-1]) != episode:  # the newer one is set aside
+                    one.checkpoint = next(
+                        p.name for p in paths if io.checkpoint_episode(p) == episode
+                    )
+            self.runners.append(Runner(one, resume=resume, provenance_extra=note))
+        lead = self.runners[0]
+        self.algo = cls(
+            lead.spec,
+            cfg.algo_config(),
+            device=cfg.system.device,
+            compile=cfg.system.compile,
+            seeds=len(self.seeds),
+        )
+        # Each runner built its seed's algorithm under that seed (the ordinary
+        # initialisation), or loaded it from its checkpoint: stack them.
+        self.algo.load_seed_train_states([r.algo.train_state() for r in self.runners])
+        device = lead.env.device
+        self.generators = [
+            torch.Generator(device=device).manual_seed(seed + GENERATOR_OFFSET)
+            for seed in self.seeds
+        ]
+        for i, r in enumerate(self.runners):
+            if resume and r.restored_seed_batch is not None:
+                self.generators[i].set_state(r.restored_seed_batch["generator"])
+            r.seed_batch_state = lambda g=self.generators[i]: {
+                "generator": g.get_state(),
+                "seeds": self.seeds,
+            }
+        self.algo.set_seed_generators(self.generators)
+        steps = {(r.env_steps, r.episodes, r.updates) for r in self.runners}
+        if len(steps) > 1:
+            raise ValueError(
+                f"{str(self.run_dir)!r}: the seeds' checkpoints are at different points "
+                f"(env steps, episodes, updates) {sorted(steps)}; resume them one by one"
+            )
+
+    def _release(self) -> None:
+        for r in self.runners:
+            r.lock.release()
+        self.lock.release()
+
+    # ----------------------------------------------------------------------- loop
+    def run(self) -> list[dict[str, Any]]:
+        """Train every seed to the budget; returns their summaries, in seed order."""
+        try:
+            with StopOnSignal() as self._stop:
+                return self._run()
+        finally:
+            self._release()
+
+    def _run(self) -> list[dict[str, Any]]:
+        cfg, lead = self.cfg, self.runners[0]
+        progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
+        tick = time.monotonic()
+        while lead.episodes < cfg.schedule.episodes:
+            t0 = time.monotonic()
+            self._collect()
+            t1 = time.monotonic()
+            self._learn()
+            now = time.monotonic()
+            for r in self.runners:  # the seeds share the process's time
+                r._add_time(t1 - t0, now - t1, now - tick)
+            tick = now
+            recent = [x for r in self.runners for x in r.interval_returns[-20:]]
+            progress.update(
+                lead.episodes,
+                lead.env_steps,
+                float(np.mean(recent)) if recent else float("nan"),
+                lead.interval_rate(now) * len(self.runners),
+                lead.wall_time,
+                warmup=lead._warming_up(),
+            )
+            if lead.periodic_due():
+                self.sync()
+                for r in self.runners:
+                    r._periodic()
+                tick = time.monotonic()
+            if self._stop.signum and lead.episodes < cfg.schedule.episodes:
+                progress.close()
+                self._interrupt(self._stop.signum)
+        progress.update(lead.episodes, lead.env_steps, float("nan"), 0.0, lead.wall_time, True)
+        progress.close()
+        summaries = []
+        for r in self.runners:
+            r.tb.close()
+            summaries.append(r.finish(r.last_eval))
+        return summaries
+
+    def sync(self) -> None:
+        """Copy each seed's slice of the stacked algorithm into its runner's own instance
+        (which evaluation and the checkpoints read)."""
+        for i, r in enumerate(self.runners):
+            r.algo.load_train_state(self.algo.seed_train_state(i, r.algo))
+
+    def _collect(self) -> None:
+        lead = self.runners[0]
+        if lead._warming_up():  # each seed's own warm-up stream
+            for r in self.runners:
+                r._collect_step()
+            return
+        obs = torch.stack([r.obs for r in self.runners])  # [S, E, N, D]
+        state = torch.stack([r.state for r in self.runners])  # [S, E, state]
+        actions = self.algo.act(obs, state)  # [S, E, N, A]
+        for r, a in zip(self.runners, actions, strict=True):
+            r._collect_step(a)
+
+    def _learn(self) -> None:
+        cfg, lead = self.cfg, self.runners[0]
+        if lead.env_steps < cfg.schedule.warmup_steps or len(lead.buffer) < self.algo.batch_size:
+            return
+        for r in self.runners:
+            r.update_credit += cfg.schedule.updates_per_step
+        while lead.update_credit >= 1.0:
+            batches = []
+            for r in self.runners:
+                r.update_credit -= 1.0
+                batches.append(r.sample_update_batch()[0])
+            metrics = self.algo.update(Batch.stack(batches))  # each [S]
+            self._check_finite(metrics)
+            for i, r in enumerate(self.runners):
+                r._record({k: v[i] for k, v in metrics.items()}, check=False)
+
+    def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
+        """One fused check of every seed's losses and parameters; when it fails, the first
+        seed whose own check fails stops the run with that seed's message."""
+        if not hasattr(self, "_params"):
+            self._params = [p.detach() for p in self.algo.parameters()]
+        values = [v.detach().float().reshape(-1) for k, v in metrics.items() if "losses/" in k]
+        values += [n.float().reshape(1) for n in torch._foreach_norm(self._params)]
+        if bool(torch.isfinite(torch.cat(values)).all()):
+            return
+        self.sync()
+        for r in self.runners:
+            r._write_tables()
+        for i, r in enumerate(self.runners):
+            try:
+                r._check_finite({k: v[i] for k, v in metrics.items()})
+            except NonFiniteError as exc:
+                raise NonFiniteError(
+                    f"seed {self.seeds[i]}: {exc} (seed-batched: resume all seeds with "
+                    f"--resume {self.run_dir})"
+                ) from None
+        raise NonFiniteError(
+            f"non-finite values at update {self.runners[0].updates + 1} in {self.run_dir}"
+        )
+
+    def _interrupt(self, signum: int) -> None:
+        self.sync()
+        for r in self.runners:
+            r._stop_with_checkpoint()
+        lead = self.runners[0]
+        raise RunInterrupted(
+            f"{signal.Signals(signum).name}: stopped every seed at episode {lead.episodes} "
+            f"(env step {lead.env_steps}), checkpointed; continue with: mira train --resume "
+            f"{self.run_dir}",
+            signum,
+        )
+
+
+def train_seeds(cfg: TrainConfig, *, resume: bool = False) -> list[dict[str, Any]]:
+    """Run (or resume) a seed-batched run; returns each seed's summary."""
+    return SeedBatchRunner(cfg, resume=resume).run()

@@ -1,0 +1,244 @@
+"""Seed-batched training (``mira train --seeds``): stacked seeds, ordinary run directories,
+independence of the seeds, resume after SIGKILL, and the errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.buffers import Batch, ReplayBuffer
+from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.envs import make_vec_env
+from mira_marl.training import io
+from mira_marl.training.evaluation import load_policy, load_run_config
+from mira_marl.training.runner import Runner, fill_random
+from mira_marl.training.seed_batch import SeedBatchRunner, train_seeds
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(run_dir: Path, seeds: list[int], episodes: int = 48) -> TrainConfig:
+    return TrainConfig(
+        run_dir=run_dir,
+        seeds=seeds,
+        schedule=ScheduleConfig(episodes=episodes, num_envs=8, warmup_steps=200),
+        logging=LoggingConfig(
+            log_every=16, eval_every=32, eval_episodes=8, checkpoint_every=16, progress="off"
+        ),
+        masac=MASACConfig(hidden=(32, 32), batch_size=32),
+    )
+
+
+def final_module(run: Path) -> dict[str, torch.Tensor]:
+    _, ck = io.load_checkpoint(run, None)
+    return ck["algo"]["module"]
+
+
+def test_stacked_update_is_each_seeds_own_update() -> None:
+    """Three seeds in one MASAC (with per-seed gradient clipping) update seed 1 exactly as
+    seed 1 stacked alone does, over 10 updates of both networks and the temperature."""
+    env = make_vec_env("predator_prey", 4, seed=0)
+    spec = EnvSpec.from_env(env)
+    cfg = MASACConfig(hidden=(32, 32), batch_size=32, max_grad_norm=0.5)
+    buffers = []
+    for s in range(3):
+        buf = ReplayBuffer.for_env(env, 2000, seed=s)
+        fill_random(env, buf, 60, seed=s)
+        buffers.append(buf)
+    ordinary = []
+    for s in range(3):
+        torch.manual_seed(s)
+        ordinary.append(MASAC(spec, cfg))
+
+    def stacked(index: list[int]) -> MASAC:
+        algo = MASAC(spec, cfg, seeds=len(index))
+        algo.load_seed_train_states([ordinary[i].train_state() for i in index])
+        algo.set_seed_generators([torch.Generator().manual_seed(100 + i) for i in index])
+        return algo
+
+    three, alone = stacked([0, 1, 2]), stacked([1])
+    # The stacked start is each seed's ordinary initialisation.
+    start = three.seed_train_state(1, ordinary[1])["module"]
+    for k, v in ordinary[1].state_dict().items():
+        torch.testing.assert_close(start[k], v, rtol=0, atol=0)
+    obs, state = env.reset(seed=3)
+    for _ in range(10):
+        batches = [b.sample(32) for b in buffers]
+        m3 = three.update(Batch.stack(batches))
+        m1 = alone.update(Batch.stack(batches[1:2]))
+        assert m3["losses/critic"].shape == (3,)
+        assert m3["losses/critic"][1] == m1["losses/critic"][0]
+        a3 = three.act(torch.stack([obs] * 3), torch.stack([state] * 3))
+        a1 = alone.act(obs[None], state[None])
+        assert torch.equal(a3[1], a1[0])
+    mine, ref = three.seed_train_state(1, ordinary[1]), alone.seed_train_state(0, ordinary[1])
+    for k in mine["module"]:
+        assert torch.equal(mine["module"][k], ref["module"][k]), k
+    assert not torch.equal(
+        three.seed_train_state(0, ordinary[0])["module"]["actor.net.layers.0.weight"],
+        mine["module"]["actor.net.layers.0.weight"],
+    )
+    # The exported state is an ordinary algorithm's, optimiser included.
+    ordinary[1].load_train_state(mine)
+    assert ordinary[1].actor_opt.state_dict()["param_groups"][0]["fused"]
+
+
+def test_seed_runs_do_not_depend_on_their_company(tmp_path) -> None:
+    """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit; the seeds'
+    directories are ordinary runs."""
+    pair = train_seeds(tiny(tmp_path / "pair", [0, 1]))
+    alone = train_seeds(tiny(tmp_path / "alone", [1]))
+    assert [s["seed"] for s in pair] == [0, 1]
+    assert pair[1]["convergence_reward"] == alone[0]["convergence_reward"]
+    a, b = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1"
+    assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
+    rows_a, rows_b = io.read_csv(a / "metrics.csv"), io.read_csv(b / "metrics.csv")
+    for key in ("losses/critic", "losses/actor", "charts/alpha", "eval_return"):
+        assert [r.get(key) for r in rows_a] == [r.get(key) for r in rows_b], key
+    for k, v in final_module(a).items():
+        assert torch.equal(v, final_module(b)[k]), k
+    # The two seeds did learn different things.
+    assert io.read_csv(tmp_path / "pair" / "s0" / "episodes.csv") != io.read_csv(a / "episodes.csv")
+    # Each seed's directory: its own config (seed, no seeds), summary and checkpoints, which
+    # evaluation loads like any run's.
+    run = tmp_path / "pair" / "s0"
+    config = json.loads((run / "config.json").read_text())
+    assert config["seed"] == 0 and config["seeds"] == []
+    assert config["provenance"]["seed_batch"]["seeds"] == [0, 1]
+    assert pair[0]["updates"] >= 100 and (run / "summary.json").exists()
+    cfg, algo, _ = load_policy(run)
+    assert cfg.seed == 0 and algo.seeds == 0
+    manifest = json.loads((tmp_path / "pair" / "seed_batch.json").read_text())
+    assert manifest["seeds"] == [0, 1] and "git_commit" in json.dumps(manifest["provenance"])
+
+
+def test_one_seed_of_a_batch_resumes_as_an_ordinary_run(tmp_path) -> None:
+    cfg = tiny(tmp_path / "b", [0, 2], episodes=32)
+    train_seeds(cfg)
+    # A seed's directory continues on its own with a larger budget.
+    one = load_run_config(tmp_path / "b" / "s2")
+    one.resume = one.run_dir
+    one.schedule.episodes = 48
+    summary = Runner(one, resume=True).run()
+    assert summary["episodes"] == 48 and summary["seed"] == 2
+
+
+def _cli(args: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(
+        [sys.executable, "-m", "mira_marl.cli", "train", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+ARGS = [
+    "--seeds", "0", "1",
+    "--schedule.episodes", "112",
+    "--schedule.num_envs", "8",
+    "--schedule.warmup_steps", "200",
+    "--logging.log_every", "8",
+    "--logging.checkpoint_every", "16",
+    "--logging.eval_every", "56",
+    "--logging.eval_episodes", "8",
+    "--logging.progress", "off",
+    "--masac.hidden", "32", "32",
+    "--masac.batch-size", "32",
+]  # fmt: skip
+
+
+def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
+    """SIGKILL mid-run, and one seed a checkpoint ahead of the other (a kill between the
+    seeds' checkpoints): --resume PARENT continues both from their newest common
+    checkpoint and ends as the run that was never interrupted."""
+    run = tmp_path / "killed"
+    proc = _cli([*ARGS, "--run-dir", str(run)])
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        paths = io.checkpoint_paths(run / "s1")
+        if paths and io.checkpoint_episode(paths[-1]) >= 48:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    # Seed 1 loses its newest checkpoint: seed 0 is now one ahead.
+    newest = io.checkpoint_paths(run / "s1")[-1]
+    newest.unlink()
+    assert io.checkpoint_episode(io.checkpoint_paths(run / "s0")[-1]) > io.checkpoint_episode(
+        io.checkpoint_paths(run / "s1")[-1]
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.count("resumed") == 2
+    ref = tmp_path / "straight"
+    done = subprocess.run(
+        [sys.executable, "-m", "mira_marl.cli", "train", *ARGS, "--run-dir", str(ref)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    for seed in ("s0", "s1"):
+        rows, ref_rows = (
+            io.read_csv(run / seed / "metrics.csv"),
+            io.read_csv(ref / seed / "metrics.csv"),
+        )
+        assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(14)]
+        for key in ("train_return", "losses/critic", "eval_return"):
+            np.testing.assert_array_equal(
+                [r.get(key) for r in rows], [r.get(key) for r in ref_rows], err_msg=key
+            )
+        assert len(io.read_csv(run / seed / "episodes.csv")) == 112
+        for k, v in final_module(run / seed).items():
+            assert torch.equal(v, final_module(ref / seed)[k]), (seed, k)
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"algo": "mira", "seeds": [0, 1]}, "seed-batched training is built for masac"),
+        ({"seeds": [0, 0]}, "seeds must differ"),
+        (
+            {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},
+            "team_algo",
+        ),
+    ],
+)
+def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -> None:
+    cfg = TrainConfig.from_settings({**settings, "run_dir": str(tmp_path / "r")})
+    with pytest.raises(ValueError, match=message):
+        SeedBatchRunner(cfg)
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_refuses_mira_seeds_in_one_line(tmp_path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira", "--seeds", "0", "1",
+         "--run-dir", str(tmp_path / "r")],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert "seeds" in last and "mira" in last and "masac" in last
