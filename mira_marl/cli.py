@@ -180,6 +180,7 @@ def sweep(
     max_retries: int = 1,
     report: bool = True,
     dry_run: bool = False,
+    batch_seeds: bool = False,
 ) -> None:
     """Run algorithms x scenarios x seeds x overrides, one run directory per trial.
 
@@ -203,6 +204,7 @@ def sweep(
         max_retries: further attempts of a failed trial (each resumes from its checkpoint).
         report: write the sweep's report (mira report) when it ends.
         dry_run: validate and list the trials' commands, run nothing.
+        batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where the algorithm supports it (masac, mira-w).
     """
     import time
 
@@ -238,10 +240,12 @@ def sweep(
         _list_trials(groups)
         return
     out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
-    _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries)
+    _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries, batch_seeds)
 
 
-def _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries) -> None:
+def _run_and_report(
+    out, groups, report, backend, address, jobs, threads, max_retries, batch_seeds=False
+) -> None:
     """Run a sweep, write its report, exit 1 if any trial failed."""
     from mira_marl import sweep as sw
 
@@ -253,6 +257,7 @@ def _run_and_report(out, groups, report, backend, address, jobs, threads, max_re
         threads=threads,
         max_retries=max_retries,
         address=address,
+        batch_seeds=batch_seeds,
     )
     if report and result.done:
         from mira_marl.report import build_report
@@ -325,6 +330,7 @@ def reproduce(
     dry_run: bool = False,
     estimate: bool = False,
     calibration_episodes: int = 48,
+    batch_seeds: bool = False,
 ) -> None:
     """Run the paper's comparison, ablations and H sweep, then write the report.
 
@@ -346,6 +352,7 @@ def reproduce(
         dry_run: list the trials and exit.
         estimate: print the predicted core-hours and wall time from a short calibration run of each distinct trial shape, and exit (runs nothing of the sweep).
         calibration_episodes: training episodes timed per trial shape for --estimate.
+        batch_seeds: run each MASAC / MIRA-w variant's seeds as one seed-batched process (mira train --seeds).
     """
     from mira_marl.profiles import PROFILES
 
@@ -367,7 +374,7 @@ def reproduce(
             f"reproduce --profile {profile}: a REDUCED budget (see docs/sweeps.md); its numbers show "
             "trends and are not comparable with the paper's tables"
         )
-    _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries)
+    _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries, batch_seeds)
 
 
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).

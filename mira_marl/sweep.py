@@ -357,6 +357,97 @@ def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     return [*base, *trial.args(), "--run-dir", str(run), *tail]
 
 
+@dataclass(frozen=True)
+class SeedBatch:
+    """Trials that differ only in their seed, trained in one process (``mira train
+    --seeds``, ``mira sweep --batch-seeds``). The process writes the seeds' runs under
+    ``SWEEP_DIR/batches/<name>/s<seed>``; each member's ``trials/<name>`` is a link to its
+    seed's directory, so everything that reads trials finds them there."""
+
+    trials: tuple[Trial, ...]
+
+    @property
+    def name(self) -> str:
+        base = self.trials[0].name.rsplit("__s", 1)[0]
+        return f"{base}__seeds-" + "-".join(str(t.seed) for t in self.trials)
+
+    def args(self) -> list[str]:
+        """``mira train`` arguments, without the run directory."""
+        argv = self.trials[0].args()
+        at = argv.index("--seed")
+        del argv[at : at + 2]
+        return [*argv, "--seeds", *[str(t.seed) for t in self.trials]]
+
+
+def members(unit: Trial | SeedBatch) -> tuple[Trial, ...]:
+    return unit.trials if isinstance(unit, SeedBatch) else (unit,)
+
+
+def batch_dir(sweep_dir: Path, batch: SeedBatch) -> Path:
+    return Path(sweep_dir) / "batches" / batch.name
+
+
+def seed_batches(sweep_dir: Path, trials: Sequence[Trial]) -> list[Trial | SeedBatch]:
+    """``--batch-seeds``: the trials that differ only in their seed, of an algorithm that
+    trains seeds stacked (``capabilities.seed_batch``), as one unit each; every other
+    trial alone, and so is one that has a run directory of its own already (an earlier
+    attempt without ``--batch-seeds``: it resumes as it started)."""
+    from mira_marl.config import ALGORITHMS, _algo_class
+
+    units: list[Trial | SeedBatch] = []
+    shared: dict[str, list[Trial]] = {}
+    for t in trials:
+        own = trial_dir(sweep_dir, t)
+        batchable = _algo_class(ALGORITHMS[t.algo]).capabilities.seed_batch
+        if not batchable or (own.exists() and not own.is_symlink()):
+            units.append(t)
+            continue
+        key = json.dumps([t.algo, t.env, t.label, t.overrides, t.tag], default=str)
+        shared.setdefault(key, []).append(t)
+    for group in shared.values():
+        units.append(SeedBatch(tuple(group)) if len(group) > 1 else group[0])
+    return units
+
+
+def batch_command(sweep_dir: Path, batch: SeedBatch, threads: int) -> list[str]:
+    """The ``mira train --seeds`` command of a batch's next attempt (a resume where every
+    seed has a common checkpoint, else a fresh start), after linking each member's trial
+    directory and log to the batch's."""
+    from mira_marl.training.seed_batch import common_checkpoint, is_seed_batch_dir
+
+    run = batch_dir(sweep_dir, batch)
+    logs = Path(sweep_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for t in batch.trials:
+        link = trial_dir(sweep_dir, t)
+        if not link.is_symlink():
+            if link.exists():  # half made, no checkpoint (seed_batches kept those alone)
+                shutil.rmtree(link)
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(Path("..") / "batches" / batch.name / f"s{t.seed}")
+        log = logs / f"{t.name}.log"  # the status display reads each member's progress there
+        if not log.is_symlink():
+            log.unlink(missing_ok=True)
+            log.symlink_to(f"{batch.name}.log")
+    base = [sys.executable, "-m", "mira_marl.cli", "train"]
+    tail = ["--system.threads", str(threads), "--logging.progress", "lines"]
+    if is_seed_batch_dir(run):
+        try:
+            common_checkpoint(run, [t.seed for t in batch.trials])
+            return [*base, "--resume", str(run), *tail]
+        except FileNotFoundError:
+            pass
+    if run.exists():
+        shutil.rmtree(run)
+    return [*base, *batch.args(), "--run-dir", str(run), *tail]
+
+
+def unit_command(sweep_dir: Path, unit: Trial | SeedBatch, threads: int) -> list[str]:
+    if isinstance(unit, SeedBatch):
+        return batch_command(sweep_dir, unit, threads)
+    return trial_command(sweep_dir, unit, threads)
+
+
 #: Set in a trial's environment: the trial asks the kernel for SIGTERM when the sweep
 #: process that started it dies (``die_with_parent``), so no trial outlives its sweep.
 PARENT_ENV = "MIRA_SWEEP_PARENT_PID"
@@ -667,8 +758,11 @@ def run_sweep(
     address: str | None = None,
     echo: Callable[[str], None] = print,
     status_every_s: float = 60.0,
+    batch_seeds: bool = False,
 ) -> SweepResult:
-    """Validate, record and run every trial; returns what finished and what failed."""
+    """Validate, record and run every trial; returns what finished and what failed.
+    ``batch_seeds``: trials that differ only in their seed run as one seed-batched
+    process where their algorithm can (``seed_batches``)."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
@@ -690,9 +784,13 @@ def run_sweep(
         if state.status[name].state != "done":
             state.update(name, state="done")
     todo = [t for t in trials if t.name not in skipped]
+    units: list[Trial | SeedBatch] = seed_batches(sweep_dir, todo) if batch_seeds else list(todo)
+    batches = sum(isinstance(u, SeedBatch) for u in units)
     echo(
         f"sweep {sweep_dir}: {len(trials)} trials, {len(skipped)} finished, {len(todo)} to run "
-        f"({backend} backend, {threads} torch thread(s) per trial, up to {max_retries} retries)"
+        f"({backend} backend, {threads} torch thread(s) per trial, up to {max_retries} retries"
+        + (f"; {batches} seed batch(es), {len(units)} processes" if batch_seeds else "")
+        + ")"
     )
     _STOP.signum = 0
     workers = jobs or max(1, (os.cpu_count() or 1) // threads)
@@ -701,9 +799,9 @@ def run_sweep(
         if backend == "ray":
             from mira_marl.sweep_ray import run_ray
 
-            failed = run_ray(sweep_dir, todo, state, threads, max_retries, address, monitor.echo)
+            failed = run_ray(sweep_dir, units, state, threads, max_retries, address, monitor.echo)
         else:
-            failed = run_pool(sweep_dir, todo, state, threads, max_retries, workers, monitor.echo)
+            failed = run_pool(sweep_dir, units, state, threads, max_retries, workers, monitor.echo)
     done = [t.name for t in trials if state.status[t.name].state == "done"]
     if _STOP.signum:
         import signal
@@ -726,46 +824,57 @@ def run_sweep(
 
 def _attempt_loop(
     sweep_dir: Path,
-    trial: Trial,
+    unit: Trial | SeedBatch,
     state: SweepState,
     threads: int,
     max_retries: int,
     echo: Callable[[str], None],
     launch: Callable[[list[str], str], tuple[int, float, str]],
 ) -> str | None:
-    """Attempts of one trial until it finishes or runs out of retries; error or None."""
-    log = str(Path(sweep_dir) / "logs" / f"{trial.name}.log")
+    """Attempts of one trial (or one batch of seeds) until it finishes or runs out of
+    retries; error or None."""
+    log = str(Path(sweep_dir) / "logs" / f"{unit.name}.log")
+    trials = members(unit)
+    dirs = [batch_dir(sweep_dir, unit)] if isinstance(unit, SeedBatch) else []
+    dirs += [trial_dir(sweep_dir, t) for t in trials]
+
+    def mark(**changes: Any) -> None:
+        for t in trials:
+            state.update(t.name, **changes)
+
     err = ""
     for attempt in range(1, max_retries + 2):
         if stopping():  # interrupted before this attempt: leave the trial as it is
             return None
         # The trial of a sweep that was killed may still be writing its last checkpoint
         # (it got SIGTERM when that sweep died): let it finish rather than fail on its lock.
-        io.wait_unlocked(trial_dir(sweep_dir, trial), timeout=60)
-        state.update(trial.name, state="running", attempts=state.status[trial.name].attempts + 1)
-        rc, wall, tail = launch(trial_command(sweep_dir, trial, threads), log)
-        finished = rc == 0 and is_finished(trial_dir(sweep_dir, trial))
-        total = state.status[trial.name].wall_s + wall
+        for d in dirs:
+            io.wait_unlocked(d, timeout=60)
+        mark(state="running", attempts=state.status[trials[0].name].attempts + 1)
+        rc, wall, tail = launch(unit_command(sweep_dir, unit, threads), log)
+        finished = rc == 0 and all(is_finished(trial_dir(sweep_dir, t)) for t in trials)
+        total = state.status[trials[0].name].wall_s + wall
         if finished:
-            state.update(trial.name, state="done", wall_s=total, error="")
-            echo(f"done   {trial.name} ({wall:.0f} s)")
+            mark(state="done", wall_s=total, error="")
+            echo(f"done   {unit.name} ({wall:.0f} s)")
             return None
         if stopping():  # the trial checkpointed and stopped on the sweep's signal
             # A Ray trial may still be writing its checkpoint: its lock says when it is done.
-            io.wait_unlocked(trial_dir(sweep_dir, trial), timeout=300)
-            state.update(trial.name, state="interrupted", wall_s=total, error="")
-            echo(f"interrupted {trial.name} (exit code {rc})")
+            for d in dirs:
+                io.wait_unlocked(d, timeout=300)
+            mark(state="interrupted", wall_s=total, error="")
+            echo(f"interrupted {unit.name} (exit code {rc})")
             return None
         err = f"exit code {rc}\n{tail}"
-        state.update(trial.name, state="failed", wall_s=total, error=err)
+        mark(state="failed", wall_s=total, error=err)
         more = "retrying" if attempt <= max_retries else "giving up"
-        echo(f"failed {trial.name} (attempt {attempt}, exit code {rc}); {more}")
+        echo(f"failed {unit.name} (attempt {attempt}, exit code {rc}); {more}")
     return err
 
 
 def run_pool(
     sweep_dir: Path,
-    todo: Sequence[Trial],
+    todo: Sequence[Trial | SeedBatch],
     state: SweepState,
     threads: int,
     max_retries: int,
@@ -773,8 +882,9 @@ def run_pool(
     echo: Callable[[str], None],
     launch: Callable[[list[str], str], tuple[int, float, str]] = run_trial_process,
 ) -> dict[str, str]:
-    """Every trial's attempt loop on ``workers`` threads, each attempt started by
-    ``launch`` (a local subprocess, or a Ray task); returns the failed trials' errors."""
+    """Every trial's (or batch's) attempt loop on ``workers`` threads, each attempt
+    started by ``launch`` (a local subprocess, or a Ray task); returns the failed trials'
+    errors."""
     failed: dict[str, str] = {}
     if not todo:
         return failed
@@ -783,8 +893,9 @@ def run_pool(
             pool.submit(_attempt_loop, sweep_dir, t, state, threads, max_retries, echo, launch): t
             for t in todo
         }
-        for fut, trial in futures.items():
+        for fut, unit in futures.items():
             err = fut.result()
             if err is not None:
-                failed[trial.name] = err
+                for t in members(unit):
+                    failed[t.name] = err
     return failed

@@ -49,7 +49,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from mira_marl.sweep import SweepState, Trial, run_pool, run_trial_process, stopping
+from mira_marl.sweep import SeedBatch, SweepState, Trial, run_pool, run_trial_process, stopping
 
 # Logging stays the sweep's, and no dashboard unless the cluster already has one.
 _INIT_KWARGS: dict[str, Any] = dict(
@@ -136,7 +136,7 @@ def init_local_cluster(ray: ModuleType, **kwargs: Any) -> Callable[[], None]:
 
 def run_ray(
     sweep_dir: Path,
-    todo: Sequence[Trial],
+    todo: Sequence[Trial | SeedBatch],
     state: SweepState,
     threads: int,
     max_retries: int,

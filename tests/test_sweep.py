@@ -576,3 +576,41 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
     assert float(runs_csv["predator_prey__learning__mira-w__s0"]["cr"]) == pytest.approx(
         learn["teams"]["predators"]["convergence_reward"], abs=1e-4
     )
+
+
+# ------------------------------------------------------------------------- seed batches
+def test_batch_seeds_runs_each_variants_seeds_in_one_process(tmp_path):
+    """--batch-seeds: MIRA-w's two seeds per learning rate are one `mira train --seeds`
+    process each, VDN's trials stay their own; the members' trial directories (and logs)
+    lead to the batch's seed runs, the report reads them, and a rerun has nothing to do."""
+    out = tmp_path / "sweep"
+    tiny = {**TINY, "masac.hidden": [32, 32], "masac.batch_size": 32}
+    groups = [
+        group(algos=["mira-w"], seeds=[0, 1], set=tiny, grid={"masac.lr_actor": [1e-3, 3e-4]}),
+        group(algos=["vdn"], seeds=[0]),
+    ]
+    units = sw.seed_batches(out, sw.expand(groups))
+    assert sorted(type(u).__name__ for u in units) == ["SeedBatch", "SeedBatch", "Trial"]
+    batch = next(u for u in units if isinstance(u, sw.SeedBatch))
+    assert batch.args()[-3:] == ["--seeds", "0", "1"] and "--seed" not in batch.args()
+    lines: list[str] = []
+    result = sw.run_sweep(out, groups, echo=lines.append, batch_seeds=True)
+    assert result.ok and len(result.done) == 5
+    assert "2 seed batch(es), 3 processes" in lines[0]
+    trials = {t.name: t for t in sw.expand(groups)}
+    for name, t in trials.items():
+        run = sw.trial_dir(out, t)
+        assert sw.is_finished(run)
+        if t.algo == "mira-w":
+            assert run.is_symlink() and run.resolve().parent.parent.name == "batches"
+            assert json.loads((run / "config.json").read_text())["seed"] == t.seed
+            assert (out / "logs" / f"{name}.log").is_symlink()
+        else:
+            assert not run.is_symlink()
+    status = json.loads((out / "status.json").read_text())
+    assert {v["state"] for v in status.values()} == {"done"}
+    again: list[str] = []
+    assert sw.run_sweep(out, groups, echo=again.append, batch_seeds=True).skipped
+    assert "5 finished, 0 to run" in again[0]
+    text = build_report(out, bootstrap=200).read_text()
+    assert "mira-w masac.lr_actor=0.0003" in text
