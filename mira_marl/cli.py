@@ -365,7 +365,12 @@ def reproduce(
         from mira_marl.estimate import estimate as run_estimate
         from mira_marl.estimate import format_estimate
 
-        costs = run_estimate(groups, calibration_episodes=calibration_episodes, threads=threads)
+        costs = run_estimate(
+            groups,
+            calibration_episodes=calibration_episodes,
+            threads=threads,
+            batch_seeds=batch_seeds,
+        )
         print(f"reproduce --profile {profile}: estimated cost")
         print(format_estimate(costs, threads))
         return

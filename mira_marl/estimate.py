@@ -24,7 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mira_marl.sweep import SweepGroup, Trial, expand, validate_trials
+from mira_marl.sweep import (
+    SeedBatch,
+    SweepGroup,
+    Trial,
+    expand,
+    members,
+    seed_batches,
+    validate_trials,
+)
 
 #: Overrides that do not change what an episode costs.
 _FREE = ("schedule.episodes", "schedule.warmup_steps", "schedule.buffer_size")
@@ -37,9 +45,14 @@ class ShapeCost:
     key: str
     trials: int
     episodes: int
-    """Training episodes of all its trials together."""
+    """Training episodes of all its processes together (a seed batch's episode is one
+    episode of each of its seeds, taken together)."""
     seconds_per_episode: float
     threads: int
+    processes: int = 0
+    """Processes its trials run in (0: one per trial; fewer with ``--batch-seeds``)."""
+    seeds: int = 1
+    """Seeds per process (seed-batched shapes: more than 1)."""
 
     @property
     def core_hours(self) -> float:
@@ -54,11 +67,13 @@ def cost_key(trial: Trial) -> str:
     return " ".join([trial.algo, trial.env, *kept])
 
 
-def calibrate(trial: Trial, episodes: int, threads: int) -> float:
+def calibrate(trial: Trial, episodes: int, threads: int, seeds: Sequence[int] = ()) -> float:
     """Seconds per training episode of ``trial``'s shape: ``episodes`` episodes after a
-    warm-up of two batches, timed between the first and the last logging row after it."""
+    warm-up of two batches, timed between the first and the last logging row after it.
+    ``seeds``: of a seed-batched process training these seeds (one episode of each)."""
     from mira_marl.train_args import parse_train_args
     from mira_marl.training.runner import Runner
+    from mira_marl.training.seed_batch import SeedBatchRunner
 
     cfg = parse_train_args(trial.args(), quiet=True)
     sched = cfg.schedule
@@ -74,10 +89,15 @@ def calibrate(trial: Trial, episodes: int, threads: int) -> float:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="mira-estimate-") as tmp:
         cfg.run_dir = Path(tmp) / "run"
+        cfg.seeds = list(seeds)
         cfg.validate()
-        runner = Runner(cfg, on_log=rows.append)
         with contextlib.redirect_stdout(io.StringIO()):  # its "done:" line is not the user's
-            runner.run()
+            if seeds:
+                batch = SeedBatchRunner(cfg)
+                batch.run()
+                rows = batch.runners[0].rows
+            else:
+                Runner(cfg, on_log=rows.append).run()
     # At least two rows follow the warm-up (its budget is two or more logging intervals).
     timed = [r for r in rows if r["episodes"] > warm_episodes]
     first, last = timed[0], timed[-1]
@@ -90,25 +110,42 @@ def estimate(
     calibration_episodes: int = 48,
     threads: int = 1,
     echo: Callable[[str], None] = print,
-    measure: Callable[[Trial, int, int], float] = calibrate,
+    measure: Callable[..., float] = calibrate,
+    batch_seeds: bool = False,
 ) -> list[ShapeCost]:
-    """The cost of every trial shape of ``groups`` (see the module docstring)."""
+    """The cost of every trial shape of ``groups`` (see the module docstring).
+    ``batch_seeds``: as ``mira sweep --batch-seeds`` would run them, each seed batch a
+    shape of its own, calibrated as one seed-batched process."""
     if calibration_episodes < 1:
         raise ValueError(f"calibration_episodes must be >= 1, got {calibration_episodes}")
     trials = expand(groups)
     validate_trials(trials)
-    shapes: dict[str, list[Trial]] = {}
-    for t in trials:
-        shapes.setdefault(cost_key(t), []).append(t)
+    units = seed_batches(None, trials) if batch_seeds else list(trials)
+    shapes: dict[str, list[Trial | SeedBatch]] = {}
+    for u in units:
+        key = cost_key(members(u)[0])
+        if isinstance(u, SeedBatch):
+            key += f" [{len(u.trials)} seeds in one process]"
+        shapes.setdefault(key, []).append(u)
     out = []
-    for i, (key, members) in enumerate(shapes.items(), 1):
+    for i, (key, group) in enumerate(shapes.items(), 1):
         t0 = time.monotonic()
-        rate = measure(members[0], calibration_episodes, threads)
+        first = group[0]
+        if isinstance(first, SeedBatch):
+            seeds = [t.seed for t in first.trials]
+            rate = measure(first.trials[0], calibration_episodes, threads, seeds=seeds)
+        else:
+            seeds = [first.seed]
+            rate = measure(first, calibration_episodes, threads)
         echo(
             f"calibrated {i}/{len(shapes)} {key}: {rate:.3f} s/episode ({time.monotonic() - t0:.0f} s)"
         )
-        budget = sum(dict(m.overrides).get("schedule.episodes", 5000) for m in members)
-        out.append(ShapeCost(key, len(members), int(budget), rate, threads))
+        # A process's budget: its trial's, or (all seeds in lockstep) its first seed's.
+        budget = sum(dict(members(u)[0].overrides).get("schedule.episodes", 5000) for u in group)
+        trials_here = sum(len(members(u)) for u in group)
+        out.append(
+            ShapeCost(key, trials_here, int(budget), rate, threads, len(group), len(seeds))
+        )
     return out
 
 
@@ -127,7 +164,8 @@ def format_estimate(costs: Sequence[ShapeCost], threads: int, cores: int | None 
     total = sum(c.core_hours for c in costs)
     # The trials spread over ``jobs`` parallel slots; no slot can finish before the longest
     # single trial, which bounds the wall time from below.
-    longest = max(c.episodes / c.trials * c.seconds_per_episode for c in costs) / 3600.0
+    longest = max(c.episodes / (c.processes or c.trials) * c.seconds_per_episode for c in costs)
+    longest /= 3600.0
     wall = max(total / (jobs * threads), longest)
     lines += [
         "",

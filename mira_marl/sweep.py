@@ -387,19 +387,20 @@ def batch_dir(sweep_dir: Path, batch: SeedBatch) -> Path:
     return Path(sweep_dir) / "batches" / batch.name
 
 
-def seed_batches(sweep_dir: Path, trials: Sequence[Trial]) -> list[Trial | SeedBatch]:
+def seed_batches(sweep_dir: Path | None, trials: Sequence[Trial]) -> list[Trial | SeedBatch]:
     """``--batch-seeds``: the trials that differ only in their seed, of an algorithm that
     trains seeds stacked (``capabilities.seed_batch``), as one unit each; every other
     trial alone, and so is one that has a run directory of its own already (an earlier
-    attempt without ``--batch-seeds``: it resumes as it started)."""
+    attempt without ``--batch-seeds``: it resumes as it started). ``sweep_dir`` None: no
+    directory to look at (an estimate)."""
     from mira_marl.config import ALGORITHMS, _algo_class
 
     units: list[Trial | SeedBatch] = []
     shared: dict[str, list[Trial]] = {}
     for t in trials:
-        own = trial_dir(sweep_dir, t)
+        own = None if sweep_dir is None else trial_dir(sweep_dir, t)
         batchable = _algo_class(ALGORITHMS[t.algo]).capabilities.seed_batch
-        if not batchable or (own.exists() and not own.is_symlink()):
+        if not batchable or (own is not None and own.exists() and not own.is_symlink()):
             units.append(t)
             continue
         key = json.dumps([t.algo, t.env, t.label, t.overrides, t.tag], default=str)

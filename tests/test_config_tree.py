@@ -378,3 +378,37 @@ def test_a_real_calibration_measures_a_positive_rate():
     )
     rate = calibrate(trial, episodes=16, threads=1)
     assert 0 < rate < 5
+
+
+def test_the_estimate_with_batched_seeds_counts_processes(capsys):
+    """--batch-seeds: each MIRA-w variant's 5 seeds are one shape calibrated as one
+    seed-batched process; its episodes are the process's (each seed's budget once)."""
+    from mira_marl.estimate import estimate, format_estimate
+    from mira_marl.profiles import PROFILES
+
+    seen = []
+
+    def fake(trial, episodes, threads, seeds=()):
+        seen.append((trial.algo, tuple(seeds)))
+        return 0.3 if seeds else 0.1
+
+    groups = PROFILES["paper"]()
+    costs = estimate(
+        groups, calibration_episodes=8, threads=1, echo=lambda s: None, measure=fake,
+        batch_seeds=True,
+    )  # fmt: skip
+    assert sum(c.trials for c in costs) == len(sw.expand(groups))
+    batched = [c for c in costs if c.seeds > 1]
+    assert batched and all("5 seeds in one process" in c.key for c in batched)
+    assert {a for a, s in seen if s} == {"mira-w"} and all(len(s) == 5 for a, s in seen if s)
+    pp = next(c for c in batched if c.key.startswith("mira-w predator_prey"))
+    assert (pp.trials, pp.processes, pp.episodes) == (5, 1, 50_000)
+    assert pp.core_hours == pytest.approx(50_000 * 0.3 / 3600)
+    assert "total:" in format_estimate(costs, threads=1, cores=2)
+
+
+def test_a_real_seed_batched_calibration_measures_a_positive_rate():
+    from mira_marl.estimate import calibrate
+
+    (trial,) = sw.expand([sw.SweepGroup(["masac"], ["predator_prey"], [0], {"masac.hidden": [16]})])
+    assert 0 < calibrate(trial, episodes=16, threads=1, seeds=[0, 1]) < 10
