@@ -143,9 +143,7 @@ def estimate(
         # A process's budget: its trial's, or (all seeds in lockstep) its first seed's.
         budget = sum(dict(members(u)[0].overrides).get("schedule.episodes", 5000) for u in group)
         trials_here = sum(len(members(u)) for u in group)
-        out.append(
-            ShapeCost(key, trials_here, int(budget), rate, threads, len(group), len(seeds))
-        )
+        out.append(ShapeCost(key, trials_here, int(budget), rate, threads, len(group), len(seeds)))
     return out
 
 
