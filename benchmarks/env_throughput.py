@@ -1,11 +1,16 @@
 """Env-steps per second of our batched MPE against mpe2, measured in one process.
 
-    python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete]
+    python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete] [--compiled]
 
 For each scenario it times mpe2's parallel env (one env, the usual Python loop) and
 ours at E = 1, 32, 1024, 4096, then prints env-steps/s, the ratio to mpe2 and the
 bytes of simulator state per env. Actions are drawn before timing so only the env
 step is measured; our env validates every action batch as in normal use.
+
+``--compiled``: instead, our eager env against the compiled step (``compile=True``,
+``--system.compile_env``) at the training sizes E = 1, 8, 32, in interleaved rounds
+(``--rounds``), with the compiled / eager ratio of each round's pair; the compile
+itself (the first step) is timed apart.
 """
 
 from __future__ import annotations
@@ -40,8 +45,10 @@ def time_mpe2(module: str, continuous: bool, seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def time_ours(scenario: str, num_envs: int, continuous: bool, seconds: float) -> tuple[float, int]:
-    env = make_vec_env(scenario, num_envs, seed=0, continuous_actions=continuous)
+def time_ours(
+    scenario: str, num_envs: int, continuous: bool, seconds: float, env=None
+) -> tuple[float, int]:
+    env = env or make_vec_env(scenario, num_envs, seed=0, continuous_actions=continuous)
     env.reset()
     shape = (16, num_envs, env.num_agents) + ((env.action_dim,) if continuous else ())
     acts = torch.rand(shape) if continuous else torch.randint(0, 5, shape)
@@ -65,9 +72,16 @@ def main() -> None:
     parser.add_argument(
         "--discrete", action="store_true", help="Discrete(5) instead of Box actions"
     )
+    parser.add_argument(
+        "--compiled", action="store_true", help="eager against compiled at E = 1, 8, 32"
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of --compiled")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     continuous = not args.discrete
+    if args.compiled:
+        compiled_vs_eager(continuous, args.seconds, args.rounds)
+        return
     print(
         f"torch {torch.__version__}, threads={args.threads}, actions={'continuous' if continuous else 'discrete'}"
     )
@@ -80,6 +94,37 @@ def main() -> None:
         for e in SIZES:
             rate, nbytes = time_ours(scenario, e, continuous, args.seconds)
             print(f"{scenario:<24}{'mira':<10}{e:>6}{rate:>14,.0f}{rate / base:>10.1f}{nbytes:>13}")
+
+
+def compiled_vs_eager(continuous: bool, seconds: float, rounds: int) -> None:
+    import statistics
+
+    print(
+        f"{'scenario':<24}{'E':>4}{'eager steps/s':>15}{'compiled':>10}{'x eager':>9}{'compile s':>11}"
+    )
+    for scenario in SCENARIOS:
+        for e in (1, 8, 32):
+            envs = {}
+            for compiled in (False, True):
+                env = make_vec_env(
+                    scenario, e, seed=0, continuous_actions=continuous, compile=compiled
+                )
+                t0 = time.perf_counter()
+                env.step(torch.rand(e, env.num_agents, env.action_dim) if continuous else
+                         torch.randint(0, 5, (e, env.num_agents)))  # fmt: skip
+                envs[compiled] = (env, time.perf_counter() - t0)
+            eager, comp, ratios = [], [], []
+            for _ in range(rounds):
+                a = time_ours(scenario, e, continuous, seconds, envs[False][0])[0]
+                b = time_ours(scenario, e, continuous, seconds, envs[True][0])[0]
+                eager.append(a)
+                comp.append(b)
+                ratios.append(b / a)
+            print(
+                f"{scenario:<24}{e:>4}{statistics.median(eager):>15,.0f}"
+                f"{statistics.median(comp):>10,.0f}{statistics.median(ratios):>8.2f}x"
+                f"{envs[True][1]:>11.1f}"
+            )
 
 
 if __name__ == "__main__":

@@ -234,6 +234,9 @@ class SystemConfig:
     """Torch device for envs and networks."""
     compile: bool = False
     """torch.compile the loss functions (fullgraph); eager is the default."""
+    compile_env: bool = False
+    """torch.compile the MPE env's step (physics, rewards, observations; 1.6-2.2x the
+    eager step at 1-32 envs, after tens of seconds of compiling); eager is the default."""
     flush_denormal: bool = True
     """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
     training by 10-20%; values below 1e-38 carry nothing for RL)."""
@@ -439,6 +442,11 @@ class TrainConfig:
                 )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.system.compile_env and is_factory_name(self.env):
+            raise ValueError(
+                f"system.compile_env compiles mira-marl's own MPE step; env {self.env!r} is a "
+                "PettingZoo factory (drop --system.compile_env)"
+            )
         if self.seeds:
             bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int)]
             if bad:

@@ -291,3 +291,57 @@ def test_ill_shaped_actions(case: str, continuous: bool) -> None:
     good = torch.rand(e, n, 5) if continuous else torch.zeros(e, n, dtype=torch.long)
     env.step(good)
     env.step({a: good[:, i] for i, a in enumerate(env.agents)})
+
+
+# ------------------------------------------------------------------ the compiled step
+def _random_actions(env, steps: int, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    if env.continuous_actions:
+        return [torch.rand((env.num_envs, env.num_agents, 5), generator=g) for _ in range(steps)]
+    return [torch.randint(0, 5, (env.num_envs, env.num_agents), generator=g) for _ in range(steps)]
+
+
+def test_compiled_step_redoes_a_non_finite_world_eagerly(monkeypatch):
+    """The compiled step leaves out the physics' NaN confinement; a world whose next
+    state is non-finite is stepped again by the eager code, which gives mpe2's answer
+    (here: a fake compiled step that always returns NaN, so every step takes that path)."""
+    env = make_vec_env("predator_prey", 4, seed=0)
+    ref = make_vec_env("predator_prey", 4, seed=0)
+    calls = []
+
+    def nan_step(pos, vel, t, actions, scripted):
+        calls.append(1)
+        out = env._advance(pos, vel, t, actions, scripted)
+        return (out[0] * float("nan"), *out[1:])
+
+    monkeypatch.setattr(env, "_compiled_advance", nan_step)
+    for a in _random_actions(env, 30):
+        got, want = env.step(a), ref.step(a)
+        assert torch.equal(got.obs, want.obs) and torch.equal(got.reward, want.reward)
+    assert len(calls) == 30
+
+
+def test_compile_env_is_refused_for_pettingzoo_envs():
+    from mira_marl.config import TrainConfig
+
+    cfg = TrainConfig.from_settings(
+        {"env": "mpe2.simple_spread_v3:parallel_env", "system.compile_env": True}
+    )
+    with pytest.raises(ValueError, match=r"system\.compile_env"):
+        cfg.validate()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "scenario, continuous", [("predator_prey", True), ("cooperative_navigation", False)]
+)
+def test_compiled_step_matches_eager(scenario, continuous):
+    """torch.compile(fullgraph=True) of the deterministic step: the same trajectories,
+    resets and rewards as eager to float rounding, over 60 steps (two resets)."""
+    eager = make_vec_env(scenario, 8, seed=3, continuous_actions=continuous)
+    comp = make_vec_env(scenario, 8, seed=3, continuous_actions=continuous, compile=True)
+    for a in _random_actions(eager, 60, seed=1):
+        want, got = eager.step(a), comp.step(a)
+        torch.testing.assert_close(got.obs, want.obs, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got.reward, want.reward, rtol=1e-5, atol=1e-5)
+        assert torch.equal(got.truncated, want.truncated)

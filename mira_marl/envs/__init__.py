@@ -108,6 +108,7 @@ def make_vec_env(
     seed: int | None = None,
     device: str | torch.device = "cpu",
     dtype: torch.dtype | str = torch.float32,
+    compile: bool = False,
     **options: Any,
 ) -> MPEVecEnv:
     """Build ``num_envs`` batched copies of a scenario.
@@ -115,11 +116,20 @@ def make_vec_env(
     ``options`` are the scenario's own (e.g. ``num_predators``, ``num_agents``,
     ``local_ratio``) plus ``continuous_actions`` (default True), ``max_cycles``
     (default 25) and ``scripted`` (agent -> policy; default: the scenario's). Call
-    ``scenario_options(name)`` for the full list with defaults.
+    ``scenario_options(name)`` for the full list with defaults. ``compile``: the
+    compiled step (``MPEVecEnv``).
     """
     common = {k: options.pop(k) for k in list(options) if k in COMMON_OPTIONS}
     sc = make_scenario(scenario, **options)
-    return MPEVecEnv(sc, num_envs, seed=seed, device=device, dtype=resolve_dtype(dtype), **common)
+    return MPEVecEnv(
+        sc,
+        num_envs,
+        seed=seed,
+        device=device,
+        dtype=resolve_dtype(dtype),
+        compile=compile,
+        **common,
+    )
 
 
 def make_parallel_env(

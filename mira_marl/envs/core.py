@@ -151,9 +151,13 @@ class MPEPhysics:
         push = force[:, self.push_pair] * self.push_sign  # [E, M, 2]
         return torch.zeros_like(pos).index_add_(1, self.push_entity, push)
 
-    def contact_forces(self, pos: torch.Tensor) -> torch.Tensor:
-        """Softplus contact force on every entity. ``pos [E, K, 2]`` -> ``[E, K, 2]``."""
+    def contact_forces(self, pos: torch.Tensor, exact_nonfinite: bool = True) -> torch.Tensor:
+        """Softplus contact force on every entity. ``pos [E, K, 2]`` -> ``[E, K, 2]``.
+        ``exact_nonfinite=False``: the matmul path only (a compiled step's, which redoes
+        a step with any non-finite value eagerly)."""
         force = self._contact_forces_dense(pos)
+        if not exact_nonfinite:
+            return force
         # A non-finite pair force (coincident entities, or a world already NaN) turns the
         # whole env NaN through the matmuls, obstacles included; mpe2 confines it to the
         # pair. One sum tells whether any env is affected; only those are then recomputed
@@ -164,7 +168,11 @@ class MPEPhysics:
         return force
 
     def step(
-        self, pos: torch.Tensor, vel: torch.Tensor, action_force: torch.Tensor
+        self,
+        pos: torch.Tensor,
+        vel: torch.Tensor,
+        action_force: torch.Tensor,
+        exact_nonfinite: bool = True,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One mpe2 ``World.step``.
 
@@ -172,13 +180,14 @@ class MPEPhysics:
             pos, vel: ``[E, K, 2]`` entity positions and velocities.
             action_force: ``[E, K, 2]`` the agents' control forces (already scaled by
                 accel; zero for landmarks).
+            exact_nonfinite: see ``contact_forces``.
 
         Returns:
             the new ``(pos, vel)``.
         """
         force = action_force
         if self.num_pairs:
-            force = force + self.contact_forces(pos)
+            force = force + self.contact_forces(pos, exact_nonfinite)
         # Position moves with the *old* velocity, then velocity is damped and forced
         # (mass is 1 for every entity in mpe2). Immovable entities have zero velocity
         # and receive no force, so the same update leaves them in place exactly.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -44,6 +45,12 @@ class MPEVecEnv(VecEnv):
         scripted: agent name -> scripted policy name (``random``, ``still``, ``flee``,
             or a registered one) or callable. Agents not listed learn. ``None`` takes
             the scenario's default (predator_prey: the prey acts at random).
+        compile: hand the deterministic part of a step (controls to forces, physics,
+            rewards, step counter, observations) to ``torch.compile(fullgraph=True)``; the
+            action checks, the scripted agents (they draw from the env's generator, and
+            may be any callable), resets and the non-finite guard stay eager. The first
+            step compiles (tens of seconds on CPU); results match eager to float
+            rounding (tests).
     """
 
     def __init__(
@@ -57,6 +64,7 @@ class MPEVecEnv(VecEnv):
         continuous_actions: bool = True,
         max_cycles: int = 25,
         scripted: Mapping[str, str | ScriptedPolicy] | None = None,
+        compile: bool = False,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
@@ -167,6 +175,11 @@ class MPEVecEnv(VecEnv):
         self._final_pos, self._final_cam = self.pos, self.cam_range0
         # MPE observations are linear in (pos, vel): one matmul instead of many gathers.
         self._obs_maps = self._linear_observation_map() if scenario.linear_observations else None
+        self._compiled_advance = None
+        if compile:
+            self._compiled_advance = torch.compile(
+                functools.partial(self._advance, exact=False), fullgraph=True, dynamic=False
+            )
         # Like mpe2's constructor, start from a valid world (all-zero positions would put
         # every entity on top of each other).
         self.reset()
@@ -226,13 +239,19 @@ class MPEVecEnv(VecEnv):
         return obs, state
 
     def _observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._finite_observations(*self._observe_of(self.pos, self.vel))
+
+    def _observe_of(self, pos, vel) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations of a world, by the linear map where the scenario has one."""
         if self._obs_maps is None:
-            return self._observe_direct(self.pos, self.vel)
-        obs, state = self._observe_linear(self.pos, self.vel, self._obs_maps)
+            return self._observe_direct(pos, vel)
+        return self._observe_linear(pos, vel, self._obs_maps)
+
+    def _finite_observations(self, obs, state) -> tuple[torch.Tensor, torch.Tensor]:
         # The matmul spreads one non-finite input (0 * NaN = NaN) over its whole env, so a
         # NaN world (e.g. after coincident entities, see ``MPEPhysics.contact_forces``)
         # shows as a non-finite state; the definition keeps each NaN where mpe2 has it.
-        if not math.isfinite(state.sum()):
+        if self._obs_maps is not None and not math.isfinite(state.sum()):
             bad = (~torch.isfinite(state).all(dim=1)).nonzero().squeeze(1)  # [B]
             obs[bad], state[bad] = self._observe_direct(self.pos[bad], self.vel[bad])
         return obs, state
@@ -418,32 +437,61 @@ class MPEVecEnv(VecEnv):
             return continuous_to_direction(actions)
         return self._directions[actions]
 
-    def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
-        a = self.stack_actions(actions)
-        info = {} if self.mixture is None else {self.mixture.info_key: self.hidden_type}
-        control = self._directions_of(a)  # [E, N, 2]
-        if not self._all_learn:
-            full = control.new_zeros((self.num_envs, len(self.possible_agents), 2))
+    def _advance(self, pos, vel, t, actions, scripted, exact: bool = True):
+        """The deterministic part of a step: the learners' ``actions`` and the scripted
+        agents' controls (``_scripted_control``) -> the next world, the learners'
+        rewards, the step counter, truncation and the observations (before the
+        non-finite guard). ``exact=False`` (the compiled step): pure tensor code without
+        the physics' non-finite branch."""
+        control = self._directions_of(actions)  # [E, N, 2]
+        if scripted is not None:
+            full = scripted.clone()
             full[:, self.learn_index] = control
-            for policy, idx in self._script_groups:
-                ctx = ScriptContext(
-                    idx, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
-                )
-                full[:, idx] = self._directions_of(policy(ctx))
-            if self.mixture is not None:
-                full[:, self._mix_index] = self._directions_of(self._mixture_actions())
             control = full
         force = control * self.accel  # [E, n, 2]
         if self._landmark_pad:
             force = F.pad(force, (0, 0, 0, self._landmark_pad))  # landmarks get no control
-        self.pos, self.vel = self.physics.step(self.pos, self.vel, force)
-        reward = self.scenario.rewards(self.pos, self.vel)
+        pos, vel = self.physics.step(pos, vel, force, exact_nonfinite=exact)
+        reward = self.scenario.rewards(pos, vel)
         if not self._all_learn:
             reward = reward[:, self.learn_index]
-        self.t = self.t + 1
-        truncated = self.t >= self.max_cycles
+        t = t + 1
+        truncated = t >= self.max_cycles
+        obs, state = self._observe_of(pos, vel)
+        return pos, vel, reward, t, truncated, obs, state
+
+    def _scripted_control(self) -> torch.Tensor | None:
+        """``[E, n, 2]``: the scripted agents' unit controls in their rows (the learners'
+        rows zero), or None when every agent learns. Eager: scripted policies draw from
+        the env's generator and may be any callable."""
+        if self._all_learn:
+            return None
+        full = self.pos.new_zeros((self.num_envs, len(self.possible_agents), 2))
+        for policy, idx in self._script_groups:
+            ctx = ScriptContext(
+                idx, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
+            )
+            full[:, idx] = self._directions_of(policy(ctx))
+        if self.mixture is not None:
+            full[:, self._mix_index] = self._directions_of(self._mixture_actions())
+        return full
+
+    def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
+        a = self.stack_actions(actions)
+        info = {} if self.mixture is None else {self.mixture.info_key: self.hidden_type}
+        scripted = self._scripted_control()
+        out = None
+        if self._compiled_advance is not None:
+            out = self._compiled_advance(self.pos, self.vel, self.t, a, scripted)
+            # A world with a non-finite value takes the eager step, whose physics confines
+            # NaN pairs as mpe2 does (rare: coincident entities).
+            if not (math.isfinite(out[0].sum()) and math.isfinite(out[1].sum())):
+                out = None
+        if out is None:
+            out = self._advance(self.pos, self.vel, self.t, a, scripted)
+        self.pos, self.vel, reward, self.t, truncated, final_obs, final_state = out
+        final_obs, final_state = self._finite_observations(final_obs, final_state)
         terminated = torch.zeros_like(truncated)
-        final_obs, final_state = self._observe()
         obs, state = final_obs, final_state
         # Kept (by reference, no copy) so the state a step reached can be drawn after a reset.
         self._final_pos, self._final_cam = self.pos, self.cam_range0

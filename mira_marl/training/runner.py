@@ -124,6 +124,7 @@ def build_envs(
         device=cfg.system.device,
         continuous_actions=action_kind(cfg),
         max_cycles=cfg.schedule.max_cycles,
+        compile=cfg.system.compile_env,
         **{**parse_options(cfg.env_option), **(overrides or {})},
     )
 

@@ -111,7 +111,8 @@ class CooperativeNavigation(Scenario):
         to_landmark = p[:, :, None] - pos[:, None, n:]  # [E, agents, landmarks, 2]
         dist_landmark = torch.sqrt((to_landmark * to_landmark).sum(-1))
         global_reward = -dist_landmark.min(dim=1).values.sum(-1)  # [E]
-        if not math.isfinite(global_reward.sum()):
+        # (A compiled env step skips the check: it redoes a non-finite world eagerly.)
+        if not torch.compiler.is_compiling() and not math.isfinite(global_reward.sum()):
             # mpe2 takes Python's ``min`` over the agents in order, which is NaN only if
             # the first agent's distance is NaN and otherwise skips NaN distances (a NaN
             # world comes e.g. from coincident agents); ``torch.min`` is NaN if any is.
