@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
@@ -45,12 +46,24 @@ def final_module(run: Path) -> dict[str, torch.Tensor]:
     return ck["algo"]["module"]
 
 
-def test_stacked_update_is_each_seeds_own_update() -> None:
-    """Three seeds in one MASAC (with per-seed gradient clipping) update seed 1 exactly as
-    seed 1 stacked alone does, over 10 updates of both networks and the temperature."""
-    env = make_vec_env("predator_prey", 4, seed=0)
+def _masac(spec, seeds=0):
+    return MASAC(spec, MASACConfig(hidden=(32, 32), batch_size=32, max_grad_norm=0.5), seeds=seeds)
+
+
+def _maddpg(spec, seeds=0):
+    return MADDPG(spec, MADDPGConfig(hidden=(32, 32), batch_size=32), seeds=seeds)
+
+
+@pytest.mark.parametrize(
+    "build, continuous",
+    [(_masac, True), (_maddpg, True), (_maddpg, False)],
+    ids=["masac", "maddpg-box", "maddpg-discrete"],
+)
+def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
+    """Three seeds in one algorithm (with per-seed gradient clipping) update and act for
+    seed 1 exactly as seed 1 stacked alone does, over 10 updates of every network."""
+    env = make_vec_env("predator_prey", 4, seed=0, continuous_actions=continuous)
     spec = EnvSpec.from_env(env)
-    cfg = MASACConfig(hidden=(32, 32), batch_size=32, max_grad_norm=0.5)
     buffers = []
     for s in range(3):
         buf = ReplayBuffer.for_env(env, 2000, seed=s)
@@ -59,10 +72,10 @@ def test_stacked_update_is_each_seeds_own_update() -> None:
     ordinary = []
     for s in range(3):
         torch.manual_seed(s)
-        ordinary.append(MASAC(spec, cfg))
+        ordinary.append(build(spec))
 
-    def stacked(index: list[int]) -> MASAC:
-        algo = MASAC(spec, cfg, seeds=len(index))
+    def stacked(index: list[int]):
+        algo = build(spec, seeds=len(index))
         algo.load_seed_train_states([ordinary[i].train_state() for i in index])
         algo.set_seed_generators([torch.Generator().manual_seed(100 + i) for i in index])
         return algo
@@ -78,16 +91,17 @@ def test_stacked_update_is_each_seeds_own_update() -> None:
         m3 = three.update(Batch.stack(batches))
         m1 = alone.update(Batch.stack(batches[1:2]))
         assert m3["losses/critic"].shape == (3,)
-        assert m3["losses/critic"][1] == m1["losses/critic"][0]
+        for key in m1:
+            assert m3[key][1] == m1[key][0], key
         a3 = three.act(torch.stack([obs] * 3), torch.stack([state] * 3))
         a1 = alone.act(obs[None], state[None])
         assert torch.equal(a3[1], a1[0])
     mine, ref = three.seed_train_state(1, ordinary[1]), alone.seed_train_state(0, ordinary[1])
     for k in mine["module"]:
         assert torch.equal(mine["module"][k], ref["module"][k]), k
+    first = next(iter(k for k in mine["module"] if k.endswith("weight")))
     assert not torch.equal(
-        three.seed_train_state(0, ordinary[0])["module"]["actor.net.layers.0.weight"],
-        mine["module"]["actor.net.layers.0.weight"],
+        three.seed_train_state(0, ordinary[0])["module"][first], mine["module"][first]
     )
     # The exported state is an ordinary algorithm's, optimiser included.
     ordinary[1].load_train_state(mine)
@@ -218,7 +232,7 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
 @pytest.mark.parametrize(
     "settings, message",
     [
-        ({"algo": "mira", "seeds": [0, 1]}, "seed-batched training is built for masac"),
+        ({"algo": "mira", "seeds": [0, 1]}, "seed-batched training is built for maddpg, masac"),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
             {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},

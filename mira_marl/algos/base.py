@@ -295,12 +295,17 @@ class Algorithm(nn.Module, ABC):
         """Standard-normal noise ``[S, *shape[1:]]`` with seed s's rows from seed s's own
         generator (seed-batched); None for an ordinary run, whose draws stay where they
         were (the global generator)."""
+        return self.seed_draw(
+            shape, lambda size, g, dev: torch.randn(size, generator=g, device=dev)
+        )
+
+    def seed_draw(self, shape: tuple[int, ...], draw) -> torch.Tensor | None:
+        """``[S, *shape[1:]]`` with seed s's part ``draw(shape[1:], generator_s, device)``
+        (seed-batched), or None for an ordinary run."""
         if not self.seeds:
             return None
         device = next(self.parameters()).device
-        return torch.stack(
-            [torch.randn(shape[1:], generator=g, device=device) for g in self.seed_generators()]
-        )
+        return torch.stack([draw(shape[1:], g, device) for g in self.seed_generators()])
 
     def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
         """Seed ``index``'s ``train_state`` in the layout of ``like``, an ordinary instance

@@ -68,7 +68,7 @@ class MADDPGConfig:
 class MADDPG(Algorithm):
     name: ClassVar[str] = "maddpg"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=True, discrete_actions=True
+        continuous_actions=True, discrete_actions=True, seed_batch=True
     )
     config_cls: ClassVar[type] = MADDPGConfig
 
@@ -79,13 +79,17 @@ class MADDPG(Algorithm):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
         self.discrete = not spec.continuous_actions
         n, a = spec.num_agents, spec.action_dim  # Discrete: a = number of choices (one-hot width)
-        self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)
+        # seeds > 0: seed-batched (``Algorithm.seeds``), inputs and outputs with a leading [S].
+        self.seeds = seeds
+        stack = max(seeds, 1)
+        self.actor = StackedMLP(stack * n, spec.obs_dim, cfg.hidden, a)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden, twins=1)
+        self.critic = CentralCritic(n, spec.state_dim, a, cfg.hidden, twins=1, seeds=stack)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.register_buffer("perm", own_first_index(n))
         if not self.discrete:
@@ -96,8 +100,8 @@ class MADDPG(Algorithm):
                 "center", ((spec.action_high + spec.action_low) / 2)[:, None, :].clone()
             )
         self.to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
+        self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
         self._critic_loss_fn, self._actor_loss_fn = self._critic_loss, self._actor_loss
         if compile:
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
@@ -110,23 +114,32 @@ class MADDPG(Algorithm):
     def policy(
         self, net: nn.Module, obs_nb: torch.Tensor, explore: bool
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``obs [N, B, D]`` -> (critic-space action ``[N, B, A]``, pre-activation).
+        """``obs [..., N, B, D]`` -> (critic-space action ``[..., N, B, A]``, pre-activation).
 
         Box: ``center + scale * tanh(out)`` (plus clipped noise when exploring). Discrete:
-        a Gumbel-softmax sample of the logits when exploring, else their softmax.
+        a Gumbel-softmax sample of the logits when exploring, else their softmax. Seed-
+        batched, the noise comes from each seed's own generator.
         """
-        out = net(obs_nb)
+        out = net(obs_nb.reshape(-1, *obs_nb.shape[-2:])).view(*obs_nb.shape[:-1], -1)
         if self.discrete:
-            if explore:
+            if not explore:
+                return F.softmax(out, dim=-1), out
+            if not self.seeds:
                 return F.gumbel_softmax(out, tau=self.cfg.gumbel_temperature, hard=False), out
-            return F.softmax(out, dim=-1), out
+            # F.gumbel_softmax's own formula, with each seed's Gumbel(0, 1) draws.
+            gumbels = self.seed_draw(
+                out.shape,
+                lambda size, g, dev: -torch.empty(size, device=dev).exponential_(generator=g).log(),
+            )
+            return ((out + gumbels) / self.cfg.gumbel_temperature).softmax(-1), out
         y = torch.tanh(out)
         if explore and self.cfg.exploration_noise > 0:
-            y = (y + self.cfg.exploration_noise * torch.randn_like(y)).clamp(-1.0, 1.0)
+            noise = self.seed_noise(y.shape) if self.seeds else torch.randn_like(y)
+            y = (y + self.cfg.exploration_noise * noise).clamp(-1.0, 1.0)
         return self.center + self.scale * y, out
 
     def to_critic_space(self, actions: torch.Tensor) -> torch.Tensor:
-        """Replayed actions ``[B, N(, A)]`` as the critic reads them (one-hot for Discrete)."""
+        """Replayed actions ``[..., B, N(, A)]`` as the critic reads them (one-hot for Discrete)."""
         if self.discrete:
             return F.one_hot(actions.long(), self.spec.action_dim).to(torch.float32)
         return actions
@@ -135,11 +148,11 @@ class MADDPG(Algorithm):
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
-        a, out = self.policy(self.actor, obs.transpose(0, 1), explore=not deterministic)
+        a, out = self.policy(self.actor, obs.transpose(-3, -2), explore=not deterministic)
         if self.discrete:
-            choice = out.argmax(-1) if deterministic else a.argmax(-1)
-            return choice.transpose(0, 1)
-        return a.transpose(0, 1)
+            choice = out.argmax(-1) if deterministic else a.argmax(-1)  # [..., N, E]
+            return choice.transpose(-2, -1)
+        return a.transpose(-3, -2)
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
@@ -148,14 +161,14 @@ class MADDPG(Algorithm):
             batch.state, action, batch.reward, batch.next_obs, batch.next_state, batch.terminated
         )
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.sum().backward()  # seed-batched: [S] losses, each seed's own gradient
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
         actor_loss, reg = self._actor_loss_fn(batch.obs, batch.state, action)
         self.actor_opt.zero_grad(set_to_none=True)
         # The critic's weight gradients from this loss would be discarded: skip them.
-        actor_loss.backward(inputs=list(self.actor.parameters()))
+        actor_loss.sum().backward(inputs=list(self.actor.parameters()))
         self._clip(self.actor.parameters())
         self.actor_opt.step()
 
@@ -170,23 +183,26 @@ class MADDPG(Algorithm):
         }
 
     def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
-        """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared error."""
+        """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared
+        error. Shapes as in ``Batch``, with a leading [S] when seed-batched."""
         with torch.no_grad():
             a2, _ = self.policy(
-                self.actor_target, next_obs.transpose(0, 1), explore=self.discrete
-            )  # [N, B, A]
-            q_next = self.critic_target(next_state, joint_actions(a2.transpose(0, 1), self.perm))[
-                0
-            ]  # [N, B]
-            y = reward.transpose(0, 1) + self.cfg.gamma * (1.0 - terminated)[None] * q_next
-        q = self.critic(state, joint_actions(action, self.perm))[0]  # [N, B]
-        return ((q - y) ** 2).mean(-1).sum(), q.detach().mean()
+                self.actor_target, next_obs.transpose(-3, -2), explore=self.discrete
+            )  # [..., N, B, A]
+            joint2 = joint_actions(a2.transpose(-3, -2), self.perm)
+            q_next = self.critic_target(next_state, joint2).select(-3, 0)  # [..., N, B]
+            y = (
+                reward.transpose(-2, -1)
+                + self.cfg.gamma * (1.0 - terminated).unsqueeze(-2) * q_next
+            )
+        q = self.critic(state, joint_actions(action, self.perm)).select(-3, 0)  # [..., N, B]
+        return ((q - y) ** 2).mean(-1).sum(-1), q.detach().mean((-2, -1))
 
     def _actor_loss(self, obs, state, action):
         """-Q_i(s, mu_i(o_i), a_-i from the buffer) plus the pre-activation penalty."""
         a_new, out = self.policy(
-            self.actor, obs.transpose(0, 1), explore=self.discrete
-        )  # [N, B, A]
-        q = self.critic(state, joint_with_own(a_new, action, self.perm))[0]  # [N, B]
-        reg = (out**2).mean(-1).mean(-1)  # [N]
-        return (-q.mean(-1) + self.cfg.action_reg * reg).sum(), reg.detach().mean()
+            self.actor, obs.transpose(-3, -2), explore=self.discrete
+        )  # [..., N, B, A]
+        q = self.critic(state, joint_with_own(a_new, action, self.perm)).select(-3, 0)
+        reg = (out**2).mean(-1).mean(-1)  # [..., N]
+        return (-q.mean(-1) + self.cfg.action_reg * reg).sum(-1), reg.detach().mean(-1)
