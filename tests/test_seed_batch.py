@@ -22,6 +22,7 @@ from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.evaluation import load_policy, load_run_config
 from mira_marl.training.runner import Runner, fill_random
 from mira_marl.training.seed_batch import SeedBatchRunner, train_seeds
@@ -256,3 +257,50 @@ def test_cli_refuses_mira_seeds_in_one_line(tmp_path) -> None:
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
     assert "seeds" in last and "mira" in last and "masac" in last
+
+
+def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
+    """SIGTERM: every seed is checkpointed at the same step, exit 143 with the resume
+    command; --resume PARENT then finishes both."""
+    run = tmp_path / "term"
+    proc = _cli([*ARGS, "--run-dir", str(run)])
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        paths = io.checkpoint_paths(run / "s1")
+        if paths and io.checkpoint_episode(paths[-1]) >= 32:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 143, out
+    assert "stopped every seed" in out and f"--resume {run}" in out
+    newest = {s: io.checkpoint_episode(io.checkpoint_paths(run / s)[-1]) for s in ("s0", "s1")}
+    assert newest["s0"] == newest["s1"] < 112
+    done = subprocess.run(
+        [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    for seed in ("s0", "s1"):
+        assert len(io.read_csv(run / seed / "episodes.csv")) == 112
+        assert json.loads((run / seed / "summary.json").read_text())["episodes"] == 112
+
+
+def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> None:
+    batch = SeedBatchRunner(tiny(tmp_path / "nan", [4, 7]))
+    real = batch.algo.update
+
+    def poisoned(b):
+        m = real(b)
+        if batch.runners[0].updates >= 3:
+            m["losses/critic"] = m["losses/critic"].clone()
+            m["losses/critic"][1] = float("nan")
+        return m
+
+    monkeypatch.setattr(batch.algo, "update", poisoned)
+    with pytest.raises(
+        NonFiniteError, match=r"seed 7: .*non-finite losses/critic = nan at update 4"
+    ):
+        batch.run()
+    assert not (tmp_path / "nan" / "s7" / "summary.json").exists()
+    assert (tmp_path / "nan" / "s7" / "metrics.csv").exists()
