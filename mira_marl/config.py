@@ -295,7 +295,7 @@ class TrainConfig:
     """Seed-batched training: train these seeds in one process, stacked in every network,
     optimiser and env batch (replaces --seed); each writes the ordinary run directory
     RUN_DIR/s<seed>. For algorithms with the seed_batch capability (masac, mira-w,
-    maddpg)."""
+    maddpg, vdn)."""
     actions: Literal["auto", "continuous", "discrete"] = "auto"
     """Action space: auto takes continuous (Box) when the algorithm supports it, else discrete."""
     run_dir: Path | None = None

@@ -18,6 +18,7 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.algos.vdn import VDN, VDNConfig
 from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
@@ -55,10 +56,14 @@ def _maddpg(spec, seeds=0):
     return MADDPG(spec, MADDPGConfig(hidden=(32, 32), batch_size=32), seeds=seeds)
 
 
+def _vdn(spec, seeds=0):
+    return VDN(spec, VDNConfig(hidden=(32, 32), batch_size=32, epsilon_steps=50), seeds=seeds)
+
+
 @pytest.mark.parametrize(
     "build, continuous",
-    [(_masac, True), (_maddpg, True), (_maddpg, False)],
-    ids=["masac", "maddpg-box", "maddpg-discrete"],
+    [(_masac, True), (_maddpg, True), (_maddpg, False), (_vdn, False)],
+    ids=["masac", "maddpg-box", "maddpg-discrete", "vdn"],
 )
 def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
     """Three seeds in one algorithm (with per-seed gradient clipping) update and act for
@@ -91,7 +96,7 @@ def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
         batches = [b.sample(32) for b in buffers]
         m3 = three.update(Batch.stack(batches))
         m1 = alone.update(Batch.stack(batches[1:2]))
-        assert m3["losses/critic"].shape == (3,)
+        assert all(v.shape == (3,) for v in m3.values())
         for key in m1:
             assert m3[key][1] == m1[key][0], key
         a3 = three.act(torch.stack([obs] * 3), torch.stack([state] * 3))
@@ -106,7 +111,8 @@ def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
     )
     # The exported state is an ordinary algorithm's, optimiser included.
     ordinary[1].load_train_state(mine)
-    assert ordinary[1].actor_opt.state_dict()["param_groups"][0]["fused"]
+    opt = next(iter(ordinary[1].optimizers().values()))
+    assert opt.state_dict()["param_groups"][0]["fused"]
 
 
 def test_seed_runs_do_not_depend_on_their_company(tmp_path) -> None:
@@ -233,7 +239,10 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
 @pytest.mark.parametrize(
     "settings, message",
     [
-        ({"algo": "mira", "seeds": [0, 1]}, "seed-batched training is built for maddpg, masac"),
+        (
+            {"algo": "mira", "seeds": [0, 1]},
+            "seed-batched training is built for maddpg, masac, mira-w, vdn",
+        ),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
             {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},

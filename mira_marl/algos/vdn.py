@@ -70,7 +70,7 @@ class VDNConfig:
 class VDN(Algorithm):
     name: ClassVar[str] = "vdn"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=False, discrete_actions=True
+        continuous_actions=False, discrete_actions=True, seed_batch=True
     )
     config_cls: ClassVar[type] = VDNConfig
 
@@ -81,14 +81,18 @@ class VDN(Algorithm):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
-        self.q = StackedMLP(spec.num_agents, spec.obs_dim, cfg.hidden, spec.action_dim)
+        # seeds > 0: seed-batched (``Algorithm.seeds``), inputs and outputs with a leading [S].
+        self.seeds = seeds
+        n = max(seeds, 1) * spec.num_agents
+        self.q = StackedMLP(n, spec.obs_dim, cfg.hidden, spec.action_dim)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         # Env steps acted with exploration so far (drives epsilon; saved with the module).
         self.register_buffer("explore_steps", torch.zeros((), dtype=torch.long))
         self.to(device)
-        self.opt = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
+        self.opt = self.adam(self.q.parameters(), cfg.lr)
         self._loss_fn = torch.compile(self._loss, fullgraph=True) if compile else self._loss
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
@@ -104,28 +108,41 @@ class VDN(Algorithm):
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
-        greedy = self.q(obs.transpose(0, 1)).argmax(-1).transpose(0, 1)  # [E, N]
-        if deterministic:
+        greedy = self.q_values(self.q, obs.transpose(-3, -2)).argmax(-1).transpose(-2, -1)
+        if deterministic:  # [..., E, N]
             return greedy
-        e, n = greedy.shape
+        e, n = greedy.shape[-2:]
         eps = self.epsilon()
         self.explore_steps += e
+        a = self.spec.action_dim
+        if self.seeds:  # each seed's draws from its own generator
+            u = self.seed_draw(
+                greedy.shape, lambda size, g, d: torch.rand(size, generator=g, device=d)
+            )
+            pick = self.seed_draw(
+                greedy.shape, lambda size, g, d: torch.randint(0, a, size, generator=g, device=d)
+            )
+            return torch.where(u < eps, pick, greedy)
         explore = torch.rand((e, n), device=obs.device) < eps
-        return torch.where(explore, torch.randint_like(greedy, self.spec.action_dim), greedy)
+        return torch.where(explore, torch.randint_like(greedy, a), greedy)
+
+    def q_values(self, net, obs: torch.Tensor) -> torch.Tensor:
+        """``obs [..., N, B, D]`` -> ``Q [..., N, B, A]`` (the seeds folded into the groups)."""
+        return net(obs.reshape(-1, *obs.shape[-2:])).view(*obs.shape[:-1], -1)
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         loss, q_team = self._loss_fn(
             batch.obs, batch.action, batch.reward, batch.next_obs, batch.terminated
         )
         self.opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.sum().backward()  # seed-batched: [S] losses, each seed's own gradient
         self._clip(self.q.parameters())
         self.opt.step()
         polyak_update(self.q_target, self.q, self.cfg.tau)
         return {
             "losses/td": loss.detach(),
             "charts/q_team": q_team,
-            "charts/epsilon": torch.tensor(self.epsilon()),
+            "charts/epsilon": torch.full(loss.shape, self.epsilon()),
         }
 
     def team_reward(self, reward: torch.Tensor) -> torch.Tensor:
@@ -133,16 +150,19 @@ class VDN(Algorithm):
 
     def _loss(self, obs, action, reward, next_obs, terminated):
         """TD error of Q_team = sum_i Q_i(o_i, a_i) against r_team + gamma * sum_i max_a Q'_i(o'_i, a)."""
-        q_all = self.q(obs.transpose(0, 1))  # [N, B, A]
-        q_taken = q_all.gather(-1, action.transpose(0, 1)[..., None]).squeeze(-1)  # [N, B]
-        q_team = q_taken.sum(0)  # [B]
+        q_all = self.q_values(self.q, obs.transpose(-3, -2))  # [..., N, B, A]
+        action = action.transpose(-2, -1)[..., None]  # [..., N, B, 1]
+        q_taken = q_all.gather(-1, action).squeeze(-1)  # [..., N, B]
+        q_team = q_taken.sum(-2)  # [..., B]
         with torch.no_grad():
-            o2 = next_obs.transpose(0, 1)
-            q_next = self.q_target(o2)  # [N, B, A]
+            o2 = next_obs.transpose(-3, -2)
+            q_next = self.q_values(self.q_target, o2)  # [..., N, B, A]
             if self.cfg.double_q:
-                best = self.q(o2).argmax(-1, keepdim=True)
+                best = self.q_values(self.q, o2).argmax(-1, keepdim=True)
                 v_next = q_next.gather(-1, best).squeeze(-1)
             else:
-                v_next = q_next.max(-1).values  # [N, B]
-            y = self.team_reward(reward) + self.cfg.gamma * (1.0 - terminated) * v_next.sum(0)
+                v_next = q_next.max(-1).values  # [..., N, B]
+            y = self.team_reward(reward) + self.cfg.gamma * (1.0 - terminated) * v_next.sum(-2)
+        if self.seeds:  # one loss per seed
+            return ((q_team - y) ** 2).mean(-1), q_team.detach().mean(-1)
         return F.mse_loss(q_team, y), q_team.detach().mean()
