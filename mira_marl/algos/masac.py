@@ -218,7 +218,7 @@ class MASAC(Algorithm):
             batch.next_obs,
             batch.next_state,
             batch.terminated,
-            eps=eps_next,
+            **({} if eps_next is None else {"eps": eps_next}),
         )
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
@@ -241,7 +241,9 @@ class MASAC(Algorithm):
     def _actor_step(self, obs, state, action, z=None, z_q=None) -> dict[str, torch.Tensor]:
         """Actor and temperature step against the (just updated) critic."""
         eps = self.seed_noise(self._noise_shape(obs))
-        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z, z_q, eps=eps)
+        # (An ordinary run passes no noise: the loss draws it from the global generator.)
+        noise = {} if eps is None else {"eps": eps}
+        actor_loss, alpha_loss, entropy = self._actor_loss_fn(obs, state, action, z, z_q, **noise)
         self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
         # One backward: alpha is detached in the actor loss and log pi in the alpha loss.
