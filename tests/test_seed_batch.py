@@ -167,6 +167,16 @@ def _cli(args: list[str]) -> subprocess.Popen:
     )
 
 
+def _wait_for_checkpoint(run: Path, episode: int, timeout: float = 180) -> None:
+    """Until ``run`` has a checkpoint of ``episode`` or later (or ``timeout`` seconds)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        paths = io.checkpoint_paths(run)
+        if paths and io.checkpoint_episode(paths[-1]) >= episode:
+            return
+        time.sleep(0.05)
+
+
 ARGS = [
     "--seeds", "0", "1",
     "--schedule.episodes", "112",
@@ -188,12 +198,7 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
     checkpoint and ends as the run that was never interrupted."""
     run = tmp_path / "killed"
     proc = _cli([*ARGS, "--run-dir", str(run)])
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        paths = io.checkpoint_paths(run / "s1")
-        if paths and io.checkpoint_episode(paths[-1]) >= 48:
-            break
-        time.sleep(0.05)
+    _wait_for_checkpoint(run / "s1", 48)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
@@ -273,12 +278,7 @@ def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
     command; --resume PARENT then finishes both."""
     run = tmp_path / "term"
     proc = _cli([*ARGS, "--run-dir", str(run)])
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        paths = io.checkpoint_paths(run / "s1")
-        if paths and io.checkpoint_episode(paths[-1]) >= 32:
-            break
-        time.sleep(0.05)
+    _wait_for_checkpoint(run / "s1", 32)
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 143, out
