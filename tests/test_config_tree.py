@@ -381,8 +381,9 @@ def test_a_real_calibration_measures_a_positive_rate():
 
 
 def test_the_estimate_with_batched_seeds_counts_processes(capsys):
-    """--batch-seeds: each MIRA-w variant's 5 seeds are one shape calibrated as one
-    seed-batched process; its episodes are the process's (each seed's budget once)."""
+    """--batch-seeds: each MIRA-w / MADDPG / VDN variant's 5 seeds are one shape
+    calibrated as one seed-batched process; its episodes are the process's (each seed's
+    budget once)."""
     from mira_marl.estimate import estimate, format_estimate
     from mira_marl.profiles import PROFILES
 
@@ -400,7 +401,9 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
     assert sum(c.trials for c in costs) == len(sw.expand(groups))
     batched = [c for c in costs if c.seeds > 1]
     assert batched and all("5 seeds in one process" in c.key for c in batched)
-    assert {a for a, s in seen if s} == {"mira-w"} and all(len(s) == 5 for a, s in seen if s)
+    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN.
+    assert {a for a, s in seen if s} == {"mira-w", "maddpg", "vdn"}
+    assert all(len(s) == 5 for a, s in seen if s)
     pp = next(c for c in batched if c.key.startswith("mira-w predator_prey"))
     assert (pp.trials, pp.processes, pp.episodes) == (5, 1, 50_000)
     assert pp.core_hours == pytest.approx(50_000 * 0.3 / 3600)
