@@ -39,7 +39,9 @@ class StackedLinear(nn.Module):
 
 
 class StackedMLP(nn.Module):
-    """``G`` MLPs with ReLU hidden layers: ``[G, B, in] -> [G, B, out]``."""
+    """``G`` MLPs with ReLU hidden layers: ``[G, B, in] -> [G, B, out]``. Leading
+    dimensions whose product is ``G`` also work, e.g. ``[S, N, B, in]`` for ``G = S * N``
+    (seed-batched networks): they are folded into the groups and unfolded again."""
 
     def __init__(
         self, groups: int, in_features: int, hidden: Sequence[int], out_features: int
@@ -51,9 +53,12 @@ class StackedMLP(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-2]  # (G,), or dimensions that multiply to G
+        x = x.reshape(-1, *x.shape[-2:])  # [G, B, in] (a view when it is that already)
         for layer in self.layers[:-1]:
             x = F.relu(layer(x))
-        return self.layers[-1](x)
+        x = self.layers[-1](x)
+        return x.view(*lead, *x.shape[-2:])
 
 
 class SquashedGaussianActor(nn.Module):
@@ -88,8 +93,7 @@ class SquashedGaussianActor(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x [N, B, in]`` (seed-batched: ``[S, N, B, in]``) -> mean and log-std
         ``[..., N, B, A]`` of the pre-tanh Gaussian."""
-        out = self.net(x.reshape(-1, *x.shape[-2:])).view(*x.shape[:-1], -1)
-        mean, log_std = out.chunk(2, dim=-1)
+        mean, log_std = self.net(x).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(

@@ -120,7 +120,7 @@ class MADDPG(Algorithm):
         a Gumbel-softmax sample of the logits when exploring, else their softmax. Seed-
         batched, the noise comes from each seed's own generator.
         """
-        out = net(obs_nb.reshape(-1, *obs_nb.shape[-2:])).view(*obs_nb.shape[:-1], -1)
+        out = net(obs_nb)
         if self.discrete:
             if not explore:
                 return F.softmax(out, dim=-1), out

@@ -126,7 +126,7 @@ class CentralCritic(nn.Module):
         x = torch.cat(parts, dim=-1)  # [..., N, B, in]
         if self.twins > 1:  # [..., twins, N, B, in]: every twin sees the same input
             x = x.unsqueeze(-4).expand(*lead, self.twins, n, b, x.shape[-1])
-        q = self.net(x.reshape(-1, b, x.shape[-1]))  # [seeds*twins*N, B, 1]
+        q = self.net(x)  # [..., (twins,) N, B, 1]
         return q.view(*lead, self.twins, n, b)
 
 

@@ -108,7 +108,7 @@ class VDN(Algorithm):
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
-        greedy = self.q_values(self.q, obs.transpose(-3, -2)).argmax(-1).transpose(-2, -1)
+        greedy = self.q(obs.transpose(-3, -2)).argmax(-1).transpose(-2, -1)
         if deterministic:  # [..., E, N]
             return greedy
         e, n = greedy.shape[-2:]
@@ -125,10 +125,6 @@ class VDN(Algorithm):
             return torch.where(u < eps, pick, greedy)
         explore = torch.rand((e, n), device=obs.device) < eps
         return torch.where(explore, torch.randint_like(greedy, a), greedy)
-
-    def q_values(self, net, obs: torch.Tensor) -> torch.Tensor:
-        """``obs [..., N, B, D]`` -> ``Q [..., N, B, A]`` (the seeds folded into the groups)."""
-        return net(obs.reshape(-1, *obs.shape[-2:])).view(*obs.shape[:-1], -1)
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         loss, q_team = self._loss_fn(
@@ -150,15 +146,15 @@ class VDN(Algorithm):
 
     def _loss(self, obs, action, reward, next_obs, terminated):
         """TD error of Q_team = sum_i Q_i(o_i, a_i) against r_team + gamma * sum_i max_a Q'_i(o'_i, a)."""
-        q_all = self.q_values(self.q, obs.transpose(-3, -2))  # [..., N, B, A]
+        q_all = self.q(obs.transpose(-3, -2))  # [..., N, B, A]
         action = action.transpose(-2, -1)[..., None]  # [..., N, B, 1]
         q_taken = q_all.gather(-1, action).squeeze(-1)  # [..., N, B]
         q_team = q_taken.sum(-2)  # [..., B]
         with torch.no_grad():
             o2 = next_obs.transpose(-3, -2)
-            q_next = self.q_values(self.q_target, o2)  # [..., N, B, A]
+            q_next = self.q_target(o2)  # [..., N, B, A]
             if self.cfg.double_q:
-                best = self.q_values(self.q, o2).argmax(-1, keepdim=True)
+                best = self.q(o2).argmax(-1, keepdim=True)
                 v_next = q_next.gather(-1, best).squeeze(-1)
             else:
                 v_next = q_next.max(-1).values  # [..., N, B]

@@ -88,6 +88,21 @@ def action_kind(cfg: TrainConfig) -> bool:
     return cfg.actions == "continuous"
 
 
+def loss_metrics(metrics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The ``losses/*`` entries of an update's metrics (team members' too)."""
+    return {k: v for k, v in metrics.items() if k.startswith("losses/") or "/losses/" in k}
+
+
+def all_finite(metrics: dict[str, torch.Tensor], params: list[torch.Tensor]) -> bool:
+    """Whether every loss in ``metrics`` and every tensor of ``params`` is finite, in one
+    fused check (the parameters' norms: a NaN or inf gradient reaches the parameters
+    through the optimiser step, so this also catches the gradient)."""
+    values = [v.detach().float().reshape(-1) for v in loss_metrics(metrics).values()]
+    if params:
+        values += [n.float().reshape(1) for n in torch._foreach_norm(params)]
+    return not values or bool(torch.isfinite(torch.cat(values)).all())
+
+
 class StopOnSignal(SignalScope):
     """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set);
     a second signal aborts at once."""
@@ -558,14 +573,11 @@ class Runner:
     def _collect_step(self, actions: torch.Tensor | None = None) -> None:
         """One vector step: act (or take ``actions``, a seed-batched run's for this seed),
         step the envs, store, count episodes."""
-        cfg = self.cfg
         extras = None
         # Warm-up is random play for the replay buffer; on-policy data must come from the policy.
-        if actions is not None:
-            pass
-        elif self.env_steps < cfg.schedule.warmup_steps and not self.on_policy:
+        if actions is None and self._warming_up():
             actions = random_actions(self.env, self.action_gen)
-        else:
+        elif actions is None:
             actions = self.algo.act(self.obs, self.state)
             extras = self.algo.act_extras()
         if self.model_spec is not None:
@@ -610,9 +622,7 @@ class Runner:
                 else:
                     self._record(self.algo.update(rollout))
             return
-        if self.env_steps < cfg.schedule.warmup_steps or len(self.buffer) < self.algo.batch_size:
-            return
-        if self.window and self.buffer.filled < self.window:
+        if not self.learning_ready():
             return
         if self.model_spec is not None:
             self._model_data()
@@ -628,6 +638,14 @@ class Runner:
                     count, length, pad=True, back=back, generator=self.diag_gen
                 )
                 self._record(self.algo.diagnose(probe), count_update=False)
+
+    def learning_ready(self) -> bool:
+        """Off-policy: past the warm-up, with a batch (and a window) in the replay."""
+        if self.env_steps < self.cfg.schedule.warmup_steps:
+            return False
+        if len(self.buffer) < self.algo.batch_size:
+            return False
+        return not (self.window and self.buffer.filled < self.window)
 
     def _model_data(self) -> None:
         """Train the world model and roll it out when their vector step comes round."""
@@ -694,14 +712,12 @@ class Runner:
         One fused check per update: every ``losses/*`` metric, and the norm of every
         parameter tensor (a NaN or inf gradient reaches the parameters through the
         optimiser step, so this also catches the gradient)."""
-        losses = {k: v for k, v in metrics.items() if k.startswith("losses/") or "/losses/" in k}
         if not hasattr(self, "_params"):  # the parameter list is fixed: gather it once
             self._params = [p.detach() for p in self.algo.parameters()]
-        norms = torch._foreach_norm(self._params) if self._params else []
-        values = [v.detach().float().reshape(-1) for v in losses.values()]
-        values += [n.float().reshape(1) for n in norms]
-        if not values or bool(torch.isfinite(torch.cat(values)).all()):
+        if all_finite(metrics, self._params):
             return
+        losses = loss_metrics(metrics)
+        norms = torch._foreach_norm(self._params) if self._params else []
         bad = next(
             (f"{k} = {v.detach().float().reshape(-1)[0].item()}" for k, v in losses.items()
              if not bool(torch.isfinite(v).all())),

@@ -40,7 +40,7 @@ from mira_marl.config import TrainConfig, from_dict
 from mira_marl.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.errors import NonFiniteError, RunInterrupted
-from mira_marl.training.runner import Runner, StopOnSignal, algorithm_class
+from mira_marl.training.runner import Runner, StopOnSignal, algorithm_class, all_finite
 
 MANIFEST = "seed_batch.json"
 #: Offset of the algorithm's per-seed generator from the seed (the runner's own streams
@@ -240,7 +240,7 @@ class SeedBatchRunner:
 
     def _learn(self) -> None:
         cfg, lead = self.cfg, self.runners[0]
-        if lead.env_steps < cfg.schedule.warmup_steps or len(lead.buffer) < self.algo.batch_size:
+        if not lead.learning_ready():
             return
         for r in self.runners:
             r.update_credit += cfg.schedule.updates_per_step
@@ -259,9 +259,7 @@ class SeedBatchRunner:
         seed whose own check fails stops the run with that seed's message."""
         if not hasattr(self, "_params"):
             self._params = [p.detach() for p in self.algo.parameters()]
-        values = [v.detach().float().reshape(-1) for k, v in metrics.items() if "losses/" in k]
-        values += [n.float().reshape(1) for n in torch._foreach_norm(self._params)]
-        if bool(torch.isfinite(torch.cat(values)).all()):
+        if all_finite(metrics, self._params):
             return
         self.sync()
         for r in self.runners:
