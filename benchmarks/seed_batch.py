@@ -10,9 +10,10 @@ in this process, after its warm-up, for ``--steps`` vector steps:
 - ``batched S=k``: ``mira train --seeds 0 .. k-1``'s ``SeedBatchRunner``.
 
 Printed: env steps per second summed over the seeds, and each variant's ratio to the
-ordinary run, as medians over interleaved rounds (the machine's load moves them all
-alike). The issue's bar: at S=5, >= 2x the ordinary run's env-steps/s (5 seeds in <= 2.5x
-the time of one).
+ordinary run and (where timed) to the seed-batched S=1, as medians over interleaved rounds
+(the machine's load moves them all alike). The issue's bars at S=5: MASAC >= 2x one
+seed's env-steps/s (5 seeds in <= 2.5x the time of one), MIRA (``--algo mira``, its
+default reading) >= 1.3x.
 """
 
 from __future__ import annotations
@@ -89,11 +90,17 @@ def main() -> None:
         f"{args.algo} on {args.env}, {args.threads} thread(s), {args.steps} vector steps of "
         f"8 envs per seed, median of {args.rounds} rounds"
     )
-    print(f"{'variant':<16} {'env steps/s':>12} {'x ordinary':>11} {'time of S seeds':>16}")
+    one = "batched S=1" if "batched S=1" in rates else None
+    head = f"{'variant':<16} {'env steps/s':>12} {'x ordinary':>11} {'time of S seeds':>16}"
+    print(head + (f" {'x S=1':>7}" if one else ""))
     for v in variants:
         s = 1 if v == "ordinary" else int(v.split("=")[1])
         ratio = statistics.median(ratios[v])
-        print(f"{v:<16} {statistics.median(rates[v]):>12.0f} {ratio:>10.2f}x {s / ratio:>15.2f}x")
+        line = f"{v:<16} {statistics.median(rates[v]):>12.0f} {ratio:>10.2f}x {s / ratio:>15.2f}x"
+        if one:  # per round, against that round's S=1
+            per = [a / b for a, b in zip(rates[v], rates[one], strict=True)]
+            line += f" {statistics.median(per):>6.2f}x"
+        print(line)
 
 
 if __name__ == "__main__":

@@ -462,10 +462,10 @@ class TrainConfig:
                     f"seeds: seed-batched training is built for {', '.join(able)}; got "
                     f"algo={self.algo!r} (train its seeds as separate runs, e.g. mira sweep)"
                 )
-            if self.team_algo:
+            reason = seed_batch_refusal(self)
+            if reason is not None:
                 raise ValueError(
-                    "seeds: seed-batched training takes one algorithm for every learner; "
-                    f"got team_algo {self.team_algo}"
+                    f"seeds: {reason} (algo {self.algo!r}; train its seeds as separate runs)"
                 )
         if self.actions not in ("auto", "continuous", "discrete"):
             raise ValueError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
@@ -775,3 +775,13 @@ def load_config_file(path: Path) -> TrainConfig:
         return from_dict(TrainConfig, data)
     except ValueError as exc:
         raise ValueError(f"config file {str(path)!r}: {exc}") from None
+
+
+def seed_batch_refusal(cfg: TrainConfig) -> str | None:
+    """Why ``cfg``'s seeds cannot train seed-batched (``mira train --seeds``), or None where
+    they can: the algorithm's capability, then its own settings
+    (``Algorithm.seed_batch_refusal``)."""
+    cls = _algo_class(ALGORITHMS[cfg.algo])
+    if cfg.team_algo:
+        return f"seed-batched training takes one algorithm for every learner; got team_algo {cfg.team_algo}"
+    return cls.seed_batch_refusal(cfg.algo_config())

@@ -182,13 +182,16 @@ class OpponentModel(nn.Module):
         hidden: Sequence[int],
         low: torch.Tensor,
         high: torch.Tensor,
+        seeds: int = 1,
     ) -> None:
         super().__init__()
         if num_agents < 2:
             raise ValueError("an opponent model needs at least two learning agents")
         self.n, self.a = num_agents, action_dim
         self.others = num_agents - 1
-        self.net = StackedMLP(num_agents, obs_dim, hidden, 2 * self.others * action_dim)
+        # seeds > 1: one model per agent of each seed of a seed-batched run (its weights
+        # only; the seed-batched runs that hold it neither train nor read it).
+        self.net = StackedMLP(seeds * num_agents, obs_dim, hidden, 2 * self.others * action_dim)
         # Row i: the other agents in increasing order; their Boxes are [N, N-1, A].
         idx = torch.tensor([[j for j in range(num_agents) if j != i] for i in range(num_agents)])
         self.register_buffer("other_index", idx)
@@ -376,8 +379,16 @@ class TrajectoryEncoder(nn.Module):
     def forward(
         self, tau: torch.Tensor, mask: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``tau [G, B, H, F]`` -> ``[G, B, Z]``; leading dimensions that multiply to the
+        groups also work (seed-batched: ``[S, N, B, H, F]``, mask ``[S, N or 1, B, H]``)."""
+        lead = tau.shape[:-3]
+        if len(lead) > 1:  # fold them into the groups
+            if mask is not None:
+                mask = mask.expand(*lead, *tau.shape[-3:-1]).reshape(-1, *tau.shape[-3:-1])
+            tau = tau.reshape(-1, *tau.shape[-3:])
         x = (tau - self.in_norm.mean[:, None, None]) / self.in_norm.std[:, None, None]
         out = self.head(lstm_final_state(self.cell, x, mask))
+        out = out.view(*lead, *out.shape[-2:])
         if not self.gaussian:
             return out, None
         mean, logvar = out.chunk(2, dim=-1)

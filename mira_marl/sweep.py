@@ -388,18 +388,21 @@ def batch_dir(sweep_dir: Path, batch: SeedBatch) -> Path:
 
 
 def seed_batches(sweep_dir: Path | None, trials: Sequence[Trial]) -> list[Trial | SeedBatch]:
-    """``--batch-seeds``: the trials that differ only in their seed, of an algorithm that
-    trains seeds stacked (``capabilities.seed_batch``), as one unit each; every other
+    """``--batch-seeds``: the trials that differ only in their seed, whose algorithm trains
+    seeds stacked with the trial's settings (``config.seed_batch_refusal``), as one unit
+    each; every other
     trial alone, and so is one that has a run directory of its own already (an earlier
     attempt without ``--batch-seeds``: it resumes as it started). ``sweep_dir`` None: no
     directory to look at (an estimate)."""
-    from mira_marl.config import ALGORITHMS, _algo_class
+    from mira_marl.config import seed_batch_refusal
+    from mira_marl.train_args import parse_train_args
 
     units: list[Trial | SeedBatch] = []
     shared: dict[str, list[Trial]] = {}
     for t in trials:
         own = None if sweep_dir is None else trial_dir(sweep_dir, t)
-        batchable = _algo_class(ALGORITHMS[t.algo]).capabilities.seed_batch
+        # The trial's own settings decide (MIRA batches its default, not mira-literal).
+        batchable = seed_batch_refusal(parse_train_args(t.args(), quiet=True)) is None
         if not batchable or (own is not None and own.exists() and not own.is_symlink()):
             units.append(t)
             continue

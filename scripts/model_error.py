@@ -3,10 +3,13 @@ policy: the R^2 of the ensemble-mean one-step state change, per agent's block of
 state, and of the rewards (``diagnostics.state_model_errors``).
 
     python scripts/model_error.py RUN_DIR [RUN_DIR ...] [--transitions 4096] [--checkpoint NAME]
+        [--per-entry K]
 
 Plays ``--transitions`` env steps with the run's stochastic policy (as in training) in
 fresh envs of the run's scenario, then scores the checkpoint's model on them. Prints one
-line per run and writes nothing.
+line per run and writes nothing. ``--per-entry K`` adds the R^2 of each of the first K
+entries of every learner's observation block (in MPE entries 0-1 are the agent's own
+velocity, 2-3 its own position), as ``state_change_r2/<agent>/<entry>``.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--transitions", type=int, default=4096)
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--seed", type=int, default=123)
+    p.add_argument("--per-entry", type=int, default=0, metavar="K")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     out = []
@@ -75,6 +79,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cfg, algo, path = load_policy(run, args.checkpoint)
         if not hasattr(algo, "rewards") or not hasattr(algo, "dynamics"):
             p.error(f"{run}: not a run of a centralised model-data algorithm (mambpo)")
+        torch.manual_seed(args.seed)  # the policy's samples: the same transitions every time
         batch = play(cfg, algo, args.transitions, args.seed)
         index = algo.spec.state_obs_index
         blocks = {name: index[i][index[i] >= 0] for i, name in enumerate(algo.spec.agents)}
@@ -83,6 +88,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
             covered[idx] = True
         if not bool(covered.all()):  # e.g. the scripted prey's observation
             blocks["not a learner's"] = torch.nonzero(~covered)[:, 0]
+        for i, name in enumerate(algo.spec.agents):
+            for k in range(min(args.per_entry, int((index[i] >= 0).sum()))):
+                blocks[f"{name}/{k}"] = index[i][k : k + 1]
         res = {"run": str(run), "checkpoint": path.name, **state_model_errors(algo, batch, blocks)}
         print(json.dumps(res))
         out.append(res)

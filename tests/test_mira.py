@@ -304,8 +304,8 @@ def test_encoder_input_decides_what_the_encoder_is_trained_on(
     w = buf.sample_windows(32, algo.window_length, pad=True)
     seen: list[torch.Tensor] = []
     real_encode = algo.encode
-    algo.encode = lambda tau, mask=None, sample=True: (  # type: ignore[method-assign]
-        seen.append(tau) or real_encode(tau, mask, sample)
+    algo.encode = lambda tau, mask=None, sample=True, **kw: (  # type: ignore[method-assign]
+        seen.append(tau) or real_encode(tau, mask, sample, **kw)
     )
     before = algo.encoder.cell.hh_weight.detach().clone()
     out = algo.update(w.first(), w)

@@ -18,6 +18,7 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.algos.mira import MIRA, MIRAConfig
 from mira_marl.algos.vdn import VDN, VDNConfig
 from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
@@ -31,8 +32,15 @@ from mira_marl.training.seed_batch import SeedBatchRunner, train_seeds
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def tiny(run_dir: Path, seeds: list[int], episodes: int = 48) -> TrainConfig:
+#: MIRA at test sizes, probing its latent every 50 updates (the probe runs per seed).
+SMALL_MIRA = MIRAConfig(
+    encoder_hidden=16, model_hidden=(32, 32), rollout_horizon=3, probe_every=50, probe_samples=256
+)
+
+
+def tiny(run_dir: Path, seeds: list[int], episodes: int = 48, algo: str = "masac") -> TrainConfig:
     return TrainConfig(
+        algo=algo,
         run_dir=run_dir,
         seeds=seeds,
         schedule=ScheduleConfig(episodes=episodes, num_envs=8, warmup_steps=200),
@@ -40,6 +48,7 @@ def tiny(run_dir: Path, seeds: list[int], episodes: int = 48) -> TrainConfig:
             log_every=16, eval_every=32, eval_episodes=8, checkpoint_every=16, progress="off"
         ),
         masac=MASACConfig(hidden=(32, 32), batch_size=32),
+        mira=SMALL_MIRA,
     )
 
 
@@ -115,17 +124,89 @@ def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
     assert opt.state_dict()["param_groups"][0]["fused"]
 
 
-def test_seed_runs_do_not_depend_on_their_company(tmp_path) -> None:
-    """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit; the seeds'
-    directories are ordinary runs."""
-    pair = train_seeds(tiny(tmp_path / "pair", [0, 1]))
-    alone = train_seeds(tiny(tmp_path / "alone", [1]))
+def _mira(spec, seeds=0, **changes):
+    from dataclasses import replace
+
+    sac = MASACConfig(hidden=(32, 32), batch_size=32)
+    return MIRA(spec, sac, replace(SMALL_MIRA, **changes), seeds=seeds)
+
+
+@pytest.mark.parametrize(
+    "changes", [{}, {"encoder_input": "noise", "decoder": "none", "beta": 0.0}, {"z_hold": 2}],
+    ids=["mira", "noise-control", "z-hold"],
+)  # fmt: skip
+def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
+    """Two MIRA seeds in one instance update (from replay windows) and act (with their
+    per-env histories, held z and episode resets) for seed 1 exactly as seed 1 alone."""
+    env = make_vec_env("predator_prey", 4, seed=0)
+    spec = EnvSpec.from_env(env)
+    extras = _mira(spec, **changes).replay_extras()
+    buffers = []
+    for s in range(2):
+        buf = ReplayBuffer.for_env(env, 2000, seed=s, extra=extras)
+        fill_random(env, buf, 60, seed=s)
+        buffers.append(buf)
+    ordinary = []
+    for s in range(2):
+        torch.manual_seed(s)
+        ordinary.append(_mira(spec, **changes))
+
+    def stacked(index: list[int]):
+        algo = _mira(spec, seeds=len(index), **changes)
+        algo.load_seed_train_states([ordinary[i].train_state() for i in index])
+        algo.set_seed_generators([torch.Generator().manual_seed(100 + i) for i in index])
+        return algo
+
+    two, alone = stacked([0, 1]), stacked([1])
+    back, length = two.window_back, two.window_length
+    obs, state = env.reset(seed=3)
+    for step in range(30):
+        a2 = two.act(torch.stack([obs] * 2), torch.stack([state] * 2))
+        a1 = alone.act(obs[None], state[None])
+        assert torch.equal(a2[1], a1[0]), step
+        for key, value in alone.act_extras().items():
+            assert torch.equal(two.act_extras()[key][1], value[0]), key
+        out = env.step(a1[0])
+        two.reset_episodes(torch.stack([out.done] * 2))
+        alone.reset_episodes(out.done[None])
+        obs, state = out.obs, out.state
+        if step % 3 == 0:
+            windows = [b.sample_windows(32, back + length, pad=True, back=back) for b in buffers]
+            batches = [w.step(back) for w in windows]
+            m2 = two.update(Batch.stack(batches), Batch.stack(windows))
+            m1 = alone.update(Batch.stack(batches[1:]), Batch.stack(windows[1:]))
+            assert all(v.shape == (2,) for v in m2.values())
+            for key in m1:
+                assert m2[key][1] == m1[key][0], (step, key)
+    mine, ref = two.seed_train_state(1, ordinary[1]), alone.seed_train_state(0, ordinary[1])
+    for k in mine["module"]:
+        assert torch.equal(mine["module"][k], ref["module"][k]), k
+    for e, st in ref["act"].items():  # the act state, in an ordinary run's layout
+        assert e == 4 and st["step"].shape == (4,)
+        for k, v in st.items():
+            assert torch.equal(mine["act"][e][k], v), k
+    assert mine["updates"] == 10
+    ordinary[1].load_train_state(mine)  # an ordinary MIRA takes it as its own
+    assert ordinary[1]._updates == 10
+
+
+@pytest.mark.parametrize("algo", ["masac", "mira"])
+def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
+    """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
+    statistics and per-seed probes too); the seeds' directories are ordinary runs."""
+    pair = train_seeds(tiny(tmp_path / "pair", [0, 1], algo=algo))
+    alone = train_seeds(tiny(tmp_path / "alone", [1], algo=algo))
     assert [s["seed"] for s in pair] == [0, 1]
     assert pair[1]["convergence_reward"] == alone[0]["convergence_reward"]
     a, b = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1"
     assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
     rows_a, rows_b = io.read_csv(a / "metrics.csv"), io.read_csv(b / "metrics.csv")
-    for key in ("losses/critic", "losses/actor", "charts/alpha", "eval_return"):
+    keys = ["losses/critic", "losses/actor", "charts/alpha", "eval_return"]
+    if algo == "mira":
+        keys += ["losses/kl", "losses/decoder", "charts/z_abs_mean", "z/probe_gain"]
+        assert any(r.get("z/probe_gain") not in (None, "") for r in rows_a)
+        assert all(r.get("charts/z_abs_mean") not in (None, "") for r in rows_a[1:])
+    for key in keys:
         assert [r.get(key) for r in rows_a] == [r.get(key) for r in rows_b], key
     for k, v in final_module(a).items():
         assert torch.equal(v, final_module(b)[k]), k
@@ -192,12 +273,25 @@ ARGS = [
 ]  # fmt: skip
 
 
-def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
+MIRA_ARGS = [
+    "--algo", "mira",
+    "--mira.encoder_hidden", "16",
+    "--mira.model_hidden", "32", "32",
+    "--mira.rollout_horizon", "3",
+    "--mira.probe_every", "50",
+    "--mira.probe_samples", "256",
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("extra", [[], MIRA_ARGS], ids=["masac", "mira"])
+def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     """SIGKILL mid-run, and one seed a checkpoint ahead of the other (a kill between the
     seeds' checkpoints): --resume PARENT continues both from their newest common
-    checkpoint and ends as the run that was never interrupted."""
+    checkpoint and ends as the run that was never interrupted (MIRA: with its per-env
+    histories and held z, update count and unlogged latent statistics)."""
     run = tmp_path / "killed"
-    proc = _cli([*ARGS, "--run-dir", str(run)])
+    args = [*ARGS, *extra]
+    proc = _cli([*args, "--run-dir", str(run)])
     _wait_for_checkpoint(run / "s1", 48)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -219,7 +313,7 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
     assert out.stdout.count("resumed") == 2
     ref = tmp_path / "straight"
     done = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", *ARGS, "--run-dir", str(ref)],
+        [sys.executable, "-m", "mira_marl.cli", "train", *args, "--run-dir", str(ref)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -232,7 +326,9 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
             io.read_csv(ref / seed / "metrics.csv"),
         )
         assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(14)]
-        for key in ("train_return", "losses/critic", "eval_return"):
+        keys = ["train_return", "losses/critic", "eval_return"]
+        keys += ["charts/z_abs_mean", "losses/decoder", "z/probe_gain"] if extra else []
+        for key in keys:
             np.testing.assert_array_equal(
                 [r.get(key) for r in rows], [r.get(key) for r in ref_rows], err_msg=key
             )
@@ -245,9 +341,14 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path) -> None:
     "settings, message",
     [
         (
-            {"algo": "mira", "seeds": [0, 1]},
-            "seed-batched training is built for maddpg, masac, mira-w, vdn",
+            {"algo": "maac", "seeds": [0, 1]},
+            "seed-batched training is built for maddpg, masac, masac-noise, mira, mira-i",
         ),
+        (
+            {"algo": "mira-literal", "seeds": [0, 1]},
+            "mira.encoder_input='imagined' imagines rollouts with the world model",
+        ),
+        ({"algo": "mira", "seeds": [0, 1], "mira.model_data": True}, "model_data"),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
             {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},
@@ -262,15 +363,16 @@ def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_refuses_mira_seeds_in_one_line(tmp_path) -> None:
+def test_cli_refuses_mira_literal_seeds_in_one_line(tmp_path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira", "--seeds", "0", "1",
-         "--run-dir", str(tmp_path / "r")],
+        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira-literal", "--seeds",
+         "0", "1", "--run-dir", str(tmp_path / "r")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert "seeds" in last and "mira" in last and "masac" in last
+    assert "seeds" in last and "mira.encoder_input" in last and "allowed: history" in last
+    assert not (tmp_path / "r").exists()
 
 
 def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
@@ -299,8 +401,8 @@ def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> N
     batch = SeedBatchRunner(tiny(tmp_path / "nan", [4, 7]))
     real = batch.algo.update
 
-    def poisoned(b):
-        m = real(b)
+    def poisoned(b, w=None):
+        m = real(b, w)
         if batch.runners[0].updates >= 3:
             m["losses/critic"] = m["losses/critic"].clone()
             m["losses/critic"][1] = float("nan")

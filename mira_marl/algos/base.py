@@ -149,9 +149,24 @@ class Algorithm(nn.Module, ABC):
         self._seed_generators: list[torch.Generator] | None = None
 
     @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any) -> Algorithm:
-        """Construct from a ``TrainConfig`` (reads the algorithm's own config group)."""
-        return cls(spec, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile)
+    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> Algorithm:
+        """Construct from a ``TrainConfig`` (reads the algorithm's own config group);
+        ``seeds`` > 0: seed-batched (``Capabilities.seed_batch``)."""
+        return cls(
+            spec,
+            cfg.algo_config(),
+            device=cfg.system.device,
+            compile=cfg.system.compile,
+            **seeds_kwarg(seeds),
+        )
+
+    @classmethod
+    def seed_batch_refusal(cls, algo_cfg: Any) -> str | None:
+        """Why seeds of this algorithm with its settings ``algo_cfg`` (the algorithm's own
+        config, preset applied) cannot train seed-batched, or None where they can."""
+        if not cls.capabilities.seed_batch:
+            return f"seed-batched training is not built for {cls.name}"
+        return None
 
     @property
     def rollout_length(self) -> int:
@@ -291,21 +306,39 @@ class Algorithm(nn.Module, ABC):
             raise RuntimeError(f"{self.name}: seed-batched without set_seed_generators")
         return self._seed_generators
 
-    def seed_noise(self, shape: tuple[int, ...]) -> torch.Tensor | None:
+    def seed_noise(
+        self, shape: tuple[int, ...], active: list[bool] | None = None
+    ) -> torch.Tensor | None:
         """Standard-normal noise ``[S, *shape[1:]]`` with seed s's rows from seed s's own
         generator (seed-batched); None for an ordinary run, whose draws stay where they
-        were (the global generator)."""
+        were (the global generator). ``active``: the seeds that draw (the others get zeros
+        and their generators do not move), for draws an ordinary run makes only sometimes."""
         return self.seed_draw(
-            shape, lambda size, g, dev: torch.randn(size, generator=g, device=dev)
+            shape, lambda size, g, dev: torch.randn(size, generator=g, device=dev), active
         )
 
-    def seed_draw(self, shape: tuple[int, ...], draw) -> torch.Tensor | None:
+    def seed_draw(
+        self, shape: tuple[int, ...], draw, active: list[bool] | None = None
+    ) -> torch.Tensor | None:
         """``[S, *shape[1:]]`` with seed s's part ``draw(shape[1:], generator_s, device)``
-        (seed-batched), or None for an ordinary run."""
+        (seed-batched; zeros for a seed that ``active`` leaves out), or None for an
+        ordinary run."""
         if not self.seeds:
             return None
         device = next(self.parameters()).device
-        return torch.stack([draw(shape[1:], g, device) for g in self.seed_generators()])
+        gens = self.seed_generators()
+        if active is None:
+            return torch.stack([draw(shape[1:], g, device) for g in gens])
+        parts = [
+            draw(shape[1:], g, device) if on else torch.zeros(shape[1:], device=device)
+            for g, on in zip(gens, active, strict=True)
+        ]
+        return torch.stack(parts)
+
+    def hand_over_interval(self, likes: list[Algorithm]) -> None:
+        """Seed-batched: move what ``interval_metrics`` reports (accumulated outside
+        ``update``, e.g. acting time) into each seed's ordinary instance ``likes[s]``, whose
+        runner logs it; called after every ``seed_train_state`` copy."""
 
     def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
         """Seed ``index``'s ``train_state`` in the layout of ``like``, an ordinary instance
@@ -373,6 +406,12 @@ class Algorithm(nn.Module, ABC):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {}
+
+
+def seeds_kwarg(seeds: int) -> dict[str, int]:
+    """``{"seeds": S}`` for a seed-batched build, nothing for an ordinary one (so that an
+    algorithm without seed batching takes the same call)."""
+    return {"seeds": seeds} if seeds else {}
 
 
 def check_model_data_spec(

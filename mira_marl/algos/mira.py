@@ -38,7 +38,14 @@ from typing import Any, ClassVar, Literal
 
 import torch
 
-from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
+from mira_marl.algos.base import (
+    Algorithm,
+    Capabilities,
+    EnvSpec,
+    ModelDataSpec,
+    check_model_data_spec,
+    seeds_kwarg,
+)
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch, cat_batches, rollout_step
 from mira_marl.models import (
@@ -385,15 +392,37 @@ class MIRA(MASAC):
     name: ClassVar[str] = "mira"
     # Windows of H + 1 steps (H = 5 by default); the instance property gives the real length.
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=True, discrete_actions=False, window_length=6
+        continuous_actions=True, discrete_actions=False, window_length=6, seed_batch=True
     )
     config_cls: ClassVar[type] = MIRAConfig
 
     @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any) -> MIRA:
+    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MIRA:
         return cls(
-            spec, cfg.masac, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile
+            spec,
+            cfg.masac,
+            cfg.algo_config(),
+            device=cfg.system.device,
+            compile=cfg.system.compile,
+            **seeds_kwarg(seeds),
         )
+
+    @classmethod
+    def seed_batch_refusal(cls, algo_cfg: MIRAConfig) -> str | None:
+        """Seed-batched MIRA covers z from the real history (the default) and the noise
+        control: the world model's rollouts and training (imagined inputs, model data,
+        ``world_model=always``) are not stacked over seeds yet."""
+        c = algo_cfg
+        if c.encoder_input not in ("history", "noise"):
+            return (
+                f"mira.encoder_input={c.encoder_input!r} imagines rollouts with the world "
+                "model, which seed-batched MIRA does not stack yet; allowed: history, noise"
+            )
+        if c.model_data:
+            return "mira.model_data=True is not seed-batched yet; allowed: False"
+        if c.world_model == "always":
+            return "mira.world_model='always' trains the world model, which seed-batched MIRA does not stack yet; allowed: auto"
+        return None
 
     def __init__(
         self,
@@ -403,16 +432,27 @@ class MIRA(MASAC):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         cfg.validate()
+        if seeds:
+            reason = self.seed_batch_refusal(cfg)
+            if reason is not None:
+                raise ValueError(f"seeds: {reason}")
         if cfg.z_hold == 0 and spec.max_episode_steps < 1:
             raise ValueError(
                 "z_hold=0 (one z per episode) needs the env's episode limit; this env spec has none"
             )
         if cfg.model_data:
             check_model_data_spec(spec, "mira.", "model_reward", cfg.model_reward, assemble=True)
-        super().__init__(spec, sac, device=device, compile=False, latent_dim=cfg.latent_dim)
+        super().__init__(
+            spec, sac, device=device, compile=False, latent_dim=cfg.latent_dim, seeds=seeds
+        )
         self.mcfg = cfg
+        # Seed-batched (seeds S > 0, ``Algorithm.seeds``): every per-agent network holds S * N
+        # groups, seed outermost; the world model holds each seed's (untrained) weights only,
+        # since the configurations it trains in are refused (``seed_batch_refusal``).
+        stack = max(seeds, 1)
         if cfg.model_data:  # this instance makes model data; the runner reads its capabilities
             self.capabilities = replace(type(self).capabilities, model_data=True)
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
@@ -425,20 +465,28 @@ class MIRA(MASAC):
         obs_mask = torch.zeros(n, d)
         for i, width in enumerate(spec.obs_dims):
             obs_mask[i, :width] = 1.0
-        self.dynamics = DynamicsEnsemble(cfg.ensemble_size, n, d, n * a, cfg.model_hidden, obs_mask)
+        self.dynamics = DynamicsEnsemble(
+            stack * cfg.ensemble_size, n, d, n * a, cfg.model_hidden, obs_mask
+        )
         # With a single learning agent there are no opponents to model (a_-i is empty).
         self.opponent = (
-            OpponentModel(n, d, a, cfg.model_hidden, spec.action_low, spec.action_high)
+            OpponentModel(n, d, a, cfg.model_hidden, spec.action_low, spec.action_high, seeds=stack)
             if n > 1
             else None
         )
         self.encoder = TrajectoryEncoder(
-            n, d + n * a, cfg.encoder_hidden, cfg.latent_dim, gaussian=cfg.latent == "gaussian"
+            stack * n,
+            d + n * a,
+            cfg.encoder_hidden,
+            cfg.latent_dim,
+            gaussian=cfg.latent == "gaussian",
         )
         # Decoder p(target | o_i^t, z_i) (``decoder``; DECODER_TARGETS), trained with the encoder.
         width = {"others_action": (n - 1) * a, "future_obs": d}.get(cfg.decoder, 0)
         self.decoder = (
-            StackedMLP(n, d + cfg.latent_dim, cfg.model_hidden, width) if width > 0 else None
+            StackedMLP(stack * n, d + cfg.latent_dim, cfg.model_hidden, width)
+            if width > 0
+            else None
         )
         # Model data: r_i(o_i, a, o_i') per agent (``model_reward=model``), and where each
         # observation entry sits in the global state, to assemble a predicted state.
@@ -457,11 +505,11 @@ class MIRA(MASAC):
             + (list(self.opponent.parameters()) if self.opponent else [])
             + (list(self.reward_model.parameters()) if self.reward_model is not None else [])
         )
-        self.model_opt = torch.optim.Adam(model_params, lr=cfg.lr_model, fused=True)
+        self.model_opt = self.adam(model_params, cfg.lr_model)
         encoder_params = list(self.encoder.parameters()) + (
             list(self.decoder.parameters()) if self.decoder is not None else []
         )
-        self.encoder_opt = torch.optim.Adam(encoder_params, lr=cfg.lr_encoder, fused=True)
+        self.encoder_opt = self.adam(encoder_params, cfg.lr_encoder)
         if compile:  # MASAC's loss functions, which take z
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
@@ -472,6 +520,33 @@ class MIRA(MASAC):
         self._timers = {"imagine": 0.0, "policy": 0.0}
         self._z_stats: list[torch.Tensor] = []
         self._updates = 0
+
+    # -------------------------------------------------------------- seed layout
+    # Seed-batched, MIRA's row-wise data work (windows, masks, histories, the act state)
+    # runs on the seeds' rows side by side, ``[S * B, ...]``, exactly as an ordinary run's
+    # on its ``[B, ...]``; the networks take per-seed groups, ``[S, N, B, ...]`` (seed
+    # outermost, as the stacked weights). For an ordinary run all three are the identity.
+    def _rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``[S, B, ...]`` -> ``[S * B, ...]``."""
+        return x.flatten(0, 1) if self.seeds else x
+
+    def _seeded(self, x: torch.Tensor) -> torch.Tensor:
+        """``[S * B, ...]`` -> ``[S, B, ...]`` (the inverse of ``_rows``)."""
+        return x.unflatten(0, (self.seeds, -1)) if self.seeds else x
+
+    def _grouped(self, x: torch.Tensor) -> torch.Tensor:
+        """Per agent on rows, ``[N or 1, S * B, ...]`` -> ``[S, N or 1, B, ...]``."""
+        return x.unflatten(1, (self.seeds, -1)).transpose(0, 1) if self.seeds else x
+
+    def _ungrouped(self, x: torch.Tensor) -> torch.Tensor:
+        """``[S, N, B, ...]`` -> ``[N, S * B, ...]`` (the inverse of ``_grouped``)."""
+        return x.transpose(0, 1).flatten(1, 2) if self.seeds else x
+
+    def _normal_rows(self, n: int, rows: int, active=None) -> torch.Tensor:
+        """Seed-batched: standard-normal ``[N, rows, Z]``, each seed's rows from its own
+        generator (``active``: the seeds that draw)."""
+        shape = (self.seeds, n, rows // self.seeds, self.mcfg.latent_dim)
+        return self._ungrouped(self.seed_noise(shape, active))
 
     # ------------------------------------------------------------ window layout
     @property
@@ -538,6 +613,47 @@ class MIRA(MASAC):
         self._updates = int(state.get("updates", 0))
         self._model_steps = int(state.get("model_steps", 0))
         self._z_stats = list(state.get("z_stats", []))
+
+    # Seed-batched: the act state lives on the seeds' rows (keyed by S * E, ``z`` as
+    # [N, S * E, Z], the rest [S * E, ...]); an ordinary instance's is keyed by E.
+    def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
+        out = super().seed_train_state(index, like)
+        s = self.seeds
+
+        def part(key: str, v: torch.Tensor) -> torch.Tensor:
+            if key == "z":
+                return v.unflatten(1, (s, -1))[:, index].clone()
+            return v.unflatten(0, (s, -1))[index].clone()
+
+        out["act"] = {e // s: {k: part(k, v) for k, v in st.items()} for e, st in self._act.items()}
+        out["updates"], out["model_steps"] = self._updates, self._model_steps
+        # What the seed's own instance has not logged yet; ``hand_over_interval`` adds the rest.
+        out["z_stats"] = [t.clone() for t in like._z_stats]
+        return out
+
+    def load_seed_train_states(self, states: list[dict[str, Any]]) -> None:
+        super().load_seed_train_states(states)
+        counts = {(int(st.get("updates", 0)), int(st.get("model_steps", 0))) for st in states}
+        if len(counts) > 1:
+            raise ValueError(f"{self.name}: the seeds' update counts differ: {sorted(counts)}")
+        self._updates, self._model_steps = counts.pop()
+        acts = [st.get("act") or {} for st in states]
+        self._act = {
+            int(e) * self.seeds: {
+                k: torch.cat([a[e][k] for a in acts], dim=1 if k == "z" else 0) for k in acts[0][e]
+            }
+            for e in acts[0]
+        }
+        # The seeds' unlogged z statistics stay in their own instances, which log them.
+        self._z_stats = []
+
+    def hand_over_interval(self, likes: list[Algorithm]) -> None:
+        for i, like in enumerate(likes):
+            like._z_stats.extend(t[i].clone() for t in self._z_stats)
+            for k, v in self._timers.items():  # the seeds share the process's time
+                like._timers[k] += v
+        self._z_stats = []
+        self._timers = dict.fromkeys(self._timers, 0.0)
 
     @property
     def trains_world_model(self) -> bool:
@@ -621,14 +737,26 @@ class MIRA(MASAC):
         return torch.stack(steps, dim=2)
 
     def encode(
-        self, tau: torch.Tensor, mask: torch.Tensor | None = None, sample: bool = True
+        self,
+        tau: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        sample: bool = True,
+        active: list[bool] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """``tau [N, B, L, F]`` -> (z [N, B, Z], mean, logvar); embedding: z = mean, logvar None."""
-        mean, logvar = self.encoder(tau, mask)
+        """``tau [N, B, L, F]`` -> (z [N, B, Z], mean, logvar); embedding: z = mean, logvar None.
+
+        Seed-batched: ``tau`` on rows ``[N, S * B, L, F]``, outputs ``[S, N, B, Z]``;
+        ``active`` (the seeds that draw a sample) as in ``Algorithm.seed_noise``."""
+        mean, logvar = self.encoder(
+            self._grouped(tau), None if mask is None else self._grouped(mask)
+        )
         if logvar is None:
             return mean, mean, None
-        z = mean + (0.5 * logvar).exp() * torch.randn_like(mean) if sample else mean
-        return z, mean, logvar
+        if not sample:
+            return mean, mean, logvar
+        eps = self.seed_noise(tuple(mean.shape), active)
+        noise = torch.randn_like(mean) if eps is None else eps
+        return mean + (0.5 * logvar).exp() * noise, mean, logvar
 
     def infer(
         self,
@@ -636,11 +764,13 @@ class MIRA(MASAC):
         inputs: dict,
         sample: bool = True,
         z_roll: torch.Tensor | None = None,
+        active: list[bool] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """z for every row of ``tr`` from the configured encoder input -> (z, mean, logvar),
-        each ``[N, B, Z]``. ``z_roll`` replaces the prior mean inside an imagined rollout."""
+        each ``[N, B, Z]`` (seed-batched: rows in, ``[S, N, B, Z]`` out). ``z_roll``
+        replaces the prior mean inside an imagined rollout."""
         tau, mask = inputs[self.mcfg.encoder_input](self, tr, z_roll)
-        return self.encode(tau, mask, sample=sample)
+        return self.encode(tau, mask, sample=sample, active=active)
 
     # --------------------------------------------------------------------- acting
     def _env_state(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -665,6 +795,7 @@ class MIRA(MASAC):
     ) -> torch.Tensor:
         cfg = self.mcfg
         t0 = time.perf_counter()
+        obs = self._rows(obs)  # seed-batched [S, E, N, D] -> the seeds' rows [S * E, N, D]
         st = self._env_state(obs)
         o = obs.transpose(0, 1)  # [N, E, D]
         e = o.shape[1]
@@ -680,28 +811,39 @@ class MIRA(MASAC):
             draw = draw | (st["step"] % cfg.z_hold == 0)
         z = st["z"]
         if bool(draw.any()):
-            z_new = self._act_latent(st, obs, deterministic)
+            # Seed-batched: only the seeds with an env drawing draw (as each would alone).
+            active = self._seeded(draw).any(1).tolist() if self.seeds else None
+            z_new = self._act_latent(st, obs, deterministic, active)
             z = torch.where(draw[None, :, None], z_new, z)
         st["age"] = torch.where(draw, 0, st["age"] + 1)
         st["z"] = z
         t1 = time.perf_counter()
-        action, _ = self.actor.sample(torch.cat((o, z), dim=-1), deterministic)
+        x = self._grouped(torch.cat((o, z), dim=-1))  # [N, E, D + Z] (seed-batched [S, N, E, .])
+        eps = None if deterministic else self.seed_noise((*x.shape[:-1], self.spec.action_dim))
+        action, _ = self.actor.sample(x, deterministic, eps)  # [N, E, A] ([S, N, E, A])
         if self.uses_history:
-            st["action"][:, -1] = action.transpose(0, 1)
+            st["action"][:, -1] = self._ungrouped(action).transpose(0, 1)
         st["step"] = st["step"] + 1
         self._last_extras = {
-            "z": z.transpose(0, 1).clone(),
-            "z_age": st["age"].clone(),
-            "acted": torch.ones(e, dtype=torch.bool, device=obs.device),
+            "z": self._seeded(z.transpose(0, 1).clone()),
+            "z_age": self._seeded(st["age"].clone()),
+            "acted": self._seeded(torch.ones(e, dtype=torch.bool, device=obs.device)),
         }
         self._timers["imagine"] += t1 - t0
         self._timers["policy"] += time.perf_counter() - t1
         if not deterministic:
-            self._z_stats.append(torch.stack((z.abs().mean(), z.std())))
-        return action.transpose(0, 1)
+            if self.seeds:  # [S, 2]: each seed's own statistics
+                zs = self._grouped(z).flatten(1)
+                self._z_stats.append(torch.stack((zs.abs().mean(1), zs.std(1)), dim=-1))
+            else:
+                self._z_stats.append(torch.stack((z.abs().mean(), z.std())))
+        return action.transpose(-3, -2)
 
-    def _act_latent(self, st: dict, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
-        """A fresh z ``[N, E, Z]`` for every env (Algorithm 2, lines 2-7)."""
+    def _act_latent(
+        self, st: dict, obs: torch.Tensor, deterministic: bool, active: list[bool] | None = None
+    ) -> torch.Tensor:
+        """A fresh z ``[N, E, Z]`` for every env (Algorithm 2, lines 2-7); seed-batched, on
+        the seeds' rows, ``active`` the seeds that draw."""
         cfg = self.mcfg
         n, e = obs.shape[1], obs.shape[0]
         # Before the warm-up ends z is 0; the noise control's "posterior" is N(0, I), whose
@@ -709,6 +851,8 @@ class MIRA(MASAC):
         if not self.latent_on or (cfg.encoder_input == "noise" and deterministic):
             return obs.new_zeros(n, e, cfg.latent_dim)
         if cfg.encoder_input == "noise":
+            if self.seeds:
+                return self._normal_rows(n, e, active)
             return torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)
         if self.uses_history:
             tr = Trajectories(
@@ -726,11 +870,16 @@ class MIRA(MASAC):
             )
         z_roll = st["z"] if cfg.rollout_z == "previous" else None
         z, _, _ = self.infer(
-            tr, ACT_INPUTS, sample=not deterministic and cfg.act_z == "sample", z_roll=z_roll
+            tr,
+            ACT_INPUTS,
+            sample=not deterministic and cfg.act_z == "sample",
+            z_roll=z_roll,
+            active=active,
         )
-        return z
+        return self._ungrouped(z)
 
     def reset_episodes(self, done: torch.Tensor) -> None:
+        done = self._rows(done)  # seed-batched [S, E] -> [S * E]
         st = self._act.get(done.shape[0])
         if st is None or not bool(done.any()):
             return
@@ -754,7 +903,10 @@ class MIRA(MASAC):
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """z of the transitions at window step ``k``, inferred from what the agent acted on:
         the stored z for ``noise``, else the encoder input at the step the acting z was
-        drawn (``k`` minus the stored age). Returns (z, mean, logvar), each ``[N, B, Z]``."""
+        drawn (``k`` minus the stored age). Returns (z, mean, logvar), each ``[N, B, Z]``.
+
+        Seed-batched: ``windows`` on the seeds' rows (``[S * B, L, ...]``), outputs
+        ``[S, N, B, Z]``."""
         extra = windows.extra
         if "z_age" not in extra and self.mcfg.z_hold != 1:
             raise ValueError(
@@ -762,13 +914,17 @@ class MIRA(MASAC):
                 "(build the buffer with extra=algo.replay_extras())"
             )
         if self.mcfg.encoder_input == "noise":
-            b = windows.obs.shape[0]
-            fresh = windows.obs.new_empty(self.spec.num_agents, b, self.mcfg.latent_dim).normal_()
+            b, n = windows.obs.shape[0], self.spec.num_agents
+            if self.seeds:
+                fresh = self._normal_rows(n, b)
+            else:
+                fresh = windows.obs.new_empty(n, b, self.mcfg.latent_dim).normal_()
             if "z" not in extra:  # a buffer without extras: z drawn anew at every step
-                return fresh, None, None
+                return self._grouped(fresh), None, None
             z = extra["z"][:, k].transpose(0, 1)  # [N, B, Z]
             # Warm-up steps stored z = 0; fresh noise keeps them indistinguishable.
-            return torch.where(extra["acted"][:, k][None, :, None], z, fresh), None, None
+            z = torch.where(extra["acted"][:, k][None, :, None], z, fresh)
+            return self._grouped(z), None, None
         age = extra["z_age"][:, k] if "z_age" in extra else 0
         anchor = k - age + torch.zeros_like(windows.obs[:, 0, 0, 0], dtype=torch.long)  # [B]
         tr = Trajectories(windows.obs, windows.action, windows.valid, anchor)
@@ -779,6 +935,9 @@ class MIRA(MASAC):
             raise ValueError("mira needs padded replay windows (the runner provides them)")
         cfg = self.mcfg
         metrics: dict[str, torch.Tensor] = {}
+        # Seed-batched: ``batch`` [S, B, ...] goes to the soft actor-critic as it is; the
+        # windows' work runs on the seeds' rows (``_rows``) and z comes back [S, N, B, Z].
+        windows = windows.map(self._rows)
         latent_on = self.latent_on  # this update is past the world-model warm-up
         self._updates += 1
         back = self.window_back
@@ -801,15 +960,16 @@ class MIRA(MASAC):
         mean = logvar = None
         if not latent_on:  # world-model warm-up: z is 0, as at act time
             z = real.obs.new_zeros(self.spec.num_agents, real.obs.shape[0], cfg.latent_dim)
+            z = self._grouped(z)
             z_q = z_next = z
         else:
             if learn_z:
-                self.encoder.in_norm.update(
-                    self.trajectory_features(real.obs[:, None], real.action[:, None])[:, :, 0]
-                )
+                features = self.trajectory_features(real.obs[:, None], real.action[:, None])
+                grouped = self._grouped(features[:, :, 0])  # [N, B, F] ([S, N, B, F])
+                self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
             z, mean, logvar = self.latent_at(windows, back)
             if logvar is not None:
-                kl = kl_to_standard_normal(mean, logvar).mean(-1).sum()
+                kl = kl_to_standard_normal(mean, logvar).mean(-1).sum(-1)  # scalar ([S])
             use_mean = cfg.critic_z == "mean" and mean is not None
             z_q = mean if use_mean else z  # what the critics see
             if not cfg.critic_grad:
@@ -821,7 +981,8 @@ class MIRA(MASAC):
                 with torch.no_grad():
                     nxt, _, _ = self.latent_at(windows, back + 1, sample=not use_mean)
                 # A transition that ended its episode has no next step: keep its own z.
-                z_next = torch.where(windows.valid[:, back + 1][None, :, None], nxt, z_q)
+                going = self._grouped(windows.valid[:, back + 1][None, :, None])
+                z_next = torch.where(going, nxt, z_q)
         z_next = z_next.detach()
         z_pi = mean if cfg.act_z == "mean" and mean is not None else z  # what the actors use
         if from_model is not None:
@@ -834,6 +995,7 @@ class MIRA(MASAC):
             z_pi = torch.cat((z_pi[:, :n_real], z_m), dim=1)
 
         # Critic with z (gradient flows into the encoder) plus beta * KL (Eq. 10-12, Algorithm 1 line 19).
+        eps_next = self.seed_noise(self._noise_shape(batch.next_obs))  # None: an ordinary run
         critic_loss, q_mean = self._critic_loss_fn(
             batch.state,
             batch.action,
@@ -843,6 +1005,7 @@ class MIRA(MASAC):
             batch.terminated,
             z_q,
             z_next,
+            **({} if eps_next is None else {"eps": eps_next}),
         )
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
@@ -850,12 +1013,12 @@ class MIRA(MASAC):
         encoder_loss = beta * kl
         if self.decoder is not None and learn_z:
             # ELBO likelihood term: z should explain what the others do (will do).
-            target = DECODER_TARGETS[cfg.decoder](self, windows, back)  # [N, B, width]
-            pred = self.decoder(torch.cat((real.obs.transpose(0, 1), z), dim=-1))
-            decoder_loss = ((pred - target) ** 2).mean(-1).mean(-1).sum()
+            target = self._grouped(DECODER_TARGETS[cfg.decoder](self, windows, back))
+            pred = self.decoder(torch.cat((self._grouped(real.obs.transpose(0, 1)), z), dim=-1))
+            decoder_loss = ((pred - target) ** 2).mean(-1).mean(-1).sum(-1)  # [N, B, width]
             encoder_loss = encoder_loss + cfg.decoder_weight * decoder_loss
             metrics["losses/decoder"] = decoder_loss.detach() / self.spec.num_agents
-        (critic_loss + encoder_loss).backward()
+        (critic_loss + encoder_loss).sum().backward()  # seed-batched: each seed's own gradient
         self._clip(self.critic.parameters())
         self.critic_opt.step()
         if learn_z:
@@ -869,15 +1032,25 @@ class MIRA(MASAC):
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
 
         n = self.spec.num_agents
+        if self.seeds:  # every metric per seed, [S]
+            spread = (0.5 * logvar).exp() if logvar is not None else z
+            z_spread = (
+                spread.flatten(1).mean(1) if logvar is not None else spread.flatten(1).std(1)
+            ).detach()
+            beta_metric = torch.full((self.seeds,), float(beta))
+            kl = kl.expand(self.seeds) if kl.dim() == 0 else kl
+        else:
+            z_spread = (
+                (0.5 * logvar).exp().mean().detach() if logvar is not None else z.std().detach()
+            )
+            beta_metric = torch.tensor(beta)
         metrics.update(
             {
                 "losses/critic": critic_loss.detach() / n,
                 "losses/kl": kl.detach() / n,
                 "charts/q": q_mean,
-                "charts/beta": torch.tensor(beta),
-                "charts/z_posterior_std": (0.5 * logvar).exp().mean().detach()
-                if logvar is not None
-                else z.std().detach(),
+                "charts/beta": beta_metric,
+                "charts/z_posterior_std": z_spread,
             }
         )
         if self.auto_horizon:

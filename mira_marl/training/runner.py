@@ -570,10 +570,12 @@ class Runner:
         )
 
     # ----------------------------------------------------------------------- loop
-    def _collect_step(self, actions: torch.Tensor | None = None) -> None:
-        """One vector step: act (or take ``actions``, a seed-batched run's for this seed),
-        step the envs, store, count episodes."""
-        extras = None
+    def _collect_step(
+        self, actions: torch.Tensor | None = None, extras: dict[str, torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """One vector step: act (or take ``actions`` and the act ``extras``, a seed-batched
+        run's for this seed), step the envs, store, count episodes. Returns the ``[E]``
+        done mask."""
         # Warm-up is random play for the replay buffer; on-policy data must come from the policy.
         if actions is None and self._warming_up():
             actions = random_actions(self.env, self.action_gen)
@@ -604,6 +606,7 @@ class Runner:
                     done[:, None], torch.zeros_like(self.ep_team_return), self.ep_team_return
                 )
         self.obs, self.state = out.obs, out.state
+        return done
 
     def _warming_up(self) -> bool:
         return not self.on_policy and self.env_steps < self.cfg.schedule.warmup_steps
@@ -631,13 +634,18 @@ class Runner:
             self.update_credit -= 1.0
             batch, windows = self.sample_update_batch()
             self._record(self.algo.update(batch, windows))
-            request = self.algo.diagnostics_request()
-            if request is not None:
-                count, back, length = request
-                probe = self.buffer.sample_windows(
-                    count, length, pad=True, back=back, generator=self.diag_gen
-                )
-                self._record(self.algo.diagnose(probe), count_update=False)
+            self.diagnose()
+
+    def diagnose(self) -> None:
+        """The diagnostics the algorithm asks for after an update, on replay windows of the
+        runner's own diagnostics stream (so that probing never moves training's)."""
+        request = self.algo.diagnostics_request()
+        if request is not None:
+            count, back, length = request
+            probe = self.buffer.sample_windows(
+                count, length, pad=True, back=back, generator=self.diag_gen
+            )
+            self._record(self.algo.diagnose(probe), count_update=False)
 
     def learning_ready(self) -> bool:
         """Off-policy: past the warm-up, with a batch (and a window) in the replay."""

@@ -138,13 +138,7 @@ class SeedBatchRunner:
                     )
             self.runners.append(Runner(one, resume=resume, provenance_extra=note))
         lead = self.runners[0]
-        self.algo = cls(
-            lead.spec,
-            cfg.algo_config(),
-            device=cfg.system.device,
-            compile=cfg.system.compile,
-            seeds=len(self.seeds),
-        )
+        self.algo = cls.build(lead.spec, cfg, seeds=len(self.seeds))
         # Each runner built its seed's algorithm under that seed (the ordinary
         # initialisation), or loaded it from its checkpoint: stack them.
         self.algo.load_seed_train_states([r.algo.train_state() for r in self.runners])
@@ -225,18 +219,22 @@ class SeedBatchRunner:
         (which evaluation and the checkpoints read)."""
         for i, r in enumerate(self.runners):
             r.algo.load_train_state(self.algo.seed_train_state(i, r.algo))
+        self.algo.hand_over_interval([r.algo for r in self.runners])
 
     def _collect(self) -> None:
         lead = self.runners[0]
         if lead._warming_up():  # each seed's own warm-up stream
-            for r in self.runners:
-                r._collect_step()
+            self.algo.reset_episodes(torch.stack([r._collect_step() for r in self.runners]))
             return
         obs = torch.stack([r.obs for r in self.runners])  # [S, E, N, D]
         state = torch.stack([r.state for r in self.runners])  # [S, E, state]
         actions = self.algo.act(obs, state)  # [S, E, N, A]
-        for r, a in zip(self.runners, actions, strict=True):
-            r._collect_step(a)
+        extras = self.algo.act_extras()  # each [S, E, ...]
+        done = [
+            r._collect_step(a, {k: v[i] for k, v in extras.items()} or None)
+            for i, (r, a) in enumerate(zip(self.runners, actions, strict=True))
+        ]
+        self.algo.reset_episodes(torch.stack(done))  # [S, E]
 
     def _learn(self) -> None:
         cfg, lead = self.cfg, self.runners[0]
@@ -245,14 +243,23 @@ class SeedBatchRunner:
         for r in self.runners:
             r.update_credit += cfg.schedule.updates_per_step
         while lead.update_credit >= 1.0:
-            batches = []
+            batches, windows = [], []
             for r in self.runners:
                 r.update_credit -= 1.0
-                batches.append(r.sample_update_batch()[0])
-            metrics = self.algo.update(Batch.stack(batches))  # each [S]
+                batch, window = r.sample_update_batch()
+                batches.append(batch)
+                windows.append(window)
+            stacked = None if windows[0] is None else Batch.stack(windows)
+            metrics = self.algo.update(Batch.stack(batches), stacked)  # each [S]
             self._check_finite(metrics)
             for i, r in enumerate(self.runners):
                 r._record({k: v[i] for k, v in metrics.items()}, check=False)
+            if self.algo.diagnostics_request() is not None:
+                # Each seed probes its own instance (synced to this update) on its own
+                # stream, exactly as an ordinary run of it does.
+                self.sync()
+                for r in self.runners:
+                    r.diagnose()
 
     def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
         """One fused check of every seed's losses and parameters; when it fails, the first
