@@ -401,7 +401,8 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
     assert sum(c.trials for c in costs) == len(sw.expand(groups))
     batched = [c for c in costs if c.seeds > 1]
     assert batched and all("5 seeds in one process" in c.key for c in batched)
-    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN.
+    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN (its MIRA variants
+    # train the world model, mira.world_model=always, which seed batches do not stack yet).
     assert {a for a, s in seen if s} == {"mira-w", "maddpg", "vdn"}
     assert all(len(s) == 5 for a, s in seen if s)
     pp = next(c for c in batched if c.key.startswith("mira-w predator_prey"))
