@@ -1,6 +1,7 @@
 """Seed-batched training speed: S seeds in one process against one ordinary run.
 
     python benchmarks/seed_batch.py [--algo masac] [--seeds 1 5] [--steps 200] [--rounds 3] [--threads 1]
+        [--devices cpu cuda]
 
 Every variant runs the full training loop (act, env step, store, sample, update, per-seed
 bookkeeping) of the default configuration (Table 1 sizes, 8 envs per seed, predator_prey)
@@ -13,7 +14,9 @@ Printed: env steps per second summed over the seeds, and each variant's ratio to
 ordinary run and (where timed) to the seed-batched S=1, as medians over interleaved rounds
 (the machine's load moves them all alike). The issue's bars at S=5: MASAC >= 2x one
 seed's env-steps/s (5 seeds in <= 2.5x the time of one), MIRA (``--algo mira``, its
-default reading) >= 1.3x.
+default reading) >= 1.3x. ``--devices`` (default: the CPU, and the GPU too where torch
+sees one) prints one table per device, side by side in one process; ratios are always
+within one device.
 """
 
 from __future__ import annotations
@@ -31,7 +34,9 @@ from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
 
-def config(algo: str, env: str, run_dir: Path, threads: int, seeds: list[int]) -> TrainConfig:
+def config(
+    algo: str, env: str, run_dir: Path, threads: int, seeds: list[int], device: str = "cpu"
+) -> TrainConfig:
     return TrainConfig(
         algo=algo,
         env=env,
@@ -40,29 +45,36 @@ def config(algo: str, env: str, run_dir: Path, threads: int, seeds: list[int]) -
         # Warm-up short, budget large: only steady training steps are timed.
         schedule=ScheduleConfig(episodes=100_000, warmup_steps=1_000),
         logging=LoggingConfig(progress="off", eval_every=0, log_every=100_000),
-        system=SystemConfig(threads=threads),
+        system=SystemConfig(threads=threads, device=device),
     )
 
 
-def steps_per_s(variant: str, args, root: Path) -> float:
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def steps_per_s(variant: str, args, root: Path, device: str = "cpu") -> float:
     """Env steps per second (all seeds) of ``--steps`` vector steps after the warm-up."""
     run_dir = Path(tempfile.mkdtemp(dir=root))
     if variant == "ordinary":
-        cfg = config(args.algo, args.env, run_dir, args.threads, [])
+        cfg = config(args.algo, args.env, run_dir, args.threads, [], device)
         runner = Runner(cfg)
         step = lambda: (runner._collect_step(), runner._learn())  # noqa: E731
         lead, seeds = runner, 1
     else:
         seeds = int(variant.split("=")[1])
-        cfg = config(args.algo, args.env, run_dir, args.threads, list(range(seeds)))
+        cfg = config(args.algo, args.env, run_dir, args.threads, list(range(seeds)), device)
         batch = SeedBatchRunner(cfg)
         step = lambda: (batch._collect(), batch._learn())  # noqa: E731
         lead = batch.runners[0]
     while lead.env_steps < cfg.schedule.warmup_steps + 16 * cfg.schedule.num_envs:
         step()  # the warm-up, then a few training steps before the clock starts
+    sync(device)
     t0 = time.perf_counter()
     for _ in range(args.steps):
         step()
+    sync(device)
     dt = time.perf_counter() - t0
     return seeds * args.steps * cfg.schedule.num_envs / dt
 
@@ -75,20 +87,32 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=200, help="timed vector steps per variant")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--devices", nargs="+", default=None, help="default: cpu, and cuda where available"
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    devices = args.devices or ["cpu", *(["cuda"] if torch.cuda.is_available() else [])]
+    for device in devices:
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            p.error(f"--devices: {device!r} is not available here (torch sees no CUDA device)")
+    for device in devices:
+        report(args, device)
+
+
+def report(args, device: str) -> None:
     variants = ["ordinary", *[f"batched S={s}" for s in args.seeds]]
     rates: dict[str, list[float]] = {v: [] for v in variants}
     ratios: dict[str, list[float]] = {v: [] for v in variants}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.rounds):
-            got = {v: steps_per_s(v, args, Path(tmp)) for v in variants}
+            got = {v: steps_per_s(v, args, Path(tmp), device) for v in variants}
             for v in variants:
                 rates[v].append(got[v])
                 ratios[v].append(got[v] / got["ordinary"])
     print(
-        f"{args.algo} on {args.env}, {args.threads} thread(s), {args.steps} vector steps of "
-        f"8 envs per seed, median of {args.rounds} rounds"
+        f"{args.algo} on {args.env}, {device}, {args.threads} thread(s), {args.steps} vector "
+        f"steps of 8 envs per seed, median of {args.rounds} rounds"
     )
     one = "batched S=1" if "batched S=1" in rates else None
     head = f"{'variant':<16} {'env steps/s':>12} {'x ordinary':>11} {'time of S seeds':>16}"
