@@ -6,8 +6,10 @@ draw and an optimiser step are one call for all seeds. Everything else stays per
 each seed is an ordinary ``Runner`` (its env batch, replay buffer, random streams,
 counters, logs, TensorBoard and checkpoints) writing the ordinary run directory
 ``RUN_DIR/s<seed>``, so that ``mira eval``, ``mira report`` and even a single-seed
-``--resume`` read it like any run. Before each evaluation and checkpoint the seed's
-slice of the stacked algorithm is copied into that runner's own (unstacked) instance.
+``--resume`` read it like any run. Before each evaluation, checkpoint and probe the
+seed's slice of the stacked algorithm is copied into that runner's own (unstacked)
+instance, with what the seed's logs still need from the stacked one (MIRA's acting
+statistics: ``Algorithm.hand_over_interval``).
 
 Independence: a seed's random draws come from its own generators only (the env's, the
 buffer's, the warm-up's and, in the algorithm, one per seed), and every stacked kernel
