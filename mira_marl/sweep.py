@@ -390,10 +390,9 @@ def batch_dir(sweep_dir: Path, batch: SeedBatch) -> Path:
 def seed_batches(sweep_dir: Path | None, trials: Sequence[Trial]) -> list[Trial | SeedBatch]:
     """``--batch-seeds``: the trials that differ only in their seed, whose algorithm trains
     seeds stacked with the trial's settings (``config.seed_batch_refusal``), as one unit
-    each; every other
-    trial alone, and so is one that has a run directory of its own already (an earlier
-    attempt without ``--batch-seeds``: it resumes as it started). ``sweep_dir`` None: no
-    directory to look at (an estimate)."""
+    each; every other trial alone, and so is one that has a run directory of its own
+    already (an earlier attempt without ``--batch-seeds``: it resumes as it started).
+    ``sweep_dir`` None: no directory to look at (an estimate)."""
     from mira_marl.config import seed_batch_refusal
     from mira_marl.train_args import parse_train_args
 

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -125,8 +126,6 @@ def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
 
 
 def _mira(spec, seeds=0, **changes):
-    from dataclasses import replace
-
     sac = MASACConfig(hidden=(32, 32), batch_size=32)
     return MIRA(spec, sac, replace(SMALL_MIRA, **changes), seeds=seeds)
 

@@ -327,8 +327,7 @@ class Algorithm(nn.Module, ABC):
             return None
         device = next(self.parameters()).device
         gens = self.seed_generators()
-        if active is None:
-            return torch.stack([draw(shape[1:], g, device) for g in gens])
+        active = [True] * len(gens) if active is None else active
         parts = [
             draw(shape[1:], g, device) if on else torch.zeros(shape[1:], device=device)
             for g, on in zip(gens, active, strict=True)

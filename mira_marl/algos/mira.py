@@ -956,7 +956,7 @@ class MIRA(MASAC):
 
         # z of each transition from the same kind of trajectory it was acted on with
         # (LATENT_INPUTS); the input normaliser learns from the real step t.
-        kl = batch.reward.new_zeros(())
+        kl = batch.reward.new_zeros(batch.reward.shape[:-2])  # scalar ([S] seed-batched)
         mean = logvar = None
         if not latent_on:  # world-model warm-up: z is 0, as at act time
             z = real.obs.new_zeros(self.spec.num_agents, real.obs.shape[0], cfg.latent_dim)
@@ -1038,7 +1038,6 @@ class MIRA(MASAC):
                 spread.flatten(1).mean(1) if logvar is not None else spread.flatten(1).std(1)
             ).detach()
             beta_metric = torch.full((self.seeds,), float(beta))
-            kl = kl.expand(self.seeds) if kl.dim() == 0 else kl
         else:
             z_spread = (
                 (0.5 * logvar).exp().mean().detach() if logvar is not None else z.std().detach()
