@@ -262,3 +262,52 @@ def state_model_errors(algo, batch: Batch, blocks: dict[str, torch.Tensor]) -> d
         out["true_reward_on_nonzero_rows"] = float(batch.reward[hit].mean())
         out["reward_on_zero_rows"] = float(reward[~hit].mean())
     return out
+
+
+@torch.no_grad()
+def entry_model_errors(
+    pred: torch.Tensor,
+    change: torch.Tensor,
+    inputs: torch.Tensor,
+    contact: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Per-entry R^2 of a model's predicted one-step change beside a linear yardstick.
+
+    ``pred, change [B, K]``: predicted and real changes of K entries (e.g. an agent's
+    own velocity); ``inputs [B, F]``: what the model saw. The yardstick is an ordinary
+    least-squares fit of ``change`` on ``inputs`` (with an intercept) on the even rows
+    (for ``./no_contact``, on the contact-free ones among them);
+    both it and the model are scored on the odd rows, so a model that explains less
+    than a linear map of its own inputs shows at once. ``contact [B]`` bool (optional):
+    rows where the agent touches another entity (``MPEVecEnv.learner_contacts``); the
+    ``.../no_contact`` figures leave them out, separating the smooth part of the
+    dynamics from MPE's stiff contact forces. Returns ``[K]`` tensors under ``model``,
+    ``linear`` and, with ``contact``, ``model/no_contact`` and ``linear/no_contact``.
+    """
+    fit, test = slice(0, None, 2), slice(1, None, 2)
+    x = torch.cat((inputs, inputs.new_ones(inputs.shape[0], 1)), dim=-1).double()  # [B, F+1]
+    y, p = change[test], pred[test]
+
+    def linear(rows: torch.Tensor | None) -> torch.Tensor:
+        """The least-squares map fitted on the even rows (those of ``rows``), applied to
+        the odd ones."""
+        xf, yf = x[fit], change[fit].double()
+        if rows is not None:
+            xf, yf = xf[rows[fit]], yf[rows[fit]]
+        # gelsd (SVD): states hold duplicate entries (one agent's view of another), so the
+        # design matrix is rank-deficient and the default QR driver is not reliable.
+        w = torch.linalg.lstsq(xf, yf, driver="gelsd").solution  # [F+1, K]
+        return (x[test] @ w).to(change.dtype)  # [B/2, K]
+
+    def per_entry(guess: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+        yy, gg = (y, guess) if rows is None else (y[rows], guess[rows])
+        sst = (yy - yy.mean(0)).pow(2).sum(0).clamp_min(1e-12)
+        return 1.0 - (gg - yy).pow(2).sum(0) / sst  # [K]
+
+    out = {"model": per_entry(p, None), "linear": per_entry(linear(None), None)}
+    if contact is not None:
+        free = ~contact
+        out["model/no_contact"] = per_entry(p, free[test])
+        # The yardstick of the smooth part is fitted on contact-free rows only.
+        out["linear/no_contact"] = per_entry(linear(free), free[test])
+    return out

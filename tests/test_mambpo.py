@@ -282,3 +282,33 @@ def test_beta_nll_weights_each_entry_by_its_predicted_variance() -> None:
     torch.testing.assert_close(plain.loss(x, delta)[0], per_entry.sum(-1).mean(-1).sum() + bound)
     with pytest.raises(ValueError, match="nll_beta"):
         small_mambpo(nll_beta=-1.0).validate()
+
+
+def test_learner_contacts_marks_touching_learners_only():
+    env = make_vec_env("predator_prey", 2, seed=0)
+    env.reset(seed=0)
+    pos = torch.tensor([[5.0, 5.0], [-5.0, 5.0], [5.0, -5.0], [-5.0, -5.0]])  # agents
+    pos = torch.cat((pos, torch.tensor([[0.0, 3.0], [0.0, -3.0]])))  # landmarks
+    pos = pos[None].repeat(2, 1, 1)
+    pos[1, 1] = pos[1, 0] + torch.tensor([0.1, 0.0])  # env 1: adversaries 0 and 1 overlap
+    env.set_world(pos, torch.zeros_like(pos))
+    touching = env.learner_contacts()
+    assert touching.tolist() == [[False, False, False], [True, True, False]]
+
+
+def test_entry_model_errors_linear_yardstick_and_contact_split():
+    from mira_marl.diagnostics import entry_model_errors
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(4000, 6, generator=gen)
+    x = torch.cat((x, x[:, :3]), dim=-1)  # duplicate entries, as in MPE's joint states
+    smooth = x @ torch.randn(9, 2, generator=gen)  # [B, 2] exactly linear in the inputs
+    contact = torch.rand(4000, generator=gen) < 0.1
+    kick = 20.0 * torch.sign(x[:, :2]) * contact[:, None]  # a stiff, non-linear part
+    change = smooth + kick
+    out = entry_model_errors(smooth, change, x, contact)  # a model that has only the smooth part
+    assert torch.allclose(out["linear/no_contact"], torch.ones(2), atol=1e-4)
+    assert torch.allclose(out["model/no_contact"], torch.ones(2), atol=1e-5)
+    assert bool((out["linear"] < 0.9).all()) and bool((out["model"] < 0.9).all())
+    blind = entry_model_errors(torch.zeros_like(change), change, x, contact)
+    assert bool((blind["model/no_contact"] < 0.05).all())  # predicting no change explains nothing

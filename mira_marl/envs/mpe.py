@@ -313,6 +313,15 @@ class MPEVecEnv(VecEnv):
         names = self.scenario.team_names
         return [names[self.scenario.teams[i]] for i in self.learn_index.tolist()]
 
+    def learner_contacts(self, threshold: float = 1e-3) -> torch.Tensor:
+        """``[E, N]`` bool: each learner is touching another entity now, i.e. the contact
+        force on it at the current positions exceeds ``threshold`` (MPE's softplus force is
+        never exactly 0; it is below 1e-5 a hundredth of a unit apart). The next step's
+        velocity change of such a learner includes a contact force, the stiff, nearly
+        discontinuous part of MPE's dynamics; analysis splits model errors by it."""
+        force = self.physics.contact_forces(self.pos)  # [E, K, 2]
+        return force[:, self.learn_index].norm(dim=-1) > threshold
+
     # ------------------------------------------------------------ hidden types
     def info_spec(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         if self.mixture is None:
