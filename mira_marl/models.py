@@ -75,12 +75,13 @@ class DynamicsEnsemble(nn.Module):
         hidden: Sequence[int],
         obs_mask: torch.Tensor,
         nll_beta: float = 0.0,
+        activation: str = "relu",
     ) -> None:
         super().__init__()
         self.m, self.n, self.d = members, num_agents, obs_dim
         self.nll_beta = float(nll_beta)  # 0: the plain Gaussian NLL (Eq. 7)
         in_dim = obs_dim + joint_action_dim
-        self.net = StackedMLP(members * num_agents, in_dim, hidden, 2 * obs_dim)
+        self.net = StackedMLP(members * num_agents, in_dim, hidden, 2 * obs_dim, activation)
         self.in_norm = RunningNorm(num_agents, in_dim)
         self.out_norm = RunningNorm(num_agents, obs_dim)
         self.max_logvar = nn.Parameter(torch.full((members * num_agents, 1, obs_dim), 0.5))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -38,15 +38,32 @@ class StackedLinear(nn.Module):
         return f"groups={self.groups}, in={self.in_features}, out={self.out_features}"
 
 
+ACTIVATIONS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
+    "relu": F.relu,
+    "silu": F.silu,  # Swish, MBPO's and PETS' dynamics models
+    "leaky_relu": F.leaky_relu,  # slope 0.01, MAMBPO's reference code
+}
+"""Hidden-layer activations by name (``StackedMLP(activation=...)``)."""
+
+
 class StackedMLP(nn.Module):
-    """``G`` MLPs with ReLU hidden layers: ``[G, B, in] -> [G, B, out]``. Leading
-    dimensions whose product is ``G`` also work, e.g. ``[S, N, B, in]`` for ``G = S * N``
-    (seed-batched networks): they are folded into the groups and unfolded again."""
+    """``G`` MLPs with ReLU (or ``activation``) hidden layers: ``[G, B, in] -> [G, B,
+    out]``. Leading dimensions whose product is ``G`` also work, e.g. ``[S, N, B, in]``
+    for ``G = S * N`` (seed-batched networks): they are folded into the groups and
+    unfolded again."""
 
     def __init__(
-        self, groups: int, in_features: int, hidden: Sequence[int], out_features: int
+        self,
+        groups: int,
+        in_features: int,
+        hidden: Sequence[int],
+        out_features: int,
+        activation: str = "relu",
     ) -> None:
         super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        self.act = ACTIVATIONS[activation]
         sizes = [in_features, *hidden, out_features]
         self.layers = nn.ModuleList(
             StackedLinear(groups, a, b) for a, b in itertools.pairwise(sizes)
@@ -56,7 +73,7 @@ class StackedMLP(nn.Module):
         lead = x.shape[:-2]  # (G,), or dimensions that multiply to G
         x = x.reshape(-1, *x.shape[-2:])  # [G, B, in] (a view when it is that already)
         for layer in self.layers[:-1]:
-            x = F.relu(layer(x))
+            x = self.act(layer(x))
         x = self.layers[-1](x)
         return x.view(*lead, *x.shape[-2:])
 

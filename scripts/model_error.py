@@ -4,11 +4,11 @@ the ensemble-mean one-step state change, per agent's block of the state, and of 
 rewards) or MIRA's per-agent observation models (the R^2 of each agent's ``delta o_i``).
 
     python scripts/model_error.py RUN_DIR [RUN_DIR ...] [--transitions 4096] [--checkpoint NAME]
-        [--per-entry K]
+        [--per-entry K] [--out FILE]
 
 Plays ``--transitions`` env steps with the run's stochastic policy (as in training) in
 fresh envs of the run's scenario, then scores the checkpoint's model on them. Prints one
-line per run and writes nothing. ``--per-entry K`` adds, for each of the first K entries
+line per run; ``--out FILE`` also writes them as JSON with the command and provenance. ``--per-entry K`` adds, for each of the first K entries
 of every learner's observation (in MPE entries 0-1 are the agent's own velocity, 2-3 its
 own position; ``diagnostics.entry_model_errors``), on half of the transitions:
 ``entry_r2/<agent>/<k>`` the model's R^2, ``linear_r2/<agent>/<k>`` that of a
@@ -29,6 +29,7 @@ import torch
 
 from mira_marl.buffers import Batch
 from mira_marl.diagnostics import entry_model_errors, r2, state_model_errors
+from mira_marl.provenance import provenance
 from mira_marl.training.evaluation import load_policy
 from mira_marl.training.runner import build_envs
 
@@ -137,7 +138,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--seed", type=int, default=123)
     p.add_argument("--per-entry", type=int, default=0, metavar="K")
+    p.add_argument("--out", type=Path, default=None, help="write the results here as JSON")
     args = p.parse_args(argv)
+    if args.out is not None and args.out.exists():
+        p.error(f"--out {args.out} exists; pick a new file (nothing is overwritten)")
     torch.set_num_threads(1)
     out = []
     for run in args.runs:
@@ -154,6 +158,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 res[f"contact_fraction/{name}"] = float(contact[:, i].float().mean())
         print(json.dumps(res))
         out.append(res)
+    if args.out is not None:
+        what = {
+            "what": "scripts/model_error.py "
+            + " ".join([*map(str, args.runs), f"--transitions {args.transitions}"])
+            + f" --per-entry {args.per_entry} --seed {args.seed}",
+            "provenance": provenance(),
+            "runs": out,
+        }
+        args.out.write_text(json.dumps(what, indent=2) + "\n")
     return out
 
 

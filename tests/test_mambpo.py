@@ -312,3 +312,23 @@ def test_entry_model_errors_linear_yardstick_and_contact_split():
     assert bool((out["linear"] < 0.9).all()) and bool((out["model"] < 0.9).all())
     blind = entry_model_errors(torch.zeros_like(change), change, x, contact)
     assert bool((blind["model/no_contact"] < 0.05).all())  # predicting no change explains nothing
+
+
+def test_dynamics_activation_option_reaches_the_networks():
+    from mira_marl.nn import StackedMLP
+
+    torch.manual_seed(0)
+    relu = StackedMLP(2, 3, (8,), 1)
+    silu = StackedMLP(2, 3, (8,), 1, activation="silu")
+    silu.load_state_dict(relu.state_dict())
+    x = torch.randn(2, 5, 3)
+    hidden = relu.layers[0](x)
+    assert torch.allclose(relu(x), relu.layers[1](torch.relu(hidden)))
+    assert torch.allclose(silu(x), relu.layers[1](torch.nn.functional.silu(hidden)))
+    with pytest.raises(ValueError, match="activation must be one of"):
+        StackedMLP(2, 3, (8,), 1, activation="tanh")
+    env = make_vec_env("predator_prey", 2, seed=0)
+    algo = MAMBPO(EnvSpec.from_env(env), SMALL_SAC, small_mambpo(model_activation="leaky_relu"))
+    assert algo.dynamics.net.act is torch.nn.functional.leaky_relu
+    with pytest.raises(ValueError, match="model_activation"):
+        small_mambpo(model_activation="tanh").validate()

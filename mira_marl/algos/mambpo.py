@@ -106,6 +106,10 @@ class MAMBPOConfig:
     predicted variance to the power ``nll_beta`` (detached); 0 is the plain NLL (MAMBPO,
     PETS). Under the plain NLL the ensemble explains away the predators' own velocity
     change as variance (docs/baselines.md, "MAMBPO")."""
+    model_activation: Literal["relu", "silu", "leaky_relu"] = "relu"
+    """Hidden-layer activation of the dynamics networks. MAMBPO's reference code has
+    LeakyReLU after BatchNorm, MBPO Swish (``silu``); with ReLU and the plain NLL the
+    4 x 200 ensemble does not fit the velocity change (docs/baselines.md, "MAMBPO")."""
 
     def validate(self, where: str = "mambpo.") -> None:
         check_ints(
@@ -133,6 +137,7 @@ class MAMBPOConfig:
             raise ValueError(f"{where}real_ratio must be in [0, 1], got {self.real_ratio}")
         check_choice(self, where, "reward", ("model", "rule"))
         check_choice(self, where, "first_action", ("policy", "replay"))
+        check_choice(self, where, "model_activation", ("relu", "silu", "leaky_relu"))
 
 
 class MAMBPO(MASAC):
@@ -164,7 +169,14 @@ class MAMBPO(MASAC):
         n, a, s = spec.num_agents, spec.action_dim, spec.state_dim
         # One "agent" group: the model is centralised over the global state.
         self.dynamics = DynamicsEnsemble(
-            cfg.ensemble_size, 1, s, n * a, cfg.model_hidden, torch.ones(1, s), cfg.nll_beta
+            cfg.ensemble_size,
+            1,
+            s,
+            n * a,
+            cfg.model_hidden,
+            torch.ones(1, s),
+            cfg.nll_beta,
+            cfg.model_activation,
         )
         self.reward_model = StackedMLP(n, 2 * s + n * a, cfg.reward_hidden, 1)  # r_i(s, a, s')
         self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
