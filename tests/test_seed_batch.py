@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.maac import MAAC, MAACConfig
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
@@ -50,6 +51,7 @@ def tiny(run_dir: Path, seeds: list[int], episodes: int = 48, algo: str = "masac
         ),
         masac=MASACConfig(hidden=(32, 32), batch_size=32),
         mira=SMALL_MIRA,
+        maac=MAACConfig(hidden=32, batch_size=32),
     )
 
 
@@ -66,14 +68,18 @@ def _maddpg(spec, seeds=0):
     return MADDPG(spec, MADDPGConfig(hidden=(32, 32), batch_size=32), seeds=seeds)
 
 
+def _maac(spec, seeds=0):
+    return MAAC(spec, MAACConfig(hidden=32, batch_size=32, max_grad_norm=0.5), seeds=seeds)
+
+
 def _vdn(spec, seeds=0):
     return VDN(spec, VDNConfig(hidden=(32, 32), batch_size=32, epsilon_steps=50), seeds=seeds)
 
 
 @pytest.mark.parametrize(
     "build, continuous",
-    [(_masac, True), (_maddpg, True), (_maddpg, False), (_vdn, False)],
-    ids=["masac", "maddpg-box", "maddpg-discrete", "vdn"],
+    [(_masac, True), (_maddpg, True), (_maddpg, False), (_vdn, False), (_maac, False)],
+    ids=["masac", "maddpg-box", "maddpg-discrete", "vdn", "maac"],
 )
 def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
     """Three seeds in one algorithm (with per-seed gradient clipping) update and act for
@@ -189,7 +195,7 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     assert ordinary[1]._updates == 10
 
 
-@pytest.mark.parametrize("algo", ["masac", "mira"])
+@pytest.mark.parametrize("algo", ["masac", "mira", "maac"])
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
     statistics and per-seed probes too); the seeds' directories are ordinary runs."""
@@ -201,6 +207,9 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
     rows_a, rows_b = io.read_csv(a / "metrics.csv"), io.read_csv(b / "metrics.csv")
     keys = ["losses/critic", "losses/actor", "charts/alpha", "eval_return"]
+    if algo == "maac":
+        keys += ["charts/entropy", "charts/q"]
+        assert all(r.get("charts/entropy") not in (None, "") for r in rows_a[1:])
     if algo == "mira":
         keys += ["losses/kl", "losses/decoder", "charts/z_abs_mean", "z/probe_gain"]
         assert any(r.get("z/probe_gain") not in (None, "") for r in rows_a)

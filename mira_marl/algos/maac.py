@@ -7,7 +7,8 @@ alpha_ij = softmax_j((W_k e_j)^T (W_q s_i) / sqrt(d)) and v_j = LeakyReLU(V e_j)
 of 4 heads (Table 1); the attention maps W_q, W_k, V are shared by all agents. f_i outputs
 a value for every action of agent i. Policies are softmax actors trained with MAAC's
 multi-agent advantage Q_i(o, a) - sum_a' pi_i(a' | o_i) Q_i(o, (a', a_-i)) and a fixed
-temperature; critics regress on soft targets. Agents are stacked.
+temperature; critics regress on soft targets. Agents are stacked, and seed-batched runs
+(``seeds`` > 0) stack seeds outside them.
 """
 
 from __future__ import annotations
@@ -68,42 +69,88 @@ class MAACConfig:
         check_nonnegative(self, where, "alpha", "attention_reg", "max_grad_norm")
 
 
+class SeedLinear(nn.Module):
+    """``S`` independent ``nn.Linear`` maps, one per seed: ``[S, ..., in] -> [S, ..., out]``.
+    Weights keep ``nn.Linear``'s layout per seed (``weight [S, out, in]``, ``bias [S,
+    out]``), so a seed's slice is an ordinary run's parameter."""
+
+    def __init__(self, seeds: int, in_features: int, out_features: int, bias: bool = True) -> None:
+        super().__init__()
+        layers = [nn.Linear(in_features, out_features, bias=bias) for _ in range(seeds)]
+        self.weight = nn.Parameter(torch.stack([m.weight.detach() for m in layers]))
+        self.bias = nn.Parameter(torch.stack([m.bias.detach() for m in layers])) if bias else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        s, rows = x.shape[0], x.shape[1:-1]
+        flat = x.reshape(s, -1, x.shape[-1])  # [S, M, in]
+        y = torch.bmm(flat, self.weight.transpose(1, 2))  # [S, M, out]
+        if self.bias is not None:
+            y = y + self.bias[:, None]
+        return y.view(s, *rows, -1)
+
+
 class AttentionCritic(nn.Module):
-    """``Q_i(o, a)`` for all agents at once: ``obs [B, N, D]``, one-hot ``act [B, N, A]`` -> ``[N, B, A]``."""
+    """``Q_i(o, a)`` for all agents at once: ``obs [..., B, N, D]``, one-hot ``act [..., B,
+    N, A]`` -> ``[..., N, B, A]``. ``seeds`` > 0: one critic per seed, inputs and outputs
+    with a leading ``[S]`` (the shared attention maps become one per seed)."""
 
     def __init__(
-        self, num_agents: int, obs_dim: int, action_dim: int, hidden: int, heads: int
+        self,
+        num_agents: int,
+        obs_dim: int,
+        action_dim: int,
+        hidden: int,
+        heads: int,
+        seeds: int = 0,
     ) -> None:
         super().__init__()
         self.n, self.heads, self.d = num_agents, heads, hidden // heads
-        self.state_enc = StackedLinear(num_agents, obs_dim, hidden)  # s_i = g_i(o_i)
-        self.sa_enc = StackedLinear(num_agents, obs_dim + action_dim, hidden)  # e_j = h_j(o_j, a_j)
+        self.seeds, stack = seeds, max(seeds, 1)
+        self.state_enc = StackedLinear(stack * num_agents, obs_dim, hidden)  # s_i = g_i(o_i)
+        self.sa_enc = StackedLinear(
+            stack * num_agents, obs_dim + action_dim, hidden
+        )  # e_j = h_j(o_j, a_j)
         # Shared across agents, one block of d columns per head.
-        self.query = nn.Linear(hidden, hidden, bias=False)
-        self.key = nn.Linear(hidden, hidden, bias=False)
-        self.value = nn.Linear(hidden, hidden)
-        self.head = StackedMLP(num_agents, 2 * hidden, (hidden,), action_dim)
+        if seeds:
+            self.query = SeedLinear(seeds, hidden, hidden, bias=False)
+            self.key = SeedLinear(seeds, hidden, hidden, bias=False)
+            self.value = SeedLinear(seeds, hidden, hidden)
+        else:
+            self.query = nn.Linear(hidden, hidden, bias=False)
+            self.key = nn.Linear(hidden, hidden, bias=False)
+            self.value = nn.Linear(hidden, hidden)
+        self.head = StackedMLP(stack * num_agents, 2 * hidden, (hidden,), action_dim)
         self.register_buffer("not_self", ~torch.eye(num_agents, dtype=torch.bool))
+
+    def _per_agent(self, layer: StackedLinear, x: torch.Tensor) -> torch.Tensor:
+        """A stacked per-agent layer on ``x [..., N, B, in]`` (seeds folded into its groups)."""
+        lead = x.shape[:-2]
+        return layer(x.reshape(-1, *x.shape[-2:])).view(*lead, x.shape[-2], -1)
 
     def attention(
         self, obs: torch.Tensor, act: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns (s [N, B, hidden], x [N, B, hidden], attention logits [B, heads, N, N])."""
-        o = obs.transpose(0, 1)  # [N, B, D]
-        s = F.leaky_relu(self.state_enc(o))
-        e = F.leaky_relu(self.sa_enc(torch.cat((o, act.transpose(0, 1)), dim=-1)))  # [N, B, hidden]
-        n, b, _ = e.shape
-        q = self.query(s).view(n, b, self.heads, self.d)
-        k = self.key(e).view(n, b, self.heads, self.d)
-        v = F.leaky_relu(self.value(e)).view(n, b, self.heads, self.d)
-        logits = torch.einsum("ibhd,jbhd->bhij", q, k) / math.sqrt(self.d)  # [B, heads, N_i, N_j]
+        """Returns (s [..., N, B, hidden], x [..., N, B, hidden], attention logits [..., B,
+        heads, N, N])."""
+        o = obs.transpose(-3, -2)  # [..., N, B, D]
+        s = F.leaky_relu(self._per_agent(self.state_enc, o))
+        e = F.leaky_relu(
+            self._per_agent(self.sa_enc, torch.cat((o, act.transpose(-3, -2)), dim=-1))
+        )  # [..., N, B, hidden]
+        n, b = e.shape[-3], e.shape[-2]
+        lead = e.shape[:-3]
+        q = self.query(s).view(*lead, n, b, self.heads, self.d)
+        k = self.key(e).view(*lead, n, b, self.heads, self.d)
+        v = F.leaky_relu(self.value(e)).view(*lead, n, b, self.heads, self.d)
+        # [..., B, heads, N_i, N_j]
+        logits = torch.einsum("...ibhd,...jbhd->...bhij", q, k) / math.sqrt(self.d)
         # An agent attends only to the others: its own encoding gets no weight.
         weights = torch.softmax(logits.masked_fill(~self.not_self, float("-inf")), dim=-1)
-        x = torch.einsum("bhij,jbhd->ibhd", weights, v).reshape(n, b, -1)
+        x = torch.einsum("...bhij,...jbhd->...ibhd", weights, v).reshape(*lead, n, b, -1)
         return s, x, logits.masked_fill(~self.not_self, 0.0)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """All-action values ``[N, B, A]`` and the attention logits (for the regulariser)."""
+        """All-action values ``[..., N, B, A]`` and the attention logits (for the regulariser)."""
         s, x, logits = self.attention(obs, act)
         return self.head(torch.cat((s, x), dim=-1)), logits
 
@@ -111,7 +158,7 @@ class AttentionCritic(nn.Module):
 class MAAC(Algorithm):
     name: ClassVar[str] = "maac"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=False, discrete_actions=True
+        continuous_actions=False, discrete_actions=True, seed_batch=True
     )
     config_cls: ClassVar[type] = MAACConfig
 
@@ -122,17 +169,21 @@ class MAAC(Algorithm):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         if spec.num_agents < 2:
             raise ValueError("maac's attention critic needs at least two learning agents")
         super().__init__(spec, cfg)
         n, a = spec.num_agents, spec.action_dim
-        self.actor = StackedMLP(n, spec.obs_dim, (cfg.hidden, cfg.hidden), a)
-        self.critic = AttentionCritic(n, spec.obs_dim, a, cfg.hidden, cfg.heads)
+        # seeds > 0: seed-batched (``Algorithm.seeds``), inputs and outputs with a leading [S].
+        self.seeds = seeds
+        stack = max(seeds, 1)
+        self.actor = StackedMLP(stack * n, spec.obs_dim, (cfg.hidden, cfg.hidden), a)
+        self.critic = AttentionCritic(n, spec.obs_dim, a, cfg.hidden, cfg.heads, seeds=seeds)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
+        self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
         # Sampling stays eager (outside the losses), so compile=True can hand both losses to
         # torch.compile(fullgraph=True); the actor's log-probs enter the compiled actor loss
         # as an input that carries its gradient back to the (eager) actor.
@@ -145,7 +196,19 @@ class MAAC(Algorithm):
         return {"actor": self.actor_opt, "critic": self.critic_opt}
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs.transpose(0, 1))  # [N, B, A]
+        return self.actor(obs.transpose(-3, -2))  # [..., N, B, A]
+
+    def _categorical(self, logits: torch.Tensor) -> torch.Tensor:
+        """A sample of each row's softmax(``logits [..., A]``): the global generator for an
+        ordinary run; seed-batched, inverse-CDF draws from each seed's own generator."""
+        if not self.seeds:
+            return torch.distributions.Categorical(logits=logits).sample()
+        u = self.seed_draw(
+            (*logits.shape[:-1], 1),
+            lambda size, g, dev: torch.rand(size, generator=g, device=dev),
+        )  # [S, ..., 1]
+        cdf = logits.softmax(-1).cumsum(-1)
+        return (cdf < u).sum(-1).clamp(max=logits.shape[-1] - 1)
 
     @torch.no_grad()
     def act(
@@ -153,16 +216,17 @@ class MAAC(Algorithm):
     ) -> torch.Tensor:
         logits = self.logits(obs)
         if deterministic:
-            return logits.argmax(-1).transpose(0, 1)
-        return torch.distributions.Categorical(logits=logits).sample().transpose(0, 1)
+            return logits.argmax(-1).transpose(-2, -1)
+        return self._categorical(logits).transpose(-2, -1)
 
     def _sample(
         self, obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sampled actions ``[N, B]``, their one-hot ``[B, N, A]``, log-probs ``[N, B, A]``, probs."""
+        """Sampled actions ``[..., N, B]``, their one-hot ``[..., B, N, A]``, log-probs
+        ``[..., N, B, A]``, probs."""
         logp = F.log_softmax(self.logits(obs), dim=-1)
-        a = torch.distributions.Categorical(logits=logp).sample()
-        return a, F.one_hot(a, self.spec.action_dim).float().transpose(0, 1), logp, logp.exp()
+        a = self._categorical(logp)
+        return a, F.one_hot(a, self.spec.action_dim).float().transpose(-3, -2), logp, logp.exp()
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         n = self.spec.num_agents
@@ -179,7 +243,7 @@ class MAAC(Algorithm):
             logp2,
         )
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        critic_loss.sum().backward()  # seed-batched: [S] losses, each seed's own gradient
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
@@ -188,7 +252,7 @@ class MAAC(Algorithm):
         a_new, a_hot, logp, probs = self._sample(batch.obs)
         actor_loss, entropy = self._actor_loss_fn(batch.obs, a_new, a_hot, logp, probs)
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        actor_loss.sum().backward()
         self._clip(self.actor.parameters())
         self.actor_opt.step()
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
@@ -198,6 +262,11 @@ class MAAC(Algorithm):
             "charts/q": q_mean,
             "charts/entropy": entropy,
         }
+
+    def _mean(self, x: torch.Tensor, dims: int) -> torch.Tensor:
+        """The mean over the last ``dims`` dimensions: ``[S]`` seed-batched, else a scalar
+        (the ordinary run's own reduction, so that its numbers stay bit for bit)."""
+        return x.flatten(-dims).mean(-1) if self.seeds else x.mean()
 
     def _critic_loss(
         self,
@@ -211,21 +280,22 @@ class MAAC(Algorithm):
         logp2: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Soft TD loss ``y_i = r_i + gamma (Q'_i(o', a') - alpha log pi_i(a'_i | o'_i))`` with
-        ``a' ~ pi`` drawn outside (``a2 [N, B]``, one-hot ``[B, N, A]``, ``logp2 [N, B, A]``),
-        plus the attention-logit penalty. Returns it and the mean taken-action value."""
+        ``a' ~ pi`` drawn outside (``a2 [..., N, B]``, one-hot ``[..., B, N, A]``, ``logp2
+        [..., N, B, A]``), plus the attention-logit penalty. Returns it and the mean
+        taken-action value (``[S]`` each when seed-batched)."""
         cfg = self.cfg
         with torch.no_grad():
             q_next, _ = self.critic_target(next_obs, a2_hot)
-            q_next = q_next.gather(-1, a2[..., None]).squeeze(-1)  # [N, B]
+            q_next = q_next.gather(-1, a2[..., None]).squeeze(-1)  # [..., N, B]
             lp2 = logp2.gather(-1, a2[..., None]).squeeze(-1)
-            y = reward.transpose(0, 1) + cfg.gamma * (1.0 - terminated)[None] * (
+            y = reward.transpose(-2, -1) + cfg.gamma * (1.0 - terminated).unsqueeze(-2) * (
                 q_next - cfg.alpha * lp2
             )
-        act_hot = F.one_hot(action, self.spec.action_dim).float()  # [B, N, A]
+        act_hot = F.one_hot(action, self.spec.action_dim).float()  # [..., B, N, A]
         q_all, att_logits = self.critic(obs, act_hot)
-        q = q_all.gather(-1, action.transpose(0, 1)[..., None]).squeeze(-1)
-        loss = ((q - y) ** 2).mean(-1).sum() + cfg.attention_reg * (att_logits**2).mean()
-        return loss, q.detach().mean()
+        q = q_all.gather(-1, action.transpose(-2, -1)[..., None]).squeeze(-1)  # [..., N, B]
+        loss = ((q - y) ** 2).mean(-1).sum(-1) + cfg.attention_reg * self._mean(att_logits**2, 4)
+        return loss, self._mean(q.detach(), 2)
 
     def _actor_loss(
         self,
@@ -235,15 +305,15 @@ class MAAC(Algorithm):
         logp: torch.Tensor,
         probs: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Soft policy gradient with the multi-agent advantage, for actions ``a_new [N, B]``
-        sampled from the current policies (log-probs ``logp [N, B, A]`` with their gradient).
-        Returns it and the mean policy entropy."""
+        """Soft policy gradient with the multi-agent advantage, for actions ``a_new [..., N,
+        B]`` sampled from the current policies (log-probs ``logp [..., N, B, A]`` with their
+        gradient). Returns it and the mean policy entropy (``[S]`` each when seed-batched)."""
         with torch.no_grad():
-            q_all, _ = self.critic(obs, a_hot)  # [N, B, A]
+            q_all, _ = self.critic(obs, a_hot)  # [..., N, B, A]
             q_taken = q_all.gather(-1, a_new[..., None]).squeeze(-1)
             baseline = (probs.detach() * q_all).sum(-1)
-        lp = logp.gather(-1, a_new[..., None]).squeeze(-1)  # [N, B]
+        lp = logp.gather(-1, a_new[..., None]).squeeze(-1)  # [..., N, B]
         adv = q_taken - baseline
-        loss = (lp * (self.cfg.alpha * lp.detach() - adv)).mean(-1).sum()
-        entropy = -(probs * logp).sum(-1).mean()
+        loss = (lp * (self.cfg.alpha * lp.detach() - adv)).mean(-1).sum(-1)
+        entropy = self._mean(-(probs * logp).sum(-1), 2)
         return loss, entropy.detach()
