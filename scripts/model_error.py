@@ -16,7 +16,9 @@ least-squares linear map of the model's own inputs fitted on the other half (a y
 what a linear model gets), and both again on the rows where the agent touches no other
 entity (``.../no_contact``; MPE envs only, ``MPEVecEnv.learner_contacts``), with
 ``contact_fraction/<agent>``. For MAMBPO, ``state_change_r2/<agent>/<k>`` is the R^2 on
-all transitions, as before.
+all transitions, as before, and ``predicted_std``, ``change_rms`` and ``residual_rms``
+(on the contact-free rows) compare the ensemble's predicted standard deviation of each
+entry with the entry's own RMS and the mean's residual.
 """
 
 from __future__ import annotations
@@ -102,13 +104,24 @@ def mambpo_errors(algo, batch: Batch, contact, per_entry: int) -> dict:
     if per_entry:
         x = algo._model_input(batch.state, batch.action)  # [1, B, S + N*A]
         with torch.no_grad():
-            mu, _ = algo.dynamics.predict_delta(x)
+            mu, std = algo.dynamics.predict_delta(x)
         pred, change = mu.mean(0)[0], batch.next_state - batch.state  # [B, S]
+        sigma = std.mean(0)[0]  # [B, S] the members' mean predicted std
         for i, name in enumerate(algo.spec.agents):
             idx = index[i][index[i] >= 0][:per_entry]
             rows = None if contact is None else contact[:, i]
             errors = entry_model_errors(pred[:, idx], change[:, idx], x[0], rows)
             _entries(out, name, len(idx), errors)
+            # How much of each entry the predicted variance claims, beside the change's own
+            # RMS and the mean's residual (where the variance absorbs an entry, all three
+            # are alike).
+            free = slice(None) if rows is None else ~rows
+            for j, k in enumerate(idx.tolist()):
+                c, r = change[free, k], (pred[free, k] - change[free, k])
+                tag = f"{name}/{j}" + ("" if rows is None else "/no_contact")
+                out[f"predicted_std/{tag}"] = float(sigma[free, k].mean())
+                out[f"change_rms/{tag}"] = float(c.pow(2).mean().sqrt())
+                out[f"residual_rms/{tag}"] = float(r.pow(2).mean().sqrt())
     return out
 
 
