@@ -276,9 +276,9 @@ def entry_model_errors(
     ``pred, change [B, K]``: predicted and real changes of K entries (e.g. an agent's
     own velocity); ``inputs [B, F]``: what the model saw. The yardstick is an ordinary
     least-squares fit of ``change`` on ``inputs`` (with an intercept) on the even rows
-    (for ``./no_contact``, on the contact-free ones among them);
-    both it and the model are scored on the odd rows, so a model that explains less
-    than a linear map of its own inputs shows at once. ``contact [B]`` bool (optional):
+    (for ``.../no_contact``, on the contact-free ones among them); both it and the model
+    are scored on the odd rows, so a model that explains less than a linear map of its
+    own inputs shows at once. ``contact [B]`` bool (optional):
     rows where the agent touches another entity (``MPEVecEnv.learner_contacts``); the
     ``.../no_contact`` figures leave them out, separating the smooth part of the
     dynamics from MPE's stiff contact forces. Returns ``[K]`` tensors under ``model``,
