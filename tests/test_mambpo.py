@@ -332,3 +332,53 @@ def test_dynamics_activation_option_reaches_the_networks():
     assert algo.dynamics.net.act is torch.nn.functional.leaky_relu
     with pytest.raises(ValueError, match="model_activation"):
         small_mambpo(model_activation="tanh").validate()
+
+
+def test_model_error_and_refit_scripts_score_a_run(tmp_path, capsys) -> None:
+    """scripts/model_error.py and scripts/model_refit.py on a short MAMBPO run: the
+    figures the docs quote are there, within their ranges, and --out writes them once."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    try:
+        import model_error
+        import model_refit
+    finally:
+        sys.path.pop(0)
+    run = tmp_path / "m"
+    Runner(tiny(run, episodes=16)).run()
+    out = tmp_path / "errors.json"
+    (res,) = model_error.main(
+        [str(run), "--transitions", "512", "--per-entry", "2", "--out", str(out)]
+    )
+    for key in (
+        "entry_r2/agent_0/0",
+        "linear_r2/agent_0/1/no_contact",
+        "predicted_std/agent_0/0/no_contact",
+    ):
+        assert key in res and res[key] == res[key], key
+    assert 0.0 <= res["contact_fraction/agent_0"] <= 1.0
+    # Navigation's velocity change away from contacts is linear in state and action.
+    assert res["linear_r2/agent_0/0/no_contact"] > 0.99
+    saved = json.loads(out.read_text())
+    assert saved["runs"][0]["entry_r2/agent_0/0"] == res["entry_r2/agent_0/0"]
+    assert "git_commit" in saved["provenance"]
+    with pytest.raises(SystemExit):
+        model_error.main([str(run), "--out", str(out)])  # never overwrites
+    capsys.readouterr()
+    fits = model_refit.main([str(run), "--transitions", "1024", "--steps", "8", "--hidden", "16"])
+    assert [f["step"] for f in fits] == [2, 4, 6, 8]
+    assert "r2/agent_0/velocity/no_contact" in fits[-1]
+    # MIRA's per-agent observation models score the same way.
+    from mira_marl.algos.mira import MIRAConfig
+
+    lit = tiny(tmp_path / "lit", episodes=16)
+    lit.algo, lit.mira = (
+        "mira-literal",
+        MIRAConfig(
+            encoder_hidden=16, model_hidden=(32, 32), rollout_horizon=2, diagnostics_every=0
+        ),
+    )
+    Runner(lit).run()
+    (res,) = model_error.main([str(tmp_path / "lit"), "--transitions", "512", "--per-entry", "2"])
+    assert "obs_change_r2/agent_0" in res and "entry_r2/agent_2/1/no_contact" in res
