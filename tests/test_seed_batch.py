@@ -349,8 +349,8 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     "settings, message",
     [
         (
-            {"algo": "maac", "seeds": [0, 1]},
-            "seed-batched training is built for maddpg, masac, masac-noise, mira, mira-i",
+            {"algo": "coma", "seeds": [0, 1]},
+            "seed-batched training is built for maac, maddpg, masac, masac-noise, mira, mira-i",
         ),
         (
             {"algo": "mira-literal", "seeds": [0, 1]},
