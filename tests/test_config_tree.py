@@ -381,7 +381,7 @@ def test_a_real_calibration_measures_a_positive_rate():
 
 
 def test_the_estimate_with_batched_seeds_counts_processes(capsys):
-    """--batch-seeds: each MIRA-w / MADDPG / VDN / MAAC variant's 5 seeds are one shape
+    """--batch-seeds: each MIRA-w / MADDPG / VDN / MAAC / COMA variant's 5 seeds are one shape
     calibrated as one seed-batched process; its episodes are the process's (each seed's
     budget once)."""
     from mira_marl.estimate import estimate, format_estimate
@@ -401,10 +401,10 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
     assert sum(c.trials for c in costs) == len(sw.expand(groups))
     batched = [c for c in costs if c.seeds > 1]
     assert batched and all("5 seeds in one process" in c.key for c in batched)
-    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN, MAAC (its MIRA
-    # variants train the world model, mira.world_model=always, which seed batches do not
-    # stack yet; COMA is not built for it).
-    assert {a for a, s in seen if s} == {"mira-w", "maddpg", "vdn", "maac"}
+    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN, MAAC, COMA (its
+    # MIRA variants train the world model, mira.world_model=always, which seed batches do
+    # not stack yet).
+    assert {a for a, s in seen if s} == {"mira-w", "maddpg", "vdn", "maac", "coma"}
     assert all(len(s) == 5 for a, s in seen if s)
     pp = next(c for c in batched if c.key.startswith("mira-w predator_prey"))
     assert (pp.trials, pp.processes, pp.episodes) == (5, 1, 50_000)

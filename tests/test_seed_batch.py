@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from mira_marl.algos.base import EnvSpec
+from mira_marl.algos.coma import COMAConfig
 from mira_marl.algos.maac import MAAC, MAACConfig
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
@@ -52,6 +53,7 @@ def tiny(run_dir: Path, seeds: list[int], episodes: int = 48, algo: str = "masac
         masac=MASACConfig(hidden=(32, 32), batch_size=32),
         mira=SMALL_MIRA,
         maac=MAACConfig(hidden=32, batch_size=32),
+        coma=COMAConfig(hidden=(32, 32), batch_size=32, actor_warmup_steps=0, epsilon_steps=500),
     )
 
 
@@ -195,7 +197,7 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     assert ordinary[1]._updates == 10
 
 
-@pytest.mark.parametrize("algo", ["masac", "mira", "maac"])
+@pytest.mark.parametrize("algo", ["masac", "mira", "maac", "coma"])
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
     statistics and per-seed probes too); the seeds' directories are ordinary runs."""
@@ -210,6 +212,9 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     if algo == "maac":
         keys += ["charts/entropy", "charts/q"]
         assert all(r.get("charts/entropy") not in (None, "") for r in rows_a[1:])
+    if algo == "coma":  # on-policy: rollouts and the replay critic's minibatches per seed
+        keys += ["charts/entropy", "charts/advantage_std", "charts/epsilon"]
+        assert all(r.get("charts/advantage_std") not in (None, "") for r in rows_a[1:])
     if algo == "mira":
         keys += ["losses/kl", "losses/decoder", "charts/z_abs_mean", "z/probe_gain"]
         assert any(r.get("z/probe_gain") not in (None, "") for r in rows_a)
@@ -226,7 +231,9 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     config = json.loads((run / "config.json").read_text())
     assert config["seed"] == 0 and config["seeds"] == []
     assert config["provenance"]["seed_batch"]["seeds"] == [0, 1]
-    assert pair[0]["updates"] >= 100 and (run / "summary.json").exists()
+    # (COMA updates once per 2-step rollout: 75 updates in 48 episodes of 8 envs.)
+    assert pair[0]["updates"] >= (75 if algo == "coma" else 100)
+    assert (run / "summary.json").exists()
     cfg, algo, _ = load_policy(run)
     assert cfg.seed == 0 and algo.seeds == 0
     manifest = json.loads((tmp_path / "pair" / "seed_batch.json").read_text())
@@ -349,8 +356,12 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     "settings, message",
     [
         (
-            {"algo": "coma", "seeds": [0, 1]},
-            "seed-batched training is built for maac, maddpg, masac, masac-noise, mira, mira-i",
+            {"algo": "coma", "seeds": [0, 1], "coma.critic_data": "rollout"},
+            "coma.critic_data='rollout'",
+        ),
+        (
+            {"algo": "mambpo", "seeds": [0, 1]},
+            "seed-batched training is built for coma, maac, maddpg, masac, masac-noise, mira",
         ),
         (
             {"algo": "mira-literal", "seeds": [0, 1]},

@@ -20,6 +20,7 @@ from typing import ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
 from mira_marl.buffers import Batch
@@ -163,15 +164,25 @@ def expected_sarsa_target(
     action, so transitions from older policies still evaluate the current one. ``[N, B]``.
     """
     v_next = (pi_next * q_next).sum(-1)
-    return team_reward + gamma * (1.0 - terminated) * v_next
+    # [..., 1, B] against [..., N, B]: a leading seed dimension broadcasts with the agents'.
+    return team_reward.unsqueeze(-2) + gamma * (1.0 - terminated).unsqueeze(-2) * v_next
 
 
 class COMA(Algorithm):
     name: ClassVar[str] = "coma"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=False, discrete_actions=True, off_policy=False
+        continuous_actions=False, discrete_actions=True, off_policy=False, seed_batch=True
     )
     config_cls: ClassVar[type] = COMAConfig
+
+    @classmethod
+    def seed_batch_refusal(cls, algo_cfg: COMAConfig) -> str | None:
+        if algo_cfg.critic_data == "rollout":
+            return (
+                "coma.critic_data='rollout' (the original's TD(lambda) critic) is not built "
+                "for seed-batched training; coma.critic_data='replay' (the default) is"
+            )
+        return super().seed_batch_refusal(algo_cfg)
 
     def __init__(
         self,
@@ -180,12 +191,20 @@ class COMA(Algorithm):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
+        if seeds:
+            refusal = self.seed_batch_refusal(cfg)
+            if refusal:
+                raise ValueError(refusal)
         n, a = spec.num_agents, spec.action_dim
-        self.actor = StackedMLP(n, spec.obs_dim, cfg.hidden, a)
+        # seeds > 0: seed-batched (``Algorithm.seeds``), inputs and outputs with a leading [S].
+        self.seeds = seeds
+        stack = max(seeds, 1)
+        self.actor = StackedMLP(stack * n, spec.obs_dim, cfg.hidden, a)
         # Critic i: state and the other agents' one-hot actions -> a value per own action.
-        self.critic = StackedMLP(n, spec.state_dim + (n - 1) * a, cfg.hidden, a)
+        self.critic = StackedMLP(stack * n, spec.state_dim + (n - 1) * a, cfg.hidden, a)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.register_buffer(
             "other_index",
@@ -195,8 +214,8 @@ class COMA(Algorithm):
         )
         self.register_buffer("explore_steps", torch.zeros((), dtype=torch.long))
         self.to(device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic, fused=True)
+        self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
+        self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
         # The losses are pure tensor code (sampling and epsilon stay outside, epsilon as a
         # tensor so its schedule does not recompile), so compile=True hands them to
         # torch.compile(fullgraph=True); the rollout critic's TD(lambda) stays eager.
@@ -223,29 +242,50 @@ class COMA(Algorithm):
         )
 
     def policy(self, obs: torch.Tensor, epsilon: float | torch.Tensor) -> torch.Tensor:
-        """``obs [..., N, D]`` -> action probabilities ``[N, ..., A]`` with the epsilon floor."""
-        o = obs.movedim(-2, 0)
-        n = o.shape[0]
-        logits = self.actor(o.reshape(n, -1, o.shape[-1])).view(*o.shape[:-1], -1)
+        """``obs [..., N, D]`` -> action probabilities ``[N, ..., A]`` with the epsilon floor
+        (seed-batched: ``[S, ..., N, D]`` -> ``[S, N, ..., A]``)."""
+        lead = 1 if self.seeds else 0
+        o = obs.movedim(-2, lead)  # [(S,) N, ..., D]
+        flat = o.reshape(*o.shape[: lead + 1], -1, o.shape[-1])  # [(S,) N, M, D]
+        logits = self.actor(flat).view(*o.shape[:-1], -1)
         return (1 - epsilon) * F.softmax(logits, dim=-1) + epsilon / self.spec.action_dim
 
+    def _sample(self, probs: torch.Tensor) -> torch.Tensor:
+        """A draw of each row of ``probs [..., A]``: the global generator for an ordinary
+        run; seed-batched, inverse-CDF draws from each seed's own generator."""
+        if not self.seeds:
+            return torch.distributions.Categorical(probs=probs).sample()
+        u = self.seed_draw(
+            (*probs.shape[:-1], 1),
+            lambda size, g, dev: torch.rand(size, generator=g, device=dev),
+        )  # [S, ..., 1]
+        return (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+
     def critic_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``state [..., S]``, ``action [..., N]`` -> ``[N, prod(...), S + (N-1) A]``."""
+        """``state [..., S]``, ``action [..., N]`` -> ``[N, prod(...), S + (N-1) A]``
+        (seed-batched: a leading ``[S]`` in and out)."""
         n, a = self.spec.num_agents, self.spec.action_dim
         onehot = F.one_hot(action, a).float()  # [..., N, A]
         others = onehot[..., self.other_index, :].flatten(-2)  # [..., N, (N-1) A]
         x = torch.cat((state.unsqueeze(-2).expand(*state.shape[:-1], n, -1), others), dim=-1)
+        if self.seeds:
+            return x.movedim(-2, 1).reshape(x.shape[0], n, -1, x.shape[-1])
         return x.movedim(-2, 0).reshape(n, -1, x.shape[-1])
+
+    def _values(self, net: nn.Module, x: torch.Tensor, *rows: int) -> torch.Tensor:
+        """``net(x)`` as ``[(S,) N, *rows, A]``."""
+        lead = x.shape[:-2]  # (N,) or (S, N)
+        return net(x).view(*lead, *rows, self.spec.action_dim)
 
     @torch.no_grad()
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
     ) -> torch.Tensor:
-        pi = self.policy(obs, 0.0 if deterministic else self.epsilon())  # [N, E, A]
+        pi = self.policy(obs, 0.0 if deterministic else self.epsilon())  # [(S,) N, E, A]
         if deterministic:
-            return pi.argmax(-1).transpose(0, 1)
-        self.explore_steps += obs.shape[0]
-        return torch.distributions.Categorical(probs=pi).sample().transpose(0, 1)
+            return pi.argmax(-1).transpose(-2, -1)
+        self.explore_steps += obs.shape[-3]  # env steps (each seed's, in lockstep)
+        return self._sample(pi).transpose(-2, -1)
 
     def update(
         self, batch: Batch, windows: Batch | None = None, replay: list[Batch] | None = None
@@ -257,7 +297,7 @@ class COMA(Algorithm):
         """
         cfg = self.cfg
         n = self.spec.num_agents
-        action_n = batch.action.movedim(-1, 0)  # [N, T, E]
+        action_n = batch.action.movedim(-1, 1 if self.seeds else 0)  # [(S,) N, T, E]
         x = self.critic_input(batch.state, batch.action)
         if cfg.critic_data == "replay":
             if not replay:
@@ -273,14 +313,23 @@ class COMA(Algorithm):
         # Before actor_warmup_steps only the critic learns (the loss is still logged).
         if int(self.explore_steps) >= cfg.actor_warmup_steps:
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            actor_loss.sum().backward()  # seed-batched: [S] losses, each seed's own gradient
             self._clip(self.actor.parameters())
             self.actor_opt.step()
+        if self.seeds:  # each seed's own statistics, [S]
+            s = self.seeds
+            adv_std, ent, eps = (
+                adv.reshape(s, -1).std(-1),
+                entropy.reshape(s, -1).mean(-1),
+                eps.expand(s),
+            )
+        else:
+            adv_std, ent = adv.std(), entropy.mean()
         return {
             "losses/critic": critic_loss.detach() / n,
             "losses/actor": actor_loss.detach() / n,
-            "charts/advantage_std": adv.std(),
-            "charts/entropy": entropy.mean(),
+            "charts/advantage_std": adv_std,
+            "charts/entropy": ent,
             "charts/epsilon": eps,
         }
 
@@ -290,26 +339,26 @@ class COMA(Algorithm):
         """Counterfactual policy gradient with an entropy bonus on a rollout: ``obs
         [T, E, N, D]``, critic inputs ``x``, actions ``action_n [N, T, E]``. Returns the loss,
         the advantages and the entropies (``[N, T, E]``, detached)."""
-        n, t_len, e = action_n.shape
+        t_len, e = action_n.shape[-2:]
         with torch.no_grad():
-            q_all = self.critic(x).view(n, t_len, e, self.spec.action_dim)
-        pi = self.policy(obs, eps)  # [N, T, E, A]
-        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [N, T, E]
+            q_all = self._values(self.critic, x, t_len, e)  # [(S,) N, T, E, A]
+        pi = self.policy(obs, eps)  # [(S,) N, T, E, A]
+        adv = counterfactual_advantage(q_all, pi.detach(), action_n)  # [(S,) N, T, E]
         log_pi = torch.log(pi.gather(-1, action_n[..., None]).squeeze(-1) + 1e-10)
         entropy = -(pi * torch.log(pi + 1e-10)).sum(-1)
-        loss = (-(log_pi * adv).mean((1, 2)) - self.cfg.entropy_coef * entropy.mean((1, 2))).sum()
-        return loss, adv, entropy.detach()
+        per_agent = -(log_pi * adv).mean((-2, -1)) - self.cfg.entropy_coef * entropy.mean((-2, -1))
+        return per_agent.sum(-1), adv, entropy.detach()  # loss: [S] seed-batched
 
     def replay_critic_step(self, b: Batch) -> torch.Tensor:
         """One gradient step of every critic on ``[B]`` replayed transitions."""
         with torch.no_grad():
-            pi_next = self.policy(b.next_obs, self.epsilon())  # [N, B, A]
-            a_next = torch.distributions.Categorical(probs=pi_next).sample().T  # [B, N]
+            pi_next = self.policy(b.next_obs, self.epsilon())  # [(S,) N, B, A]
+            a_next = self._sample(pi_next).transpose(-2, -1)  # [(S,) B, N]
         loss = self._replay_loss_fn(
             b.state, b.action, b.reward, b.next_state, b.terminated, pi_next, a_next
         )
         self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.sum().backward()  # seed-batched: [S] losses
         self._clip(self.critic.parameters())
         self.critic_opt.step()
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
@@ -328,15 +377,15 @@ class COMA(Algorithm):
         """Squared error of the taken actions' values against the expected-SARSA targets,
         summed over agents. ``[B]`` transitions; ``pi_next [N, B, A]``, ``a_next [B, N]``:
         the current policies at the next observations and a draw from them."""
-        n, a, size = self.spec.num_agents, self.spec.action_dim, reward.shape[0]
+        size = reward.shape[-2]
         with torch.no_grad():
-            q_next = self.critic_target(self.critic_input(next_state, a_next)).view(n, size, a)
+            q_next = self._values(self.critic_target, self.critic_input(next_state, a_next), size)
             y = expected_sarsa_target(
                 reward.sum(-1), terminated, pi_next, q_next, self.cfg.gamma
-            )  # [N, B]
-        q = self.critic(self.critic_input(state, action)).view(n, size, a)
-        q_taken = q.gather(-1, action.T[..., None]).squeeze(-1)  # [N, B]
-        return ((q_taken - y) ** 2).mean(1).sum()
+            )  # [(S,) N, B]
+        q = self._values(self.critic, self.critic_input(state, action), size)
+        q_taken = q.gather(-1, action.transpose(-2, -1)[..., None]).squeeze(-1)  # [(S,) N, B]
+        return ((q_taken - y) ** 2).mean(-1).sum(-1)
 
     def rollout_critic_passes(self, batch: Batch, x: torch.Tensor | None = None) -> torch.Tensor:
         """The original's critic: ``critic_epochs`` passes of TD(lambda) regression on the

@@ -240,6 +240,9 @@ class SeedBatchRunner:
 
     def _learn(self) -> None:
         cfg, lead = self.cfg, self.runners[0]
+        if lead.on_policy:
+            self._learn_on_policy()
+            return
         if not lead.learning_ready():
             return
         for r in self.runners:
@@ -262,6 +265,26 @@ class SeedBatchRunner:
                 self.sync()
                 for r in self.runners:
                     r.diagnose()
+
+    def _learn_on_policy(self) -> None:
+        """On-policy (COMA): every ``rollout_length`` vector steps one update on each seed's
+        latest rollout ``[S, T, E]`` (and, with a replay critic, each seed's replay
+        minibatches, drawn from its own buffer's stream), as an ordinary run's ``_learn``."""
+        lead, t = self.runners[0], self.algo.rollout_length
+        if (lead.env_steps // lead.env.num_envs) % t:
+            return
+        rollout = Batch.stack([r.buffer.latest(t) for r in self.runners])
+        k = self.algo.replay_batches
+        if k:
+            size = self.algo.batch_size
+            per_seed = [r.buffer.sample(k * size).chunks(k) for r in self.runners]
+            replay = [Batch.stack([chunks[j] for chunks in per_seed]) for j in range(k)]
+            metrics = self.algo.update(rollout, replay=replay)
+        else:
+            metrics = self.algo.update(rollout)
+        self._check_finite(metrics)
+        for i, r in enumerate(self.runners):
+            r._record({key: v[i] for key, v in metrics.items()}, check=False)
 
     def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
         """One fused check of every seed's losses and parameters; when it fails, the first
