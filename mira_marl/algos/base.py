@@ -317,6 +317,15 @@ class Algorithm(nn.Module, ABC):
             shape, lambda size, g, dev: torch.randn(size, generator=g, device=dev), active
         )
 
+    def seed_categorical(self, probs: torch.Tensor) -> torch.Tensor:
+        """Seed-batched: a draw of each row of ``probs [S, ..., K]``, the inverse CDF of a
+        uniform from each seed's own generator; ``[S, ...]`` indices."""
+        u = self.seed_draw(
+            (*probs.shape[:-1], 1),
+            lambda size, g, dev: torch.rand(size, generator=g, device=dev),
+        )  # [S, ..., 1]
+        return (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+
     def seed_draw(
         self, shape: tuple[int, ...], draw, active: list[bool] | None = None
     ) -> torch.Tensor | None:

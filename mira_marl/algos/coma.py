@@ -255,11 +255,7 @@ class COMA(Algorithm):
         run; seed-batched, inverse-CDF draws from each seed's own generator."""
         if not self.seeds:
             return torch.distributions.Categorical(probs=probs).sample()
-        u = self.seed_draw(
-            (*probs.shape[:-1], 1),
-            lambda size, g, dev: torch.rand(size, generator=g, device=dev),
-        )  # [S, ..., 1]
-        return (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
+        return self.seed_categorical(probs)
 
     def critic_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``state [..., S]``, ``action [..., N]`` -> ``[N, prod(...), S + (N-1) A]``

@@ -203,12 +203,7 @@ class MAAC(Algorithm):
         ordinary run; seed-batched, inverse-CDF draws from each seed's own generator."""
         if not self.seeds:
             return torch.distributions.Categorical(logits=logits).sample()
-        u = self.seed_draw(
-            (*logits.shape[:-1], 1),
-            lambda size, g, dev: torch.rand(size, generator=g, device=dev),
-        )  # [S, ..., 1]
-        cdf = logits.softmax(-1).cumsum(-1)
-        return (cdf < u).sum(-1).clamp(max=logits.shape[-1] - 1)
+        return self.seed_categorical(logits.softmax(-1))
 
     @torch.no_grad()
     def act(
