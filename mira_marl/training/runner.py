@@ -614,16 +614,12 @@ class Runner:
     def _learn(self) -> None:
         cfg = self.cfg
         if self.on_policy:
-            # On-policy runs have no warm-up, so vector steps so far = env_steps / num_envs.
-            t = self.algo.rollout_length
-            if (self.env_steps // self.env.num_envs) % t == 0:
-                rollout = self.buffer.latest(t)
-                if self.replay_batches:
-                    k = self.replay_batches
-                    replay = self.buffer.sample(k * self.algo.batch_size).chunks(k)
-                    self._record(self.algo.update(rollout, replay=replay))
-                else:
+            if self.rollout_due():
+                rollout, replay = self.on_policy_data()
+                if replay is None:
                     self._record(self.algo.update(rollout))
+                else:
+                    self._record(self.algo.update(rollout, replay=replay))
             return
         if not self.learning_ready():
             return
@@ -635,6 +631,21 @@ class Runner:
             batch, windows = self.sample_update_batch()
             self._record(self.algo.update(batch, windows))
             self.diagnose()
+
+    def rollout_due(self) -> bool:
+        """On-policy: a rollout of ``rollout_length`` vector steps has just been collected
+        (on-policy runs have no warm-up, so vector steps so far = env_steps / num_envs)."""
+        return (self.env_steps // self.env.num_envs) % self.algo.rollout_length == 0
+
+    def on_policy_data(self) -> tuple[Batch, list[Batch] | None]:
+        """On-policy: the latest rollout ``[T, E]`` and, for algorithms that also learn from
+        the replay (COMA's critic), ``replay_batches`` minibatches of ``batch_size`` drawn
+        from this run's buffer (None otherwise)."""
+        rollout = self.buffer.latest(self.algo.rollout_length)
+        k = self.replay_batches
+        if not k:
+            return rollout, None
+        return rollout, self.buffer.sample(k * self.algo.batch_size).chunks(k)
 
     def diagnose(self) -> None:
         """The diagnostics the algorithm asks for after an update, on replay windows of the

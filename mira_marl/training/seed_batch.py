@@ -267,21 +267,19 @@ class SeedBatchRunner:
                     r.diagnose()
 
     def _learn_on_policy(self) -> None:
-        """On-policy (COMA): every ``rollout_length`` vector steps one update on each seed's
-        latest rollout ``[S, T, E]`` (and, with a replay critic, each seed's replay
-        minibatches, drawn from its own buffer's stream), as an ordinary run's ``_learn``."""
-        lead, t = self.runners[0], self.algo.rollout_length
-        if (lead.env_steps // lead.env.num_envs) % t:
+        """On-policy (COMA): when a rollout is due, one update on every seed's data as its
+        ordinary run would take it (``Runner.on_policy_data``: the latest rollout and,
+        with a replay critic, minibatches from the seed's own buffer stream), stacked
+        ``[S, T, E]`` and ``[S, B]``."""
+        if not self.runners[0].rollout_due():
             return
-        rollout = Batch.stack([r.buffer.latest(t) for r in self.runners])
-        k = self.algo.replay_batches
-        if k:
-            size = self.algo.batch_size
-            per_seed = [r.buffer.sample(k * size).chunks(k) for r in self.runners]
-            replay = [Batch.stack([chunks[j] for chunks in per_seed]) for j in range(k)]
-            metrics = self.algo.update(rollout, replay=replay)
-        else:
+        data = [r.on_policy_data() for r in self.runners]
+        rollout = Batch.stack([d[0] for d in data])
+        if data[0][1] is None:
             metrics = self.algo.update(rollout)
+        else:
+            replay = [Batch.stack([d[1][j] for d in data]) for j in range(len(data[0][1]))]
+            metrics = self.algo.update(rollout, replay=replay)
         self._check_finite(metrics)
         for i, r in enumerate(self.runners):
             r._record({key: v[i] for key, v in metrics.items()}, check=False)
