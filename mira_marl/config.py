@@ -235,8 +235,9 @@ class SystemConfig:
     compile: bool = False
     """torch.compile the loss functions (fullgraph); eager is the default."""
     compile_env: bool = False
-    """torch.compile the MPE env's step (physics, rewards, observations; 1.6-2.2x the
-    eager step at 1-32 envs, after tens of seconds of compiling); eager is the default."""
+    """Compile the MPE env's step into one TorchInductor graph (action checks, physics,
+    rewards, observations; 3.3-4.1x the eager step at 1-32 envs, after 2-8 s of
+    compiling; matches eager to float rounding); eager is the default."""
     flush_denormal: bool = True
     """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
     training by 10-20%; values below 1e-38 carry nothing for RL)."""

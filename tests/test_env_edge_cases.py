@@ -304,21 +304,67 @@ def _random_actions(env, steps: int, seed: int = 0) -> list[torch.Tensor]:
 def test_compiled_step_redoes_a_non_finite_world_eagerly(monkeypatch):
     """The compiled step leaves out the physics' NaN confinement; a world whose next
     state is non-finite is stepped again by the eager code, which gives mpe2's answer
-    (here: a fake compiled step that always returns NaN, so every step takes that path)."""
-    env = make_vec_env("predator_prey", 4, seed=0)
+    (here: a fake compiled step, the fused graph's code run eagerly, that always returns
+    a NaN world, so every step takes that path; the scripted prey's draw is not redone)."""
+    env = make_vec_env("predator_prey", 4, seed=0, compile=True)
     ref = make_vec_env("predator_prey", 4, seed=0)
     calls = []
 
-    def nan_step(pos, vel, t, actions, scripted):
+    def nan_step(pos, vel, t, actions, *scripted):
         calls.append(1)
-        out = env._advance(pos, vel, t, actions, scripted)
-        return (out[0] * float("nan"), *out[1:])
+        out, flags = env._fused_step(pos, vel, t, actions, scripted)
+        assert not flags[2]  # the world itself is finite ...
+        flags = flags.clone()
+        flags[2] = True  # ... but the step is told otherwise
+        return (out[0] * float("nan"), *out[1:], flags)
 
-    monkeypatch.setattr(env, "_compiled_advance", nan_step)
+    monkeypatch.setattr(env, "_compiled_step", nan_step)
     for a in _random_actions(env, 30):
         got, want = env.step(a), ref.step(a)
         assert torch.equal(got.obs, want.obs) and torch.equal(got.reward, want.reward)
     assert len(calls) == 30
+
+
+@pytest.mark.parametrize("continuous", [True, False])
+def test_compiled_step_checks_action_values_in_its_graph(monkeypatch, continuous):
+    """The compiled step checks the actions' values inside its graph (one flag read per
+    step) and reports what eager reports: NaN and out-of-range discrete actions are an
+    error before the world changes, out-of-range continuous ones are clipped with one
+    warning (the fused graph run eagerly stands in for the compiled one)."""
+    env = make_vec_env("predator_prey", 4, seed=0, continuous_actions=continuous, compile=True)
+    ref = make_vec_env("predator_prey", 4, seed=0, continuous_actions=continuous)
+
+    def fused(pos, vel, t, actions, *scripted):
+        out, flags = env._fused_step(pos, vel, t, actions, scripted)
+        return (*out, flags)
+
+    monkeypatch.setattr(env, "_compiled_step", fused)
+    n = env.num_agents
+    if continuous:
+        bad = torch.rand(4, n, 5)
+        bad[1, 0, 2] = float("nan")
+        before = env.pos.clone()
+        with pytest.raises(ValueError, match="contain NaN"):
+            env.step(bad)
+        assert torch.equal(env.pos, before)
+        wide = torch.rand(4, n, 5) * 3 - 1
+        with pytest.warns(UserWarning, match="clipped"):
+            got = env.step(wide)
+        with pytest.warns(UserWarning, match="clipped"):
+            want = ref.step(wide)
+        torch.testing.assert_close(got.obs, want.obs)
+    else:
+        bad = torch.zeros(4, n, dtype=torch.long)
+        bad[2, 1] = 7
+        with pytest.raises(ValueError, match=r"must be in \[0, 4\], got values in \[0, 7\]"):
+            env.step(bad)
+        with pytest.raises(ValueError, match=r"must be in \[0, 4\]"):
+            ref.step(bad)
+    # A refused step changed nothing, the scripted prey's random stream included.
+    good = _random_actions(env, 3, seed=5)
+    for a in good:
+        got, want = env.step(a), ref.step(a)
+        torch.testing.assert_close(got.obs, want.obs)
 
 
 def test_compile_env_is_refused_for_pettingzoo_envs():
@@ -336,12 +382,14 @@ def test_compile_env_is_refused_for_pettingzoo_envs():
     "scenario, continuous", [("predator_prey", True), ("cooperative_navigation", False)]
 )
 def test_compiled_step_matches_eager(scenario, continuous):
-    """torch.compile(fullgraph=True) of the deterministic step: the same trajectories,
-    resets and rewards as eager to float rounding, over 60 steps (two resets)."""
+    """The compiled step (one TorchInductor graph): the same trajectories, resets and
+    rewards as eager to float rounding, over 60 steps (two resets)."""
     eager = make_vec_env(scenario, 8, seed=3, continuous_actions=continuous)
     comp = make_vec_env(scenario, 8, seed=3, continuous_actions=continuous, compile=True)
-    for a in _random_actions(eager, 60, seed=1):
-        want, got = eager.step(a), comp.step(a)
+    for i, a in enumerate(_random_actions(eager, 60, seed=1)):
+        # Every other step the actions come as a strided view (as the runner's do).
+        b = a.transpose(0, 1).contiguous().transpose(0, 1) if i % 2 else a
+        want, got = eager.step(a), comp.step(b)
         torch.testing.assert_close(got.obs, want.obs, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(got.reward, want.reward, rtol=1e-5, atol=1e-5)
         assert torch.equal(got.truncated, want.truncated)

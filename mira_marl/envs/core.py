@@ -8,8 +8,9 @@ step (see ``MPEPhysics.step``); constants are mpe2's defaults.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -24,6 +25,28 @@ CONTACT_MARGIN = 1e-3
 DEFAULT_ACCEL = 5.0
 #: Number of movement actions: no-op, -x, +x, -y, +y.
 NUM_MOVE_ACTIONS = 5
+
+# Set while an env traces its compiled step (``MPEVecEnv(compile=True)``).
+_tracing_step = False
+
+
+def in_compiled_step() -> bool:
+    """True while a step is being compiled (``torch.compile``, or the env tracing its own
+    compiled step). A scenario skips its data-dependent repairs of non-finite worlds
+    then: the compiled step redoes a non-finite world eagerly."""
+    return _tracing_step or torch.compiler.is_compiling()
+
+
+@contextlib.contextmanager
+def tracing_step() -> Iterator[None]:
+    """Mark the code inside as the tracing of a compiled step (``in_compiled_step``)."""
+    global _tracing_step
+    before, _tracing_step = _tracing_step, True
+    try:
+        yield
+    finally:
+        _tracing_step = before
+
 
 # Discrete action k -> unit force direction, as in mpe2 ``_set_action``.
 _DISCRETE_DIRECTIONS = ((0.0, 0.0), (-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -18,6 +17,7 @@ from mira_marl.envs.core import (
     MPEPhysics,
     continuous_to_direction,
     discrete_directions,
+    tracing_step,
 )
 from mira_marl.envs.scenarios.base import Scenario
 from mira_marl.envs.scripted import (
@@ -45,12 +45,12 @@ class MPEVecEnv(VecEnv):
         scripted: agent name -> scripted policy name (``random``, ``still``, ``flee``,
             or a registered one) or callable. Agents not listed learn. ``None`` takes
             the scenario's default (predator_prey: the prey acts at random).
-        compile: hand the deterministic part of a step (controls to forces, physics,
-            rewards, step counter, observations) to ``torch.compile(fullgraph=True)``; the
-            action checks, the scripted agents (they draw from the env's generator, and
-            may be any callable), resets and the non-finite guard stay eager. The first
-            step compiles (tens of seconds on CPU); results match eager to float
-            rounding (tests).
+        compile: step through one compiled graph (TorchInductor) holding the action
+            values' checks and clipping, the actions to controls (the scripted agents'
+            too), physics, rewards, step counter and observations; the scripted agents'
+            draws (from the env's generator; any callable), resets and the redo of a
+            non-finite world stay eager. The first step compiles (tens of seconds on
+            CPU); results match eager to float rounding (tests).
     """
 
     def __init__(
@@ -175,11 +175,9 @@ class MPEVecEnv(VecEnv):
         self._final_pos, self._final_cam = self.pos, self.cam_range0
         # MPE observations are linear in (pos, vel): one matmul instead of many gathers.
         self._obs_maps = self._linear_observation_map() if scenario.linear_observations else None
-        self._compiled_advance = None
-        if compile:
-            self._compiled_advance = torch.compile(
-                functools.partial(self._advance, exact=False), fullgraph=True, dynamic=False
-            )
+        # The compiled step (``compile``): built at the first step, when its inputs exist.
+        self._compile = bool(compile)
+        self._compiled_step = None
         # Like mpe2's constructor, start from a valid world (all-zero positions would put
         # every entity on top of each other).
         self.reset()
@@ -469,34 +467,105 @@ class MPEVecEnv(VecEnv):
         obs, state = self._observe_of(pos, vel)
         return pos, vel, reward, t, truncated, obs, state
 
-    def _scripted_control(self) -> torch.Tensor | None:
-        """``[E, n, 2]``: the scripted agents' unit controls in their rows (the learners'
-        rows zero), or None when every agent learns. Eager: scripted policies draw from
-        the env's generator and may be any callable."""
+    def _scripted_actions(self) -> tuple[torch.Tensor, ...]:
+        """The scripted agents' actions this step, in the action format, one tensor per
+        policy group (``_script_groups``, then the mixture agents). Eager: scripted
+        policies draw from the env's generator and may be any callable."""
         if self._all_learn:
-            return None
-        full = self.pos.new_zeros((self.num_envs, len(self.possible_agents), 2))
+            return ()
+        out = []
         for policy, idx in self._script_groups:
             ctx = ScriptContext(
                 idx, self.pos, self.vel, self.teams, self.continuous_actions, self.generator
             )
-            full[:, idx] = self._directions_of(policy(ctx))
+            out.append(policy(ctx))
         if self.mixture is not None:
-            full[:, self._mix_index] = self._directions_of(self._mixture_actions())
+            out.append(self._mixture_actions())
+        return tuple(out)
+
+    def _scripted_control(self, scripted: tuple[torch.Tensor, ...]) -> torch.Tensor | None:
+        """``[E, n, 2]``: the ``scripted`` actions' unit controls in their agents' rows (the
+        learners' rows zero), or None when every agent learns."""
+        if self._all_learn:
+            return None
+        full = self.pos.new_zeros((self.num_envs, len(self.possible_agents), 2))
+        groups = [idx for _, idx in self._script_groups]
+        if self.mixture is not None:
+            groups.append(self._mix_index)
+        for idx, actions in zip(groups, scripted, strict=True):
+            full[:, idx] = self._directions_of(actions)
         return full
 
+    def _fused_step(self, pos, vel, t, actions, scripted):
+        """What the compiled step runs as one graph: ``actions`` from ``action_tensor``
+        (format checked, values not) and the ``scripted`` actions -> ``_advance``'s
+        outputs (pure tensor code, ``exact=False``) and ``flags`` ``[4]`` bool: NaN
+        actions, actions out of range, a non-finite next world, any env truncated. The
+        step reads the flags in one sync and acts on them eagerly."""
+        if self.continuous_actions:
+            low, high = self._cached_bounds()
+            nan = torch.isnan(actions).any()
+            out_of_range = ((actions < low) | (actions > high)).any()
+            # As eager (``stack_actions``): clipping leaves in-range actions unchanged.
+            actions = torch.maximum(torch.minimum(actions, high), low)
+        else:
+            nan = torch.zeros((), dtype=torch.bool, device=actions.device)
+            out_of_range = ((actions < 0) | (actions >= self.action_dim)).any()
+            # Kept in range for the graph's indexing; a flagged step raises anyway.
+            actions = actions.clamp(0, self.action_dim - 1)
+        out = self._advance(pos, vel, t, actions, self._scripted_control(scripted), exact=False)
+        finite = torch.isfinite(out[0]).all() & torch.isfinite(out[1]).all()
+        flags = torch.stack((nan, out_of_range, ~finite, out[4].any()))
+        return out, flags
+
+    def _compile_step(self, *example: torch.Tensor) -> Any:
+        """``_fused_step`` traced to one ATen graph (``make_fx``) on the first step's flat
+        inputs ``(pos, vel, t, actions, *scripted)`` and compiled by TorchInductor; the
+        compiled function returns ``(*_advance's outputs, flags)``. Going past
+        ``torch.compile``'s frame evaluation and guards halves a step's overhead at
+        training sizes. The step's shapes never change, so its graph is specialised to
+        them (as ``dynamic=False`` would be); the env's constants (masses, maps, bounds)
+        are baked in, as they are fixed at construction."""
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        def flat(pos, vel, t, actions, *scripted):
+            out, flags = self._fused_step(pos, vel, t, actions, scripted)
+            return (*out, flags)
+
+        with tracing_step():
+            graph = make_fx(flat)(*example)
+        return torch._inductor.compile(graph, list(example))
+
     def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
-        a = self.stack_actions(actions)
         info = {} if self.mixture is None else {self.mixture.info_key: self.hidden_type}
-        scripted = self._scripted_control()
-        out = None
-        if self._compiled_advance is not None:
-            out = self._compiled_advance(self.pos, self.vel, self.t, a, scripted)
+        if self._compile:
+            a = self.action_tensor(actions)
+            # The scripted draws come before the graph that checks the actions; a refused
+            # step puts the generator back, so that, as eager, it changes nothing.
+            drawn_from = None if self._all_learn else self.generator.get_state()
+            scripted = self._scripted_actions()
+            # The graph is specialised to contiguous inputs (a no-op when they are).
+            inputs = tuple(x.contiguous() for x in (self.pos, self.vel, self.t, a, *scripted))
+            if self._compiled_step is None:
+                self._compiled_step = self._compile_step(*inputs)
+            *out, flags = self._compiled_step(*inputs)
+            nan, out_of_range, non_finite, _ = flags.tolist()
+            if nan or (out_of_range and not self.continuous_actions):
+                if drawn_from is not None:
+                    self.generator.set_state(drawn_from)
+                if nan:
+                    self.raise_nan_actions()
+                self.raise_action_range(a)
+            if out_of_range:
+                self.warn_clipped_actions()
             # A world with a non-finite value takes the eager step, whose physics confines
             # NaN pairs as mpe2 does (rare: coincident entities).
-            if not (math.isfinite(out[0].sum()) and math.isfinite(out[1].sum())):
-                out = None
-        if out is None:
+            if non_finite:
+                a = self.stack_actions(a)
+                out = self._advance(self.pos, self.vel, self.t, a, self._scripted_control(scripted))
+        else:
+            a = self.stack_actions(actions)
+            scripted = self._scripted_control(self._scripted_actions())
             out = self._advance(self.pos, self.vel, self.t, a, scripted)
         self.pos, self.vel, reward, self.t, truncated, final_obs, final_state = out
         final_obs, final_state = self._finite_observations(final_obs, final_state)

@@ -171,6 +171,27 @@ class VecEnv(ABC):
 
     def stack_actions(self, actions: torch.Tensor | Mapping[str, Any]) -> torch.Tensor:
         """Validate ``actions`` and return them as one tensor (see ``step``)."""
+        actions = self.action_tensor(actions)
+        if self.continuous_actions:
+            if bool(torch.isnan(actions).any()):
+                self.raise_nan_actions()
+            low, high = self._cached_bounds()
+            if bool(((actions < low) | (actions > high)).any()):
+                self.warn_clipped_actions()
+                actions = torch.maximum(torch.minimum(actions, high), low)
+            return actions
+        lo, hi = int(actions.min()), int(actions.max())
+        if lo < 0 or hi >= self.action_dim:
+            self.raise_action_range(actions)
+        return actions
+
+    # The checks in two halves, so that a compiled step can take the value checks (one
+    # reduction per step) into its graph and read one flag: ``action_tensor`` checks
+    # what costs no kernel (mapping keys, shapes, dtypes), the rest reports what the
+    # values' checks found.
+    def action_tensor(self, actions: torch.Tensor | Mapping[str, Any]) -> torch.Tensor:
+        """``actions`` as one ``[E, N, A]`` float (``[E, N]`` long) tensor on the env's
+        device, with their format checked (keys, shape, dtype), not their values."""
         if isinstance(actions, Mapping):
             got, want = set(actions), set(self.agents)
             if got != want:
@@ -195,21 +216,7 @@ class VecEnv(ABC):
                 raise TypeError(
                     f"continuous actions must be a floating-point tensor, got {actions.dtype}"
                 )
-            actions = actions.to(device=self.device, dtype=self.dtype)
-            if bool(torch.isnan(actions).any()):
-                raise ValueError("continuous actions contain NaN")
-            low, high = self._cached_bounds()
-            if bool(((actions < low) | (actions > high)).any()):
-                # mpe2 (PettingZoo's ClipOutOfBoundsWrapper) clips and warns; we warn once.
-                if not getattr(self, "_warned_clip", False):
-                    warnings.warn(
-                        f"continuous actions outside the action space [{low.min().item()}, "
-                        f"{high.max().item()}] are clipped (warned once per env)",
-                        stacklevel=3,
-                    )
-                    self._warned_clip = True
-                actions = torch.maximum(torch.minimum(actions, high), low)
-            return actions
+            return actions.to(device=self.device, dtype=self.dtype)
         if tuple(actions.shape) != (e, n):
             raise ValueError(
                 f"discrete actions must have shape [envs, agents] = {[e, n]}, "
@@ -217,13 +224,28 @@ class VecEnv(ABC):
             )
         if actions.is_floating_point() or actions.dtype == torch.bool or actions.is_complex():
             raise TypeError(f"discrete actions must be an integer tensor, got {actions.dtype}")
-        actions = actions.to(device=self.device, dtype=torch.long)
+        return actions.to(device=self.device, dtype=torch.long)
+
+    def raise_nan_actions(self) -> None:
+        raise ValueError("continuous actions contain NaN")
+
+    def warn_clipped_actions(self) -> None:
+        # mpe2 (PettingZoo's ClipOutOfBoundsWrapper) clips and warns; we warn once.
+        if getattr(self, "_warned_clip", False):
+            return
+        low, high = self._cached_bounds()
+        warnings.warn(
+            f"continuous actions outside the action space [{low.min().item()}, "
+            f"{high.max().item()}] are clipped (warned once per env)",
+            stacklevel=4,
+        )
+        self._warned_clip = True
+
+    def raise_action_range(self, actions: torch.Tensor) -> None:
         lo, hi = int(actions.min()), int(actions.max())
-        if lo < 0 or hi >= self.action_dim:
-            raise ValueError(
-                f"discrete actions must be in [0, {self.action_dim - 1}], got values in [{lo}, {hi}]"
-            )
-        return actions
+        raise ValueError(
+            f"discrete actions must be in [0, {self.action_dim - 1}], got values in [{lo}, {hi}]"
+        )
 
 
 def _as_tensor(value: Any, what: str) -> torch.Tensor:

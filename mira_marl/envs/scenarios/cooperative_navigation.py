@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from mira_marl.envs.core import EntitySpec
+from mira_marl.envs.core import EntitySpec, in_compiled_step
 from mira_marl.envs.scenarios.base import Scenario, check_count, others_index
 from mira_marl.envs.scripted import MixtureSpec, mixture_option
 
@@ -112,7 +112,7 @@ class CooperativeNavigation(Scenario):
         dist_landmark = torch.sqrt((to_landmark * to_landmark).sum(-1))
         global_reward = -dist_landmark.min(dim=1).values.sum(-1)  # [E]
         # (A compiled env step skips the check: it redoes a non-finite world eagerly.)
-        if not torch.compiler.is_compiling() and not math.isfinite(global_reward.sum()):
+        if not in_compiled_step() and not math.isfinite(global_reward.sum()):
             # mpe2 takes Python's ``min`` over the agents in order, which is NaN only if
             # the first agent's distance is NaN and otherwise skips NaN distances (a NaN
             # world comes e.g. from coincident agents); ``torch.min`` is NaN if any is.
