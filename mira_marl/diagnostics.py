@@ -16,9 +16,15 @@ def k_step_errors(algo, windows: Batch, horizon: int, per_agent: bool = False) -
     *real* joint actions (ensemble-mean prediction), and ``o_hat^{t+k}`` is compared with
     the real ``o^{t+k}``. Returns ``[horizon]`` mean squared errors per real observation
     entry, over windows whose step k is still in the same episode (NaN where none is);
-    ``per_agent``: ``[horizon, N]``, each agent's own.
+    ``per_agent``: ``[horizon, N]``, each agent's own. Seed-batched ``algo`` (``seeds``
+    S > 0; ``windows`` on the seeds' rows, ``[S * B, L, ...]``): each seed's errors from
+    its own ensemble and windows, ``[S, horizon]`` (``[S, horizon, N]``).
     """
     dyn = algo.dynamics
+    seeds = getattr(algo, "seeds", 0)
+    # Seed-batched, the rows [N, S * B, ...] go to the model as [S, N, B, ...] and back.
+    group = algo._grouped if seeds else (lambda x: x)
+    ungroup = algo._ungrouped if seeds else (lambda x: x)
     obs = windows.obs.movedim(2, 0)  # [N, B, L, D]
     own = windows.action.movedim(2, 0)  # [N, B, L, A]
     joint = algo.joint_of_steps(own, algo.other_actions(windows.action))  # [N, B, L, N*A]
@@ -27,27 +33,40 @@ def k_step_errors(algo, windows: Batch, horizon: int, per_agent: bool = False) -
     errors = []
     steps = min(horizon, obs.shape[2] - 1)
     for k in range(1, steps + 1):
-        mu, _ = dyn.predict_delta(torch.cat((o_hat, joint[:, :, k - 1]), dim=-1))
-        o_hat = o_hat + mu.mean(0)
+        mu, _ = dyn.predict_delta(group(torch.cat((o_hat, joint[:, :, k - 1]), dim=-1)))
+        o_hat = o_hat + ungroup(mu.mean(-4))  # the ensemble's mean over members
         sq = ((o_hat - obs[:, :, k]) ** 2 * mask).sum(-1) / mask.sum(-1)  # [N, B]
         valid = (
             windows.valid[:, k][None].expand_as(sq)
             if windows.valid is not None
             else torch.ones_like(sq, dtype=torch.bool)
         )
-        if per_agent:
+        if seeds:  # each seed's rows apart, contiguous (its sums then do not depend on S)
+            sq, valid = (ungroup_rows(t, seeds) for t in (sq, valid))  # [S, N, B]
+            if not per_agent:  # [S, N * B]
+                sq, valid = sq.flatten(1), valid.flatten(1)
+            count = valid.sum(-1)  # [S, N] ([S])
+            mean = (sq * valid).sum(-1) / count.clamp_min(1)
+            errors.append(torch.where(count > 0, mean, torch.full_like(mean, float("nan"))))
+        elif per_agent:
             count = valid.sum(1)  # [N]
             mean = (sq * valid).sum(1) / count.clamp_min(1)
             errors.append(torch.where(count > 0, mean, torch.full_like(mean, float("nan"))))
         else:
             errors.append(sq[valid].mean() if bool(valid.any()) else sq.new_tensor(float("nan")))
-    return torch.stack(errors)
+    return torch.stack(errors, dim=1 if seeds else 0)
+
+
+def ungroup_rows(x: torch.Tensor, seeds: int) -> torch.Tensor:
+    """Per agent on the seeds' rows ``[N, S * B]`` -> ``[S, N, B]``, contiguous."""
+    return x.unflatten(1, (seeds, -1)).transpose(0, 1).contiguous()
 
 
 def observation_scale(obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``[N]`` each agent's observation variance over the batch ``obs [B, N, D]``, averaged
-    over its real entries (``mask [N, D]``): the scale k-step errors are judged against."""
-    var = obs.var(0, unbiased=False)  # [N, D]
+    over its real entries (``mask [N, D]``): the scale k-step errors are judged against.
+    Leading dimensions before B are kept (seed-batched ``[S, B, N, D]`` -> ``[S, N]``)."""
+    var = obs.var(-3, unbiased=False)  # [N, D]
     return (var * mask).sum(-1) / mask.sum(-1).clamp_min(1)
 
 
@@ -57,10 +76,11 @@ def select_horizon(
     """Each agent's rollout length from its k-step errors ``[K, N]`` (k = 1..K): the largest
     k such that every error up to k is at most ``threshold * scale`` (``scale [N]``), at
     least 1 and at most ``longest`` (default K). A NaN error (no window that long) ends
-    the run of good steps, as a too-large one does. Returns ``[N]`` long."""
-    ok = (errors <= threshold * scale[None]) & torch.isfinite(errors)  # [K, N]
-    run = torch.cumprod(ok.long(), dim=0).sum(0)  # [N] leading good steps
-    cap = errors.shape[0] if longest is None else min(longest, errors.shape[0])
+    the run of good steps, as a too-large one does. Returns ``[N]`` long. Leading
+    dimensions are kept (seed-batched ``[S, K, N]`` and ``[S, N]`` -> ``[S, N]``)."""
+    ok = (errors <= threshold * scale[..., None, :]) & torch.isfinite(errors)  # [K, N]
+    run = torch.cumprod(ok.long(), dim=-2).sum(-2)  # [N] leading good steps
+    cap = errors.shape[-2] if longest is None else min(longest, errors.shape[-2])
     return run.clamp(min=1, max=cap)
 
 

@@ -64,6 +64,11 @@ class DynamicsEnsemble(nn.Module):
     Inputs and targets are normalised with statistics of the training data; the
     log-variance is softly bounded between learned limits (as in PETS / mbrl-lib).
     ``obs_mask [N, D]`` marks each agent's real (unpadded) observation entries.
+
+    ``seeds`` S > 0 (seed-batched runs): S independent ensembles, each with its own
+    normalisers, in one stacked network of ``S * M * N`` groups (seed outermost, then
+    member, then agent); ``forward``, ``loss`` and ``predict_delta`` then take a leading
+    seed dimension (``x [S, N, B, in]``) and give one back (``[S, M, N, B, D]``).
     """
 
     def __init__(
@@ -76,27 +81,57 @@ class DynamicsEnsemble(nn.Module):
         obs_mask: torch.Tensor,
         nll_beta: float = 0.0,
         activation: str = "relu",
+        seeds: int = 0,
     ) -> None:
         super().__init__()
         self.m, self.n, self.d = members, num_agents, obs_dim
+        self.seeds = seeds
+        stack = max(seeds, 1)
         self.nll_beta = float(nll_beta)  # 0: the plain Gaussian NLL (Eq. 7)
         in_dim = obs_dim + joint_action_dim
-        self.net = StackedMLP(members * num_agents, in_dim, hidden, 2 * obs_dim, activation)
-        self.in_norm = RunningNorm(num_agents, in_dim)
-        self.out_norm = RunningNorm(num_agents, obs_dim)
-        self.max_logvar = nn.Parameter(torch.full((members * num_agents, 1, obs_dim), 0.5))
-        self.min_logvar = nn.Parameter(torch.full((members * num_agents, 1, obs_dim), -10.0))
+        groups = stack * members * num_agents
+        self.net = StackedMLP(groups, in_dim, hidden, 2 * obs_dim, activation)
+        self.in_norm = RunningNorm(stack * num_agents, in_dim)
+        self.out_norm = RunningNorm(stack * num_agents, obs_dim)
+        self.max_logvar = nn.Parameter(torch.full((groups, 1, obs_dim), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((groups, 1, obs_dim), -10.0))
         self.register_buffer("obs_mask", obs_mask.float())  # [N, D]
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x [N, B, in]`` (raw) -> normalised mean and log-variance ``[M, N, B, D]``."""
-        n, b, _ = x.shape
-        xn = self.in_norm.normalize(x)
-        out = self.net(xn.unsqueeze(0).expand(self.m, -1, -1, -1).reshape(self.m * n, b, -1))
+    def _seeded(self, x: torch.Tensor) -> bool:
+        """Whether ``x`` (``[N, B, F]``, or ``[S, N, B, F]`` seed-batched) has the seed dim."""
+        if self.seeds and x.dim() != 4:
+            raise ValueError(
+                f"seed-batched dynamics take [S, N, B, F] inputs, got {tuple(x.shape)}"
+            )
+        return bool(self.seeds)
+
+    def _stats(self, norm: RunningNorm, seeded: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """A normaliser's mean and std shaped to broadcast over ``[M, N, B, F]`` (seeded:
+        ``[S, M, N, B, F]``)."""
+        if not seeded:
+            return norm.mean[None, :, None], norm.std[None, :, None]
+        shape = (self.seeds, 1, self.n, 1, norm.mean.shape[-1])
+        return norm.mean.view(shape), norm.std.view(shape)
+
+    def _heads(
+        self, out: torch.Tensor, shape: tuple[int, ...]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network's ``[G, B, 2D]`` output -> bounded mean and log-variance of ``shape``."""
         mean, logvar = out.chunk(2, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean.view(self.m, n, b, self.d), logvar.view(self.m, n, b, self.d)
+        return mean.view(shape), logvar.view(shape)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x [N, B, in]`` (raw) -> normalised mean and log-variance ``[M, N, B, D]``
+        (seed-batched: ``[S, N, B, in]`` -> ``[S, M, N, B, D]``)."""
+        seeded = self._seeded(x)
+        s, (n, b) = max(self.seeds, 1), x.shape[-3:-1]
+        xn = self.in_norm.normalize(x.reshape(s * n, b, -1))  # [S * N, B, in]
+        xn = xn.view(s, 1, n, b, -1).expand(s, self.m, n, b, -1)
+        out = self.net(xn.reshape(s * self.m * n, b, -1))
+        shape = (s, self.m, n, b, self.d) if seeded else (self.m, n, b, self.d)
+        return self._heads(out, shape)
 
     def loss(
         self, x: torch.Tensor, delta: torch.Tensor, member_index: torch.Tensor | None = None
@@ -105,34 +140,47 @@ class DynamicsEnsemble(nn.Module):
 
         ``x [N, B, in]``, ``delta [N, B, D]``; ``member_index [M, B]`` optionally gives each
         member its own bootstrap resample of the batch. Returns (loss, per-agent NLL [N]).
+        Seed-batched: ``x [S, N, B, in]``, ``delta [S, N, B, D]``, ``member_index [S, M,
+        B]``, per-agent NLL ``[S, N]``; the loss sums the seeds' (each seed's gradient is
+        its own).
         """
-        target = self.out_norm.normalize(delta)  # [N, B, D]
+        seeded = self._seeded(x)
+        s, (n, b) = max(self.seeds, 1), x.shape[-3:-1]
+        target = self.out_norm.normalize(delta.reshape(s * n, b, -1)).view(delta.shape)
         if member_index is not None:
-            x = x[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, in]
-            target = target[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, D]
+            if seeded:  # member m of seed s reads rows member_index[s, m] of seed s's batch
+                idx = member_index[:, :, None, :, None]  # [S, M, 1, B, 1]
+                x = x[:, None].expand(-1, self.m, -1, -1, -1)
+                x = x.gather(3, idx.expand(-1, -1, n, -1, x.shape[-1]))  # [S, M, N, B, in]
+                target = target[:, None].expand(-1, self.m, -1, -1, -1)
+                target = target.gather(3, idx.expand(-1, -1, n, -1, self.d))  # [S, M, N, B, D]
+            else:
+                x = x[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, in]
+                target = target[:, member_index].permute(1, 0, 2, 3)  # [M, N, B, D]
             mean, logvar = self._forward_members(x)
         else:
             mean, logvar = self(x)
-            target = target.unsqueeze(0)
+            target = target.unsqueeze(-4)
         mask = self.obs_mask[None, :, None, :]  # [1, N, 1, D]
         nll = (((mean - target) ** 2) * torch.exp(-logvar) + logvar) * mask
         if self.nll_beta:
             # beta-NLL (Seitzer et al. 2022): each entry's NLL weighted by sigma^(2 beta),
             # detached, so that entries the variance explains away still train the mean.
             nll = nll * torch.exp(self.nll_beta * logvar.detach())
-        per_agent = nll.sum(-1).mean(-1)  # [M, N]
+        per_agent = nll.sum(-1).mean(-1)  # [M, N] ([S, M, N])
         bound = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
-        return per_agent.sum() + bound, per_agent.mean(0).detach() / self.obs_mask.sum(-1)
+        return per_agent.sum() + bound, per_agent.mean(-2).detach() / self.obs_mask.sum(-1)
 
     def _forward_members(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Like ``forward`` but member m gets its own inputs ``x [M, N, B, in]``."""
-        m, n, b, _ = x.shape
-        xn = (x - self.in_norm.mean[None, :, None]) / self.in_norm.std[None, :, None]
-        out = self.net(xn.reshape(m * n, b, -1))
-        mean, logvar = out.chunk(2, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean.view(m, n, b, self.d), logvar.view(m, n, b, self.d)
+        """Like ``forward`` but member m gets its own inputs ``x [M, N, B, in]`` (seed-batched
+        ``[S, M, N, B, in]``)."""
+        seeded = x.dim() == 5
+        if self.seeds and not seeded:
+            raise ValueError(f"seed-batched dynamics take [S, M, N, B, in], got {tuple(x.shape)}")
+        mean_in, std_in = self._stats(self.in_norm, seeded)
+        xn = (x - mean_in) / std_in
+        out = self.net(xn.reshape(-1, *x.shape[-2:]))
+        return self._heads(out, (*x.shape[:-1], self.d))
 
     def predict_delta_members(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Like ``predict_delta`` but member m predicts only its own rows ``x [M, N, B, in]``
@@ -158,13 +206,13 @@ class DynamicsEnsemble(nn.Module):
         return out
 
     def predict_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]``."""
+        """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]`` (seed-batched:
+        ``x [S, N, B, in]`` -> ``[S, M, N, B, D]``)."""
         mean, logvar = self(x)
-        std_out = self.out_norm.std[None, :, None]
-        mu = mean * std_out + self.out_norm.mean[None, :, None]
-        return mu * self.obs_mask[None, :, None], (0.5 * logvar).exp() * std_out * self.obs_mask[
-            None, :, None
-        ]
+        mean_out, std_out = self._stats(self.out_norm, self._seeded(x))
+        mask = self.obs_mask[:, None]  # [N, 1, D]
+        mu = mean * std_out + mean_out
+        return mu * mask, (0.5 * logvar).exp() * std_out * mask
 
 
 class OpponentModel(nn.Module):
@@ -190,8 +238,8 @@ class OpponentModel(nn.Module):
             raise ValueError("an opponent model needs at least two learning agents")
         self.n, self.a = num_agents, action_dim
         self.others = num_agents - 1
-        # seeds > 1: one model per agent of each seed of a seed-batched run (its weights
-        # only; the seed-batched runs that hold it neither train nor read it).
+        # seeds > 1: one model per agent of each seed of a seed-batched run (groups seed
+        # outermost); its methods then take a leading seed dim.
         self.net = StackedMLP(seeds * num_agents, obs_dim, hidden, 2 * self.others * action_dim)
         # Row i: the other agents in increasing order; their Boxes are [N, N-1, A].
         idx = torch.tensor([[j for j in range(num_agents) if j != i] for i in range(num_agents)])
@@ -200,9 +248,11 @@ class OpponentModel(nn.Module):
         self.register_buffer("high", high[idx].clone())
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``obs [N, B, D]`` -> mean and log-std ``[N, B, N-1, A]`` of the others' actions."""
-        n, b, _ = obs.shape
-        out = self.net(obs).view(n, b, self.others, 2 * self.a)
+        """``obs [N, B, D]`` -> mean and log-std ``[N, B, N-1, A]`` of the others' actions
+        (seed-batched: ``[S, N, B, D]`` -> ``[S, N, B, N-1, A]``)."""
+        b = obs.shape[-2]
+        out = self.net(obs.reshape(-1, b, obs.shape[-1]))
+        out = out.view(*obs.shape[:-1], self.others, 2 * self.a)
         raw_mean, log_std = out.chunk(2, dim=-1)
         low, high = self.low[:, None], self.high[:, None]
         mean = low + (high - low) * torch.sigmoid(raw_mean)
@@ -212,19 +262,25 @@ class OpponentModel(nn.Module):
         self, obs: torch.Tensor, others: torch.Tensor, rho: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 9: NLL of the true actions ``others [N, B, N-1, A]`` minus ``rho`` times the
-        policy entropy. Returns (loss, per-agent loss [N], each averaged per action entry)."""
+        policy entropy. Returns (loss, per-agent loss [N], each averaged per action entry);
+        seed-batched (a leading seed dim on both) the per-agent loss is ``[S, N]``."""
         mean, log_std = self(obs)
         nll = 0.5 * ((others - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
         entropy = log_std + 0.5 * math.log(2 * math.pi * math.e)
-        per_entry = (nll - rho * entropy).mean(1)  # [N, N-1, A]
-        return per_entry.sum(), per_entry.detach().mean((1, 2))
+        per_entry = (nll - rho * entropy).mean(-3)  # [N, N-1, A] ([S, N, N-1, A])
+        return per_entry.sum(), per_entry.detach().mean((-2, -1))
 
-    def sample(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
-        """Predicted actions of the other agents ``[N, B, N-1, A]`` in their Box."""
+    def sample(
+        self, obs: torch.Tensor, deterministic: bool = False, eps: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Predicted actions of the other agents ``[N, B, N-1, A]`` in their Box (seed-batched
+        ``[S, N, B, N-1, A]``). ``eps``: the standard-normal draw to use (seed-batched runs
+        draw it from each seed's own generator); default a fresh ``randn``."""
         mean, log_std = self(obs)
         if deterministic:
             return mean
-        a = mean + log_std.exp() * torch.randn_like(mean)
+        noise = torch.randn_like(mean) if eps is None else eps
+        a = mean + log_std.exp() * noise
         return torch.maximum(torch.minimum(a, self.high[:, None]), self.low[:, None])
 
 

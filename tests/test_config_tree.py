@@ -381,9 +381,9 @@ def test_a_real_calibration_measures_a_positive_rate():
 
 
 def test_the_estimate_with_batched_seeds_counts_processes(capsys):
-    """--batch-seeds: each MIRA-w / MADDPG / VDN / MAAC / COMA variant's 5 seeds are one shape
-    calibrated as one seed-batched process; its episodes are the process's (each seed's
-    budget once)."""
+    """--batch-seeds: each paper variant's 5 seeds (MIRA-w, MADDPG, VDN, MAAC, COMA, MIRA and
+    its ablations with the world model trained, the H sweep) are one shape calibrated as
+    one seed-batched process; its episodes are the process's (each seed's budget once)."""
     from mira_marl.estimate import estimate, format_estimate
     from mira_marl.profiles import PROFILES
 
@@ -401,10 +401,11 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
     assert sum(c.trials for c in costs) == len(sw.expand(groups))
     batched = [c for c in costs if c.seeds > 1]
     assert batched and all("5 seeds in one process" in c.key for c in batched)
-    # The paper's seed-batchable algorithms: MIRA-w (MASAC), MADDPG, VDN, MAAC, COMA (its
-    # MIRA variants train the world model, mira.world_model=always, which seed batches do
-    # not stack yet).
-    assert {a for a, s in seen if s} == {"mira-w", "maddpg", "vdn", "maac", "coma"}
+    # Every paper trial batches: MIRA-w (MASAC), MADDPG, VDN, MAAC, COMA, and MIRA's
+    # variants with the world model (mira.world_model=always; mira-literal's H sweep).
+    algos = {"mira-w", "maddpg", "vdn", "maac", "coma", "mira", "mira-i", "mira-q", "mira-literal"}
+    assert {a for a, s in seen if s} == algos
+    assert not [a for a, s in seen if not s]  # nothing calibrated one seed per process
     assert all(len(s) == 5 for a, s in seen if s)
     pp = next(c for c in batched if c.key.startswith("mira-w predator_prey"))
     assert (pp.trials, pp.processes, pp.episodes) == (5, 1, 50_000)

@@ -138,13 +138,33 @@ def _mira(spec, seeds=0, **changes):
     return MIRA(spec, sac, replace(SMALL_MIRA, **changes), seeds=seeds)
 
 
+#: Seed-batched MIRA with its world model: imagined rollouts at act and update time, the
+#: dynamics ensemble's and the opponent models' training (bootstrap resamples), k-step
+#: diagnostics and self-chosen rollout lengths, every propagation rule.
+WORLD_MODEL_READINGS = {
+    "imagined": {"encoder_input": "imagined", "diagnostics_every": 2},
+    "history+imagined-auto": {
+        "encoder_input": "history+imagined", "rollout_horizon": "auto", "max_rollout_horizon": 3,
+        "horizon_every": 2, "horizon_threshold": 1.0, "propagation": "random_member_mean",
+    },
+    "real-auto": {
+        "encoder_input": "real", "rollout_horizon": "auto", "max_rollout_horizon": 3,
+        "horizon_every": 3, "propagation": "ensemble_mean", "opponent_actions": "mean",
+    },
+    "history-world-model": {"world_model": "always", "diagnostics_every": 3},
+}  # fmt: skip
+
+
 @pytest.mark.parametrize(
-    "changes", [{}, {"encoder_input": "noise", "decoder": "none", "beta": 0.0}, {"z_hold": 2}],
-    ids=["mira", "noise-control", "z-hold"],
+    "changes",
+    [{}, {"encoder_input": "noise", "decoder": "none", "beta": 0.0}, {"z_hold": 2},
+     *WORLD_MODEL_READINGS.values()],
+    ids=["mira", "noise-control", "z-hold", *WORLD_MODEL_READINGS],
 )  # fmt: skip
 def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     """Two MIRA seeds in one instance update (from replay windows) and act (with their
-    per-env histories, held z and episode resets) for seed 1 exactly as seed 1 alone."""
+    per-env histories, held z and episode resets) for seed 1 exactly as seed 1 alone;
+    with a world model, its training, imagined rollouts and chosen horizons too."""
     env = make_vec_env("predator_prey", 4, seed=0)
     spec = EnvSpec.from_env(env)
     extras = _mira(spec, **changes).replay_extras()
@@ -188,6 +208,13 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     mine, ref = two.seed_train_state(1, ordinary[1]), alone.seed_train_state(0, ordinary[1])
     for k in mine["module"]:
         assert torch.equal(mine["module"][k], ref["module"][k]), k
+    if two.trains_world_model:  # it trained, and each seed's model is its own
+        key = "dynamics.net.layers.0.weight"
+        assert not torch.equal(mine["module"][key], ordinary[1].state_dict()[key])
+        assert not torch.equal(
+            two.seed_train_state(0, ordinary[0])["module"][key], mine["module"][key]
+        )
+        assert m2["losses/dynamics_nll"].shape == (2,)
     for e, st in ref["act"].items():  # the act state, in an ordinary run's layout
         assert e == 4 and st["step"].shape == (4,)
         for k, v in st.items():
@@ -197,7 +224,7 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     assert ordinary[1]._updates == 10
 
 
-@pytest.mark.parametrize("algo", ["masac", "mira", "maac", "coma"])
+@pytest.mark.parametrize("algo", ["masac", "mira", "mira-literal", "maac", "coma"])
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
     statistics and per-seed probes too); the seeds' directories are ordinary runs."""
@@ -215,8 +242,11 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     if algo == "coma":  # on-policy: rollouts and the replay critic's minibatches per seed
         keys += ["charts/entropy", "charts/advantage_std", "charts/epsilon"]
         assert all(r.get("charts/advantage_std") not in (None, "") for r in rows_a[1:])
-    if algo == "mira":
-        keys += ["losses/kl", "losses/decoder", "charts/z_abs_mean", "z/probe_gain"]
+    if algo.startswith("mira"):
+        keys += ["losses/kl", "charts/z_abs_mean", "z/probe_gain"]
+        keys += ["losses/decoder"] if algo == "mira" else ["losses/dynamics_nll", "losses/opponent"]
+        if algo == "mira-literal":  # the world model trained, per seed
+            assert any(r.get("losses/dynamics_nll") not in (None, "") for r in rows_a)
         assert any(r.get("z/probe_gain") not in (None, "") for r in rows_a)
         assert all(r.get("charts/z_abs_mean") not in (None, "") for r in rows_a[1:])
     for key in keys:
@@ -363,10 +393,6 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
             {"algo": "mambpo", "seeds": [0, 1]},
             "seed-batched training is built for coma, maac, maddpg, masac, masac-noise, mira",
         ),
-        (
-            {"algo": "mira-literal", "seeds": [0, 1]},
-            "mira.encoder_input='imagined' imagines rollouts with the world model",
-        ),
         ({"algo": "mira", "seeds": [0, 1], "mira.model_data": True}, "model_data"),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
@@ -382,15 +408,15 @@ def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_refuses_mira_literal_seeds_in_one_line(tmp_path) -> None:
+def test_cli_refuses_seed_batched_model_data_in_one_line(tmp_path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira-literal", "--seeds",
-         "0", "1", "--run-dir", str(tmp_path / "r")],
+        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira", "--mira.model_data",
+         "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert "seeds" in last and "mira.encoder_input" in last and "allowed: history" in last
+    assert "seeds" in last and "mira.model_data" in last and "allowed: False" in last
     assert not (tmp_path / "r").exists()
 
 

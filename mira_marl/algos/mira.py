@@ -307,26 +307,29 @@ class Trajectories:
     anchor: torch.Tensor  # [B] long
 
 
-# Each encoder input is one function (algo, trajectories, z_roll) -> (tau [N, B, L, F],
-# mask [N|1, B, L] or None). ``z_roll [N, B, Z]`` is the z the actor uses inside an
-# imagined rollout (None: the prior mean 0).
+# Each encoder input is one function (algo, trajectories, z_roll, active) -> (tau [N, B,
+# L, F], mask [N|1, B, L] or None). ``z_roll [N, B, Z]`` is the z the actor uses inside an
+# imagined rollout (None: the prior mean 0); ``active``: seed-batched, the seeds that
+# draw (``Algorithm.seed_noise``).
 
 
-def imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+def imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None, active=None):
     """tau_hat: the real o^t and H steps imagined from it (Algorithm 1, lines 7-8); with
     ``rollout_horizon=auto`` the steps past each agent's own H are masked out."""
     o = take_steps(tr.obs, tr.anchor[:, None])[:, 0].transpose(0, 1)  # [N, B, D]
     if z_roll is None:
         z_roll = o.new_zeros(o.shape[0], o.shape[1], algo.mcfg.latent_dim)
-    tau = algo.imagine(o, z_roll)  # [N, B, H+1, F]
+    tau = algo.imagine(o, z_roll, active)  # [N, B, H+1, F]
     if not algo.auto_horizon:
         return tau, None
     steps = torch.arange(tau.shape[2], device=tau.device)
-    mask = steps[None, None, :] <= algo.agent_horizon[:, None, None]  # [N, 1, H+1]
+    mask = steps <= algo.agent_horizon[..., None, None]  # [N, 1, H+1] ([S, N, 1, H+1])
+    if algo.seeds:  # each seed's agents' own H, on the seeds' rows
+        return tau, algo._ungrouped(mask.expand(-1, -1, tau.shape[1] // algo.seeds, -1))
     return tau, mask.expand(-1, tau.shape[1], -1)
 
 
-def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None, active=None):
     """The real past (o^{t-H}, a^{t-H}) .. (o^{t-1}, a^{t-1}), (o^t, 0), masked before the
     episode start: what an agent has seen by the time it acts."""
     h = algo.horizon
@@ -337,10 +340,12 @@ def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = No
     return algo.trajectory_features(obs, action), valid[None]
 
 
-def history_imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+def history_imagined_input(
+    algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None, active=None
+):
     """The real past H steps, then o^t and the H steps imagined from it."""
     past, mask = history_input(algo, tr)
-    ahead, keep = imagined_input(algo, tr, z_roll)
+    ahead, keep = imagined_input(algo, tr, z_roll, active)
     n = ahead.shape[0]
     if keep is None:
         keep = torch.ones_like(mask[..., :1]).expand(-1, -1, ahead.shape[2])
@@ -350,7 +355,9 @@ def history_imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | 
     )
 
 
-def real_future_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None):
+def real_future_input(
+    algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None, active=None
+):
     """The real window (o^t, a^t) .. (o^{t+H}, a^{t+H}), masked after the episode end."""
     h = algo.horizon
     idx = tr.anchor[:, None] + torch.arange(0, h + 1, device=tr.anchor.device)  # [B, H+1]
@@ -409,19 +416,11 @@ class MIRA(MASAC):
 
     @classmethod
     def seed_batch_refusal(cls, algo_cfg: MIRAConfig) -> str | None:
-        """Seed-batched MIRA covers z from the real history (the default) and the noise
-        control: the world model's rollouts and training (imagined inputs, model data,
-        ``world_model=always``) are not stacked over seeds yet."""
-        c = algo_cfg
-        if c.encoder_input not in ("history", "noise"):
-            return (
-                f"mira.encoder_input={c.encoder_input!r} imagines rollouts with the world "
-                "model, which seed-batched MIRA does not stack yet; allowed: history, noise"
-            )
-        if c.model_data:
+        """Seed-batched MIRA covers every encoder input, the world model's training and
+        imagined rollouts (``rollout_horizon=auto`` included); the model-data loop
+        (``model_data``) is not stacked over seeds yet."""
+        if algo_cfg.model_data:
             return "mira.model_data=True is not seed-batched yet; allowed: False"
-        if c.world_model == "always":
-            return "mira.world_model='always' trains the world model, which seed-batched MIRA does not stack yet; allowed: auto"
         return None
 
     def __init__(
@@ -450,8 +449,8 @@ class MIRA(MASAC):
         )
         self.mcfg = cfg
         # Seed-batched (seeds S > 0, ``Algorithm.seeds``): every per-agent network holds S * N
-        # groups, seed outermost; the world model holds each seed's (untrained) weights only,
-        # since the configurations it trains in are refused (``seed_batch_refusal``).
+        # groups (the dynamics S * M * N), seed outermost, and each seed's draws come from
+        # its own generator (``seed_noise``, ``seed_draw``).
         stack = max(seeds, 1)
         if cfg.model_data:  # this instance makes model data; the runner reads its capabilities
             self.capabilities = replace(type(self).capabilities, model_data=True)
@@ -461,12 +460,13 @@ class MIRA(MASAC):
         self.auto_horizon = cfg.rollout_horizon == "auto"
         self.horizon = cfg.max_rollout_horizon if self.auto_horizon else int(cfg.rollout_horizon)
         start = 1 if self.auto_horizon else self.horizon
-        self.register_buffer("agent_horizon", torch.full((n,), start, dtype=torch.long))
+        shape = (seeds, n) if seeds else (n,)  # [N] ([S, N] seed-batched)
+        self.register_buffer("agent_horizon", torch.full(shape, start, dtype=torch.long))
         obs_mask = torch.zeros(n, d)
         for i, width in enumerate(spec.obs_dims):
             obs_mask[i, :width] = 1.0
         self.dynamics = DynamicsEnsemble(
-            stack * cfg.ensemble_size, n, d, n * a, cfg.model_hidden, obs_mask
+            cfg.ensemble_size, n, d, n * a, cfg.model_hidden, obs_mask, seeds=seeds
         )
         # With a single learning agent there are no opponents to model (a_-i is empty).
         self.opponent = (
@@ -702,39 +702,67 @@ class MIRA(MASAC):
         return torch.cat((own.unsqueeze(-2), others), dim=-2).flatten(-2)
 
     @torch.no_grad()
-    def imagine(self, obs: torch.Tensor, z_roll: torch.Tensor) -> torch.Tensor:
+    def imagine(
+        self, obs: torch.Tensor, z_roll: torch.Tensor, active: list[bool] | None = None
+    ) -> torch.Tensor:
         """Imagined trajectory from real ``obs [N, E, D]`` -> ``tau_hat [N, E, H+1, F]``.
 
         Step 0 is the real observation; steps 1..H are predicted by the dynamics model
         under the agent's own action (actor with ``z_roll``) and the opponent models' actions.
+        Seed-batched: ``obs`` and ``z_roll`` on the seeds' rows (``[N, S * E, ...]``), each
+        seed's models on its own rows and its draws from its own generator (``active``:
+        the seeds that draw, as in ``Algorithm.seed_noise``); ``tau_hat`` on the rows.
         """
         cfg = self.mcfg
         n, e, _ = obs.shape
+        s, a = self.seeds, self.spec.action_dim
+        rows = e // max(s, 1)  # each seed's rows
         o = obs
         steps = []
         for k in range(self.horizon + 1):
-            own, _ = self.actor.sample(torch.cat((o, z_roll), dim=-1))  # [N, E, A]
-            others = (
-                None
-                if self.opponent is None
-                else self.opponent.sample(o, deterministic=cfg.opponent_actions == "mean")
-            )
+            x = self._grouped(torch.cat((o, z_roll), dim=-1))  # [N, E, .] ([S, N, E_s, .])
+            eps = self.seed_noise((s, n, rows, a), active)  # None: an ordinary run
+            own = self._ungrouped(self.actor.sample(x, eps=eps)[0])  # [N, E, A]
+            others = None
+            if self.opponent is not None:
+                mean_only = cfg.opponent_actions == "mean"
+                eps = None if mean_only else self.seed_noise((s, n, rows, n - 1, a), active)
+                others = self._ungrouped(
+                    self.opponent.sample(self._grouped(o), deterministic=mean_only, eps=eps)
+                )  # [N, E, N-1, A]
             joint = self.joint_of(own, others)  # [N, E, N*A]
             steps.append(torch.cat((o, joint), dim=-1))
             if k == self.horizon:
                 break
-            mu, std = self.dynamics.predict_delta(torch.cat((o, joint), dim=-1))  # [M, N, E, D]
+            # [M, N, E, D] ([S, M, N, E_s, D] seed-batched): the members' predictions
+            mu, std = self.dynamics.predict_delta(self._grouped(torch.cat((o, joint), dim=-1)))
             if cfg.propagation == "ensemble_mean":
-                delta = mu.mean(0)
+                delta = mu.mean(-4)
             else:
-                member = torch.randint(0, mu.shape[0], (1, n, e, 1), device=o.device).expand(
-                    1, n, e, mu.shape[-1]
-                )
-                delta = mu.gather(0, member)[0]
+                delta, std = self._one_member(mu, std, active)
                 if cfg.propagation == "random_member":
-                    delta = delta + std.gather(0, member)[0] * torch.randn_like(delta)
-            o = o + delta
+                    noise = self.seed_noise(tuple(delta.shape), active)
+                    delta = delta + std * (torch.randn_like(delta) if noise is None else noise)
+            o = o + self._ungrouped(delta)
         return torch.stack(steps, dim=2)
+
+    def _one_member(
+        self, mu: torch.Tensor, std: torch.Tensor, active: list[bool] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A random member's prediction for every agent and row (TS-inf propagation):
+        ``mu, std [M, N, E, D]`` -> ``[N, E, D]`` each (seed-batched ``[S, M, N, E_s, D]`` ->
+        ``[S, N, E_s, D]``, each seed's choice from its own generator)."""
+        if not self.seeds:
+            m, n, e, d = mu.shape
+            member = torch.randint(0, m, (1, n, e, 1), device=mu.device).expand(1, n, e, d)
+            return mu.gather(0, member)[0], std.gather(0, member)[0]
+        s, m, n, e, d = mu.shape
+        member = self.seed_draw(
+            (s, 1, n, e, 1),
+            lambda size, g, dev: torch.randint(0, m, size, generator=g, device=dev),
+            active,
+        ).expand(s, 1, n, e, d)
+        return mu.gather(1, member)[:, 0], std.gather(1, member)[:, 0]
 
     def encode(
         self,
@@ -769,7 +797,7 @@ class MIRA(MASAC):
         """z for every row of ``tr`` from the configured encoder input -> (z, mean, logvar),
         each ``[N, B, Z]`` (seed-batched: rows in, ``[S, N, B, Z]`` out). ``z_roll``
         replaces the prior mean inside an imagined rollout."""
-        tau, mask = inputs[self.mcfg.encoder_input](self, tr, z_roll)
+        tau, mask = inputs[self.mcfg.encoder_input](self, tr, z_roll, active)
         return self.encode(tau, mask, sample=sample, active=active)
 
     # --------------------------------------------------------------------- acting
@@ -1055,8 +1083,8 @@ class MIRA(MASAC):
         if self.auto_horizon:
             if self._updates % cfg.horizon_every == 0:
                 self._choose_horizons(windows.map(lambda v: v[:, back:]))
-            for name, h in zip(self.spec.agents, self.agent_horizon.tolist(), strict=True):
-                metrics[f"model/horizon/{name}"] = torch.tensor(float(h))
+            for i, name in enumerate(self.spec.agents):  # [S] seed-batched
+                metrics[f"model/horizon/{name}"] = self.agent_horizon[..., i].float()
         if (
             cfg.diagnostics_every
             and self.trains_world_model
@@ -1065,8 +1093,9 @@ class MIRA(MASAC):
             from mira_marl.diagnostics import k_step_errors
 
             ahead = windows.map(lambda v: v[:, back:])
-            for k, err in enumerate(k_step_errors(self, ahead, self.horizon).tolist(), start=1):
-                metrics[f"model/k_step_error/{k}"] = torch.tensor(err)
+            errors = k_step_errors(self, ahead, self.horizon)  # [H] ([S, H] seed-batched)
+            for k in range(1, errors.shape[-1] + 1):
+                metrics[f"model/k_step_error/{k}"] = errors[..., k - 1]
         return metrics
 
     @torch.no_grad()
@@ -1076,8 +1105,9 @@ class MIRA(MASAC):
         observations' variance (``diagnostics.select_horizon``)."""
         from mira_marl.diagnostics import k_step_errors, observation_scale, select_horizon
 
-        errors = k_step_errors(self, ahead, self.horizon, per_agent=True)  # [H, N]
-        scale = observation_scale(ahead.obs[:, 0], self.dynamics.obs_mask)  # [N]
+        errors = k_step_errors(self, ahead, self.horizon, per_agent=True)  # [H, N] ([S, H, N])
+        first = self._seeded(ahead.obs[:, 0])  # [B, N, D] ([S, B, N, D])
+        scale = observation_scale(first, self.dynamics.obs_mask)  # [N] ([S, N])
         self.agent_horizon.copy_(select_horizon(errors, scale, self.mcfg.horizon_threshold))
 
     # -------------------------------------------------------------- diagnostics
@@ -1098,28 +1128,43 @@ class MIRA(MASAC):
             return latent_information(self, windows, self.window_back)
 
     def _model_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One world-model gradient step on the real transitions ``batch`` (seed-batched: on
+        the seeds' rows, each seed's models on its own, metrics ``[S]``)."""
         cfg = self.mcfg
         o = batch.obs.transpose(0, 1)  # [N, B, D]
         own = batch.action.transpose(0, 1)  # [N, B, A]
         others = self.other_actions(batch.action)  # [N, B, N-1, A]
         x = torch.cat((o, self.joint_of(own, others)), dim=-1)
         delta = batch.next_obs.transpose(0, 1) - o
-        self.dynamics.in_norm.update(x)
-        self.dynamics.out_norm.update(delta)
-        b = x.shape[1]
-        member_index = (
-            torch.randint(0, b, (cfg.ensemble_size, b), device=x.device) if cfg.bootstrap else None
-        )
-        dyn_loss, nll = self.dynamics.loss(x, delta, member_index)
+        # Seed-batched, the models take [S, N, B, ...] (for an ordinary run: as they are),
+        # contiguous, so that the reductions over B run alike whatever S is (at S = 1 the
+        # grouped view keeps the rows' strides, at S > 1 it is a copy).
+        if self.seeds:
+            x, delta = self._grouped(x).contiguous(), self._grouped(delta).contiguous()
+        self.dynamics.in_norm.update(x.reshape(-1, *x.shape[-2:]))
+        self.dynamics.out_norm.update(delta.reshape(-1, *delta.shape[-2:]))
+        b, m = x.shape[-2], cfg.ensemble_size
+        member_index = None
+        if cfg.bootstrap and self.seeds:  # [S, M, B]: each seed's resample from its generator
+            member_index = self.seed_draw(
+                (self.seeds, m, b),
+                lambda size, g, dev: torch.randint(0, b, size, generator=g, device=dev),
+            )
+        elif cfg.bootstrap:
+            member_index = torch.randint(0, b, (m, b), device=x.device)
+        dyn_loss, nll = self.dynamics.loss(x, delta, member_index)  # nll [N] ([S, N])
         loss = dyn_loss
-        out = {"losses/dynamics_nll": nll.mean()}
+        out = {"losses/dynamics_nll": nll.mean(-1)}
         if self.opponent is not None:
-            opp_loss, per_agent = self.opponent.loss(o, others, cfg.opponent_rho)
+            opp_loss, per_agent = self.opponent.loss(
+                self._grouped(o), self._grouped(others), cfg.opponent_rho
+            )  # per_agent [N] ([S, N])
             loss = loss + opp_loss
-            out["losses/opponent"] = per_agent.mean()
-            for name, value in zip(self.spec.agents, per_agent, strict=True):
-                out[f"losses/opponent/{name}"] = value
+            out["losses/opponent"] = per_agent.mean(-1)
+            for i, name in enumerate(self.spec.agents):
+                out[f"losses/opponent/{name}"] = per_agent[..., i]
         if self.reward_model is not None:  # r_i(o_i, a, o_i'), squared error
+            # (model data, and so the reward model, is for ordinary runs only: x is [N, B, in])
             r_pred = self.reward_model(torch.cat((x, batch.next_obs.transpose(0, 1)), dim=-1))
             reward_loss = ((r_pred[..., 0] - batch.reward.transpose(0, 1)) ** 2).mean(-1).sum()
             loss = loss + reward_loss
