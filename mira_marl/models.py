@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -19,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP
+from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, per_row
 
 
 class RunningNorm(nn.Module):
@@ -113,13 +114,21 @@ class DynamicsEnsemble(nn.Module):
         shape = (self.seeds, 1, self.n, 1, norm.mean.shape[-1])
         return norm.mean.view(shape), norm.std.view(shape)
 
+    def _exp(self, x: torch.Tensor) -> torch.Tensor:
+        """``exp``; seed-batched, row by row (``nn.per_row``), so that a seed's values do
+        not depend on how many seeds share the tensor."""
+        return per_row(torch.exp, x) if self.seeds else torch.exp(x)
+
     def _heads(
         self, out: torch.Tensor, shape: tuple[int, ...]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's ``[G, B, 2D]`` output -> bounded mean and log-variance of ``shape``."""
         mean, logvar = out.chunk(2, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        # Seed-batched, row by row (``nn.per_row``): a seed's values then do not depend on
+        # how many seeds share the tensor.
+        softplus = functools.partial(per_row, F.softplus) if self.seeds else F.softplus
+        logvar = self.max_logvar - softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + softplus(logvar - self.min_logvar)
         return mean.view(shape), logvar.view(shape)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -162,11 +171,11 @@ class DynamicsEnsemble(nn.Module):
             mean, logvar = self(x)
             target = target.unsqueeze(-4)
         mask = self.obs_mask[None, :, None, :]  # [1, N, 1, D]
-        nll = (((mean - target) ** 2) * torch.exp(-logvar) + logvar) * mask
+        nll = (((mean - target) ** 2) * self._exp(-logvar) + logvar) * mask
         if self.nll_beta:
             # beta-NLL (Seitzer et al. 2022): each entry's NLL weighted by sigma^(2 beta),
             # detached, so that entries the variance explains away still train the mean.
-            nll = nll * torch.exp(self.nll_beta * logvar.detach())
+            nll = nll * self._exp(self.nll_beta * logvar.detach())
         per_agent = nll.sum(-1).mean(-1)  # [M, N] ([S, M, N])
         bound = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
         return per_agent.sum() + bound, per_agent.mean(-2).detach() / self.obs_mask.sum(-1)
@@ -184,26 +193,48 @@ class DynamicsEnsemble(nn.Module):
 
     def predict_delta_members(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Like ``predict_delta`` but member m predicts only its own rows ``x [M, N, B, in]``
-        (a rollout that uses one member per row computes M times less)."""
+        (a rollout that uses one member per row computes M times less); seed-batched
+        ``[S, M, N, B, in]`` -> ``[S, M, N, B, D]``."""
         mean, logvar = self._forward_members(x)
-        std_out = self.out_norm.std[None, :, None]
-        mask = self.obs_mask[None, :, None]
-        mu = mean * std_out + self.out_norm.mean[None, :, None]
-        return mu * mask, (0.5 * logvar).exp() * std_out * mask
+        mean_out, std_out = self._stats(self.out_norm, x.dim() == 5)
+        mask = self.obs_mask[:, None]  # [N, 1, D]
+        mu = mean * std_out + mean_out
+        return mu * mask, self._exp(0.5 * logvar) * std_out * mask
 
-    def sample_one_member(self, x: torch.Tensor) -> torch.Tensor:
+    def sample_one_member(
+        self,
+        x: torch.Tensor,
+        perm: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """A sample of ``delta o`` ``[N, B, D]`` for ``x [N, B, in]`` from one member per row
         (PETS' TS1; the same member for every group of a row). Rows are dealt to the members
-        by a random permutation, so each member computes only its own share of the batch."""
-        b, m = x.shape[1], self.m
+        by a random permutation, so each member computes only its own share of the batch.
+
+        Seed-batched (``x [S, N, B, in]`` -> ``[S, N, B, D]``): ``perm [S, B]``, each seed's
+        permutation of its rows, and ``noise [S, M, N, ceil(B / M), D]``, standard normal,
+        both drawn by the caller from each seed's generator; an ordinary call draws them
+        from the global generator."""
+        b, m = x.shape[-2], self.m
         share = -(-b // m)
-        perm = torch.randperm(b, device=x.device)
-        deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
-        mu, std = self.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
-        delta = mu + std * torch.randn_like(mu)
-        out = x.new_empty(x.shape[0], b, self.d)
-        out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
-        return out
+        if not self.seeds:
+            perm = torch.randperm(b, device=x.device)
+            deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
+            mu, std = self.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
+            delta = mu + std * torch.randn_like(mu)
+            out = x.new_empty(x.shape[0], b, self.d)
+            out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
+            return out
+        s, n = x.shape[0], x.shape[1]
+        deal = torch.cat((perm, perm[:, : share * m - b]), dim=1).view(s, m, share)
+        idx = deal[:, :, None, :, None].expand(s, m, n, share, x.shape[-1])
+        rows = x[:, None].expand(s, m, n, b, x.shape[-1]).gather(3, idx)  # [S, M, N, share, in]
+        mu, std = self.predict_delta_members(rows)  # [S, M, N, share, D]
+        delta = mu + std * noise
+        out = x.new_empty(s, b, n, self.d)  # rows first, for the per-seed scatter
+        seed = torch.arange(s, device=x.device)[:, None]
+        out[seed, deal.reshape(s, -1)] = delta.permute(0, 1, 3, 2, 4).reshape(s, m * share, n, -1)
+        return out.transpose(1, 2)
 
     def predict_delta(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Denormalised mean and std of ``delta o`` per member, ``[M, N, B, D]`` (seed-batched:
@@ -212,7 +243,7 @@ class DynamicsEnsemble(nn.Module):
         mean_out, std_out = self._stats(self.out_norm, self._seeded(x))
         mask = self.obs_mask[:, None]  # [N, 1, D]
         mu = mean * std_out + mean_out
-        return mu * mask, (0.5 * logvar).exp() * std_out * mask
+        return mu * mask, self._exp(0.5 * logvar) * std_out * mask
 
 
 class OpponentModel(nn.Module):

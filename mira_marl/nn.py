@@ -135,6 +135,19 @@ class SquashedGaussianActor(nn.Module):
         return y * self.scale + self.center, log_prob - log_det
 
 
+def per_row(fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` for an elementwise ``fn``, computed row by row along the last dimension.
+
+    On a contiguous tensor PyTorch's CPU kernels run one vectorised loop over all
+    elements and finish the last few (fewer than a SIMD vector) with scalar code, whose
+    ``exp`` or ``tanh`` can differ from the vectorised one in the last bit. Seed-batched,
+    which elements are the last few depends on how many seeds share the tensor, so a
+    seed's values would depend on its company. A view with a gap after every row cannot
+    be flattened, so the kernel loops row by row and every row has the same vectorised
+    and scalar parts whatever the leading dimensions hold (at the cost of one copy)."""
+    return fn(F.pad(x, (0, 1))[..., :-1])
+
+
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """``target <- (1 - tau) target + tau source`` over all parameters, in one fused op."""
     with torch.no_grad():

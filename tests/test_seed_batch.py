@@ -20,6 +20,7 @@ from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMAConfig
 from mira_marl.algos.maac import MAAC, MAACConfig
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
+from mira_marl.algos.mambpo import MAMBPOConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
 from mira_marl.algos.vdn import VDN, VDNConfig
@@ -54,7 +55,11 @@ def tiny(run_dir: Path, seeds: list[int], episodes: int = 48, algo: str = "masac
         mira=SMALL_MIRA,
         maac=MAACConfig(hidden=32, batch_size=32),
         coma=COMAConfig(hidden=(32, 32), batch_size=32, actor_warmup_steps=0, epsilon_steps=500),
-    )
+        mambpo=MAMBPOConfig(
+            ensemble_size=3, model_hidden=(32, 32), reward_hidden=(16,), model_train_every=8,
+            model_train_steps=4, model_batch=64, rollout_batch=64, rollout_length=2,
+        ),
+    )  # fmt: skip
 
 
 def final_module(run: Path) -> dict[str, torch.Tensor]:
@@ -224,12 +229,24 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     assert ordinary[1]._updates == 10
 
 
-@pytest.mark.parametrize("algo", ["masac", "mira", "mira-literal", "maac", "coma"])
+@pytest.mark.parametrize(
+    "algo", ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "mambpo"]
+)
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
-    statistics and per-seed probes too); the seeds' directories are ordinary runs."""
-    pair = train_seeds(tiny(tmp_path / "pair", [0, 1], algo=algo))
-    alone = train_seeds(tiny(tmp_path / "alone", [1], algo=algo))
+    statistics and per-seed probes too; with model data, its rollouts, reward models and
+    model buffer); the seeds' directories are ordinary runs."""
+    model_data = algo == "mira+model-data"
+    algo = "mira" if model_data else algo
+
+    def config(run_dir: Path, seeds: list[int]) -> TrainConfig:
+        cfg = tiny(run_dir, seeds, algo=algo)
+        if model_data:
+            cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
+        return cfg
+
+    pair = train_seeds(config(tmp_path / "pair", [0, 1]))
+    alone = train_seeds(config(tmp_path / "alone", [1]))
     assert [s["seed"] for s in pair] == [0, 1]
     assert pair[1]["convergence_reward"] == alone[0]["convergence_reward"]
     a, b = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1"
@@ -247,8 +264,16 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
         keys += ["losses/decoder"] if algo == "mira" else ["losses/dynamics_nll", "losses/opponent"]
         if algo == "mira-literal":  # the world model trained, per seed
             assert any(r.get("losses/dynamics_nll") not in (None, "") for r in rows_a)
+        if model_data:  # each seed's model rows, reward models and model buffer
+            keys += ["losses/reward_model", "charts/model_buffer"]
+            assert any(float(r.get("charts/model_buffer") or 0) > 0 for r in rows_a)
         assert any(r.get("z/probe_gain") not in (None, "") for r in rows_a)
         assert all(r.get("charts/z_abs_mean") not in (None, "") for r in rows_a[1:])
+    if algo == "mambpo":  # its world model's training and each seed's model buffer
+        keys += ["losses/dynamics_nll", "losses/reward_model", "model/state_rmse"]
+        keys += ["charts/model_buffer"]
+        assert any(float(r.get("charts/model_buffer") or 0) > 0 for r in rows_a)
+        assert any(r.get("model/state_rmse") not in (None, "") for r in rows_a)
     for key in keys:
         assert [r.get(key) for r in rows_a] == [r.get(key) for r in rows_b], key
     for k, v in final_module(a).items():
@@ -268,6 +293,27 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     assert cfg.seed == 0 and algo.seeds == 0
     manifest = json.loads((tmp_path / "pair" / "seed_batch.json").read_text())
     assert manifest["seeds"] == [0, 1] and "git_commit" in json.dumps(manifest["provenance"])
+
+
+def test_a_seed_without_model_rows_yet_trains_beside_one_with_them(tmp_path) -> None:
+    """Model data: a seed whose model buffer is still empty (here: seed 0's rollouts are
+    thrown away) trains on real rows only while seed 1 mixes model rows in, in one
+    stacked update, and seed 1 is still seed 1 alone."""
+    cfg = tiny(tmp_path / "pair", [0, 1], algo="mira", episodes=32)
+    cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
+    batch = SeedBatchRunner(cfg)
+    seed0 = batch.runners[0]
+    store = seed0.store_model_rows
+    seed0.store_model_rows = lambda made: store(None)
+    batch.run()
+    alone_cfg = tiny(tmp_path / "alone", [1], algo="mira", episodes=32)
+    alone_cfg.mira = cfg.mira
+    train_seeds(alone_cfg)
+    assert len(seed0.model_buffer) == 0 and len(batch.runners[1].model_buffer) > 0
+    a, b = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1"
+    assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
+    for k, v in final_module(a).items():
+        assert torch.equal(v, final_module(b)[k]), k
 
 
 def test_one_seed_of_a_batch_resumes_as_an_ordinary_run(tmp_path) -> None:
@@ -390,10 +436,9 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
             "coma.critic_data='rollout'",
         ),
         (
-            {"algo": "mambpo", "seeds": [0, 1]},
-            "seed-batched training is built for coma, maac, maddpg, masac, masac-noise, mira",
+            {"algo": "mambpo", "seeds": [0, 1], "mambpo.rollout_length": "auto"},
+            "mambpo.rollout_length='auto' is not seed-batched yet",
         ),
-        ({"algo": "mira", "seeds": [0, 1], "mira.model_data": True}, "model_data"),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
             {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},
@@ -408,15 +453,15 @@ def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_refuses_seed_batched_model_data_in_one_line(tmp_path) -> None:
+def test_cli_refuses_seed_batched_coma_rollout_critic_in_one_line(tmp_path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mira", "--mira.model_data",
-         "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
+        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "coma", "--coma.critic_data",
+         "rollout", "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert "seeds" in last and "mira.model_data" in last and "allowed: False" in last
+    assert "seeds" in last and "coma.critic_data" in last
     assert not (tmp_path / "r").exists()
 
 

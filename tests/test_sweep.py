@@ -581,21 +581,23 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
 # ------------------------------------------------------------------------- seed batches
 def test_batch_seeds_batches_mira_only_where_its_settings_allow():
     """MIRA's seeds batch with the world model trained (the paper profile's
-    ``world_model=always``) or read (mira-literal); with model data (not stacked over
-    seeds) each trial stays its own process."""
+    ``world_model=always``), read (mira-literal) or making data (``model_data``); COMA's
+    rollout critic (not stacked over seeds) keeps each trial its own process."""
     groups = [
         group(algos=["mira"], seeds=[0, 1], grid={"mira.world_model": ["auto", "always"]}),
         group(algos=["mira-literal"], seeds=[0, 1]),
         group(algos=["mira"], seeds=[0, 1], grid={"mira.model_data": [True]}),
+        group(algos=["coma"], seeds=[0, 1], grid={"coma.critic_data": ["rollout"]}),
     ]
     units = sw.seed_batches(None, sw.expand(groups))
     batches = [u for u in units if isinstance(u, sw.SeedBatch)]
-    assert len(units) == 5 and len(batches) == 3
+    assert len(units) == 6 and len(batches) == 4
     assert all([t.seed for t in b.trials] == [0, 1] for b in batches)
-    assert [b.trials[0].algo for b in batches] == ["mira", "mira", "mira-literal"]
+    assert [b.trials[0].algo for b in batches] == ["mira", "mira", "mira-literal", "mira"]
     assert ("mira.world_model", "always") in batches[1].trials[0].overrides
+    assert ("mira.model_data", True) in batches[3].trials[0].overrides
     alone = [u for u in units if not isinstance(u, sw.SeedBatch)]
-    assert all(("mira.model_data", True) in t.overrides for t in alone)
+    assert [t.algo for t in alone] == ["coma", "coma"]
 
 
 def test_batch_seeds_runs_each_variants_seeds_in_one_process(tmp_path):

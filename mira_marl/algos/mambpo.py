@@ -30,7 +30,13 @@ from typing import Any, ClassVar, Literal
 
 import torch
 
-from mira_marl.algos.base import Capabilities, EnvSpec, ModelDataSpec, check_model_data_spec
+from mira_marl.algos.base import (
+    Capabilities,
+    EnvSpec,
+    ModelDataSpec,
+    check_model_data_spec,
+    seeds_kwarg,
+)
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch, cat_batches, rollout_step
 from mira_marl.models import DynamicsEnsemble
@@ -143,15 +149,28 @@ class MAMBPOConfig:
 class MAMBPO(MASAC):
     name: ClassVar[str] = "mambpo"
     capabilities: ClassVar[Capabilities] = Capabilities(
-        continuous_actions=True, discrete_actions=False, model_data=True
+        continuous_actions=True, discrete_actions=False, model_data=True, seed_batch=True
     )
     config_cls: ClassVar[type] = MAMBPOConfig
 
     @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any) -> MAMBPO:
+    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MAMBPO:
         return cls(
-            spec, cfg.masac, cfg.algo_config(), device=cfg.system.device, compile=cfg.system.compile
+            spec,
+            cfg.masac,
+            cfg.algo_config(),
+            device=cfg.system.device,
+            compile=cfg.system.compile,
+            **seeds_kwarg(seeds),
         )
+
+    @classmethod
+    def seed_batch_refusal(cls, algo_cfg: MAMBPOConfig) -> str | None:
+        """Seed-batched MAMBPO covers fixed rollout lengths; ``rollout_length=auto`` picks a
+        length per run from a diagnostic that runs on each seed's own instance."""
+        if algo_cfg.rollout_length == "auto":
+            return "mambpo.rollout_length='auto' is not seed-batched yet; allowed: a fixed length"
+        return super().seed_batch_refusal(algo_cfg)
 
     def __init__(
         self,
@@ -161,12 +180,20 @@ class MAMBPO(MASAC):
         *,
         device: str | torch.device = "cpu",
         compile: bool = False,
+        seeds: int = 0,
     ) -> None:
         cfg.validate()
+        if seeds:
+            reason = self.seed_batch_refusal(cfg)
+            if reason is not None:
+                raise ValueError(f"seeds: {reason}")
         check_model_data_spec(spec, "mambpo.", "reward", cfg.reward, assemble=False)
-        super().__init__(spec, sac, device=device, compile=False)
+        super().__init__(spec, sac, device=device, compile=False, seeds=seeds)
         self.mcfg = cfg
         n, a, s = spec.num_agents, spec.action_dim, spec.state_dim
+        # Seed-batched (seeds S > 0): S dynamics ensembles and S sets of reward models in
+        # stacked networks, seed outermost; every input has a leading [S].
+        stack = max(seeds, 1)
         # One "agent" group: the model is centralised over the global state.
         self.dynamics = DynamicsEnsemble(
             cfg.ensemble_size,
@@ -177,8 +204,10 @@ class MAMBPO(MASAC):
             torch.ones(1, s),
             cfg.nll_beta,
             cfg.model_activation,
+            seeds=seeds,
         )
-        self.reward_model = StackedMLP(n, 2 * s + n * a, cfg.reward_hidden, 1)  # r_i(s, a, s')
+        # r_i(s, a, s'), [S * N] groups seed-batched
+        self.reward_model = StackedMLP(stack * n, 2 * s + n * a, cfg.reward_hidden, 1)
         self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
         self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
         self.reward_rule = spec.reward_rule if cfg.reward == "rule" else None
@@ -190,8 +219,10 @@ class MAMBPO(MASAC):
         self._updates = 0
         self.to(device)
         params = list(self.dynamics.parameters()) + list(self.reward_model.parameters())
+        # Seed-batched: the foreach kernel, exact per element wherever it sits (``Algorithm.adam``).
+        kernel = {"foreach": True} if seeds else {"fused": True}
         self.model_opt = torch.optim.Adam(
-            params, lr=cfg.lr_model, weight_decay=cfg.weight_decay, fused=True
+            params, lr=cfg.lr_model, weight_decay=cfg.weight_decay, **kernel
         )
         if compile:
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
@@ -248,71 +279,95 @@ class MAMBPO(MASAC):
         return state + mu.mean(0)[0]
 
     # ------------------------------------------------------------------ the model
+    # Every method takes a leading seed dim when seed-batched ([S, B, ...]).
     def observations_of(self, state: torch.Tensor) -> torch.Tensor:
         """The learners' (padded) observations ``[B, N, D]`` in a global state ``[B, S]``."""
-        return state[:, self.obs_index] * self.obs_mask  # [B, N, D]
+        return state[..., self.obs_index] * self.obs_mask  # [B, N, D]
 
     def _model_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return torch.cat((state, action.flatten(1)), dim=-1)[None]  # [1, B, S + N*A]
+        """``[1, B, S + N*A]`` (seed-batched ``[S, 1, B, .]``): one "agent", the world."""
+        return torch.cat((state, action.flatten(-2)), dim=-1).unsqueeze(-3)
 
     def predict(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
         of one ensemble member per row (TS1). Rows are dealt to the members by a random
         permutation, so each member computes only its own share of the batch."""
-        return state + self.dynamics.sample_one_member(self._model_input(state, action))[0]
+        x = self._model_input(state, action)
+        if not self.seeds:
+            return state + self.dynamics.sample_one_member(x)[0]
+        s, b, m = self.seeds, state.shape[1], self.mcfg.ensemble_size
+        perm = self.seed_draw(
+            (s, b), lambda size, g, dev: torch.randperm(size[0], generator=g, device=dev)
+        )
+        noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]))
+        return state + self.dynamics.sample_one_member(x, perm, noise)[:, 0]
+
+    def _reward_models(self, x: torch.Tensor) -> torch.Tensor:
+        """Every agent's reward model on ``x [B, in]`` (``[S, B, in]``) -> ``[N, B]``
+        (``[S, N, B]``)."""
+        n, b = self.spec.num_agents, x.shape[-2]
+        lead = x.shape[:-2]
+        rows = x.unsqueeze(-3).expand(*lead, n, b, x.shape[-1]).reshape(-1, b, x.shape[-1])
+        return self.reward_model(rows)[..., 0].view(*lead, n, b)
 
     def rewards(self, state, action, next_state) -> torch.Tensor:
         """``[B, N]`` rewards of model transitions (reward model or the scenario's rule)."""
         if self.reward_rule is not None:
-            return self.reward_rule(next_state)
-        x = torch.cat((state, action.flatten(1), next_state), dim=-1)  # [B, 2S + N*A]
-        n = self.spec.num_agents
-        return self.reward_model(x[None].expand(n, -1, -1))[..., 0].transpose(0, 1)  # [B, N]
+            flat = next_state.reshape(-1, next_state.shape[-1])
+            return self.reward_rule(flat).view(*next_state.shape[:-1], -1)
+        x = torch.cat((state, action.flatten(-2), next_state), dim=-1)  # [B, 2S + N*A]
+        return self._reward_models(x).transpose(-1, -2)  # [B, N]
 
     def model_update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One step of the dynamics NLL (Eq. 7's form, summed over members, each on its own
-        bootstrap resample) and the reward models' squared error, on real transitions."""
+        bootstrap resample) and the reward models' squared error, on real transitions
+        (seed-batched: every seed's own batch, metrics ``[S]``)."""
         x = self._model_input(batch.state, batch.action)  # [1, B, in]
-        delta = (batch.next_state - batch.state)[None]  # [1, B, S]
-        self.dynamics.in_norm.update(x)
-        self.dynamics.out_norm.update(delta)
-        b = x.shape[1]
-        index = (
-            torch.randint(0, b, (self.mcfg.ensemble_size, b), device=x.device)
-            if self.mcfg.bootstrap
-            else None
-        )  # [M, B]: each member's bootstrap resample
-        dyn_loss, nll = self.dynamics.loss(x, delta, index)
+        delta = (batch.next_state - batch.state).unsqueeze(-3)  # [1, B, S]
+        self.dynamics.in_norm.update(x.reshape(-1, *x.shape[-2:]))
+        self.dynamics.out_norm.update(delta.reshape(-1, *delta.shape[-2:]))
+        b, m = x.shape[-2], self.mcfg.ensemble_size
+        index = None  # [M, B] ([S, M, B]): each member's bootstrap resample
+        if self.mcfg.bootstrap and self.seeds:
+            index = self.seed_draw(
+                (self.seeds, m, b),
+                lambda size, g, dev: torch.randint(0, b, size, generator=g, device=dev),
+            )
+        elif self.mcfg.bootstrap:
+            index = torch.randint(0, b, (m, b), device=x.device)
+        dyn_loss, nll = self.dynamics.loss(x, delta, index)  # nll [1] ([S, 1])
         n = self.spec.num_agents
-        rx = torch.cat((batch.state, batch.action.flatten(1), batch.next_state), dim=-1)
-        r_pred = self.reward_model(rx[None].expand(n, -1, -1))[..., 0]  # [N, B]
-        reward_loss = ((r_pred - batch.reward.transpose(0, 1)) ** 2).mean(-1).sum()
+        rx = torch.cat((batch.state, batch.action.flatten(-2), batch.next_state), dim=-1)
+        r_pred = self._reward_models(rx)  # [N, B] ([S, N, B])
+        reward_loss = ((r_pred - batch.reward.transpose(-1, -2)) ** 2).mean(-1).sum(-1)
         self.model_opt.zero_grad(set_to_none=True)
-        (dyn_loss + reward_loss).backward()
+        (dyn_loss + reward_loss.sum()).backward()
         self.model_opt.step()
         self._model_steps += 1
         if self._model_steps % self.mcfg.model_train_steps == 0:
             self.model_rounds += 1
         with torch.no_grad():
-            mu, _ = self.dynamics.predict_delta(x)
-            state_err = (mu.mean(0)[0] - delta[0]).pow(2).mean().sqrt()
+            mu, _ = self.dynamics.predict_delta(x)  # [M, 1, B, S] ([S, M, 1, B, S])
+            err = (mu.mean(-4)[..., 0, :, :] - delta[..., 0, :, :]).pow(2)  # [B, S] ([S, B, S])
+            state_err = err.flatten(-2).mean(-1).sqrt()
         return {
-            "losses/dynamics_nll": nll.mean(),
+            "losses/dynamics_nll": nll.mean(-1),
             "losses/reward_model": reward_loss.detach() / n,
             "model/state_rmse": state_err,
         }
 
     @torch.no_grad()
-    def model_transitions(self, start: Batch) -> Batch | None:
+    def model_transitions(self, start: Batch) -> Batch | list[Batch] | None:
         """``rollout_length`` model steps from each real start state under the current
         actors; rows past the episode's step limit are dropped, the last step of an
-        episode is marked truncated. None before the first full training round."""
+        episode is marked truncated. None before the first full training round.
+        Seed-batched (``start`` ``[S, B]``): one batch per seed, from its own models."""
         if int(self.model_rounds) == 0:
             return None
         cfg, limit = self.mcfg, self.spec.max_episode_steps
         state = start.state  # [B, S]
         t = start.extra.get("episode_step")
-        t = torch.zeros_like(state[:, 0], dtype=torch.long) if t is None else t  # [B]
+        t = torch.zeros_like(state[..., 0], dtype=torch.long) if t is None else t  # [B]
         rows = []
         for j in range(int(self.rollout_steps)):
             obs = self.observations_of(state) if j > 0 else start.obs  # [B, N, D]
@@ -323,9 +378,19 @@ class MAMBPO(MASAC):
             next_state = self.predict(state, action)
             reward = self.rewards(state, action, next_state)
             next_obs = self.observations_of(next_state)
-            # t + j: the env step this transition would be in its episode
-            rows.append(
-                rollout_step(obs, state, action, reward, next_obs, next_state, t + j, limit)
-            )
+            # t + j: the env step this transition would be in its episode (seed-batched:
+            # on the seeds' rows, each row tagged with its seed)
+            step = [obs, state, action, reward, next_obs, next_state, t + j]
+            extra = {}
+            if self.seeds:
+                step = [v.flatten(0, 1) for v in step]
+                extra["seed"] = torch.arange(self.seeds, device=t.device).repeat_interleave(
+                    t.shape[1]
+                )
+            rows.append(rollout_step(*step, limit, extra=extra))
             state = next_state
-        return cat_batches(rows)
+        made = cat_batches(rows)
+        if not self.seeds:
+            return made
+        of = made.extra.pop("seed")
+        return [made.map(lambda v, i=i: v[of == i]) for i in range(self.seeds)]

@@ -414,15 +414,6 @@ class MIRA(MASAC):
             **seeds_kwarg(seeds),
         )
 
-    @classmethod
-    def seed_batch_refusal(cls, algo_cfg: MIRAConfig) -> str | None:
-        """Seed-batched MIRA covers every encoder input, the world model's training and
-        imagined rollouts (``rollout_horizon=auto`` included); the model-data loop
-        (``model_data``) is not stacked over seeds yet."""
-        if algo_cfg.model_data:
-            return "mira.model_data=True is not seed-batched yet; allowed: False"
-        return None
-
     def __init__(
         self,
         spec: EnvSpec,
@@ -491,7 +482,7 @@ class MIRA(MASAC):
         # Model data: r_i(o_i, a, o_i') per agent (``model_reward=model``), and where each
         # observation entry sits in the global state, to assemble a predicted state.
         self.reward_model = (
-            StackedMLP(n, 2 * d + n * a, cfg.reward_hidden, 1)
+            StackedMLP(stack * n, 2 * d + n * a, cfg.reward_hidden, 1)
             if cfg.model_data and cfg.model_reward == "model"
             else None
         )
@@ -746,6 +737,14 @@ class MIRA(MASAC):
             o = o + self._ungrouped(delta)
         return torch.stack(steps, dim=2)
 
+    def _stacked_call(self, net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+        """A per-agent stacked network (``[S * N]`` groups seed-batched) on rows ``x [N, B,
+        in]`` (seed-batched ``[N, S * B, in]``) -> ``[N, B, out]`` (``[S, N, B, out]``)."""
+        if not self.seeds:
+            return net(x)
+        g = self._grouped(x)  # [S, N, B, in]
+        return net(g.reshape(-1, *g.shape[-2:])).view(*g.shape[:-1], -1)
+
     def _one_member(
         self, mu: torch.Tensor, std: torch.Tensor, active: list[bool] | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -974,8 +973,7 @@ class MIRA(MASAC):
         # train. ``batch`` is the actor-critic's: the same rows, or (model data) the first
         # of them followed by model rows, which carry the z they were rolled out with.
         real = windows.step(back)
-        from_model = batch.extra.get("from_model")
-        n_real = batch.obs.shape[0] if from_model is None else int((~from_model).sum())
+        from_model = batch.extra.get("from_model")  # [B] ([S, B]) bool, or None
 
         # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
         # (Eq. 9), where anything reads it (``trains_world_model``).
@@ -1016,11 +1014,13 @@ class MIRA(MASAC):
         if from_model is not None:
             # Model rows: the z their rollout acted with, held over the step (so also the
             # target's); the critics see it unless critic_z=none.
-            z_m = batch.extra["z"][n_real:].transpose(0, 1)  # [N, B_model, Z]
+            # A selection, row by row (each seed of a seed-batched run has its own mix).
+            z_m = self._grouped(self._rows(batch.extra["z"]).transpose(0, 1))  # [N, B, Z]
             z_m_q = torch.zeros_like(z_m) if cfg.critic_z == "none" else z_m
-            z_q = torch.cat((z_q[:, :n_real], z_m_q), dim=1)
-            z_next = torch.cat((z_next[:, :n_real], z_m_q), dim=1)
-            z_pi = torch.cat((z_pi[:, :n_real], z_m), dim=1)
+            model_row = self._grouped(self._rows(from_model)[None, :, None])  # [1, B, 1]
+            z_q = torch.where(model_row, z_m_q, z_q)
+            z_next = torch.where(model_row, z_m_q, z_next)
+            z_pi = torch.where(model_row, z_m, z_pi)
 
         # Critic with z (gradient flows into the encoder) plus beta * KL (Eq. 10-12, Algorithm 1 line 19).
         eps_next = self.seed_noise(self._noise_shape(batch.next_obs))  # None: an ordinary run
@@ -1135,7 +1135,7 @@ class MIRA(MASAC):
         own = batch.action.transpose(0, 1)  # [N, B, A]
         others = self.other_actions(batch.action)  # [N, B, N-1, A]
         x = torch.cat((o, self.joint_of(own, others)), dim=-1)
-        delta = batch.next_obs.transpose(0, 1) - o
+        x_rows, delta = x, batch.next_obs.transpose(0, 1) - o
         # Seed-batched, the models take [S, N, B, ...] (for an ordinary run: as they are),
         # contiguous, so that the reductions over B run alike whatever S is (at S = 1 the
         # grouped view keeps the rows' strides, at S > 1 it is a copy).
@@ -1164,10 +1164,11 @@ class MIRA(MASAC):
             for i, name in enumerate(self.spec.agents):
                 out[f"losses/opponent/{name}"] = per_agent[..., i]
         if self.reward_model is not None:  # r_i(o_i, a, o_i'), squared error
-            # (model data, and so the reward model, is for ordinary runs only: x is [N, B, in])
-            r_pred = self.reward_model(torch.cat((x, batch.next_obs.transpose(0, 1)), dim=-1))
-            reward_loss = ((r_pred[..., 0] - batch.reward.transpose(0, 1)) ** 2).mean(-1).sum()
-            loss = loss + reward_loss
+            xr = torch.cat((x_rows, batch.next_obs.transpose(0, 1)), dim=-1)  # [N, B, in]
+            r_pred = self._stacked_call(self.reward_model, xr)[..., 0]  # [N, B] ([S, N, B])
+            r = self._grouped(batch.reward.transpose(0, 1))
+            reward_loss = ((r_pred - r) ** 2).mean(-1).sum(-1)  # scalar ([S])
+            loss = loss + reward_loss.sum()
             out["losses/reward_model"] = reward_loss.detach() / self.spec.num_agents
         self.model_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -1204,44 +1205,68 @@ class MIRA(MASAC):
     def predict_next_obs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every agent's next observation ``[B, N, D]`` from its own dynamics ensemble, under
         the joint ``action [B, N, A]``: a sample of one member per row, the same member for
-        every agent of a row (``DynamicsEnsemble.sample_one_member``)."""
+        every agent of a row (``DynamicsEnsemble.sample_one_member``). Seed-batched: on the
+        seeds' rows, each seed's rows dealt to its members from its own generator."""
         o = obs.transpose(0, 1)  # [N, B, D]
         x = torch.cat((o, self.joint_of(action.transpose(0, 1), self.other_actions(action))), -1)
-        return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
+        if not self.seeds:
+            return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
+        s, n, rows = self.seeds, self.spec.num_agents, x.shape[1] // self.seeds
+        m = self.mcfg.ensemble_size
+        perm = self.seed_draw(
+            (s, rows), lambda size, g, dev: torch.randperm(size[0], generator=g, device=dev)
+        )
+        noise = self.seed_noise((s, m, n, -(-rows // m), self.spec.obs_dim))
+        delta = self.dynamics.sample_one_member(self._grouped(x).contiguous(), perm, noise)
+        return obs + self._ungrouped(delta).transpose(0, 1)
 
     def model_rewards(self, obs, action, next_obs, next_state) -> torch.Tensor:
-        """``[B, N]`` rewards of model transitions (``model_reward``)."""
+        """``[B, N]`` rewards of model transitions (``model_reward``); seed-batched on the
+        seeds' rows, each seed's reward models on its own."""
         if self.reward_model is None:
             return self.spec.reward_rule(next_state)
         o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
         joint = self.joint_of(action.transpose(0, 1), self.other_actions(action))
-        return self.reward_model(torch.cat((o, joint, o2), dim=-1))[..., 0].transpose(0, 1)
+        r = self._stacked_call(self.reward_model, torch.cat((o, joint, o2), dim=-1))[..., 0]
+        return self._ungrouped(r).transpose(0, 1)
 
     @torch.no_grad()
-    def model_transitions(self, start: Batch) -> Batch | None:
+    def model_transitions(self, start: Batch) -> Batch | list[Batch] | None:
         """``model_rollout_length`` model steps from the real windows ``start`` (the start
         at step ``window_back``) under the current actors, each agent acting with the z it
         infers from the start's trajectory (held over the rollout). Rows past the
         episode's step limit are dropped; its last step is marked truncated. None until
-        the world model has taken ``model_data_warmup`` steps."""
+        the world model has taken ``model_data_warmup`` steps. Seed-batched: ``start``
+        ``[S, B, L, ...]``, each seed's rollout from its own windows with its own models
+        and draws; one batch per seed (their lengths differ with the rows dropped)."""
         cfg, limit = self.mcfg, self.spec.max_episode_steps
         if self._model_steps < max(cfg.model_data_warmup, 1):
             return None
+        start = start.map(self._rows)  # seed-batched: the seeds' rows [S * B, L, ...]
         back = self.window_back
         first = start.step(back)  # [B]
+        n, b = self.spec.num_agents, first.obs.shape[0]
         if self.latent_on:
-            z, mean, _ = self.latent_at(start, back)  # [N, B, Z]
-            z = mean if cfg.act_z == "mean" and mean is not None else z
+            z, mean, _ = self.latent_at(start, back)  # [N, B, Z] ([S, N, B_s, Z])
+            z = self._ungrouped(mean if cfg.act_z == "mean" and mean is not None else z)
         else:
-            z = first.obs.new_zeros(self.spec.num_agents, first.obs.shape[0], cfg.latent_dim)
+            z = first.obs.new_zeros(n, b, cfg.latent_dim)
         t = first.extra["episode_step"]  # [B]
+        # Seed-batched, each row's seed, to hand every seed its own rows at the end.
+        seed = {}
+        if self.seeds:
+            rows_s = b // self.seeds
+            seed["seed"] = torch.arange(self.seeds, device=t.device).repeat_interleave(rows_s)
         obs, state, rows = first.obs, first.state, []
         for j in range(cfg.model_rollout_length):
             if j == 0 and cfg.model_first_action == "replay":
                 action = first.action
             else:  # [B, N, A]: a sample of every current policy
-                action = self.actor.sample(torch.cat((obs.transpose(0, 1), z), dim=-1))[0]
-                action = action.transpose(0, 1)
+                x = self._grouped(torch.cat((obs.transpose(0, 1), z), dim=-1))
+                eps = self.seed_noise(
+                    (self.seeds, n, b // max(self.seeds, 1), self.spec.action_dim)
+                )
+                action = self._ungrouped(self.actor.sample(x, eps=eps)[0]).transpose(0, 1)
             # Each agent predicts its own next observation; they overlap (every predator
             # sees the prey), so they are reconciled into one world, whose state the
             # critic gets and whose observations the actors get: consistent, as real data.
@@ -1258,8 +1283,12 @@ class MIRA(MASAC):
                     next_state,
                     t + j,
                     limit,
-                    extra={"z": z.transpose(0, 1)},
+                    extra={"z": z.transpose(0, 1), **seed},
                 )
             )
             obs, state = next_obs, next_state
-        return cat_batches(rows)
+        made = cat_batches(rows)
+        if not self.seeds:
+            return made
+        of = made.extra.pop("seed")
+        return [made.map(lambda v, i=i: v[of == i]) for i in range(self.seeds)]

@@ -668,32 +668,45 @@ class Runner:
 
     def _model_data(self) -> None:
         """Train the world model and roll it out when their vector step comes round."""
-        spec, vstep = self.model_spec, self.env_steps // self.env.num_envs
-        if vstep % spec.train_every == 0:
-            for _ in range(spec.train_steps):
-                real = self.buffer.sample(spec.train_batch, generator=self.model_gen)
-                metrics = self.algo.model_update(real)
+        train, rollout = self.model_data_due()
+        if train:
+            for _ in range(self.model_spec.train_steps):
+                metrics = self.algo.model_update(self.model_train_batch())
                 self._check_finite(metrics)
                 self._record(metrics, count_update=False)
-        if vstep % spec.rollout_every == 0:
-            if self.window:  # the starts with their past (MIRA infers z from it)
-                start = self._update_windows(spec.rollout_batch, self.model_gen)
-            else:
-                start = self.buffer.sample(spec.rollout_batch, generator=self.model_gen)
-            made = self.algo.model_transitions(start)
-            if made is not None:
-                if not bool(
-                    torch.isfinite(made.next_state).all() & torch.isfinite(made.reward).all()
-                ):
-                    raise NonFiniteError(
-                        f"model transitions hold NaN or inf at env step {self.env_steps} "
-                        f"(episode {self.episodes}); the world model diverged"
-                    )
-                self.model_buffer.add(made)
-            self._record(
-                {"charts/model_buffer": torch.tensor(float(len(self.model_buffer)))},
-                count_update=False,
-            )
+        if rollout:
+            self.store_model_rows(self.algo.model_transitions(self.model_starts()))
+
+    def model_data_due(self) -> tuple[bool, bool]:
+        """Whether this vector step trains the world model and whether it rolls it out."""
+        spec, vstep = self.model_spec, self.env_steps // self.env.num_envs
+        return vstep % spec.train_every == 0, vstep % spec.rollout_every == 0
+
+    def model_train_batch(self) -> Batch:
+        """Real transitions for one world-model step, from the model's own stream."""
+        return self.buffer.sample(self.model_spec.train_batch, generator=self.model_gen)
+
+    def model_starts(self) -> Batch:
+        """The start states of a branched rollout, from the model's own stream: replay
+        windows with their past where the algorithm reads windows (MIRA infers z from it)."""
+        if self.window:
+            return self._update_windows(self.model_spec.rollout_batch, self.model_gen)
+        return self.buffer.sample(self.model_spec.rollout_batch, generator=self.model_gen)
+
+    def store_model_rows(self, made: Batch | None) -> None:
+        """Keep a rollout's transitions (None: the model is not ready) in the model buffer,
+        after checking that they are finite."""
+        if made is not None:
+            if not bool(torch.isfinite(made.next_state).all() & torch.isfinite(made.reward).all()):
+                raise NonFiniteError(
+                    f"model transitions hold NaN or inf at env step {self.env_steps} "
+                    f"(episode {self.episodes}); the world model diverged"
+                )
+            self.model_buffer.add(made)
+        self._record(
+            {"charts/model_buffer": torch.tensor(float(len(self.model_buffer)))},
+            count_update=False,
+        )
 
     def _update_windows(self, count: int, generator: torch.Generator | None = None) -> Batch:
         """``count`` padded replay windows as the update reads them: ``back`` steps of

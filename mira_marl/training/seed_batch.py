@@ -30,6 +30,7 @@ import copy
 import json
 import signal
 import time
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -245,6 +246,8 @@ class SeedBatchRunner:
             return
         if not lead.learning_ready():
             return
+        if lead.model_spec is not None:
+            self._model_data()
         for r in self.runners:
             r.update_credit += cfg.schedule.updates_per_step
         while lead.update_credit >= 1.0:
@@ -254,6 +257,16 @@ class SeedBatchRunner:
                 batch, window = r.sample_update_batch()
                 batches.append(batch)
                 windows.append(window)
+            if any("from_model" in b.extra for b in batches):
+                # A seed whose model buffer is still empty trains on real rows only (as it
+                # would alone); its rows say so, so that the seeds' batches stack.
+                for b in batches:
+                    b.extra.setdefault("from_model", b.reward.new_zeros(b.reward.shape[0]).bool())
+                common = set.intersection(*(set(b.extra) for b in batches))
+                batches = [
+                    replace(b, extra={k: v for k, v in b.extra.items() if k in common})
+                    for b in batches
+                ]
             stacked = None if windows[0] is None else Batch.stack(windows)
             metrics = self.algo.update(Batch.stack(batches), stacked)  # each [S]
             self._check_finite(metrics)
@@ -265,6 +278,26 @@ class SeedBatchRunner:
                 self.sync()
                 for r in self.runners:
                     r.diagnose()
+
+    def _model_data(self) -> None:
+        """Model-based data, as each seed's ordinary run makes it (``Runner._model_data``):
+        the world-model steps on every seed's real batch from its own model stream,
+        stacked ``[S, B]``, and one branched rollout from every seed's start windows,
+        whose transitions (one batch per seed) go to each seed's own model buffer."""
+        train, rollout = self.runners[0].model_data_due()
+        if train:
+            for _ in range(self.runners[0].model_spec.train_steps):
+                real = Batch.stack([r.model_train_batch() for r in self.runners])
+                metrics = self.algo.model_update(real)  # each [S]
+                self._check_finite(metrics)
+                for i, r in enumerate(self.runners):
+                    r._record({k: v[i] for k, v in metrics.items()}, count_update=False)
+        if rollout:
+            made = self.algo.model_transitions(
+                Batch.stack([r.model_starts() for r in self.runners])
+            )
+            for i, r in enumerate(self.runners):
+                r.store_model_rows(None if made is None else made[i])
 
     def _learn_on_policy(self) -> None:
         """On-policy (COMA): when a rollout is due, one update on every seed's data as its
