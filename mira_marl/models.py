@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, per_row
+from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, per_row, seedwise
 
 
 class RunningNorm(nn.Module):
@@ -286,7 +286,7 @@ class OpponentModel(nn.Module):
         out = out.view(*obs.shape[:-1], self.others, 2 * self.a)
         raw_mean, log_std = out.chunk(2, dim=-1)
         low, high = self.low[:, None], self.high[:, None]
-        mean = low + (high - low) * torch.sigmoid(raw_mean)
+        mean = low + (high - low) * seedwise(obs.dim() == 4)(torch.sigmoid, raw_mean)
         return mean, log_std.clamp(LOG_STD_MIN, 1.0)
 
     def loss(
@@ -296,7 +296,8 @@ class OpponentModel(nn.Module):
         policy entropy. Returns (loss, per-agent loss [N], each averaged per action entry);
         seed-batched (a leading seed dim on both) the per-agent loss is ``[S, N]``."""
         mean, log_std = self(obs)
-        nll = 0.5 * ((others - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
+        std = seedwise(obs.dim() == 4)(torch.exp, log_std)
+        nll = 0.5 * ((others - mean) / std) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
         entropy = log_std + 0.5 * math.log(2 * math.pi * math.e)
         per_entry = (nll - rho * entropy).mean(-3)  # [N, N-1, A] ([S, N, N-1, A])
         return per_entry.sum(), per_entry.detach().mean((-2, -1))
@@ -311,7 +312,7 @@ class OpponentModel(nn.Module):
         if deterministic:
             return mean
         noise = torch.randn_like(mean) if eps is None else eps
-        a = mean + log_std.exp() * noise
+        a = mean + seedwise(obs.dim() == 4)(torch.exp, log_std) * noise
         return torch.maximum(torch.minimum(a, self.high[:, None]), self.low[:, None])
 
 
@@ -483,6 +484,9 @@ class TrajectoryEncoder(nn.Module):
         return mean, logvar.clamp(-10.0, 2.0)
 
 
-def kl_to_standard_normal(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """``KL(N(mean, exp(logvar)) || N(0, I))`` summed over the last dimension."""
-    return 0.5 * (mean**2 + logvar.exp() - 1.0 - logvar).sum(-1)
+def kl_to_standard_normal(
+    mean: torch.Tensor, logvar: torch.Tensor, seeded: bool = False
+) -> torch.Tensor:
+    """``KL(N(mean, exp(logvar)) || N(0, I))`` summed over the last dimension (``seeded``:
+    the exp row by row, ``nn.per_row``)."""
+    return 0.5 * (mean**2 + seedwise(seeded)(torch.exp, logvar) - 1.0 - logvar).sum(-1)

@@ -121,17 +121,20 @@ class SquashedGaussianActor(nn.Module):
         use (seed-batched runs draw it from each seed's own generator); default a fresh
         ``randn`` from the global generator."""
         mean, log_std = self(x)
-        std = log_std.exp()
+        # Seed-batched ([S, N, B, in]): row by row, so a seed's values do not depend on its
+        # company (``per_row``).
+        ew = seedwise(x.dim() == 4)
+        std = ew(torch.exp, log_std)
         # A deterministic action draws nothing (the generator's stream stays where it was).
         noise = None if deterministic else (torch.randn_like(mean) if eps is None else eps)
         u = mean if noise is None else mean + std * noise
-        y = torch.tanh(u)
+        y = ew(torch.tanh, u)
         # log N(u; mean, std) - log|dy/du| with the tanh term written stably. The density is
         # that of y = tanh(u) in [-1, 1]^A, not of the rescaled action: entropy targets then
         # mean the same for every Box (in [0, 1]^5 the uniform policy has entropy 0, so the
         # paper's target of -0.05 would demand near-uniform actions).
         log_prob = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_det = (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        log_det = (2 * (math.log(2) - u - ew(F.softplus, -2 * u))).sum(-1)
         return y * self.scale + self.center, log_prob - log_det
 
 
@@ -146,6 +149,12 @@ def per_row(fn, x: torch.Tensor) -> torch.Tensor:
     be flattened, so the kernel loops row by row and every row has the same vectorised
     and scalar parts whatever the leading dimensions hold (at the cost of one copy)."""
     return fn(F.pad(x, (0, 1))[..., :-1])
+
+
+def seedwise(seeded: bool) -> Callable[..., torch.Tensor]:
+    """``ew(fn, x)``: ``fn(x)``, row by row (``per_row``) where ``seeded``; as it is otherwise
+    (an ordinary run's numbers stay exactly what they were)."""
+    return per_row if seeded else (lambda fn, x: fn(x))
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:

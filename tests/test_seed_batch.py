@@ -71,6 +71,12 @@ def _masac(spec, seeds=0):
     return MASAC(spec, MASACConfig(hidden=(32, 32), batch_size=32, max_grad_norm=0.5), seeds=seeds)
 
 
+def _masac_odd_sizes(spec, seeds=0):
+    # A batch of 30: the per-seed blocks of the actor's exp, tanh and softplus are not a
+    # whole number of SIMD vectors, so they must run row by row (``nn.per_row``).
+    return MASAC(spec, MASACConfig(hidden=(32, 32), batch_size=30), seeds=seeds)
+
+
 def _maddpg(spec, seeds=0):
     return MADDPG(spec, MADDPGConfig(hidden=(32, 32), batch_size=32), seeds=seeds)
 
@@ -85,8 +91,15 @@ def _vdn(spec, seeds=0):
 
 @pytest.mark.parametrize(
     "build, continuous",
-    [(_masac, True), (_maddpg, True), (_maddpg, False), (_vdn, False), (_maac, False)],
-    ids=["masac", "maddpg-box", "maddpg-discrete", "vdn", "maac"],
+    [
+        (_masac, True),
+        (_masac_odd_sizes, True),
+        (_maddpg, True),
+        (_maddpg, False),
+        (_vdn, False),
+        (_maac, False),
+    ],
+    ids=["masac", "masac-batch-30", "maddpg-box", "maddpg-discrete", "vdn", "maac"],
 )
 def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
     """Three seeds in one algorithm (with per-seed gradient clipping) update and act for
@@ -116,7 +129,7 @@ def test_stacked_update_is_each_seeds_own_update(build, continuous) -> None:
         torch.testing.assert_close(start[k], v, rtol=0, atol=0)
     obs, state = env.reset(seed=3)
     for _ in range(10):
-        batches = [b.sample(32) for b in buffers]
+        batches = [b.sample(three.batch_size) for b in buffers]
         m3 = three.update(Batch.stack(batches))
         m1 = alone.update(Batch.stack(batches[1:2]))
         assert all(v.shape == (3,) for v in m3.values())

@@ -18,7 +18,7 @@ from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.buffers import Batch
-from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update
+from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
 from mira_marl.validation import (
     check_choice,
     check_discount_and_polyak,
@@ -194,6 +194,10 @@ class MASAC(Algorithm):
         [..., B, N, A]``."""
         return joint_with_own(own, others, self.perm)
 
+    def _alpha(self) -> torch.Tensor:
+        """The temperatures ``exp(log_alpha)``, ``[N]`` (``[S, N]``; row by row, ``nn.per_row``)."""
+        return seedwise(bool(self.seeds))(torch.exp, self.log_alpha)
+
     @torch.no_grad()
     def act(
         self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = False
@@ -257,7 +261,7 @@ class MASAC(Algorithm):
         return {
             "losses/actor": actor_loss.detach() / n,
             "losses/alpha": alpha_loss.detach() / n,
-            "charts/alpha": self.log_alpha.detach().exp().mean(-1),
+            "charts/alpha": self._alpha().detach().mean(-1),
             "charts/entropy": entropy,
         }
 
@@ -274,7 +278,7 @@ class MASAC(Algorithm):
         given). MIRA passes its latent ``z`` (and ``z_next`` for the target), which both
         networks then also take. Shapes as in ``Batch`` (``state [..., B, S]``, ...), with a
         leading ``[S]`` when seed-batched. Returns (loss, mean Q), scalars or ``[S]``."""
-        alpha = self.log_alpha.exp().detach()[..., None]  # [..., N, 1]
+        alpha = self._alpha().detach()[..., None]  # [..., N, 1]
         with torch.no_grad():
             a2, logp2 = self.actor.sample(
                 self._with_z(next_obs.transpose(-3, -2), z_next), eps=eps
@@ -300,7 +304,7 @@ class MASAC(Algorithm):
         MIRA: the policy takes ``z``, the critic ``z_q`` (Eq. 14's z-bar; default ``z``).
         """
         z_q = z if z_q is None else z_q
-        alpha = self.log_alpha.exp().detach()[..., None]  # [..., N, 1]
+        alpha = self._alpha().detach()[..., None]  # [..., N, 1]
         a_new, logp = self.actor.sample(
             self._with_z(obs.transpose(-3, -2), z), eps=eps
         )  # [..., N, B, A], [..., N, B]

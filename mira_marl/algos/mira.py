@@ -54,7 +54,7 @@ from mira_marl.models import (
     TrajectoryEncoder,
     kl_to_standard_normal,
 )
-from mira_marl.nn import StackedMLP, polyak_update
+from mira_marl.nn import StackedMLP, polyak_update, seedwise
 from mira_marl.validation import (
     check_choice,
     check_int_or_auto,
@@ -783,7 +783,8 @@ class MIRA(MASAC):
             return mean, mean, logvar
         eps = self.seed_noise(tuple(mean.shape), active)
         noise = torch.randn_like(mean) if eps is None else eps
-        return mean + (0.5 * logvar).exp() * noise, mean, logvar
+        std = seedwise(bool(self.seeds))(torch.exp, 0.5 * logvar)  # (``nn.per_row``)
+        return mean + std * noise, mean, logvar
 
     def infer(
         self,
@@ -995,7 +996,7 @@ class MIRA(MASAC):
                 self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
             z, mean, logvar = self.latent_at(windows, back)
             if logvar is not None:
-                kl = kl_to_standard_normal(mean, logvar).mean(-1).sum(-1)  # scalar ([S])
+                kl = kl_to_standard_normal(mean, logvar, bool(self.seeds)).mean(-1).sum(-1)
             use_mean = cfg.critic_z == "mean" and mean is not None
             z_q = mean if use_mean else z  # what the critics see
             if not cfg.critic_grad:
