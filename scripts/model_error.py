@@ -128,8 +128,7 @@ def mambpo_errors(algo, batch: Batch, contact, per_entry: int) -> dict:
 def mira_errors(algo, batch: Batch, contact, per_entry: int) -> dict:
     """MIRA's per-agent models: ``delta o_i`` from ``o_i`` and the joint action."""
     o = batch.obs.transpose(0, 1)  # [N, B, D]
-    own = batch.action.transpose(0, 1)  # [N, B, A]
-    x = torch.cat((o, algo.joint_of(own, algo.other_actions(batch.action))), dim=-1)
+    x = algo.model_input(batch.obs, batch.action)  # [N, B, D + N*A]
     with torch.no_grad():
         mu, _ = algo.dynamics.predict_delta(x)  # [M, N, B, D]
     pred, change = mu.mean(0), batch.next_obs.transpose(0, 1) - o  # [N, B, D]

@@ -687,6 +687,12 @@ class MIRA(MASAC):
         own = actions.movedim(2, 0)  # [N, B, L, A]
         return torch.cat((o, self.joint_of_steps(own, self.other_actions(actions))), dim=-1)
 
+    def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The world model's input ``[o_i, a_i, a_-i]`` of every agent, ``[N, B, D + N*A]``,
+        from ``obs [B, N, D]`` and the joint ``action [B, N, A]`` (own action first)."""
+        own, others = action.transpose(0, 1), self.other_actions(action)
+        return torch.cat((obs.transpose(0, 1), self.joint_of(own, others)), dim=-1)
+
     def joint_of_steps(self, own: torch.Tensor, others: torch.Tensor | None) -> torch.Tensor:
         if others is None:
             return own
@@ -1133,9 +1139,8 @@ class MIRA(MASAC):
         the seeds' rows, each seed's models on its own, metrics ``[S]``)."""
         cfg = self.mcfg
         o = batch.obs.transpose(0, 1)  # [N, B, D]
-        own = batch.action.transpose(0, 1)  # [N, B, A]
         others = self.other_actions(batch.action)  # [N, B, N-1, A]
-        x = torch.cat((o, self.joint_of(own, others)), dim=-1)
+        x = self.model_input(batch.obs, batch.action)  # [N, B, D + N*A]
         x_rows, delta = x, batch.next_obs.transpose(0, 1) - o
         # Seed-batched, the models take [S, N, B, ...] (for an ordinary run: as they are),
         # contiguous, so that the reductions over B run alike whatever S is (at S = 1 the
@@ -1208,8 +1213,7 @@ class MIRA(MASAC):
         the joint ``action [B, N, A]``: a sample of one member per row, the same member for
         every agent of a row (``DynamicsEnsemble.sample_one_member``). Seed-batched: on the
         seeds' rows, each seed's rows dealt to its members from its own generator."""
-        o = obs.transpose(0, 1)  # [N, B, D]
-        x = torch.cat((o, self.joint_of(action.transpose(0, 1), self.other_actions(action))), -1)
+        x = self.model_input(obs, action)  # [N, B, D + N*A]
         if not self.seeds:
             return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
         s, n, rows = self.seeds, self.spec.num_agents, x.shape[1] // self.seeds
@@ -1226,9 +1230,8 @@ class MIRA(MASAC):
         seeds' rows, each seed's reward models on its own."""
         if self.reward_model is None:
             return self.spec.reward_rule(next_state)
-        o, o2 = obs.transpose(0, 1), next_obs.transpose(0, 1)  # [N, B, D]
-        joint = self.joint_of(action.transpose(0, 1), self.other_actions(action))
-        r = self._stacked_call(self.reward_model, torch.cat((o, joint, o2), dim=-1))[..., 0]
+        x = torch.cat((self.model_input(obs, action), next_obs.transpose(0, 1)), dim=-1)
+        r = self._stacked_call(self.reward_model, x)[..., 0]  # [N, B] ([S, N, B])
         return self._ungrouped(r).transpose(0, 1)
 
     @torch.no_grad()
