@@ -243,19 +243,22 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
 
 
 @pytest.mark.parametrize(
-    "algo", ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "mambpo"]
+    "algo",
+    ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "coma+rollout", "mambpo"],
 )
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
     statistics and per-seed probes too; with model data, its rollouts, reward models and
     model buffer); the seeds' directories are ordinary runs."""
-    model_data = algo == "mira+model-data"
-    algo = "mira" if model_data else algo
+    model_data, rollout_critic = algo == "mira+model-data", algo == "coma+rollout"
+    algo = algo.split("+")[0]
 
     def config(run_dir: Path, seeds: list[int]) -> TrainConfig:
         cfg = tiny(run_dir, seeds, algo=algo)
         if model_data:
             cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
+        if rollout_critic:  # the original's TD(lambda) critic on each rollout
+            cfg.coma = replace(cfg.coma, critic_data="rollout")
         return cfg
 
     pair = train_seeds(config(tmp_path / "pair", [0, 1]))
@@ -445,10 +448,6 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     "settings, message",
     [
         (
-            {"algo": "coma", "seeds": [0, 1], "coma.critic_data": "rollout"},
-            "coma.critic_data='rollout'",
-        ),
-        (
             {"algo": "mambpo", "seeds": [0, 1], "mambpo.rollout_length": "auto"},
             "mambpo.rollout_length='auto' is not seed-batched yet",
         ),
@@ -466,15 +465,15 @@ def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_refuses_seed_batched_coma_rollout_critic_in_one_line(tmp_path) -> None:
+def test_cli_refuses_seed_batched_mambpo_auto_length_in_one_line(tmp_path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "coma", "--coma.critic_data",
-         "rollout", "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
+        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mambpo",
+         "--mambpo.rollout_length", "auto", "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert "seeds" in last and "coma.critic_data" in last
+    assert "seeds" in last and "mambpo.rollout_length" in last
     assert not (tmp_path / "r").exists()
 
 

@@ -175,15 +175,6 @@ class COMA(Algorithm):
     )
     config_cls: ClassVar[type] = COMAConfig
 
-    @classmethod
-    def seed_batch_refusal(cls, algo_cfg: COMAConfig) -> str | None:
-        if algo_cfg.critic_data == "rollout":
-            return (
-                "coma.critic_data='rollout' (the original's TD(lambda) critic) is not built "
-                "for seed-batched training; coma.critic_data='replay' (the default) is"
-            )
-        return super().seed_batch_refusal(algo_cfg)
-
     def __init__(
         self,
         spec: EnvSpec,
@@ -194,10 +185,6 @@ class COMA(Algorithm):
         seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
-        if seeds:
-            refusal = self.seed_batch_refusal(cfg)
-            if refusal:
-                raise ValueError(refusal)
         n, a = spec.num_agents, spec.action_dim
         # seeds > 0: seed-batched (``Algorithm.seeds``), inputs and outputs with a leading [S].
         self.seeds = seeds
@@ -385,47 +372,55 @@ class COMA(Algorithm):
 
     def rollout_critic_passes(self, batch: Batch, x: torch.Tensor | None = None) -> torch.Tensor:
         """The original's critic: ``critic_epochs`` passes of TD(lambda) regression on the
-        rollout ``[T, E]`` (``x``: its critic inputs, when already built)."""
+        rollout ``[T, E]`` (``x``: its critic inputs, when already built). Seed-batched:
+        ``[S, T, E]`` and a loss per seed, ``[S]``."""
         cfg = self.cfg
         if x is None:
             x = self.critic_input(batch.state, batch.action)
-        t_len, e = batch.action.shape[:2]
-        n, a = self.spec.num_agents, self.spec.action_dim
-        team_r = batch.reward.sum(-1)  # [T, E]
-        action_n = batch.action.movedim(-1, 0)  # [N, T, E]
+        lead = (self.seeds,) if self.seeds else ()
+        t_len, e = batch.action.shape[-3:-1]
+        n = self.spec.num_agents
+        team_r = batch.reward.sum(-1)  # [(S,) T, E]
+        action_n = batch.action.movedim(-1, len(lead))  # [(S,) N, T, E]
+        time = len(lead) + 1  # the time dim of [(S,) N, T, E]
         # Inside the rollout, the value of the next step is Q'(s_{t+1}, a_{t+1}); where the
         # episode or the rollout stops it is the policy's expectation at the reached state,
         # with the others' next actions sampled from their policies (0 after a terminal state).
         with torch.no_grad():
-            q_t_all = self.critic_target(x).view(n, t_len, e, a)
-            q_t_taken = q_t_all.gather(-1, action_n[..., None]).squeeze(-1)  # [N, T, E]
-            next_value = torch.cat((q_t_taken[:, 1:], torch.zeros_like(q_t_taken[:, :1])), dim=1)
-            pi_next = self.policy(batch.next_obs, self.epsilon())  # [N, T, E, A]
-            a_next = (
-                torch.distributions.Categorical(probs=pi_next).sample().movedim(0, -1)
-            )  # [T, E, N]
-            q_next_all = self.critic_target(self.critic_input(batch.next_state, a_next)).view(
-                n, t_len, e, a
+            q_t_all = self._values(self.critic_target, x, t_len, e)  # [(S,) N, T, E, A]
+            q_t_taken = q_t_all.gather(-1, action_n[..., None]).squeeze(-1)  # [(S,) N, T, E]
+            next_value = torch.cat(
+                (q_t_taken[..., 1:, :], torch.zeros_like(q_t_taken[..., :1, :])), dim=-2
             )
-            v_boundary = (pi_next * q_next_all).sum(-1) * (1.0 - batch.terminated)[
-                None
-            ]  # [N, T, E]
-            stop = ((batch.terminated + batch.truncated) > 0).float()
-            stop[-1] = 1.0  # the rollout ends here
+            pi_next = self.policy(batch.next_obs, self.epsilon())  # [(S,) N, T, E, A]
+            a_next = self._sample(pi_next).movedim(len(lead), -1)  # [(S,) T, E, N]
+            q_next_all = self._values(
+                self.critic_target, self.critic_input(batch.next_state, a_next), t_len, e
+            )
+            v_boundary = (pi_next * q_next_all).sum(-1) * (1.0 - batch.terminated).unsqueeze(
+                len(lead)
+            )  # [(S,) N, T, E]
+            stop = ((batch.terminated + batch.truncated) > 0).float()  # [(S,) T, E]
+            stop[..., -1, :] = 1.0  # the rollout ends here
+
+            def time_major(v: torch.Tensor) -> torch.Tensor:  # [(S,) N, T, E] -> [T, ...]
+                return v.movedim(time, 0)
+
+            per_agent = (*lead, n, t_len, e)
             targets = lambda_returns(
-                team_r[None].expand(n, -1, -1).movedim(1, 0),
-                next_value.movedim(1, 0),
-                v_boundary.movedim(1, 0),
-                stop[:, None].expand(-1, n, -1),
+                time_major(team_r.unsqueeze(len(lead)).expand(per_agent)),
+                time_major(next_value),
+                time_major(v_boundary),
+                time_major(stop.unsqueeze(len(lead)).expand(per_agent)),
                 cfg.gamma,
                 cfg.td_lambda,
-            ).movedim(0, 1)  # [N, T, E]
+            ).movedim(0, time)  # [(S,) N, T, E]
         for _ in range(cfg.critic_epochs):
-            q_all = self.critic(x).view(n, t_len, e, a)
+            q_all = self._values(self.critic, x, t_len, e)
             q_taken = q_all.gather(-1, action_n[..., None]).squeeze(-1)
-            loss = ((q_taken - targets) ** 2).mean((1, 2)).sum()
+            loss = ((q_taken - targets) ** 2).mean((-2, -1)).sum(-1)  # scalar ([S])
             self.critic_opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss.sum().backward()  # seed-batched: each seed's own gradient
             self._clip(self.critic.parameters())
             self.critic_opt.step()
         polyak_update(self.critic_target, self.critic, cfg.tau)
