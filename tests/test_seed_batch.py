@@ -20,7 +20,7 @@ from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMAConfig
 from mira_marl.algos.maac import MAAC, MAACConfig
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
-from mira_marl.algos.mambpo import MAMBPOConfig
+from mira_marl.algos.mambpo import MAMBPO, MAMBPOConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
 from mira_marl.algos.vdn import VDN, VDNConfig
@@ -244,13 +244,15 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
 
 @pytest.mark.parametrize(
     "algo",
-    ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "coma+rollout", "mambpo"],
-)
+    ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "coma+rollout", "mambpo",
+     "mambpo+auto"],
+)  # fmt: skip
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
     statistics and per-seed probes too; with model data, its rollouts, reward models and
     model buffer); the seeds' directories are ordinary runs."""
     model_data, rollout_critic = algo == "mira+model-data", algo == "coma+rollout"
+    auto_length = algo == "mambpo+auto"
     algo = algo.split("+")[0]
 
     def config(run_dir: Path, seeds: list[int]) -> TrainConfig:
@@ -259,6 +261,10 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
             cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
         if rollout_critic:  # the original's TD(lambda) critic on each rollout
             cfg.coma = replace(cfg.coma, critic_data="rollout")
+        if auto_length:  # each seed's length from its own model's k-step error
+            cfg.mambpo = replace(
+                cfg.mambpo, rollout_length="auto", max_rollout_length=3, horizon_every=20
+            )
         return cfg
 
     pair = train_seeds(config(tmp_path / "pair", [0, 1]))
@@ -290,6 +296,9 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
         keys += ["charts/model_buffer"]
         assert any(float(r.get("charts/model_buffer") or 0) > 0 for r in rows_a)
         assert any(r.get("model/state_rmse") not in (None, "") for r in rows_a)
+        if auto_length:
+            keys += ["model/horizon", "model/k_step_error/1"]
+            assert any(r.get("model/k_step_error/1") not in (None, "") for r in rows_a)
     for key in keys:
         assert [r.get(key) for r in rows_a] == [r.get(key) for r in rows_b], key
     for k, v in final_module(a).items():
@@ -330,6 +339,54 @@ def test_a_seed_without_model_rows_yet_trains_beside_one_with_them(tmp_path) -> 
     assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
     for k, v in final_module(a).items():
         assert torch.equal(v, final_module(b)[k]), k
+
+
+def test_stacked_mambpo_rolls_each_seed_out_for_its_own_length() -> None:
+    """``rollout_length=auto`` seed-batched: seeds whose chosen lengths differ (1 and 3)
+    roll out in one call, each as it would alone (the shorter one draws nothing past its
+    length), after world-model steps on each seed's own batches."""
+    env = make_vec_env("predator_prey", 4, seed=0)
+    spec = EnvSpec.from_env(env)
+    mcfg = MAMBPOConfig(
+        ensemble_size=3, model_hidden=(32, 32), reward_hidden=(16,), model_train_steps=1,
+        rollout_length="auto", max_rollout_length=3,
+    )  # fmt: skip
+    sac = MASACConfig(hidden=(32, 32), batch_size=32)
+    buffers = []
+    for s in range(2):
+        buf = ReplayBuffer.for_env(env, 2000, seed=s, extra={"episode_step": ((), torch.long)})
+        fill_random(env, buf, 60, seed=s)
+        buffers.append(buf)
+    ordinary = []
+    for s in range(2):
+        torch.manual_seed(s)
+        ordinary.append(MAMBPO(spec, sac, mcfg))
+
+    def stacked(index: list[int], lengths: list[int]) -> MAMBPO:
+        algo = MAMBPO(spec, sac, mcfg, seeds=len(index))
+        algo.load_seed_train_states([ordinary[i].train_state() for i in index])
+        algo.set_seed_generators([torch.Generator().manual_seed(100 + i) for i in index])
+        algo.rollout_steps.copy_(torch.tensor(lengths))
+        return algo
+
+    two, alone = stacked([0, 1], [1, 3]), [stacked([0], [1]), stacked([1], [3])]
+    for _ in range(2):
+        real = [b.sample(64) for b in buffers]
+        m2 = two.model_update(Batch.stack(real))
+        for i in range(2):
+            m1 = alone[i].model_update(Batch.stack(real[i : i + 1]))
+            assert all(m2[k][i] == m1[k][0] for k in m1)
+    starts = [b.sample(40) for b in buffers]
+    made = two.model_transitions(Batch.stack(starts))
+    for i in range(2):
+        (want,) = alone[i].model_transitions(Batch.stack(starts[i : i + 1]))
+        for field in ("obs", "state", "action", "reward", "next_state", "truncated"):
+            assert torch.equal(getattr(made[i], field), getattr(want, field)), (i, field)
+    assert made[1].obs.shape[0] > made[0].obs.shape[0]  # three steps against one
+    # The shorter seed's generator stopped where it would alone.
+    for i in range(2):
+        g2, g1 = two.seed_generators()[i], alone[i].seed_generators()[0]
+        assert torch.equal(g2.get_state(), g1.get_state())
 
 
 def test_one_seed_of_a_batch_resumes_as_an_ordinary_run(tmp_path) -> None:
@@ -447,10 +504,6 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
 @pytest.mark.parametrize(
     "settings, message",
     [
-        (
-            {"algo": "mambpo", "seeds": [0, 1], "mambpo.rollout_length": "auto"},
-            "mambpo.rollout_length='auto' is not seed-batched yet",
-        ),
         ({"seeds": [0, 0]}, "seeds must differ"),
         (
             {"seeds": [0, 1], "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},
@@ -465,15 +518,15 @@ def test_bad_seed_batches_are_refused_before_work(tmp_path, settings, message) -
     assert not (tmp_path / "r").exists()
 
 
-def test_cli_refuses_seed_batched_mambpo_auto_length_in_one_line(tmp_path) -> None:
+def test_cli_refuses_seed_batched_team_algo_in_one_line(tmp_path) -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", "--algo", "mambpo",
-         "--mambpo.rollout_length", "auto", "--seeds", "0", "1", "--run-dir", str(tmp_path / "r")],
+        [sys.executable, "-m", "mira_marl.cli", "train", "--seeds", "0", "1", "--team_algo",
+         "prey=masac", "--env_option", "prey_policy=None", "--run-dir", str(tmp_path / "r")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
-    assert "seeds" in last and "mambpo.rollout_length" in last
+    assert "seeds" in last and "team_algo" in last
     assert not (tmp_path / "r").exists()
 
 

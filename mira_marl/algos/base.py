@@ -343,6 +343,11 @@ class Algorithm(nn.Module, ABC):
         ]
         return torch.stack(parts)
 
+    def take_diagnoses(self, likes: list[Algorithm]) -> None:
+        """Seed-batched: after each seed's ordinary instance ``likes[s]`` ran ``diagnose``,
+        take into this instance what the diagnosis changed (e.g. a chosen rollout length);
+        by default a diagnosis only reports."""
+
     def hand_over_interval(self, likes: list[Algorithm]) -> None:
         """Seed-batched: move what ``interval_metrics`` reports (accumulated outside
         ``update``, e.g. acting time) into each seed's ordinary instance ``likes[s]``, whose

@@ -164,14 +164,6 @@ class MAMBPO(MASAC):
             **seeds_kwarg(seeds),
         )
 
-    @classmethod
-    def seed_batch_refusal(cls, algo_cfg: MAMBPOConfig) -> str | None:
-        """Seed-batched MAMBPO covers fixed rollout lengths; ``rollout_length=auto`` picks a
-        length per run from a diagnostic that runs on each seed's own instance."""
-        if algo_cfg.rollout_length == "auto":
-            return "mambpo.rollout_length='auto' is not seed-batched yet; allowed: a fixed length"
-        return super().seed_batch_refusal(algo_cfg)
-
     def __init__(
         self,
         spec: EnvSpec,
@@ -183,10 +175,6 @@ class MAMBPO(MASAC):
         seeds: int = 0,
     ) -> None:
         cfg.validate()
-        if seeds:
-            reason = self.seed_batch_refusal(cfg)
-            if reason is not None:
-                raise ValueError(f"seeds: {reason}")
         check_model_data_spec(spec, "mambpo.", "reward", cfg.reward, assemble=False)
         super().__init__(spec, sac, device=device, compile=False, seeds=seeds)
         self.mcfg = cfg
@@ -215,7 +203,8 @@ class MAMBPO(MASAC):
         # The rollout length in use: fixed, or (auto) chosen from the model's k-step error.
         self.auto_length = cfg.rollout_length == "auto"
         length = 1 if self.auto_length else int(cfg.rollout_length)
-        self.register_buffer("rollout_steps", torch.tensor(length))
+        # [] ([S] seed-batched: each seed's own length)
+        self.register_buffer("rollout_steps", torch.full((seeds,) if seeds else (), length))
         self._updates = 0
         self.to(device)
         params = list(self.dynamics.parameters()) + list(self.reward_model.parameters())
@@ -250,6 +239,32 @@ class MAMBPO(MASAC):
         if self.auto_length:
             metrics["model/horizon"] = self.rollout_steps.float()
         return metrics
+
+    # The update and model-step counters schedule the length's choice and the model's
+    # rounds: checkpointed, and handed to each seed's instance (which diagnoses on them).
+    def train_state(self) -> dict[str, Any]:
+        return {**super().train_state(), "updates": self._updates, "model_steps": self._model_steps}
+
+    def load_train_state(self, state: dict[str, Any]) -> None:
+        super().load_train_state(state)
+        self._updates = int(state.get("updates", 0))
+        self._model_steps = int(state.get("model_steps", 0))
+
+    def seed_train_state(self, index: int, like: MASAC) -> dict[str, Any]:
+        out = super().seed_train_state(index, like)
+        out["updates"], out["model_steps"] = self._updates, self._model_steps
+        return out
+
+    def load_seed_train_states(self, states: list[dict[str, Any]]) -> None:
+        super().load_seed_train_states(states)
+        self._updates = int(states[0].get("updates", 0))
+        self._model_steps = int(states[0].get("model_steps", 0))
+
+    def take_diagnoses(self, likes: list[MASAC]) -> None:
+        """Seed-batched ``rollout_length=auto``: each seed's length, chosen by its own
+        instance's diagnosis."""
+        if self.auto_length:
+            self.rollout_steps.copy_(torch.stack([like.rollout_steps for like in likes]))
 
     def diagnostics_request(self) -> tuple[int, int, int] | None:
         if not self.auto_length or self._updates % self.mcfg.horizon_every:
@@ -288,18 +303,27 @@ class MAMBPO(MASAC):
         """``[1, B, S + N*A]`` (seed-batched ``[S, 1, B, .]``): one "agent", the world."""
         return torch.cat((state, action.flatten(-2)), dim=-1).unsqueeze(-3)
 
-    def predict(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def predict(
+        self, state: torch.Tensor, action: torch.Tensor, active: list[bool] | None = None
+    ) -> torch.Tensor:
         """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
         of one ensemble member per row (TS1). Rows are dealt to the members by a random
-        permutation, so each member computes only its own share of the batch."""
+        permutation, so each member computes only its own share of the batch. Seed-batched,
+        ``active``: the seeds that draw (``Algorithm.seed_noise``)."""
         x = self._model_input(state, action)
         if not self.seeds:
             return state + self.dynamics.sample_one_member(x)[0]
         s, b, m = self.seeds, state.shape[1], self.mcfg.ensemble_size
-        perm = self.seed_draw(
-            (s, b), lambda size, g, dev: torch.randperm(size[0], generator=g, device=dev)
-        )
-        noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]))
+
+        def permutation(size, g, dev):
+            return torch.randperm(size[0], generator=g, device=dev)
+
+        perm = self.seed_draw((s, b), permutation, active)
+        if active is not None:  # a seed that does not draw still needs a valid deal
+            idle = torch.arange(b, device=perm.device)
+            perm = torch.stack([p if on else idle for p, on in zip(perm, active, strict=True)])
+        perm = perm.long()
+        noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]), active)
         return state + self.dynamics.sample_one_member(x, perm, noise)[:, 0]
 
     def _reward_models(self, x: torch.Tensor) -> torch.Tensor:
@@ -361,32 +385,42 @@ class MAMBPO(MASAC):
         """``rollout_length`` model steps from each real start state under the current
         actors; rows past the episode's step limit are dropped, the last step of an
         episode is marked truncated. None before the first full training round.
-        Seed-batched (``start`` ``[S, B]``): one batch per seed, from its own models."""
+        Seed-batched (``start`` ``[S, B]``): one batch per seed, from its own models, each
+        seed's rollout as long as its own ``rollout_steps`` (a seed past its length draws
+        nothing more)."""
         if int(self.model_rounds) == 0:
             return None
         cfg, limit = self.mcfg, self.spec.max_episode_steps
         state = start.state  # [B, S]
         t = start.extra.get("episode_step")
         t = torch.zeros_like(state[..., 0], dtype=torch.long) if t is None else t  # [B]
+        lengths = self.rollout_steps.reshape(-1).tolist()  # [1] ([S])
         rows = []
-        for j in range(int(self.rollout_steps)):
+        for j in range(max(lengths)):
+            active = [j < length for length in lengths] if self.seeds else None
             obs = self.observations_of(state) if j > 0 else start.obs  # [B, N, D]
             if j == 0 and cfg.first_action == "replay":
                 action = start.action
-            else:
+            elif not self.seeds:
                 action = self.act(obs, state)  # a sample of every current policy
-            next_state = self.predict(state, action)
+            else:  # as act, drawn only by the seeds still rolling out
+                x = obs.transpose(-3, -2)  # [S, N, B, D]
+                eps = self.seed_noise((*x.shape[:-1], self.spec.action_dim), active)
+                action = self.actor.sample(x, eps=eps)[0].transpose(-3, -2)
+            next_state = self.predict(state, action, active) if self.seeds else None
+            next_state = self.predict(state, action) if next_state is None else next_state
             reward = self.rewards(state, action, next_state)
             next_obs = self.observations_of(next_state)
             # t + j: the env step this transition would be in its episode (seed-batched:
-            # on the seeds' rows, each row tagged with its seed)
+            # on the seeds' rows, each row tagged with its seed, the idle seeds' dropped)
             step = [obs, state, action, reward, next_obs, next_state, t + j]
             extra = {}
             if self.seeds:
-                step = [v.flatten(0, 1) for v in step]
-                extra["seed"] = torch.arange(self.seeds, device=t.device).repeat_interleave(
-                    t.shape[1]
-                )
+                b = t.shape[1]
+                going = torch.tensor(active, device=t.device).repeat_interleave(b)
+                step = [v.flatten(0, 1)[going] for v in step]
+                seed = torch.arange(self.seeds, device=t.device).repeat_interleave(b)
+                extra["seed"] = seed[going]
             rows.append(rollout_step(*step, limit, extra=extra))
             state = next_state
         made = cat_batches(rows)

@@ -278,6 +278,7 @@ class SeedBatchRunner:
                 self.sync()
                 for r in self.runners:
                     r.diagnose()
+                self.algo.take_diagnoses([r.algo for r in self.runners])
 
     def _model_data(self) -> None:
         """Model-based data, as each seed's ordinary run makes it (``Runner._model_data``):
