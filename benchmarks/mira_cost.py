@@ -136,6 +136,11 @@ def main() -> None:
         default=MIRAConfig.world_model,
         help="train the world model only where z reads it (auto), or always",
     )
+    p.add_argument(
+        "--compile-act",
+        action="store_true",
+        help="also time MIRA's act with its latent compiled (what --system.compile does)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
@@ -184,6 +189,22 @@ def main() -> None:
             f"arithmetic per vector step, MIRA / MASAC: {per_step1 / per_step0:.2f}x "
             "(the wall-time ratio where both are compute-bound)"
         )
+        if args.compile_act:  # eager, compiled, eager again: the same process and state
+            r = runs["mira"]
+            algo, obs, state = r.algo, r.obs, r.state
+            eager = time_it(lambda: algo.act(obs, state), args.repeats)
+            algo._act_encode_fn = torch.compile(algo._act_encode, fullgraph=True)
+            t0 = time.perf_counter()
+            algo.act(obs, state)
+            first = time.perf_counter() - t0
+            compiled = time_it(lambda: algo.act(obs, state), args.repeats)
+            algo._act_encode_fn = algo._act_encode
+            again = time_it(lambda: algo.act(obs, state), args.repeats)
+            print(
+                f"\nMIRA act, ms: eager {1e3 * eager:.2f}, compiled {1e3 * compiled:.2f}, "
+                f"eager again {1e3 * again:.2f}; {min(eager, again) / compiled:.2f}x "
+                f"(compiling took {first:.0f} s)"
+            )
         print("\nMIRA update by part (ms):")
         for k, v in profile_mira_update(runs["mira"], max(args.repeats // 2, 10)).items():
             print(f"  {k:<22}{1e3 * v:8.2f}")

@@ -233,7 +233,8 @@ class SystemConfig:
     device: str = "cpu"
     """Torch device for envs and networks."""
     compile: bool = False
-    """torch.compile the loss functions (fullgraph); eager is the default."""
+    """torch.compile the loss functions (fullgraph) and MIRA's act-path latent (imagine +
+    encode); eager is the default."""
     compile_env: bool = False
     """Compile the MPE env's step into one TorchInductor graph (action checks, physics,
     rewards, observations; 3.3-4.1x the eager step at 1-32 envs, after 2-8 s of

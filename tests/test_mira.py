@@ -213,6 +213,40 @@ def test_imagined_rollout_and_window_shapes() -> None:
     torch.testing.assert_close(real[1, :, :, env.obs_dim + 5 : env.obs_dim + 10], w.action[:, :, 0])
 
 
+@pytest.mark.slow
+def test_compiled_act_path_matches_eager() -> None:
+    """``compile=True`` also compiles the act path's latent (imagine + encode; about a
+    minute to compile). With its draws taken out (the actor's mean inside the rollout,
+    the opponent models' mean, the ensemble's mean, z's mean) the compiled act gives
+    eager's actions to float rounding, over a held z's resets and a new draw."""
+    import functools
+
+    env, _ = env_and_buffer(steps=10)
+    spec = EnvSpec.from_env(env)
+    changes = {"propagation": "ensemble_mean", "opponent_actions": "mean", "z_hold": 2}
+
+    def build(compile: bool) -> MIRA:
+        torch.manual_seed(0)
+        algo = MIRA(spec, SMALL_SAC, small_mira(**changes), compile=compile)
+        # The rollout's own actions as the actor's mean: nothing is drawn.
+        mean_action = functools.partial(type(algo.actor).sample, algo.actor)
+        algo.actor.sample = lambda x, deterministic=False, eps=None: mean_action(x, True)
+        return algo
+
+    eager, compiled = build(False), build(True)
+    assert compiled._act_encode_fn is not compiled._act_encode
+    obs, state = env.reset()
+    for _ in range(4):
+        want = eager.act(obs, state, deterministic=True)
+        got = compiled.act(obs, state, deterministic=True)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(compiled._act[8]["z"], eager._act[8]["z"], rtol=1e-5, atol=1e-5)
+        out = env.step(want)
+        for m in (eager, compiled):
+            m.reset_episodes(out.done)
+        obs, state = out.obs, out.state
+
+
 def test_ensemble_mean_rollout_follows_the_model() -> None:
     env, _ = env_and_buffer(steps=10)
     algo = MIRA(

@@ -501,9 +501,16 @@ class MIRA(MASAC):
             list(self.decoder.parameters()) if self.decoder is not None else []
         )
         self.encoder_opt = self.adam(encoder_params, cfg.lr_encoder)
-        if compile:  # MASAC's loss functions, which take z
+        # The act path's latent (imagine + encode: many small kernels at training's env
+        # counts, so dispatch-bound), compiled with the losses under ``compile``. Its draws
+        # then come from TorchInductor's generator, not eager's, so compiled runs are not
+        # eager runs bit for bit. Seed-batched runs draw from per-seed generators, which
+        # the graph cannot hold: those draws break it (``fullgraph`` off).
+        self._act_encode_fn = self._act_encode
+        if compile:  # MASAC's loss functions, which take z, and the act path's latent
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
+            self._act_encode_fn = torch.compile(self._act_encode, fullgraph=not seeds)
         # Per-env acting state, keyed by env-batch size: step in episode, age of the held
         # z, the held z, and (history inputs) the last H + 1 observations and actions.
         self._act: dict[int, dict[str, torch.Tensor]] = {}
@@ -888,6 +895,15 @@ class MIRA(MASAC):
             if self.seeds:
                 return self._normal_rows(n, e, active)
             return torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)
+        return self._act_encode_fn(st, obs, deterministic, active)
+
+    def _act_encode(
+        self, st: dict, obs: torch.Tensor, deterministic: bool, active: list[bool] | None = None
+    ) -> torch.Tensor:
+        """The encoder's z from what the envs' acting state holds (``_act_latent`` past the
+        warm-up): the part ``compile`` compiles, pure tensor code over fixed settings."""
+        cfg = self.mcfg
+        n, e = obs.shape[1], obs.shape[0]
         if self.uses_history:
             tr = Trajectories(
                 st["obs"],
