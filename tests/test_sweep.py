@@ -581,13 +581,18 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
 # ------------------------------------------------------------------------- seed batches
 def test_batch_seeds_batches_mira_only_where_its_settings_allow():
     """MIRA's seeds batch with the world model trained (the paper profile's
-    ``world_model=always``), read (mira-literal) or making data (``model_data``); MAMBPO's
-    ``auto`` rollout length (not stacked over seeds) keeps each trial its own process."""
+    ``world_model=always``), read (mira-literal) or making data (``model_data``); a team
+    of another algorithm (``team_algo``, one algorithm per batch) keeps each trial its own
+    process."""
     groups = [
         group(algos=["mira"], seeds=[0, 1], grid={"mira.world_model": ["auto", "always"]}),
         group(algos=["mira-literal"], seeds=[0, 1]),
         group(algos=["mira"], seeds=[0, 1], grid={"mira.model_data": [True]}),
-        group(algos=["mambpo"], seeds=[0, 1], grid={"mambpo.rollout_length": ["auto"]}),
+        group(
+            algos=["mira"],
+            seeds=[0, 1],
+            set={**TINY, "team_algo": ["prey=masac"], "env_option": ["prey_policy=None"]},
+        ),
     ]
     units = sw.seed_batches(None, sw.expand(groups))
     batches = [u for u in units if isinstance(u, sw.SeedBatch)]
@@ -597,7 +602,8 @@ def test_batch_seeds_batches_mira_only_where_its_settings_allow():
     assert ("mira.world_model", "always") in batches[1].trials[0].overrides
     assert ("mira.model_data", True) in batches[3].trials[0].overrides
     alone = [u for u in units if not isinstance(u, sw.SeedBatch)]
-    assert [t.algo for t in alone] == ["mambpo", "mambpo"]
+    assert [t.seed for t in alone] == [0, 1]
+    assert all(("team_algo", ["prey=masac"]) in t.overrides for t in alone)
 
 
 def test_batch_seeds_runs_each_variants_seeds_in_one_process(tmp_path):
