@@ -49,8 +49,8 @@ class MPEVecEnv(VecEnv):
             values' checks and clipping, the actions to controls (the scripted agents'
             too), physics, rewards, step counter and observations; the scripted agents'
             draws (from the env's generator; any callable), resets and the redo of a
-            non-finite world stay eager. The first step compiles (tens of seconds on
-            CPU); results match eager to float rounding (tests).
+            non-finite world stay eager. The first step compiles (2-8 s on a CPU);
+            results match eager to float rounding (tests).
     """
 
     def __init__(
