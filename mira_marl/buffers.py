@@ -7,7 +7,7 @@ window is a strided gather, never a copy of the buffer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import torch
@@ -540,6 +540,15 @@ def rollout_step(
         truncated=truncated,
         extra=dict(extra or {}),
     ).map(lambda v: v[keep])
+
+
+def split_rows(batch: Batch, key: str, count: int) -> list[Batch]:
+    """``batch``'s rows by their integer tag ``extra[key]`` in ``0 .. count - 1``: one batch
+    per tag, rows in their order, without the tag (seed-batched rollouts: a batch per seed)."""
+    extra = dict(batch.extra)
+    tag = extra.pop(key)
+    rows = replace(batch, extra=extra)
+    return [rows.map(lambda v, i=i: v[tag == i]) for i in range(count)]
 
 
 def cat_batches(batches: list[Batch]) -> Batch:

@@ -21,10 +21,10 @@ def k_step_errors(algo, windows: Batch, horizon: int, per_agent: bool = False) -
     its own ensemble and windows, ``[S, horizon]`` (``[S, horizon, N]``).
     """
     dyn = algo.dynamics
-    seeds = getattr(algo, "seeds", 0)
-    # Seed-batched, the rows [N, S * B, ...] go to the model as [S, N, B, ...] and back.
-    group = algo._grouped if seeds else (lambda x: x)
-    ungroup = algo._ungrouped if seeds else (lambda x: x)
+    seeds = algo.seeds
+    # Seed-batched, the rows [N, S * B, ...] go to the model as [S, N, B, ...] and back
+    # (for an ordinary run both are the identity).
+    group, ungroup = algo._grouped, algo._ungrouped
     obs = windows.obs.movedim(2, 0)  # [N, B, L, D]
     own = windows.action.movedim(2, 0)  # [N, B, L, A]
     joint = algo.joint_of_steps(own, algo.other_actions(windows.action))  # [N, B, L, N*A]

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -20,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, per_row, seedwise
+from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, seedwise
 
 
 class RunningNorm(nn.Module):
@@ -117,7 +116,7 @@ class DynamicsEnsemble(nn.Module):
     def _exp(self, x: torch.Tensor) -> torch.Tensor:
         """``exp``; seed-batched, row by row (``nn.per_row``), so that a seed's values do
         not depend on how many seeds share the tensor."""
-        return per_row(torch.exp, x) if self.seeds else torch.exp(x)
+        return seedwise(bool(self.seeds))(torch.exp, x)
 
     def _heads(
         self, out: torch.Tensor, shape: tuple[int, ...]
@@ -126,9 +125,9 @@ class DynamicsEnsemble(nn.Module):
         mean, logvar = out.chunk(2, dim=-1)
         # Seed-batched, row by row (``nn.per_row``): a seed's values then do not depend on
         # how many seeds share the tensor.
-        softplus = functools.partial(per_row, F.softplus) if self.seeds else F.softplus
-        logvar = self.max_logvar - softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + softplus(logvar - self.min_logvar)
+        ew = seedwise(bool(self.seeds))
+        logvar = self.max_logvar - ew(F.softplus, self.max_logvar - logvar)
+        logvar = self.min_logvar + ew(F.softplus, logvar - self.min_logvar)
         return mean.view(shape), logvar.view(shape)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

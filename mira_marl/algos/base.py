@@ -317,6 +317,31 @@ class Algorithm(nn.Module, ABC):
             shape, lambda size, g, dev: torch.randn(size, generator=g, device=dev), active
         )
 
+    def seed_randint(
+        self, high: int, shape: tuple[int, ...], active: list[bool] | None = None
+    ) -> torch.Tensor | None:
+        """Integers in ``[0, high)``, ``[S, *shape[1:]]``, each seed's from its own generator
+        (seed-batched; ``active`` as in ``seed_noise``), or None for an ordinary run."""
+
+        def draw(size, g, dev):
+            return torch.randint(0, high, size, generator=g, device=dev)
+
+        return self.seed_draw(shape, draw, active)
+
+    def seed_randperm(self, n: int, active: list[bool] | None = None) -> torch.Tensor | None:
+        """A permutation of ``range(n)`` per seed, ``[S, n]``, from each seed's generator; a
+        seed that ``active`` leaves out gets the identity (a valid order that draws
+        nothing). None for an ordinary run."""
+        perm = self.seed_draw(
+            (self.seeds, n),
+            lambda size, g, dev: torch.randperm(size[0], generator=g, device=dev),
+            active,
+        )
+        if perm is None or active is None:
+            return perm
+        idle = torch.arange(n, device=perm.device)
+        return torch.stack([p if on else idle for p, on in zip(perm, active, strict=True)])
+
     def seed_categorical(self, probs: torch.Tensor) -> torch.Tensor:
         """Seed-batched: a draw of each row of ``probs [S, ..., K]``, the inverse CDF of a
         uniform from each seed's own generator; ``[S, ...]`` indices."""
@@ -330,18 +355,20 @@ class Algorithm(nn.Module, ABC):
         self, shape: tuple[int, ...], draw, active: list[bool] | None = None
     ) -> torch.Tensor | None:
         """``[S, *shape[1:]]`` with seed s's part ``draw(shape[1:], generator_s, device)``
-        (seed-batched; zeros for a seed that ``active`` leaves out), or None for an
-        ordinary run."""
+        (seed-batched; zeros of the draws' dtype for a seed that ``active`` leaves out), or
+        None for an ordinary run."""
         if not self.seeds:
             return None
         device = next(self.parameters()).device
         gens = self.seed_generators()
         active = [True] * len(gens) if active is None else active
         parts = [
-            draw(shape[1:], g, device) if on else torch.zeros(shape[1:], device=device)
-            for g, on in zip(gens, active, strict=True)
+            draw(shape[1:], g, device) if on else None for g, on in zip(gens, active, strict=True)
         ]
-        return torch.stack(parts)
+        dtype = next((p.dtype for p in parts if p is not None), torch.float32)
+        return torch.stack(
+            [torch.zeros(shape[1:], device=device, dtype=dtype) if p is None else p for p in parts]
+        )
 
     def take_diagnoses(self, likes: list[Algorithm]) -> None:
         """Seed-batched: after each seed's ordinary instance ``likes[s]`` ran ``diagnose``,

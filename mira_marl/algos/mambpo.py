@@ -38,7 +38,7 @@ from mira_marl.algos.base import (
     seeds_kwarg,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import Batch, cat_batches, rollout_step
+from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
 from mira_marl.models import DynamicsEnsemble
 from mira_marl.nn import StackedMLP
 from mira_marl.validation import (
@@ -314,15 +314,7 @@ class MAMBPO(MASAC):
         if not self.seeds:
             return state + self.dynamics.sample_one_member(x)[0]
         s, b, m = self.seeds, state.shape[1], self.mcfg.ensemble_size
-
-        def permutation(size, g, dev):
-            return torch.randperm(size[0], generator=g, device=dev)
-
-        perm = self.seed_draw((s, b), permutation, active)
-        if active is not None:  # a seed that does not draw still needs a valid deal
-            idle = torch.arange(b, device=perm.device)
-            perm = torch.stack([p if on else idle for p, on in zip(perm, active, strict=True)])
-        perm = perm.long()
+        perm = self.seed_randperm(b, active)  # a seed that does not draw: a valid deal still
         noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]), active)
         return state + self.dynamics.sample_one_member(x, perm, noise)[:, 0]
 
@@ -353,10 +345,7 @@ class MAMBPO(MASAC):
         b, m = x.shape[-2], self.mcfg.ensemble_size
         index = None  # [M, B] ([S, M, B]): each member's bootstrap resample
         if self.mcfg.bootstrap and self.seeds:
-            index = self.seed_draw(
-                (self.seeds, m, b),
-                lambda size, g, dev: torch.randint(0, b, size, generator=g, device=dev),
-            )
+            index = self.seed_randint(b, (self.seeds, m, b))
         elif self.mcfg.bootstrap:
             index = torch.randint(0, b, (m, b), device=x.device)
         dyn_loss, nll = self.dynamics.loss(x, delta, index)  # nll [1] ([S, 1])
@@ -407,8 +396,10 @@ class MAMBPO(MASAC):
                 x = obs.transpose(-3, -2)  # [S, N, B, D]
                 eps = self.seed_noise((*x.shape[:-1], self.spec.action_dim), active)
                 action = self.actor.sample(x, eps=eps)[0].transpose(-3, -2)
-            next_state = self.predict(state, action, active) if self.seeds else None
-            next_state = self.predict(state, action) if next_state is None else next_state
+            # (an ordinary run calls predict as it always has: the oracle test replaces it)
+            next_state = (
+                self.predict(state, action, active) if self.seeds else self.predict(state, action)
+            )
             reward = self.rewards(state, action, next_state)
             next_obs = self.observations_of(next_state)
             # t + j: the env step this transition would be in its episode (seed-batched:
@@ -424,7 +415,4 @@ class MAMBPO(MASAC):
             rows.append(rollout_step(*step, limit, extra=extra))
             state = next_state
         made = cat_batches(rows)
-        if not self.seeds:
-            return made
-        of = made.extra.pop("seed")
-        return [made.map(lambda v, i=i: v[of == i]) for i in range(self.seeds)]
+        return split_rows(made, "seed", self.seeds) if self.seeds else made

@@ -47,7 +47,7 @@ from mira_marl.algos.base import (
     seeds_kwarg,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import Batch, cat_batches, rollout_step
+from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
 from mira_marl.models import (
     DynamicsEnsemble,
     OpponentModel,
@@ -769,11 +769,7 @@ class MIRA(MASAC):
             member = torch.randint(0, m, (1, n, e, 1), device=mu.device).expand(1, n, e, d)
             return mu.gather(0, member)[0], std.gather(0, member)[0]
         s, m, n, e, d = mu.shape
-        member = self.seed_draw(
-            (s, 1, n, e, 1),
-            lambda size, g, dev: torch.randint(0, m, size, generator=g, device=dev),
-            active,
-        ).expand(s, 1, n, e, d)
+        member = self.seed_randint(m, (s, 1, n, e, 1), active).expand(s, 1, n, e, d)
         return mu.gather(1, member)[:, 0], std.gather(1, member)[:, 0]
 
     def encode(
@@ -1168,10 +1164,7 @@ class MIRA(MASAC):
         b, m = x.shape[-2], cfg.ensemble_size
         member_index = None
         if cfg.bootstrap and self.seeds:  # [S, M, B]: each seed's resample from its generator
-            member_index = self.seed_draw(
-                (self.seeds, m, b),
-                lambda size, g, dev: torch.randint(0, b, size, generator=g, device=dev),
-            )
+            member_index = self.seed_randint(b, (self.seeds, m, b))
         elif cfg.bootstrap:
             member_index = torch.randint(0, b, (m, b), device=x.device)
         dyn_loss, nll = self.dynamics.loss(x, delta, member_index)  # nll [N] ([S, N])
@@ -1234,9 +1227,7 @@ class MIRA(MASAC):
             return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
         s, n, rows = self.seeds, self.spec.num_agents, x.shape[1] // self.seeds
         m = self.mcfg.ensemble_size
-        perm = self.seed_draw(
-            (s, rows), lambda size, g, dev: torch.randperm(size[0], generator=g, device=dev)
-        )
+        perm = self.seed_randperm(rows)
         noise = self.seed_noise((s, m, n, -(-rows // m), self.spec.obs_dim))
         delta = self.dynamics.sample_one_member(self._grouped(x).contiguous(), perm, noise)
         return obs + self._ungrouped(delta).transpose(0, 1)
@@ -1308,7 +1299,4 @@ class MIRA(MASAC):
             )
             obs, state = next_obs, next_state
         made = cat_batches(rows)
-        if not self.seeds:
-            return made
-        of = made.extra.pop("seed")
-        return [made.map(lambda v, i=i: v[of == i]) for i in range(self.seeds)]
+        return split_rows(made, "seed", self.seeds) if self.seeds else made
