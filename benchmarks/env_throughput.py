@@ -1,6 +1,7 @@
 """Env-steps per second of our batched MPE against mpe2, measured in one process.
 
     python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete] [--compiled]
+        [--devices cpu cuda]
 
 For each scenario it times mpe2's parallel env (one env, the usual Python loop) and
 ours at E = 1, 32, 1024, 4096, then prints env-steps/s, the ratio to mpe2 and the
@@ -11,6 +12,11 @@ step is measured; our env validates every action batch as in normal use.
 ``--system.compile_env``) at the training sizes E = 1, 8, 32, in interleaved rounds
 (``--rounds``), with the compiled / eager ratio of each round's pair; the compile
 itself (the first step) is timed apart.
+
+``--devices`` (default: the CPU, and the GPU too where torch sees one): our env on each
+device in turn, in this process; on a GPU the sizes go on to E = 65,536, where its
+parallelism starts to pay. mpe2 runs on the CPU only, so every "x mpe2" is against the
+same CPU baseline row.
 """
 
 from __future__ import annotations
@@ -20,11 +26,13 @@ import time
 
 import numpy as np
 import torch
+from devices import add_devices_argument, chosen_devices, describe, sync
 
 from mira_marl.envs import make_vec_env
 
 SCENARIOS = {"predator_prey": "simple_tag_v3", "cooperative_navigation": "simple_spread_v3"}
 SIZES = (1, 32, 1024, 4096)
+GPU_SIZES = (*SIZES, 16384, 65536)
 
 
 def time_mpe2(module: str, continuous: bool, seconds: float) -> float:
@@ -46,18 +54,31 @@ def time_mpe2(module: str, continuous: bool, seconds: float) -> float:
 
 
 def time_ours(
-    scenario: str, num_envs: int, continuous: bool, seconds: float, env=None
+    scenario: str,
+    num_envs: int,
+    continuous: bool,
+    seconds: float,
+    env=None,
+    device: str = "cpu",
 ) -> tuple[float, int]:
-    env = env or make_vec_env(scenario, num_envs, seed=0, continuous_actions=continuous)
+    env = env or make_vec_env(
+        scenario, num_envs, seed=0, continuous_actions=continuous, device=device
+    )
     env.reset()
     shape = (16, num_envs, env.num_agents) + ((env.action_dim,) if continuous else ())
-    acts = torch.rand(shape) if continuous else torch.randint(0, 5, shape)
+    acts = (
+        torch.rand(shape, device=env.device)
+        if continuous
+        else torch.randint(0, 5, shape, device=env.device)
+    )
     for i in range(30):  # warm-up, includes auto-resets
         env.step(acts[i % 16])
+    sync(env.device)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         for i in range(16):
             env.step(acts[i])
+        sync(env.device)  # a GPU queues steps; the clock must see them run
         steps += 16
     rate = steps * num_envs / (time.perf_counter() - start)
     state = env.get_state()
@@ -76,42 +97,68 @@ def main() -> None:
         "--compiled", action="store_true", help="eager against compiled at E = 1, 8, 32"
     )
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --compiled")
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=None, help="E values (default: per device)"
+    )
+    add_devices_argument(parser)
     args = parser.parse_args()
+    devices = chosen_devices(parser, args)
     torch.set_num_threads(args.threads)
     continuous = not args.discrete
     if args.compiled:
-        compiled_vs_eager(continuous, args.seconds, args.rounds)
+        for device in devices:
+            compiled_vs_eager(continuous, args.seconds, args.rounds, device, args.sizes)
         return
     print(
         f"torch {torch.__version__}, threads={args.threads}, actions={'continuous' if continuous else 'discrete'}"
     )
     print(
-        f"{'scenario':<24}{'impl':<10}{'E':>6}{'env-steps/s':>14}{'x mpe2':>10}{'state B/env':>13}"
+        f"{'scenario':<24}{'impl':<10}{'device':<8}{'E':>6}{'env-steps/s':>14}{'x mpe2':>10}"
+        f"{'state B/env':>13}"
     )
     for scenario, module in SCENARIOS.items():
         base = time_mpe2(module, continuous, args.seconds)
-        print(f"{scenario:<24}{'mpe2':<10}{1:>6}{base:>14,.0f}{1.0:>10.1f}{'-':>13}")
-        for e in SIZES:
-            rate, nbytes = time_ours(scenario, e, continuous, args.seconds)
-            print(f"{scenario:<24}{'mira':<10}{e:>6}{rate:>14,.0f}{rate / base:>10.1f}{nbytes:>13}")
+        print(f"{scenario:<24}{'mpe2':<10}{'cpu':<8}{1:>6}{base:>14,.0f}{1.0:>10.1f}{'-':>13}")
+        for device in devices:
+            sizes = args.sizes or (GPU_SIZES if device.startswith("cuda") else SIZES)
+            for e in sizes:
+                rate, nbytes = time_ours(scenario, e, continuous, args.seconds, device=device)
+                print(
+                    f"{scenario:<24}{'mira':<10}{device:<8}{e:>6}{rate:>14,.0f}"
+                    f"{rate / base:>10.1f}{nbytes:>13}"
+                )
 
 
-def compiled_vs_eager(continuous: bool, seconds: float, rounds: int) -> None:
+def compiled_vs_eager(
+    continuous: bool, seconds: float, rounds: int, device: str, sizes: list[int] | None
+) -> None:
     import statistics
 
+    print(f"eager against compiled env step, {describe(device)}")
     print(
         f"{'scenario':<24}{'E':>4}{'eager steps/s':>15}{'compiled':>10}{'x eager':>9}{'compile s':>11}"
     )
     for scenario in SCENARIOS:
-        for e in (1, 8, 32):
+        for e in sizes or (1, 8, 32):
             envs = {}
             for compiled in (False, True):
                 env = make_vec_env(
-                    scenario, e, seed=0, continuous_actions=continuous, compile=compiled
+                    scenario,
+                    e,
+                    seed=0,
+                    continuous_actions=continuous,
+                    compile=compiled,
+                    device=device,
+                )
+                shape = (e, env.num_agents)
+                first = (
+                    torch.rand(*shape, env.action_dim, device=env.device)
+                    if continuous
+                    else torch.randint(0, 5, shape, device=env.device)
                 )
                 t0 = time.perf_counter()
-                env.step(torch.rand(e, env.num_agents, env.action_dim) if continuous else
-                         torch.randint(0, 5, (e, env.num_agents)))  # fmt: skip
+                env.step(first)
+                sync(env.device)
                 envs[compiled] = (env, time.perf_counter() - t0)
             eager, comp, ratios = [], [], []
             for _ in range(rounds):

@@ -2,7 +2,7 @@
 
     python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
         [--encoder-input imagined|real|history|history+imagined|noise] [--target-z current|next]
-        [--world-model auto|always]
+        [--world-model auto|always] [--compile-act] [--devices cpu cuda]
 
 Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
 per vector step): one act call (MIRA encodes what ``--encoder-input`` names, e.g. H
@@ -10,7 +10,9 @@ imagined steps per agent and env, and samples z), one update (MIRA adds the dyna
 ensemble, opponent models and the LSTM encoder on the same kind of trajectory, from
 replay windows sampled exactly as the runner samples them), and wall time per training
 episode of the full loop after warm-up. Prints each cost and the MIRA / MASAC ratio, and
-a per-part profile of the MIRA update.
+a per-part profile of the MIRA update. ``--devices`` (default: the CPU, and the GPU too
+where torch sees one) repeats it all on each device, in this process; ratios are taken
+within one device.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import tempfile
 import time
 
 import torch
+from devices import add_devices_argument, chosen_devices, describe, sync
 from torch.utils.flop_counter import FlopCounterMode
 
 from mira_marl.algos.mira import ENCODER_INPUTS, MIRAConfig
@@ -36,15 +39,16 @@ def runner(
     encoder_input: str,
     target_z: str,
     world_model: str = "auto",
+    device: str = "cpu",
 ) -> Runner:
     cfg = TrainConfig(
         algo=algo,
-        run_dir=f"{tmp}/{algo}",
+        run_dir=f"{tmp}/{algo}-{device}",
         schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
         logging=LoggingConfig(
             eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
         ),
-        system=SystemConfig(threads=threads),
+        system=SystemConfig(threads=threads, device=device),
     )
     cfg.mira.rollout_horizon = horizon
     cfg.mira.diagnostics_every = 0
@@ -59,20 +63,24 @@ def runner(
     return r
 
 
-def time_it(fn, n: int) -> float:
+def time_it(fn, n: int, device: str = "cpu") -> float:
     for _ in range(3):
         fn()
+    sync(device)
     start = time.perf_counter()
     for _ in range(n):
         fn()
+    sync(device)
     return (time.perf_counter() - start) / n
 
 
 def episode_time(r: Runner, episodes: int) -> float:
+    sync(r.env.device)
     start, ep0 = time.perf_counter(), r.episodes
     while r.episodes - ep0 < episodes:
         r._collect_step()
         r._learn()
+    sync(r.env.device)
     return (time.perf_counter() - start) / (r.episodes - ep0)
 
 
@@ -87,6 +95,7 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
     """Wall time of each part of one MIRA update (same work as ``MIRA.update``)."""
     algo = r.algo
     b, w = r.sample_update_batch()
+    device = b.state.device
 
     def latent_fwd_bwd():
         z, _mean, logvar = algo.latent_at(w, r.back)
@@ -94,14 +103,14 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
             (z.sum() + logvar.sum()).backward()
 
     def critic():
-        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
+        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim, device=device)
         loss, _ = algo._critic_loss(
             b.state, b.action, b.reward, b.next_obs, b.next_state, b.terminated, z, z
         )
         loss.backward()
 
     def actor():
-        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim)
+        z = torch.zeros(algo.spec.num_agents, algo.batch_size, algo.mcfg.latent_dim, device=device)
         a, al, _ = algo._actor_loss(b.obs, b.state, b.action, z, z)
         (a + al).backward()
 
@@ -112,7 +121,7 @@ def profile_mira_update(r: Runner, n: int) -> dict[str, float]:
         "actor loss fwd+bwd": actor,
         "whole update": lambda: algo.update(b, w),
     }
-    return {k: time_it(f, n) for k, f in parts.items()}
+    return {k: time_it(f, n, device) for k, f in parts.items()}
 
 
 def main() -> None:
@@ -141,75 +150,87 @@ def main() -> None:
         action="store_true",
         help="also time MIRA's act with its latent compiled (what --system.compile does)",
     )
+    add_devices_argument(p)
     args = p.parse_args()
+    devices = chosen_devices(p, args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
-        runs = {
-            a: runner(
-                a,
-                args.horizon,
-                tmp,
-                args.threads,
-                args.encoder_input,
-                args.target_z,
-                args.world_model,
-            )
-            for a in ("masac", "mira")
-        }
-        rows, work = {}, {}
-        for name, r in runs.items():
-            obs, state = r.obs, r.state
-            act = time_it(lambda r=r, o=obs, s=state: r.algo.act(o, s), args.repeats)
-
-            def upd(r=r):
-                r.algo.update(*r.sample_update_batch())
-
-            rows[name] = (act, time_it(upd, args.repeats), episode_time(r, args.episodes))
-            work[name] = (flops(lambda r=r, o=obs, s=state: r.algo.act(o, s)), flops(upd))
-        print(
-            f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, "
-            f"torch threads={args.threads}, MIRA encoder input {args.encoder_input}, "
-            f"target z {args.target_z}"
-        )
-        print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
-        for name, (a, u, e) in rows.items():
-            print(f"{name:<8}{1e3 * a:>10.2f}{1e3 * u:>12.2f}{1e3 * e:>13.1f}")
-        (a0, u0, e0), (a1, u1, e1) = rows["masac"], rows["mira"]
-        print(f"{'ratio':<8}{a1 / a0:>10.1f}{u1 / u0:>12.2f}{e1 / e0:>13.2f}   (MIRA / MASAC)")
-        (fa0, fu0), (fa1, fu1) = work["masac"], work["mira"]
-        ups = runs["mira"].cfg.schedule.updates_per_step  # per vector step, after one act
-        per_step0, per_step1 = fa0 + ups * fu0, fa1 + ups * fu1
-        print(
-            f"\narithmetic: MASAC update {fu0 / 1e9:.3f} GFLOP, act {fa0 / 1e6:.2f} MFLOP; "
-            f"MIRA update {fu1 / 1e9:.3f} GFLOP, act {fa1 / 1e6:.2f} MFLOP"
-        )
-        print(
-            f"arithmetic per vector step, MIRA / MASAC: {per_step1 / per_step0:.2f}x "
-            "(the wall-time ratio where both are compute-bound)"
-        )
-        if args.compile_act:  # eager, compiled, eager again: the same process and state
-            r = runs["mira"]
-            algo, obs, state = r.algo, r.obs, r.state
-            eager = time_it(lambda: algo.act(obs, state), args.repeats)
-            algo._act_encode_fn = torch.compile(algo._act_encode, fullgraph=True)
-            t0 = time.perf_counter()
-            algo.act(obs, state)
-            first = time.perf_counter() - t0
-            compiled = time_it(lambda: algo.act(obs, state), args.repeats)
-            algo._act_encode_fn = algo._act_encode
-            again = time_it(lambda: algo.act(obs, state), args.repeats)
-            print(
-                f"\nMIRA act, ms: eager {1e3 * eager:.2f}, compiled {1e3 * compiled:.2f}, "
-                f"eager again {1e3 * again:.2f}; {min(eager, again) / compiled:.2f}x "
-                f"(compiling took {first:.0f} s)"
-            )
-        print("\nMIRA update by part (ms):")
-        for k, v in profile_mira_update(runs["mira"], max(args.repeats // 2, 10)).items():
-            print(f"  {k:<22}{1e3 * v:8.2f}")
+        for device in devices:
+            report(args, device, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def report(args: argparse.Namespace, device: str, tmp: str) -> None:
+    """All of the benchmark's tables for one device."""
+    runs = {
+        a: runner(
+            a,
+            args.horizon,
+            tmp,
+            args.threads,
+            args.encoder_input,
+            args.target_z,
+            args.world_model,
+            device,
+        )
+        for a in ("masac", "mira")
+    }
+    rows, work = {}, {}
+    for name, r in runs.items():
+        obs, state = r.obs, r.state
+        act = time_it(lambda r=r, o=obs, s=state: r.algo.act(o, s), args.repeats, device)
+
+        def upd(r=r):
+            r.algo.update(*r.sample_update_batch())
+
+        rows[name] = (act, time_it(upd, args.repeats, device), episode_time(r, args.episodes))
+        work[name] = (flops(lambda r=r, o=obs, s=state: r.algo.act(o, s)), flops(upd))
+    print(
+        f"predator_prey, 8 envs, 2 updates per vector step, H={args.horizon}, "
+        f"{describe(device)}, MIRA encoder input {args.encoder_input}, "
+        f"target z {args.target_z}"
+    )
+    print(f"{'':<8}{'act ms':>10}{'update ms':>12}{'episode ms':>13}")
+    for name, (a, u, e) in rows.items():
+        print(f"{name:<8}{1e3 * a:>10.2f}{1e3 * u:>12.2f}{1e3 * e:>13.1f}")
+    (a0, u0, e0), (a1, u1, e1) = rows["masac"], rows["mira"]
+    print(f"{'ratio':<8}{a1 / a0:>10.1f}{u1 / u0:>12.2f}{e1 / e0:>13.2f}   (MIRA / MASAC)")
+    (fa0, fu0), (fa1, fu1) = work["masac"], work["mira"]
+    ups = runs["mira"].cfg.schedule.updates_per_step  # per vector step, after one act
+    per_step0, per_step1 = fa0 + ups * fu0, fa1 + ups * fu1
+    print(
+        f"\narithmetic: MASAC update {fu0 / 1e9:.3f} GFLOP, act {fa0 / 1e6:.2f} MFLOP; "
+        f"MIRA update {fu1 / 1e9:.3f} GFLOP, act {fa1 / 1e6:.2f} MFLOP"
+    )
+    print(
+        f"arithmetic per vector step, MIRA / MASAC: {per_step1 / per_step0:.2f}x "
+        "(the wall-time ratio where both are compute-bound)"
+    )
+    if args.compile_act:  # eager, compiled, eager again: the same process and state
+        r = runs["mira"]
+        algo, obs, state = r.algo, r.obs, r.state
+        eager = time_it(lambda: algo.act(obs, state), args.repeats, device)
+        algo._act_encode_fn = torch.compile(algo._act_encode, fullgraph=True)
+        t0 = time.perf_counter()
+        algo.act(obs, state)
+        sync(device)
+        first = time.perf_counter() - t0
+        compiled = time_it(lambda: algo.act(obs, state), args.repeats, device)
+        algo._act_encode_fn = algo._act_encode
+        again = time_it(lambda: algo.act(obs, state), args.repeats, device)
+        print(
+            f"\nMIRA act, ms: eager {1e3 * eager:.2f}, compiled {1e3 * compiled:.2f}, "
+            f"eager again {1e3 * again:.2f}; {min(eager, again) / compiled:.2f}x "
+            f"(compiling took {first:.0f} s)"
+        )
+    print("\nMIRA update by part (ms):")
+    for k, v in profile_mira_update(runs["mira"], max(args.repeats // 2, 10)).items():
+        print(f"  {k:<22}{1e3 * v:8.2f}")
+    for r in runs.values():
+        r.lock.release()
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import torch
+from devices import add_devices_argument, chosen_devices, describe, sync
 
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
@@ -47,11 +48,6 @@ def config(
         logging=LoggingConfig(progress="off", eval_every=0, log_every=100_000),
         system=SystemConfig(threads=threads, device=device),
     )
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 def steps_per_s(variant: str, args, root: Path, device: str = "cpu") -> float:
@@ -87,15 +83,10 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=200, help="timed vector steps per variant")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument(
-        "--devices", nargs="+", default=None, help="default: cpu, and cuda where available"
-    )
+    add_devices_argument(p)
     args = p.parse_args()
+    devices = chosen_devices(p, args)
     torch.set_num_threads(args.threads)
-    devices = args.devices or ["cpu", *(["cuda"] if torch.cuda.is_available() else [])]
-    for device in devices:
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            p.error(f"--devices: {device!r} is not available here (torch sees no CUDA device)")
     for device in devices:
         report(args, device)
 
@@ -111,7 +102,7 @@ def report(args, device: str) -> None:
                 rates[v].append(got[v])
                 ratios[v].append(got[v] / got["ordinary"])
     print(
-        f"{args.algo} on {args.env}, {device}, {args.threads} thread(s), {args.steps} vector "
+        f"{args.algo} on {args.env}, {describe(device)}, {args.steps} vector "
         f"steps of 8 envs per seed, median of {args.rounds} rounds"
     )
     one = "batched S=1" if "batched S=1" in rates else None

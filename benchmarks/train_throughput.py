@@ -1,6 +1,7 @@
 """MASAC training speed: stacked eager vs stacked compiled vs one network per agent.
 
     python benchmarks/train_throughput.py [--threads 1|2] [--rounds 3] [--updates 300] [--episodes 400]
+        [--devices cpu cuda]
 
 Every variant runs the same MASAC math in this process:
 
@@ -16,7 +17,9 @@ Every variant runs the same MASAC math in this process:
 
 Printed: updates/s on replayed batches, env-steps/s of the full training loop (collect +
 store + update), and each ratio to the naive baseline, as medians over interleaved rounds. ``--full-run`` also times a
-default 5,000-episode predator_prey run.
+default 5,000-episode predator_prey run. ``--devices`` (default: the CPU, and the GPU too
+where torch sees one) gives each device its own table, in this process; ratios are
+taken within one device.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import tempfile
 import time
 
 import torch
+from devices import add_devices_argument, chosen_devices, describe, sync
 from torch import nn
 
 from mira_marl.algos.base import EnvSpec
@@ -171,13 +175,16 @@ class PerAgentMASAC(MASAC):
         return {"losses/critic": loss.detach()}
 
 
-def make_variant(name: str, spec: EnvSpec, cfg: MASACConfig) -> MASAC:
+def make_variant(name: str, spec: EnvSpec, cfg: MASACConfig, device: str = "cpu") -> MASAC:
     torch.manual_seed(0)
-    if name == "naive":
-        return PerAgentMASAC(spec, cfg)
-    if name == "per-agent-nets":
-        return naive_masac(spec, cfg)
-    return MASAC(spec, cfg, compile=name == "compiled")
+    # The per-agent variants build plain modules; the device context puts their
+    # parameters (and the optimisers' state) where the stacked MASAC's go.
+    with torch.device(device):
+        if name == "naive":
+            return PerAgentMASAC(spec, cfg)
+        if name == "per-agent-nets":
+            return naive_masac(spec, cfg)
+    return MASAC(spec, cfg, device=device, compile=name == "compiled")
 
 
 def replay(env, steps: int = 200) -> ReplayBuffer:
@@ -186,16 +193,20 @@ def replay(env, steps: int = 200) -> ReplayBuffer:
     return buf
 
 
-def updates_per_s(algo: MASAC, buf: ReplayBuffer, n: int) -> float:
+def updates_per_s(algo: MASAC, buf: ReplayBuffer, n: int, device: str = "cpu") -> float:
     for _ in range(5):  # warm-up (and compilation)
         algo.update(buf.sample(algo.batch_size))
+    sync(device)
     start = time.perf_counter()
     for _ in range(n):
         algo.update(buf.sample(algo.batch_size))
+    sync(device)
     return n / (time.perf_counter() - start)
 
 
-def training_env_steps_per_s(variant: str, episodes: int, threads: int) -> float:
+def training_env_steps_per_s(
+    variant: str, episodes: int, threads: int, device: str = "cpu"
+) -> float:
     tmp = tempfile.mkdtemp()
     try:
         cfg = TrainConfig(
@@ -208,18 +219,20 @@ def training_env_steps_per_s(variant: str, episodes: int, threads: int) -> float
                 checkpoint_every=episodes,
                 progress="off",
             ),
-            system=SystemConfig(threads=threads, compile=variant == "compiled"),
+            system=SystemConfig(threads=threads, device=device, compile=variant == "compiled"),
         )
         runner = Runner(cfg)
         if variant in ("naive", "per-agent-nets"):
-            runner.algo = make_variant(variant, runner.spec, cfg.masac)
+            runner.algo = make_variant(variant, runner.spec, cfg.masac, device)
         # Exclude compilation from the timing: trigger it on one update first.
         if variant == "compiled":
             runner.algo.update(replay(runner.env, 40).sample(runner.algo.batch_size))
+        sync(device)
         start = time.perf_counter()
         while runner.episodes < episodes:
             runner._collect_step()
             runner._learn()
+        sync(device)
         return runner.env_steps / (time.perf_counter() - start)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -237,15 +250,41 @@ def main() -> None:
     parser.add_argument(
         "--full-run", action="store_true", help="also time a default 5,000-episode run"
     )
+    add_devices_argument(parser)
     args = parser.parse_args()
+    devices = chosen_devices(parser, args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
-    env = make_vec_env("predator_prey", 8, seed=0)
+    for device in devices:
+        report(args, device)
+    if args.full_run:
+        for device in devices:
+            tmp = tempfile.mkdtemp()
+            try:
+                cfg = TrainConfig(
+                    run_dir=f"{tmp}/run",
+                    logging=LoggingConfig(progress="off"),
+                    system=SystemConfig(threads=args.threads, device=device),
+                )
+                start = time.perf_counter()
+                Runner(cfg).run()
+                print(
+                    f"default 5,000-episode predator_prey MASAC run, {describe(device)}: "
+                    f"{time.perf_counter() - start:.0f} s wall"
+                )
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+
+
+def report(args: argparse.Namespace, device: str) -> None:
+    """The interleaved rounds and the table of one device."""
+    env = make_vec_env("predator_prey", 8, seed=0, device=device)
     spec = EnvSpec.from_env(env)
     buf = replay(env)
     variants = ["naive", "per-agent-nets", "stacked"] + ([] if args.no_compile else ["compiled"])
     print(
-        f"MASAC on predator_prey (3 learning agents, hidden 128x2, batch 128), torch {torch.__version__}, threads={args.threads}"
+        f"MASAC on predator_prey (3 learning agents, hidden 128x2, batch 128), torch {torch.__version__}, "
+        f"{describe(device)}"
     )
     # Rounds interleave the variants, and each ratio is taken within its round, so a burst
     # of load from elsewhere on a shared machine hits one round rather than one variant.
@@ -254,8 +293,10 @@ def main() -> None:
         rounds.append(
             {
                 v: (
-                    updates_per_s(make_variant(v, spec, MASACConfig()), buf, args.updates),
-                    training_env_steps_per_s(v, args.episodes, args.threads),
+                    updates_per_s(
+                        make_variant(v, spec, MASACConfig(), device), buf, args.updates, device
+                    ),
+                    training_env_steps_per_s(v, args.episodes, args.threads, device),
                 )
                 for v in variants
             }
@@ -285,21 +326,6 @@ def main() -> None:
         print(
             f"{v:<16}{u:>11.1f}{ru:>9.2f} [{ru0:.2f}-{ru1:.2f}]{s_:>19.0f}{rs:>9.2f} [{rs0:.2f}-{rs1:.2f}]"
         )
-    if args.full_run:
-        tmp = tempfile.mkdtemp()
-        try:
-            start = time.perf_counter()
-            cfg = TrainConfig(
-                run_dir=f"{tmp}/run",
-                logging=LoggingConfig(progress="off"),
-                system=SystemConfig(threads=args.threads),
-            )
-            Runner(cfg).run()
-            print(
-                f"default 5,000-episode predator_prey MASAC run: {time.perf_counter() - start:.0f} s wall"
-            )
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
