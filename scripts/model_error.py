@@ -174,7 +174,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         what = {
             "what": "scripts/model_error.py "
             + " ".join([*map(str, args.runs), f"--transitions {args.transitions}"])
-            + f" --per-entry {args.per_entry} --seed {args.seed}",
+            + f" --per-entry {args.per_entry} --seed {args.seed}"
+            + (f" --checkpoint {args.checkpoint}" if args.checkpoint else ""),
             "provenance": provenance(),
             "runs": out,
         }
