@@ -1084,12 +1084,12 @@ class MIRA(MASAC):
             z_spread = (
                 spread.flatten(1).mean(1) if logvar is not None else spread.flatten(1).std(1)
             ).detach()
-            beta_metric = torch.full((self.seeds,), float(beta))
+            beta_metric = torch.full((self.seeds,), float(beta), device=critic_loss.device)
         else:
             z_spread = (
                 (0.5 * logvar).exp().mean().detach() if logvar is not None else z.std().detach()
             )
-            beta_metric = torch.tensor(beta)
+            beta_metric = torch.tensor(float(beta), device=critic_loss.device)
         metrics.update(
             {
                 "losses/critic": critic_loss.detach() / n,

@@ -138,7 +138,7 @@ class VDN(Algorithm):
         return {
             "losses/td": loss.detach(),
             "charts/q_team": q_team,
-            "charts/epsilon": torch.full(loss.shape, self.epsilon()),
+            "charts/epsilon": torch.full(loss.shape, self.epsilon(), device=loss.device),
         }
 
     def team_reward(self, reward: torch.Tensor) -> torch.Tensor:

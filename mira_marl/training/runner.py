@@ -704,7 +704,11 @@ class Runner:
                 )
             self.model_buffer.add(made)
         self._record(
-            {"charts/model_buffer": torch.tensor(float(len(self.model_buffer)))},
+            {
+                "charts/model_buffer": torch.tensor(
+                    float(len(self.model_buffer)), device=self.env.device
+                )
+            },
             count_update=False,
         )
 
