@@ -45,6 +45,9 @@ CASES = {
     "coma": ("coma", {}),
     "maac": ("maac", {}),
     "vdn": ("vdn", {}),
+    # A learning prey (a second team with its own algorithm) and a PettingZoo env.
+    "learning-prey": ("masac", {"": {"env_option": ["prey_policy=None"], "team_algo": ["prey=masac"]}}),
+    "pettingzoo": ("masac", {"": {"env": "tests.pz_toy:parallel_env"}}),
 }  # fmt: skip
 
 
@@ -60,9 +63,9 @@ def config(tmp_path, algo: str, groups: dict, seeds: list[int] | None = None) ->
     )
     cfg.masac.hidden = (32, 32)
     cfg.masac.batch_size = 32
-    for group, fields in groups.items():
+    for group, fields in groups.items():  # "": the run's own fields
         for k, v in fields.items():
-            setattr(getattr(cfg, group), k, v)
+            setattr(getattr(cfg, group) if group else cfg, k, v)
     return cfg
 
 
