@@ -177,14 +177,14 @@ class PerAgentMASAC(MASAC):
 
 def make_variant(name: str, spec: EnvSpec, cfg: MASACConfig, device: str = "cpu") -> MASAC:
     torch.manual_seed(0)
-    # The per-agent variants build plain modules; the device context puts their
-    # parameters (and the optimisers' state) where the stacked MASAC's go.
-    with torch.device(device):
-        if name == "naive":
-            return PerAgentMASAC(spec, cfg)
-        if name == "per-agent-nets":
-            return naive_masac(spec, cfg)
-    return MASAC(spec, cfg, device=device, compile=name == "compiled")
+    if name not in ("naive", "per-agent-nets"):
+        return MASAC(spec, cfg, device=device, compile=name == "compiled")
+    # The per-agent variants swap plain modules into a MASAC; moving the whole algorithm
+    # afterwards puts every parameter and buffer (the action bounds included) on the
+    # device. Module.to keeps the Parameter objects, so the optimisers, whose state is
+    # made at the first step, still hold them.
+    algo = PerAgentMASAC(spec, cfg) if name == "naive" else naive_masac(spec, cfg)
+    return algo.to(device)
 
 
 def replay(env, steps: int = 200) -> ReplayBuffer:
