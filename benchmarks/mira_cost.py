@@ -2,7 +2,7 @@
 
     python benchmarks/mira_cost.py [--threads 1] [--horizon 5] [--episodes 160]
         [--encoder-input imagined|real|history|history+imagined|noise] [--target-z current|next]
-        [--world-model auto|always] [--compile-act] [--devices cpu cuda]
+        [--world-model auto|always] [--compile-act] [--devices cpu cuda] [--seeds 5]
 
 Measured in one process on predator_prey with the default schedule (8 envs, 2 updates
 per vector step): one act call (MIRA encodes what ``--encoder-input`` names, e.g. H
@@ -13,6 +13,11 @@ episode of the full loop after warm-up. Prints each cost and the MIRA / MASAC ra
 a per-part profile of the MIRA update. ``--devices`` (default: the CPU, and the GPU too
 where torch sees one) repeats it all on each device, in this process; ratios are taken
 within one device.
+
+``--seeds S``: instead, the episode cost of MIRA over MASAC when each trains S seeds in
+one process (``mira train --seeds 0 .. S-1``, ``SeedBatchRunner``), in interleaved
+rounds, beside the same ratio for ordinary runs: wall time of the full loop per episode
+of all S seeds.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from mira_marl.algos.mira import ENCODER_INPUTS, MIRAConfig
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
+from mira_marl.training.seed_batch import SeedBatchRunner
 
 
 def runner(
@@ -40,10 +46,12 @@ def runner(
     target_z: str,
     world_model: str = "auto",
     device: str = "cpu",
-) -> Runner:
+    seeds: int = 0,
+) -> Runner | SeedBatchRunner:
     cfg = TrainConfig(
         algo=algo,
-        run_dir=f"{tmp}/{algo}-{device}",
+        seeds=list(range(seeds)),
+        run_dir=tempfile.mkdtemp(prefix=f"{algo}-{device}-", dir=tmp),
         schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
         logging=LoggingConfig(
             eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
@@ -56,6 +64,12 @@ def runner(
     cfg.mira.target_z = target_z
     cfg.mira.world_model = world_model
     cfg.mira.probe_every = 0
+    if seeds:
+        batch = SeedBatchRunner(cfg)
+        while batch.runners[0].env_steps < 2000:  # past warm-up, with data for windows
+            batch._collect()
+            batch._learn()
+        return batch
     r = Runner(cfg)
     while r.env_steps < 2000:  # past warm-up, with data for windows
         r._collect_step()
@@ -82,6 +96,57 @@ def episode_time(r: Runner, episodes: int) -> float:
         r._learn()
     sync(r.env.device)
     return (time.perf_counter() - start) / (r.episodes - ep0)
+
+
+def batch_episode_time(b: SeedBatchRunner, episodes: int) -> float:
+    """Wall seconds per episode of all the batch's seeds (each seed's ``episodes``)."""
+    lead = b.runners[0]
+    sync(lead.env.device)
+    start, ep0 = time.perf_counter(), lead.episodes
+    while lead.episodes - ep0 < episodes:
+        b._collect()
+        b._learn()
+    sync(lead.env.device)
+    return (time.perf_counter() - start) / (lead.episodes - ep0)
+
+
+def seeds_report(args: argparse.Namespace, device: str, tmp: str) -> None:
+    """MIRA / MASAC per episode, ordinary runs and S seeds in one process, in rounds."""
+    import statistics
+
+    build = {  # [algo, seeds] -> a runner past its warm-up
+        (a, s): runner(
+            a, args.horizon, tmp, args.threads, args.encoder_input, args.target_z,
+            args.world_model, device, s,
+        )
+        for a in ("masac", "mira")
+        for s in (0, args.seeds)
+    }  # fmt: skip
+    per_ep: dict[tuple[str, int], list[float]] = {k: [] for k in build}
+    for _ in range(args.rounds):
+        for (a, s), r in build.items():
+            if s:
+                per_ep[a, s].append(batch_episode_time(r, args.episodes) / s)
+            else:
+                per_ep[a, s].append(episode_time(r, args.episodes))
+    print(
+        f"predator_prey, 8 envs per seed, H={args.horizon}, {describe(device)}, MIRA encoder "
+        f"input {args.encoder_input}; medians of {args.rounds} rounds of {args.episodes} "
+        "episodes per seed"
+    )
+    print(f"{'':<22}{'MASAC ms/ep':>12}{'MIRA ms/ep':>12}{'MIRA / MASAC':>14}")
+    for s, label in ((0, "ordinary (one seed)"), (args.seeds, f"S={args.seeds}, per seed")):
+        m0 = statistics.median(per_ep["masac", s])
+        m1 = statistics.median(per_ep["mira", s])
+        ratio = statistics.median(
+            b / a for a, b in zip(per_ep["masac", s], per_ep["mira", s], strict=True)
+        )
+        print(f"{label:<22}{1e3 * m0:>12.1f}{1e3 * m1:>12.1f}{ratio:>13.2f}x")
+    for r in build.values():
+        if isinstance(r, SeedBatchRunner):
+            r._release()
+        else:
+            r.lock.release()
 
 
 def flops(fn) -> float:
@@ -150,15 +215,24 @@ def main() -> None:
         action="store_true",
         help="also time MIRA's act with its latent compiled (what --system.compile does)",
     )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=0,
+        help="S > 0: MIRA / MASAC per episode with S seeds in one process (and ordinary)",
+    )
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of --seeds")
     add_devices_argument(p)
     args = p.parse_args()
+    if args.seeds < 0:
+        p.error(f"--seeds: {args.seeds} is negative; 0 (ordinary runs only) or S >= 1")
     devices = chosen_devices(p, args)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # as the runner does by default (SystemConfig.flush_denormal)
     tmp = tempfile.mkdtemp()
     try:
         for device in devices:
-            report(args, device, tmp)
+            (seeds_report if args.seeds else report)(args, device, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -79,6 +79,7 @@ def test_env_throughput_times_each_named_device(monkeypatch, capsys):
             "stacked",
         ),
         ("mira_cost.py", ["--episodes", "1", "--repeats", "1"], "(MIRA / MASAC)"),
+        ("mira_cost.py", ["--seeds", "2", "--episodes", "1", "--rounds", "1"], "S=2, per seed"),
         ("mambpo_cost.py", ["--episodes", "1"], "per training episode"),
     ],
 )
