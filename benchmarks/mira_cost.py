@@ -36,6 +36,11 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainC
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
+#: The replay a default 5,000-episode run holds (5,000 x 25 steps), not the budget's cap:
+#: the long timing budget would otherwise preallocate 1M transitions per runner (and per
+#: seed), gigabytes that change nothing timed.
+REPLAY = 125_000
+
 
 def runner(
     algo: str,
@@ -52,7 +57,7 @@ def runner(
         algo=algo,
         seeds=list(range(seeds)),
         run_dir=tempfile.mkdtemp(prefix=f"{algo}-{device}-", dir=tmp),
-        schedule=ScheduleConfig(episodes=10**6, warmup_steps=1000),
+        schedule=ScheduleConfig(episodes=10**6, buffer_size=REPLAY, warmup_steps=1000),
         logging=LoggingConfig(
             eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
         ),

@@ -34,6 +34,11 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainC
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
+#: The replay a default 5,000-episode run holds (5,000 x 25 steps), not the budget's cap:
+#: the long timing budget would otherwise preallocate 1M transitions per runner (and per
+#: seed), gigabytes that change nothing timed.
+REPLAY = 125_000
+
 
 def config(
     algo: str, env: str, run_dir: Path, threads: int, seeds: list[int], device: str = "cpu"
@@ -44,7 +49,7 @@ def config(
         seeds=seeds,
         run_dir=run_dir,
         # Warm-up short, budget large: only steady training steps are timed.
-        schedule=ScheduleConfig(episodes=100_000, warmup_steps=1_000),
+        schedule=ScheduleConfig(episodes=100_000, buffer_size=REPLAY, warmup_steps=1_000),
         logging=LoggingConfig(progress="off", eval_every=0, log_every=100_000),
         system=SystemConfig(threads=threads, device=device),
     )
