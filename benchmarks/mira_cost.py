@@ -93,24 +93,17 @@ def time_it(fn, n: int, device: str = "cpu") -> float:
     return (time.perf_counter() - start) / n
 
 
-def episode_time(r: Runner, episodes: int) -> float:
-    sync(r.env.device)
-    start, ep0 = time.perf_counter(), r.episodes
-    while r.episodes - ep0 < episodes:
-        r._collect_step()
-        r._learn()
-    sync(r.env.device)
-    return (time.perf_counter() - start) / (r.episodes - ep0)
-
-
-def batch_episode_time(b: SeedBatchRunner, episodes: int) -> float:
-    """Wall seconds per episode of all the batch's seeds (each seed's ``episodes``)."""
-    lead = b.runners[0]
+def episode_time(r: Runner | SeedBatchRunner, episodes: int) -> float:
+    """Wall seconds per episode of the full loop; for a seed batch, per episode of all its
+    seeds together (each seed's ``episodes``)."""
+    batched = isinstance(r, SeedBatchRunner)
+    lead = r.runners[0] if batched else r
+    collect, learn = (r._collect, r._learn) if batched else (r._collect_step, r._learn)
     sync(lead.env.device)
     start, ep0 = time.perf_counter(), lead.episodes
     while lead.episodes - ep0 < episodes:
-        b._collect()
-        b._learn()
+        collect()
+        learn()
     sync(lead.env.device)
     return (time.perf_counter() - start) / (lead.episodes - ep0)
 
@@ -130,10 +123,7 @@ def seeds_report(args: argparse.Namespace, device: str, tmp: str) -> None:
     per_ep: dict[tuple[str, int], list[float]] = {k: [] for k in build}
     for _ in range(args.rounds):
         for (a, s), r in build.items():
-            if s:
-                per_ep[a, s].append(batch_episode_time(r, args.episodes) / s)
-            else:
-                per_ep[a, s].append(episode_time(r, args.episodes))
+            per_ep[a, s].append(episode_time(r, args.episodes) / max(s, 1))
     print(
         f"predator_prey, 8 envs per seed, H={args.horizon}, {describe(device)}, MIRA encoder "
         f"input {args.encoder_input}; medians of {args.rounds} rounds of {args.episodes} "
