@@ -400,7 +400,7 @@ def seed_batches(sweep_dir: Path | None, trials: Sequence[Trial]) -> list[Trial 
     shared: dict[str, list[Trial]] = {}
     for t in trials:
         own = None if sweep_dir is None else trial_dir(sweep_dir, t)
-        # The trial's own settings decide (MIRA batches every reading but model data).
+        # The trial's own settings decide (config.seed_batch_refusal names what cannot).
         batchable = seed_batch_refusal(parse_train_args(t.args(), quiet=True)) is None
         if not batchable or (own is not None and own.exists() and not own.is_symlink()):
             units.append(t)
