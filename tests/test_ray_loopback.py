@@ -110,6 +110,9 @@ def _cluster_sockets(pids: set[int]) -> tuple[dict[tuple[str, int], str], set[st
 
 
 # ------------------------------------------------------------------------------ Ray backend
+# One worker runs every Ray test: two private clusters at once would each see the
+# other's sockets and processes.
+@pytest.mark.xdist_group("ray")
 def test_local_cluster_stays_on_loopback(monkeypatch):
     ray = pytest.importorskip("ray")
     if not Path(f"/proc/{os.getpid()}/net/tcp").exists():

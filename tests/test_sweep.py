@@ -334,6 +334,9 @@ def test_failed_trial_is_retried_then_reported(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------ Ray backend
+# One worker runs every Ray test: two private clusters at once would each see the
+# other's sockets and processes.
+@pytest.mark.xdist_group("ray")
 def test_ray_backend_local_cluster_with_retry(tmp_path, monkeypatch):
     pytest.importorskip("ray")
     _fail_once_env(tmp_path, "vdn__s1", monkeypatch)
