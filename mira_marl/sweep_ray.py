@@ -35,7 +35,9 @@ cluster shuts down. With the node on 127.0.0.1 (``::1`` where localhost is IPv6)
   connections stay on loopback (besides TCP they use Unix sockets in Ray's session
   directory).
 
-Nothing is left listening on, or connecting to, a non-loopback address. Should a future
+The private cluster's workers, and so the trials, keep the sweep's priority
+(``RAY_worker_niceness=0``; Ray's default is nice 15). Nothing is left listening on, or
+connecting to, a non-loopback address. Should a future
 Ray still put the node on a routable address, ``init_local_cluster`` shuts the cluster
 down and refuses to run the sweep.
 """
@@ -58,7 +60,14 @@ _INIT_KWARGS: dict[str, Any] = dict(
 # Environment of the private cluster only (see the module docstring): "0" keeps Ray
 # from replacing the loopback node address with the machine's routable one in every Ray
 # process the cluster starts (they inherit it and read it when they import Ray).
-_LOCAL_CLUSTER_ENV: dict[str, str] = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+# ``RAY_worker_niceness`` (read by the raylet at start): Ray would start its workers, and
+# so the trials they run, at nice 15, where on a machine with any other work they get a
+# sliver of a core (a 10 s trial took 30-60 s beside one busy process); "0" keeps them at
+# the sweep's own priority, as the local backend's trials are.
+_LOCAL_CLUSTER_ENV: dict[str, str] = {
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
+    "RAY_worker_niceness": "0",
+}
 
 
 def _import_ray() -> ModuleType:

@@ -29,6 +29,12 @@ TOLERANCE = {torch.float64: 1e-6, torch.float32: 1e-3}
 _cache: dict[tuple[str, bool], Recording] = {}
 
 
+def _same_worker(config: str) -> pytest.MarkDecorator:
+    """The tests of one scenario share an xdist worker, so each recording (most of these
+    tests' time) is made once, not once per worker that happens to run one of them."""
+    return pytest.mark.xdist_group(f"mpe2_parity.{config}")
+
+
 def recording(config: str, continuous: bool) -> Recording:
     key = (config, continuous)
     if key not in _cache:
@@ -39,7 +45,7 @@ def recording(config: str, continuous: bool) -> Recording:
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
 @pytest.mark.parametrize("continuous", [False, True], ids=["discrete", "continuous"])
-@pytest.mark.parametrize("config", list(CONFIGS))
+@pytest.mark.parametrize("config", [pytest.param(c, marks=_same_worker(c)) for c in CONFIGS])
 def test_open_loop_parity(config: str, continuous: bool, dtype: torch.dtype) -> None:
     rec = recording(config, continuous)
     scenario, options = CONFIGS[config]
@@ -77,12 +83,17 @@ def test_open_loop_parity(config: str, continuous: bool, dtype: torch.dtype) -> 
         assert not bool(out.terminated.any())
 
 
-def test_recordings_exercise_contacts() -> None:
+@_same_worker("tag")
+def test_tag_recording_exercises_contacts() -> None:
     """The parity episodes must contain captures and prey-boundary penalties, else they
     would not test the reward branches."""
     tag = recording("tag", True)
     assert (tag.rewards[:, :, 0] > 0).sum() > 10  # predators scored
     assert (tag.rewards[:, :, 3] < -10).sum() > 0  # prey caught or far out of bounds
+
+
+@_same_worker("spread")
+def test_spread_recording_exercises_contacts() -> None:
     spread = recording("spread", False)
     # Contacts make the reward differ from the shared global term between agents.
     assert (np.abs(spread.rewards[:, :, 0] - spread.rewards[:, :, 1]) > 0.25).any()

@@ -147,6 +147,9 @@ def test_local_cluster_stays_on_loopback(monkeypatch):
             time.sleep(0.5)
         listing = "\n".join(f"{a}:{p}  {who}" for (a, p), who in sorted(found.items()))
         assert worker in pids
+        # The worker (and so a trial it starts) runs at the sweep's priority, not Ray's
+        # default nice 15.
+        assert os.getpriority(os.PRIO_PROCESS, worker) == os.getpriority(os.PRIO_PROCESS, 0)
         assert expected <= ports and has_worker, f"missing Ray listeners:\n{listing}"
         exposed = [(a, p) for a, p in found if not _is_loopback(a)]
         assert not exposed, f"not on loopback: {exposed}\n{listing}"

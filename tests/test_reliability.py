@@ -25,13 +25,19 @@ def small(run_dir: Path, algo: str) -> TrainConfig:
             log_every=8, eval_every=0, eval_episodes=4, checkpoint_every=8, progress="off"
         ),
     )
-    sub = getattr(cfg, ALGORITHMS[algo].config_field)
-    for name, value in (("hidden", 16), ("batch_size", 32), ("model_hidden", 16)):
-        if hasattr(sub, name):
-            # Widths are tuples in most configs, one int in MAAC's.
-            setattr(sub, name, (value,) if isinstance(getattr(sub, name), tuple) else value)
+    sections = [ALGORITHMS[algo].config_field]
+    if sections[0] in ("mira", "mambpo"):  # MASAC underneath: its actor-critic sizes too
+        sections.append("masac")
+    for section in sections:
+        sub = getattr(cfg, section)
+        for name, value in (
+            ("hidden", 16), ("batch_size", 32), ("model_hidden", 16), ("encoder_hidden", 16)
+        ):  # fmt: skip
+            if hasattr(sub, name):
+                # Widths are tuples in most configs, one int in MAAC's.
+                setattr(sub, name, (value,) if isinstance(getattr(sub, name), tuple) else value)
     if algo == "coma":
-        sub.actor_warmup_steps = 0
+        cfg.coma.actor_warmup_steps = 0
     return cfg
 
 

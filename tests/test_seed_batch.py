@@ -25,6 +25,7 @@ from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
 from mira_marl.algos.vdn import VDN, VDNConfig
 from mira_marl.buffers import Batch, ReplayBuffer
+from mira_marl.cli import main
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
@@ -256,7 +257,7 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     algo = algo.split("+")[0]
 
     def config(run_dir: Path, seeds: list[int]) -> TrainConfig:
-        cfg = tiny(run_dir, seeds, algo=algo)
+        cfg = tiny(run_dir, seeds, episodes=32, algo=algo)
         if model_data:
             cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
         if rollout_critic:  # the original's TD(lambda) critic on each rollout
@@ -311,8 +312,8 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     config = json.loads((run / "config.json").read_text())
     assert config["seed"] == 0 and config["seeds"] == []
     assert config["provenance"]["seed_batch"]["seeds"] == [0, 1]
-    # (COMA updates once per 2-step rollout: 75 updates in 48 episodes of 8 envs.)
-    assert pair[0]["updates"] >= (75 if algo == "coma" else 100)
+    # (COMA updates once per 2-step rollout: 50 updates in 32 episodes of 8 envs.)
+    assert pair[0]["updates"] >= (50 if algo == "coma" else 100)
     assert (run / "summary.json").exists()
     cfg, algo, _ = load_policy(run)
     assert cfg.seed == 0 and algo.seeds == 0
@@ -424,12 +425,12 @@ def _wait_for_checkpoint(run: Path, episode: int, timeout: float = 180) -> None:
 
 ARGS = [
     "--seeds", "0", "1",
-    "--schedule.episodes", "112",
+    "--schedule.episodes", "64",
     "--schedule.num_envs", "8",
     "--schedule.warmup_steps", "200",
     "--logging.log_every", "8",
     "--logging.checkpoint_every", "16",
-    "--logging.eval_every", "56",
+    "--logging.eval_every", "32",
     "--logging.eval_episodes", "8",
     "--logging.progress", "off",
     "--masac.hidden", "32", "32",
@@ -456,7 +457,7 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     run = tmp_path / "killed"
     args = [*ARGS, *extra]
     proc = _cli([*args, "--run-dir", str(run)])
-    _wait_for_checkpoint(run / "s1", 48)
+    _wait_for_checkpoint(run / "s1", 32)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
@@ -475,28 +476,23 @@ def test_sigkill_then_resume_is_the_uninterrupted_run(tmp_path, extra) -> None:
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert out.stdout.count("resumed") == 2
+    # The reference trains in this process (from the same command line): no second
+    # interpreter start, and the CLI's run is the in-process one bit for bit.
     ref = tmp_path / "straight"
-    done = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", *args, "--run-dir", str(ref)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert done.returncode == 0, done.stdout + done.stderr
+    main(["train", *args, "--run-dir", str(ref)])
     for seed in ("s0", "s1"):
         rows, ref_rows = (
             io.read_csv(run / seed / "metrics.csv"),
             io.read_csv(ref / seed / "metrics.csv"),
         )
-        assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(14)]
+        assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(8)]
         keys = ["train_return", "losses/critic", "eval_return"]
         keys += ["charts/z_abs_mean", "losses/decoder", "z/probe_gain"] if extra else []
         for key in keys:
             np.testing.assert_array_equal(
                 [r.get(key) for r in rows], [r.get(key) for r in ref_rows], err_msg=key
             )
-        assert len(io.read_csv(run / seed / "episodes.csv")) == 112
+        assert len(io.read_csv(run / seed / "episodes.csv")) == 64
         for k, v in final_module(run / seed).items():
             assert torch.equal(v, final_module(ref / seed)[k]), (seed, k)
 
@@ -535,21 +531,21 @@ def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
     command; --resume PARENT then finishes both."""
     run = tmp_path / "term"
     proc = _cli([*ARGS, "--run-dir", str(run)])
-    _wait_for_checkpoint(run / "s1", 32)
+    _wait_for_checkpoint(run / "s1", 16)
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 143, out
     assert "stopped every seed" in out and f"--resume {run}" in out
     newest = {s: io.checkpoint_episode(io.checkpoint_paths(run / s)[-1]) for s in ("s0", "s1")}
-    assert newest["s0"] == newest["s1"] < 112
+    assert newest["s0"] == newest["s1"] < 64
     done = subprocess.run(
         [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     for seed in ("s0", "s1"):
-        assert len(io.read_csv(run / seed / "episodes.csv")) == 112
-        assert json.loads((run / seed / "summary.json").read_text())["episodes"] == 112
+        assert len(io.read_csv(run / seed / "episodes.csv")) == 64
+        assert json.loads((run / seed / "summary.json").read_text())["episodes"] == 64
 
 
 def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> None:

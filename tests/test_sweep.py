@@ -31,6 +31,14 @@ TINY = {
     "logging.log_every": 8,
     "logging.checkpoint_every": 8,
     "logging.progress": "off",
+    # Test-sized networks: the trials are processes that train for real, and at the default
+    # sizes the report fixture alone took minutes.
+    "vdn.hidden": [32, 32],
+    "vdn.batch_size": 32,
+    "masac.hidden": [32, 32],
+    "masac.batch_size": 32,
+    "mira.encoder_hidden": 16,
+    "mira.model_hidden": [32, 32],
 }
 
 

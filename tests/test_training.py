@@ -198,7 +198,7 @@ def _cli_train(args: list[str]) -> subprocess.Popen:
 def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path) -> None:
     args = [
         "--schedule.episodes",
-        "160",
+        "96",
         "--schedule.num_envs",
         "8",
         "--schedule.warmup_steps",
@@ -208,7 +208,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path) -> None:
         "--logging.checkpoint_every",
         "16",
         "--logging.eval_every",
-        "80",
+        "48",
         "--logging.eval_episodes",
         "8",
         "--logging.progress",
@@ -231,7 +231,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path) -> None:
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     rows_before = io.read_csv(run / "metrics.csv")
-    assert 0 < rows_before[-1]["episodes"] < 160  # really interrupted
+    assert 0 < rows_before[-1]["episodes"] < 96  # really interrupted
     out = subprocess.run(
         [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)],
         cwd=ROOT,
@@ -242,18 +242,12 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
     assert "resumed" in out.stdout
     rows = io.read_csv(run / "metrics.csv")
-    assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(20)]
-    assert len(io.read_csv(run / "episodes.csv")) == 160
-    # The resumed run is the run that was never interrupted.
+    assert [r["episodes"] for r in rows] == [8 * (i + 1) for i in range(12)]
+    assert len(io.read_csv(run / "episodes.csv")) == 96
+    # The resumed run is the run that was never interrupted (trained in this process from
+    # the same command line: the CLI's run is the in-process one bit for bit).
     ref = tmp_path / "straight"
-    done = subprocess.run(
-        [sys.executable, "-m", "mira_marl.cli", "train", *args, "--run-dir", str(ref)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert done.returncode == 0, done.stderr
+    main(["train", *args, "--run-dir", str(ref)])
     ref_rows = io.read_csv(ref / "metrics.csv")
     np.testing.assert_array_equal(
         [r["train_return"] for r in rows], [r["train_return"] for r in ref_rows]
