@@ -62,8 +62,8 @@ _INIT_KWARGS: dict[str, Any] = dict(
 # process the cluster starts (they inherit it and read it when they import Ray).
 # ``RAY_worker_niceness`` (read by the raylet at start): Ray would start its workers, and
 # so the trials they run, at nice 15, where on a machine with any other work they get a
-# sliver of a core (a 10 s trial took 30-60 s beside one busy process); "0" keeps them at
-# the sweep's own priority, as the local backend's trials are.
+# sliver of a core (a 10 s trial took 32 s beside two nice-19 runs on 2 cores); "0"
+# keeps them at the sweep's own priority, as the local backend's trials are.
 _LOCAL_CLUSTER_ENV: dict[str, str] = {
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0",
     "RAY_worker_niceness": "0",
