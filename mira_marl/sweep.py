@@ -631,14 +631,18 @@ def sweep_status(
     trials: Sequence[Trial],
     state: SweepState,
     workers: int,
-    started: dict[str, float],
+    started: dict[str, tuple[float, float]],
     now: float,
 ) -> SweepStatus:
     """Counts, the running trials' progress (their logs' last progress lines) and an ETA:
     each running trial's remaining time extrapolated from its own rate, plus the pending
-    trials at the mean duration of the trials measured so far, over ``workers``."""
+    trials at the mean duration of the trials measured so far, over ``workers``.
+    ``started`` holds, per running trial, the time and fraction done when it was first
+    seen running: the rate is measured from there, so a trial that resumed at 80% is not
+    projected to finish in a quarter of the time it has run since."""
     counts = dict.fromkeys(("pending", "running", "done", "failed", "interrupted"), 0)
-    running, totals = [], []
+    running, totals, remaining = [], [], 0.0
+    measured: list[tuple[float, float, float]] = []  # (since, fraction done, fraction run)
     for t in trials:
         st = state.status[t.name].state
         counts[st] = counts.get(st, 0) + 1
@@ -647,17 +651,20 @@ def sweep_status(
         if st != "running":
             started.pop(t.name, None)
             continue
-        since = now - started.setdefault(t.name, now)
         prog = trial_progress(Path(sweep_dir) / "logs" / f"{t.name}.log")
         frac = prog[0] / prog[1] if prog and prog[1] else 0.0
+        t0, frac0 = started.setdefault(t.name, (now, frac))
+        since = now - t0
         running.append((t.name, frac, since))
-        if frac > 0.02 and since > 0:
-            totals.append(since / frac)  # this trial's projected duration
+        measured.append((since, frac, frac - frac0))
+        if frac - frac0 > 0.02 and since > 0:
+            totals.append(since / (frac - frac0))  # this trial's projected duration
     typical = float(np.mean(totals)) if totals else math.nan
-    remaining = sum(
-        since / frac - since if frac > 0.02 and since > 0 else max(typical - since, 0.0)
-        for _, frac, since in running
-    )
+    for since, frac, ran in measured:
+        if ran > 0.02 and since > 0:
+            remaining += since * (1.0 - frac) / ran
+        else:  # too little measured yet: the typical trial's time, less what it has run
+            remaining += max(typical * (1.0 - frac) - since, 0.0)
     pending = counts["pending"] + counts["failed"] + counts["interrupted"]
     eta = (remaining + pending * typical) / max(workers, 1)
     return SweepStatus(counts, running, eta)
@@ -707,7 +714,7 @@ class SweepMonitor:
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.every_s = tty_every_s if self.tty else every_s
         self._echo, self._lock, self._drawn = echo, threading.Lock(), 0
-        self._started: dict[str, float] = {}
+        self._started: dict[str, tuple[float, float]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 

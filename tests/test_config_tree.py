@@ -244,7 +244,7 @@ def test_sweep_status_counts_progress_and_eta(tmp_path):
     (tmp_path / "logs" / "t1.log").write_text(
         "episodes 100/400 (25.0%) ...\nepisodes 200/400 (50.0%)\n"
     )
-    started = {"t1": 1000.0}
+    started = {"t1": (1000.0, 0.0)}
     st = sw.sweep_status(tmp_path, trials, state, workers=2, started=started, now=1050.0)
     assert st.counts["done"] == 1 and st.counts["running"] == 1 and st.counts["pending"] == 2
     assert st.running == [("t1", 0.5, 50.0)]
@@ -253,6 +253,21 @@ def test_sweep_status_counts_progress_and_eta(tmp_path):
     line = sw.format_status(st, table=False)
     assert line.startswith("sweep: 1 running, 1 done, 0 failed, 2 to run; eta 0:02:05")
     assert "t1" in sw.format_status(st, table=True)
+
+    # A trial resumed at 60% (first seen here, so its rate is not measured yet) counts the
+    # typical trial's remaining 40%, not the 40% of the time it has run since.
+    state.update("t2", state="running")
+    (tmp_path / "logs" / "t2.log").write_text("episodes 240/400 (60.0%)\n")
+    st = sw.sweep_status(tmp_path, trials, state, workers=2, started=started, now=1050.0)
+    assert started["t2"] == (1050.0, 0.6)
+    assert st.eta_s == pytest.approx((50 + 0.4 * 100 + 1 * 100) / 2)
+    # 100 s later it has done another 20% (500 s a trial at that rate): 100 s left for it.
+    (tmp_path / "logs" / "t2.log").write_text("episodes 320/400 (80.0%)\n")
+    (tmp_path / "logs" / "t1.log").write_text("episodes 400/400 (100.0%)\n")
+    st = sw.sweep_status(tmp_path, trials, state, workers=2, started=started, now=1150.0)
+    assert ("t2", 0.8, 100.0) in st.running
+    typical = (100 + 150 + 500) / 3  # t0 done in 100 s, t1 at 150 s, t2 at 0.2 per 100 s
+    assert st.eta_s == pytest.approx((0 + 0.2 * 500 + 1 * typical) / 2)
 
 
 # ---------------------------------------------------------------------- random reference
