@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -49,7 +50,8 @@ def plot_curves(
         )
     ax.set_xlabel("episode")
     ax.set_ylabel(YLABEL)
-    ax.set_title(title)
+    # Long titles on two lines rather than off the figure (about 64 characters fit).
+    ax.set_title("\n".join(textwrap.wrap(title, 64)))
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     return save_figure(fig, path)
