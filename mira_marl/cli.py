@@ -204,7 +204,7 @@ def sweep(
         max_retries: further attempts of a failed trial (each resumes from its checkpoint).
         report: write the sweep's report (mira report) when it ends.
         dry_run: validate and list the trials' commands, run nothing.
-        batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where the algorithm supports it (masac, mira-w, maddpg, vdn).
+        batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where their settings allow it (every built-in algorithm; a trial with a team_algo runs alone).
     """
     import time
 
@@ -352,7 +352,7 @@ def reproduce(
         dry_run: list the trials and exit.
         estimate: print the predicted core-hours and wall time from a short calibration run of each distinct trial shape, and exit (runs nothing of the sweep).
         calibration_episodes: training episodes timed per trial shape for --estimate.
-        batch_seeds: run each MASAC / MIRA-w / MADDPG / VDN variant's seeds as one seed-batched process (mira train --seeds).
+        batch_seeds: run each variant's seeds as one seed-batched process (mira train --seeds) where its settings allow it (every built-in algorithm; a trial with a team_algo runs alone).
     """
     from mira_marl.profiles import PROFILES
 

@@ -387,7 +387,9 @@ def tiny_sweep(tmp_path_factory) -> Path:
             grid={"mira.rollout_horizon": [2, "auto"]},
         ),
     ]
-    assert sw.run_sweep(out, groups, echo=lambda s: None).ok
+    # Seed-batched, as a user's sweep of this shape would run (6 processes instead of 10);
+    # the report of unbatched trials is the nonstationary sweep's test below.
+    assert sw.run_sweep(out, groups, echo=lambda s: None, batch_seeds=True).ok
     return out
 
 
