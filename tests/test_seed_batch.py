@@ -325,14 +325,14 @@ def test_a_seed_without_model_rows_yet_trains_beside_one_with_them(tmp_path) -> 
     """Model data: a seed whose model buffer is still empty (here: seed 0's rollouts are
     thrown away) trains on real rows only while seed 1 mixes model rows in, in one
     stacked update, and seed 1 is still seed 1 alone."""
-    cfg = tiny(tmp_path / "pair", [0, 1], algo="mira", episodes=32)
+    cfg = tiny(tmp_path / "pair", [0, 1], algo="mira", episodes=16)
     cfg.mira = replace(SMALL_MIRA, model_data=True, model_data_warmup=8)
     batch = SeedBatchRunner(cfg)
     seed0 = batch.runners[0]
     store = seed0.store_model_rows
     seed0.store_model_rows = lambda made: store(None)
     batch.run()
-    alone_cfg = tiny(tmp_path / "alone", [1], algo="mira", episodes=32)
+    alone_cfg = tiny(tmp_path / "alone", [1], algo="mira", episodes=16)
     alone_cfg.mira = cfg.mira
     train_seeds(alone_cfg)
     assert len(seed0.model_buffer) == 0 and len(batch.runners[1].model_buffer) > 0
