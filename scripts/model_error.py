@@ -17,8 +17,9 @@ what a linear model gets), and both again on the rows where the agent touches no
 entity (``.../no_contact``; MPE envs only, ``MPEVecEnv.learner_contacts``), with
 ``contact_fraction/<agent>``. For MAMBPO, ``state_change_r2/<agent>/<k>`` is the R^2 on
 all transitions, as before, and ``predicted_std``, ``change_rms`` and ``residual_rms``
-(on the contact-free rows) compare the ensemble's predicted standard deviation of each
-entry with the entry's own RMS and the mean's residual.
+(on the contact-free rows, and with ``/contact`` on the others) compare the ensemble's
+predicted standard deviation of each entry with the entry's own RMS and the mean's
+residual.
 """
 
 from __future__ import annotations
@@ -114,14 +115,18 @@ def mambpo_errors(algo, batch: Batch, contact, per_entry: int) -> dict:
             _entries(out, name, len(idx), errors)
             # How much of each entry the predicted variance claims, beside the change's own
             # RMS and the mean's residual (where the variance absorbs an entry, all three
-            # are alike).
-            free = slice(None) if rows is None else ~rows
-            for j, k in enumerate(idx.tolist()):
-                c, r = change[free, k], (pred[free, k] - change[free, k])
-                tag = f"{name}/{j}" + ("" if rows is None else "/no_contact")
-                out[f"predicted_std/{tag}"] = float(sigma[free, k].mean())
-                out[f"change_rms/{tag}"] = float(c.pow(2).mean().sqrt())
-                out[f"residual_rms/{tag}"] = float(r.pow(2).mean().sqrt())
+            # are alike), on the contact-free rows and on the rows with a contact: a
+            # variance that tells them apart is small on the first and large on the second.
+            subsets = [("", slice(None))] if rows is None else [("/no_contact", ~rows)]
+            if rows is not None and bool(rows.any()):
+                subsets.append(("/contact", rows))
+            for suffix, sel in subsets:
+                for j, k in enumerate(idx.tolist()):
+                    c, r = change[sel, k], (pred[sel, k] - change[sel, k])
+                    tag = f"{name}/{j}{suffix}"
+                    out[f"predicted_std/{tag}"] = float(sigma[sel, k].mean())
+                    out[f"change_rms/{tag}"] = float(c.pow(2).mean().sqrt())
+                    out[f"residual_rms/{tag}"] = float(r.pow(2).mean().sqrt())
     return out
 
 
