@@ -1,4 +1,5 @@
-"""The ``--devices`` option every benchmark shares: which devices to time, side by side.
+"""What the benchmarks share: the ``--devices`` option (which devices to time, side by
+side) and the replay size of the training benchmarks (``REPLAY``).
 
 By default a benchmark times the CPU, and the GPU too where torch sees one, in one
 process, printing one table per device; ratios are always taken within one device, so a
@@ -12,6 +13,11 @@ import time
 from collections.abc import Callable
 
 import torch
+
+#: The replay a default 5,000-episode run holds (5,000 x 25 steps), not the budget's cap:
+#: the long timing budget would otherwise preallocate 1M transitions per runner (and per
+#: seed), gigabytes that change nothing timed.
+REPLAY = 125_000
 
 
 def add_devices_argument(parser: argparse.ArgumentParser) -> None:

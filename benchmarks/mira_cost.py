@@ -28,18 +28,13 @@ import tempfile
 import time
 
 import torch
-from devices import add_devices_argument, chosen_devices, describe, sync
+from devices import REPLAY, add_devices_argument, chosen_devices, describe, sync
 from torch.utils.flop_counter import FlopCounterMode
 
 from mira_marl.algos.mira import ENCODER_INPUTS, MIRAConfig
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
-
-#: The replay a default 5,000-episode run holds (5,000 x 25 steps), not the budget's cap:
-#: the long timing budget would otherwise preallocate 1M transitions per runner (and per
-#: seed), gigabytes that change nothing timed.
-REPLAY = 125_000
 
 
 def runner(
