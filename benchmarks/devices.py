@@ -1,5 +1,5 @@
 """What the benchmarks share: the ``--devices`` option (which devices to time, side by
-side) and the replay size of the training benchmarks (``REPLAY``).
+side) and the training benchmarks' run settings (``timing_config``).
 
 By default a benchmark times the CPU, and the GPU too where torch sees one, in one
 process, printing one table per device; ratios are always taken within one device, so a
@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -18,6 +19,24 @@ import torch
 #: the long timing budget would otherwise preallocate 1M transitions per runner (and per
 #: seed), gigabytes that change nothing timed.
 REPLAY = 125_000
+
+
+def timing_config(algo: str, run_dir, threads: int, device: str = "cpu", **fields: Any):
+    """A ``TrainConfig`` for timing steady training steps: a short warm-up, a budget no
+    benchmark reaches, no evaluation, logging or checkpoint inside it, and ``REPLAY``;
+    ``fields`` sets further top-level fields (``env``, ``seeds``)."""
+    from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+
+    return TrainConfig(
+        algo=algo,
+        run_dir=run_dir,
+        schedule=ScheduleConfig(episodes=10**6, buffer_size=REPLAY, warmup_steps=1000),
+        logging=LoggingConfig(
+            eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
+        ),
+        system=SystemConfig(threads=threads, device=device),
+        **fields,
+    )
 
 
 def add_devices_argument(parser: argparse.ArgumentParser) -> None:

@@ -24,9 +24,8 @@ import tempfile
 import time
 
 import torch
-from devices import REPLAY, add_devices_argument, chosen_devices, describe, sync
+from devices import add_devices_argument, chosen_devices, describe, sync, timing_config
 
-from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
 
 
@@ -39,16 +38,7 @@ def runner(
     device: str = "cpu",
     **settings,
 ) -> Runner:
-    cfg = TrainConfig(
-        algo=algo,
-        env=env,
-        run_dir=f"{tmp}/{algo}-{len(settings)}-{device}",
-        schedule=ScheduleConfig(episodes=10**6, buffer_size=REPLAY, warmup_steps=1000),
-        logging=LoggingConfig(
-            eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
-        ),
-        system=SystemConfig(threads=threads, device=device),
-    )
+    cfg = timing_config(algo, f"{tmp}/{algo}-{len(settings)}-{device}", threads, device, env=env)
     for k, v in settings.items():
         setattr(getattr(cfg, group), k, v)
     r = Runner(cfg)

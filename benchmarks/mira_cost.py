@@ -28,11 +28,10 @@ import tempfile
 import time
 
 import torch
-from devices import REPLAY, add_devices_argument, chosen_devices, describe, sync
+from devices import add_devices_argument, chosen_devices, describe, sync, timing_config
 from torch.utils.flop_counter import FlopCounterMode
 
 from mira_marl.algos.mira import ENCODER_INPUTS, MIRAConfig
-from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
@@ -48,16 +47,8 @@ def runner(
     device: str = "cpu",
     seeds: int = 0,
 ) -> Runner | SeedBatchRunner:
-    cfg = TrainConfig(
-        algo=algo,
-        seeds=list(range(seeds)),
-        run_dir=tempfile.mkdtemp(prefix=f"{algo}-{device}-", dir=tmp),
-        schedule=ScheduleConfig(episodes=10**6, buffer_size=REPLAY, warmup_steps=1000),
-        logging=LoggingConfig(
-            eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
-        ),
-        system=SystemConfig(threads=threads, device=device),
-    )
+    run_dir = tempfile.mkdtemp(prefix=f"{algo}-{device}-", dir=tmp)
+    cfg = timing_config(algo, run_dir, threads, device, seeds=list(range(seeds)))
     cfg.mira.rollout_horizon = horizon
     cfg.mira.diagnostics_every = 0
     cfg.mira.encoder_input = encoder_input

@@ -28,9 +28,9 @@ import time
 from pathlib import Path
 
 import torch
-from devices import REPLAY, add_devices_argument, chosen_devices, describe, sync
+from devices import add_devices_argument, chosen_devices, describe, sync, timing_config
 
-from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+from mira_marl.config import TrainConfig
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
@@ -38,16 +38,7 @@ from mira_marl.training.seed_batch import SeedBatchRunner
 def config(
     algo: str, env: str, run_dir: Path, threads: int, seeds: list[int], device: str = "cpu"
 ) -> TrainConfig:
-    return TrainConfig(
-        algo=algo,
-        env=env,
-        seeds=seeds,
-        run_dir=run_dir,
-        # Warm-up short, budget large: only steady training steps are timed.
-        schedule=ScheduleConfig(episodes=100_000, buffer_size=REPLAY, warmup_steps=1_000),
-        logging=LoggingConfig(progress="off", eval_every=0, log_every=100_000),
-        system=SystemConfig(threads=threads, device=device),
-    )
+    return timing_config(algo, run_dir, threads, device, env=env, seeds=seeds)
 
 
 def steps_per_s(variant: str, args, root: Path, device: str = "cpu") -> float:
