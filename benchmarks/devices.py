@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -21,7 +22,7 @@ import torch
 REPLAY = 125_000
 
 
-def timing_config(algo: str, run_dir, threads: int, device: str = "cpu", **fields: Any):
+def timing_config(algo: str, run_dir: str | Path, threads: int, device: str = "cpu", **fields: Any):
     """A ``TrainConfig`` for timing steady training steps: a short warm-up, a budget no
     benchmark reaches, no evaluation, logging or checkpoint inside it, and ``REPLAY``;
     ``fields`` sets further top-level fields (``env``, ``seeds``)."""
