@@ -199,6 +199,50 @@ def _lines(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], ylabel:
     save_figure(fig, path)
 
 
+def horizon_intervals(run: RunRecord, intervals: int = 5) -> list[dict[str, Any]]:
+    """A self-adjusted run's H trace in ``intervals`` equal spans of its episodes: per span
+    ``[lo, hi)`` (the last also holds the final row), every agent's mean H over the span's
+    metrics rows (``h_mean/<agent>``) and the smallest H logged there (``h_min/<agent>``),
+    and the mean 1-step and longest-k open-loop errors (``model/k_step_error/k``, the mean
+    over agents; ``error_1``, ``error_longest``, with ``longest_k``). Spans without rows
+    are left out."""
+    keys = sorted({k for row in run.metrics for k in row if k.startswith("model/horizon/")})
+    err_keys = {k for row in run.metrics for k in row if k.startswith("model/k_step_error/")}
+    longest = max((int(k.rsplit("/", 1)[-1]) for k in err_keys), default=0)
+    total = int(run.summary.get("episodes") or max(r["episodes"] for r in run.metrics))
+    bounds = [round(i * total / intervals) for i in range(intervals + 1)]
+
+    def mean_min(rows: list[dict[str, float]], key: str) -> tuple[float, float]:
+        v = [r[key] for r in rows if isinstance(r.get(key), int | float) and r[key] == r[key]]
+        return (float(np.mean(v)), float(min(v))) if v else (math.nan, math.nan)
+
+    spans = []
+    for i in range(intervals):
+        lo, hi = bounds[i], bounds[i + 1]
+        last = i == intervals - 1
+        rows = [
+            r for r in run.metrics if lo <= r["episodes"] < hi or (last and r["episodes"] == hi)
+        ]
+        hs = {k.rsplit("/", 1)[-1]: mean_min(rows, k) for k in keys}
+        if all(math.isnan(m) for m, _ in hs.values()):
+            continue
+        span: dict[str, Any] = {"lo": lo, "hi": hi}
+        span |= {f"h_mean/{a}": m for a, (m, _) in hs.items()}
+        span |= {f"h_min/{a}": n for a, (_, n) in hs.items()}
+        span["error_1"] = mean_min(rows, "model/k_step_error/1")[0]
+        span["error_longest"] = mean_min(rows, f"model/k_step_error/{longest}")[0]
+        span["longest_k"] = longest
+        spans.append(span)
+    return spans
+
+
+def _h_cell(span: dict[str, Any], agents: list[str]) -> str:
+    """``"10, 9.47, 8.71 (10, 8, 7)"``: the agents' mean H over a span, the smallest after."""
+    means = ", ".join(f"{span['h_mean/' + a]:.3g}" for a in agents)
+    mins = ", ".join(f"{span['h_min/' + a]:.0f}" for a in agents)
+    return f"{means} ({mins})"
+
+
 def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -292,6 +336,7 @@ def build_report(
 
     # ---- convergence tables ----------------------------------------------------------
     conv_rows = []
+    h_auto_rows: list[dict[str, Any]] = []  # the self-adjusted runs' H per span (tables/h_auto.csv)
     for env, env_runs in _group(runs, lambda r: r.trial.env).items():
         md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
         rows = []
@@ -547,35 +592,64 @@ def build_report(
                     reference=default_ref,
                 )
                 figs.append((f"Rollout horizon of {algo} (Figure 9)", p))
-                # The self-adjusted H of every auto run: each agent's choice over training.
-                trace = {}
-                for r in by_h.get("auto", []):
-                    keys = sorted(
-                        {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
-                    )
-                    for key in keys:
-                        pts = [
-                            (row["episodes"], row[key])
-                            for row in r.metrics
-                            if isinstance(row.get(key), int | float) and row[key] == row[key]
-                        ]
-                        if pts:
-                            x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
-                            trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
-                if trace:
-                    p = out / "figures" / f"h_auto_{algo}_{env}.png"
-                    _lines(
-                        p,
-                        trace,
-                        "H chosen (rollout_horizon=auto)",
-                        f"{env}: self-adjusted H per agent",
-                    )
-                    figs.append((f"Self-adjusted rollout horizon of {algo}", p))
+
+            # The self-adjusted H of every auto run: each agent's choice over training.
+            trace = {}
+            for r in by_h.get("auto", []):
+                keys = sorted(
+                    {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
+                )
+                for key in keys:
+                    pts = [
+                        (row["episodes"], row[key])
+                        for row in r.metrics
+                        if isinstance(row.get(key), int | float) and row[key] == row[key]
+                    ]
+                    if pts:
+                        x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
+                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
+            if by_h.get("auto"):
+                md += [f"### Self-adjusted rollout horizon of {algo}", ""]
+            for r in by_h.get("auto", []):
+                spans = horizon_intervals(r)
+                if not spans:
+                    continue
+                agents = [k.removeprefix("h_mean/") for k in spans[0] if k.startswith("h_mean/")]
+
+                md += [
+                    f"Self-adjusted H of `{r.trial.name}` per fifth of its episodes: each "
+                    f"agent's mean H over the span ({', '.join(agents)}), the smallest in "
+                    "brackets, and the mean open-loop error relative to the observations' "
+                    f"variance (mean over agents) at 1 and {spans[0]['longest_k']} steps:",
+                    "",
+                ]
+                rows = [
+                    [f"{sp['lo']:,}-{sp['hi']:,}", _h_cell(sp, agents), f"{sp['error_1']:.4f}",
+                     f"{sp['error_longest']:.3f}"]
+                    for sp in spans
+                ]  # fmt: skip
+                md += _md_table(
+                    ["episodes", "H per agent (min)", "1-step error",
+                     f"{spans[0]['longest_k']}-step error"], rows,
+                )  # fmt: skip
+                md.append("")
+                h_auto_rows += [{"trial": r.trial.name, **sp} for sp in spans]
+            if trace:
+                p = out / "figures" / f"h_auto_{algo}_{env}.png"
+                _lines(
+                    p,
+                    trace,
+                    "H chosen (rollout_horizon=auto)",
+                    f"{env}: self-adjusted H per agent",
+                )
+                figs.append((f"Self-adjusted H per agent of {algo}", p))
 
         for title, p in figs:
             md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
 
     write_csv(out / "tables" / "convergence.csv", conv_rows)
+    if h_auto_rows:
+        write_csv(out / "tables" / "h_auto.csv", h_auto_rows)
 
     # ---- ablation table (Table 4) -------------------------------------------------------
     present = [a for a in ABLATION_ROWS if any(r.trial.label == a for r in runs)]

@@ -420,6 +420,15 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
     for fig in ("h_sweep_mira-literal", "h_auto_mira-literal"):
         assert (rep / "figures" / f"{fig}_predator_prey.png").stat().st_size > 1000
+    # The auto run's H per fifth of its episodes: a table in the report and tables/h_auto.csv.
+    auto = "predator_prey__mira-literal__mira.rollout_horizon=auto__s0"
+    assert f"Self-adjusted H of `{auto}` per fifth of its episodes" in text
+    with open(rep / "tables" / "h_auto.csv") as f:
+        spans = list(csv.DictReader(f))
+    assert {s["trial"] for s in spans} == {auto} and 1 <= len(spans) <= 5
+    for s in spans:  # capped at --mira.max_rollout_horizon 3, at least 1
+        for a in ("adversary_0", "adversary_1", "adversary_2"):
+            assert 1 <= float(s[f"h_min/{a}"]) <= float(s[f"h_mean/{a}"]) <= 3
     # The literal sweep's table lists the fixed H first and auto last.
     section = text.split("Rollout horizon H of mira-literal (Table 5)")[1]
     assert "| wall s per run | vs random |" in section.split("\n\n")[1]
@@ -451,6 +460,35 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         <= float(conv["vdn"]["cr_mean"])
         <= float(conv["vdn"]["cr_ci_high"])
     )
+
+
+def test_horizon_intervals_on_a_known_trace():
+    """The self-adjusted H per fifth of a run: span means and minima per agent, the error
+    columns, the last span holding the final row, and spans without rows left out."""
+    from mira_marl.report import RunRecord, horizon_intervals
+
+    metrics = [
+        {"episodes": 100.0, "model/horizon/a": 1.0, "model/horizon/b": 1.0,
+         "model/k_step_error/1": 0.1, "model/k_step_error/3": 0.3},
+        {"episodes": 150.0, "model/horizon/a": 3.0, "model/horizon/b": 2.0,
+         "model/k_step_error/1": 0.3, "model/k_step_error/3": 0.5},
+        # 200-400: no rows; 400-600 and 800-1000 below
+        {"episodes": 400.0, "model/horizon/a": 3.0, "model/horizon/b": 3.0,
+         "model/k_step_error/1": 0.2, "model/k_step_error/3": 0.4},
+        {"episodes": 900.0, "model/horizon/a": 2.0, "model/horizon/b": 3.0},
+        {"episodes": 1000.0, "model/horizon/a": 3.0, "model/horizon/b": 3.0},
+    ]  # fmt: skip
+    trial = sw.Trial("t", "mira-literal", "predator_prey", 0, "mira-literal", ())
+    run = RunRecord(trial, Path("."), {"episodes": 1000}, {}, np.zeros(1), metrics, {})
+    spans = horizon_intervals(run)
+    assert [(s["lo"], s["hi"]) for s in spans] == [(0, 200), (400, 600), (800, 1000)]
+    first, _, last = spans
+    assert first["h_mean/a"] == 2.0 and first["h_min/a"] == 1.0
+    assert first["h_mean/b"] == 1.5 and first["h_min/b"] == 1.0
+    assert first["error_1"] == pytest.approx(0.2) and first["error_longest"] == pytest.approx(0.4)
+    assert first["longest_k"] == 3
+    assert last["h_mean/a"] == 2.5 and last["h_min/a"] == 2.0  # episode 1000 is in it
+    assert np.isnan(last["error_1"])  # no error logged in that span
 
 
 def test_report_cli_and_unfinished_trials(tiny_sweep, tmp_path, capsys):
