@@ -8,6 +8,7 @@ cannot use with a one-line error before any work starts.
 
 from __future__ import annotations
 
+import os
 import runpy
 import subprocess
 import sys
@@ -87,3 +88,48 @@ def test_benchmark_runs_on_the_cpu(script, args, expect):
     out = run_bench(script, *args, "--devices", "cpu", timeout=1800)
     assert out.returncode == 0, out.stderr[-2000:]
     assert expect in out.stdout and "cpu" in out.stdout
+
+
+def test_progress_rate_skips_the_start_and_extrapolates(tmp_path, capsys):
+    rate = runpy.run_path(str(BENCH / "progress_rate.py"))
+    log = "\n".join(
+        [
+            "episodes 0/50000 ( 0.0%)  return -- 43 env-steps/s  elapsed 00:00  eta --:--",
+            "episodes 8/50000 ( 0.0%)  return -- 43 env-steps/s  elapsed 00:10  eta --:--",
+            "episodes 100/50000 ( 0.2%)  return 1.0 43 env-steps/s  elapsed 00:20  eta 1:00:00",
+            "episodes 300/50000 ( 0.6%)  return 1.0 43 env-steps/s  elapsed 00:40  eta 1:00:00",
+            "episodes 500/50000 ( 1.0%)  return 1.0 43 env-steps/s  elapsed 1:00:00  eta 1:00:00",
+        ]
+    )
+    points = rate["progress_points"](log)
+    assert points == [(0, 0), (10, 8), (20, 100), (40, 300), (3600, 500)]
+    # From the line a third of the way in (episode 8 at 10 s) to the last.
+    per_s, e0, e1, span = rate["steady_rate"](points)
+    assert (e0, e1, span) == (8, 500, 3590) and per_s == pytest.approx(492 / 3590)
+    with pytest.raises(ValueError, match="too few progress lines"):
+        rate["steady_rate"](points[:2])
+    (tmp_path / "run.txt").write_text(log)
+    assert rate["main"]([str(tmp_path / "run.txt"), "1000", "--label", "per seed"]) == 0
+    out = capsys.readouterr().out
+    assert "episodes/s per seed over episodes 8-500" in out
+    assert f"would take {1000 / per_s / 60:.1f} min" in out
+
+
+@pytest.mark.slow
+def test_gpu_check_script_runs_every_part_on_the_cpu(tmp_path):
+    """The device check's flow (install, parts with their caps, the rate lines) on the CPU;
+    each part may stop at its cap, which the log says."""
+    env = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu",
+           "SMOKE_S": "40", "BENCH_S": "25", "RUN_S": "30"}  # fmt: skip
+    out = subprocess.run(
+        ["bash", str(BENCH / "gpu_check.sh"), str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=900, env=env, cwd=BENCH.parent,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    log = (tmp_path / "out" / "gpu_check.log").read_text()
+    for part in ("environment", "smoke", "env_throughput", "train_throughput", "seed_batch",
+                 "mira_cost", "masac_50k", "mira_5seeds_50k"):  # fmt: skip
+        assert f"== {part}: exit " in log, part
+        assert (tmp_path / "out" / f"{part}.txt").exists()
+    assert "cuda available: False" in log and "gpu_check done" in log
+    assert "50,000 episodes would take" in log  # MASAC's rate line
