@@ -865,7 +865,11 @@ def _attempt_loop(
         finished = rc == 0 and all(is_finished(trial_dir(sweep_dir, t)) for t in trials)
         total = state.status[trials[0].name].wall_s + wall
         if finished:
-            mark(state="done", wall_s=total, error="")
+            # The run's own training time counts every attempt, also one that died with its
+            # sweep (a SIGKILL leaves this sweep's count without it).
+            for t in trials:
+                own = _run_wall_s(trial_dir(sweep_dir, t))
+                state.update(t.name, state="done", wall_s=max(total, own), error="")
             echo(f"done   {unit.name} ({wall:.0f} s)")
             return None
         if stopping():  # the trial checkpointed and stopped on the sweep's signal
@@ -880,6 +884,14 @@ def _attempt_loop(
         more = "retrying" if attempt <= max_retries else "giving up"
         echo(f"failed {unit.name} (attempt {attempt}, exit code {rc}); {more}")
     return err
+
+
+def _run_wall_s(run: Path) -> float:
+    """A finished run's training time over all its attempts (``summary.json``), or 0."""
+    try:
+        return float(json.loads((run / "summary.json").read_text()).get("wall_time_s", 0.0))
+    except (OSError, ValueError, TypeError):
+        return 0.0
 
 
 def run_pool(

@@ -323,6 +323,26 @@ def _fail_once_env(tmp_path: Path, target: str, monkeypatch) -> None:
     monkeypatch.setenv("MIRA_TEST_FAIL_ONCE", f"{target}:{tmp_path / 'failed-once'}")
 
 
+def test_a_finished_trials_time_counts_attempts_the_sweep_did_not_see(tmp_path):
+    """status.json's wall_s of a finished trial: the run's own training time over all its
+    attempts (summary.json) where that is more than the attempts this sweep timed, as
+    after one that died with its sweep; else the sweep's count."""
+    trial = sw.Trial("t", "vdn", "predator_prey", 0, "vdn", ())
+    for own, expect in ((3600.0, 3600.0), (1.0, 2.5)):
+        out = tmp_path / f"sweep-{own}"
+        state = sw.SweepState(out, [trial])
+
+        def launch(cmd, log, own=own, out=out):  # the attempt: 2.5 s by this sweep's clock
+            run = sw.trial_dir(out, trial)
+            run.mkdir(parents=True, exist_ok=True)
+            (run / "summary.json").write_text(json.dumps({"wall_time_s": own}))
+            return 0, 2.5, ""
+
+        assert sw._attempt_loop(out, trial, state, 1, 0, lambda s: None, launch) is None
+        status = json.loads((out / "status.json").read_text())["t"]
+        assert status["state"] == "done" and status["wall_s"] == expect
+
+
 def test_failed_trial_is_retried_then_reported(tmp_path, monkeypatch):
     _fail_once_env(tmp_path, "vdn__s1", monkeypatch)
     out = tmp_path / "sweep"
