@@ -213,7 +213,7 @@ def horizon_intervals(run: RunRecord, intervals: int = 5) -> list[dict[str, Any]
     bounds = [round(i * total / intervals) for i in range(intervals + 1)]
 
     def mean_min(rows: list[dict[str, float]], key: str) -> tuple[float, float]:
-        v = [r[key] for r in rows if isinstance(r.get(key), int | float) and r[key] == r[key]]
+        v = [r[key] for r in rows if not math.isnan(r.get(key, math.nan))]
         return (float(np.mean(v)), float(min(v))) if v else (math.nan, math.nan)
 
     spans = []
@@ -593,29 +593,20 @@ def build_report(
                 )
                 figs.append((f"Rollout horizon of {algo} (Figure 9)", p))
 
-            # The self-adjusted H of every auto run: each agent's choice over training.
+            # The self-adjusted H of every auto run: each agent's choice over training (the
+            # figure) and per fifth of its episodes (a table per run).
             trace = {}
-            for r in by_h.get("auto", []):
-                keys = sorted(
-                    {k for row in r.metrics for k in row if k.startswith("model/horizon/")}
-                )
-                for key in keys:
-                    pts = [
-                        (row["episodes"], row[key])
-                        for row in r.metrics
-                        if isinstance(row.get(key), int | float) and row[key] == row[key]
-                    ]
-                    if pts:
-                        x, y = (np.asarray(v, dtype=float) for v in zip(*pts, strict=True))
-                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
             if by_h.get("auto"):
                 md += [f"### Self-adjusted rollout horizon of {algo}", ""]
             for r in by_h.get("auto", []):
+                for key in sorted(k for k in _keys(r) if k.startswith("model/horizon/")):
+                    x, y = _mean_metric([r], key)
+                    if x.size:
+                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
                 spans = horizon_intervals(r)
                 if not spans:
                     continue
                 agents = [k.removeprefix("h_mean/") for k in spans[0] if k.startswith("h_mean/")]
-
                 md += [
                     f"Self-adjusted H of `{r.trial.name}` per fifth of its episodes: each "
                     f"agent's mean H over the span ({', '.join(agents)}), the smallest in "

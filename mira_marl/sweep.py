@@ -641,8 +641,7 @@ def sweep_status(
     seen running: the rate is measured from there, so a trial that resumed at 80% is not
     projected to finish in a quarter of the time it has run since."""
     counts = dict.fromkeys(("pending", "running", "done", "failed", "interrupted"), 0)
-    running, totals, remaining = [], [], 0.0
-    measured: list[tuple[float, float, float]] = []  # (since, fraction done, fraction run)
+    running, totals = [], []
     for t in trials:
         st = state.status[t.name].state
         counts[st] = counts.get(st, 0) + 1
@@ -656,11 +655,12 @@ def sweep_status(
         t0, frac0 = started.setdefault(t.name, (now, frac))
         since = now - t0
         running.append((t.name, frac, since))
-        measured.append((since, frac, frac - frac0))
         if frac - frac0 > 0.02 and since > 0:
             totals.append(since / (frac - frac0))  # this trial's projected duration
     typical = float(np.mean(totals)) if totals else math.nan
-    for since, frac, ran in measured:
+    remaining = 0.0
+    for name, frac, since in running:
+        ran = frac - started[name][1]  # the fraction run since it was first seen
         if ran > 0.02 and since > 0:
             remaining += since * (1.0 - frac) / ran
         else:  # too little measured yet: the typical trial's time, less what it has run
