@@ -205,10 +205,12 @@ class DynamicsEnsemble(nn.Module):
         x: torch.Tensor,
         perm: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
+        sample: bool = True,
     ) -> torch.Tensor:
         """A sample of ``delta o`` ``[N, B, D]`` for ``x [N, B, in]`` from one member per row
         (PETS' TS1; the same member for every group of a row). Rows are dealt to the members
         by a random permutation, so each member computes only its own share of the batch.
+        ``sample=False``: the member's mean instead of a draw (no noise is drawn or read).
 
         Seed-batched (``x [S, N, B, in]`` -> ``[S, N, B, D]``): ``perm [S, B]``, each seed's
         permutation of its rows, and ``noise [S, M, N, ceil(B / M), D]``, standard normal,
@@ -220,7 +222,7 @@ class DynamicsEnsemble(nn.Module):
             perm = torch.randperm(b, device=x.device)
             deal = torch.cat((perm, perm[: share * m - b])).view(m, share)  # [M, share]
             mu, std = self.predict_delta_members(x[:, deal].movedim(1, 0))  # [M, N, share, D]
-            delta = mu + std * torch.randn_like(mu)
+            delta = mu + std * torch.randn_like(mu) if sample else mu
             out = x.new_empty(x.shape[0], b, self.d)
             out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
             return out
@@ -229,7 +231,7 @@ class DynamicsEnsemble(nn.Module):
         idx = deal[:, :, None, :, None].expand(s, m, n, share, x.shape[-1])
         rows = x[:, None].expand(s, m, n, b, x.shape[-1]).gather(3, idx)  # [S, M, N, share, in]
         mu, std = self.predict_delta_members(rows)  # [S, M, N, share, D]
-        delta = mu + std * noise
+        delta = mu + std * noise if sample else mu
         out = x.new_empty(s, b, n, self.d)  # rows first, for the per-seed scatter
         seed = torch.arange(s, device=x.device)[:, None]
         out[seed, deal.reshape(s, -1)] = delta.permute(0, 1, 3, 2, 4).reshape(s, m * share, n, -1)

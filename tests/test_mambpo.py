@@ -382,3 +382,37 @@ def test_model_error_and_refit_scripts_score_a_run(tmp_path, capsys) -> None:
     Runner(lit).run()
     (res,) = model_error.main([str(tmp_path / "lit"), "--transitions", "512", "--per-entry", "2"])
     assert "obs_change_r2/agent_0" in res and "entry_r2/agent_2/1/no_contact" in res
+
+
+@pytest.mark.parametrize("seeds", [0, 2])
+def test_mean_model_steps_are_one_members_mean_and_draw_no_noise(seeds) -> None:
+    """``model_step="mean"``: every row's next state is its TS1 member's predicted mean
+    (some member's, with no noise); ``sample`` rows are none of the members' means."""
+    env = make_vec_env("cooperative_navigation", num_envs=8, seed=0)
+    spec = EnvSpec.from_env(env)
+    batch = play(env, 20).sample(96)
+    torch.manual_seed(0)
+    sample = MAMBPO(spec, SMALL_SAC, small_mambpo(), seeds=seeds)
+    mean = MAMBPO(spec, SMALL_SAC, small_mambpo(model_step="mean"), seeds=seeds)
+    mean.load_state_dict(sample.state_dict())
+    if seeds:
+        sample.set_seed_generators([torch.Generator().manual_seed(i) for i in range(seeds)])
+        mean.set_seed_generators([torch.Generator().manual_seed(i) for i in range(seeds)])
+    lead = (seeds,) if seeds else ()
+    state = batch.state.expand(*lead, *batch.state.shape)  # [(S,) B, state]
+    action = batch.action.expand(*lead, *batch.action.shape)  # [(S,) B, N, A]
+    mu, _ = mean.dynamics.predict_delta(mean._model_input(state, action))  # [(S,) M, 1, B, D]
+    members = state.unsqueeze(-3) + mu[..., 0, :, :]  # [(S,) M, B, state]: each member's mean
+    for algo, is_mean in ((mean, True), (sample, False)):
+        nxt = algo.predict(state, action)  # [(S,) B, state]
+        gap = (nxt.unsqueeze(-3) - members).abs().amax(-1).amin(-2)  # [(S,) B]: nearest member
+        # (an untrained member's std is small: its draws still sit >= 1e-4 off every mean)
+        assert bool((gap < 1e-6).all()) if is_mean else bool((gap > 2e-5).all())
+    if seeds:  # the mean step drew no noise: each seed's generator moved by the deal only
+        perm_only = [torch.Generator().manual_seed(i) for i in range(seeds)]
+        for g in perm_only:
+            torch.randperm(96, generator=g)
+        for g, want in zip(mean.seed_generators(), perm_only, strict=True):
+            assert torch.equal(g.get_state(), want.get_state())
+    with pytest.raises(ValueError, match="model_step"):
+        small_mambpo(model_step="median").validate()

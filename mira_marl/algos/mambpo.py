@@ -112,6 +112,11 @@ class MAMBPOConfig:
     predicted variance to the power ``nll_beta`` (detached); 0 is the plain NLL (MAMBPO,
     PETS). Under the plain NLL the ensemble explains away the predators' own velocity
     change as variance (docs/baselines.md, "MAMBPO")."""
+    model_step: Literal["sample", "mean"] = "sample"
+    """How a model step draws the next state from its row's ensemble member (TS1 picks the
+    member either way): ``sample``, a draw of the member's Gaussian (MBPO, MAMBPO);
+    ``mean``, the member's predicted mean, without the Gaussian's noise, so that a model
+    step adds no aleatoric noise to the rollout (the members still disagree)."""
     model_activation: Literal["relu", "silu", "leaky_relu"] = "relu"
     """Hidden-layer activation of the dynamics networks. MAMBPO's reference code has
     LeakyReLU after BatchNorm, MBPO Swish (``silu``); with ReLU and the plain NLL the
@@ -144,6 +149,7 @@ class MAMBPOConfig:
         check_choice(self, where, "reward", ("model", "rule"))
         check_choice(self, where, "first_action", ("policy", "replay"))
         check_choice(self, where, "model_activation", ("relu", "silu", "leaky_relu"))
+        check_choice(self, where, "model_step", ("sample", "mean"))
 
 
 class MAMBPO(MASAC):
@@ -307,16 +313,17 @@ class MAMBPO(MASAC):
         self, state: torch.Tensor, action: torch.Tensor, active: list[bool] | None = None
     ) -> torch.Tensor:
         """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
-        of one ensemble member per row (TS1). Rows are dealt to the members by a random
+        of one ensemble member per row (TS1), or its mean with ``model_step="mean"``. Rows are dealt to the members by a random
         permutation, so each member computes only its own share of the batch. Seed-batched,
         ``active``: the seeds that draw (``Algorithm.seed_noise``)."""
         x = self._model_input(state, action)
+        sample = self.mcfg.model_step == "sample"
         if not self.seeds:
-            return state + self.dynamics.sample_one_member(x)[0]
+            return state + self.dynamics.sample_one_member(x, sample=sample)[0]
         s, b, m = self.seeds, state.shape[1], self.mcfg.ensemble_size
         perm = self.seed_randperm(b, active)  # a seed that does not draw: a valid deal still
-        noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]), active)
-        return state + self.dynamics.sample_one_member(x, perm, noise)[:, 0]
+        noise = self.seed_noise((s, m, 1, -(-b // m), state.shape[-1]), active) if sample else None
+        return state + self.dynamics.sample_one_member(x, perm, noise, sample=sample)[:, 0]
 
     def _reward_models(self, x: torch.Tensor) -> torch.Tensor:
         """Every agent's reward model on ``x [B, in]`` (``[S, B, in]``) -> ``[N, B]``
