@@ -226,3 +226,33 @@ def test_model_data_says_what_it_needs(tmp_path) -> None:
     )
     with pytest.raises(ValueError, match="cannot be one team's algorithm"):
         Runner(cfg)
+
+
+@pytest.mark.parametrize("seeds", [0, 2])
+def test_mean_model_steps_are_one_members_mean_for_every_agent(seeds) -> None:
+    """``model_step="mean"``: each row's next observations are one member's predicted
+    means, the same member for every agent of the row; ``sample`` rows are no member's."""
+    env = make_vec_env("cooperative_navigation", num_envs=8, seed=0)
+    spec = EnvSpec.from_env(env)
+    gen = torch.Generator().manual_seed(0)
+    b, n = 96, spec.num_agents
+    obs = torch.randn(max(seeds, 1) * b, n, spec.obs_dim, generator=gen)  # [S * B, N, D]
+    action = torch.rand(max(seeds, 1) * b, n, spec.action_dim, generator=gen)
+    torch.manual_seed(0)
+    sample = MIRA(spec, SMALL_SAC, MIRAConfig(**small_mira()), seeds=seeds)
+    mean = MIRA(spec, SMALL_SAC, MIRAConfig(**small_mira(model_step="mean")), seeds=seeds)
+    mean.load_state_dict(sample.state_dict())
+    for algo in (sample, mean):
+        if seeds:
+            algo.set_seed_generators([torch.Generator().manual_seed(i) for i in range(seeds)])
+    x = mean._grouped(mean.model_input(obs, action))  # [(S,) N, B, in]
+    mu, _ = mean.dynamics.predict_delta(x)  # [(S,) M, N, B, D]
+    if seeds:  # [S, M, N, B, D] -> [M, N, S * B, D], the rows as predict_next_obs returns them
+        mu = mu.permute(1, 2, 0, 3, 4).flatten(2, 3)
+    members = obs.transpose(0, 1)[None] + mu  # [M, N, S * B, D]: each member's mean
+    for algo, is_mean in ((mean, True), (sample, False)):
+        nxt = algo.predict_next_obs(obs, action).transpose(0, 1)  # [N, S * B, D]
+        gap = (nxt[None] - members).abs().amax(-1).amax(1).amin(0)  # [S * B]: nearest member
+        assert bool((gap < 1e-5).all()) if is_mean else bool((gap > 2e-5).all())
+    with pytest.raises(ValueError, match="model_step"):
+        MIRAConfig(**small_mira(model_step="median")).validate()

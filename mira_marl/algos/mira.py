@@ -216,6 +216,10 @@ class MIRAConfig:
     model_first_action: Literal["policy", "replay"] = "policy"
     """With ``model_data``: a branched rollout's first action, a sample of the current
     policy (MAMBPO's default) or the replayed one (later steps always use the policy)."""
+    model_step: Literal["sample", "mean"] = "sample"
+    """With ``model_data``: a model step's next observations, a draw of each row's member's
+    Gaussian (``sample``; MBPO, MAMBPO) or that member's mean (``mean``, no noise). The
+    imagined rollouts that produce z follow ``propagation`` whatever this says."""
     model_data_warmup: int = 64
     """With ``model_data``: world-model gradient steps before the first rollout (an
     untrained model's transitions would fill the model buffer; MAMBPO's first round)."""
@@ -248,6 +252,7 @@ class MIRAConfig:
             raise ValueError(f"{where}real_ratio must be in [0, 1], got {self.real_ratio}")
         check_choice(self, where, "model_reward", ("model", "rule"))
         check_choice(self, where, "model_first_action", ("policy", "replay"))
+        check_choice(self, where, "model_step", ("sample", "mean"))
         check_widths(self, where, "reward_hidden")
         if self.model_data and self.encoder_input == "noise":
             raise ValueError(
@@ -1219,17 +1224,20 @@ class MIRA(MASAC):
 
     def predict_next_obs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every agent's next observation ``[B, N, D]`` from its own dynamics ensemble, under
-        the joint ``action [B, N, A]``: a sample of one member per row, the same member for
-        every agent of a row (``DynamicsEnsemble.sample_one_member``). Seed-batched: on the
+        the joint ``action [B, N, A]``: a sample of one member per row (its mean with
+        ``model_step="mean"``), the same member for every agent of a row
+        (``DynamicsEnsemble.sample_one_member``). Seed-batched: on the
         seeds' rows, each seed's rows dealt to its members from its own generator."""
         x = self.model_input(obs, action)  # [N, B, D + N*A]
+        sample = self.mcfg.model_step == "sample"
         if not self.seeds:
-            return obs + self.dynamics.sample_one_member(x).transpose(0, 1)
+            return obs + self.dynamics.sample_one_member(x, sample=sample).transpose(0, 1)
         s, n, rows = self.seeds, self.spec.num_agents, x.shape[1] // self.seeds
         m = self.mcfg.ensemble_size
         perm = self.seed_randperm(rows)
-        noise = self.seed_noise((s, m, n, -(-rows // m), self.spec.obs_dim))
-        delta = self.dynamics.sample_one_member(self._grouped(x).contiguous(), perm, noise)
+        noise = self.seed_noise((s, m, n, -(-rows // m), self.spec.obs_dim)) if sample else None
+        x = self._grouped(x).contiguous()
+        delta = self.dynamics.sample_one_member(x, perm, noise, sample=sample)
         return obs + self._ungrouped(delta).transpose(0, 1)
 
     def model_rewards(self, obs, action, next_obs, next_state) -> torch.Tensor:
