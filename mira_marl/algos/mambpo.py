@@ -313,9 +313,10 @@ class MAMBPO(MASAC):
         self, state: torch.Tensor, action: torch.Tensor, active: list[bool] | None = None
     ) -> torch.Tensor:
         """A next state ``[B, S]`` for ``state [B, S]`` and joint ``action [B, N, A]``: a sample
-        of one ensemble member per row (TS1), or its mean with ``model_step="mean"``. Rows are dealt to the members by a random
-        permutation, so each member computes only its own share of the batch. Seed-batched,
-        ``active``: the seeds that draw (``Algorithm.seed_noise``)."""
+        of one ensemble member per row (TS1), or its mean with ``model_step="mean"``. Rows
+        are dealt to the members by a random permutation, so each member computes only its
+        own share of the batch. Seed-batched, ``active``: the seeds that draw
+        (``Algorithm.seed_noise``)."""
         x = self._model_input(state, action)
         sample = self.mcfg.model_step == "sample"
         if not self.seeds:
