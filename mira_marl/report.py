@@ -70,6 +70,13 @@ class RunRecord:
         return h if h == "auto" else int(h)
 
     @property
+    def seeds_in_process(self) -> int:
+        """How many seeds trained in this run's process (a seed-batched run's members share
+        its wall time; their config.json's provenance names the batch's seeds)."""
+        batch = self.config.get("provenance", {}).get("seed_batch") or {}
+        return max(len(batch.get("seeds", [])), 1)
+
+    @property
     def gridded(self) -> bool:
         return self.trial.label != self.trial.algo
 
@@ -321,6 +328,10 @@ def build_report(
                 "updates": int(s.get("updates", 0)),
                 "wall_time_s": float(s["wall_time_s"]),
                 "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
+                # The run's cost: a seed batch's wall time is its seeds' together, so each
+                # member's share is the process's time over its seeds (an ordinary run: all).
+                "seeds_in_process": r.seeds_in_process,
+                "process_s": float(s["wall_time_s"]) / r.seeds_in_process,
                 "cr": cr,
                 "cd": cd,
                 # In a competitive run, the predators' (first team's) return, as the CR.
@@ -543,7 +554,7 @@ def build_report(
                     c = summarize(crs, bootstrap)
                     verdict = vs_random(crs, random_refs.of(group[0]))
                     d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
-                    w = np.mean([r.summary["wall_time_s"] for r in group])
+                    w = np.mean([by_name[r.trial.name]["process_s"] for r in group])
                     h_rows.append(
                         [
                             str(h),
@@ -577,7 +588,7 @@ def build_report(
                         "CR mean +- std",
                         "CR 95% CI",
                         "CD mean +- std",
-                        "wall s per run",
+                        "process s per run",
                         "vs random",
                     ],
                     h_rows,
@@ -672,7 +683,10 @@ def build_report(
     md += [
         "## Cost",
         "",
-        "Mean over seeds of each variant's runs (all runs: `tables/runs.csv`).",
+        "Mean over seeds of each variant's runs (all runs: `tables/runs.csv`). Seeds trained "
+        "in one process (`--batch-seeds`) share its wall time: a run's process seconds are "
+        "that time over the seeds in its process (an ordinary run's: its wall time), and "
+        "env steps per process second are what the run cost.",
         "",
     ]
     rows = []
@@ -686,13 +700,27 @@ def build_report(
                 f"{np.mean([x['episodes'] for x in g]):.0f}",
                 f"{np.mean([x['env_steps'] for x in g]):.0f}",
                 f"{np.mean([x['wall_time_s'] for x in g]):.0f}",
-                f"{np.mean([x['env_steps_per_s'] for x in g]):.0f}",
+                "/".join(str(n) for n in sorted({x["seeds_in_process"] for x in g})),
+                f"{np.mean([x['process_s'] for x in g]):.0f}",
+                f"{np.mean([x['env_steps'] / max(x['process_s'], 1e-9) for x in g]):.0f}",
             ]
         )
     md += _md_table(
-        ["scenario", "variant", "runs", "episodes", "env steps", "wall s", "env steps/s"], rows
+        [
+            "scenario",
+            "variant",
+            "runs",
+            "episodes",
+            "env steps",
+            "wall s",
+            "seeds per process",
+            "process s",
+            "env steps per process s",
+        ],
+        rows,
     )
-    md += ["", f"Total wall time of all runs: {sum(x['wall_time_s'] for x in run_rows):.0f} s.", ""]
+    total = sum(x["process_s"] for x in run_rows)
+    md += ["", f"Total process time of all runs: {total:.0f} s (a seed batch counted once).", ""]
     tagged = [r for r in runs if r.trial.tag]
     if tagged:
         md += nonstationary_section(

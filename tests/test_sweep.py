@@ -451,12 +451,22 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
             assert 1 <= float(s[f"h_min/{a}"]) <= float(s[f"h_mean/{a}"]) <= 3
     # The literal sweep's table lists the fixed H first and auto last.
     section = text.split("Rollout horizon H of mira-literal (Table 5)")[1]
-    assert "| wall s per run | vs random |" in section.split("\n\n")[1]
+    assert "| process s per run | vs random |" in section.split("\n\n")[1]
     rows = [line.split("|")[1].strip() for line in section.split("\n\n")[1].splitlines()[2:]]
     assert rows == ["2", "auto"]
     with open(rep / "tables" / "runs.csv") as f:
         runs = list(csv.DictReader(f))
     assert len(runs) == 10
+    # A seed batch's members share its wall time: each run's cost is its share, and the
+    # total counts each process once (the literal sweep's two trials ran alone).
+    for r in runs:
+        alone = r["variant"].startswith("mira-literal")
+        assert int(r["seeds_in_process"]) == (1 if alone else 2), r["trial"]
+        share = float(r["wall_time_s"]) / int(r["seeds_in_process"])
+        assert float(r["process_s"]) == pytest.approx(share), r["trial"]
+    total = sum(float(r["process_s"]) for r in runs)
+    assert f"Total process time of all runs: {total:.0f} s" in text
+    assert total < sum(float(r["wall_time_s"]) for r in runs)
     with open(rep / "tables" / "convergence.csv") as f:
         conv = {r["variant"]: r for r in csv.DictReader(f)}
     assert {
