@@ -621,51 +621,55 @@ class SweepStatus:
     counts: dict[str, int]
     """Trials per state (pending, running, done, failed, interrupted)."""
     running: list[tuple[str, float, float]]
-    """(trial, fraction done, seconds running) per running trial."""
+    """(trial or seed batch, fraction done, seconds running) per running process."""
     eta_s: float
     """Seconds until every trial is done (nan while nothing is measured)."""
 
 
 def sweep_status(
     sweep_dir: Path,
-    trials: Sequence[Trial],
+    units: Sequence[Trial | SeedBatch],
     state: SweepState,
     workers: int,
     started: dict[str, tuple[float, float]],
     now: float,
 ) -> SweepStatus:
-    """Counts, the running trials' progress (their logs' last progress lines) and an ETA:
-    each running trial's remaining time extrapolated from its own rate, plus the pending
-    trials at the mean duration of the trials measured so far, over ``workers``.
-    ``started`` holds, per running trial, the time and fraction done when it was first
+    """Counts of trials, the running processes' progress (their logs' last progress lines)
+    and an ETA: each running process's remaining time extrapolated from its own rate, plus
+    the pending ones at the mean duration of the processes measured so far, over
+    ``workers``. A seed batch is one process: its seeds count as trials but its time once.
+    ``started`` holds, per running process, the time and fraction done when it was first
     seen running: the rate is measured from there, so a trial that resumed at 80% is not
     projected to finish in a quarter of the time it has run since."""
     counts = dict.fromkeys(("pending", "running", "done", "failed", "interrupted"), 0)
-    running, totals = [], []
-    for t in trials:
-        st = state.status[t.name].state
-        counts[st] = counts.get(st, 0) + 1
-        if st == "done" and state.status[t.name].wall_s > 0:
-            totals.append(state.status[t.name].wall_s)
-        if st != "running":
-            started.pop(t.name, None)
+    running, totals, pending = [], [], 0
+    for unit in units:
+        first = state.status[members(unit)[0].name]  # a batch's members share their state
+        for t in members(unit):
+            st = state.status[t.name].state
+            counts[st] = counts.get(st, 0) + 1
+        if first.state in ("pending", "failed", "interrupted"):
+            pending += 1
+        if first.state == "done" and first.wall_s > 0:
+            totals.append(first.wall_s)
+        if first.state != "running":
+            started.pop(unit.name, None)
             continue
-        prog = trial_progress(Path(sweep_dir) / "logs" / f"{t.name}.log")
+        prog = trial_progress(Path(sweep_dir) / "logs" / f"{unit.name}.log")
         frac = prog[0] / prog[1] if prog and prog[1] else 0.0
-        t0, frac0 = started.setdefault(t.name, (now, frac))
+        t0, frac0 = started.setdefault(unit.name, (now, frac))
         since = now - t0
-        running.append((t.name, frac, since))
+        running.append((unit.name, frac, since))
         if frac - frac0 > 0.02 and since > 0:
-            totals.append(since / (frac - frac0))  # this trial's projected duration
+            totals.append(since / (frac - frac0))  # this process's projected duration
     typical = float(np.mean(totals)) if totals else math.nan
     remaining = 0.0
     for name, frac, since in running:
         ran = frac - started[name][1]  # the fraction run since it was first seen
         if ran > 0.02 and since > 0:
             remaining += since * (1.0 - frac) / ran
-        else:  # too little measured yet: the typical trial's time, less what it has run
+        else:  # too little measured yet: the typical process's time, less what it has run
             remaining += max(typical * (1.0 - frac) - since, 0.0)
-    pending = counts["pending"] + counts["failed"] + counts["interrupted"]
     eta = (remaining + pending * typical) / max(workers, 1)
     return SweepStatus(counts, running, eta)
 
@@ -700,7 +704,7 @@ class SweepMonitor:
     def __init__(
         self,
         sweep_dir: Path,
-        trials: Sequence[Trial],
+        units: Sequence[Trial | SeedBatch],
         state: SweepState,
         workers: int,
         echo: Callable[[str], None],
@@ -709,7 +713,7 @@ class SweepMonitor:
         every_s: float = 60.0,
         tty_every_s: float = 2.0,
     ) -> None:
-        self.sweep_dir, self.trials, self.state, self.workers = sweep_dir, trials, state, workers
+        self.sweep_dir, self.units, self.state, self.workers = sweep_dir, units, state, workers
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.every_s = tty_every_s if self.tty else every_s
@@ -732,7 +736,7 @@ class SweepMonitor:
 
     def _draw(self) -> None:
         status = sweep_status(
-            self.sweep_dir, self.trials, self.state, self.workers, self._started, time.time()
+            self.sweep_dir, self.units, self.state, self.workers, self._started, time.time()
         )
         text = format_status(status, self.tty)
         self.stream.write(text + "\n")
@@ -804,7 +808,7 @@ def run_sweep(
     )
     _STOP.signum = 0
     workers = jobs or max(1, (os.cpu_count() or 1) // threads)
-    monitor = SweepMonitor(sweep_dir, todo, state, workers, echo, every_s=status_every_s)
+    monitor = SweepMonitor(sweep_dir, units, state, workers, echo, every_s=status_every_s)
     with _STOP, monitor:
         if backend == "ray":
             from mira_marl.sweep_ray import run_ray

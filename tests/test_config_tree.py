@@ -270,6 +270,35 @@ def test_sweep_status_counts_progress_and_eta(tmp_path):
     assert st.eta_s == pytest.approx((0 + 0.2 * 500 + 1 * typical) / 2)
 
 
+def test_sweep_status_counts_a_seed_batch_as_one_process(tmp_path):
+    """Three seeds in one process: three trials in the counts, one process in the ETA
+    (its log, its rate, its time), as is a pending batch."""
+    trials = [
+        sw.Trial(f"h{h}__s{i}", "mira", "predator_prey", i, "mira", ())
+        for h in (1, 3, 5)
+        for i in range(3)
+    ]
+    done, running, pending = (sw.SeedBatch(tuple(trials[i : i + 3])) for i in (0, 3, 6))
+    units = [done, running, pending]
+    state = sw.SweepState(tmp_path, trials)
+    (tmp_path / "logs").mkdir()
+    for t in done.trials:
+        state.update(t.name, state="done", wall_s=300.0)  # the process's time, each member
+    for t in running.trials:
+        state.update(t.name, state="running")
+    log = tmp_path / "logs" / f"{running.name}.log"
+    log.write_text("episodes 100/400 (25.0%)\n")
+    started: dict = {}
+    st = sw.sweep_status(tmp_path, units, state, workers=1, started=started, now=1000.0)
+    assert st.counts["done"] == 3 and st.counts["running"] == 3 and st.counts["pending"] == 3
+    assert st.running == [(running.name, 0.25, 0.0)]
+    # Not measured yet: the typical process (300 s) less what it has run, plus one pending.
+    assert st.eta_s == pytest.approx(0.75 * 300 + 300)
+    log.write_text("episodes 200/400 (50.0%)\n")  # 25% in 100 s: 200 s left at that rate
+    st = sw.sweep_status(tmp_path, units, state, workers=1, started=started, now=1100.0)
+    assert st.eta_s == pytest.approx(200 + (300 + 400) / 2)
+
+
 # ---------------------------------------------------------------------- random reference
 def test_indistinguishable_from_random_on_known_answers():
     assert indistinguishable([14.0, 15.0], 14.0, 3.0) == "random"
