@@ -406,7 +406,7 @@ def test_mean_model_steps_are_one_members_mean_and_draw_no_noise(seeds) -> None:
     for algo, is_mean in ((mean, True), (sample, False)):
         nxt = algo.predict(state, action)  # [(S,) B, state]
         gap = (nxt.unsqueeze(-3) - members).abs().amax(-1).amin(-2)  # [(S,) B]: nearest member
-        # (an untrained member's std is small: its draws still sit >= 1e-4 off every mean)
+        # (an untrained member's std is small, yet its draws sit more than 2e-5 off every mean)
         assert bool((gap < 1e-6).all()) if is_mean else bool((gap > 2e-5).all())
     if seeds:  # the mean step drew no noise: each seed's generator moved by the deal only
         perm_only = [torch.Generator().manual_seed(i) for i in range(seeds)]
