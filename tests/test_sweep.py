@@ -722,3 +722,53 @@ def test_batch_seeds_runs_each_variants_seeds_in_one_process(tmp_path):
     assert "5 finished, 0 to run" in again[0]
     text = build_report(out, bootstrap=200).read_text()
     assert "mira-w masac.lr_actor=0.0003" in text
+
+
+def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
+    """scripts/keep_runs.py: a finished trial's tables and path-free config under the
+    template's name, nothing else; unfinished trials skipped; a second call keeps what is
+    there; a differing kept run is refused without --force; bad templates are one line."""
+    import importlib.util
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "keep_runs.py"
+    spec = importlib.util.spec_from_file_location("keep_runs", script)
+    keep_runs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(keep_runs)
+    sweep = tmp_path / "sweep"
+    groups = [group(seeds=[0, 1], grid={"vdn.lr": [0.001]})]
+    trials = sw.expand(groups)
+    sw.write_manifest(sweep, trials, groups)
+    done = sw.trial_dir(sweep, trials[0])
+    (done / "checkpoints").mkdir(parents=True)
+    (done / "checkpoints" / "ckpt_00000008.pt").write_bytes(b"weights")
+    (done / "episodes.csv").write_text("episode,env_steps,return\n1,25,3.5\n")
+    (done / "metrics.csv").write_text("episodes,train_return\n1,3.5\n")
+    (done / "summary.json").write_text('{"convergence_reward": 3.5}\n')
+    config = {"algo": "vdn", "run_dir": str(done), "resume": str(done), "seed": 0}
+    (done / "config.json").write_text(json.dumps(config))
+    sw.trial_dir(sweep, trials[1]).mkdir(parents=True)  # started, not finished
+
+    out = tmp_path / "kept"
+    res = keep_runs.main([str(sweep), str(out), "--name", "{vdn.lr}-{env}-s{seed}"])
+    assert res["kept"] == ["0.001-predator_prey-s0"] and res["unfinished"] == [trials[1].name]
+    kept = out / "0.001-predator_prey-s0"
+    assert sorted(p.name for p in kept.iterdir()) == [
+        "config.json", "episodes.csv", "metrics.csv", "summary.json"
+    ]  # fmt: skip
+    for name in ("episodes.csv", "metrics.csv", "summary.json"):
+        assert (kept / name).read_bytes() == (done / name).read_bytes()
+    assert json.loads((kept / "config.json").read_text()) == {"algo": "vdn", "seed": 0}
+    again = keep_runs.main([str(sweep), str(out), "--name", "{vdn.lr}-{env}-s{seed}"])
+    assert again["kept"] == [] and again["same"] == ["0.001-predator_prey-s0"]
+    (kept / "summary.json").write_text("{}")  # a different run under that name
+    with pytest.raises(ValueError, match="already holds a different run"):
+        keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}")
+    assert (kept / "summary.json").read_text() == "{}"  # refused before writing anything
+    keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}", force=True)
+    assert (kept / "summary.json").read_bytes() == (done / "summary.json").read_bytes()
+    with pytest.raises(ValueError, match="several trials one name"):
+        keep_runs.keep(sweep, out, "{env}")
+    with pytest.raises(ValueError, match=r"\{lr\} is not one of"):
+        keep_runs.keep(sweep, out, "{lr}-s{seed}")
+    with pytest.raises(SystemExit):  # the command line: one line, exit 2
+        keep_runs.main([str(sweep), str(out), "--name", "{lr}"])
