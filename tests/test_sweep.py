@@ -383,9 +383,7 @@ def test_ray_backend_local_cluster_with_retry(tmp_path, monkeypatch):
 
 
 # ------------------------------------------------------------------------------- report
-@pytest.fixture(scope="module")
-def tiny_sweep(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("report") / "sweep"
+def tiny_sweep_groups() -> list[sw.SweepGroup]:
     mira_set = {
         **TINY,
         "schedule.episodes": 32,
@@ -407,9 +405,17 @@ def tiny_sweep(tmp_path_factory) -> Path:
             grid={"mira.rollout_horizon": [2, "auto"]},
         ),
     ]
+    return groups
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report") / "sweep"
     # Seed-batched, as a user's sweep of this shape would run (6 processes instead of 10);
     # the report of unbatched trials is the nonstationary sweep's test below.
-    assert sw.run_sweep(out, groups, echo=lambda s: None, batch_seeds=True).ok
+    lines: list[str] = []
+    assert sw.run_sweep(out, tiny_sweep_groups(), echo=lines.append, batch_seeds=True).ok
+    (out.parent / "echo.txt").write_text("\n".join(lines))
     return out
 
 
@@ -687,41 +693,32 @@ def test_batch_seeds_batches_mira_only_where_its_settings_allow():
     assert all(("team_algo", ["prey=masac"]) in t.overrides for t in alone)
 
 
-def test_batch_seeds_runs_each_variants_seeds_in_one_process(tmp_path):
-    """--batch-seeds: MIRA-w's two seeds per learning rate are one `mira train --seeds`
-    process each, VDN's trials stay their own; the members' trial directories (and logs)
-    lead to the batch's seed runs, the report reads them, and a rerun has nothing to do."""
-    out = tmp_path / "sweep"
-    tiny = {**TINY, "masac.hidden": [32, 32], "masac.batch_size": 32}
-    groups = [
-        group(algos=["mira-w"], seeds=[0, 1], set=tiny, grid={"masac.lr_actor": [1e-3, 3e-4]}),
-        group(algos=["vdn"], seeds=[0]),
-    ]
-    units = sw.seed_batches(out, sw.expand(groups))
-    assert sorted(type(u).__name__ for u in units) == ["SeedBatch", "SeedBatch", "Trial"]
-    batch = next(u for u in units if isinstance(u, sw.SeedBatch))
-    assert batch.args()[-3:] == ["--seeds", "0", "1"] and "--seed" not in batch.args()
-    lines: list[str] = []
-    result = sw.run_sweep(out, groups, echo=lines.append, batch_seeds=True)
-    assert result.ok and len(result.done) == 5
-    assert "2 seed batch(es), 3 processes" in lines[0]
-    trials = {t.name: t for t in sw.expand(groups)}
-    for name, t in trials.items():
-        run = sw.trial_dir(out, t)
+def test_batch_seeds_runs_each_variants_seeds_in_one_process(tiny_sweep):
+    """--batch-seeds (the report's tiny sweep): each variant's two seeds are one `mira train
+    --seeds` process, a variant with one seed stays its own trial; the members' trial
+    directories (and logs) lead to the batch's seed runs, and a rerun has nothing to do."""
+    groups = tiny_sweep_groups()
+    units = sw.seed_batches(None, sw.expand(groups))
+    batches = [u for u in units if isinstance(u, sw.SeedBatch)]
+    assert len(units) == 6 and len(batches) == 4  # vdn, mira, mira-w, mira H=2; two alone
+    assert batches[0].args()[-3:] == ["--seeds", "0", "1"] and "--seed" not in batches[0].args()
+    first = (tiny_sweep.parent / "echo.txt").read_text().splitlines()[0]
+    assert "4 seed batch(es), 6 processes" in first
+    batched = {t.name for b in batches for t in b.trials}
+    for t in sw.expand(groups):
+        run = sw.trial_dir(tiny_sweep, t)
         assert sw.is_finished(run)
-        if t.algo == "mira-w":
+        if t.name in batched:
             assert run.is_symlink() and run.resolve().parent.parent.name == "batches"
             assert json.loads((run / "config.json").read_text())["seed"] == t.seed
-            assert (out / "logs" / f"{name}.log").is_symlink()
+            assert (tiny_sweep / "logs" / f"{t.name}.log").is_symlink()
         else:
             assert not run.is_symlink()
-    status = json.loads((out / "status.json").read_text())
+    status = json.loads((tiny_sweep / "status.json").read_text())
     assert {v["state"] for v in status.values()} == {"done"}
     again: list[str] = []
-    assert sw.run_sweep(out, groups, echo=again.append, batch_seeds=True).skipped
-    assert "5 finished, 0 to run" in again[0]
-    text = build_report(out, bootstrap=200).read_text()
-    assert "mira-w masac.lr_actor=0.0003" in text
+    assert sw.run_sweep(tiny_sweep, groups, echo=again.append, batch_seeds=True).skipped
+    assert "10 finished, 0 to run" in again[0]
 
 
 def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
