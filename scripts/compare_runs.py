@@ -4,7 +4,9 @@
         masac-noise=runs/masac-noise/predator_prey-s0 \
         "history, target next=runs/mira-history-next/predator_prey-s0" ...
 
-Several runs under one label (repeat the label) are seeds of one variant. For each run:
+Several runs under one label (repeat the label) are seeds of one variant. Labels and run
+paths may hold "=" (``H=1=RUNS/hsweep/trials/...horizon=1__s0``): the label ends where a
+run directory follows. For each run:
 episodes done, CR (mean of the last 100 training episodes; only for finished runs), mean
 training return over consecutive windows of ``--window`` episodes (so unfinished runs
 compare at equal episodes), the probe gain and critic sensitivity of z over the second
@@ -85,10 +87,15 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--window must be >= 1, got {args.window}")
     groups: dict[str, list[dict]] = {}
     for item in args.runs:
-        label, sep, where = item.partition("=")
-        run = Path(where)
-        if not sep or not label or not (run / "episodes.csv").exists():
+        # Labels and run paths may both hold "=" (a sweep's trial directory names its grid
+        # values): the label ends at the first "=" after which a run directory follows.
+        splits = [i for i, c in enumerate(item) if c == "="]
+        at = next(
+            (i for i in splits if i and (Path(item[i + 1 :]) / "episodes.csv").exists()), None
+        )
+        if at is None:
             p.error(f"want LABEL=RUN_DIR with a run's episodes.csv, got {item!r}")
+        label, run = item[:at], Path(item[at + 1 :])
         groups.setdefault(label, []).append(
             describe(run, args.window, args.reach, paper_sigma(args.env))
         )

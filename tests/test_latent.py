@@ -513,3 +513,11 @@ def test_reprobe_and_compare_scripts_read_a_finished_run(tmp_path) -> None:
     assert "| m | 1, 1 | 1 | 2/2 |" in (tmp_path / "c" / "compare.md").read_text()
     table = load("compare_runs").main([*out, "--reach", "1e9", f"m={run}"])
     assert table["m"][0]["reach"] is None
+    # "=" in a label and in a run's path (a sweep's trial names hold their grid values).
+    grid = tmp_path / "trials" / "predator_prey__mira__mira.rollout_horizon=1__s0"
+    grid.parent.mkdir()
+    run.rename(grid)
+    table = load("compare_runs").main([*out, f"H=1={grid}"])
+    assert list(table) == ["H=1"] and table["H=1"][0]["finished"]
+    with pytest.raises(SystemExit):
+        load("compare_runs").main([*out, f"H=1={tmp_path / 'missing'}"])
