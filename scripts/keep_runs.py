@@ -85,6 +85,10 @@ def keep(sweep: Path, out: Path, template: str | None, force: bool = False) -> d
             result["unfinished"].append(t.name)
             continue
         files, dst = kept_files(run), out / names[t.name]
+        if dst.exists() and (not dst.is_dir() or any(not p.is_file() for p in dst.iterdir())):
+            # A file, or a directory with folders in it (a whole run, with checkpoints?):
+            # not a kept run, and never replaced.
+            raise ValueError(f"{dst} exists and is not a kept run's directory; pick another --name")
         old = {p.name: p.read_bytes() for p in dst.iterdir()} if dst.is_dir() else {}
         if old == files:
             result["same"].append(names[t.name])
@@ -94,11 +98,13 @@ def keep(sweep: Path, out: Path, template: str | None, force: bool = False) -> d
                 f"{dst} already holds a different run (not {t.name}'s files); "
                 "pick another --name or replace it with --force"
             )
-        plan[dst] = files
-    for dst, files in plan.items():  # every check passed: write
+        plan[dst] = (files, set(old) - set(files))
+    for dst, (files, stale) in plan.items():  # every check passed: write
         dst.mkdir(parents=True, exist_ok=True)
         for name, data in files.items():
             atomic_write_bytes(dst / name, data)
+        for name in stale:  # --force replaces the whole kept run
+            (dst / name).unlink()
         result["kept"].append(dst.name)
     return result
 

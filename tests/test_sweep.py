@@ -761,8 +761,13 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
     with pytest.raises(ValueError, match="already holds a different run"):
         keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}")
     assert (kept / "summary.json").read_text() == "{}"  # refused before writing anything
+    (kept / "notes.txt").write_text("stale")
     keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}", force=True)
     assert (kept / "summary.json").read_bytes() == (done / "summary.json").read_bytes()
+    assert not (kept / "notes.txt").exists()  # --force replaces the whole kept run
+    (kept / "checkpoints").mkdir()  # a folder: not a kept run, never replaced
+    with pytest.raises(ValueError, match="is not a kept run's directory"):
+        keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}", force=True)
     with pytest.raises(ValueError, match="several trials one name"):
         keep_runs.keep(sweep, out, "{env}")
     with pytest.raises(ValueError, match=r"\{lr\} is not one of"):
