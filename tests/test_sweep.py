@@ -353,12 +353,17 @@ def test_failed_trial_is_retried_then_reported(tmp_path, monkeypatch):
     assert status["predator_prey__vdn__s1"]["attempts"] == 2
     assert status["predator_prey__vdn__s0"]["attempts"] == 1
     assert "injected failure" in (out / "logs" / "predator_prey__vdn__s1.log").read_text()
-    # Without retries the failure is reported and the other trial still finishes.
+    # Without retries the failure is reported and the trial after it still runs (one
+    # worker, the failing seed first).
     (tmp_path / "failed-once").unlink()
     out2 = tmp_path / "sweep2"
-    result = sw.run_sweep(out2, [g], jobs=1, max_retries=0, echo=lambda s: None)
+    result = sw.run_sweep(out2, [group(seeds=[1, 0])], jobs=1, max_retries=0, echo=lambda s: None)
     assert list(result.failed) == ["predator_prey__vdn__s1"]
     assert result.done == ["predator_prey__vdn__s0"]
+    logs = out2 / "logs"
+    assert (logs / "predator_prey__vdn__s1.log").stat().st_mtime <= (
+        logs / "predator_prey__vdn__s0.log"
+    ).stat().st_mtime  # s0 ran after the failure
 
 
 # ------------------------------------------------------------------------------ Ray backend
