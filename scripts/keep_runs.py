@@ -85,11 +85,12 @@ def keep(sweep: Path, out: Path, template: str | None, force: bool = False) -> d
             result["unfinished"].append(t.name)
             continue
         files, dst = kept_files(run), out / names[t.name]
-        if dst.exists() and (not dst.is_dir() or any(not p.is_file() for p in dst.iterdir())):
+        entries = list(dst.iterdir()) if dst.is_dir() else []
+        if (dst.exists() and not dst.is_dir()) or any(not p.is_file() for p in entries):
             # A file, or a directory with folders in it (a whole run, with checkpoints?):
             # not a kept run, and never replaced.
             raise ValueError(f"{dst} exists and is not a kept run's directory; pick another --name")
-        old = {p.name: p.read_bytes() for p in dst.iterdir()} if dst.is_dir() else {}
+        old = {p.name: p.read_bytes() for p in entries}
         if old == files:
             result["same"].append(names[t.name])
             continue
