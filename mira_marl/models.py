@@ -114,18 +114,18 @@ class DynamicsEnsemble(nn.Module):
         return norm.mean.view(shape), norm.std.view(shape)
 
     def _exp(self, x: torch.Tensor) -> torch.Tensor:
-        """``exp``; seed-batched, row by row (``nn.per_row``), so that a seed's values do
-        not depend on how many seeds share the tensor."""
-        return seedwise(bool(self.seeds))(torch.exp, x)
+        """``exp``; seed-batched, a seed at a time (``nn.per_seed``), so that a seed's values
+        do not depend on how many seeds share the tensor."""
+        return seedwise(self.seeds)(torch.exp, x)
 
     def _heads(
         self, out: torch.Tensor, shape: tuple[int, ...]
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's ``[G, B, 2D]`` output -> bounded mean and log-variance of ``shape``."""
         mean, logvar = out.chunk(2, dim=-1)
-        # Seed-batched, row by row (``nn.per_row``): a seed's values then do not depend on
-        # how many seeds share the tensor.
-        ew = seedwise(bool(self.seeds))
+        # Seed-batched ([S * M * N, B, D], seed outermost), a seed at a time
+        # (``nn.per_seed``): a seed's values then do not depend on how many seeds share it.
+        ew = seedwise(self.seeds)
         logvar = self.max_logvar - ew(F.softplus, self.max_logvar - logvar)
         logvar = self.min_logvar + ew(F.softplus, logvar - self.min_logvar)
         return mean.view(shape), logvar.view(shape)
@@ -273,11 +273,16 @@ class OpponentModel(nn.Module):
         # seeds > 1: one model per agent of each seed of a seed-batched run (groups seed
         # outermost); its methods then take a leading seed dim.
         self.net = StackedMLP(seeds * num_agents, obs_dim, hidden, 2 * self.others * action_dim)
+        self.seeds = seeds
         # Row i: the other agents in increasing order; their Boxes are [N, N-1, A].
         idx = torch.tensor([[j for j in range(num_agents) if j != i] for i in range(num_agents)])
         self.register_buffer("other_index", idx)
         self.register_buffer("low", low[idx].clone())
         self.register_buffer("high", high[idx].clone())
+
+    def _seeds(self, obs: torch.Tensor) -> int:
+        """The seed blocks of ``obs``'s leading dim (1 unless seed-batched ``[S, N, B, D]``)."""
+        return self.seeds if obs.dim() == 4 else 1
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``obs [N, B, D]`` -> mean and log-std ``[N, B, N-1, A]`` of the others' actions
@@ -287,7 +292,7 @@ class OpponentModel(nn.Module):
         out = out.view(*obs.shape[:-1], self.others, 2 * self.a)
         raw_mean, log_std = out.chunk(2, dim=-1)
         low, high = self.low[:, None], self.high[:, None]
-        mean = low + (high - low) * seedwise(obs.dim() == 4)(torch.sigmoid, raw_mean)
+        mean = low + (high - low) * seedwise(self._seeds(obs))(torch.sigmoid, raw_mean)
         return mean, log_std.clamp(LOG_STD_MIN, 1.0)
 
     def loss(
@@ -297,7 +302,7 @@ class OpponentModel(nn.Module):
         policy entropy. Returns (loss, per-agent loss [N], each averaged per action entry);
         seed-batched (a leading seed dim on both) the per-agent loss is ``[S, N]``."""
         mean, log_std = self(obs)
-        std = seedwise(obs.dim() == 4)(torch.exp, log_std)
+        std = seedwise(self._seeds(obs))(torch.exp, log_std)
         nll = 0.5 * ((others - mean) / std) ** 2 + log_std + 0.5 * math.log(2 * math.pi)
         entropy = log_std + 0.5 * math.log(2 * math.pi * math.e)
         per_entry = (nll - rho * entropy).mean(-3)  # [N, N-1, A] ([S, N, N-1, A])
@@ -313,7 +318,7 @@ class OpponentModel(nn.Module):
         if deterministic:
             return mean
         noise = torch.randn_like(mean) if eps is None else eps
-        a = mean + seedwise(obs.dim() == 4)(torch.exp, log_std) * noise
+        a = mean + seedwise(self._seeds(obs))(torch.exp, log_std) * noise
         return torch.maximum(torch.minimum(a, self.high[:, None]), self.low[:, None])
 
 
@@ -485,9 +490,7 @@ class TrajectoryEncoder(nn.Module):
         return mean, logvar.clamp(-10.0, 2.0)
 
 
-def kl_to_standard_normal(
-    mean: torch.Tensor, logvar: torch.Tensor, seeded: bool = False
-) -> torch.Tensor:
-    """``KL(N(mean, exp(logvar)) || N(0, I))`` summed over the last dimension (``seeded``:
-    the exp row by row, ``nn.per_row``)."""
-    return 0.5 * (mean**2 + seedwise(seeded)(torch.exp, logvar) - 1.0 - logvar).sum(-1)
+def kl_to_standard_normal(mean: torch.Tensor, logvar: torch.Tensor, seeds: int = 0) -> torch.Tensor:
+    """``KL(N(mean, exp(logvar)) || N(0, I))`` summed over the last dimension (``seeds`` > 1:
+    ``[S, ...]`` inputs, the exp a seed at a time, ``nn.per_seed``)."""
+    return 0.5 * (mean**2 + seedwise(seeds)(torch.exp, logvar) - 1.0 - logvar).sum(-1)

@@ -104,6 +104,7 @@ class SquashedGaussianActor(nn.Module):
         super().__init__()
         self.net = StackedMLP(seeds * num_agents, in_features, hidden, 2 * action_dim)
         self.action_dim = action_dim
+        self.seeds = seeds
         self.register_buffer("scale", ((high - low) / 2)[:, None, :].clone())  # [N, 1, A]
         self.register_buffer("center", ((high + low) / 2)[:, None, :].clone())
 
@@ -121,9 +122,9 @@ class SquashedGaussianActor(nn.Module):
         use (seed-batched runs draw it from each seed's own generator); default a fresh
         ``randn`` from the global generator."""
         mean, log_std = self(x)
-        # Seed-batched ([S, N, B, in]): row by row, so a seed's values do not depend on its
-        # company (``per_row``).
-        ew = seedwise(x.dim() == 4)
+        # Seed-batched ([S, N, B, in]): one seed at a time, so a seed's values do not depend
+        # on its company (``per_seed``).
+        ew = seedwise(self.seeds if x.dim() == 4 else 1)
         std = ew(torch.exp, log_std)
         # A deterministic action draws nothing (the generator's stream stays where it was).
         noise = None if deterministic else (torch.randn_like(mean) if eps is None else eps)
@@ -138,23 +139,36 @@ class SquashedGaussianActor(nn.Module):
         return y * self.scale + self.center, log_prob - log_det
 
 
-def per_row(fn, x: torch.Tensor) -> torch.Tensor:
-    """``fn(x)`` for an elementwise ``fn``, computed row by row along the last dimension.
+def per_seed(
+    fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, seeds: int
+) -> torch.Tensor:
+    """``fn(x)`` for an elementwise ``fn``, one call per seed's block of ``x``'s leading dim.
 
     On a contiguous tensor PyTorch's CPU kernels run one vectorised loop over all
-    elements and finish the last few (fewer than a SIMD vector) with scalar code, whose
-    ``exp`` or ``tanh`` can differ from the vectorised one in the last bit. Seed-batched,
-    which elements are the last few depends on how many seeds share the tensor, so a
-    seed's values would depend on its company. A view with a gap after every row cannot
-    be flattened, so the kernel loops row by row and every row has the same vectorised
-    and scalar parts whatever the leading dimensions hold (at the cost of one copy)."""
-    return fn(F.pad(x, (0, 1))[..., :-1])
+    elements and finish the last few (fewer than two SIMD vectors) with scalar code, whose
+    ``exp``, ``tanh`` or ``softplus`` can differ from the vectorised one in the last bit;
+    with several threads the split into chunks also depends on the tensor's size.
+    Seed-batched, both depend on how many seeds share the tensor, so a seed's values would
+    depend on its company. Here ``x``'s leading dim holds ``seeds`` blocks (seed
+    outermost: ``[S, ...]`` or ``[S * G, ...]``) and each block is its own call, laid out
+    as that seed's tensor alone (``seeds`` 1) would be, so a seed's values (and, through
+    autograd, its gradients) are the same whatever else the tensor holds. ``seeds`` <= 1:
+    ``fn(x)`` as it is. (The earlier row-by-row form, a view with a gap after every row,
+    made every row of fewer than two vectors scalar code: exact too, but ``softplus`` and
+    ``exp`` ran 12-15x slower, a fifth of a seed-batched world-model update.)"""
+    if seeds <= 1:
+        return fn(x)
+    # [S * G, ...] -> S blocks [G, ...]; unbind gives views, stack one copy (the old pad's).
+    blocks = x.unflatten(0, (seeds, -1)).unbind(0)
+    return torch.stack([fn(b) for b in blocks]).flatten(0, 1)
 
 
-def seedwise(seeded: bool) -> Callable[..., torch.Tensor]:
-    """``ew(fn, x)``: ``fn(x)``, row by row (``per_row``) where ``seeded``; as it is otherwise
-    (an ordinary run's numbers stay exactly what they were)."""
-    return per_row if seeded else (lambda fn, x: fn(x))
+def seedwise(seeds: int) -> Callable[..., torch.Tensor]:
+    """``ew(fn, x)``: ``fn(x)`` one seed's block at a time (``per_seed``) for ``seeds`` > 1;
+    as it is otherwise (an ordinary run's numbers stay exactly what they were)."""
+    if seeds <= 1:
+        return lambda fn, x: fn(x)
+    return lambda fn, x: per_seed(fn, x, seeds)
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMAConfig
@@ -28,6 +29,7 @@ from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.cli import main
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
+from mira_marl.nn import per_seed
 from mira_marl.training import io
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.evaluation import load_policy, load_run_config
@@ -74,7 +76,7 @@ def _masac(spec, seeds=0):
 
 def _masac_odd_sizes(spec, seeds=0):
     # A batch of 30: the per-seed blocks of the actor's exp, tanh and softplus are not a
-    # whole number of SIMD vectors, so they must run row by row (``nn.per_row``).
+    # whole number of SIMD vectors, so they must run one seed at a time (``nn.per_seed``).
     return MASAC(spec, MASACConfig(hidden=(32, 32), batch_size=30), seeds=seeds)
 
 
@@ -88,6 +90,40 @@ def _maac(spec, seeds=0):
 
 def _vdn(spec, seeds=0):
     return VDN(spec, VDNConfig(hidden=(32, 32), batch_size=32, epsilon_steps=50), seeds=seeds)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("fn", [torch.exp, torch.tanh, torch.sigmoid, F.softplus])
+def test_per_seed_ops_give_each_seed_its_values_and_gradients_alone(fn, threads) -> None:
+    """``nn.per_seed``: each seed's block of a stacked elementwise op (values and
+    gradients) is what the op gives that seed's tensor alone: 64 seeds whose blocks end in
+    a scalar tail (310 floats; on the whole tensor those elements would run vectorised, and
+    ``softplus`` and ``sigmoid`` then differ in the last bit), a non-contiguous block (a
+    chunk, as the networks' heads take it), and, with 2 threads, blocks large enough to be
+    split into chunks."""
+    torch.manual_seed(0)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        cases = [(64, (64 * 2, 5, 31), False), (3, (3, 9, 62), True), (3, (3 * 4, 700, 30), False)]
+        for seeds, shape, chunk in cases:
+            last = 2 * shape[2] if chunk else shape[2]
+            full = torch.randn(*shape[:2], last, requires_grad=True)
+            x = full.chunk(2, dim=-1)[1] if chunk else full
+            y = per_seed(fn, x, seeds)
+            assert y.shape == x.shape
+            y.sum().backward()
+            for s in range(seeds):
+                one = full.detach().unflatten(0, (seeds, -1))[s].clone().requires_grad_(True)
+                y1 = fn(one.chunk(2, dim=-1)[1] if chunk else one)
+                y1.sum().backward()
+                assert torch.equal(y.detach().unflatten(0, (seeds, -1))[s], y1.detach()), shape
+                assert torch.equal(full.grad.unflatten(0, (seeds, -1))[s], one.grad), shape
+        # One seed is the plain op (an ordinary run's and a single seed's numbers).
+        x = torch.randn(4, 30)
+        assert torch.equal(per_seed(fn, x, 1), fn(x))
+    finally:
+        torch.set_num_threads(previous)
 
 
 @pytest.mark.parametrize(

@@ -195,8 +195,8 @@ class MASAC(Algorithm):
         return joint_with_own(own, others, self.perm)
 
     def _alpha(self) -> torch.Tensor:
-        """The temperatures ``exp(log_alpha)``, ``[N]`` (``[S, N]``; row by row, ``nn.per_row``)."""
-        return seedwise(bool(self.seeds))(torch.exp, self.log_alpha)
+        """The temperatures ``exp(log_alpha)``, ``[N]`` (``[S, N]``; a seed at a time, ``nn.per_seed``)."""
+        return seedwise(self.seeds)(torch.exp, self.log_alpha)
 
     @torch.no_grad()
     def act(

@@ -797,7 +797,7 @@ class MIRA(MASAC):
             return mean, mean, logvar
         eps = self.seed_noise(tuple(mean.shape), active)
         noise = torch.randn_like(mean) if eps is None else eps
-        std = seedwise(bool(self.seeds))(torch.exp, 0.5 * logvar)  # (``nn.per_row``)
+        std = seedwise(self.seeds)(torch.exp, 0.5 * logvar)  # (``nn.per_seed``)
         return mean + std * noise, mean, logvar
 
     def infer(
@@ -1019,7 +1019,7 @@ class MIRA(MASAC):
                 self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
             z, mean, logvar = self.latent_at(windows, back)
             if logvar is not None:
-                kl = kl_to_standard_normal(mean, logvar, bool(self.seeds)).mean(-1).sum(-1)
+                kl = kl_to_standard_normal(mean, logvar, self.seeds).mean(-1).sum(-1)
             use_mean = cfg.critic_z == "mean" and mean is not None
             z_q = mean if use_mean else z  # what the critics see
             if not cfg.critic_grad:

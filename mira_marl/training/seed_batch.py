@@ -15,9 +15,9 @@ Independence: a seed's random draws come from its own generators only (the env's
 buffer's, the warm-up's and, in the algorithm, one per seed), and every stacked kernel
 computes each seed's slice exactly as it would alone (Adam uses the foreach kernel for
 that, see ``Algorithm.adam``), so a seed's run is bit for bit the same whichever seeds
-share its process (tests). Elementwise ops whose per-seed block is not a whole number of
-SIMD vectors run row by row for that (``nn.per_row``); docs/training.md names the sizes
-where a last-bit difference remains. It is not the same run as ``mira train --seed s``:
+share its process (tests). Elementwise ops whose scalar tail would depend on the seeds in
+the tensor run one seed's block at a time for that (``nn.per_seed``); docs/training.md
+names the sizes where a last-bit difference remains. It is not the same run as ``mira train --seed s``:
 there the algorithm draws from the process's global generator. Model-based data
 (MAMBPO, MIRA's ``model_data``) runs for all seeds at once too (``_model_data``), each
 seed's rollouts going to its own model buffer.
