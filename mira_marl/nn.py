@@ -155,7 +155,7 @@ def per_seed(
     autograd, its gradients) are the same whatever else the tensor holds. ``seeds`` <= 1:
     ``fn(x)`` as it is. (The earlier row-by-row form, a view with a gap after every row,
     made every row of fewer than two vectors scalar code: exact too, but ``softplus`` and
-    ``exp`` ran 12-15x slower, a fifth of a seed-batched world-model update.)"""
+    ``exp`` ran 12x and 16x slower, a fifth of a seed-batched world-model update.)"""
     if seeds <= 1:
         return fn(x)
     # [S * G, ...] -> S blocks [G, ...]; unbind gives views, stack one copy (the old pad's).
@@ -166,8 +166,6 @@ def per_seed(
 def seedwise(seeds: int) -> Callable[..., torch.Tensor]:
     """``ew(fn, x)``: ``fn(x)`` one seed's block at a time (``per_seed``) for ``seeds`` > 1;
     as it is otherwise (an ordinary run's numbers stay exactly what they were)."""
-    if seeds <= 1:
-        return lambda fn, x: fn(x)
     return lambda fn, x: per_seed(fn, x, seeds)
 
 
