@@ -330,8 +330,15 @@ def build_report(
                 "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
                 # The run's cost: a seed batch's wall time is its seeds' together, so each
                 # member's share is the process's time over its seeds (an ordinary run: all).
+                # summary.json counts that share stretch by stretch (a member resumed alone
+                # pays its own time from then on); older runs: wall time over the seeds
+                # config.json names.
                 "seeds_in_process": r.seeds_in_process,
-                "process_s": float(s["wall_time_s"]) / r.seeds_in_process,
+                "process_s": (
+                    float(s["process_time_s"])
+                    if s.get("process_time_s") is not None
+                    else float(s["wall_time_s"]) / r.seeds_in_process
+                ),
                 "cr": cr,
                 "cd": cd,
                 # In a competitive run, the predators' (first team's) return, as the CR.
@@ -685,8 +692,9 @@ def build_report(
         "",
         "Mean over seeds of each variant's runs (all runs: `tables/runs.csv`). Seeds trained "
         "in one process (`--batch-seeds`) share its wall time: a run's process seconds are "
-        "that time over the seeds in its process (an ordinary run's: its wall time), and "
-        "env steps per process second are what the run cost.",
+        "that time over the seeds in its process (an ordinary run's: its wall time; a batch "
+        "member resumed alone pays its own time from then on), and env steps per process "
+        "second are what the run cost.",
         "",
     ]
     rows = []

@@ -584,6 +584,25 @@ def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
         assert json.loads((run / seed / "summary.json").read_text())["episodes"] == 64
 
 
+def test_a_member_resumed_alone_pays_its_own_time(tmp_path) -> None:
+    """A run's cost (summary.json's ``process_time_s``) is its share of the processes it
+    trained in: half the time of a two-seed batch, then, resumed alone from an earlier
+    checkpoint, all of its own time from there on (the report's process seconds)."""
+    run = tmp_path / "pp"
+    SeedBatchRunner(tiny(run, [0, 1], episodes=32)).run()
+    for seed in ("s0", "s1"):
+        s = json.loads((run / seed / "summary.json").read_text())
+        assert s["process_time_s"] == pytest.approx(s["wall_time_s"] / 2, abs=0.01)
+    first = next(p for p in io.checkpoint_paths(run / "s0") if io.checkpoint_episode(p) == 16)
+    counted = io.load_checkpoint(run / "s0", first.name)[1]["counters"]
+    assert counted["process_time"] == pytest.approx(counted["wall_time"] / 2)
+    main(["train", "--resume", str(run / "s0"), "--checkpoint", first.name])
+    s = json.loads((run / "s0" / "summary.json").read_text())
+    alone = s["wall_time_s"] - counted["wall_time"]
+    assert s["episodes"] == 32 and alone > 0
+    assert s["process_time_s"] == pytest.approx(counted["process_time"] + alone, abs=0.01)
+
+
 def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> None:
     batch = SeedBatchRunner(tiny(tmp_path / "nan", [4, 7]))
     real = batch.algo.update

@@ -473,8 +473,8 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
     for r in runs:
         alone = r["variant"].startswith("mira-literal")
         assert int(r["seeds_in_process"]) == (1 if alone else 2), r["trial"]
-        share = float(r["wall_time_s"]) / int(r["seeds_in_process"])
-        assert float(r["process_s"]) == pytest.approx(share), r["trial"]
+        share = float(r["wall_time_s"]) / int(r["seeds_in_process"])  # summaries round to 0.01
+        assert float(r["process_s"]) == pytest.approx(share, abs=0.01), r["trial"]
     total = sum(float(r["process_s"]) for r in runs)
     assert f"Total process time of all runs: {total:.0f} s" in text
     assert total < sum(float(r["wall_time_s"]) for r in runs)

@@ -379,6 +379,11 @@ class Runner:
         # Counters and logs (all restored on resume).
         self.env_steps = self.episodes = self.updates = 0
         self.wall_time = 0.0
+        #: This run's share of the processes it trained in: each stretch of wall time over
+        #: the runs its process trained then (a seed batch's S seeds share it; a member
+        #: resumed alone pays its own). None after a resume from a checkpoint that predates
+        #: the count.
+        self.process_time: float | None = 0.0
         self.update_credit = 0.0
         self.rows: list[dict[str, Any]] = []
         self.episode_log: list[tuple[int, int, float]] = []  # (episode, env_steps, return)
@@ -471,6 +476,7 @@ class Runner:
                 "episodes": self.episodes,
                 "updates": self.updates,
                 "wall_time": self.wall_time,
+                "process_time": self.process_time,
                 "update_credit": self.update_credit,
                 "next_log": self.next_log,
                 "next_eval": self.next_eval,
@@ -536,6 +542,7 @@ class Runner:
                     f"checkpoint {path.name} holds no model buffer to resume {self.cfg.algo} with"
                 )
             self.model_buffer.load_state_dict(ck["model_buffer"])
+        self.process_time = None  # unknown, unless the checkpoint counted it
         for k, v in ck["counters"].items():
             setattr(self, k, v)
         if self.cfg.checkpoint is not None:
@@ -889,10 +896,13 @@ class Runner:
         self.tb.close()
         return self.finish(self.last_eval)
 
-    def _add_time(self, collect: float, update: float, wall: float) -> None:
+    def _add_time(self, collect: float, update: float, wall: float, company: int = 1) -> None:
+        """Count a stretch of training time; ``company``: the runs this process trained in it."""
         self.time_collect += collect
         self.time_update += update
         self.wall_time += wall
+        if self.process_time is not None:
+            self.process_time += wall / company
 
     def interval_rate(self, now: float) -> float:
         """Env steps per second over the logging interval so far."""
@@ -961,6 +971,8 @@ class Runner:
             "env_steps": self.env_steps,
             "updates": self.updates,
             "wall_time_s": round(self.wall_time, 2),
+            # The run's cost: its share of its processes' time (``process_time``).
+            "process_time_s": None if self.process_time is None else round(self.process_time, 2),
             "convergence_reward": convergence_reward(returns),
             "convergence_duration": convergence_duration(returns, sigma=sigma),
             "smoothing_sigma": sigma,

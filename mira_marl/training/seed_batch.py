@@ -194,7 +194,7 @@ class SeedBatchRunner:
             self._learn()
             now = time.monotonic()
             for r in self.runners:  # the seeds share the process's time
-                r._add_time(t1 - t0, now - t1, now - tick)
+                r._add_time(t1 - t0, now - t1, now - tick, len(self.runners))
             tick = now
             recent = [x for r in self.runners for x in r.interval_returns[-20:]]
             progress.update(
