@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -161,6 +161,18 @@ def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
             )
         )
     return runs, missing
+
+
+def process_seconds(summary: Mapping[str, Any], seeds_in_process: int) -> float:
+    """A run's cost in process seconds. A seed batch's wall time is its seeds' together, so
+    each member's share is the process's time over its seeds (an ordinary run: all of it).
+    summary.json counts that share stretch by stretch (``process_time_s``: a member resumed
+    alone pays its own time from then on); a run without the count (written before it
+    existed, or resumed from such a checkpoint) is charged its wall time over the seeds
+    that its config.json names."""
+    if summary.get("process_time_s") is not None:
+        return float(summary["process_time_s"])
+    return float(summary["wall_time_s"]) / max(seeds_in_process, 1)
 
 
 def _group(runs: Sequence[RunRecord], key) -> dict[Any, list[RunRecord]]:
@@ -328,17 +340,8 @@ def build_report(
                 "updates": int(s.get("updates", 0)),
                 "wall_time_s": float(s["wall_time_s"]),
                 "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
-                # The run's cost: a seed batch's wall time is its seeds' together, so each
-                # member's share is the process's time over its seeds (an ordinary run: all).
-                # summary.json counts that share stretch by stretch (a member resumed alone
-                # pays its own time from then on); older runs: wall time over the seeds
-                # config.json names.
                 "seeds_in_process": r.seeds_in_process,
-                "process_s": (
-                    float(s["process_time_s"])
-                    if s.get("process_time_s") is not None
-                    else float(s["wall_time_s"]) / r.seeds_in_process
-                ),
+                "process_s": process_seconds(s, r.seeds_in_process),
                 "cr": cr,
                 "cd": cd,
                 # In a competitive run, the predators' (first team's) return, as the CR.

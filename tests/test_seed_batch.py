@@ -30,6 +30,7 @@ from mira_marl.cli import main
 from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.nn import per_seed
+from mira_marl.report import process_seconds
 from mira_marl.training import io
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.evaluation import load_policy, load_run_config
@@ -601,6 +602,16 @@ def test_a_member_resumed_alone_pays_its_own_time(tmp_path) -> None:
     alone = s["wall_time_s"] - counted["wall_time"]
     assert s["episodes"] == 32 and alone > 0
     assert s["process_time_s"] == pytest.approx(counted["process_time"] + alone, abs=0.01)
+    assert process_seconds(s, 2) == s["process_time_s"]
+    # A checkpoint written before the count existed: the count is unknown from there on
+    # (null, never a guess), and the report charges wall time over the batch's seeds.
+    _, state = io.load_checkpoint(run / "s0", first.name)
+    del state["counters"]["process_time"]
+    io.save_checkpoint(run / "s0", 16, state, keep=10)
+    main(["train", "--resume", str(run / "s0"), "--checkpoint", first.name])
+    s = json.loads((run / "s0" / "summary.json").read_text())
+    assert s["episodes"] == 32 and s["process_time_s"] is None
+    assert process_seconds(s, 2) == pytest.approx(s["wall_time_s"] / 2)
 
 
 def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> None:
