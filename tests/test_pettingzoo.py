@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
-from pettingzoo.test import parallel_api_test
+
+with warnings.catch_warnings():
+    # pettingzoo.test's own imports go through pettingzoo.classic's deprecated module path
+    # (its warning, not ours: our code never imports an environment that way).
+    warnings.filterwarnings("ignore", "The old environment creation API", DeprecationWarning)
+    from pettingzoo.test import parallel_api_test
 
 from mira_marl.envs import PettingZooVecEnv, make_parallel_env, make_vec_env
 
