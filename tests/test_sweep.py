@@ -779,3 +779,87 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
         keep_runs.keep(sweep, out, "{lr}-s{seed}")
     with pytest.raises(SystemExit):  # the command line: one line, exit 2
         keep_runs.main([str(sweep), str(out), "--name", "{lr}"])
+
+
+def _script(name: str):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
+    """scripts/restore_sweep.py: kept runs back into a sweep directory the report reads,
+    byte for byte; trials without a kept run stay unfinished; a kept run that is not its
+    trial's, or an output directory with files in it, is refused before anything is
+    written."""
+    from mira_marl.report import load_runs
+
+    restore_sweep = _script("restore_sweep")
+    groups = [group(seeds=[0, 1], grid={"vdn.lr": [0.001, 0.01]})]
+    trials = sw.expand(groups)
+    kept = tmp_path / "kept"
+
+    def keep(lr, s, **change):
+        run = kept / f"{lr}-s{s}"
+        run.mkdir(parents=True)
+        config = {
+            "algo": "vdn", "env": "predator_prey", "seed": s,
+            "schedule": {"episodes": 40, "warmup_steps": 200},
+            "logging": {"eval_every": 0, "eval_episodes": 4, "log_every": 8,
+                        "checkpoint_every": 8, "progress": "off"},
+            "vdn": {"hidden": [32, 32], "batch_size": 32, "lr": lr},
+            "masac": {"hidden": [32, 32], "batch_size": 32},
+            "mira": {"encoder_hidden": 16, "model_hidden": [32, 32]},
+        }  # fmt: skip
+        for key, value in change.items():
+            config[key] = value
+        (run / "config.json").write_text(json.dumps(config))
+        (run / "episodes.csv").write_text(f"episode,env_steps,return\n1,25,{s + lr}\n")
+        (run / "metrics.csv").write_text("episodes,train_return\n1,3.5\n")
+        (run / "summary.json").write_text(json.dumps({"convergence_reward": s + lr}))
+        return run
+
+    runs = {(lr, s): keep(lr, s) for lr, s in [(0.001, 0), (0.001, 1), (0.01, 0)]}
+    out = tmp_path / "sweep"
+    res = restore_sweep.main(
+        [str(kept), str(out), "--name", "{vdn.lr}-s{seed}", "--algos", "vdn",
+         "--envs", "predator_prey", "--seeds", "0", "1",
+         *[x for k, v in TINY.items() if k.split(".")[0] in ("schedule", "logging")
+           for x in ("--set", f"{k}={v}")],
+         "--set", "vdn.hidden=[32,32]", "vdn.batch_size=32", "masac.hidden=[32,32]",
+         "masac.batch_size=32", "mira.encoder_hidden=16", "mira.model_hidden=[32,32]",
+         "--grid", "vdn.lr=0.001,0.01"]
+    )  # fmt: skip
+    assert [t.name for t in sw.load_manifest(out)[1]] == [t.name for t in trials]
+    (missing,) = [t for t in trials if dict(t.overrides)["vdn.lr"] == 0.01 and t.seed == 1]
+    assert res["missing"] == [missing.name] and len(res["restored"]) == 3
+    loaded, unfinished = load_runs(out)
+    assert unfinished == [missing.name]
+    for r in loaded:  # each trial holds its own kept run, every file as kept
+        src = runs[(dict(r.trial.overrides)["vdn.lr"], r.trial.seed)]
+        for p in src.iterdir():
+            assert (r.run_dir / p.name).read_bytes() == p.read_bytes()
+        assert r.returns.tolist() == [r.trial.seed + dict(r.trial.overrides)["vdn.lr"]]
+
+    args = dict(template="{vdn.lr}-s{seed}", groups=groups)
+    with pytest.raises(ValueError, match="already holds files"):
+        restore_sweep.restore(kept, out, **args)
+    bad = tmp_path / "bad"
+    keep(0.01, 1, seed=0)  # kept under seed 1's name, but seed 0's run
+    with pytest.raises(ValueError, match=r"not trial .*__s1's run: seed is 0"):
+        restore_sweep.restore(kept, bad, **args)
+    assert not bad.exists()  # refused before writing
+    (kept / "0.01-s1" / "config.json").write_text(
+        json.dumps({**json.loads((kept / "0.001-s0" / "config.json").read_text()), "seed": 1})
+    )  # seed 1, but vdn.lr 0.001
+    with pytest.raises(ValueError, match=r"vdn.lr is 0.001, the trial sets 0.01"):
+        restore_sweep.restore(kept, bad, **args)
+    with pytest.raises(ValueError, match="no run of this sweep is kept"):
+        restore_sweep.restore(kept, bad, template="{vdn.lr}-{seed}", groups=groups)
+    with pytest.raises(SystemExit):  # the command line: one line, exit 2
+        restore_sweep.main([str(kept), str(bad), "--name", "{lr}", "--algos", "vdn",
+                            "--envs", "predator_prey"])  # fmt: skip
