@@ -139,9 +139,13 @@ def probe_r2(
         phi = torch.cat((phi, torch.ones_like(phi[..., :1])), -1)
         fit, test = phi[:, :n_fit], phi[:, n_fit:]
         eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
-        w = torch.linalg.solve(
-            fit.mT @ fit + ridge * n_fit * eye, fit.mT @ y[:, :n_fit]
-        )  # [G, P, Y]
+        # The ridge system is symmetric positive definite: Cholesky, not linalg.solve. On
+        # the CPU, torch's batched LU (behind linalg.solve) runs MKL's getrf on several
+        # threads at once for matrices above ~14 rows, which corrupts the pivots ("Pivots
+        # given to lu_solve must all be greater or equal to 1"; pytorch/pytorch#142815):
+        # any run with --system.threads > 1 died at its first probe.
+        gram = torch.linalg.cholesky(fit.mT @ fit + ridge * n_fit * eye)  # [G, P, P]
+        w = torch.cholesky_solve(fit.mT @ y[:, :n_fit], gram)  # [G, P, Y]
         resid = test @ w - y[:, n_fit:]
         var = y[:, n_fit:].var(1, unbiased=False).sum(-1).clamp_min(1e-12)
         return 1.0 - (resid**2).sum(-1).mean(-1) / var  # [G]

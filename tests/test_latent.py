@@ -74,6 +74,31 @@ def test_probe_gain_is_measured_against_z_shuffled() -> None:
     assert bool((probe_gain(x, knows, y) > 0.2).all())
 
 
+def test_probe_runs_on_several_threads() -> None:
+    """A run with ``--system.threads 2`` probes on two torch threads. Batched LU on the CPU
+    (``torch.linalg.solve``) then runs MKL's getrf concurrently and corrupts its pivots
+    (pytorch/pytorch#142815): such a run died at its first probe. The probe's ridge fit
+    must give the same R^2 on two threads as on one."""
+    from mira_marl.diagnostics import probe_r2
+
+    torch.manual_seed(0)
+    g, b = 3, 1024
+    x = torch.randn(g, b, 6)
+    z = torch.randn(g, b, 4)
+    y = x[..., :3] + 0.5 * torch.randn(g, b, 3)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = probe_r2(x, z, y)
+        torch.set_num_threads(2)
+        two = probe_r2(x, z, y)
+    finally:
+        torch.set_num_threads(threads)
+    for a, c in zip(one, two, strict=True):
+        assert torch.allclose(a, c, atol=1e-5)
+    assert bool((one[0] > 0.6).all())  # a real fit, not a degenerate one
+
+
 def test_probe_needs_rows() -> None:
     with pytest.raises(ValueError, match="at least 4 rows"):
         probe_gain(torch.zeros(1, 3, 2), torch.zeros(1, 3, 2), torch.zeros(1, 3, 1))
