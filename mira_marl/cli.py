@@ -220,22 +220,8 @@ def sweep(
             )
         groups, _ = sw.load_manifest(resume)
         out = resume
-    elif file is not None:
-        if algos or envs or set or grid:
-            raise ValueError("give either a sweep file or --algos/--envs/--set/--grid, not both")
-        groups = sw.load_sweep_file(file)
     else:
-        if not algos or not envs:
-            raise ValueError("a sweep needs a sweep file, or --algos and --envs")
-        groups = [
-            sw.SweepGroup(
-                algos=list(algos),
-                envs=list(envs),
-                seeds=list(seeds),
-                set=fixed,
-                grid=swept,
-            )
-        ]
+        groups = sw.command_line_groups(file, algos, envs, seeds, fixed, swept)
     if dry_run:
         _list_trials(groups)
         return

@@ -267,6 +267,28 @@ def validate_trials(trials: Sequence[Trial]) -> None:
             raise ValueError(f"trial {trial.name}: {exc}") from None
 
 
+def command_line_groups(
+    file: Path | None,
+    algos: Sequence[str],
+    envs: Sequence[str],
+    seeds: Sequence[int],
+    fixed: dict[str, Any],
+    swept: dict[str, list[Any]],
+) -> list[SweepGroup]:
+    """The sweep a command line names: a sweep file, or one group of ``--algos``,
+    ``--envs``, ``--seeds`` with ``--set`` / ``--grid`` (``fixed`` / ``swept``, as
+    ``parse_assignments`` reads them). ``mira sweep`` and ``scripts/restore_sweep.py``."""
+    if file is not None:
+        if algos or envs or fixed or swept:
+            raise ValueError("give either a sweep file or --algos/--envs/--set/--grid, not both")
+        return load_sweep_file(file)
+    if not algos or not envs:
+        raise ValueError("a sweep needs a sweep file, or --algos and --envs")
+    return [
+        SweepGroup(algos=list(algos), envs=list(envs), seeds=list(seeds), set=fixed, grid=swept)
+    ]
+
+
 def load_sweep_file(path: Path) -> list[SweepGroup]:
     """Groups from a TOML or JSON sweep file (``[[group]]`` tables, or one group's keys at
     the top level)."""

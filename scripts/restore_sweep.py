@@ -113,22 +113,9 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     p.add_argument("--grid", nargs="*", default=[], help="key=v1,v2, as mira sweep --grid")
     args = p.parse_args(argv)
     try:
-        if args.file is not None:
-            if args.algos or args.envs or args.set or args.grid:
-                raise ValueError("give either --file or --algos/--envs/--set/--grid, not both")
-            groups = sw.load_sweep_file(args.file)
-        else:
-            if not args.algos or not args.envs:
-                raise ValueError("a sweep needs --file, or --algos and --envs")
-            groups = [
-                sw.SweepGroup(
-                    algos=list(args.algos),
-                    envs=list(args.envs),
-                    seeds=list(args.seeds),
-                    set=sw.parse_assignments(args.set, "set", as_list=False),
-                    grid=sw.parse_assignments(args.grid, "grid", as_list=True),
-                )
-            ]
+        fixed = sw.parse_assignments(args.set, "set", as_list=False)
+        swept = sw.parse_assignments(args.grid, "grid", as_list=True)
+        groups = sw.command_line_groups(args.file, args.algos, args.envs, args.seeds, fixed, swept)
         result = restore(args.kept, args.out, args.name, groups)
     except ValueError as e:
         p.exit(2, f"restore_sweep: {e}\n")

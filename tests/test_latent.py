@@ -16,6 +16,7 @@ from mira_marl.diagnostics import latent_information, probe_gain
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.runner import Runner, evaluate
+from tests.script_loader import load_script
 from tests.test_mira import SMALL_SAC, small_mira, tiny
 
 # ------------------------------------------------------------------------------- probe
@@ -514,35 +515,27 @@ def test_critic_grad_decides_whether_the_critic_trains_the_encoder(critic_grad: 
 
 
 def test_reprobe_and_compare_scripts_read_a_finished_run(tmp_path) -> None:
-    import importlib.util
-
-    def load(name):
-        spec = importlib.util.spec_from_file_location(name, f"scripts/{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-
     run = tmp_path / "r"
     cfg = tiny(run)
     cfg.mira = small_mira(diagnostics_every=5, probe_every=40, probe_samples=256)
     Runner(cfg).run()
     before = sorted(p.name for p in run.rglob("*"))
-    res = load("reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
+    res = load_script("reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
     assert res["run"] == "r" and "z/probe_gain/others_action" in res
     assert sorted(p.name for p in run.rglob("*")) == before  # only read
     out = ["--env", "predator_prey", "--out", str(tmp_path / "c"), "--window", "16"]
-    table = load("compare_runs").main([*out, "--reach=-1e9", f"m={run}", f"m={run}"])
+    table = load_script("compare_runs").main([*out, "--reach=-1e9", f"m={run}", f"m={run}"])
     assert table["m"][0]["finished"] and (tmp_path / "c" / "compare.md").exists()
     # Every curve is above -1e9 from its first episode; none reaches 1e9.
     assert [r["reach"] for r in table["m"]] == [1, 1]
     assert "| m | 1, 1 | 1 | 2/2 |" in (tmp_path / "c" / "compare.md").read_text()
-    table = load("compare_runs").main([*out, "--reach", "1e9", f"m={run}"])
+    table = load_script("compare_runs").main([*out, "--reach", "1e9", f"m={run}"])
     assert table["m"][0]["reach"] is None
     # "=" in a label and in a run's path (a sweep's trial names hold their grid values).
     grid = tmp_path / "trials" / "predator_prey__mira__mira.rollout_horizon=1__s0"
     grid.parent.mkdir()
     run.rename(grid)
-    table = load("compare_runs").main([*out, f"H=1={grid}"])
+    table = load_script("compare_runs").main([*out, f"H=1={grid}"])
     assert list(table) == ["H=1"] and table["H=1"][0]["finished"]
     with pytest.raises(SystemExit):
-        load("compare_runs").main([*out, f"H=1={tmp_path / 'missing'}"])
+        load_script("compare_runs").main([*out, f"H=1={tmp_path / 'missing'}"])

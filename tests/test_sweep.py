@@ -21,6 +21,7 @@ from mira_marl.cli import main
 from mira_marl.profiles import PROFILES
 from mira_marl.report import build_report
 from mira_marl.stats import bootstrap_ci, iqm, summarize
+from tests.script_loader import load_script
 
 # A trial small enough for tests: a few seconds of VDN (or MIRA) training.
 TINY = {
@@ -730,12 +731,7 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
     """scripts/keep_runs.py: a finished trial's tables and path-free config under the
     template's name, nothing else; unfinished trials skipped; a second call keeps what is
     there; a differing kept run is refused without --force; bad templates are one line."""
-    import importlib.util
-
-    script = Path(__file__).resolve().parents[1] / "scripts" / "keep_runs.py"
-    spec = importlib.util.spec_from_file_location("keep_runs", script)
-    keep_runs = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(keep_runs)
+    keep_runs = load_script("keep_runs")
     sweep = tmp_path / "sweep"
     groups = [group(seeds=[0, 1], grid={"vdn.lr": [0.001]})]
     trials = sw.expand(groups)
@@ -781,16 +777,6 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
         keep_runs.main([str(sweep), str(out), "--name", "{lr}"])
 
 
-def _script(name: str):
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
     """scripts/restore_sweep.py: kept runs back into a sweep directory the report reads,
     byte for byte; trials without a kept run stay unfinished; a kept run that is not its
@@ -798,7 +784,7 @@ def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
     written."""
     from mira_marl.report import load_runs
 
-    restore_sweep = _script("restore_sweep")
+    restore_sweep = load_script("restore_sweep")
     groups = [group(seeds=[0, 1], grid={"vdn.lr": [0.001, 0.01]})]
     trials = sw.expand(groups)
     kept = tmp_path / "kept"
