@@ -166,7 +166,12 @@ def test_update_infers_z_from_the_step_it_was_acted_with() -> None:
 
 def test_history_input_masks_steps_before_the_episode_start() -> None:
     _, spec = spec_env()
-    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", rollout_horizon=3))
+    # history_others="true": every action slot holds the real (here all-ones) actions.
+    algo = MIRA(
+        spec,
+        SMALL_SAC,
+        small_mira(encoder_input="history", rollout_horizon=3, history_others="true"),
+    )
     b, length, n, d, a = 2, 6, spec.num_agents, spec.obs_dim, spec.action_dim
     obs = torch.arange(length, dtype=torch.float32)[None, :, None, None].expand(b, length, n, d)
     action = torch.ones(b, length, n, a)

@@ -65,6 +65,7 @@ from mira_marl.validation import (
 )
 
 ENCODER_INPUTS = ("imagined", "real", "history", "history+imagined", "noise")
+HISTORY_OTHERS = ("none", "predicted", "true")
 
 
 @dataclass
@@ -127,6 +128,15 @@ class MIRAConfig:
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
     masac-noise control). Measured effects: docs/mira.md."""
+    history_others: Literal["none", "predicted", "true"] = "none"
+    """What a history input (``history``, ``history+imagined``) shows of the *other* agents'
+    past actions, at act time and in the update alike: ``none`` (default), nothing (their
+    slots are 0: the agent's own observations and actions only); ``predicted``, the
+    opponent model's mean prediction of them from the agent's own o_i at each past step
+    (Algorithm 2's use of the opponent model; the opponent model then trains); ``true``,
+    their real actions, **privileged**: an agent cannot observe them when it executes
+    decentralised, and the decoder's target a_-i^t sits next to them in the input. The
+    decoder may still target the real actions: that is training-time information only."""
     decoder: Literal["none", "others_action", "future_obs"] = "others_action"
     """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
     predict the other learning agents' actions a_-i^t from (o_i^t, z_i), squared error
@@ -285,6 +295,7 @@ class MIRAConfig:
         check_choice(self, where, "act_z", ("sample", "mean"))
         check_choice(self, where, "critic_z", ("sample", "mean", "none"))
         check_choice(self, where, "encoder_input", ENCODER_INPUTS)
+        check_choice(self, where, "history_others", HISTORY_OTHERS)
         check_choice(self, where, "world_model", ("auto", "always"))
         if self.latent == "embedding" and self.beta != 0:
             raise ValueError(
@@ -340,9 +351,12 @@ def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = No
     h = algo.horizon
     idx = tr.anchor[:, None] + torch.arange(-h, 1, device=tr.anchor.device)  # [B, H+1]
     obs, action = take_steps(tr.obs, idx), take_steps(tr.action, idx)
-    action = torch.cat((action[:, :-1], torch.zeros_like(action[:, -1:])), dim=1)
     valid = take_steps(tr.valid, idx) & (idx >= 0) & (idx < tr.obs.shape[1])
-    return algo.trajectory_features(obs, action), valid[None]
+    tau = algo.history_features(obs, action)  # [N, B, H+1, D + N*A]
+    # Step t's actions are not taken yet when the agent acts: zero all of them.
+    d = obs.shape[-1]
+    last = torch.cat((tau[:, :, -1:, :d], torch.zeros_like(tau[:, :, -1:, d:])), dim=-1)
+    return torch.cat((tau[:, :, :-1], last), dim=2), valid[None]
 
 
 def history_imagined_input(
@@ -668,6 +682,18 @@ class MIRA(MASAC):
         return cfg.world_model == "always" or cfg.encoder_input != "history" or cfg.model_data
 
     @property
+    def trains_opponent_model(self) -> bool:
+        """The opponent models train: with the world model, or alone where only they are
+        read (``history_others="predicted"`` on the ``history`` input)."""
+        if self.trains_world_model:
+            return self.opponent is not None
+        return (
+            self.opponent is not None
+            and self.uses_history
+            and self.mcfg.history_others == "predicted"
+        )
+
+    @property
     def latent_on(self) -> bool:
         """False until the world-model warm-up's updates are done; z is 0 everywhere before."""
         return self._updates >= self.mcfg.model_warmup_updates
@@ -694,10 +720,40 @@ class MIRA(MASAC):
         return others.movedim(-3, 0)
 
     def trajectory_features(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Real windows ``obs [B, L, N, D]``, ``actions [B, L, N, A]`` -> ``tau [N, B, L, F]``."""
+        """Real windows ``obs [B, L, N, D]``, ``actions [B, L, N, A]`` -> ``tau [N, B, L, F]``
+        with the others' real actions (the ``real`` input's future window, and
+        ``history_others="true"``)."""
         o = obs.movedim(2, 0)  # [N, B, L, D]
         own = actions.movedim(2, 0)  # [N, B, L, A]
         return torch.cat((o, self.joint_of_steps(own, self.other_actions(actions))), dim=-1)
+
+    def history_features(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """What a history input shows of real windows ``obs [B, L, N, D]``, ``actions [B, L,
+        N, A]`` -> ``tau [N, B, L, D + N*A]``: agent i's own o_i and a_i, and in the others'
+        slots what ``history_others`` allows (0, the opponent model's prediction from o_i,
+        or the real actions). The width stays D + N*A whatever it says, so that the
+        imagined part of ``history+imagined`` (whose others come from the opponent model)
+        lines up with the past."""
+        mode = self.mcfg.history_others
+        if mode == "true" or self.opponent is None:
+            return self.trajectory_features(obs, actions)
+        o = obs.movedim(2, 0)  # [N, B, L, D]
+        own = actions.movedim(2, 0)  # [N, B, L, A]
+        n, b, length, _ = o.shape
+        if mode == "none":
+            others = own.new_zeros(n, b, length, n - 1, own.shape[-1])
+        else:  # predicted: a_-i from o_i only, so the input stays decentralised
+            others = self.predicted_others(o.flatten(1, 2)).unflatten(1, (b, length))
+        return torch.cat((o, self.joint_of_steps(own, others)), dim=-1)
+
+    @torch.no_grad()
+    def predicted_others(self, o: torch.Tensor) -> torch.Tensor:
+        """The opponent model's mean actions of the others from each agent's own
+        observation: ``o [N, R, D]`` (seed-batched, the seeds' rows) -> ``[N, R, N-1, A]``.
+        No gradient: the encoder does not train the opponent model."""
+        assert self.opponent is not None
+        mean, _ = self.opponent(self._grouped(o))  # [N, R, N-1, A] ([S, N, R_s, N-1, A])
+        return self._ungrouped(mean)
 
     def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The world model's input ``[o_i, a_i, a_-i]`` of every agent, ``[N, B, D + N*A]``,
@@ -1001,8 +1057,11 @@ class MIRA(MASAC):
 
         # World model (Algorithm 1, lines 13 and 17): dynamics NLL (Eq. 7) and opponent loss
         # (Eq. 9), where anything reads it (``trains_world_model``).
-        if self.trains_world_model and self._updates % cfg.model_every == 0:
-            metrics.update(self._model_step(real))
+        if self._updates % cfg.model_every == 0:
+            if self.trains_world_model:
+                metrics.update(self._model_step(real))
+            elif self.trains_opponent_model:  # history_others=predicted: nothing reads dynamics
+                metrics.update(self._model_step(real, dynamics=False))
 
         # z of each transition from the same kind of trajectory it was acted on with
         # (LATENT_INPUTS); the input normaliser learns from the real step t.
@@ -1014,7 +1073,10 @@ class MIRA(MASAC):
             z_q = z_next = z
         else:
             if learn_z:
-                features = self.trajectory_features(real.obs[:, None], real.action[:, None])
+                step_features = (
+                    self.history_features if self.uses_history else self.trajectory_features
+                )
+                features = step_features(real.obs[:, None], real.action[:, None])
                 grouped = self._grouped(features[:, :, 0])  # [N, B, F] ([S, N, B, F])
                 self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
             z, mean, logvar = self.latent_at(windows, back)
@@ -1151,12 +1213,26 @@ class MIRA(MASAC):
             torch.manual_seed(self._updates)
             return latent_information(self, windows, self.window_back)
 
-    def _model_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+    def _model_step(self, batch: Batch, dynamics: bool = True) -> dict[str, torch.Tensor]:
         """One world-model gradient step on the real transitions ``batch`` (seed-batched: on
-        the seeds' rows, each seed's models on its own, metrics ``[S]``)."""
+        the seeds' rows, each seed's models on its own, metrics ``[S]``). ``dynamics=False``:
+        the opponent models only (Adam skips the parameters that get no gradient)."""
         cfg = self.mcfg
         o = batch.obs.transpose(0, 1)  # [N, B, D]
         others = self.other_actions(batch.action)  # [N, B, N-1, A]
+        if not dynamics:
+            assert self.opponent is not None
+            opp_loss, per_agent = self.opponent.loss(
+                self._grouped(o), self._grouped(others), cfg.opponent_rho
+            )
+            self.model_opt.zero_grad(set_to_none=True)
+            opp_loss.backward()
+            self.model_opt.step()
+            self._model_steps += 1
+            out = {"losses/opponent": per_agent.mean(-1)}
+            for i, name in enumerate(self.spec.agents):
+                out[f"losses/opponent/{name}"] = per_agent[..., i]
+            return out
         x = self.model_input(batch.obs, batch.action)  # [N, B, D + N*A]
         x_rows, delta = x, batch.next_obs.transpose(0, 1) - o
         # Seed-batched, the models take [S, N, B, ...] (for an ordinary run: as they are),
