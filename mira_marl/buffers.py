@@ -121,6 +121,29 @@ def extra_storage(
     }
 
 
+def storage_nbytes(
+    lead: tuple[int, ...],
+    num_agents: int,
+    obs_dim: int,
+    state_dim: int,
+    action_dim: int,
+    continuous_actions: bool,
+    dtype: torch.dtype = torch.float32,
+    extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
+) -> int:
+    """Bytes that ``transition_storage`` and ``extra_storage`` allocate for ``lead``:
+    the same functions laid out on the meta device (shapes and dtypes, no memory), so
+    the size check before a run (``mira_marl.limits``) cannot drift from the storage."""
+    meta = torch.device("meta")
+    tensors = [
+        *transition_storage(
+            lead, num_agents, obs_dim, state_dim, action_dim, continuous_actions, meta, dtype
+        ).values(),
+        *extra_storage(lead, extra, meta).values(),
+    ]
+    return sum(t.numel() * t.element_size() for t in tensors)
+
+
 def restore_rows(
     what: str,
     data: dict[str, torch.Tensor],
@@ -205,11 +228,7 @@ class ReplayBuffer:
     ) -> ReplayBuffer:
         """A buffer laid out for ``env``'s agents, observations, state and actions, plus
         the env's ``info`` entries (hidden types, for analysis) and ``extra``."""
-        declared = dict(env.info_spec())
-        clash = sorted(set(declared) & set(extra or {}))
-        if clash:
-            raise ValueError(f"replay extras {clash} clash with the env's info entries")
-        declared.update(extra or {})
+        declared = cls._declared_extras(env, extra)
         return cls(
             capacity,
             env.num_envs,
@@ -221,6 +240,40 @@ class ReplayBuffer:
             device=env.device,
             seed=seed,
             extra=declared or None,
+        )
+
+    @staticmethod
+    def _declared_extras(
+        env: VecEnv, extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None
+    ) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+        """The env's ``info`` entries and ``extra``, which must not share a name."""
+        declared = dict(env.info_spec())
+        clash = sorted(set(declared) & set(extra or {}))
+        if clash:
+            raise ValueError(f"replay extras {clash} clash with the env's info entries")
+        declared.update(extra or {})
+        return declared
+
+    @classmethod
+    def nbytes_for_env(
+        cls,
+        env: VecEnv,
+        capacity: int,
+        num_envs: int,
+        extra: dict[str, tuple[tuple[int, ...], torch.dtype]] | None = None,
+    ) -> int:
+        """Bytes of the storage ``for_env(env, capacity, extra=extra)`` allocates with
+        ``num_envs`` envs of ``env``'s layout (``env`` itself may have fewer), computed
+        without allocating it (``storage_nbytes``)."""
+        steps = -(-capacity // num_envs)  # T, as __init__ rounds it
+        return storage_nbytes(
+            (steps, num_envs),
+            env.num_agents,
+            env.obs_dim,
+            env.state_dim,
+            env.action_dim,
+            env.continuous_actions,
+            extra=cls._declared_extras(env, extra) or None,
         )
 
     def __len__(self) -> int:

@@ -27,16 +27,19 @@ def render(
         env: scenario name (predator_prey, cooperative_navigation).
         out: output file, .gif or .mp4.
         seed: seeds the reset and the random actions.
-        steps: steps to draw (default: the episode length).
+        steps: steps to draw (default: the episode length; at most 1000, as every frame is held until the video is written).
         discrete: use Discrete(5) actions instead of continuous ones.
         env_option: scenario option as key=value, e.g. num_predators=4, as mira train takes it.
         fps: frames per second of the video.
     """
     from mira_marl.envs import make_vec_env
     from mira_marl.envs.render import rollout_frames, write_video
+    from mira_marl.limits import MAX_RENDER_STEPS, check_int_range
 
     if fps < 1:
         raise ValueError(f"fps must be >= 1, got {fps}")
+    if steps is not None:
+        check_int_range("steps", steps, 1, MAX_RENDER_STEPS)
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"out must end in .gif or .mp4, got {str(out)!r}")
     vec = make_vec_env(
@@ -67,6 +70,7 @@ def evaluate(
     stochastic: bool = False,
     render: Path | None = None,
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
 ) -> None:
     """Evaluate a trained run: mean +- std episode return over K episodes.
 
@@ -79,6 +83,7 @@ def evaluate(
         stochastic: sample actions instead of taking the deterministic (mean) action.
         render: also write one episode of the policy to this .gif/.mp4 file.
         env_option: scenario option key=value overriding the run's, e.g. prey_policy=flee; it must keep the learners' observation and action shapes.
+        trust_env: let the run's saved config.json build this MODULE:FACTORY env (building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """
     from mira_marl.training.evaluation import evaluate_run, load_policy
 
@@ -91,6 +96,7 @@ def evaluate(
         backend=backend,
         deterministic=not stochastic,
         env_options=overrides,
+        trust_env=trust_env,
     )
     against = f" with {overrides}" if overrides else ""
     print(
@@ -101,13 +107,14 @@ def evaluate(
     for name, t in res["teams"].items():
         print(f"  {name}: {t['mean']:.2f} +- {t['std']:.2f}")
     if render is not None:
+        from mira_marl.algos.base import act_in
         from mira_marl.envs.render import rollout_frames, write_video
         from mira_marl.training.runner import build_envs
 
-        cfg, algo, _ = load_policy(run_dir, checkpoint)
+        cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
         env = build_envs(cfg, 1, seed, overrides)
         frames = rollout_frames(
-            env, lambda o, s: algo.act(o, s, deterministic=not stochastic), seed=seed
+            env, lambda o, s: act_in(algo, env, o, s, not stochastic), seed=seed
         )
         print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
 
@@ -122,6 +129,7 @@ def crossplay(
     out: Path = Path("crossplay"),
     switch: int = 0,
     pool: list[str] = [],  # noqa: B006
+    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
 ) -> None:
     """Trained predator teams against prey types: a return matrix with 95% CIs.
 
@@ -134,16 +142,25 @@ def crossplay(
         out: directory for crossplay.md/.csv/.json/.png (and adaptation.* with --switch).
         switch: also measure adaptation: the prey's hidden type switches every this many steps (0: no adaptation measurement).
         pool: the types the switching prey draws from (default: prey_types without mixture).
+        trust_env: let the runs' saved config.json build this MODULE:FACTORY env (building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """
     from mira_marl import crossplay as cp
 
-    teams = cp.parse_teams(runs)
-    result = cp.crossplay(teams, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint)
+    teams = cp.parse_teams(runs, trust_env)
+    result = cp.crossplay(
+        teams, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint, trust_env=trust_env
+    )
     print(f"crossplay: {cp.write_crossplay(result, out)}")
     if switch:
         chosen = pool or [t for t in prey_types if t != "mixture"]
         res = cp.adaptation(
-            teams, chosen, switch, episodes=episodes, seed=seed, checkpoint=checkpoint
+            teams,
+            chosen,
+            switch,
+            episodes=episodes,
+            seed=seed,
+            checkpoint=checkpoint,
+            trust_env=trust_env,
         )
         print(f"adaptation: {cp.write_adaptation(res, out)}")
 
@@ -155,6 +172,12 @@ def train(argv: Sequence[str]) -> None:
 
     cfg = parse_train_args(argv)
     cfg.validate()
+    if cfg.resume is not None:  # a finished run says so rather than finishing again
+        from mira_marl.training.resume import check_not_finished
+        from mira_marl.training.seed_batch import seed_dir
+
+        runs = [seed_dir(cfg.resume, s) for s in cfg.seeds] if cfg.seeds else [cfg.resume]
+        check_not_finished(cfg, runs)
     if cfg.seeds:  # seed-batched: every seed in this one process
         from mira_marl.training.seed_batch import train_seeds
 
@@ -181,6 +204,7 @@ def sweep(
     report: bool = True,
     dry_run: bool = False,
     batch_seeds: bool = False,
+    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
 ) -> None:
     """Run algorithms x scenarios x seeds x overrides, one run directory per trial.
 
@@ -205,10 +229,12 @@ def sweep(
         report: write the sweep's report (mira report) when it ends.
         dry_run: validate and list the trials' commands, run nothing.
         batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where their settings allow it (every built-in algorithm; a trial with a team_algo runs alone).
+        trust_env: with --resume: let the recorded sweep (sweep.json, the trials' config.json) build this MODULE:FACTORY env, which imports and runs that module's code; refused without this flag, as a sweep directory may come from someone else. A factory in your own sweep file or --envs needs no flag. Give each factory exactly as the runs name it.
     """
     import time
 
     from mira_marl import sweep as sw
+    from mira_marl.envs import is_factory_name
 
     # Key=value forms first: "--set episodes 100" would otherwise read 100 as a sweep file.
     fixed = sw.parse_assignments(set, "set", as_list=False)
@@ -220,19 +246,47 @@ def sweep(
             )
         groups, _ = sw.load_manifest(resume)
         out = resume
+        # A recorded sweep is a saved file: only the factories named by --trust-env.
+        trusted = list(trust_env)
     else:
         groups = sw.command_line_groups(file, algos, envs, seeds, fixed, swept)
+        # The user's own sweep file or --envs: its factories are their choice.
+        trusted = [*trust_env, *(e for g in groups for e in g.envs if is_factory_name(e))]
     if dry_run:
-        _list_trials(groups)
+        _list_trials(groups, trusted if resume is not None else None)
         return
     out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
-    _run_and_report(out, groups, report, backend, address, jobs, threads, max_retries, batch_seeds)
+    _run_and_report(
+        out,
+        groups,
+        report,
+        backend,
+        address,
+        jobs,
+        threads,
+        max_retries,
+        batch_seeds,
+        trust_env=trusted if resume is not None else None,
+        report_trust=trusted,
+    )
 
 
 def _run_and_report(
-    out, groups, report, backend, address, jobs, threads, max_retries, batch_seeds=False
+    out,
+    groups,
+    report,
+    backend,
+    address,
+    jobs,
+    threads,
+    max_retries,
+    batch_seeds=False,
+    trust_env: list[str] | None = None,
+    report_trust: list[str] | None = None,
 ) -> None:
-    """Run a sweep, write its report, exit 1 if any trial failed."""
+    """Run a sweep, write its report, exit 1 if any trial failed. ``trust_env``: the
+    ``MODULE:FACTORY`` envs a recorded sweep may build (None: the sweep is the user's own
+    file or command line); ``report_trust``: those the report may build."""
     from mira_marl import sweep as sw
 
     result = sw.run_sweep(
@@ -244,23 +298,24 @@ def _run_and_report(
         max_retries=max_retries,
         address=address,
         batch_seeds=batch_seeds,
+        trust_env=trust_env,
     )
     if report and result.done:
         from mira_marl.report import build_report
 
-        print(f"report: {build_report(out)}")
+        print(f"report: {build_report(out, trust_env=report_trust or ())}")
     if not result.ok:
         raise SystemExit(1)
 
 
-def _list_trials(groups) -> None:
+def _list_trials(groups, trust_env: list[str] | None = None) -> None:
     from mira_marl import sweep as sw
 
     notes: list[str] = []
     trials = sw.expand(groups, notes)
     for note in notes:
         print(f"mira sweep: {note}", file=sys.stderr)
-    sw.validate_trials(trials)
+    sw.validate_trials(trials, trust_env)
     for t in trials:
         print(f"{t.name}: mira train {' '.join(t.args())}")
     print(f"{len(trials)} trials (valid)")
@@ -275,6 +330,8 @@ def report(
     bootstrap: int = 10_000,
     crossplay_episodes: int = 64,
     random_episodes: int = 2000,
+    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+    margin: float = 15.0,
 ) -> None:
     """Write a sweep's Markdown report with PNG figures and CSV tables.
 
@@ -283,9 +340,11 @@ def report(
         out: report directory (default: SWEEP_DIR/report).
         sigma: Gaussian smoothing of the curves in episodes (0: the paper's 35 predator_prey, 15 otherwise).
         last: episodes at the end of training that CR and the box plots use.
-        bootstrap: resamples of the 95% bootstrap confidence intervals.
+        bootstrap: resamples of the 95% bootstrap confidence intervals (1 to 1,000,000).
         crossplay_episodes: evaluation episodes per run and prey type for the crossplay and adaptation sections of a non-stationarity sweep.
         random_episodes: episodes of the uniform random policy measured per setting, the reference row of every table and the dashed line of every learning-curve figure.
+        trust_env: let the runs' saved config.json build this MODULE:FACTORY env for the random-policy reference (and crossplay), which imports and runs that module's code; without it such a setting gets no random reference, with a note. Give each factory exactly as the runs name it.
+        margin: equivalence margin of the pairwise comparisons' TOST, in CR units (the primary endpoint's: 15 for the MIRA against MASAC protocol).
     """
     from mira_marl.report import build_report
 
@@ -301,6 +360,8 @@ def report(
         bootstrap=bootstrap,
         crossplay_episodes=crossplay_episodes,
         random_episodes=random_episodes,
+        trust_env=trust_env,
+        margin=margin,
     )
     print(f"report: {path}")
 
@@ -456,6 +517,40 @@ def main(argv: Sequence[str] | None = None) -> None:
         # OSError: disk full, read-only or permission (FileNotFoundError among them).
         print(f"mira: error: {_one_line(exc)}", file=sys.stderr)
         raise SystemExit(2) from None
+    except (MemoryError, RuntimeError) as exc:
+        # An allocation the size checks did not foresee (or a machine that filled up
+        # meanwhile): one line, like every other error; other RuntimeErrors are bugs and
+        # keep their traceback.
+        message = _out_of_memory(exc)
+        if message is None:
+            raise
+        print(f"mira: error: {message}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+#: What torch's allocators say when an allocation fails (CPU, CUDA, MPS).
+_ALLOCATION_FAILURES = ("can't allocate memory", "out of memory", "DefaultCPUAllocator")
+
+
+def _out_of_memory(exc: BaseException) -> str | None:
+    """The one-line message for a failed allocation, or None if ``exc`` is not one."""
+    import re
+
+    text = str(exc)
+    if not isinstance(exc, MemoryError) and not any(s in text for s in _ALLOCATION_FAILURES):
+        return None
+    asked = re.search(r"allocate (\d+) bytes", text)
+    if asked:
+        from mira_marl.limits import human_bytes
+
+        size = f" of {human_bytes(int(asked.group(1)))}"
+    else:
+        size = ""
+    return (
+        f"out of memory: an allocation{size} failed ({type(exc).__name__}); lower the "
+        "sizes (schedule.num_envs, schedule.buffer_size, logging.eval_episodes, the network "
+        "widths) or free memory"
+    )
 
 
 def _one_line(exc: BaseException) -> str:

@@ -24,6 +24,7 @@ from typing import Annotated, Any, Literal
 import tyro
 
 from mira_marl.algos.coma import COMAConfig
+from mira_marl.algos.controls import RNNConfig
 from mira_marl.algos.maac import MAACConfig
 from mira_marl.algos.maddpg import MADDPGConfig
 from mira_marl.algos.mambpo import MAMBPOConfig
@@ -132,6 +133,20 @@ ALGORITHMS: dict[str, AlgoEntry] = {
         ),
         "MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
     ),
+    "masac-oracle": AlgoEntry(
+        "mira_marl.algos.controls",
+        "MASACOracle",
+        "masac",
+        summary="MASAC whose actors and critics also get the prey's hidden type, one-hot "
+        "(the upper bound of inferring it; needs prey_policy=mixture)",
+    ),
+    "masac-rnn": AlgoEntry(
+        "mira_marl.algos.controls",
+        "MASACRNN",
+        "rnn",
+        summary="MASAC whose actors also read an LSTM summary of their own past H steps "
+        "(memory alone: no z, KL, decoder or world model)",
+    ),
 }
 
 
@@ -177,6 +192,11 @@ class ScheduleConfig:
             "schedule.",
             {"episodes": 1, "num_envs": 1, "max_cycles": 1, "buffer_size": 1},
         )
+        from mira_marl.limits import MAX_EPISODES, check_int_range
+
+        # No machine trains past this budget (10^12 episodes once started with an ETA of
+        # 16 million hours); the memory check sizes the rest before the run starts.
+        check_int_range("schedule.episodes", self.episodes, 1, MAX_EPISODES)
         if self.warmup_steps is not None:
             check_ints(self, "schedule.", {"warmup_steps": 0})
         if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
@@ -242,6 +262,12 @@ class SystemConfig:
     flush_denormal: bool = True
     """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
     training by 10-20%; values below 1e-38 carry nothing for RL)."""
+    pickle_env_state: bool = False
+    """PettingZoo MODULE:FACTORY envs only: checkpoints hold the envs pickled, and --resume
+    unpickles them, so that the resumed run continues each env's episode exactly.
+    Unpickling runs whatever code the checkpoint names, so on --resume the run's recorded
+    value is not used: give the flag again, and only for a run you trust. Off: a resume
+    restarts the envs fresh (it says so), dropping the episodes in progress."""
 
     def validate(self) -> None:
         check_ints(self, "system.", {"threads": 1})
@@ -282,7 +308,9 @@ class TrainConfig:
     env: str = "predator_prey"
     """Scenario: predator_prey or cooperative_navigation (see mira envs), or any PettingZoo
     ParallelEnv factory as MODULE:FACTORY (e.g. mpe2.simple_spread_v3:parallel_env),
-    called with env_option as keyword arguments."""
+    called with env_option as keyword arguments. A factory imports and runs that module's
+    code: given here or in a --config file it is your own choice; read back from a saved
+    run (--resume, mira eval) it needs --trust-env MODULE:FACTORY."""
     env_option: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """Scenario option as key=value, e.g. num_predators=4 or prey_policy=flee (repeatable)."""
     team_algo: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
@@ -303,7 +331,9 @@ class TrainConfig:
     run_dir: Path | None = None
     """Run directory (default: runs/<env>-<algo>-s<seed>-<time>)."""
     config: Path | None = None
-    """Load settings from this JSON or TOML file first; flags given as well override it."""
+    """Load settings from this JSON or TOML file first; flags given as well override it.
+    The file is your own choice, so a MODULE:FACTORY env in it is built without
+    --trust-env (pass only files you trust)."""
     resume: Path | None = None
     """Continue the interrupted run in this directory (its saved config is used), from its
     newest intact checkpoint."""
@@ -330,6 +360,8 @@ class TrainConfig:
     """MAAC hyperparameters."""
     mambpo: MAMBPOConfig = field(default_factory=MAMBPOConfig)
     """MAMBPO's world model and model data (its soft actor-critic settings are masac's)."""
+    rnn: RNNConfig = field(default_factory=RNNConfig)
+    """masac-rnn's memory of the agent's own past (its soft actor-critic settings are masac's)."""
 
     @classmethod
     def from_settings(cls, settings: dict[str, Any]) -> TrainConfig:
@@ -517,6 +549,10 @@ class TrainConfig:
         # MIRA's variants train with the masac group too; each config knows its flag prefix.
         self.masac.validate()
         self.algo_config().validate()
+        # What the algorithm needs of the env (masac-oracle: a hidden prey type), now.
+        refusal = _algo_class(entry).env_refusal(self)
+        if refusal is not None:
+            raise ValueError(refusal)
 
     def to_dict(self) -> dict[str, Any]:
         return _asdict(self)
@@ -616,7 +652,11 @@ def algo_groups(algo: str) -> set[str]:
     soft actor-critic settings besides their own)."""
     entry = ALGORITHMS[algo]
     groups = {entry.config_field}
-    if entry.module in ("mira_marl.algos.mira", "mira_marl.algos.mambpo"):
+    if entry.module in (
+        "mira_marl.algos.mira",
+        "mira_marl.algos.mambpo",
+        "mira_marl.algos.controls",
+    ):
         groups.add("masac")
     return groups
 
@@ -787,3 +827,23 @@ def seed_batch_refusal(cfg: TrainConfig) -> str | None:
     if cfg.team_algo:
         return f"seed-batched training takes one algorithm for every learner; got team_algo {cfg.team_algo}"
     return cls.seed_batch_refusal(cfg.algo_config())
+
+
+#: Settings added after runs had already been saved, with the value the code behaved as
+#: before the setting existed (not today's default): a saved config.json without the key
+#: is read with this value, so that evaluating or resuming an older run rebuilds the
+#: algorithm it trained. ``mira.history_others``: the history encoder read the other
+#: agents' real past actions until the setting was added.
+PREDATES: dict[str, tuple[str, Any]] = {"mira.history_others": ("mira", "true")}
+
+
+def saved_config(data: dict[str, Any]) -> TrainConfig:
+    """A ``TrainConfig`` from a saved run's settings (config.json, seed_batch.json), with
+    the settings it predates filled as the code that wrote it behaved (``PREDATES``)."""
+    data = dict(data)
+    for key, (group, then) in PREDATES.items():
+        name = key.split(".", 1)[1]
+        section = data.get(group)
+        if isinstance(section, dict) and name not in section:
+            data[group] = {**section, name: then}
+    return from_dict(TrainConfig, data)

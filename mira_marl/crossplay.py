@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from mira_marl.envs import scenario_options
+from mira_marl.envs import is_factory_name, scenario_options
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
 from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
 from mira_marl.provenance import provenance
@@ -31,16 +31,19 @@ from mira_marl.training.evaluation import eval_envs, load_policy, prey_overrides
 from mira_marl.training.metrics import t_interval
 
 
-def parse_teams(items: Sequence[str]) -> list[tuple[str, list[Path]]]:
+def parse_teams(
+    items: Sequence[str], trust_env: Collection[str] = ()
+) -> list[tuple[str, list[Path]]]:
     """``["mira=runs/a", "mira=runs/b", "runs/c"]`` -> teams in first-seen order; a bare
-    run directory is labelled with its algorithm."""
+    run directory is labelled with its algorithm (its config read as ``load_run_config``
+    reads it, ``trust_env`` the factories allowed)."""
     from mira_marl.training.evaluation import load_run_config
 
     teams: dict[str, list[Path]] = {}
     for item in items:
         label, sep, path = item.partition("=")
         if not sep:
-            path, label = item, load_run_config(Path(item)).algo
+            path, label = item, load_run_config(Path(item), trust_env).algo
         if not label or not path:
             raise ValueError(f"team {item!r} must be RUN_DIR or LABEL=RUN_DIR")
         teams.setdefault(label, []).append(Path(path))
@@ -69,7 +72,8 @@ def _check_prey_types(types: Sequence[str]) -> None:
 
 
 def _check_prey_run(cfg, run_dir: Path) -> None:
-    if "prey_policy" not in scenario_options(cfg.env):
+    # A MODULE:FACTORY env (allowed with --trust-env) has no scripted prey to swap either.
+    if is_factory_name(cfg.env) or "prey_policy" not in scenario_options(cfg.env):
         raise ValueError(
             f"run {str(run_dir)!r} trains on {cfg.env!r}, which has no prey; "
             f"crossplay and adaptation need predator_prey runs"
@@ -83,8 +87,10 @@ def crossplay(
     episodes: int = 100,
     seed: int = 0,
     checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
 ) -> dict[str, Any]:
-    """Mean return (95% CI) of every team against every prey type."""
+    """Mean return (95% CI) of every team against every prey type (``trust_env``: the
+    ``MODULE:FACTORY`` envs the runs' config.json may build, see ``load_run_config``)."""
     _check_prey_types(prey_types)
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {episodes}")
@@ -92,7 +98,7 @@ def crossplay(
     for label, runs in teams:
         per_run, seen, all_eps = [], set(), []
         for run_dir in runs:
-            cfg, algo, _ = load_policy(run_dir, checkpoint)
+            cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
             _check_prey_run(cfg, run_dir)
             seen.update(trained_prey(cfg))
             means = []
@@ -136,6 +142,7 @@ def adaptation(
     episodes: int = 256,
     seed: int = 0,
     checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
 ) -> dict[str, Any]:
     """Reward per step after a switch of the prey's hidden type, against a prey that keeps it.
 
@@ -149,6 +156,8 @@ def adaptation(
       switch per step), with a 95% CI;
     * ``recovery_steps``: the first k from which the 3-step moving average of ``curve``
       reaches that of ``reference`` (K: not within the window).
+
+    ``trust_env``: as for ``crossplay``.
     """
     _check_prey_types(pool)
     if MIXTURE in pool or len(pool) < 2 or len(set(pool)) != len(pool):
@@ -159,7 +168,7 @@ def adaptation(
     for label, runs in teams:
         curves, refs, pres, deficits, post_eps, ref_eps = [], [], [], [], [], []
         for run_dir in runs:
-            cfg, algo, _ = load_policy(run_dir, checkpoint)
+            cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
             _check_prey_run(cfg, run_dir)
             t_len = cfg.schedule.max_cycles
             starts = [s for s in range(switch, t_len, switch) if s + switch <= t_len]
@@ -269,7 +278,7 @@ def write_crossplay(result: dict[str, Any], out: Path) -> Path:
             f"| {team} ({cell[(team, types[0])]['runs']} runs) | " + " | ".join(cells) + " |"
         )
     lines += ["", f"Provenance: {json.dumps(provenance())}", ""]
-    (out / "crossplay.md").write_text("\n".join(lines))
+    io.atomic_write_text(out / "crossplay.md", "\n".join(lines))  # never through a link
     _heatmap(teams, types, cell, out / "crossplay.png")
     return out / "crossplay.md"
 
@@ -334,5 +343,5 @@ def write_adaptation(result: dict[str, Any], out: Path) -> Path:
     ax.legend(fontsize=7)
     save_figure(fig, out / "adaptation.png")
     lines += ["", f"Provenance: {json.dumps(provenance())}", ""]
-    (out / "adaptation.md").write_text("\n".join(lines))
+    io.atomic_write_text(out / "adaptation.md", "\n".join(lines))  # never through a link
     return out / "adaptation.md"

@@ -20,15 +20,23 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mira_marl.limits import MAX_BOOTSTRAP, check_int_range
 from mira_marl.provenance import commit_of, provenance
-from mira_marl.stats import indistinguishable, summarize
+from mira_marl.stats import (
+    COMPARISON_HEADER,
+    MAX_EXACT_SPLITS,
+    compare_arms,
+    comparison_cells,
+    indistinguishable,
+    summarize,
+)
 from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
 from mira_marl.training.io import atomic_write_text, read_csv, write_csv
 from mira_marl.training.metrics import (
@@ -64,6 +72,27 @@ class RunRecord:
     """Competitive runs: each team's return per episode (empty otherwise)."""
 
     @property
+    def damage(self) -> str | None:
+        """Why the run's returns cannot be reported (no episodes, or NaN or infinite
+        returns in episodes.csv), or None for an intact run. Such a run gets no CR and
+        its variant no verdict: a NaN CR used to read as "below random"."""
+        if self.returns.size == 0:
+            return "episodes.csv holds no episodes"
+        series = {
+            "return": self.returns,
+            **{f"return/{k}": v for k, v in self.team_returns.items()},
+        }
+        for name, values in series.items():
+            bad = int((~np.isfinite(values)).sum())
+            if bad:
+                first = int(np.flatnonzero(~np.isfinite(values))[0]) + 1
+                return (
+                    f"episodes.csv has {bad} non-finite {name} value(s) of {values.size} "
+                    f"(first at episode row {first})"
+                )
+        return None
+
+    @property
     def horizon(self) -> int | str:
         """The run's rollout horizon H, or ``"auto"``."""
         h = self.config.get("mira", {}).get("rollout_horizon", 0)
@@ -83,10 +112,16 @@ class RunRecord:
 
 class RandomReferences:
     """The uniform random policy's return in each setting the runs trained in (measured
-    once per setting: scenario, options, episode length, action kind)."""
+    once per setting: scenario, options, episode length, action kind).
 
-    def __init__(self, episodes: int = 2000) -> None:
+    A setting whose env is a ``MODULE:FACTORY`` (read from a run's config.json) is
+    measured only where ``trust_env`` names the factory, since building it imports and
+    runs that code; otherwise its reference is NaN (no verdict) and ``skipped`` names it."""
+
+    def __init__(self, episodes: int = 2000, trust_env: Collection[str] = ()) -> None:
         self.episodes = episodes
+        self.trust_env = set(trust_env)
+        self.skipped: set[str] = set()
         self._cache: dict[str, dict[str, float]] = {}
 
     @staticmethod
@@ -99,9 +134,15 @@ class RandomReferences:
 
     def of(self, run: RunRecord) -> dict[str, float]:
         from mira_marl.config import TrainConfig, from_dict
+        from mira_marl.envs import is_factory_name
         from mira_marl.training.evaluation import random_reference
 
         setting = self._setting(run.config)
+        env = str(setting.get("env", ""))
+        if is_factory_name(env) and env not in self.trust_env:
+            self.skipped.add(env)
+            nan = float("nan")
+            return {"mean": nan, "std": nan, "cr_se": nan, "episodes": 0}
         key = json.dumps({k: v for k, v in setting.items() if k != "algo"}, sort_keys=True)
         if key not in self._cache:
             self._cache[key] = random_reference(
@@ -124,7 +165,7 @@ def vs_random(crs: Sequence[float], ref: dict[str, float]) -> str:
     """ "random" when the CRs cannot be told from the random policy's (the difference of
     the means is within 1.96 standard errors: the seeds' spread plus the random CR's own
     spread over a 100-episode window), else "above" or "below"."""
-    if not crs:
+    if not crs or not math.isfinite(ref["mean"]):  # no reference measured: no verdict
         return "-"
     return indistinguishable(crs, ref["mean"], ref["cr_se"])
 
@@ -139,28 +180,70 @@ def load_runs(sweep_dir: Path) -> tuple[list[RunRecord], list[str]]:
             missing.append(t.name)
             continue
         episodes = read_csv(d / "episodes.csv")
-        summary = json.loads((d / "summary.json").read_text())
+        summary = read_json_object(d / "summary.json")
+        team_names = summary.get("teams", {})
+        if not isinstance(team_names, dict):
+            raise ValueError(
+                f"{d / 'summary.json'}: 'teams' holds a JSON {_json_kind(team_names)} where "
+                "an object of team name -> results is expected"
+            )
         teams = {
-            name: np.array([r[f"return/{name}"] for r in episodes], dtype=np.float64)
-            for name in summary.get("teams", {})
+            name: _column(episodes, f"return/{name}", d / "episodes.csv") for name in team_names
         }
         returns = (
-            next(iter(teams.values()))
-            if teams
-            else np.array([r["return"] for r in episodes], dtype=np.float64)
+            next(iter(teams.values())) if teams else _column(episodes, "return", d / "episodes.csv")
         )
         runs.append(
             RunRecord(
                 t,
                 d,
                 summary,
-                json.loads((d / "config.json").read_text()),
+                read_json_object(d / "config.json"),
                 returns,
                 read_csv(d / "metrics.csv") if (d / "metrics.csv").exists() else [],
                 teams,
             )
         )
     return runs, missing
+
+
+def _json_kind(value: Any) -> str:
+    return {list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(value), "number" if isinstance(value, (int, float)) else type(value).__name__
+    )
+
+
+def read_json_object(path: Path) -> dict[str, Any]:
+    """A run's summary.json or config.json as a dict. Text that is not UTF-8 or not JSON,
+    or JSON that is not an object (a list, say), is one line naming the file."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not UTF-8 text (byte {exc.start}); the file is damaged"
+        ) from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(
+            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+        ) from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: holds a JSON {_json_kind(data)} where an object is expected")
+    return data
+
+
+def _column(rows: list[dict[str, float]], key: str, path: Path) -> np.ndarray:
+    """Column ``key`` of a table read by ``read_csv``; a table without it is one line."""
+    if rows and key not in rows[0]:
+        raise ValueError(f"{path}: no column {key!r} (columns: {', '.join(rows[0])})")
+    return np.array([r[key] for r in rows], dtype=np.float64)
+
+
+def _summary_number(run: RunRecord, key: str) -> float:
+    """A number summary.json must hold (the report's per-run table reads it)."""
+    value = run.summary.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{run.run_dir / 'summary.json'}: {key!r} must be a number, got {value!r}")
+    return float(value)
 
 
 def process_seconds(summary: Mapping[str, Any], seeds_in_process: int) -> float:
@@ -277,20 +360,40 @@ def build_report(
     bootstrap: int = 10_000,
     crossplay_episodes: int = 64,
     random_episodes: int = 2000,
+    trust_env: Collection[str] = (),
+    margin: float = 15.0,
 ) -> Path:
     """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
     returns the path of ``report.md``. Sweeps with tagged settings (``mira reproduce
     --profile nonstationary``) also get crossplay and adaptation, evaluated here with
-    ``crossplay_episodes`` episodes per run and prey type."""
+    ``crossplay_episodes`` episodes per run and prey type. ``trust_env``: the
+    ``MODULE:FACTORY`` envs of the runs' config.json that the report may build (the
+    random reference and crossplay); any other is not built, and the report says so.
+    ``margin``: the equivalence margin (CR units) of the pairwise comparisons' TOST.
+    Runs whose episodes.csv is empty or holds non-finite returns are left out of every
+    statistic and listed as damaged; their variants get no verdict."""
     if sigma < 0:
         raise ValueError(f"sigma must be >= 0 (0: the paper's per scenario), got {sigma}")
     if last < 1:
         raise ValueError(f"last must be >= 1, got {last}")
+    check_int_range("bootstrap", bootstrap, 1, MAX_BOOTSTRAP)
+    if not (math.isfinite(margin) and margin > 0):
+        raise ValueError(f"margin must be a finite number > 0 (CR units), got {margin}")
     sweep_dir = Path(sweep_dir)
     runs, missing = load_runs(sweep_dir)
+    for r in runs:  # a malformed summary.json is one line naming it, before any work
+        for key in ("episodes", "env_steps", "wall_time_s"):
+            _summary_number(r, key)
+    damaged = [r for r in runs if r.damage]
+    runs = [r for r in runs if not r.damage]
     if not runs:
+        if damaged:
+            raise ValueError(
+                f"{sweep_dir} has no intact finished trial to report on; damaged: "
+                + "; ".join(f"{r.trial.name}: {r.damage}" for r in damaged)
+            )
         raise ValueError(f"{sweep_dir} has no finished trials to report on")
-    random_refs = RandomReferences(random_episodes)
+    random_refs = RandomReferences(random_episodes, trust_env)
     out = Path(out) if out is not None else sweep_dir / "report"
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
@@ -308,7 +411,9 @@ def build_report(
     md = [
         f"# Sweep report: {sweep_dir.name}",
         "",
-        f"{len(runs)} finished runs ({len(missing)} unfinished left out); training episodes per run: "
+        f"{len(runs)} finished runs ({len(missing)} unfinished"
+        + (f", {len(damaged)} damaged" if damaged else "")
+        + f" left out); training episodes per run: "
         f"{', '.join(map(str, episodes))}. CR: mean return of the last {last} training episodes; "
         f"CD: episodes until the Gaussian-smoothed curve stays within +-2.5% of CR "
         f"(sigma {f'{sigma:g}' if sigma else '35 predator_prey, 15 otherwise'}). "
@@ -317,6 +422,8 @@ def build_report(
         "settled; the CD column counts the seeds that did.",
         "",
     ]
+    if damaged:
+        md += damaged_section(damaged)
     if min(episodes) < 40_000:
         md += [
             f"**Reduced budget**: the paper trains 4-5x10^4 episodes per run; these runs have "
@@ -357,13 +464,16 @@ def build_report(
 
     # ---- convergence tables ----------------------------------------------------------
     conv_rows = []
+    comparison_rows: list[dict[str, Any]] = []  # tables/comparisons.csv
     h_auto_rows: list[dict[str, Any]] = []  # the self-adjusted runs' H per span (tables/h_auto.csv)
     for env, env_runs in _group(runs, lambda r: r.trial.env).items():
         md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
         rows = []
         refs: dict[str, dict[str, float]] = {}  # setting name -> random policy there
+        arms: dict[str, list[float]] = {}  # variant -> its seeds' CRs, for the comparisons
         for label, group in _group(env_runs, lambda r: r.trial.label).items():
             crs = [by_name[r.trial.name]["cr"] for r in group]
+            arms[label] = crs
             cds = [by_name[r.trial.name]["cd"] for r in group]
             evals = [by_name[r.trial.name]["final_eval_return"] for r in group]
             c, d = summarize(crs, bootstrap), summarize(cds, bootstrap)
@@ -372,7 +482,10 @@ def build_report(
             refs[
                 f"random policy @{group[0].trial.tag}" if group[0].trial.tag else "random policy"
             ] = ref
-            verdict = vs_random(crs, ref)
+            # A damaged seed of the variant leaves it without a verdict: the intact seeds
+            # alone would be a selection.
+            hurt = [x for x in damaged if x.trial.env == env and x.trial.label == label]
+            verdict = NO_VERDICT if hurt else vs_random(crs, ref)
             conv_rows.append(
                 {
                     "env": env,
@@ -389,7 +502,7 @@ def build_report(
             rows.append(
                 [
                     label,
-                    str(c["n"]),
+                    str(c["n"]) + (f" (+{len(hurt)} damaged)" if hurt else ""),
                     f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
                     _ci_cell(c),
                     _fmt(c["iqm"]),
@@ -399,6 +512,13 @@ def build_report(
                     "**= random**" if verdict == "random" else verdict,
                 ]
             )
+        for label in dict.fromkeys(x.trial.label for x in damaged if x.trial.env == env):
+            if label not in arms:  # every seed of the variant damaged: a row that says so
+                n = sum(x.trial.env == env and x.trial.label == label for x in damaged)
+                rows.append([label, f"0 (+{n} damaged)", *["-"] * 6, NO_VERDICT])
+                conv_rows.append(
+                    {"env": env, "variant": label, "seeds": 0, "vs_random": NO_VERDICT}
+                )
         for name, ref in refs.items():
             rows.append(
                 [
@@ -437,7 +557,12 @@ def build_report(
             f"{MIN_SEEDS_FOR_CI} seeds, the interval is not reliable.",
             "",
         ]
-        default_ref = {k: v["mean"] for k, v in refs.items()}
+        hurt_labels = {x.trial.label for x in damaged if x.trial.env == env}
+        lines, table = comparison_section(arms, margin, left_out=hurt_labels)
+        md += lines
+        comparison_rows += [{"env": env, **row} for row in table]
+        # A reference not measured (an untrusted factory env) draws no line.
+        default_ref = {k: v["mean"] for k, v in refs.items() if math.isfinite(v["mean"])}
 
         # ---- curves ------------------------------------------------------------------
         plain = [r for r in env_runs if not r.gridded]
@@ -563,6 +688,11 @@ def build_report(
                     crs = [by_name[r.trial.name]["cr"] for r in group]
                     c = summarize(crs, bootstrap)
                     verdict = vs_random(crs, random_refs.of(group[0]))
+                    if any(
+                        x.trial.env == env and x.trial.algo == algo and not x.trial.tag
+                        and x.horizon == h for x in damaged
+                    ):  # fmt: skip
+                        verdict = NO_VERDICT  # as in the convergence table
                     d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
                     w = np.mean([by_name[r.trial.name]["process_s"] for r in group])
                     h_rows.append(
@@ -660,6 +790,8 @@ def build_report(
             md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
 
     write_csv(out / "tables" / "convergence.csv", conv_rows)
+    if comparison_rows:
+        write_csv(out / "tables" / "comparisons.csv", comparison_rows)
     if h_auto_rows:
         write_csv(out / "tables" / "h_auto.csv", h_auto_rows)
 
@@ -735,14 +867,81 @@ def build_report(
     tagged = [r for r in runs if r.trial.tag]
     if tagged:
         md += nonstationary_section(
-            tagged, by_name, out, bootstrap, crossplay_episodes, random_refs
+            tagged, by_name, out, bootstrap, crossplay_episodes, random_refs, trust_env
         )
+    if random_refs.skipped:
+        import sys
+
+        names = ", ".join(sorted(random_refs.skipped))
+        flags = " ".join(f"--trust-env {e}" for e in sorted(random_refs.skipped))
+        note = (
+            f"No random-policy reference for env {names}: a MODULE:FACTORY read from the "
+            f"runs' config.json is built only when allowed (mira report {flags}), as "
+            "building it imports and runs that code; its rows get no verdict."
+        )
+        print(f"mira report: note: {note}", file=sys.stderr)
+        md += ["## Random reference not measured", "", note, ""]
     if missing:
         md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
     md += provenance_lines(runs)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(md))
     return path
+
+
+#: The verdict cell of a variant with a damaged run.
+NO_VERDICT = "no verdict (damaged run)"
+
+
+def damaged_section(damaged: Sequence[RunRecord]) -> list[str]:
+    """The report's list of runs left out for damaged returns, with the reason of each."""
+    return [
+        "## Damaged runs (left out, no verdict)",
+        "",
+        "These finished runs cannot be reported: their CR would be NaN. They are left out of "
+        "every table and figure, and their variants get no verdict against the random policy.",
+        "",
+        *[f"- `{r.trial.name}`: {r.damage}" for r in damaged],
+        "",
+    ]
+
+
+def comparison_section(
+    arms: Mapping[str, Sequence[float]], margin: float, left_out: Collection[str] = ()
+) -> tuple[list[str], list[dict[str, Any]]]:
+    """Every pair of variants compared on CR (``stats.compare_arms``): the Markdown
+    lines and the rows of tables/comparisons.csv. Nothing for fewer than two variants.
+    ``left_out``: variants with a damaged run, not compared (as they get no verdict)."""
+    labels = [k for k, v in arms.items() if len(v) and k not in left_out]
+    skipped = sorted(set(left_out) & set(arms))
+    if len(labels) < 2:
+        return [], []
+    rows, table, notes = [], [], set()
+    for i, a in enumerate(labels):
+        for b in labels[i + 1 :]:
+            c = compare_arms(arms[a], arms[b], margin=margin)
+            rows.append([a, b, *comparison_cells(c)])
+            table.append({"a": a, "b": b, **{k: v for k, v in c.items() if k != "note"}})
+            if c["note"]:
+                notes.add(c["note"])
+    lines = [
+        "### Pairwise comparisons of CR",
+        "",
+        "For each pair of variants A, B: the difference of the mean CRs (A - B) with its "
+        "Welch 95% confidence interval and p; the permutation p of the same difference "
+        "(two-sided; every split of the seeds between the arms where there are at most "
+        f"{MAX_EXACT_SPLITS:,}, else a Monte-Carlo from seed 0); and the TOST equivalence "
+        f"test at +-{margin:g} CR (two one-sided Welch tests at 5%: equivalent when the "
+        "90% interval lies inside the margin). `tables/comparisons.csv` has every number.",
+        "",
+        *_md_table(["A", "B", *COMPARISON_HEADER], rows),
+        "",
+    ]
+    for note in sorted(notes):
+        lines += [f"Note: {note}.", ""]
+    if skipped:
+        lines += [f"Not compared (a damaged run, no verdict): {', '.join(skipped)}.", ""]
+    return lines, table
 
 
 def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
@@ -796,10 +995,11 @@ def nonstationary_section(
     bootstrap: int,
     episodes: int,
     random_refs: RandomReferences | None = None,
+    trust_env: Collection[str] = (),
 ) -> list[str]:
     """Tables per setting (the predators' CR, and the prey's where it learns), the
     crossplay of the mixture-trained teams against every prey type, and adaptation of
-    the switching-trained teams after a switch."""
+    the switching-trained teams after a switch (``trust_env``: as for ``build_report``)."""
     from mira_marl import crossplay as cp
     from mira_marl.config_options import parse_options
     from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
@@ -862,7 +1062,9 @@ def nonstationary_section(
         ]
 
     if "mixture" in tags:
-        result = cp.crossplay(teams_of("mixture"), list(DEFAULT_PREY_POOL), episodes=episodes)
+        result = cp.crossplay(
+            teams_of("mixture"), list(DEFAULT_PREY_POOL), episodes=episodes, trust_env=trust_env
+        )
         cp.write_crossplay(result, out / "crossplay")
         types = result["prey_types"]
         cell = {(r["team"], r["prey"]): r for r in result["rows"]}
@@ -894,7 +1096,9 @@ def nonstationary_section(
         opts = parse_options(sample.config.get("env_option", []))
         pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
         switch = int(opts.get("prey_switch", 0)) or 10
-        result = cp.adaptation(teams_of("switching"), pool, switch, episodes=max(episodes, 64))
+        result = cp.adaptation(
+            teams_of("switching"), pool, switch, episodes=max(episodes, 64), trust_env=trust_env
+        )
         cp.write_adaptation(result, out / "adaptation")
         md += [
             f"### Adaptation after a switch (switching-trained predators, every {switch} steps)",

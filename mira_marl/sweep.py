@@ -34,11 +34,12 @@ import math
 import os
 import re
 import shutil
+import stat
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import redirect_stderr, suppress
 from dataclasses import dataclass, field
@@ -242,9 +243,15 @@ def expand(groups: Sequence[SweepGroup], notes: list[str] | None = None) -> list
     return list(trials.values())
 
 
-def validate_trials(trials: Sequence[Trial]) -> None:
+def validate_trials(trials: Sequence[Trial], trust_env: Collection[str] | None = None) -> None:
     """Raise ``ValueError`` naming the trial and the override or value ``mira train`` would
-    reject, before anything runs."""
+    reject, before anything runs.
+
+    ``trust_env``: for a sweep read back from its sweep.json (``mira sweep --resume``),
+    the ``MODULE:FACTORY`` envs its trials may build; any other factory a trial's command
+    line comes to is refused before it is imported (``envs.check_env_trusted``). None:
+    the sweep is the user's own file or command line, whose factories are their choice."""
+    from mira_marl.envs import check_env_trusted
     from mira_marl.train_args import parse_train_args
 
     if not trials:
@@ -256,7 +263,12 @@ def validate_trials(trials: Sequence[Trial]) -> None:
         try:
             with redirect_stderr(err):
                 cfg = parse_train_args(trial.args(), quiet=True)
-            cfg.validate()
+            if trust_env is not None:
+                # The trial's env, and the parsed one too: an override's value could carry
+                # another --env onto the trial's command line.
+                for env in dict.fromkeys((trial.env, cfg.env)):
+                    check_env_trusted(env, "sweep.json", trust_env)
+            cfg.validate()  # imports a factory env's module
         except SystemExit:
             msg = err.getvalue().strip().splitlines()
             raise ValueError(
@@ -366,6 +378,15 @@ def is_finished(run_dir: Path) -> bool:
     return (run_dir / "summary.json").exists()
 
 
+def _trust_args(trial: Trial) -> list[str]:
+    """``--trust-env`` for a trial's own ``MODULE:FACTORY`` env: ``run_sweep`` has checked
+    that every trial's factory is the user's choice or trusted (``validate_trials``), so
+    its resume may read the factory back from the trial's config.json, and no other."""
+    from mira_marl.envs import is_factory_name
+
+    return ["--trust-env", trial.env] if is_factory_name(trial.env) else []
+
+
 def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     """The ``mira train`` command of a trial's next attempt: a resume where a checkpoint
     exists; otherwise a fresh start (a half-made directory without one is cleared)."""
@@ -373,7 +394,7 @@ def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     base = [sys.executable, "-m", "mira_marl.cli", "train"]
     tail = ["--system.threads", str(threads), "--logging.progress", "lines"]
     if io.checkpoint_paths(run) and (run / "config.json").exists():
-        return [*base, "--resume", str(run), *tail]
+        return [*base, "--resume", str(run), *_trust_args(trial), *tail]
     if run.exists():
         shutil.rmtree(run)
     return [*base, *trial.args(), "--run-dir", str(run), *tail]
@@ -459,7 +480,7 @@ def batch_command(sweep_dir: Path, batch: SeedBatch, threads: int) -> list[str]:
     if is_seed_batch_dir(run):
         try:
             common_checkpoint(run, [t.seed for t in batch.trials])
-            return [*base, "--resume", str(run), *tail]
+            return [*base, "--resume", str(run), *_trust_args(batch.trials[0]), *tail]
         except FileNotFoundError:
             pass
     if run.exists():
@@ -557,7 +578,13 @@ def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, st
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
     env = {**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())}
-    with open(log_path, "a") as log:
+    try:
+        # Never through a link, and only a regular file: a sweep directory may be shared,
+        # and a link planted at a log's name would have the trial append to its target.
+        log = open(log_path, "a+", errors="replace", opener=io.regular_file_opener)  # noqa: SIM115 (the with below)
+    except io.RunDirError as exc:  # this attempt fails in one line; the others go on
+        return 2, 0.0, f"mira sweep: error: {exc}"
+    with log:  # the one place it is closed
         log.write(f"\n$ {' '.join(command)}\n")
         log.flush()
         proc = _STOP.spawn(command, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -567,7 +594,8 @@ def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, st
             rc = proc.wait()
         finally:
             _STOP.done(proc)
-    tail = Path(log_path).read_text().strip().splitlines()[-5:]
+        log.seek(0)  # the file just written, not whatever the name points at by now
+        tail = log.read().strip().splitlines()[-5:]
     return rc, time.time() - start, "\n".join(tail)
 
 
@@ -626,7 +654,12 @@ _PROGRESS = re.compile(r"episodes (\d+)/(\d+)")
 def trial_progress(log: Path) -> tuple[int, int] | None:
     """(episodes done, budget) from the last progress line of a trial's log, or None."""
     try:
-        with open(log, "rb") as f:
+        # A seed batch's members' logs are links to its own (followed: read only); a FIFO
+        # or device at a log's name would block the reader, so only a regular file is read.
+        fd = os.open(log, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+        with open(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                return None
             f.seek(0, os.SEEK_END)
             f.seek(max(0, f.tell() - 4096))
             tail = f.read().decode("utf-8", "replace")
@@ -795,10 +828,13 @@ def run_sweep(
     echo: Callable[[str], None] = print,
     status_every_s: float = 60.0,
     batch_seeds: bool = False,
+    trust_env: Collection[str] | None = None,
 ) -> SweepResult:
     """Validate, record and run every trial; returns what finished and what failed.
     ``batch_seeds``: trials that differ only in their seed run as one seed-batched
-    process where their algorithm can (``seed_batches``)."""
+    process where their algorithm can (``seed_batches``). ``trust_env``: the
+    ``MODULE:FACTORY`` envs a sweep read back from its sweep.json may build (None: the
+    groups are the user's own; see ``validate_trials``)."""
     if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
     if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
@@ -811,7 +847,7 @@ def run_sweep(
     trials = expand(groups, notes)
     for note in notes:
         print(f"mira sweep: {note}", file=sys.stderr)
-    validate_trials(trials)
+    validate_trials(trials, trust_env)
     sweep_dir = Path(sweep_dir)
     write_manifest(sweep_dir, trials, groups)
     state = SweepState(sweep_dir, trials)
@@ -878,6 +914,8 @@ def _attempt_loop(
         for t in trials:
             state.update(t.name, **changes)
 
+    if isinstance(unit, Trial):
+        _own_log(Path(log))
     err = ""
     for attempt in range(1, max_retries + 2):
         if stopping():  # interrupted before this attempt: leave the trial as it is
@@ -910,6 +948,17 @@ def _attempt_loop(
         more = "retrying" if attempt <= max_retries else "giving up"
         echo(f"failed {unit.name} (attempt {attempt}, exit code {rc}); {more}")
     return err
+
+
+def _own_log(log: Path) -> None:
+    """A trial that runs alone writes a log of its own. An earlier seed-batched attempt
+    left a link there to its batch's log (``batch_command``); that link is removed (which
+    leaves the batch's log as it is). Any other link stays, and the attempt refuses it."""
+    if not log.is_symlink():
+        return
+    target = os.readlink(log)
+    if os.sep not in target and target.endswith(".log") and "__seeds-" in target:
+        log.unlink()
 
 
 def _run_wall_s(run: Path) -> float:

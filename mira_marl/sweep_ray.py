@@ -167,7 +167,9 @@ def run_ray(
         remote = ray.remote(num_cpus=threads, max_retries=0)(run_trial_process)
 
         def launch(command: list[str], log: str) -> tuple[int, float, str]:
-            ref = remote.remote(command, str(Path(log).resolve()))
+            # Absolute, not resolved: a link at the log's name is refused where the log is
+            # opened (``run_trial_process``), never followed here.
+            ref = remote.remote(command, str(Path(log).absolute()))
             try:
                 while not ray.wait([ref], timeout=0.5)[0]:
                     if stopping():

@@ -28,6 +28,7 @@ Examples:
   mira train --algo mira --mira.rollout_horizon 10
   mira train --config exp.toml --seed 3        # the file first, flags override it
   mira train --resume runs/RUN                 # continue an interrupted run
+  mira train --resume runs/RUN --trust-env mymod:make_env  # a run on your own env
   mira train --seeds 0 1 2 3 4 --run-dir runs/B # 5 seeds in one process: runs/B/s0 ...
 """
 
@@ -59,13 +60,20 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     """``mira train`` arguments -> the ``TrainConfig`` they describe (not yet validated).
 
     ``--resume DIR`` starts from the run's saved config, ``--config FILE`` from the file;
-    other flags override either. Deprecation notes go to stderr unless ``quiet``."""
+    other flags override either. A saved config's ``MODULE:FACTORY`` env is refused
+    unless a ``--trust-env`` names it; ``--env`` and a ``--config`` file are the user's own
+    choice. ``--resume`` with another ``--algo``, ``--seed`` or ``--seeds`` than the run's
+    is refused. Deprecation notes go to stderr unless ``quiet``."""
     import tyro
 
     from mira_marl.config import TrainConfig, load_config_file
     from mira_marl.training.evaluation import load_run_config
+    from mira_marl.training.resume import check_resume_identity
 
     argv, notes = translate_legacy(argv)
+    # Not a setting (config.json never records it, so a saved run cannot grant itself
+    # trust): taken off before the settings are parsed.
+    argv, trust_env = take_trust_env(argv)
     if any(a in ("-h", "--help") for a in argv):
         print(train_help(), end="")
         raise SystemExit(0)
@@ -79,9 +87,9 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
         from mira_marl.training.seed_batch import is_seed_batch_dir, load_seed_batch_config
 
         if is_seed_batch_dir(Path(resume)):  # a seed-batched run: all its seeds
-            base = load_seed_batch_config(Path(resume))
+            base = load_seed_batch_config(Path(resume), trust_env)
         else:
-            base = load_run_config(Path(resume))
+            base = load_run_config(Path(resume), trust_env)
         base.resume = Path(resume)
     elif config is not None:
         base = load_config_file(Path(config))
@@ -95,8 +103,39 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
         use_underscores=True,
     )
     if cfg.resume is not None:
+        if resume is not None:
+            check_resume_identity(base, cfg, resume)
         cfg.run_dir = Path(cfg.resume)
     return cfg
+
+
+#: ``mira train``'s one flag that is not a setting.
+TRUST_ENV_FLAGS = ("--trust-env", "--trust_env")
+
+
+def take_trust_env(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``argv`` without its ``--trust-env MODULE:FACTORY`` (or ``--trust-env=...``)
+    flags, and their values in order."""
+    rest, trusted = [], []
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        flag, eq, value = arg.partition("=")
+        if flag in TRUST_ENV_FLAGS:
+            if not eq:
+                if i + 1 >= len(args) or args[i + 1].startswith("--"):
+                    raise ValueError(
+                        f"{flag} needs the factory it allows, as MODULE:FACTORY "
+                        "(e.g. --trust-env mpe2.simple_spread_v3:parallel_env)"
+                    )
+                value = args[i + 1]
+                i += 1
+            trusted.append(value)
+        else:
+            rest.append(arg)
+        i += 1
+    return rest, trusted
 
 
 def _flag_value(argv: Sequence[str], flag: str) -> str | None:
@@ -214,6 +253,19 @@ def train_help(width: int = 88) -> str:
             section(type(gvalue), gvalue, f"{prefix}{gname}.", f"{gname} options:", gdoc)
 
     section(TrainConfig, TrainConfig(), "", "options:")
+    lines.append("  --trust-env MODULE:FACTORY")
+    lines.extend(
+        textwrap.wrap(
+            "With --resume: let the run's saved config build this MODULE:FACTORY env, "
+            "which imports and runs that module's code; a factory read from a saved run is "
+            "refused without it, as the run directory may come from someone else. A "
+            "factory you give yourself, with --env or in a --config file, needs no flag "
+            "(repeatable).",
+            width,
+            initial_indent="      ",
+            subsequent_indent="      ",
+        )
+    )
     lines.append("  -h, --help")
     lines.append("      show this help and exit")
     return "\n".join(lines).rstrip() + "\n"

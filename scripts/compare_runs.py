@@ -12,8 +12,11 @@ training return over consecutive windows of ``--window`` episodes (so unfinished
 compare at equal episodes), the probe gain and critic sensitivity of z over the second
 half of the episodes it has (``late_metric_summary``), and the code it ran; with
 ``--reach R``, the episodes each run's smoothed curve (the figure's smoothing) took to
-first reach a return of R, and per variant their mean. Writes
-``OUT/compare.md``, ``OUT/compare.json`` and ``OUT/<env>.png``.
+first reach a return of R, and per variant their mean. For every two variants with
+finished runs: the difference of their mean CRs with a Welch 95% CI, an exact permutation
+p and the TOST equivalence verdict at ``--margin`` (``mira_marl.stats.compare_arms``, as
+``mira report`` prints them). Writes ``OUT/compare.md``, ``OUT/compare.json``,
+``OUT/comparisons.json`` (the comparisons' numbers) and ``OUT/<env>.png``.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from mira_marl.provenance import provenance
+from mira_marl.stats import COMPARISON_HEADER, MAX_EXACT_SPLITS, compare_arms, comparison_cells
 from mira_marl.training.io import read_csv
 from mira_marl.training.metrics import (
     convergence_reward,
@@ -69,6 +73,42 @@ def cell(summary: dict | None) -> str:
     return f"{summary['mean']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]"
 
 
+def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]:
+    """Every two variants compared on the CRs of their finished runs (variants without
+    one are left out): ``stats.compare_arms`` with the labels as ``a`` and ``b``."""
+    arms = {
+        label: [r["cr"] for r in runs if r["finished"] and math.isfinite(r["cr"])]
+        for label, runs in groups.items()
+    }
+    labels = [k for k, v in arms.items() if v]
+    return [
+        {"a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
+        for i, a in enumerate(labels)
+        for b in labels[i + 1 :]
+    ]
+
+
+def comparison_lines(comparisons: list[dict], margin: float) -> list[str]:
+    """The comparisons as a Markdown table with its legend (nothing for fewer than 2)."""
+    if not comparisons:
+        return []
+    lines = [
+        "",
+        "CR of every two variants with finished runs, A - B: the difference of the means "
+        "with its Welch 95% CI and p, the two-sided permutation p (every split of the runs "
+        f"between the arms where there are at most {MAX_EXACT_SPLITS:,}, else a seeded "
+        f"Monte-Carlo) and the TOST equivalence test at +-{margin:g} CR (5%):",
+        "",
+        "| A | B | " + " | ".join(COMPARISON_HEADER) + " |",
+        "| --- " * (2 + len(COMPARISON_HEADER)) + "|",
+    ]
+    for c in comparisons:
+        lines.append(f"| {c['a']} | {c['b']} | " + " | ".join(comparison_cells(c)) + " |")
+    for note in sorted({c["note"] for c in comparisons if c["note"]}):
+        lines += ["", f"Note: {note}."]
+    return lines
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR")
@@ -82,9 +122,17 @@ def main(argv: list[str] | None = None) -> dict:
         metavar="R",
         help="also the episodes until the smoothed curve first reaches return R",
     )
+    p.add_argument(
+        "--margin",
+        type=float,
+        default=15.0,
+        help="equivalence margin of the TOST between variants, in CR units (default 15)",
+    )
     args = p.parse_args(argv)
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
+    if not (math.isfinite(args.margin) and args.margin > 0):
+        p.error(f"--margin must be a finite number > 0 (CR units), got {args.margin}")
     groups: dict[str, list[dict]] = {}
     for item in args.runs:
         # Labels and run paths may both hold "=" (a sweep's trial directory names its grid
@@ -149,12 +197,15 @@ def main(argv: list[str] | None = None) -> dict:
             mean = f"{np.mean(got):.0f}" if got else "-"
             cells = ", ".join("-" if h is None else str(h) for h in hits)
             lines.append(f"| {label} | {cells} | {mean} | {len(got)}/{len(hits)} |")
+    comparisons = compare_variants(groups, args.margin)
+    lines += comparison_lines(comparisons, args.margin)
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {
         label: [{k: v for k, v in r.items() if k != "returns"} for r in runs]
         for label, runs in groups.items()
     }
     (args.out / "compare.json").write_text(json.dumps(table, indent=2) + "\n")
+    (args.out / "comparisons.json").write_text(json.dumps(comparisons, indent=2) + "\n")
     plot_curves(
         args.out / f"{args.env}.png",
         {label: [r["returns"] for r in runs] for label, runs in groups.items()},

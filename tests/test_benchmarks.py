@@ -90,6 +90,14 @@ def test_benchmark_runs_on_the_cpu(script, args, expect):
     assert expect in out.stdout and "cpu" in out.stdout
 
 
+def test_checkpoint_memory_measures_both_saves(capsys):
+    bench = runpy.run_path(str(BENCH / "checkpoint_memory.py"))
+    assert bench["main"](["--transitions", "2000", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "predator_prey replay of 2,000 transitions" in out
+    assert "in memory" in out and "streaming" in out and "in memory / streaming" in out
+
+
 def test_progress_rate_skips_the_start_and_extrapolates(tmp_path, capsys):
     rate = runpy.run_path(str(BENCH / "progress_rate.py"))
     log = "\n".join(

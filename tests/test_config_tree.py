@@ -335,7 +335,8 @@ def test_train_on_mpe2_simple_spread_through_pettingzoo(tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["episodes"] == 16 and math.isfinite(summary["convergence_reward"])
     capsys.readouterr()
-    main(["eval", str(run), "--episodes", "4"])
+    # A factory read back from the run's config.json runs only when allowed by name.
+    main(["eval", str(run), "--episodes", "4", "--trust-env", "mpe2.simple_spread_v3:parallel_env"])
     assert "return" in capsys.readouterr().out
 
 
@@ -345,11 +346,13 @@ def test_train_on_a_non_mpe_parallel_env_resumes_exactly(tmp_path):
     from .pz_toy import parallel_env
 
     def cfg(run):
+        # With the envs' pickled state in the checkpoints (the opt-in), for an exact resume.
         return TrainConfig.from_settings(
             {"algo": "masac", "env_option": ["discrete=False"], "schedule.episodes": 48,
              "schedule.warmup_steps": 100, "masac.hidden": [16], "masac.batch_size": 32,
              "logging.progress": "off", "logging.eval_episodes": 4, "logging.log_every": 8,
-             "logging.checkpoint_every": 24, "run_dir": str(run)}
+             "logging.checkpoint_every": 24, "run_dir": str(run),
+             "system.pickle_env_state": True}
         )  # fmt: skip
 
     full = train(cfg(tmp_path / "a"), env_fn=parallel_env)
@@ -368,7 +371,11 @@ def test_train_on_a_non_mpe_parallel_env_resumes_exactly(tmp_path):
     runner.lock.release()
     from mira_marl.training.evaluation import load_run_config
 
-    resumed = train(load_run_config(tmp_path / "b"), resume=True)
+    again = load_run_config(tmp_path / "b", ["tests.pz_toy:parallel_env"])
+    # A run directory cannot opt itself in to unpickling: the resuming side says so again.
+    assert not again.system.pickle_env_state
+    again.system.pickle_env_state = True
+    resumed = train(again, resume=True)
     a = (tmp_path / "a" / "episodes.csv").read_text()
     b = (tmp_path / "b" / "episodes.csv").read_text()
     assert a == b and resumed["convergence_reward"] == full["convergence_reward"]

@@ -125,3 +125,23 @@ def test_predicted_trains_the_opponent_model_and_not_the_dynamics() -> None:
 def test_history_others_is_validated() -> None:
     with pytest.raises(ValueError, match="history_others"):
         MIRAConfig(history_others="real").validate()
+
+
+def test_a_run_saved_before_history_others_is_read_as_it_trained(tmp_path) -> None:
+    """Runs saved before the setting existed read the others' real actions; loading them
+    with today's default would rebuild another algorithm than the one they trained."""
+    import json
+    from pathlib import Path
+
+    from mira_marl.config import saved_config
+    from mira_marl.training.evaluation import load_run_config
+
+    kept = Path(__file__).resolve().parent.parent / "results/mira-model-data/runs/predator_prey-s0"
+    data = json.loads((kept / "config.json").read_text())
+    assert "history_others" not in data["mira"]
+    data.pop("provenance", None)
+    assert saved_config(data).mira.history_others == "true"
+    (tmp_path / "config.json").write_text(json.dumps(data))
+    assert load_run_config(tmp_path).mira.history_others == "true"
+    data["mira"]["history_others"] = "predicted"
+    assert saved_config(data).mira.history_others == "predicted"

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.M | re.S)
 #: What a shell line in the docs may start with.
-PREFIXES = (".venv/bin/", "bash ", "cd ", "export ", "git ", "nohup ")
+PREFIXES = (".venv/bin/", "bash ", "cd ", "export ", "git ", "nohup ", "python3 -m venv ")
 #: Commands a doc may pipe into (anything else after " | " reads as "a or b").
 PIPES = ("tail", "head", "grep", "less", "tee", "sort")
 

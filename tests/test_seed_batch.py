@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMAConfig
+from mira_marl.algos.controls import RNNConfig
 from mira_marl.algos.maac import MAAC, MAACConfig
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.mambpo import MAMBPO, MAMBPOConfig
@@ -58,6 +59,7 @@ def tiny(run_dir: Path, seeds: list[int], episodes: int = 48, algo: str = "masac
         masac=MASACConfig(hidden=(32, 32), batch_size=32),
         mira=SMALL_MIRA,
         maac=MAACConfig(hidden=32, batch_size=32),
+        rnn=RNNConfig(hidden=16),
         coma=COMAConfig(hidden=(32, 32), batch_size=32, actor_warmup_steps=0, epsilon_steps=500),
         mambpo=MAMBPOConfig(
             ensemble_size=3, model_hidden=(32, 32), reward_hidden=(16,), model_train_every=8,
@@ -283,7 +285,7 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
 @pytest.mark.parametrize(
     "algo",
     ["masac", "mira", "mira-literal", "mira+model-data", "maac", "coma", "coma+rollout", "mambpo",
-     "mambpo+auto"],
+     "mambpo+auto", "masac-oracle", "masac-rnn"],
 )  # fmt: skip
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
     """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
@@ -303,6 +305,8 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
             cfg.mambpo = replace(
                 cfg.mambpo, rollout_length="auto", max_rollout_length=3, horizon_every=20
             )
+        if algo == "masac-oracle":  # each seed's envs' own hidden types, switching
+            cfg.env_option = ["prey_policy=mixture", "prey_switch=5"]
         return cfg
 
     pair = train_seeds(config(tmp_path / "pair", [0, 1]))

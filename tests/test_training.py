@@ -283,7 +283,7 @@ def test_config_file_then_flags(tmp_path, monkeypatch) -> None:
     [
         (
             ["--algo", "ppo"],
-            "algo must be one of ['coma', 'maac', 'maddpg', 'mambpo', 'masac', 'masac-noise', 'mira', 'mira-i', 'mira-literal', 'mira-q', 'mira-w', 'vdn'], got 'ppo'",
+            "algo must be one of ['coma', 'maac', 'maddpg', 'mambpo', 'masac', 'masac-noise', 'masac-oracle', 'masac-rnn', 'mira', 'mira-i', 'mira-literal', 'mira-q', 'mira-w', 'vdn'], got 'ppo'",
         ),
         (["--env", "simple_adversary"], "unknown scenario 'simple_adversary'"),
         (["--schedule.episodes", "0"], "episodes must be an integer >= 1, got 0"),
@@ -346,7 +346,9 @@ def test_every_algorithm_config_round_trips_through_json() -> None:
     from mira_marl.config import ALGORITHMS, from_dict
 
     for algo in ALGORITHMS:
-        cfg = TrainConfig(algo=algo)
+        # (The oracle needs a prey of hidden type; the default random prey has none.)
+        options = ["prey_policy=mixture"] if algo == "masac-oracle" else []
+        cfg = TrainConfig(algo=algo, env_option=options)
         back = from_dict(TrainConfig, json.loads(json.dumps(cfg.to_dict())))
         assert back == cfg, algo
         back.validate()

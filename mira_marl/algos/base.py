@@ -31,6 +31,10 @@ class Capabilities:
     #: algorithm runs S independent runs stacked in front of every network's groups, takes
     #: ``[S, ...]`` inputs and returns ``[S]`` metrics (``Algorithm.seeds``).
     seed_batch: bool = False
+    #: Privileged: the algorithm acts on the env's hidden types (``EnvSpec.hidden_pools``;
+    #: the ``masac-oracle`` control). Only such an algorithm is handed them, by ``act_in``
+    #: as ``act(..., hidden=..., pools=...)``; every other algorithm never sees them.
+    hidden_input: bool = False
 
 
 @dataclass(frozen=True)
@@ -70,8 +74,12 @@ class EnvSpec:
     max_episode_steps: int = 0  # episode step limit (0: unknown)
     #: Hidden-type info entries (stored in the replay's extras) -> the type names their
     #: values index, e.g. ``{"prey_type": ("random", "flee", ...)}``. Never an input of the
-    #: learners; diagnostics use them as probe targets.
+    #: learners (except the privileged oracle control's, ``Capabilities.hidden_input``);
+    #: diagnostics use them as probe targets.
     hidden_pools: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    #: Per-env shape of each ``hidden_pools`` entry (``VecEnv.info_spec``), e.g.
+    #: ``{"prey_type": (1,)}``: one type per mixture-driven agent.
+    hidden_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)
     #: Team of every learning agent (``VecEnv.learner_teams``), e.g. predators and prey.
     teams: tuple[str, ...] = ()
     #: ``[N, D]`` index of each learner's observation entry in the global state (-1:
@@ -104,6 +112,11 @@ class EnvSpec:
             action_high=None if high is None else high.float().cpu(),
             max_episode_steps=int(getattr(env, "max_cycles", 0) or 0),
             hidden_pools=dict(env.hidden_pools()),
+            hidden_shapes={
+                k: tuple(shape)
+                for k, (shape, _) in env.info_spec().items()
+                if k in env.hidden_pools()
+            },
             teams=tuple(env.learner_teams()),
             state_obs_index=env.state_obs_index(),
             reward_rule=env.reward_rule(),
@@ -207,6 +220,13 @@ class Algorithm(nn.Module, ABC):
 
     def load_act_state(self, state: Any) -> None:
         """Put back what ``act_state`` returned."""
+
+    @classmethod
+    def env_refusal(cls, cfg: Any) -> str | None:
+        """Why this algorithm cannot train on the env that ``cfg`` (a ``TrainConfig``)
+        describes, in one line, or None where it can; ``TrainConfig.validate`` asks
+        before any work starts (``masac-oracle`` needs a hidden prey type)."""
+        return None
 
     def diagnostics_request(self) -> tuple[int, int, int] | None:
         """After an update: ``None``, or ``(windows, back, length)`` that the runner samples
@@ -446,6 +466,26 @@ class Algorithm(nn.Module, ABC):
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {}
+
+
+def act_in(
+    algo: Algorithm,
+    env: VecEnv,
+    obs: torch.Tensor,
+    state: torch.Tensor,
+    deterministic: bool = False,
+) -> torch.Tensor:
+    """``algo.act(obs, state, deterministic)`` on ``env``'s current step. An algorithm with
+    ``Capabilities.hidden_input`` (the ``masac-oracle`` control) also gets the hidden types
+    in force for that step (``VecEnv.current_info``, with the pools that name them); no
+    other algorithm is ever handed them (nor a policy that is not an ``Algorithm``, such
+    as evaluation's random policy, which declares no capabilities)."""
+    caps = getattr(algo, "capabilities", None)
+    if caps is None or not caps.hidden_input:
+        return algo.act(obs, state, deterministic=deterministic)
+    return algo.act(  # type: ignore[call-arg]
+        obs, state, deterministic=deterministic, hidden=env.current_info(), pools=env.hidden_pools()
+    )
 
 
 def seeds_kwarg(seeds: int) -> dict[str, int]:

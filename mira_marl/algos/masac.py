@@ -145,6 +145,7 @@ class MASAC(Algorithm):
         device: str | torch.device = "cpu",
         compile: bool = False,
         latent_dim: int = 0,
+        actor_extra_dim: int | None = None,
         seeds: int = 0,
     ) -> None:
         super().__init__(spec, cfg)
@@ -154,9 +155,12 @@ class MASAC(Algorithm):
         self.seeds = seeds
         stack = max(seeds, 1)
         # latent_dim > 0 (MIRA): actors take [o_i, z_i] and critics [s, a_i, a_-i, z_i].
+        # actor_extra_dim: the actors' extra width where only they take one (masac-rnn's
+        # memory; the critics then take latent_dim).
+        actor_extra = latent_dim if actor_extra_dim is None else actor_extra_dim
         self.actor = SquashedGaussianActor(
             n,
-            spec.obs_dim + latent_dim,
+            spec.obs_dim + actor_extra,
             a,
             cfg.hidden,
             spec.action_low,

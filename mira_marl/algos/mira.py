@@ -13,9 +13,14 @@ pi_i(a | o_i, z_i), Q_i(s, a_i, a_-i, z_i).
 * Training (Algorithm 1): the dynamics ensemble (Eq. 7) and opponent models (Eq. 9) fit
   replayed transitions; the encoder infers z from the same kind of trajectory as at act
   time (``encoder_input``: an imagined rollout, the real past window, both, or the real
-  future window) and is trained through the critic loss plus beta * KL(q(z | tau) ||
-  N(0, I)) (Eq. 10); critic (Eq. 11-12), actor (Eq. 13-14, with z detached) and
-  temperature as in MASAC.
+  future window) and is trained by beta * KL(q(z | tau) || N(0, I)) (Eq. 10), the
+  decoder's loss (``decoder``), and the critic loss only where the critics see z
+  (``critic_z`` ``sample`` or ``mean``, as Algorithm 1 writes; under the default ``none``
+  the critics get z = 0 and the critic loss does not reach the encoder); critic (Eq.
+  11-12), actor (Eq. 13-14, with z detached) and temperature as in MASAC.
+* The history input's slots for the other agents' past actions hold what
+  ``history_others`` allows: nothing, the opponent model's predictions from o_i, or their
+  real actions (privileged: not decentralised execution).
 
 What z is inferred from is one small strategy per ``encoder_input`` (``LATENT_INPUTS``),
 used both at act time and in the update. ``z_hold`` keeps a drawn z for K env steps; the
@@ -144,15 +149,18 @@ class MIRAConfig:
     the manner of LIAM (opponent-representation decoders); ``future_obs`` predicts
     o_i^{t+H} - o_i^t (to the episode end if sooner) instead: where the opponents and the
     agent will be, which a non-stationary opponent's type decides; ``none``: only the
-    critic and the KL shape z, as Algorithm 1 writes (preset ``mira-literal``). Default
+    KL and, where the critics see z (``critic_z`` not ``none``), the critic shape z, as
+    Algorithm 1 writes (preset ``mira-literal``). Default
     ``others_action`` at weight 100: without it the posterior holds nothing the probe can
     find beyond o_i^t (docs/mira.md, "Learning check")."""
     decoder_weight: float = 100.0
     """Weight of the decoder's squared error in the encoder loss."""
     critic_grad: bool = True
-    """The critic loss trains the encoder through z (Algorithm 1, line 19). False: the
-    critics see z detached, so only the KL and the decoder shape it (the critic cannot
-    make z a noisy copy of features it already has)."""
+    """Where the critics see z (``critic_z`` ``sample`` or ``mean``), the critic loss trains
+    the encoder through it (Algorithm 1, line 19); under the default ``critic_z="none"``
+    the critics get z = 0 and this has no effect. False: the critics see z detached, so
+    only the KL and the decoder shape it (the critic cannot make z a noisy copy of
+    features it already has)."""
     z_hold: int = 1
     """Draw a new z every this many env steps of an episode (1: every step, Algorithm 2);
     0: once per episode, at its first step (PEARL-style posterior sampling). The replay

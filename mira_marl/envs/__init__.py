@@ -10,6 +10,7 @@ Entry points:
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import Any
 
 import torch
@@ -49,6 +50,23 @@ def scenario_class(name: str) -> type[Scenario]:
 def is_factory_name(name: str) -> bool:
     """``MODULE:FACTORY`` names a PettingZoo ParallelEnv factory rather than a scenario."""
     return ":" in name
+
+
+def check_env_trusted(name: str, where: str, trusted: Collection[str] = ()) -> None:
+    """Refuse a ``MODULE:FACTORY`` env read from a saved file (a run's config.json, a
+    sweep's sweep.json) unless ``trusted`` (``--trust-env``) names exactly that factory.
+
+    Building such an env imports the module and calls the factory: whatever code the
+    file points at runs (``subprocess:run`` with ``env_option`` ``shell=True``, say), and
+    run and sweep directories travel between people. A factory the user names
+    themselves (``--env``, a ``--config`` file, a sweep file) is their own choice and is
+    not checked here; neither is a scenario name, which builds only our own code."""
+    if is_factory_name(name) and name not in set(trusted):
+        raise ValueError(
+            f"{where}: env {name!r} is a MODULE:FACTORY, and building it would import and "
+            f"run that code; a factory read from a saved file runs only when allowed by "
+            f"name: --trust-env {name} (allowed without the flag: {', '.join(SCENARIOS)})"
+        )
 
 
 def env_factory(name: str):

@@ -81,6 +81,9 @@ class MPEVecEnv(VecEnv):
         self.action_dim = NUM_MOVE_ACTIONS
         self.possible_agents = scenario.agent_names
         n = scenario.num_agents
+        # Each agent's position among all agents: a dict, as ``list.index`` in the loops
+        # below made building the env quadratic in the agent count.
+        position = {a: i for i, a in enumerate(self.possible_agents)}
 
         scripted = (
             scenario.default_scripted() if scripted is None else check_scripted_option(scripted)
@@ -98,8 +101,9 @@ class MPEVecEnv(VecEnv):
         mixed = [n for n, spec in scripted.items() if isinstance(spec, str) and spec == MIXTURE]
         if mixed and self.mixture is None:
             resolve_scripted_policy(mixed[0], MIXTURE)  # raises the explanatory error
+        mixed_set = set(mixed)
         self._mix_index = torch.tensor(
-            [self.possible_agents.index(a) for a in self.possible_agents if a in mixed],
+            [position[a] for a in self.possible_agents if a in mixed_set],
             dtype=torch.long,
             device=self.device,
         )
@@ -114,14 +118,12 @@ class MPEVecEnv(VecEnv):
             if name in mixed:
                 continue
             policy = resolve_scripted_policy(name, spec)
-            groups.setdefault(id(policy), (policy, []))[1].append(self.possible_agents.index(name))
+            groups.setdefault(id(policy), (policy, []))[1].append(position[name])
         self.scripted = {name: scripted[name] for name in self.possible_agents if name in scripted}
         self._script_groups = [
             (policy, torch.tensor(idx, device=self.device)) for policy, idx in groups.values()
         ]
-        self.learn_index = torch.tensor(
-            [self.possible_agents.index(a) for a in self.agents], device=self.device
-        )
+        self.learn_index = torch.tensor([position[a] for a in self.agents], device=self.device)
         self._all_learn = len(self.agents) == n
 
         self.physics = MPEPhysics(scenario.entities, device=self.device, dtype=dtype)
@@ -145,7 +147,7 @@ class MPEVecEnv(VecEnv):
         )
         widths = [g.shape[-1] for g in probe for _ in range(g.shape[1])]
         self.all_obs_dims = tuple(widths)
-        self.obs_dims = tuple(widths[self.possible_agents.index(a)] for a in self.agents)
+        self.obs_dims = tuple(widths[position[a]] for a in self.agents)
         self.state_dim = sum(widths)
         self._all_obs_dim = max(widths)
         inf = np.float32(np.inf)
@@ -406,6 +408,10 @@ class MPEVecEnv(VecEnv):
 
     def hidden_pools(self) -> dict[str, tuple[str, ...]]:
         return {} if self.mixture is None else {self.mixture.info_key: self.mixture.pool}
+
+    def current_info(self) -> dict[str, torch.Tensor]:
+        # ``step`` reports the type it starts from; redraws and switches happen after it.
+        return {} if self.mixture is None else {self.mixture.info_key: self.hidden_type.clone()}
 
     def _redraw_types(self, new_episode: torch.Tensor, switch: bool) -> None:
         """Draw the hidden type of envs starting an episode, and (``switch``) switch the

@@ -155,6 +155,11 @@ class PettingZooVecEnv(VecEnv):
             each copy's own RNG.
         scripted: agent -> ``"random"``, ``"still"`` or a ``PZScriptedPolicy``; those
             agents act inside the wrapper and are not learning agents.
+        pickle_state: checkpoints (``get_state``) hold the wrapped envs pickled, and
+            ``set_state`` unpickles them, so that a resumed run continues each copy's
+            episode exactly. Off by default: unpickling runs whatever code the bytes name,
+            so it is for checkpoints you trust; without it a restore restarts the envs
+            fresh (``fresh_restart`` says why).
 
     Learning agents must share one action kind (all Box of one shape, or all Discrete
     of one size) and have 1-D Box observations. The global state is ``env.state()`` when
@@ -171,7 +176,13 @@ class PettingZooVecEnv(VecEnv):
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         scripted: Mapping[str, str | PZScriptedPolicy] | None = None,
+        pickle_state: bool = False,
     ) -> None:
+        self.pickle_state = bool(pickle_state)
+        #: After ``set_state``: None if the envs continue where they were, else why they
+        #: restarted fresh instead (one clause, for the resume's note).
+        self.fresh_restart: str | None = None
+        self._resets = 0  # episodes started over all copies: seeds a fresh restart
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         self.envs = [env_fn() for _ in range(num_envs)]
@@ -277,6 +288,7 @@ class PettingZooVecEnv(VecEnv):
         return torch.as_tensor(s, device=self.device, dtype=self.dtype)
 
     def _reset_one(self, e: int) -> dict[str, np.ndarray]:
+        self._resets += 1
         seed = None
         if self._first_reset and self._seed is not None:
             seed = self._seed + e
@@ -354,8 +366,10 @@ class PettingZooVecEnv(VecEnv):
         for env in self.envs:
             env.close()
 
-    # Checkpointing: the wrapped envs, their last observations and every RNG, pickled, so
-    # that a resumed run continues each copy's episode exactly where it was.
+    # Checkpointing. Only with ``pickle_state``: the wrapped envs, their last observations
+    # and every RNG, pickled (as a uint8 tensor, so that the checkpoint stays plain data),
+    # so that a resumed run continues each copy's episode exactly where it was. Otherwise
+    # only a count of episodes started, from which a restore seeds a fresh restart.
     def _picklable(self) -> tuple:
         return (self.envs, self._last_obs, self._rng, self._script_spaces, self._first_reset)
 
@@ -363,21 +377,48 @@ class PettingZooVecEnv(VecEnv):
         return self._pack_obs(self._last_obs), self._states(self._last_obs)
 
     def get_state(self) -> dict[str, Any]:
+        state: dict[str, Any] = {"resets": self._resets, "pickle": None}
+        if not self.pickle_state:
+            return state
         import pickle
 
         try:
             blob = pickle.dumps(self._picklable())
         except Exception as exc:  # a wrapped env holding a window, a socket, a lambda...
             raise TypeError(
-                f"cannot checkpoint {type(self.envs[0]).__name__}: the env does not pickle ({exc})"
+                f"cannot checkpoint {type(self.envs[0]).__name__}: the env does not pickle "
+                f"({exc}); leave system.pickle_env_state off to checkpoint without it"
             ) from None
-        return {"pickle": blob}
+        state["pickle"] = torch.frombuffer(bytearray(blob), dtype=torch.uint8)  # [bytes]
+        return state
 
     def set_state(self, state: Mapping[str, Any]) -> None:
+        blob = state.get("pickle")
+        if blob is None or not self.pickle_state:
+            self.fresh_restart = (
+                "the checkpoint holds no state of the PettingZoo envs (it was written "
+                "without system.pickle_env_state)"
+                if blob is None
+                else "the checkpoint holds the PettingZoo envs' pickled state, which is "
+                "unpickled only with --system.pickle_env_state (unpickling runs code named "
+                "in the file: give it only for a run you trust)"
+            )
+            self._resets = int(state.get("resets", 0))
+            # New seeds, the same for every resume from this checkpoint: copy e gets
+            # seed + episodes started so far + e (the first reset used seed + e).
+            fresh = None if self._seed is None else self._seed + self._resets
+            self.reset(seed=fresh)
+            return
         import pickle
 
-        envs, last_obs, rng, script_spaces, first_reset = pickle.loads(state["pickle"])
+        data = blob.numpy().tobytes() if isinstance(blob, torch.Tensor) else bytes(blob)
+        loaded = pickle.loads(data)
+        if not (isinstance(loaded, tuple) and len(loaded) == 5):
+            raise ValueError("the checkpoint's pickled env state is not one this adapter wrote")
+        envs, last_obs, rng, script_spaces, first_reset = loaded
         if len(envs) != self.num_envs:
             raise ValueError(f"the saved state holds {len(envs)} envs, this one {self.num_envs}")
+        self.fresh_restart = None
+        self._resets = int(state.get("resets", 0))
         self.envs, self._last_obs, self._rng = envs, last_obs, rng
         self._script_spaces, self._first_reset = script_spaces, first_reset

@@ -111,6 +111,13 @@ class VecEnv(ABC):
         """For each hidden-type ``info`` entry, the names its integer values index."""
         return {}
 
+    def current_info(self) -> dict[str, torch.Tensor]:
+        """The hidden-type ``info`` entries in force for the coming step, ``[E, ...]``: what
+        the next ``step`` will report in ``VecStep.info`` (a switch due at this step has
+        happened already). Privileged: only an algorithm with ``Capabilities.hidden_input``
+        is handed them (``algos.base.act_in``)."""
+        return {}
+
     def render(self, index: int = 0) -> np.ndarray:
         """RGB frame ``[H, W, 3]`` uint8 of env ``index``."""
         raise NotImplementedError(f"{type(self).__name__} does not render")

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import importlib
 import json
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from mira_marl.algos.base import Algorithm, EnvSpec
-from mira_marl.config import TrainConfig, from_dict
+from mira_marl.algos.base import Algorithm, EnvSpec, act_in
+from mira_marl.config import TrainConfig, saved_config
+from mira_marl.envs import check_env_trusted
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
+from mira_marl.training.resume import load_algorithm_state
 from mira_marl.training.runner import (
     CONFIG_FILE,
     algorithm_class,
@@ -23,28 +26,40 @@ from mira_marl.training.runner import (
 )
 
 
-def load_run_config(run_dir: Path) -> TrainConfig:
+def load_run_config(run_dir: Path, trust_env: Collection[str] = ()) -> TrainConfig:
+    """The config a run recorded in its config.json. Its env may be a ``MODULE:FACTORY``
+    only where ``trust_env`` names that factory (``--trust-env``): anything else that
+    points at code is refused in one line, before anything is imported, since a run
+    directory may come from someone else."""
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():
         raise FileNotFoundError(f"{str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
     data = json.loads(path.read_text())
     data.pop("provenance", None)  # which code wrote the run, not a setting
-    cfg = from_dict(TrainConfig, data)
+    cfg = saved_config(data)
+    # Unpickling a checkpoint's env state runs code named in the file, so a run directory
+    # cannot opt in for itself: only the resuming command line can (--system.pickle_env_state).
+    cfg.system.pickle_env_state = False
+    check_env_trusted(cfg.env, f"run {str(run_dir)!r} ({CONFIG_FILE})", trust_env)
     cfg.run_dir = Path(run_dir)
+    # Which checkpoint a resume starts from is the resuming command's choice (--checkpoint);
+    # a run never records one, so an edited config.json cannot point a resume elsewhere.
+    cfg.checkpoint = None
     return cfg
 
 
 def load_policy(
-    run_dir: Path, checkpoint: str | None = None
+    run_dir: Path, checkpoint: str | None = None, trust_env: Collection[str] = ()
 ) -> tuple[TrainConfig, Algorithm, Path]:
-    """The run's config and its algorithm with the checkpoint's weights."""
-    cfg = load_run_config(run_dir)
+    """The run's config and its algorithm with the checkpoint's weights (``trust_env``:
+    the ``MODULE:FACTORY`` envs the caller allows, see ``load_run_config``)."""
+    cfg = load_run_config(run_dir, trust_env)
     cfg.system.device = "cpu"
     cfg.system.compile = False
     spec_env = build_envs(cfg, 1, cfg.seed)
     algo = build_algorithm(cfg, EnvSpec.from_env(spec_env))
     path, ck = io.load_checkpoint(run_dir, checkpoint)
-    algo.load_train_state(ck["algo"])
+    load_algorithm_state(algo, ck["algo"], f"run {str(run_dir)!r}, checkpoint {path.name},")
     algo.eval()
     return cfg, algo, path
 
@@ -95,7 +110,7 @@ def rollout_steps(
         algo.reset_episodes(torch.ones(env.num_envs, dtype=torch.bool, device=env.device))
         steps, step_info = [], []
         while True:
-            out = env.step(algo.act(obs, state, deterministic=deterministic))
+            out = env.step(act_in(algo, env, obs, state, deterministic))
             steps.append(out.reward.sum(-1).float())
             step_info.append(out.info)
             algo.reset_episodes(out.done)
@@ -148,16 +163,18 @@ def evaluate_run(
     backend: str = "mira",
     deterministic: bool = True,
     env_options: dict[str, Any] | None = None,
+    trust_env: Collection[str] = (),
 ) -> dict[str, Any]:
     """Mean and spread of the episode return of a trained run, in its own env (with
-    ``env_options`` overriding scenario options) or in mpe2."""
+    ``env_options`` overriding scenario options) or in mpe2; ``trust_env``: see
+    ``load_run_config``."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if backend not in ("mira", "mpe2"):
         raise ValueError(f"backend must be 'mira' or 'mpe2', got {backend!r}")
     if env_options and backend != "mira":
         raise ValueError("env options apply to backend 'mira' only (mpe2 has no such options)")
-    cfg, algo, path = load_policy(run_dir, checkpoint)
+    cfg, algo, path = load_policy(run_dir, checkpoint, trust_env)
     torch.manual_seed(seed)
     batch = min(episodes, 256 if backend == "mira" else 32)
     env = (
@@ -211,20 +228,27 @@ class RandomPolicy:
         pass
 
 
-def random_reference(
-    cfg: TrainConfig, episodes: int = 2000, window: int = 100, seed: int = 12345
-) -> dict[str, float]:
-    """The uniform random policy in ``cfg``'s setting (scenario, its options, episode
-    length, action kind; a learning team plays randomly too).
-
-    Returns the mean and std of the episode return (the first team's in a competitive
-    setting, as the CR is), and ``cr_se``: the standard error of a ``window``-episode
-    mean, i.e. the spread of the CR a policy that has learned nothing would show."""
+def random_returns(cfg: TrainConfig, episodes: int = 2000, seed: int = 12345) -> torch.Tensor:
+    """``[episodes]``: the uniform random policy's episode returns in ``cfg``'s setting
+    (scenario, its options, episode length, action kind; a learning team plays randomly
+    too), summed over the learning agents as the training ``episodes.csv`` sums them (the
+    first team's in a competitive setting, as the CR is)."""
     env = build_envs(cfg, min(episodes, 1000), seed)
     per_agent = evaluate_agents(RandomPolicy(env, seed), env, episodes)  # [episodes, N]
     teams = team_returns(per_agent, env.learner_teams())
     ret = next(iter(teams.values())) if len(teams) > 1 else per_agent.sum(-1)
-    ret = ret.double()
+    return ret.double()
+
+
+def random_reference(
+    cfg: TrainConfig, episodes: int = 2000, window: int = 100, seed: int = 12345
+) -> dict[str, float]:
+    """The uniform random policy in ``cfg``'s setting (``random_returns``).
+
+    Returns the mean and std of the episode return, and ``cr_se``: the standard error of
+    a ``window``-episode mean, i.e. the spread of the CR a policy that has learned nothing
+    would show."""
+    ret = random_returns(cfg, episodes, seed)
     std = float(ret.std(unbiased=True))
     return {
         "mean": float(ret.mean()),

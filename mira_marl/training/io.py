@@ -5,17 +5,19 @@ from __future__ import annotations
 import collections
 import contextlib
 import csv
+import errno
 import hashlib
 import io
 import json
 import math
 import os
 import re
+import stat
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
@@ -26,19 +28,49 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     The file is fsynced before the rename and the directory after it, so that once this
     returns the new content survives a power cut. A failed write (disk full, for
     instance) removes its temporary file and raises ``RunDirError`` naming the path."""
+    with atomic_writer(path) as f:
+        f.write(data)
+
+
+@contextlib.contextmanager
+def atomic_writer(path: Path) -> Iterator[BinaryIO]:
+    """A binary file to write ``path``'s new content into: a temporary file, fsynced and
+    renamed over ``path`` when the block ends (and its directory fsynced), removed if the
+    block raises. ``OSError`` (disk full, read-only, permission) is ``RunDirError`` naming
+    the path, in one line.
+
+    The temporary name is fixed (``.<name>.tmp``, which ``remove_stale_tmp`` finds), so a
+    stranger with write access to the directory could plant a link there: whatever is at
+    that name is unlinked (which never touches a link's target) and the file is created
+    anew, exclusively and without following links."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}{TMP_SUFFIX}")
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
+        tmp.unlink(missing_ok=True)
+        with open(tmp, "wb", opener=new_file_opener) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RunDirError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from exc
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise RunDirError(f"cannot write {str(path)!r}: {_os_reason(exc, path)}") from exc
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
     _fsync_dir(path.parent)
+
+
+def _os_reason(exc: OSError, path: Path) -> str:
+    """``exc``'s reason, with the file it concerns where that is not ``path`` itself."""
+    reason = exc.strerror or str(exc)
+    other = exc.filename
+    if other is not None and Path(other) != Path(path):
+        reason += f" ({str(other)!r})"
+    return reason
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -60,6 +92,75 @@ TMP_SUFFIX = ".tmp"
 
 class RunDirError(ValueError):
     """The run directory cannot be written (disk full, read-only, no permission)."""
+
+
+# Files that mira opens for writing in a run or sweep directory (the lock, the sweep's
+# trial logs, temporary files) are opened without following a symbolic link, and only if
+# what is there is a plain file: run directories are shared, and a link planted at such a
+# name (``.lock`` -> a user's file) would otherwise have the writer truncate its target.
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)  # POSIX; 0 elsewhere (no such links to follow)
+
+
+def open_regular(path: Path, flags: int, mode: int = 0o644) -> int:
+    """``os.open(path, flags, mode)``, refusing, in one line naming the path, anything
+    but a regular file with one name: a symbolic link (never followed), a directory, a
+    FIFO or device (``O_NONBLOCK``, so that opening a FIFO cannot hang), or a hard link
+    to a file elsewhere. Returns the descriptor; raises ``RunDirError``."""
+    path = Path(path)
+    try:
+        fd = os.open(path, flags | _NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:  # O_NOFOLLOW met a link
+            raise RunDirError(_not_regular(path, "a symbolic link")) from None
+        if exc.errno == errno.EISDIR:
+            raise RunDirError(_not_regular(path, "a directory")) from None
+        if exc.errno == errno.ENXIO:  # a FIFO without a reader, or a device
+            raise RunDirError(_not_regular(path, "a FIFO or device")) from None
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise RunDirError(_not_regular(path, _file_kind(st.st_mode)))
+        if st.st_nlink > 1:  # another name for the same file: writing here writes there
+            raise RunDirError(_not_regular(path, f"a file with {st.st_nlink} hard links"))
+        # Back to blocking I/O (O_NONBLOCK only guarded the open; a regular file ignores it).
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def regular_file_opener(path: str | os.PathLike[str], flags: int) -> int:
+    """``open(path, mode, opener=regular_file_opener)``: ``open_regular`` for ``open``."""
+    return open_regular(Path(path), flags)
+
+
+def new_file_opener(path: str | os.PathLike[str], flags: int) -> int:
+    """``open(path, "wb", opener=new_file_opener)``: create the file, exclusively
+    (``O_EXCL``: whatever is at the name, a link included, makes it fail; nothing is
+    followed or truncated)."""
+    return open_regular(Path(path), flags | os.O_CREAT | os.O_EXCL)
+
+
+def _not_regular(path: Path, kind: str) -> str:
+    return (
+        f"refusing to open {str(path)!r}: it is {kind}, and mira writes only regular files "
+        "in a run or sweep directory; remove it"
+    )
+
+
+def _file_kind(st_mode: int) -> str:
+    for test, kind in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(st_mode):
+            return kind
+    return "not a regular file"
 
 
 def remove_stale_tmp(run_dir: Path) -> list[Path]:
@@ -84,7 +185,8 @@ def probe_writable(run_dir: Path, size: int = 1 << 16) -> None:
     probe = run_dir / f".write-probe{TMP_SUFFIX}"
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        with open(probe, "wb") as f:
+        probe.unlink(missing_ok=True)  # a link planted at the name is removed, not followed
+        with open(probe, "wb", opener=new_file_opener) as f:
             f.write(b"\0" * size)
             f.flush()
             os.fsync(f.fileno())
@@ -126,7 +228,8 @@ class RunLock:
             return self
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            # Not through a link, and only a regular file: the lock is truncated below.
+            fd = open_regular(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as exc:
             raise RunDirError(
                 f"run_dir {str(self.path.parent)!r} is not writable: {exc.strerror or exc}; "
@@ -213,12 +316,50 @@ def _fmt(v: Any) -> Any:
 
 
 def read_csv(path: Path) -> list[dict[str, float]]:
-    """Read a table written by ``write_csv`` back as floats (empty cells, not logged: NaN)."""
-    with open(path, newline="") as f:
-        return [
-            {k: (float(v) if v != "" else math.nan) for k, v in row.items()}
-            for row in csv.DictReader(f)
-        ]
+    """Read a table written by ``write_csv`` back as floats (empty cells, not logged: NaN).
+
+    A damaged table (a truncated or garbage row, a cell that is not a number, bytes that
+    are not UTF-8) raises ``ValueError`` in one line naming the file and the line, so a
+    report over many runs says which one to look at."""
+    rows: list[dict[str, float]] = []
+    line = 1
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            for row in reader:
+                line = reader.line_num
+                # DictReader keys surplus cells under None and fills missing ones with None.
+                surplus = row.pop(None, None) or []  # type: ignore[call-overload]
+                if surplus or None in row.values():
+                    cells = sum(v is not None for v in row.values()) + len(surplus)
+                    raise ValueError(
+                        f"{path}, line {line}: {cells} cell{'s' * (cells != 1)} where the header has "
+                        f"{len(reader.fieldnames or [])} (a truncated or damaged row)"
+                    )
+                parsed = {}
+                for k, v in row.items():
+                    try:
+                        parsed[k] = float(v) if v != "" else math.nan
+                    except ValueError:
+                        raise ValueError(
+                            f"{path}, line {line}: column {k!r} holds {v[:40]!r}, not a number"
+                        ) from None
+                rows.append(parsed)
+    except UnicodeDecodeError:
+        # The decoder reads ahead in chunks: find the first bad byte in the whole file.
+        data = Path(path).read_bytes()
+        try:
+            data.decode("utf-8")
+            at = len(data)  # the file changed while it was read
+        except UnicodeDecodeError as exc:
+            at = exc.start
+        bad_line = data.count(b"\n", 0, at) + 1
+        raise ValueError(
+            f"{path}, line {bad_line}: not UTF-8 text (byte {at}); the file is damaged"
+        ) from None
+    except csv.Error as exc:
+        raise ValueError(f"{path}, line {line}: {exc}") from None
+    return rows
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -236,14 +377,118 @@ def checkpoint_paths(run_dir: Path) -> list[Path]:
 
 # A checkpoint verifies itself: a header line, the SHA-256 of the payload, then the payload
 # (a ``torch.save`` archive). Truncation, garbage and flipped bytes all fail the hash, so a
-# damaged file is never loaded as if it were good. ``read_checkpoint`` is the way to open
-# one outside the runner.
+# damaged file is never loaded as if it were good. The hash sits in the file it checks, so
+# it is for integrity only: anyone who can write a checkpoint can write a matching hash.
+# Safety comes from the load itself: ``torch.load(weights_only=True)``, which builds only
+# tensors and plain data and calls no function a file names (``read_checkpoint``, the one
+# way any code here opens a checkpoint).
+#
+# The writer streams: ``torch.save`` writes into the temporary file through a hashing
+# writer, so no second copy of the payload is ever in memory. The header's hash field is
+# written as a placeholder of the same length first and overwritten once the payload is
+# done; the file is renamed into place only after that, so a finished checkpoint always
+# carries its real hash, and the layout is the same as that of a hash computed up front.
 CKPT_MAGIC = b"MIRA-CHECKPOINT 1\n"
 _HASH_LEN = 64  # hex digits of SHA-256
+_HEADER_LEN = len(CKPT_MAGIC) + _HASH_LEN + 1  # magic, hash, newline
+_PLACEHOLDER = b"0" * _HASH_LEN
+_READ_CHUNK = 1 << 20  # bytes hashed per read when checking a file
+
+#: What a checkpoint may hold (``check_plain``): what the safe loader rebuilds.
+ALLOWED = "tensors, dict/list/tuple, str, int, float, bool and None"
+_SCALARS = (str, int, float, bool, type(None))
 
 
 class CheckpointError(ValueError):
     """A checkpoint is damaged (truncated, garbage, failed hash), or none is intact."""
+
+
+class UnsafeCheckpointError(CheckpointError):
+    """A checkpoint holds something other than plain data (``ALLOWED``): a crafted file,
+    or one an older mira-marl wrote; or this torch's safe loader is too old to rely on.
+    Never loaded, never skipped over in favour of an older checkpoint either (it is not
+    damaged)."""
+
+
+#: The first torch whose ``weights_only`` loader is considered sound (earlier ones could
+#: be made to run code); pyproject.toml requires it, and the loader checks it as well, in
+#: case torch was installed around that requirement.
+SAFE_TORCH = (2, 6)
+
+
+def check_plain(obj: Any, where: str = "checkpoint") -> None:
+    """Raise ``TypeError`` naming the first field of ``obj`` that is not plain data
+    (``ALLOWED``; exact types, so a NumPy float, a ``Path`` or a dataclass is refused),
+    so that what is saved is what ``read_checkpoint`` can load back."""
+    kind = type(obj)
+    if isinstance(obj, torch.Tensor) or kind in _SCALARS:
+        return
+    if kind in (dict, collections.OrderedDict):
+        for key, value in obj.items():
+            if type(key) not in (str, int):
+                raise TypeError(
+                    f"{where} has a key {key!r} of type {type(key).__name__}; keys must be "
+                    "str or int"
+                )
+            check_plain(value, f"{where}.{key}")
+        return
+    if kind in (list, tuple):
+        for i, value in enumerate(obj):
+            check_plain(value, f"{where}[{i}]")
+        return
+    raise TypeError(
+        f"{where} is a {kind.__module__}.{kind.__qualname__}; a checkpoint may hold only "
+        f"{ALLOWED} (convert it to those)"
+    )
+
+
+class _HashingWriter:
+    """A binary file that hashes every byte written to it (``torch.save`` writes its
+    records through ``write``, tensor storages as memoryviews of their own memory)."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+        self.sha = hashlib.sha256()
+
+    def write(self, data: bytes | memoryview) -> int:
+        self.sha.update(data)
+        return self._f.write(data)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+
+class _Window(io.RawIOBase):
+    """Bytes ``[start, start + size)`` of an open binary file as a seekable file of their
+    own, so that ``torch.load`` reads the payload in place after the header (no copy of
+    the file in memory)."""
+
+    def __init__(self, f: BinaryIO, start: int, size: int) -> None:
+        super().__init__()
+        self._f, self._start, self._size, self._pos = f, start, size, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        self._pos = max(base + offset, 0)
+        return self._pos
+
+    def readinto(self, buffer: Any) -> int:
+        n = min(len(buffer), self._size - self._pos)
+        if n <= 0:
+            return 0
+        self._f.seek(self._start + self._pos)
+        got = self._f.readinto(memoryview(buffer)[:n]) or 0
+        self._pos += got
+        return got
 
 
 def checkpoint_episode(path: Path) -> int:
@@ -268,49 +513,98 @@ def set_aside(path: Path, tag: str) -> Path:
 
 
 def save_checkpoint(run_dir: Path, episode: int, state: Mapping[str, Any], keep: int) -> Path:
-    """Write ``checkpoints/ckpt_<episode>.pt`` atomically with its hash; keep the newest ``keep``."""
-    buf = io.BytesIO()
-    torch.save(dict(state), buf)
-    payload = buf.getvalue()
-    digest = hashlib.sha256(payload).hexdigest().encode()
+    """Write ``checkpoints/ckpt_<episode>.pt`` atomically with its hash; keep the newest ``keep``.
+
+    ``state`` must be plain data (``check_plain``: a ``TypeError`` names the first field
+    that is not). The payload is streamed into the temporary file and hashed as it goes:
+    the save needs no memory beyond ``state`` itself."""
+    state = dict(state)
+    check_plain(state)
     path = Path(run_dir) / "checkpoints" / f"ckpt_{episode:08d}.pt"
-    atomic_write_bytes(path, CKPT_MAGIC + digest + b"\n" + payload)
+    with atomic_writer(path) as f:
+        f.write(CKPT_MAGIC + _PLACEHOLDER + b"\n")
+        writer = _HashingWriter(f)
+        torch.save(state, writer)
+        f.flush()
+        f.seek(len(CKPT_MAGIC))
+        f.write(writer.sha.hexdigest().encode())  # over the placeholder, same length
     for old in checkpoint_paths(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
     return path
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """Load one checkpoint after checking its hash; ``CheckpointError`` names the file and
-    what is wrong. Files written before checkpoints carried a hash load unverified."""
+    """Load one checkpoint safely after checking its hash; ``CheckpointError`` names the
+    file and what is wrong (``UnsafeCheckpointError`` where it holds more than plain data).
+
+    The load is always ``torch.load(weights_only=True)``: it rebuilds tensors and plain
+    data and calls nothing a file names, whoever wrote the file, hash or no hash (a file
+    from before checkpoints carried one is loaded the same way, unverified)."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            head = f.read(_HEADER_LEN)
+            if head.startswith(CKPT_MAGIC):
+                digest = head[len(CKPT_MAGIC) : len(CKPT_MAGIC) + _HASH_LEN]
+                if len(head) < _HEADER_LEN or head[-1:] != b"\n":
+                    raise CheckpointError(f"checkpoint {str(path)!r} is truncated (no hash)")
+                sha = hashlib.sha256()
+                while chunk := f.read(_READ_CHUNK):
+                    sha.update(chunk)
+                if sha.hexdigest().encode() != digest:
+                    raise CheckpointError(
+                        f"checkpoint {str(path)!r} fails its SHA-256 check (truncated or corrupted)"
+                    )
+                start = _HEADER_LEN
+            else:
+                start = 0  # an older checkpoint without a hash: torch's own checks only
+            # The same open file that was hashed: a rename in between cannot swap it.
+            state = _safe_load(_Window(f, start, size - start), path)
     except OSError as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} cannot be read: {exc.strerror}") from exc
-    if data.startswith(CKPT_MAGIC):
-        head = len(CKPT_MAGIC)
-        digest, payload = data[head : head + _HASH_LEN], data[head + _HASH_LEN + 1 :]
-        if (
-            len(data) < head + _HASH_LEN + 1
-            or data[head + _HASH_LEN : head + _HASH_LEN + 1] != b"\n"
-        ):
-            raise CheckpointError(f"checkpoint {str(path)!r} is truncated (no hash)")
-        if hashlib.sha256(payload).hexdigest().encode() != digest:
-            raise CheckpointError(
-                f"checkpoint {str(path)!r} fails its SHA-256 check (truncated or corrupted)"
-            )
-    else:
-        payload = data  # an older checkpoint without a hash: torch's own checks only
-    try:
-        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many kinds on a damaged archive
-        raise CheckpointError(
-            f"checkpoint {str(path)!r} cannot be loaded: {type(exc).__name__}: {exc}"
-        ) from None
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {str(path)!r} does not hold a training state")
     return state
+
+
+#: How torch's safe unpickler names a callable or class it refused to import.
+_REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+)")
+
+
+def _safe_load(f: BinaryIO, path: Path) -> Any:
+    """``torch.load(f, weights_only=True)`` with torch's errors as one ``CheckpointError``
+    line: a refused import (``UnsafeCheckpointError``) names what the file asked for and
+    what is allowed; anything else the loader rejects is damage."""
+    import pickle
+
+    from torch.torch_version import TorchVersion
+
+    if TorchVersion(torch.__version__) < SAFE_TORCH:
+        raise UnsafeCheckpointError(
+            f"checkpoint {str(path)!r} not loaded: torch {torch.__version__} is older than "
+            f"{'.'.join(map(str, SAFE_TORCH))}, the first whose safe loader can be relied on; "
+            "install a newer torch (pyproject.toml)"
+        )
+    try:
+        return torch.load(f, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        text = str(exc)
+        found = _REFUSED_GLOBAL.search(text)
+        if found is not None:  # the file names code to import: never done
+            raise UnsafeCheckpointError(
+                f"checkpoint {str(path)!r} holds a {found.group(1)} object, which is never "
+                f"loaded: a checkpoint may hold only {ALLOWED} (a crafted file, or one "
+                "written by an older mira-marl)"
+            ) from None
+        # Garbage that does not even parse as a pickle: the line saying why, without
+        # torch's advice to load it unsafely.
+        line = next((s for s in text.splitlines() if "WeightsUnpickler error" in s), text)
+        reason = " ".join(line.split(":", 1)[-1].split()) or type(exc).__name__
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be loaded: {reason}") from None
+    except Exception as exc:  # torch raises many kinds on a damaged archive
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())  # one line
+        raise CheckpointError(f"checkpoint {str(path)!r} cannot be loaded: {reason}") from None
 
 
 def load_checkpoint(
@@ -347,6 +641,8 @@ def load_newest_intact(run_dir: Path) -> tuple[Path, dict[str, Any], list[tuple[
     for path in reversed(paths):
         try:
             return path, read_checkpoint(path), skipped
+        except UnsafeCheckpointError:
+            raise  # not damaged, but refused: an older checkpoint is no answer to that
         except CheckpointError as exc:
             skipped.append((path, str(exc)))
     raise CheckpointError(

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from mira_marl.algos.base import Algorithm, EnvSpec
+from mira_marl import limits
+from mira_marl.algos.base import Algorithm, EnvSpec, act_in
 from mira_marl.algos.teams import Teams, team_spec
 from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
 from mira_marl.config import ALGORITHMS, TrainConfig
@@ -35,6 +36,61 @@ from mira_marl.training.metrics import (
     convergence_reward,
     late_metric_summary,
 )
+from mira_marl.training.resume import (
+    check_resume_config,
+    config_hash,
+    config_record,
+    load_algorithm_state,
+    record_changes,
+)
+
+#: The counters a checkpoint holds (``Runner._checkpoint_state``), restored on resume.
+CHECKPOINT_COUNTERS = (
+    "env_steps",
+    "episodes",
+    "updates",
+    "wall_time",
+    "process_time",
+    "update_credit",
+    "next_log",
+    "next_eval",
+    "next_ckpt",
+)
+
+
+def numpy_rng_state() -> dict[str, Any]:
+    """NumPy's global random state as plain data for a checkpoint: the MT19937 key as an
+    int64 tensor ``[624]`` instead of a NumPy array, which the safe loader refuses."""
+    st = np.random.get_state(legacy=False)
+    return {
+        "bit_generator": str(st["bit_generator"]),
+        "key": torch.from_numpy(np.asarray(st["state"]["key"]).astype(np.int64)),
+        "pos": int(st["state"]["pos"]),
+        "has_gauss": int(st["has_gauss"]),
+        "gauss": float(st["gauss"]),
+    }
+
+
+def set_numpy_rng_state(plain: dict[str, Any], path: Path) -> None:
+    """The inverse of ``numpy_rng_state``; a malformed entry is one line naming ``path``."""
+    try:
+        np.random.set_state(
+            {
+                "bit_generator": str(plain["bit_generator"]),
+                "state": {
+                    "key": plain["key"].numpy().astype(np.uint32),
+                    "pos": int(plain["pos"]),
+                },
+                "has_gauss": int(plain["has_gauss"]),
+                "gauss": float(plain["gauss"]),
+            }
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(
+            f"checkpoint {path.name}: rng.numpy is not a NumPy random state "
+            f"(bit_generator, key [624], pos, has_gauss, gauss): {exc}"
+        ) from None
+
 
 #: A run with fewer gradient updates is reported as not trained (summary "trained": false).
 MIN_TRAINED_UPDATES = 1000
@@ -157,7 +213,11 @@ def pettingzoo_envs(
     factory = env_factory(cfg.env)
     options = {**parse_options(cfg.env_option), **(overrides or {})}
     env = PettingZooVecEnv(
-        lambda: factory(**options), num_envs, seed=seed, device=cfg.system.device
+        lambda: factory(**options),
+        num_envs,
+        seed=seed,
+        device=cfg.system.device,
+        pickle_state=cfg.system.pickle_env_state,
     )
     names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
     for name in names:
@@ -243,7 +303,7 @@ def evaluate_agents(
         total = torch.zeros(env.num_envs, env.num_agents, device=env.device)
         finished = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
         while not bool(finished.all()):
-            out = env.step(algo.act(obs, state, deterministic=deterministic))
+            out = env.step(act_in(algo, env, obs, state, deterministic))
             total += torch.where(finished[:, None], 0.0, out.reward.float())
             finished |= out.done
             algo.reset_episodes(out.done)
@@ -268,6 +328,20 @@ def team_returns(returns: torch.Tensor, teams: list[str]) -> dict[str, torch.Ten
     }
 
 
+def replay_capacity(cfg: TrainConfig, algo: Algorithm) -> int:
+    """Transitions the run's replay buffer is built for: ``schedule.buffer_size``, but
+    never more than the run can fill (nor fewer than one vector step); on-policy, the
+    latest rollout (at least, where the algorithm also learns from a replay)."""
+    sched = cfg.schedule
+    run_steps = (sched.episodes + sched.num_envs) * sched.max_cycles
+    capacity = max(min(sched.buffer_size, run_steps), sched.num_envs)
+    if not algo.capabilities.off_policy:
+        rollout = sched.num_envs * algo.rollout_length
+        # Only the latest rollout, unless the algorithm also learns from a replay.
+        capacity = max(capacity, rollout) if algo.replay_batches else rollout
+    return capacity
+
+
 class Runner:
     """Runs ``cfg`` to completion in ``cfg.run_dir``; ``resume=True`` continues it."""
 
@@ -278,10 +352,14 @@ class Runner:
         resume: bool = False,
         on_log: Callable[[dict], None] | None = None,
         provenance_extra: dict[str, Any] | None = None,
+        check_sizes: bool = True,
     ) -> None:
         """``provenance_extra``: more to record under config.json's provenance (a
-        seed-batched run's seeds)."""
+        seed-batched run's seeds). ``check_sizes``: check the run's memory against the
+        machine's and warn of a batch it can never draw (``mira_marl.limits``) in
+        setup; False where the caller checks them (a seed batch, for all its seeds)."""
         cfg.validate()
+        self.check_sizes = check_sizes
         self.provenance_extra = dict(provenance_extra or {})
         self.cfg = cfg
         self.on_log = on_log
@@ -290,6 +368,9 @@ class Runner:
         #: checkpoints, and what it finds there on resume.
         self.seed_batch_state: Callable[[], Any] | None = None
         self.restored_seed_batch: Any = None
+        #: On resume: the settings that took new values (``RESUME_MAY_CHANGE``), as
+        #: dotted name -> (recorded, new).
+        self.resume_changes: dict[str, tuple[Any, Any]] = {}
         if cfg.run_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             cfg.run_dir = Path("runs") / f"{cfg.env}-{cfg.algo}-s{cfg.seed}-{stamp}"
@@ -321,6 +402,13 @@ class Runner:
         # Disk full, read-only or not ours: one line now, not a traceback after the setup.
         io.probe_writable(self.run_dir)
         self._resolve_schedule(cfg, announce=not resume)
+        # The checkpoint comes first on resume: a config it was not trained with is refused
+        # before anything is built.
+        resumed = self._open_resume_checkpoint(cfg) if resume else None
+        # What the run will hold against what the machine has: a setting with a few zeros
+        # too many is one line now, before the envs, networks and buffer exist. The check
+        # reads the env's spec from one env; the run reuses it.
+        spec = limits.check_run_memory(cfg) if self.check_sizes else None
         torch.set_num_threads(cfg.system.threads)
         torch.set_flush_denormal(cfg.system.flush_denormal)
         torch.manual_seed(cfg.seed)
@@ -329,21 +417,15 @@ class Runner:
 
         self.env = build_envs(cfg, cfg.schedule.num_envs, cfg.seed)
         self.eval_env = build_envs(cfg, cfg.logging.eval_episodes, cfg.seed + 1_000_003)
-        self.spec = EnvSpec.from_env(self.env)
+        self.spec = spec if spec is not None else EnvSpec.from_env(self.env)
         self.algo = build_algorithm(cfg, self.spec)
         # Record the preset's effective settings, so config.json says what really ran.
         entry = ALGORITHMS[cfg.algo]
         setattr(cfg, entry.config_field, cfg.algo_config())
         self.window, self.back = self.algo.window_length, self.algo.window_back
-        # The buffer never needs more room than the run can fill.
-        run_steps = (cfg.schedule.episodes + cfg.schedule.num_envs) * cfg.schedule.max_cycles
-        capacity = max(min(cfg.schedule.buffer_size, run_steps), cfg.schedule.num_envs)
+        capacity = replay_capacity(cfg, self.algo)
         self.on_policy = not self.algo.capabilities.off_policy
         self.replay_batches = self.algo.replay_batches if self.on_policy else 0
-        if self.on_policy:
-            rollout = cfg.schedule.num_envs * self.algo.rollout_length
-            # Only the latest rollout, unless the algorithm also learns from a replay.
-            capacity = max(capacity, rollout) if self.replay_batches else rollout
         # Model-based data (MAMBPO-style): the runner schedules model training, branched
         # rollouts and mixed batches; the replay also keeps each step's index in its
         # episode, so that rollouts stop at the step limit.
@@ -354,6 +436,10 @@ class Runner:
                 raise ValueError(f"{cfg.algo}: model data needs an off-policy update")
             extras["episode_step"] = ((), torch.long)
         self.buffer = ReplayBuffer.for_env(self.env, capacity, seed=cfg.seed, extra=extras)
+        if self.check_sizes:
+            warning = limits.batch_warning(cfg, self.algo, self.buffer.capacity)
+            if warning:  # said now, not after a whole run without an update
+                print(warning, file=sys.stderr, flush=True)
         self.ep_step = torch.zeros(cfg.schedule.num_envs, dtype=torch.long, device=self.env.device)
         self.model_buffer = None
         if self.model_spec is not None:
@@ -408,7 +494,10 @@ class Runner:
         self.next_eval = cfg.logging.eval_every if cfg.logging.eval_every > 0 else math.inf
         self.next_ckpt = cfg.logging.checkpoint_every
         if resume:
-            self._restore()
+            self._restore(*resumed)
+            # The permitted changes (a longer budget, say) go into config.json, which then
+            # records what the run continues with.
+            record_changes(self.run_dir / CONFIG_FILE, self.resume_changes)
         else:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             io.write_json(
@@ -458,30 +547,25 @@ class Runner:
         self.interval_start = (time.monotonic(), self.env_steps)
 
     def _checkpoint_state(self) -> dict[str, Any]:
+        record = config_record(self.cfg)
         return {
+            # The settings the run trains with, for --resume to compare against (plain
+            # JSON data), and their hash.
+            "config": record,
+            "config_hash": config_hash(record),
             "algo": self.algo.train_state(),
             "buffer": self.buffer.state_dict(),
             "env": self.env.get_state(),
             "eval_env": self.eval_env.get_state(),
             "rng": {
                 "torch": torch.get_rng_state(),
-                "numpy": np.random.get_state(),
-                "python": random.getstate(),
+                "numpy": numpy_rng_state(),
+                "python": random.getstate(),  # (version, 625 ints, None): plain already
                 "action": self.action_gen.get_state(),
                 "diagnostics": self.diag_gen.get_state(),
                 "model": self.model_gen.get_state(),
             },
-            "counters": {
-                "env_steps": self.env_steps,
-                "episodes": self.episodes,
-                "updates": self.updates,
-                "wall_time": self.wall_time,
-                "process_time": self.process_time,
-                "update_credit": self.update_credit,
-                "next_log": self.next_log,
-                "next_eval": self.next_eval,
-                "next_ckpt": self.next_ckpt,
-            },
+            "counters": {k: getattr(self, k) for k in CHECKPOINT_COUNTERS},
             "ep_return": self.ep_return.clone(),
             "ep_step": self.ep_step.clone(),
             "model_buffer": None if self.model_buffer is None else self.model_buffer.state_dict(),
@@ -509,9 +593,11 @@ class Runner:
         self.interval_counts = dict(state["counts"])
         self.interval_updates = int(state["updates"])
 
-    def _restore(self) -> None:
-        if self.cfg.checkpoint is not None:
-            path, ck = io.load_checkpoint(self.run_dir, self.cfg.checkpoint)
+    def _open_resume_checkpoint(self, cfg: TrainConfig) -> tuple[Path, dict[str, Any]]:
+        """The checkpoint a resume continues from, after checking that ``cfg`` is the
+        config it was trained with (``resume.check_resume_config``)."""
+        if cfg.checkpoint is not None:
+            path, ck = io.load_checkpoint(self.run_dir, cfg.checkpoint)
         else:
             path, ck, skipped = io.load_newest_intact(self.run_dir)
             io.warn_skipped(skipped, path)
@@ -519,7 +605,14 @@ class Runner:
             # writes its own checkpoint of that episode again.
             for bad, _ in skipped:
                 io.set_aside(bad, "corrupt")
-        self.algo.load_train_state(ck["algo"])
+        where = f"--resume {str(self.run_dir)!r} ({path.name})"
+        self.resume_changes = check_resume_config(ck, cfg, where)
+        return path, ck
+
+    def _restore(self, path: Path, ck: dict[str, Any]) -> None:
+        load_algorithm_state(
+            self.algo, ck["algo"], f"run {str(self.run_dir)!r}, checkpoint {path.name},"
+        )
         self.restored_seed_batch = ck.get("seed_batch")
         self.buffer.load_state_dict(ck["buffer"])
         self.env.set_state(ck["env"])
@@ -527,7 +620,7 @@ class Runner:
         self.obs, self.state = self.env.current()
         rng = ck["rng"]
         torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
+        set_numpy_rng_state(rng["numpy"], path)
         random.setstate(rng["python"])
         self.action_gen.set_state(rng["action"])
         if "diagnostics" in rng:
@@ -543,8 +636,10 @@ class Runner:
                 )
             self.model_buffer.load_state_dict(ck["model_buffer"])
         self.process_time = None  # unknown, unless the checkpoint counted it
-        for k, v in ck["counters"].items():
-            setattr(self, k, v)
+        # Only the known counters: a checkpoint's data never sets any other attribute.
+        for k in CHECKPOINT_COUNTERS:
+            if k in ck["counters"]:
+                setattr(self, k, ck["counters"][k])
         if self.cfg.checkpoint is not None:
             # A checkpoint picked by hand: the newer ones belong to a future this run no
             # longer has. They leave the rotation (kept, renamed), so that the resumed run
@@ -557,11 +652,44 @@ class Runner:
         if "team_log" in ck:
             self.ep_team_return = ck["ep_team_return"].to(self.ep_team_return)
             self.team_log = list(ck["team_log"])
+        fresh = getattr(self.env, "fresh_restart", None)
+        if fresh is not None:
+            self._drop_episodes_in_progress(fresh)
+        summary = self.run_dir / SUMMARY_FILE
+        if summary.exists() and self.episodes < self.cfg.schedule.episodes:
+            # A finished run that trains on (a larger budget, or an earlier checkpoint): its
+            # summary no longer describes it, and until the new one is written the run must
+            # not read as finished (sweeps and reports go by summary.json). Kept, renamed.
+            io.set_aside(summary, "superseded")
         # Rows a crashed run wrote after this checkpoint are dropped; they will be redone.
         self._write_tables()
         self._reset_interval()
         self._load_interval(ck.get("interval"))
         print(f"resumed {self.run_dir} from {path.name} at episode {self.episodes}", flush=True)
+
+    def _drop_episodes_in_progress(self, why: str) -> None:
+        """The envs restarted fresh on resume (a PettingZoo env whose state was not
+        unpickled, ``why``): the episodes in progress at the checkpoint are gone, so their
+        partial returns and step counts are dropped, stateful actors start over, and the
+        replay's last stored step of each env becomes a truncation (the episode did go
+        on, but its next steps are not in the replay), so no window joins it to the next."""
+        print(
+            f"mira: note: {why}; the envs restart fresh at episode {self.episodes}, and the "
+            "episodes in progress there are dropped",
+            file=sys.stderr,
+            flush=True,
+        )
+        self.ep_return.zero_()
+        self.ep_team_return.zero_()
+        self.ep_step.zero_()
+        self.algo.reset_episodes(
+            torch.ones(self.env.num_envs, dtype=torch.bool, device=self.env.device)
+        )
+        buf = self.buffer
+        if buf.filled:
+            last = (buf.ptr - 1) % buf.steps
+            open_ = (buf.data["terminated"][last] + buf.data["truncated"][last]) == 0  # [E]
+            buf.data["truncated"][last] = torch.where(open_, 1.0, buf.data["truncated"][last])
 
     def _write_tables(self) -> None:
         io.write_csv(self.run_dir / METRICS_FILE, self.rows, ROW_COLUMNS)
@@ -587,7 +715,7 @@ class Runner:
         if actions is None and self._warming_up():
             actions = random_actions(self.env, self.action_gen)
         elif actions is None:
-            actions = self.algo.act(self.obs, self.state)
+            actions = act_in(self.algo, self.env, self.obs, self.state)
             extras = self.algo.act_extras()
         if self.model_spec is not None:
             extras = {**(extras or {}), "episode_step": self.ep_step}
@@ -856,6 +984,7 @@ class Runner:
     def _run(self) -> dict[str, Any]:
         cfg = self.cfg
         progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
+        eta = limits.EtaWatch(cfg.schedule.episodes)
         tick = time.monotonic()
         while self.episodes < cfg.schedule.episodes:
             t0 = time.monotonic()
@@ -878,6 +1007,7 @@ class Runner:
                 self.wall_time,
                 warmup=self._warming_up(),
             )
+            eta.update(self.episodes, warmup=self._warming_up())
             if self.periodic_due():
                 self._periodic()
                 tick = time.monotonic()

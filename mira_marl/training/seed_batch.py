@@ -33,7 +33,9 @@ from __future__ import annotations
 import copy
 import json
 import signal
+import sys
 import time
+from collections.abc import Collection
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
@@ -42,8 +44,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from mira_marl import limits
 from mira_marl.buffers import Batch
-from mira_marl.config import TrainConfig, from_dict
+from mira_marl.config import TrainConfig, saved_config
 from mira_marl.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.errors import NonFiniteError, RunInterrupted
@@ -72,11 +75,19 @@ def is_seed_batch_dir(path: Path) -> bool:
     return (Path(path) / MANIFEST).is_file()
 
 
-def load_seed_batch_config(parent: Path) -> TrainConfig:
-    """The configuration a seed-batched run recorded in ``parent``."""
+def load_seed_batch_config(parent: Path, trust_env: Collection[str] = ()) -> TrainConfig:
+    """The configuration a seed-batched run recorded in ``parent``; a ``MODULE:FACTORY``
+    env in it is refused unless ``trust_env`` names it (``envs.check_env_trusted``)."""
+    from mira_marl.envs import check_env_trusted
+
     data = json.loads((Path(parent) / MANIFEST).read_text())
-    cfg = from_dict(TrainConfig, data["config"])
+    cfg = saved_config(data["config"])
+    # Unpickling a checkpoint's env state runs code named in the file, so a run directory
+    # cannot opt in for itself: only the resuming command line can (--system.pickle_env_state).
+    cfg.system.pickle_env_state = False
+    check_env_trusted(cfg.env, f"seed-batched run {str(parent)!r} ({MANIFEST})", trust_env)
     cfg.run_dir = Path(parent)
+    cfg.checkpoint = None  # the resuming command's choice, never a recorded one
     return cfg
 
 
@@ -119,6 +130,12 @@ class SeedBatchRunner:
             raise
 
     def _setup(self, cfg: TrainConfig, cls, resume: bool) -> None:
+        # The whole batch against the machine, once and before anything is written: its
+        # seeds' runs and the stacked copy of their networks (each seed's Runner then
+        # skips its own check).
+        first = seed_config(cfg, self.seeds[0], self.run_dir)
+        Runner._resolve_schedule(first, announce=False)
+        limits.check_run_memory(first, seeds_in_process=len(self.seeds))
         if resume:
             if not is_seed_batch_dir(self.run_dir):
                 raise ValueError(f"{str(self.run_dir)!r} holds no seed-batched run ({MANIFEST})")
@@ -143,8 +160,20 @@ class SeedBatchRunner:
                     one.checkpoint = next(
                         p.name for p in paths if io.checkpoint_episode(p) == episode
                     )
-            self.runners.append(Runner(one, resume=resume, provenance_extra=note))
+            self.runners.append(
+                Runner(one, resume=resume, provenance_extra=note, check_sizes=False)
+            )
         lead = self.runners[0]
+        warning = limits.batch_warning(lead.cfg, lead.algo, lead.buffer.capacity)
+        if warning:  # the same for every seed: said once
+            print(warning, file=sys.stderr, flush=True)
+        if resume:
+            # Every seed checked its checkpoint's config; the permitted changes (the same
+            # for all, a longer budget say) go into the batch's own record too, so that
+            # the next --resume of the batch starts from them.
+            from mira_marl.training.resume import record_changes
+
+            record_changes(self.run_dir / MANIFEST, lead.resume_changes, under="config")
         self.algo = cls.build(lead.spec, cfg, seeds=len(self.seeds))
         # Each runner built its seed's algorithm under that seed (the ordinary
         # initialisation), or loaded it from its checkpoint: stack them.
@@ -186,6 +215,7 @@ class SeedBatchRunner:
     def _run(self) -> list[dict[str, Any]]:
         cfg, lead = self.cfg, self.runners[0]
         progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
+        eta = limits.EtaWatch(cfg.schedule.episodes)
         tick = time.monotonic()
         while lead.episodes < cfg.schedule.episodes:
             t0 = time.monotonic()
@@ -205,6 +235,7 @@ class SeedBatchRunner:
                 lead.wall_time,
                 warmup=lead._warming_up(),
             )
+            eta.update(lead.episodes, warmup=lead._warming_up())
             if lead.periodic_due():
                 self.sync()
                 for r in self.runners:
@@ -235,7 +266,12 @@ class SeedBatchRunner:
             return
         obs = torch.stack([r.obs for r in self.runners])  # [S, E, N, D]
         state = torch.stack([r.state for r in self.runners])  # [S, E, state]
-        actions = self.algo.act(obs, state)  # [S, E, N, A]
+        if self.algo.capabilities.hidden_input:  # masac-oracle: each seed's envs' types
+            infos = [r.env.current_info() for r in self.runners]
+            hidden = {k: torch.stack([i[k] for i in infos]) for k in infos[0]}  # [S, E, ...]
+            actions = self.algo.act(obs, state, hidden=hidden, pools=lead.env.hidden_pools())
+        else:
+            actions = self.algo.act(obs, state)  # [S, E, N, A]
         extras = self.algo.act_extras()  # each [S, E, ...]
         done = [
             r._collect_step(a, {k: v[i] for k, v in extras.items()} or None)

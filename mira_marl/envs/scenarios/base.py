@@ -88,8 +88,33 @@ def others_index(n: int, device: torch.device) -> torch.Tensor:
     return full[keep].reshape(n, n - 1)
 
 
-def check_count(name: str, value: Any, minimum: int = 1) -> int:
-    """Validate an integer count option."""
+#: The most agents (or landmarks) one count option may ask for, and the most entities a
+#: scenario may hold in all. Building an env derives its observation map from 4K unit
+#: worlds, whose observations grow with K too: time and memory grow as K^3 (128
+#: entities take 1-2 s and about 0.6 GB, 10^5 would never finish), and every step's
+#: collision pass is K^2. The paper's scenarios have 6.
+MAX_COUNT = 64
+MAX_ENTITIES = 128
+
+
+def check_count(name: str, value: Any, minimum: int = 1, maximum: int = MAX_COUNT) -> int:
+    """Validate an integer count option: ``minimum <= value <= maximum``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"option {name!r} must be an integer >= {minimum}, got {value!r}")
+    if value > maximum:
+        raise ValueError(
+            f"option {name!r} must be an integer in [{minimum}, {maximum}], got {value!r} "
+            "(building the env grows with the cube of the entity count)"
+        )
     return value
+
+
+def check_entities(counts: Mapping[str, int]) -> None:
+    """The count options together (name -> value) make at most ``MAX_ENTITIES``."""
+    total = sum(counts.values())
+    if total > MAX_ENTITIES:
+        given = ", ".join(f"{k}={v}" for k, v in counts.items())
+        raise ValueError(
+            f"options {given} make {total} entities; at most {MAX_ENTITIES} are allowed "
+            "(building the env grows with the cube of the entity count)"
+        )

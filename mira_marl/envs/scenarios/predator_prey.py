@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 import torch
 
 from mira_marl.envs.core import EntitySpec
-from mira_marl.envs.scenarios.base import Scenario, check_count, others_index
+from mira_marl.envs.scenarios.base import Scenario, check_count, check_entities, others_index
 from mira_marl.envs.scripted import MixtureSpec, mixture_option
 
 #: Prey types a mixture draws from unless ``prey_pool`` says otherwise.
@@ -64,6 +64,9 @@ class PredatorPrey(Scenario):
         self.num_predators = check_count("num_predators", num_predators)
         self.num_prey = check_count("num_prey", num_prey)
         self.num_obstacles = check_count("num_obstacles", num_obstacles, minimum=0)
+        check_entities(
+            {"num_predators": num_predators, "num_prey": num_prey, "num_obstacles": num_obstacles}
+        )
         self.prey_policy = prey_policy
         self._mixture = mixture_option(
             "prey", prey_policy, prey_pool, prey_switch, DEFAULT_PREY_POOL

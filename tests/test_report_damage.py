@@ -1,0 +1,213 @@
+"""The report on damaged data: each file's fault is one line naming it; an empty or NaN
+run is flagged and gets no verdict instead of a CR of nan read as "below random"."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mira_marl import sweep as sw
+from mira_marl.cli import main
+from mira_marl.report import NO_VERDICT, build_report, load_runs
+from mira_marl.training.io import read_csv, write_csv
+
+#: Random-policy episodes per setting (the command line's minimum is 2).
+RANDOM = 16
+EPISODES = 120
+#: The random policy's reference in these tests: what the report compares CRs with.
+REFERENCE = {"mean": 10.0, "std": 30.0, "cr_se": 3.0, "episodes": RANDOM}
+
+
+@pytest.fixture(autouse=True)
+def fixed_reference(monkeypatch) -> None:
+    """These tests are about the runs' files; the random policy's measurement has tests
+    of its own, so here it is a fixed number (and the tests need no env)."""
+    from mira_marl import report
+
+    monkeypatch.setattr(report.RandomReferences, "of", lambda self, run: dict(REFERENCE))
+
+
+def fake_sweep(
+    out: Path, returns: Callable[[float, int], Sequence[float]], seeds: Sequence[int] = (0, 1, 2)
+) -> list[sw.Trial]:
+    """A finished sweep of VDN at two learning rates, written by hand (no training):
+    ``returns(lr, seed)`` gives each run's episode returns."""
+    groups = [
+        sw.SweepGroup(
+            algos=["vdn"],
+            envs=["predator_prey"],
+            seeds=list(seeds),
+            set={"schedule.episodes": EPISODES},
+            grid={"vdn.lr": [0.001, 0.01]},
+        )
+    ]
+    trials = sw.expand(groups)
+    sw.write_manifest(out, trials, groups)
+    for t in trials:
+        run = sw.trial_dir(out, t)
+        run.mkdir(parents=True)
+        lr = dict(t.overrides)["vdn.lr"]
+        config = {"algo": "vdn", "env": "predator_prey", "env_option": [], "seed": t.seed,
+                  "schedule": {"episodes": EPISODES, "max_cycles": 25}, "vdn": {"lr": lr}}  # fmt: skip
+        (run / "config.json").write_text(json.dumps(config))
+        rets = list(returns(lr, t.seed))
+        write_csv(
+            run / "episodes.csv",
+            [
+                {"episode": i + 1, "env_steps": 25 * (i + 1), "return": r}
+                for i, r in enumerate(rets)
+            ],
+            ("episode", "env_steps", "return"),
+        )
+        write_csv(run / "metrics.csv", [{"episodes": 8, "train_return": 1.0}])
+        summary = {"episodes": EPISODES, "env_steps": 25 * EPISODES, "wall_time_s": 10.0}
+        (run / "summary.json").write_text(json.dumps(summary))
+    return trials
+
+
+def steady(lr: float, seed: int) -> list[float]:
+    """Returns far above the random policy's (about 10), a little different per seed."""
+    base = 300.0 if lr == 0.001 else 200.0
+    rng = np.random.default_rng(seed)
+    return list(base + seed + rng.normal(0, 1, EPISODES))
+
+
+def _trial(trials: list[sw.Trial], lr: float, seed: int) -> sw.Trial:
+    return next(t for t in trials if dict(t.overrides)["vdn.lr"] == lr and t.seed == seed)
+
+
+def _rows(path: Path) -> dict[str, dict[str, str]]:
+    """The convergence table's rows of a report, by variant."""
+    out: dict[str, dict[str, str]] = {}
+    text = path.read_text()
+    table = text.split("### Convergence (Tables 2-3)", 1)[1].split("\n###", 1)[0]
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if line.startswith("| vdn "):
+            out[cells[0]] = dict(zip(("seeds", "cr", "ci", "iqm", "cd", "cdci", "eval", "verdict"),
+                                     cells[1:], strict=False))  # fmt: skip
+    return out
+
+
+# --------------------------------------------------------------------- empty and NaN runs
+def test_the_report_flags_an_empty_or_nan_run_and_gives_it_no_verdict(tmp_path) -> None:
+    out = tmp_path / "sweep"
+
+    def returns(lr: float, seed: int) -> list[float]:
+        rets = steady(lr, seed)
+        if lr == 0.01 and seed == 0:
+            return []  # an empty episodes.csv (the header alone)
+        if lr == 0.01 and seed == 1:
+            rets[57] = math.nan  # one NaN return
+        return rets
+
+    trials = fake_sweep(out, returns)
+    assert (sw.trial_dir(out, _trial(trials, 0.01, 0)) / "episodes.csv").read_text().strip() == (
+        "episode,env_steps,return"
+    )
+    text = build_report(out, bootstrap=200, random_episodes=RANDOM).read_text()
+    empty, nan = _trial(trials, 0.01, 0).name, _trial(trials, 0.01, 1).name
+    assert "## Damaged runs (left out, no verdict)" in text
+    assert f"- `{empty}`: episodes.csv holds no episodes" in text
+    assert f"- `{nan}`: episodes.csv has 1 non-finite return value(s) of 120" in text
+    assert "(first at episode row 58)" in text
+    assert "4 finished runs (0 unfinished, 2 damaged left out)" in text
+    rows = _rows(out / "report" / "report.md")
+    hurt = rows["vdn vdn.lr=0.01"]
+    # Its one intact seed is not reported as the variant: no verdict, the damage counted.
+    assert hurt["seeds"] == "1 (+2 damaged)" and hurt["verdict"] == NO_VERDICT
+    assert "nan" not in hurt["cr"]
+    intact = rows["vdn vdn.lr=0.001"]
+    assert intact["seeds"] == "3" and intact["verdict"] == "above"
+    conv = {r["variant"]: r for r in _csv_text(out / "report" / "tables" / "convergence.csv")}
+    assert conv["vdn vdn.lr=0.01"]["vs_random"] == NO_VERDICT
+    runs = {r["trial"] for r in _csv_text(out / "report" / "tables" / "runs.csv")}
+    assert empty not in runs and nan not in runs  # no NaN CR in the tables either
+    assert "| vdn vdn.lr=0.001 | vdn vdn.lr=0.01 |" not in text  # not compared either
+
+
+def test_a_variant_whose_every_run_is_damaged_has_a_row_without_verdict(tmp_path) -> None:
+    out = tmp_path / "sweep"
+    fake_sweep(out, lambda lr, s: [] if lr == 0.01 else steady(lr, s), seeds=(0, 1))
+    rows = _rows(build_report(out, bootstrap=200, random_episodes=RANDOM))
+    assert rows["vdn vdn.lr=0.01"]["seeds"] == "0 (+2 damaged)"
+    assert rows["vdn vdn.lr=0.01"]["verdict"] == NO_VERDICT
+
+
+def test_a_sweep_of_damaged_runs_only_is_one_line_naming_them(tmp_path, capsys) -> None:
+    out = tmp_path / "sweep"
+    fake_sweep(out, lambda lr, s: [math.nan] * 5, seeds=(0,))
+    with pytest.raises(SystemExit) as info:
+        main(["report", str(out), "--random-episodes", str(RANDOM)])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no intact finished trial to report on; damaged: " in err[0]
+    assert "predator_prey__vdn__vdn.lr=0.001__s0: episodes.csv has 5 non-finite" in err[0]
+
+
+def _csv_text(path: Path) -> list[dict[str, str]]:
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------- files that do not parse
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("metrics.csv", b"episodes,train_return\n8,1.0\n16,garbage\n",
+         r"metrics.csv, line 3: column 'train_return' holds 'garbage', not a number"),
+        ("metrics.csv", b"episodes,train_return\n8,1.0\n16\n",
+         r"metrics.csv, line 3: 1 cell where the header has 2 \(a truncated or damaged row\)"),
+        ("episodes.csv", b"episode,env_steps,return\n1,25,3.0\n2,50,4.0,9\n",
+         r"episodes.csv, line 3: 4 cells where the header has 3"),
+        ("episodes.csv", b"episode,env_steps,return\n1,25,3.0\n2,50,\xff\xfe\n",
+         r"episodes.csv, line 3: not UTF-8 text \(byte 39\)"),
+        ("summary.json", b"[1, 2, 3]", r"summary.json: holds a JSON list where an object is expected"),
+        ("summary.json", b'{"episodes": 120,', r"summary.json: not valid JSON \(line 1, column 18"),
+        ("summary.json", b'{"episodes": "many", "env_steps": 1, "wall_time_s": 1}',
+         r"summary.json: 'episodes' must be a number, got 'many'"),
+        ("summary.json", b'{"episodes": 1, "env_steps": 1, "wall_time_s": 1, "teams": [1]}',
+         r"summary.json: 'teams' holds a JSON list where an object"),
+        ("config.json", b"\xff{}", r"config.json: not UTF-8 text \(byte 0\)"),
+    ],
+)  # fmt: skip
+def test_a_damaged_file_is_one_line_naming_it(tmp_path, capsys, name, content, message) -> None:
+    out = tmp_path / "sweep"
+    trials = fake_sweep(out, steady, seeds=(0,))
+    bad = sw.trial_dir(out, trials[1]) / name
+    bad.write_bytes(content)
+    with pytest.raises(SystemExit) as info:
+        main(["report", str(out), "--random-episodes", str(RANDOM)])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"mira: error: {bad}")
+    assert re.search(message, err[0]), err[0]
+
+
+def test_read_csv_names_the_file_and_line_and_reads_intact_tables(tmp_path) -> None:
+    path = tmp_path / "t.csv"
+    write_csv(path, [{"a": 1.5, "b": math.nan}, {"a": math.inf}])
+    rows = read_csv(path)
+    assert rows[0]["a"] == 1.5 and math.isnan(rows[0]["b"]) and math.isnan(rows[1]["b"])
+    assert rows[1]["a"] == math.inf
+    path.write_bytes(b"")  # an empty file is an empty table
+    assert read_csv(path) == []
+    path.write_text("a,b\n1,2\n3,4\n5,six\n")
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}, line 4: column 'b' holds"):
+        read_csv(path)
+
+
+def test_intact_runs_still_load_as_before(tmp_path) -> None:
+    out = tmp_path / "sweep"
+    trials = fake_sweep(out, steady, seeds=(0,))
+    runs, missing = load_runs(out)
+    assert not missing and [r.trial.name for r in runs] == [t.name for t in trials]
+    assert all(r.damage is None and r.returns.size == EPISODES for r in runs)

@@ -1,0 +1,225 @@
+"""Two arms compared: Student's t without SciPy, Welch's interval, the permutation p and
+TOST, against known answers; and the report and compare_runs.py printing them."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mira_marl import stats
+from mira_marl.stats import (
+    bootstrap_ci,
+    compare_arms,
+    comparison_cells,
+    permutation_p,
+    regularized_beta,
+    t_cdf,
+    t_ppf,
+    tost,
+    welch,
+)
+from tests.script_loader import load_script
+from tests.test_report_damage import REFERENCE, fake_sweep, steady
+
+
+# ------------------------------------------------------------------------- Student's t
+@pytest.mark.parametrize(
+    ("p", "df", "t"),
+    [  # textbook table values (two-sided 95% and 99%, one-sided 95%)
+        (0.975, 9, 2.262), (0.975, 1, 12.706), (0.975, 2, 4.303), (0.975, 30, 2.042),
+        (0.995, 9, 3.250), (0.95, 9, 1.833), (0.975, 1e6, 1.960),
+    ],
+)  # fmt: skip
+def test_t_quantiles_match_the_tables(p: float, df: float, t: float) -> None:
+    assert t_ppf(p, df) == pytest.approx(t, abs=5e-4)
+    assert t_ppf(1 - p, df) == pytest.approx(-t, abs=5e-4)
+    assert t_cdf(t_ppf(p, df), df) == pytest.approx(p, abs=1e-12)
+
+
+def test_t_cdf_has_its_closed_forms() -> None:
+    for t in (-7.0, -1.0, -0.3, 0.0, 0.4, 2.0, 50.0):
+        # df = 1 is the Cauchy distribution, df = 2 has a closed form too.
+        assert t_cdf(t, 1) == pytest.approx(0.5 + math.atan(t) / math.pi, abs=1e-13)
+        assert t_cdf(t, 2) == pytest.approx(0.5 + t / (2 * math.sqrt(2 + t * t)), abs=1e-13)
+    assert t_cdf(0.0, 7.5) == 0.5 and t_cdf(math.inf, 3) == 1.0 and t_cdf(-math.inf, 3) == 0.0
+    for x in (0.0, 0.1, 0.5, 0.93, 1.0):
+        assert regularized_beta(x, 1, 1) == pytest.approx(x, abs=1e-14)
+        assert regularized_beta(x, 3, 1) == pytest.approx(x**3, abs=1e-14)
+        assert regularized_beta(x, 2, 3) + regularized_beta(1 - x, 3, 2) == pytest.approx(1.0)
+    assert regularized_beta(0.5, 40, 40) == pytest.approx(0.5, abs=1e-13)
+    with pytest.raises(ValueError, match="p must be in"):
+        t_ppf(1.0, 3)
+
+
+def test_t_agrees_with_scipy_where_it_is_installed() -> None:
+    sst = pytest.importorskip("scipy.stats")
+    for df in (1, 2.5, 4, 9, 29.3, 300):
+        for t in (-12.0, -2.0, -0.1, 0.7, 3.3):
+            assert t_cdf(t, df) == pytest.approx(sst.t.cdf(t, df), abs=1e-12)
+        for p in (0.6, 0.9, 0.975, 0.999):
+            assert t_ppf(p, df) == pytest.approx(sst.t.ppf(p, df), rel=1e-9)
+
+
+# ------------------------------------------------------------------------------- Welch
+def test_welch_by_hand() -> None:
+    a, b = [1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0, 10.0]
+    # s_a^2 = 5/3 over n 4 and s_b^2 = 10 over n 5: the standard error is sqrt(5/12 + 2);
+    # Welch-Satterthwaite: (29/12)^2 / ((5/12)^2 / 3 + 2^2 / 4) = 2523/457.
+    w = welch(a, b)
+    assert w["diff"] == -3.5
+    assert w["se"] == pytest.approx(math.sqrt(29 / 12))
+    assert w["df"] == pytest.approx(2523 / 457)
+    assert w["t"] == pytest.approx(-3.5 / math.sqrt(29 / 12))
+    half = t_ppf(0.975, 2523 / 457) * math.sqrt(29 / 12)
+    assert (w["ci_low"], w["ci_high"]) == pytest.approx((-3.5 - half, -3.5 + half))
+    assert w["p"] == pytest.approx(2 * t_cdf(-abs(w["t"]), w["df"]))
+    # Equal variances and sizes: df = 2 (n - 1), as Student's pooled test.
+    assert welch([1, 2, 3], [4, 5, 6])["df"] == pytest.approx(4.0)
+    with pytest.raises(ValueError, match="needs 2 values per arm"):
+        welch([1.0], [2.0, 3.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        welch([1.0, math.nan], [2.0, 3.0])
+
+
+def test_welch_agrees_with_scipy_where_it_is_installed() -> None:
+    sst = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(180, 2, 3), rng.normal(185, 14, 4)
+    w, ref = welch(a, b), sst.ttest_ind(a, b, equal_var=False)
+    assert w["t"] == pytest.approx(ref.statistic) and w["p"] == pytest.approx(ref.pvalue)
+    ci = ref.confidence_interval(0.95)
+    assert (w["ci_low"], w["ci_high"]) == pytest.approx((ci.low, ci.high), rel=1e-9)
+
+
+# ------------------------------------------------------------------------- permutation
+def test_an_exact_permutation_p_of_a_clear_separation() -> None:
+    # 3 vs 3, every value of A above every value of B: of the C(6, 3) = 20 splits, the
+    # observed one and its mirror are as extreme, so the two-sided p is 2/20.
+    assert permutation_p([10, 11, 12], [1, 2, 3]) == {"p": 0.1, "exact": True, "count": 20}
+    assert permutation_p([1, 2, 3, 4], [11, 12, 13, 14])["p"] == pytest.approx(2 / 70)
+    assert permutation_p([5, 5, 5], [5, 5, 5])["p"] == 1.0  # every split reaches 0
+    # 10 vs 10 (the protocol's seeds): all C(20, 10) = 184,756 splits, exactly.
+    rng = np.random.default_rng(0)
+    res = permutation_p(rng.normal(0, 1, 10), rng.normal(0, 1, 10))
+    assert res["exact"] and res["count"] == 184_756
+
+
+def test_the_exact_p_counts_every_split_as_defined() -> None:
+    a, b = [3.1, 0.4, 2.2, 5.0], [1.0, -0.5, 0.3]
+    pooled, observed = a + b, abs(np.mean(a) - np.mean(b))
+    hits = sum(
+        abs(np.mean([pooled[i] for i in idx]) - np.mean([pooled[i] for i in range(7) if i not in idx]))
+        >= observed - 1e-12
+        for idx in itertools.combinations(range(7), 4)
+    )  # fmt: skip
+    assert permutation_p(a, b)["p"] == pytest.approx(hits / 35)
+
+
+def test_past_the_exact_limit_a_seeded_monte_carlo_states_its_count() -> None:
+    a, b = [10.0, 11, 12, 13, 9], [1.0, 2, 3, 4, 8]
+    exact = permutation_p(a, b)
+    mc = permutation_p(a, b, max_exact=10, resamples=20_000, seed=4)
+    assert mc["exact"] is False and mc["count"] == 20_000 and mc["seed"] == 4
+    assert mc == permutation_p(a, b, max_exact=10, resamples=20_000, seed=4)  # seeded
+    assert mc["p"] == pytest.approx(exact["p"], abs=4 * math.sqrt(exact["p"] / 20_000) + 1e-4)
+    assert mc["p"] >= 1 / 20_001  # never 0
+
+
+# --------------------------------------------------------------------------------- TOST
+def test_tost_equivalence_at_a_margin() -> None:
+    rng = np.random.default_rng(1)
+    a, b = 180 + rng.normal(0, 2, 10), 181 + rng.normal(0, 2, 10)
+    e = tost(a, b, margin=15)
+    assert e["equivalent"] and e["p"] < 1e-6
+    assert e["ci_low"] > -15 and e["ci_high"] < 15  # the 90% interval inside the margin
+    far = tost(a, b + 30, margin=15)
+    assert not far["equivalent"] and far["p"] > 0.5
+    # The verdict is the 90% Welch interval inside the margin.
+    w90 = welch(a, b + 10, confidence=0.90)
+    near = tost(a, b + 10, margin=15)
+    assert near["equivalent"] == (w90["ci_low"] > -15 and w90["ci_high"] < 15)
+    assert (near["ci_low"], near["ci_high"]) == pytest.approx((w90["ci_low"], w90["ci_high"]))
+    # Wide seeds at n = 3: nothing is shown equivalent within 15.
+    assert not tost([180.2, 165.0, 195.0], [185.4, 170.0, 200.0], 15)["equivalent"]
+    with pytest.raises(ValueError, match="margin must be > 0"):
+        tost(a, b, margin=0)
+
+
+def test_compare_arms_notes_small_samples() -> None:
+    c = compare_arms([180.2, 178.0, 182.4], [185.4, 170.0, 199.0])
+    assert c["n_a"] == c["n_b"] == 3 and c["perm_p"] == pytest.approx(0.7)
+    assert c["note"].startswith("n < 5 in an arm: bootstrap CIs at n = 3 are the sample range")
+    assert "cannot go below 0.1 here" in c["note"]
+    # The note's claim: a percentile-bootstrap interval of 3 values stays in their range.
+    lo, hi = bootstrap_ci([180.2, 178.0, 182.4], resamples=5000)
+    assert 178.0 <= lo <= hi <= 182.4
+    assert compare_arms(list(range(5)), list(range(5, 10)))["note"] == ""
+    one = compare_arms([1.0], [2.0, 3.0])  # Welch needs 2 per arm; the permutation does not
+    assert math.isnan(one["ci_low"]) and one["equivalent"] is None and one["perm_exact"]
+    cells = comparison_cells(compare_arms([10, 11, 12], [1, 2, 3], margin=5))
+    assert cells[0] == "3 vs 3" and cells[1] == "9.0 [6.7, 11.3]"  # t(0.975, 4) = 2.776
+    assert cells[3] == "0.1 (exact, 20 splits)"
+    assert cells[4].startswith("not shown equivalent within +-5 (p ")
+    assert len(cells) == len(stats.COMPARISON_HEADER)
+
+
+# ------------------------------------------------------------------ in the report/script
+@pytest.fixture
+def fixed_reference(monkeypatch) -> None:
+    from mira_marl import report
+
+    monkeypatch.setattr(report.RandomReferences, "of", lambda self, run: dict(REFERENCE))
+
+
+def test_mira_report_prints_the_pairwise_statistics(tmp_path, fixed_reference) -> None:
+    from mira_marl.cli import main
+    from mira_marl.training.metrics import convergence_reward
+
+    out = tmp_path / "sweep"
+    fake_sweep(out, steady)
+    main(["report", str(out), "--margin", "5", "--random-episodes", "16", "--bootstrap", "200"])
+    text = (out / "report" / "report.md").read_text()
+    assert "### Pairwise comparisons of CR" in text and "TOST equivalence test at +-5 CR" in text
+    crs = {lr: [convergence_reward(steady(lr, s)) for s in (0, 1, 2)] for lr in (0.001, 0.01)}
+    want = compare_arms(crs[0.001], crs[0.01], margin=5)
+    row = "| vdn vdn.lr=0.001 | vdn vdn.lr=0.01 | " + " | ".join(comparison_cells(want)) + " |"
+    assert row in text
+    assert "Note: n < 5 in an arm: bootstrap CIs at n = 3 are the sample range" in text
+    (saved,) = _csv(out / "report" / "tables" / "comparisons.csv")
+    assert float(saved["diff"]) == pytest.approx(want["diff"], rel=1e-5)
+    assert float(saved["perm_p"]) == pytest.approx(0.1) and saved["perm_exact"] == "True"
+
+
+def _csv(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
+    runs = []
+    for label, base in (("a", 100.0), ("b", 50.0)):
+        for s in range(3):
+            run = tmp_path / f"{label}{s}"
+            run.mkdir()
+            rets = base + s + np.zeros(200)
+            rows = "\n".join(f"{i + 1},{25 * (i + 1)},{r}" for i, r in enumerate(rets))
+            (run / "episodes.csv").write_text("episode,env_steps,return\n" + rows + "\n")
+            (run / "summary.json").write_text("{}")
+            runs.append(f"{label}={run}")
+    out = tmp_path / "cmp"
+    args = ["--env", "predator_prey", "--out", str(out), "--margin", "20", *runs]
+    load_script("compare_runs").main(args)
+    text = (out / "compare.md").read_text()
+    (c,) = json.loads((out / "comparisons.json").read_text())
+    assert (c["a"], c["b"], c["diff"], c["perm_p"], c["perm_count"]) == ("a", "b", 50.0, 0.1, 20)
+    assert c["equivalent"] is False and c["margin"] == 20
+    assert "| a | b | 3 vs 3 | 50.0 [" in text and "0.1 (exact, 20 splits)" in text
+    assert "not shown equivalent within +-20" in text
+    with pytest.raises(SystemExit):
+        load_script("compare_runs").main([*args[:4], "--margin", "-1", *runs])
