@@ -133,12 +133,12 @@ class MIRAConfig:
     the real future window o^t..o^{t+H} in the update (imagined at act time; it shows the
     critic the outcome); ``noise``, z ~ N(0, I) with no encoder or world model (the
     masac-noise control). Measured effects: docs/mira.md."""
-    history_others: Literal["none", "predicted", "true"] = "none"
+    history_others: Literal["none", "predicted", "true"] = "predicted"
     """What a history input (``history``, ``history+imagined``) shows of the *other* agents'
-    past actions, at act time and in the update alike: ``none`` (default), nothing (their
-    slots are 0: the agent's own observations and actions only); ``predicted``, the
+    past actions, at act time and in the update alike: ``predicted`` (default), the
     opponent model's mean prediction of them from the agent's own o_i at each past step
-    (Algorithm 2's use of the opponent model; the opponent model then trains); ``true``,
+    (Algorithm 2's use of the opponent model; the opponent model then trains); ``none``,
+    nothing (their slots are 0: the agent's own observations and actions only); ``true``,
     their real actions, **privileged**: an agent cannot observe them when it executes
     decentralised, and the decoder's target a_-i^t sits next to them in the input. The
     decoder may still target the real actions: that is training-time information only."""
