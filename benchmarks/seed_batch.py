@@ -12,7 +12,7 @@ in this process, after its warm-up, for ``--steps`` vector steps:
 
 Printed: env steps per second summed over the seeds, and each variant's ratio to the
 ordinary run and (where timed) to the seed-batched S=1, as medians over interleaved rounds
-(the machine's load moves them all alike). The issue's bars at S=5: MASAC >= 2x one
+(the machine's load moves them all alike). The targets at S=5: MASAC >= 2x one
 seed's env-steps/s (5 seeds in <= 2.5x the time of one), MIRA (``--algo mira``, its
 default reading) >= 1.3x. ``--devices`` (default: the CPU, and the GPU too where torch
 sees one) prints one table per device, side by side in one process; ratios are always

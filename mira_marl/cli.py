@@ -2,14 +2,36 @@
 
 from __future__ import annotations
 
+import os
+import shlex
 import sys
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
 
-from mira_marl.config_options import parse_options
+from mira_marl.config_options import bool_flag_value_error, expand_list_values, parse_options
+from mira_marl.errors import UserError
+
+#: What ``mira eval --render`` writes.
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+def check_video_path(what: str, path: Path) -> None:
+    """Refuse, before any work, a video file that cannot be written: another extension,
+    or an .mp4 without the video extra."""
+    from importlib.util import find_spec
+
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise UserError(f"{what} must end in .gif or .mp4, got {str(path)!r}")
+    if suffix == ".mp4" and (find_spec("imageio") is None or find_spec("imageio_ffmpeg") is None):
+        raise UserError(
+            f"{what}: writing MP4 needs the video extra: pip install 'mira-marl[video]' "
+            "(or write a .gif)"
+        )
 
 
 def render(
@@ -87,6 +109,8 @@ def evaluate(
     """
     from mira_marl.training.evaluation import evaluate_run, load_policy
 
+    if render is not None:  # before the evaluation, which may take minutes
+        check_video_path("render", render)
     overrides = parse_options(env_option)
     res = evaluate_run(
         run_dir,
@@ -108,15 +132,51 @@ def evaluate(
         print(f"  {name}: {t['mean']:.2f} +- {t['std']:.2f}")
     if render is not None:
         from mira_marl.algos.base import act_in
+        from mira_marl.envs import is_factory_name
         from mira_marl.envs.render import rollout_frames, write_video
+        from mira_marl.limits import MAX_RENDER_STEPS
         from mira_marl.training.runner import build_envs
 
         cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
-        env = build_envs(cfg, 1, seed, overrides)
+        # render=True: a PettingZoo factory is asked for render_mode="rgb_array". Its
+        # episode length is the env's own, so draw until the episode ends (within the cap).
+        env = build_envs(cfg, 1, seed, overrides, render=True)
+        steps = MAX_RENDER_STEPS if is_factory_name(cfg.env) else None
         frames = rollout_frames(
-            env, lambda o, s: act_in(algo, env, o, s, not stochastic), seed=seed
+            env, lambda o, s: act_in(algo, env, o, s, not stochastic), steps=steps, seed=seed
         )
+        env.close()
         print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
+
+
+def export(
+    run_dir: Path,
+    out: Path,
+    /,
+    checkpoint: str | None = None,
+    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+) -> None:
+    """Write a run's policy as plain data for torch.load(weights_only=True) (docs/api.md).
+
+    The file holds the weights and what rebuilding the actors needs (algorithm, agent
+    names, observation and action spaces, config), no optimiser state or replay;
+    mira_marl.load_exported(path) acts with it.
+
+    Args:
+        run_dir: the run directory written by mira train.
+        out: the file to write, e.g. policy.pt.
+        checkpoint: checkpoint file name in run_dir/checkpoints (default: the newest).
+        trust_env: let the run's saved config.json build this MODULE:FACTORY env (to read its spaces; building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
+    """
+    from mira_marl.training.evaluation import load_run_policy
+
+    policy = load_run_policy(run_dir, checkpoint, trust_env)
+    path = policy.save(out)
+    print(
+        f"wrote {path} ({policy.algo_name}, {policy.source['checkpoint']}, agents "
+        f"{', '.join(policy.agents)}; {path.stat().st_size / 1e6:.2f} MB); load it with "
+        "mira_marl.load_exported or torch.load(path, weights_only=True)"
+    )
 
 
 def crossplay(
@@ -217,8 +277,8 @@ def sweep(
         algos: algorithms (mira train --algo values).
         envs: scenarios.
         seeds: seeds of every combination.
-        set: fixed override for every trial, as flag=value without dashes (episodes=2000).
-        grid: swept override as flag=v1,v2,... (rollout-horizon=1,3,5,10); every combination runs.
+        set: fixed override for every trial, as setting=value with the setting's dotted name (schedule.episodes=2000, masac.hidden=[64,64]).
+        grid: swept override as setting=v1,v2,... (mira.rollout_horizon=1,3,5,10, masac.hidden=[64,64],[32,32]); every combination runs.
         out: sweep directory (default: sweeps/<time>).
         resume: continue the sweep recorded in this directory.
         backend: local (a process pool on this machine) or ray (Ray tasks; needs mira-marl[ray]).
@@ -317,7 +377,8 @@ def _list_trials(groups, trust_env: list[str] | None = None) -> None:
         print(f"mira sweep: {note}", file=sys.stderr)
     sw.validate_trials(trials, trust_env)
     for t in trials:
-        print(f"{t.name}: mira train {' '.join(t.args())}")
+        # Shell-quoted: a value such as prey_pool=('random', 'flee') pastes as one word.
+        print(f"{t.name}: mira train {shlex.join(t.args())}")
     print(f"{len(trials)} trials (valid)")
 
 
@@ -432,6 +493,7 @@ def reproduce(
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
 COMMANDS = {
     "eval": evaluate,
+    "export": export,
     "crossplay": crossplay,
     "render": render,
     "envs": envs,
@@ -453,7 +515,7 @@ def version_line() -> str:
 
 def _usage() -> str:
     lines = [
-        "usage: mira [--version] {train,eval,crossplay,render,envs,sweep,report,reproduce} ...",
+        "usage: mira [--version] {train,eval,export,crossplay,render,envs,sweep,report,reproduce} ...",
         "",
         "MIRA and multi-agent RL baselines on a batched, mpe2-exact MPE.",
         "",
@@ -464,11 +526,13 @@ def _usage() -> str:
         lines.append(f"  {name:<11}{fn.__doc__.splitlines()[0]}")
     lines.append("")
     lines.append("Run 'mira COMMAND --help' for a command's options.")
+    lines.append("--debug (anywhere, or MIRA_DEBUG=1) shows an error's traceback.")
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
+    args, debug = _take_debug(args)
     if not args:  # a command is required: usage on stderr, exit 2 (as argparse does)
         print(_usage(), file=sys.stderr)
         raise SystemExit(2)
@@ -498,7 +562,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             die_with_parent()  # a sweep's trial never outlives the sweep
             train(rest)
         else:
-            tyro.cli(COMMANDS[cmd], args=rest, prog=f"mira {cmd}")
+            tyro.cli(COMMANDS[cmd], args=_command_args(COMMANDS[cmd], rest), prog=f"mira {cmd}")
     except RunInterrupted as exc:  # SIGINT / SIGTERM: checkpointed, resumable
         print(f"mira: {exc}", file=sys.stderr)
         raise SystemExit(exc.exit_code) from None
@@ -509,23 +573,109 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"mira: error: {exc}", file=sys.stderr)
         raise SystemExit(3) from None
     except BrokenPipeError:  # `mira train --help | head`: the reader left, nothing is wrong
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         raise SystemExit(0) from None
-    except (ValueError, TypeError, ImportError, OSError) as exc:
-        # OSError: disk full, read-only or permission (FileNotFoundError among them).
-        print(f"mira: error: {_one_line(exc)}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except (MemoryError, RuntimeError) as exc:
+    except Exception as exc:
+        if debug:
+            raise  # the traceback, as Python prints it
         # An allocation the size checks did not foresee (or a machine that filled up
-        # meanwhile): one line, like every other error; other RuntimeErrors are bugs and
-        # keep their traceback.
-        message = _out_of_memory(exc)
-        if message is None:
-            raise
-        print(f"mira: error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
+        # meanwhile): one line, like a user error.
+        message = _out_of_memory(exc) if isinstance(exc, MemoryError | RuntimeError) else None
+        if message is None and is_user_error(exc):
+            message = _one_line(exc)
+        if message is not None:
+            print(f"mira: error: {message}", file=sys.stderr)
+            raise SystemExit(2) from None
+        # A bug: said to be one, with its traceback kept in a file to attach to a report.
+        path = write_traceback(exc, args)
+        if os.environ.get("MIRA_SWEEP_PARENT_PID"):  # a sweep's trial (sweep.PARENT_ENV):
+            # its log is its record (and may be all that comes back from a Ray worker).
+            import traceback
+
+            traceback.print_exception(exc, file=sys.stderr)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        print(
+            f"mira: internal error, please report it with the traceback in {path}: "
+            f"{type(exc).__name__}: {first} (MIRA_DEBUG=1 or --debug prints it)",
+            file=sys.stderr,
+        )
+        raise SystemExit(1) from None
+
+
+#: ``--debug`` (or ``MIRA_DEBUG=1``): errors raise with their traceback.
+DEBUG_FLAG, DEBUG_ENV = "--debug", "MIRA_DEBUG"
+
+
+def _take_debug(args: list[str]) -> tuple[list[str], bool]:
+    """``args`` without ``--debug`` (anywhere before a ``--``), and whether tracebacks are
+    wanted; ``--debug`` sets ``MIRA_DEBUG=1`` for the processes this one starts (a sweep's
+    trials), so that their logs hold tracebacks too."""
+    end = args.index("--") if "--" in args else len(args)
+    flagged = DEBUG_FLAG in args[:end]
+    if flagged:
+        args = [a for a in args[:end] if a != DEBUG_FLAG] + args[end:]
+        os.environ[DEBUG_ENV] = "1"
+    return args, flagged or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+
+
+def _command_args(fn, args: list[str]) -> list[str]:
+    """A subcommand's arguments in the one value syntax: a list flag may take ``[a,b]``
+    (``--seeds [0,1,2]``) as well as separate words; a switch given a value
+    (``--dry-run false``) is refused with the pair to write instead."""
+    hints = typing.get_type_hints(fn, include_extras=True)
+    lists = {n for n, h in hints.items() if typing.get_origin(h) in (list, tuple)}
+    switches = {n for n, h in hints.items() if h is bool}
+    hint = bool_flag_value_error(args, switches.__contains__, positionals=True)
+    if hint is not None:
+        raise UserError(hint)
+    return expand_list_values(args, lists.__contains__)
+
+
+#: This package's directory: a ``raise`` statement in a file under it is a check.
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """Whether ``exc`` reports something the user gave (one line, exit 2) rather than a
+    bug: a ``UserError``; an ``OSError`` (a missing file, a full disk, a permission) or
+    ``ImportError`` (a missing extra); or a ``ValueError`` / ``TypeError`` that a
+    ``raise`` statement of this package raised (its checks, written before ``UserError``
+    existed). The same types raised inside a library (torch, numpy), or a call with the
+    wrong arguments, are bugs of ours."""
+    if isinstance(exc, UserError | OSError | ImportError):
+        return True
+    if not isinstance(exc, ValueError | TypeError):
+        return False
+    import linecache
+
+    tb = exc.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:  # the innermost frame: where it was raised
+        tb = tb.tb_next
+    filename = tb.tb_frame.f_code.co_filename
+    try:
+        ours = Path(filename).resolve().is_relative_to(_PACKAGE_DIR)
+    except (OSError, ValueError):
+        ours = False
+    return ours and linecache.getline(filename, tb.tb_lineno).lstrip().startswith("raise")
+
+
+def write_traceback(exc: BaseException, args: Sequence[str]) -> str:
+    """Write ``exc``'s traceback, with the command line and versions, to a new file in
+    the temporary directory; returns its path."""
+    import tempfile
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    try:
+        header = version_line()
+    except Exception:  # the report must not fail on the version lookup
+        header = "mira-marl (version unknown)"
+    fd, path = tempfile.mkstemp(prefix="mira-traceback-", suffix=".txt")
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{header}\n$ mira {shlex.join(args)}\n\n{text}")
+    return path
 
 
 #: What torch's allocators say when an allocation fails (CPU, CUDA, MPS).

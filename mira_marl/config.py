@@ -7,7 +7,6 @@ file with the same nesting can be loaded and then overridden by flags.
 
 from __future__ import annotations
 
-import ast
 import copy
 import dataclasses
 import difflib
@@ -17,6 +16,7 @@ import json
 import math
 import types
 import typing
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -31,6 +31,8 @@ from mira_marl.algos.mambpo import MAMBPOConfig
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRAConfig
 from mira_marl.algos.vdn import VDNConfig
+from mira_marl.config_options import parse_value
+from mira_marl.errors import UserError
 from mira_marl.validation import check_ints
 
 
@@ -200,7 +202,7 @@ class ScheduleConfig:
         if self.warmup_steps is not None:
             check_ints(self, "schedule.", {"warmup_steps": 0})
         if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
-            raise ValueError(
+            raise UserError(
                 f"schedule.updates_per_step must be a positive number, got {self.updates_per_step!r}"
             )
 
@@ -223,6 +225,14 @@ class LoggingConfig:
     """Gaussian sigma (episodes) for the curve and CD; 0 picks the paper's (35 predator_prey, 15 otherwise)."""
     progress: Literal["auto", "bar", "lines", "off"] = "auto"
     """Progress display: a live line on a terminal, periodic lines otherwise."""
+    wandb: bool = False
+    """Also send each metrics row to Weights & Biases (one W&B run per run directory,
+    continued on --resume); needs the wandb extra: pip install 'mira-marl[wandb]'.
+    TensorBoard is written either way."""
+    wandb_project: str = "mira-marl"
+    """The W&B project of --logging.wandb."""
+    wandb_entity: str | None = None
+    """The W&B entity (user or team) of --logging.wandb (default: wandb's own default)."""
 
     def validate(self) -> None:
         check_ints(
@@ -237,11 +247,19 @@ class LoggingConfig:
             },
         )
         if self.smoothing_sigma < 0:
-            raise ValueError(f"logging.smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
+            raise UserError(f"logging.smoothing_sigma must be >= 0, got {self.smoothing_sigma}")
         if self.progress not in ("auto", "bar", "lines", "off"):
-            raise ValueError(
+            raise UserError(
                 f"logging.progress must be auto, bar, lines or off, got {self.progress!r}"
             )
+        if not isinstance(self.wandb_project, str) or not self.wandb_project.strip():
+            raise UserError(
+                f"logging.wandb_project must be a non-empty name, got {self.wandb_project!r}"
+            )
+        if self.wandb:
+            from mira_marl.training.wandb_log import wandb_module
+
+            wandb_module()  # the one-line message where the package is missing, before any work
 
 
 @dataclass
@@ -263,20 +281,22 @@ class SystemConfig:
     """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
     training by 10-20%; values below 1e-38 carry nothing for RL)."""
     pickle_env_state: bool = False
-    """PettingZoo MODULE:FACTORY envs only: checkpoints hold the envs pickled, and --resume
-    unpickles them, so that the resumed run continues each env's episode exactly.
-    Unpickling runs whatever code the checkpoint names, so on --resume the run's recorded
-    value is not used: give the flag again, and only for a run you trust. Off: a resume
-    restarts the envs fresh (it says so), dropping the episodes in progress."""
+    """PettingZoo MODULE:FACTORY envs only, for an env whose episode its reset seed and the
+    actions do not determine: checkpoints also hold the envs pickled, and --resume
+    unpickles them. Unpickling runs whatever code the checkpoint names, so on --resume the
+    run's recorded value is not used: give the flag again, and only for a run you trust.
+    Off (and for envs that pickle only their arguments, as mpe2's): a resume replays each
+    env's episode in progress from its seed and the saved actions, which is exact for a
+    deterministic env (and says so where the replay differs)."""
 
     def validate(self) -> None:
         check_ints(self, "system.", {"threads": 1})
         if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
-            raise ValueError(f"system.device must be cpu, cuda[:i] or mps, got {self.device!r}")
+            raise UserError(f"system.device must be cpu, cuda[:i] or mps, got {self.device!r}")
         if self.device != "cpu":
             available = device_available(self.device)
             if available is not True:
-                raise ValueError(
+                raise UserError(
                     f"system.device={self.device!r} is not available: {available}; "
                     "allowed on this machine: cpu"
                 )
@@ -324,8 +344,7 @@ class TrainConfig:
     seeds: list[int] = field(default_factory=list)
     """Seed-batched training: train these seeds in one process, stacked in every network,
     optimiser and env batch (replaces --seed); each writes the ordinary run directory
-    RUN_DIR/s<seed>. For algorithms with the seed_batch capability (masac, mira-w,
-    maddpg, vdn)."""
+    RUN_DIR/s<seed>. For the algorithms with the seed_batch capability."""
     actions: Literal["auto", "continuous", "discrete"] = "auto"
     """Action space: auto takes continuous (Box) when the algorithm supports it, else discrete."""
     run_dir: Path | None = None
@@ -387,7 +406,7 @@ class TrainConfig:
         except ValueError as exc:
             errors.append(str(exc))
         if errors:
-            raise ValueError("; ".join(errors))
+            raise UserError("; ".join(errors))
         return cfg
 
     def algo_config(self) -> Any:
@@ -401,7 +420,7 @@ class TrainConfig:
         for item in self.team_algo:
             team, sep, algo = item.partition("=")
             if not sep or not team or algo not in ALGORITHMS:
-                raise ValueError(
+                raise UserError(
                     f"team_algo {item!r} must be TEAM=ALGO with ALGO one of {sorted(ALGORITHMS)}"
                 )
             out[team] = algo
@@ -420,15 +439,12 @@ class TrainConfig:
             group_name, _, name = key.replace("-", "_").partition(".")
             group = getattr(cfg, group_name, None)
             if not dataclasses.is_dataclass(group) or not hasattr(group, name):
-                raise ValueError(
+                raise UserError(
                     f"team_set {item!r}: no setting {key!r}; groups: "
                     f"{sorted(f.name for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name)))}"
                 )
             default = getattr(group, name)
-            try:
-                value = ast.literal_eval(raw)
-            except (ValueError, SyntaxError):
-                value = raw
+            value = parse_value(raw)  # the one value syntax of every entry point
             if isinstance(default, tuple) and isinstance(value, list | int):
                 value = tuple(value) if isinstance(value, list) else (value,)
             elif (
@@ -438,7 +454,7 @@ class TrainConfig:
             ):
                 value = float(value)
             if type(value) is not type(default) and default is not None:
-                raise ValueError(
+                raise UserError(
                     f"team_set {item!r}: {key} must be {type(default).__name__} like "
                     f"{default!r}, got {value!r}"
                 )
@@ -458,9 +474,9 @@ class TrainConfig:
         from mira_marl.envs import env_factory, is_factory_name, scenario_class, scenario_options
 
         if self.algo not in ALGORITHMS:
-            raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
+            raise UserError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
         if self.checkpoint is not None and self.resume is None:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint={self.checkpoint!r} needs --resume RUN (it picks the checkpoint "
                 "a resumed run continues from)"
             )
@@ -472,37 +488,37 @@ class TrainConfig:
             allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
             unknown = sorted(set(opts) - allowed)
             if unknown:
-                raise ValueError(
+                raise UserError(
                     f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
                 )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+            raise UserError(f"seed must be an integer, got {self.seed!r}")
         if self.system.compile_env and is_factory_name(self.env):
-            raise ValueError(
+            raise UserError(
                 f"system.compile_env compiles mira-marl's own MPE step; env {self.env!r} is a "
                 "PettingZoo factory (drop --system.compile_env)"
             )
         if self.seeds:
             bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int)]
             if bad:
-                raise ValueError(f"seeds must be integers, got {bad[0]!r}")
+                raise UserError(f"seeds must be integers, got {bad[0]!r}")
             if len(set(self.seeds)) != len(self.seeds):
-                raise ValueError(f"seeds must differ from one another, got {self.seeds}")
+                raise UserError(f"seeds must differ from one another, got {self.seeds}")
             if not _algo_class(ALGORITHMS[self.algo]).capabilities.seed_batch:
                 able = sorted(
                     n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch
                 )
-                raise ValueError(
+                raise UserError(
                     f"seeds: seed-batched training is built for {', '.join(able)}; got "
                     f"algo={self.algo!r} (train its seeds as separate runs, e.g. mira sweep)"
                 )
             reason = seed_batch_refusal(self)
             if reason is not None:
-                raise ValueError(
+                raise UserError(
                     f"seeds: {reason} (algo {self.algo!r}; train its seeds as separate runs)"
                 )
         if self.actions not in ("auto", "continuous", "discrete"):
-            raise ValueError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
+            raise UserError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
         caps = _algo_class(ALGORITHMS[self.algo]).capabilities
         supported = [
             k
@@ -513,7 +529,7 @@ class TrainConfig:
             if ok
         ]
         if self.actions != "auto" and self.actions not in supported:
-            raise ValueError(
+            raise UserError(
                 f"actions={self.actions!r} is not supported by {self.algo}; allowed: {supported}"
             )
         # A preset fixes some fields; a flag asking for another value is a contradiction.
@@ -523,7 +539,7 @@ class TrainConfig:
         for key, value in entry.preset:
             given = getattr(own, key)
             if given != getattr(defaults, key) and given != value:
-                raise ValueError(
+                raise UserError(
                     f"--algo {self.algo} fixes {key}={value!r}, but {key}={given!r} was asked for; "
                     f"drop that setting or pick another --algo (e.g. mira)"
                 )
@@ -531,7 +547,7 @@ class TrainConfig:
         teams = self.team_algos()
         set_teams = {_team_setting(item)[0] for item in self.team_set}  # the form first
         for team in sorted(set_teams - set(teams)):
-            raise ValueError(
+            raise UserError(
                 f"team_set names team {team!r}, which has no team_algo; give --team-algo "
                 f"{team}=ALGO (teams without one share --algo with the other learners)"
             )
@@ -539,7 +555,7 @@ class TrainConfig:
             for name in (algo, self.algo):
                 if not _off_policy(ALGORITHMS[name]):
                     allowed = sorted(a for a, e in ALGORITHMS.items() if _off_policy(e))
-                    raise ValueError(
+                    raise UserError(
                         f"team_algo {team}={algo} with --algo {self.algo}: teams with their own "
                         f"algorithm must all learn off-policy; {name} does not (allowed: {allowed})"
                     )
@@ -552,7 +568,7 @@ class TrainConfig:
         # What the algorithm needs of the env (masac-oracle: a hidden prey type), now.
         refusal = _algo_class(entry).env_refusal(self)
         if refusal is not None:
-            raise ValueError(refusal)
+            raise UserError(refusal)
 
     def to_dict(self) -> dict[str, Any]:
         return _asdict(self)
@@ -629,7 +645,7 @@ def resolve_setting(key: str, where: str = "setting") -> tuple[str, str | None]:
     old = legacy_name(name)
     if old is not None:
         return old, f"{where} {key!r} is deprecated; write {old!r} (every group takes its prefix)"
-    raise ValueError(f"unknown {where} {key!r}{did_you_mean(name)}")
+    raise UserError(f"unknown {where} {key!r}{did_you_mean(name)}")
 
 
 def did_you_mean(name: str) -> str:
@@ -643,7 +659,9 @@ def did_you_mean(name: str) -> str:
         leaves.setdefault(n.rsplit(".", 1)[-1], []).append(n)
     for leaf in difflib.get_close_matches(name.rsplit(".", 1)[-1], list(leaves), n=3, cutoff=0.75):
         close += leaves[leaf]
-    close = list(dict.fromkeys(close))[:3]
+    # Never the name itself: a name that exists but was given in the wrong place (a
+    # dotted key nested under its own group) would otherwise be suggested back to itself.
+    close = [c for c in dict.fromkeys(close) if c != name][:3]
     return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
 
 
@@ -659,6 +677,55 @@ def algo_groups(algo: str) -> set[str]:
     ):
         groups.add("masac")
     return groups
+
+
+def group_readers(group: str) -> list[str]:
+    """The algorithms that read the algorithm-specific setting group ``group``."""
+    return [a for a in ALGORITHMS if group in algo_groups(a)]
+
+
+def unread_settings(names: Iterable[str], algos: Iterable[str]) -> list[str]:
+    """The dotted settings among ``names`` that none of ``algos`` reads: an algorithm
+    group (``mira.*``, ``maddpg.*``, ...) that no algorithm of the run has. A preset's
+    fixed fields are not counted here (``TrainConfig.validate`` names a contradiction)."""
+    algos = [a for a in algos if a in ALGORITHMS]
+    read = set().union(*(algo_groups(a) for a in algos)) if algos else set()
+    out = []
+    for name in names:
+        group = setting_group(name)
+        if group not in ("", "schedule", "logging", "system") and group not in read:
+            out.append(name)
+    return list(dict.fromkeys(out))
+
+
+def unread_message(names: Sequence[str], who: str, how: str, flags: bool = False) -> str:
+    """One line: the settings ``names`` (``unread_settings``), given ``how`` (``"config
+    file 'x.toml' sets"``), change nothing in a run of ``who`` (``"--algo masac"``); with
+    the algorithms that do read each group. ``flags``: name them as flags (``--mira.x``)."""
+    groups = list(dict.fromkeys(setting_group(n) for n in names))
+    readers = "; ".join(f"{g}.* is read by {', '.join(group_readers(g))}" for g in groups)
+    it = "it" if len(names) == 1 else "them"
+    shown = ", ".join(f"--{n}" if flags else n for n in names)
+    return (
+        f"{how} {shown}, but {who} does not read {it} ({readers}); drop {it} or pick one "
+        "of those algorithms"
+    )
+
+
+def changed_settings(cfg: TrainConfig) -> list[str]:
+    """The dotted settings in which ``cfg`` differs from the defaults."""
+    default = _flat(TrainConfig().to_dict())
+    return [k for k, v in _flat(cfg.to_dict()).items() if default.get(k) != v]
+
+
+def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def setting_applies(name: str, algo: str) -> bool:
@@ -688,14 +755,14 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
                 return _coerce(value, arm, name)
             except ValueError as exc:
                 errors.append(str(exc))
-        raise ValueError(errors[0])
+        raise UserError(errors[0])
     if origin is Literal:
         if value not in args:
-            raise ValueError(f"{name} must be one of {list(args)}, got {value!r}")
+            raise UserError(f"{name} must be one of {list(args)}, got {value!r}")
         return value
     if origin in (tuple, list):
         if not isinstance(value, list | tuple):
-            raise ValueError(f"{name} must be a list, got {value!r}")
+            raise UserError(f"{name} must be a list, got {value!r}")
         item = args[0] if args else Any
         items = [_coerce(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
@@ -703,23 +770,23 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ValueError(f"{name} must be true or false, got {value!r}")
+            raise UserError(f"{name} must be true or false, got {value!r}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{name} must be an integer, got {value!r}")
+            raise UserError(f"{name} must be an integer, got {value!r}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{name} must be a number, got {value!r}")
+            raise UserError(f"{name} must be a number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
-            raise ValueError(f"{name} must be a string, got {value!r}")
+            raise UserError(f"{name} must be a string, got {value!r}")
         return value
     if hint is Path:
         if not isinstance(value, str | Path):
-            raise ValueError(f"{name} must be a path (a string), got {value!r}")
+            raise UserError(f"{name} must be a path (a string), got {value!r}")
         return Path(value)
     return value
 
@@ -732,8 +799,54 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
     errors: list[str] = []
     obj = _from_dict(cls, data, where, errors)
     if errors:
-        raise ValueError("; ".join(errors))
+        raise UserError("; ".join(errors))
     return obj
+
+
+def _nest_dotted(cls: type, data: dict[str, Any], where: str, errors: list[str]) -> dict[str, Any]:
+    """``data`` with its dotted keys nested under their group: ``{"schedule.episodes": 16}``
+    -> ``{"schedule": {"episodes": 16}}``, so that a file may name a setting by its dotted
+    name (as the command line and sweeps do) as well as by its table. A key whose first
+    part is no group of ``cls`` is kept as it is (and reported as unknown); one setting
+    given both ways is an error."""
+    defaults = cls()
+    groups = {
+        f.name
+        for f in dataclasses.fields(cls)
+        if dataclasses.is_dataclass(getattr(defaults, f.name))
+    }
+    out: dict[str, Any] = {}
+    for raw_key, value in data.items():
+        head, dot, rest = str(raw_key).partition(".")
+        group = head.replace("-", "_")
+        if group in groups and (dot or isinstance(value, dict)):
+            table = out.setdefault(group, {})
+            if not isinstance(table, dict):
+                errors.append(
+                    f"config key {where + group!r} must be a table of settings, got {table!r}"
+                )
+                continue
+            items = [(rest, value)] if dot else list(value.items())
+            for key, item in items:
+                _merge_setting(table, str(key), item, where + group, errors)
+        else:
+            out[str(raw_key)] = value  # a setting, or a key reported as unknown
+    return out
+
+
+def _merge_setting(
+    table: dict[str, Any], key: str, value: Any, group: str, errors: list[str]
+) -> None:
+    """``table[key] = value`` (a copy of the file's table, never the file's own), or an
+    error if ``table`` holds that setting already."""
+    norm = key.replace("-", "_")
+    if any(str(k).replace("-", "_") == norm for k in table):
+        errors.append(
+            f"config key {f'{group}.{key}'!r} is given twice (as a dotted key and in its "
+            "table); give it once"
+        )
+        return
+    table[key] = value
 
 
 def _from_dict(cls: type, data: dict[str, Any], where: str, errors: list[str]) -> Any:
@@ -741,6 +854,7 @@ def _from_dict(cls: type, data: dict[str, Any], where: str, errors: list[str]) -
     names = {f.name for f in dataclasses.fields(cls)}
     defaults = cls()
     kwargs = {}
+    data = _nest_dotted(cls, data, where, errors)
     for raw_key, value in data.items():
         key = str(raw_key).replace("-", "_")
         name = where + key
@@ -774,7 +888,7 @@ def _team_setting(item: str) -> tuple[str, str, str]:
     who, sep, assignment = item.partition(":")
     key, eq, raw = assignment.partition("=")
     if not who or not sep or not eq or "." not in key:
-        raise ValueError(
+        raise UserError(
             f"team_set {item!r} must look like TEAM:group.field=value, e.g. "
             "prey:masac.lr_actor=0.001"
         )
@@ -786,15 +900,15 @@ def read_table_file(path: Path, what: str) -> dict[str, Any]:
     syntax error, the line) for a missing, unreadable or malformed file."""
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"{what} {str(path)!r} does not exist")
+        raise UserError(f"{what} {str(path)!r} does not exist")
     if path.suffix not in (".json", ".toml"):
-        raise ValueError(f"{what} must be .json or .toml, got {str(path)!r}")
+        raise UserError(f"{what} must be .json or .toml, got {str(path)!r}")
     text = path.read_text()
     if path.suffix == ".json":
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise ValueError(
+            raise UserError(
                 f"{what} {str(path)!r}, line {exc.lineno}, column {exc.colno}: {exc.msg}"
             ) from None
     else:
@@ -804,9 +918,9 @@ def read_table_file(path: Path, what: str) -> dict[str, Any]:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             # tomllib's message ends "(at line L, column C)".
-            raise ValueError(f"{what} {str(path)!r}: {exc}") from None
+            raise UserError(f"{what} {str(path)!r}: {exc}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{what} {str(path)!r} must hold a table, got {type(data).__name__}")
+        raise UserError(f"{what} {str(path)!r} must hold a table, got {type(data).__name__}")
     return data
 
 
@@ -816,7 +930,7 @@ def load_config_file(path: Path) -> TrainConfig:
     try:
         return from_dict(TrainConfig, data)
     except ValueError as exc:
-        raise ValueError(f"config file {str(path)!r}: {exc}") from None
+        raise UserError(f"config file {str(path)!r}: {exc}") from None
 
 
 def seed_batch_refusal(cfg: TrainConfig) -> str | None:

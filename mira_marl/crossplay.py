@@ -73,7 +73,13 @@ def _check_prey_types(types: Sequence[str]) -> None:
 
 def _check_prey_run(cfg, run_dir: Path) -> None:
     # A MODULE:FACTORY env (allowed with --trust-env) has no scripted prey to swap either.
-    if is_factory_name(cfg.env) or "prey_policy" not in scenario_options(cfg.env):
+    if is_factory_name(cfg.env):
+        raise ValueError(
+            f"run {str(run_dir)!r} trains on {cfg.env!r}, a PettingZoo factory env, which "
+            "has no prey to swap: crossplay and adaptation replace predator_prey's scripted "
+            "prey by other types; evaluate this run with mira eval"
+        )
+    if "prey_policy" not in scenario_options(cfg.env):
         raise ValueError(
             f"run {str(run_dir)!r} trains on {cfg.env!r}, which has no prey; "
             f"crossplay and adaptation need predator_prey runs"

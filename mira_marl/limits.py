@@ -19,6 +19,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import IO, Any
 
+from mira_marl.errors import UserError
+
 #: ``schedule.episodes`` at most: 10^9 episodes are 2.5 x 10^10 env steps at the default
 #: episode length, weeks even on a GPU at 10^4 steps/s; the paper trains 5 x 10^4.
 MAX_EPISODES = 10**9
@@ -36,7 +38,7 @@ def check_int_range(name: str, value: Any, low: int, high: int) -> int:
     """``value`` if it is an integer in ``[low, high]``; else ``ValueError`` naming the
     field, the value and the allowed range, in one line."""
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+        raise UserError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
     return value
 
 
@@ -129,7 +131,7 @@ def check_memory(parts: Sequence[MemoryPart], available: tuple[int, str] | None)
             if fits >= 1
             else f"; the rest of the run leaves no room for {worst.what}"
         )
-    raise ValueError(message)
+    raise UserError(message)
 
 
 class EtaWatch:

@@ -465,6 +465,7 @@ def build_report(
     # ---- convergence tables ----------------------------------------------------------
     conv_rows = []
     comparison_rows: list[dict[str, Any]] = []  # tables/comparisons.csv
+    team_rows: list[dict[str, Any]] = []  # tables/teams.csv (competitive runs)
     h_auto_rows: list[dict[str, Any]] = []  # the self-adjusted runs' H per span (tables/h_auto.csv)
     for env, env_runs in _group(runs, lambda r: r.trial.env).items():
         md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
@@ -557,6 +558,10 @@ def build_report(
             f"{MIN_SEEDS_FOR_CI} seeds, the interval is not reliable.",
             "",
         ]
+        # Competitive runs: every team's CR, as the CR column holds only the first team's.
+        team_lines, team_table = teams_section(env_runs, last, bootstrap)
+        md += team_lines
+        team_rows += [{"env": env, **row} for row in team_table]
         hurt_labels = {x.trial.label for x in damaged if x.trial.env == env}
         lines, table = comparison_section(arms, margin, left_out=hurt_labels)
         md += lines
@@ -792,6 +797,8 @@ def build_report(
     write_csv(out / "tables" / "convergence.csv", conv_rows)
     if comparison_rows:
         write_csv(out / "tables" / "comparisons.csv", comparison_rows)
+    if team_rows:
+        write_csv(out / "tables" / "teams.csv", team_rows)
     if h_auto_rows:
         write_csv(out / "tables" / "h_auto.csv", h_auto_rows)
 
@@ -904,6 +911,64 @@ def damaged_section(damaged: Sequence[RunRecord]) -> list[str]:
         *[f"- `{r.trial.name}`: {r.damage}" for r in damaged],
         "",
     ]
+
+
+def teams_section(
+    runs: Sequence[RunRecord], last: int, bootstrap: int
+) -> tuple[list[str], list[dict[str, Any]]]:
+    """Competitive runs (learners on several teams: predator_prey's learning prey, or a
+    PettingZoo env whose agents' names make teams, ``adversary_0`` against ``agent_0``):
+    each team's CR over the last ``last`` training episodes and its final evaluation,
+    per variant, as lines of the report and rows of tables/teams.csv. The convergence
+    table's CR is the first team's (summing both sides of a game means little). Nothing
+    where no run has teams."""
+    rows, table = [], []
+    competitive = [r for r in runs if r.team_returns]
+    for label, group in _group(competitive, lambda r: r.trial.label).items():
+        for team in dict.fromkeys(name for r in group for name in r.team_returns):
+            members = [r for r in group if team in r.team_returns]
+            crs = [convergence_reward(r.team_returns[team], last) for r in members]
+            evals = [
+                float(r.summary["teams"].get(team, {}).get("final_eval_return", math.nan))
+                for r in members
+            ]
+            c = summarize(crs, bootstrap)
+            finite = [v for v in evals if math.isfinite(v)]
+            e_mean = float(np.mean(finite)) if finite else math.nan
+            e_std = float(np.std(finite)) if finite else math.nan
+            table.append(
+                {
+                    "variant": label,
+                    "team": team,
+                    "seeds": c["n"],
+                    **{f"cr_{k}": v for k, v in c.items() if k != "n"},
+                    "eval_mean": e_mean,
+                    "eval_std": e_std,
+                }
+            )
+            rows.append(
+                [
+                    label,
+                    team,
+                    str(c["n"]),
+                    f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+                    _ci_cell(c),
+                    f"{_fmt(e_mean)} +- {_fmt(e_std)}",
+                ]
+            )
+    if not rows:
+        return [], []
+    lines = [
+        "### Teams",
+        "",
+        "Competitive runs: each team's CR (its agents' summed return, mean of the last "
+        f"{last} training episodes) and final evaluation, mean +- std over seeds; the "
+        "convergence table above gives the first team's.",
+        "",
+        *_md_table(["variant", "team", "seeds", "CR mean +- std", "CR 95% CI", "final eval"], rows),
+        "",
+    ]
+    return lines, table
 
 
 def comparison_section(

@@ -33,6 +33,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import stat
 import subprocess
@@ -48,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from mira_marl.config_options import parse_value, split_top_level
+from mira_marl.errors import UserError
 from mira_marl.training import io
 from mira_marl.training.errors import RunInterrupted, SignalScope
 
@@ -64,13 +67,13 @@ def canonical_key(key: str, where: str) -> str:
     from mira_marl.config import resolve_setting
 
     if key.startswith("-"):
-        raise ValueError(f"{where}: override {key!r}: write setting names without dashes")
+        raise UserError(f"{where}: override {key!r}: write setting names without dashes")
     name, note = resolve_setting(key, f"override ({where})")
     if note and key not in _NOTED:
         _NOTED.add(key)
         print(f"mira: note: {note}", file=sys.stderr)
     if name in RESERVED:
-        raise ValueError(
+        raise UserError(
             f"{where}: override {key!r} is set by the sweep itself (use the group's "
             "algos/envs/seeds)"
         )
@@ -97,29 +100,29 @@ class SweepGroup:
         allowed = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - allowed)
         if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+            raise UserError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
         for key in ("algos", "envs", "seeds"):
             if key not in data:
-                raise ValueError(f"{where}: missing {key!r} (a list)")
+                raise UserError(f"{where}: missing {key!r} (a list)")
         group = cls(**data)
         for key in ("algos", "envs", "seeds"):
             value = getattr(group, key)
             if isinstance(value, (str, int)):
                 setattr(group, key, [value])
             elif not isinstance(value, list) or not value:
-                raise ValueError(f"{where}.{key} must be a non-empty list, got {value!r}")
+                raise UserError(f"{where}.{key} must be a non-empty list, got {value!r}")
         for s in group.seeds:
             if isinstance(s, bool) or not isinstance(s, int):
-                raise ValueError(f"{where}.seeds must be integers, got {s!r}")
+                raise UserError(f"{where}.seeds must be integers, got {s!r}")
         if not isinstance(group.tag, str) or group.tag != _safe(group.tag):
-            raise ValueError(
+            raise UserError(
                 f"{where}.tag must be a string of letters, digits and -_.=+, got {group.tag!r}"
             )
         if not isinstance(group.set, dict) or not isinstance(group.grid, dict):
-            raise ValueError(f"{where}: 'set' and 'grid' must be tables of flag = value(s)")
+            raise UserError(f"{where}: 'set' and 'grid' must be tables of flag = value(s)")
         for key, values in group.grid.items():
             if not isinstance(values, list) or not values:
-                raise ValueError(
+                raise UserError(
                     f"{where}.grid.{key} must be a non-empty list of values, got {values!r}"
                 )
         return group
@@ -205,10 +208,19 @@ def expand(groups: Sequence[SweepGroup], notes: list[str] | None = None) -> list
         seen: dict[str, str] = {}
         for key, name in names.items():
             if name in seen:
-                raise ValueError(
+                raise UserError(
                     f"{where}: {seen[name]!r} and {key!r} both set {name!r}; give it once"
                 )
             seen[name] = key
+        known = [a for a in group.algos if a in ALGORITHMS]
+        unused = [
+            k for k in group.set if known and not any(setting_applies(names[k], a) for a in known)
+        ]
+        if unused and notes is not None:
+            notes.append(
+                f"{where}: set key(s) {unused} apply to none of the group's algorithms "
+                f"({', '.join(known)}): they change no trial"
+            )
         for algo in group.algos:
             if algo not in ALGORITHMS:
                 continue  # validate_trials names it
@@ -235,7 +247,7 @@ def expand(groups: Sequence[SweepGroup], notes: list[str] | None = None) -> list
             name = _safe(f"{env}__{tag}{variant.replace(' ', '__')}__s{seed}")
             trial = Trial(name, algo, env, seed, label, overrides, group.tag)
             if name in trials and trials[name] != trial:
-                raise ValueError(
+                raise UserError(
                     f"two trials named {name!r} differ in their fixed settings; "
                     "give one of them a grid value that tells them apart"
                 )
@@ -255,7 +267,7 @@ def validate_trials(trials: Sequence[Trial], trust_env: Collection[str] | None =
     from mira_marl.train_args import parse_train_args
 
     if not trials:
-        raise ValueError("the sweep has no trials")
+        raise UserError("the sweep has no trials")
     for trial in trials:
         for key, _ in trial.overrides:
             canonical_key(key, f"trial {trial.name}")
@@ -270,13 +282,15 @@ def validate_trials(trials: Sequence[Trial], trust_env: Collection[str] | None =
                     check_env_trusted(env, "sweep.json", trust_env)
             cfg.validate()  # imports a factory env's module
         except SystemExit:
-            msg = err.getvalue().strip().splitlines()
-            raise ValueError(
-                f"trial {trial.name}: mira train rejects {trial.args()}: "
-                + " ".join(line.strip(" │╭╰─") for line in msg if line.strip(" │╭╰─"))
+            # tyro's message is a box of lines (the flag, its help text): kept as drawn,
+            # under one line naming the trial and its command.
+            box = err.getvalue().strip()
+            raise UserError(
+                f"trial {trial.name}: mira train rejects {shlex.join(trial.args())}"
+                + (f":\n{box}" if box else "")
             ) from None
         except ValueError as exc:
-            raise ValueError(f"trial {trial.name}: {exc}") from None
+            raise UserError(f"trial {trial.name}: {exc}") from None
 
 
 def command_line_groups(
@@ -292,10 +306,10 @@ def command_line_groups(
     ``parse_assignments`` reads them). ``mira sweep`` and ``scripts/restore_sweep.py``."""
     if file is not None:
         if algos or envs or fixed or swept:
-            raise ValueError("give either a sweep file or --algos/--envs/--set/--grid, not both")
+            raise UserError("give either a sweep file or --algos/--envs/--set/--grid, not both")
         return load_sweep_file(file)
     if not algos or not envs:
-        raise ValueError("a sweep needs a sweep file, or --algos and --envs")
+        raise UserError("a sweep needs a sweep file, or --algos and --envs")
     return [
         SweepGroup(algos=list(algos), envs=list(envs), seeds=list(seeds), set=fixed, grid=swept)
     ]
@@ -304,46 +318,37 @@ def command_line_groups(
 def load_sweep_file(path: Path) -> list[SweepGroup]:
     """Groups from a TOML or JSON sweep file (``[[group]]`` tables, or one group's keys at
     the top level)."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"sweep file {str(path)!r} does not exist")
-    if path.suffix == ".toml":
-        import tomllib
+    from mira_marl.config import read_table_file
 
-        data = tomllib.loads(path.read_text())
-    elif path.suffix == ".json":
-        data = json.loads(path.read_text())
-    else:
-        raise ValueError(f"sweep file must be .toml or .json, got {str(path)!r}")
+    path = Path(path)
+    # A missing file, another suffix or a syntax error (with its line): one line each.
+    data = read_table_file(path, "sweep file")
     if "group" in data:
         extra = sorted(set(data) - {"group"})
         if extra:
-            raise ValueError(f"{path}: keys {extra} outside [[group]] tables")
+            raise UserError(f"{path}: keys {extra} outside [[group]] tables")
         return [SweepGroup.from_dict(g, f"group[{i}]") for i, g in enumerate(data["group"])]
     return [SweepGroup.from_dict(data, "sweep")]
 
 
 def parse_assignments(items: Sequence[str], what: str, as_list: bool) -> dict[str, Any]:
-    """``key=value`` (``key=v1,v2`` for a grid) from the command line; values parsed as
-    JSON where they are, else kept as strings."""
+    """``key=value`` (``key=v1,v2`` for a grid) from the command line, each value in the
+    one value syntax of every entry point (``config_options.parse_value``: ``3``,
+    ``true``, ``[64,64]``, ``flee``). A grid's values are split at the commas outside
+    brackets and quotes, so ``masac.hidden=[64,64],[32,32]`` sweeps two widths."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise ValueError(
+            raise UserError(
                 f"--{what} expects key=value with no spaces around '=', got {item!r} "
                 f"(e.g. --{what} schedule.episodes={'1000,2000' if as_list else '2000'})"
             )
-        values = [_parse_value(v) for v in raw.split(",")] if as_list else _parse_value(raw)
-        out[key.strip()] = values
+        if as_list:
+            out[key.strip()] = [parse_value(v) for v in split_top_level(raw)]
+        else:
+            out[key.strip()] = parse_value(raw)
     return out
-
-
-def _parse_value(raw: str) -> Any:
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError:
-        return raw
 
 
 # -------------------------------------------------------------------- running
@@ -585,7 +590,7 @@ def run_trial_process(command: list[str], log_path: str) -> tuple[int, float, st
     except io.RunDirError as exc:  # this attempt fails in one line; the others go on
         return 2, 0.0, f"mira sweep: error: {exc}"
     with log:  # the one place it is closed
-        log.write(f"\n$ {' '.join(command)}\n")
+        log.write(f"\n$ {shlex.join(command)}\n")
         log.flush()
         proc = _STOP.spawn(command, stdout=log, stderr=subprocess.STDOUT, env=env)
         if proc is None:
@@ -630,7 +635,7 @@ def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[Sw
         old = json.loads(path.read_text())
         old_names = {t["name"] for t in old["trials"]}
         if not old_names <= {t.name for t in trials}:
-            raise ValueError(
+            raise UserError(
                 f"{sweep_dir} holds another sweep (trials {sorted(old_names)[:3]}...); "
                 "resume it with `mira sweep --resume DIR` or choose a new --out"
             )
@@ -641,7 +646,7 @@ def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[Sw
 def load_manifest(sweep_dir: Path) -> tuple[list[SweepGroup], list[Trial]]:
     path = Path(sweep_dir) / "sweep.json"
     if not path.exists():
-        raise ValueError(f"{str(sweep_dir)!r} is not a sweep directory (no sweep.json)")
+        raise UserError(f"{str(sweep_dir)!r} is not a sweep directory (no sweep.json)")
     data = json.loads(path.read_text())
     groups = [SweepGroup(**g) for g in data["groups"]]
     return groups, [Trial.from_dict(t) for t in data["trials"]]
@@ -836,13 +841,13 @@ def run_sweep(
     ``MODULE:FACTORY`` envs a sweep read back from its sweep.json may build (None: the
     groups are the user's own; see ``validate_trials``)."""
     if backend not in ("local", "ray"):
-        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+        raise UserError(f"backend must be 'local' or 'ray', got {backend!r}")
     if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+        raise UserError(f"max_retries must be an integer >= 0, got {max_retries!r}")
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+        raise UserError(f"threads must be an integer >= 1, got {threads!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
-        raise ValueError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
+        raise UserError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
     notes: list[str] = []
     trials = expand(groups, notes)
     for note in notes:

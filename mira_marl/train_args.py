@@ -15,7 +15,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mira_marl.config import legacy_name, setting_types
+from mira_marl.config import (
+    changed_settings,
+    legacy_name,
+    setting_types,
+    unread_message,
+    unread_settings,
+)
+from mira_marl.config_options import bool_flag_value_error, expand_list_values
+from mira_marl.errors import UserError
 
 TRAIN_HELP = """Train one algorithm on one scenario.
 
@@ -66,7 +74,7 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     is refused. Deprecation notes go to stderr unless ``quiet``."""
     import tyro
 
-    from mira_marl.config import TrainConfig, load_config_file
+    from mira_marl.config import ALGORITHMS, TrainConfig, load_config_file
     from mira_marl.training.evaluation import load_run_config
     from mira_marl.training.resume import check_resume_identity
 
@@ -74,9 +82,17 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     # Not a setting (config.json never records it, so a saved run cannot grant itself
     # trust): taken off before the settings are parsed.
     argv, trust_env = take_trust_env(argv)
+    if any(a in ("--help-all", "--help_all") for a in argv):
+        print(train_help(full=True), end="")
+        raise SystemExit(0)
     if any(a in ("-h", "--help") for a in argv):
         print(train_help(), end="")
         raise SystemExit(0)
+    # One value syntax: a list flag takes [64,64] as --set and config files do.
+    argv = expand_list_values(argv, _is_list_setting)
+    hint = bool_flag_value_error(argv, lambda name: setting_types().get(name) is bool)
+    if hint is not None:  # tyro would say only "Unrecognized options: false"
+        raise UserError(hint)
     if not quiet:
         for note in dict.fromkeys(notes):
             print(f"mira: note: {note}", file=sys.stderr)
@@ -102,11 +118,84 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
         description=TRAIN_HELP,
         use_underscores=True,
     )
+    unread = unread_settings(given_settings(argv), run_algos(cfg))
+    if unread and cfg.algo in ALGORITHMS and not quiet:
+        # A warning, not an error: one flag set shared by runs of several algorithms (a
+        # script's, a shell alias) is common, and the run is still the one asked for.
+        note = unread_message(unread, _who(cfg), "the command line sets", flags=True)
+        print(f"mira: warning: {note}", file=sys.stderr)
+    check_team_settings_read(cfg)
+    if config is not None and resume is None and not quiet:
+        # The same for a config file's settings (those it changes from the defaults).
+        unread = unread_settings(changed_settings(base), run_algos(cfg))
+        if unread:
+            note = unread_message(unread, _who(cfg), f"config file {str(config)!r} sets")
+            print(f"mira: warning: {note}", file=sys.stderr)
     if cfg.resume is not None:
         if resume is not None:
             check_resume_identity(base, cfg, resume)
         cfg.run_dir = Path(cfg.resume)
     return cfg
+
+
+def _is_list_setting(name: str) -> bool:
+    """Whether the setting ``name`` is a list given as one flag with several values
+    (``--masac.hidden 64 64``; not the repeatable ``--env_option``)."""
+    import typing
+
+    hint = setting_types().get(name)
+    return typing.get_origin(hint) in (list, tuple)
+
+
+def given_settings(argv: Sequence[str]) -> list[str]:
+    """The dotted settings ``argv``'s flags set (``--mira.no_bootstrap``:
+    ``mira.bootstrap``), in order; other words are skipped."""
+    known = setting_types()
+    out = []
+    for arg in argv:
+        if arg == "--":
+            break
+        if not arg.startswith("--"):
+            continue
+        name = arg[2:].partition("=")[0].replace("-", "_")
+        group, dot, leaf = name.rpartition(".")
+        off = f"{group}{dot}{leaf.removeprefix('no_')}"
+        if name in known:
+            out.append(name)
+        elif leaf.startswith("no_") and known.get(off) is bool:
+            out.append(off)
+    return out
+
+
+def run_algos(cfg) -> list[str]:
+    """The algorithms a run trains with: ``--algo`` and each ``--team_algo``'s (the
+    malformed ones left for ``validate`` to name)."""
+    teams = [item.partition("=")[2] for item in cfg.team_algo]
+    return [cfg.algo, *(a for a in teams if a)]
+
+
+def _who(cfg) -> str:
+    team = f" with --team_algo {', '.join(cfg.team_algo)}" if cfg.team_algo else ""
+    return f"--algo {cfg.algo}{team}"
+
+
+def check_team_settings_read(cfg) -> None:
+    """Refuse, in one line, a ``--team_set`` for a setting group the team's algorithm
+    does not read (``prey:masac.lr_actor=...`` for a maddpg team): it names one team's
+    algorithm, so a group of another is a mistake, never a shared flag set."""
+    from mira_marl.config import ALGORITHMS, group_readers, setting_group
+
+    teams = dict(item.partition("=")[::2] for item in cfg.team_algo)
+    for item in cfg.team_set:
+        team, _, assignment = item.partition(":")
+        algo = teams.get(team, cfg.algo)
+        group = setting_group(assignment.partition("=")[0].replace("-", "_"))
+        if algo in ALGORITHMS and unread_settings([f"{group}.x"], [algo]):
+            raise UserError(
+                f"team_set {item!r}: team {team!r} learns with {algo}, which does not read "
+                f"{group}.* (read by {', '.join(group_readers(group)) or 'no algorithm'}); "
+                "drop it or give the team another --team_algo"
+            )
 
 
 #: ``mira train``'s one flag that is not a setting.
@@ -125,7 +214,7 @@ def take_trust_env(argv: Sequence[str]) -> tuple[list[str], list[str]]:
         if flag in TRUST_ENV_FLAGS:
             if not eq:
                 if i + 1 >= len(args) or args[i + 1].startswith("--"):
-                    raise ValueError(
+                    raise UserError(
                         f"{flag} needs the factory it allows, as MODULE:FACTORY "
                         "(e.g. --trust-env mpe2.simple_spread_v3:parallel_env)"
                     )
@@ -196,9 +285,46 @@ def _metavar(hint) -> str:
     return {int: "INT", float: "FLOAT", str: "STR", Path: "PATH"}.get(hint, "VALUE")
 
 
-def train_help(width: int = 88) -> str:
-    """``mira train --help``: every setting by its dotted name, with its type or choices,
-    its default and its docstring, in plain text."""
+#: ``mira train --help``'s settings (``--help-all`` lists every one): what a first run
+#: and most later ones set; the rest are named by their groups.
+COMMON_SETTINGS = (
+    "algo",
+    "env",
+    "env_option",
+    "seed",
+    "seeds",
+    "run_dir",
+    "config",
+    "resume",
+    "schedule.episodes",
+    "schedule.num_envs",
+    "logging.eval_every",
+    "logging.progress",
+    "logging.wandb",
+    "system.device",
+    "system.threads",
+)
+
+#: ``--trust-env``'s help: a flag, not a setting, so it has no docstring of its own.
+_TRUST_ENV_DOC = (
+    "With --resume: let the run's saved config build this MODULE:FACTORY env, which "
+    "imports and runs that module's code; a factory read from a saved run is refused "
+    "without it, as the run directory may come from someone else. A factory you give "
+    "yourself, with --env or in a --config file, needs no flag (repeatable)."
+)
+
+
+def _seed_batch_algos() -> list[str]:
+    """The algorithms whose runs train seed-batched (``--seeds``), from the registry."""
+    from mira_marl.config import ALGORITHMS, _algo_class
+
+    return [n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch]
+
+
+def train_help(width: int = 88, full: bool = False) -> str:
+    """``mira train --help``: the common settings and the setting groups; with ``full``
+    (``--help-all``) every setting by its dotted name, with its type or choices, its
+    default and its docstring, in plain text."""
     import dataclasses
     import textwrap
     import typing
@@ -210,62 +336,83 @@ def train_help(width: int = 88) -> str:
         "algo": "{" + ",".join(ALGORITHMS) + "}",
         "env": "{" + ",".join(SCENARIOS) + ",MODULE:FACTORY}",
     }
+    # Docstrings the registry completes (a list of names that would go stale in text).
+    extra = {"seeds": f" These are {', '.join(_seed_batch_algos())}."}
     lines = ["usage: mira train [OPTIONS]", "", TRAIN_HELP.rstrip(), ""]
+
+    def wrap(text: str, indent: str) -> list[str]:
+        return textwrap.wrap(text, width, initial_indent=indent, subsequent_indent=indent)
+
+    def entry(name: str, leaf: str, hint, value, doc: str) -> None:
+        """One setting's head line (its flag and type) and its wrapped docstring."""
+        repeated = typing.get_origin(hint) is typing.Annotated and any(
+            "UseAppendAction" in repr(m) for m in typing.get_args(hint)[1:]
+        )
+        doc += extra.get(name, "")
+        prefix = name[: len(name) - len(leaf)]
+        if hint is bool:
+            head = f"--{name}, --{prefix}no_{leaf}"
+        elif repeated:  # one value per flag, the flag given once per value
+            head = f"--{name} {_metavar(typing.get_args(typing.get_args(hint)[0])[0])}"
+            if "(repeatable)" not in doc:
+                doc += " (repeatable)"
+        else:
+            head = f"--{name} {choices.get(name, _metavar(hint))}"
+            if len(head) + 2 > width and name in choices:  # too many to list in the head
+                head = f"--{name} {leaf.upper()}"
+                doc = f"One of {', '.join(choices[name].strip('{}').split(','))}. {doc}"
+        if "(default" not in doc and not repeated:
+            shown = value if not isinstance(value, Path) else str(value)
+            doc += f" (default: {shown})"
+        lines.append(f"  {head}")
+        lines.extend(wrap(doc, "      "))
 
     def section(cls: type, obj, prefix: str, title: str, doc: str = "") -> None:
         hints = typing.get_type_hints(cls, include_extras=True)
         docs = field_docs(cls)
         lines.append(title)
         if doc:
-            lines.extend(textwrap.wrap(doc, width, initial_indent="  ", subsequent_indent="  "))
+            lines.extend(wrap(doc, "  "))
         groups = []
         for f in dataclasses.fields(cls):
             value = getattr(obj, f.name)
             if dataclasses.is_dataclass(value):
                 groups.append((f.name, value, docs.get(f.name, "")))
                 continue
-            name = prefix + f.name
-            doc = docs.get(f.name, "")
-            hint = hints[f.name]
-            repeated = typing.get_origin(hint) is typing.Annotated and any(
-                "UseAppendAction" in repr(m) for m in typing.get_args(hint)[1:]
-            )
-            if hint is bool:
-                head = f"--{name}, --{prefix}no_{f.name}"
-            elif repeated:  # one value per flag, the flag given once per value
-                head = f"--{name} {_metavar(typing.get_args(typing.get_args(hint)[0])[0])}"
-                if "(repeatable)" not in doc:
-                    doc += " (repeatable)"
-            else:
-                head = f"--{name} {choices.get(name, _metavar(hint))}"
-                if len(head) + 2 > width and name in choices:  # too many to list in the head
-                    head = f"--{name} {f.name.upper()}"
-                    doc = f"One of {', '.join(choices[name].strip('{}').split(','))}. {doc}"
-            if "(default" not in doc and not repeated:
-                shown = value if not isinstance(value, Path) else str(value)
-                doc += f" (default: {shown})"
-            lines.append(f"  {head}")
-            lines.extend(
-                textwrap.wrap(doc, width, initial_indent="      ", subsequent_indent="      ")
-            )
+            entry(prefix + f.name, f.name, hints[f.name], value, docs.get(f.name, ""))
         lines.append("")
         for gname, gvalue, gdoc in groups:
             section(type(gvalue), gvalue, f"{prefix}{gname}.", f"{gname} options:", gdoc)
 
-    section(TrainConfig, TrainConfig(), "", "options:")
+    if full:
+        section(TrainConfig, TrainConfig(), "", "options:")
+    else:
+        lines.append("common options (mira train --help-all lists every setting):")
+        defaults = TrainConfig()
+        for name in COMMON_SETTINGS:
+            group, _, leaf = name.rpartition(".")
+            owner = getattr(defaults, group) if group else defaults
+            hints = typing.get_type_hints(type(owner), include_extras=True)
+            doc = field_docs(type(owner)).get(leaf, "")
+            entry(name, leaf, hints[leaf], getattr(owner, leaf), doc)
+        lines.append("")
+        lines.append("setting groups (--GROUP.SETTING; mira train --help-all lists them):")
+        docs = field_docs(TrainConfig)
+        for f in dataclasses.fields(TrainConfig):
+            value = getattr(defaults, f.name)
+            if dataclasses.is_dataclass(value):
+                count = len(dataclasses.fields(value))
+                text = f"{f.name}.* ({count} settings): {docs.get(f.name, '')}"
+                lines.extend(
+                    textwrap.wrap(text, width, initial_indent="  ", subsequent_indent="      ")
+                )
+        lines.append("")
     lines.append("  --trust-env MODULE:FACTORY")
-    lines.extend(
-        textwrap.wrap(
-            "With --resume: let the run's saved config build this MODULE:FACTORY env, "
-            "which imports and runs that module's code; a factory read from a saved run is "
-            "refused without it, as the run directory may come from someone else. A "
-            "factory you give yourself, with --env or in a --config file, needs no flag "
-            "(repeatable).",
-            width,
-            initial_indent="      ",
-            subsequent_indent="      ",
-        )
-    )
+    lines.extend(wrap(_TRUST_ENV_DOC, "      "))
+    lines.append("  --debug")
+    lines.append("      show the traceback of an error (or set MIRA_DEBUG=1)")
     lines.append("  -h, --help")
     lines.append("      show this help and exit")
+    lines.append("  --help-all")
+    lines.append("      show every setting and exit")
     return "\n".join(lines).rstrip() + "\n"

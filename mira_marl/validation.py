@@ -9,13 +9,15 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from mira_marl.errors import UserError
+
 
 def check_ints(obj: Any, where: str, minimums: Mapping[str, int]) -> None:
     """Integer fields with a lower bound."""
     for name, minimum in minimums.items():
         value = getattr(obj, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-            raise ValueError(f"{where}{name} must be an integer >= {minimum}, got {value!r}")
+            raise UserError(f"{where}{name} must be an integer >= {minimum}, got {value!r}")
 
 
 def check_int_or_auto(obj: Any, where: str, name: str, minimum: int = 1) -> None:
@@ -24,19 +26,19 @@ def check_int_or_auto(obj: Any, where: str, name: str, minimum: int = 1) -> None
     if value == "auto":
         return
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{where}{name} must be an integer >= {minimum} or 'auto', got {value!r}")
+        raise UserError(f"{where}{name} must be an integer >= {minimum} or 'auto', got {value!r}")
 
 
 def check_positive(obj: Any, where: str, *names: str) -> None:
     for name in names:
         if not getattr(obj, name) > 0:
-            raise ValueError(f"{where}{name} must be > 0, got {getattr(obj, name)}")
+            raise UserError(f"{where}{name} must be > 0, got {getattr(obj, name)}")
 
 
 def check_nonnegative(obj: Any, where: str, *names: str) -> None:
     for name in names:
         if getattr(obj, name) < 0:
-            raise ValueError(f"{where}{name} must be >= 0, got {getattr(obj, name)}")
+            raise UserError(f"{where}{name} must be >= 0, got {getattr(obj, name)}")
 
 
 def check_interval(
@@ -56,20 +58,20 @@ def check_interval(
         above = v > low if low_open else v >= low
         below = v < high if high_open else v <= high
         if not (above and below):
-            raise ValueError(f"{where}{name} must be in {text}, got {v}")
+            raise UserError(f"{where}{name} must be in {text}, got {v}")
 
 
 def check_widths(obj: Any, where: str, name: str = "hidden") -> None:
     """A non-empty tuple of positive layer widths."""
     widths = getattr(obj, name)
     if not widths or any(h < 1 for h in widths):
-        raise ValueError(f"{where}{name} must be one or more positive widths, got {widths}")
+        raise UserError(f"{where}{name} must be one or more positive widths, got {widths}")
 
 
 def check_choice(obj: Any, where: str, name: str, allowed: Iterable[Any]) -> None:
     allowed = list(allowed)
     if getattr(obj, name) not in allowed:
-        raise ValueError(f"{where}{name} must be one of {allowed}, got {getattr(obj, name)!r}")
+        raise UserError(f"{where}{name} must be one of {allowed}, got {getattr(obj, name)!r}")
 
 
 def check_discount_and_polyak(obj: Any, where: str) -> None:

@@ -123,6 +123,16 @@ def test_progress_rate_skips_the_start_and_extrapolates(tmp_path, capsys):
     assert f"would take {1000 / per_s / 60:.1f} min" in out
 
 
+def test_progress_overhead_times_each_mode_against_a_step(monkeypatch, capsys):
+    monkeypatch.syspath_prepend(str(BENCH))
+    bench = runpy.run_path(str(BENCH / "progress_overhead.py"))
+    bench["main"](["--calls", "2000", "--train-steps", "2"])
+    out = capsys.readouterr().out
+    for row in ("Progress bar", "Progress lines", "Progress off", "Progress redraw", "tqdm"):
+        assert row in out, row
+    assert "training vector step (masac, 8 envs, 1 thread(s)):" in out
+
+
 @pytest.mark.slow
 def test_gpu_check_script_runs_every_part_on_the_cpu(tmp_path):
     """The device check's flow (install, parts with their caps, the rate lines) on the CPU;

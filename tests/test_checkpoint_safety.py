@@ -220,16 +220,17 @@ def pz_run(tmp_path_factory) -> Path:
     return run
 
 
-def test_a_pettingzoo_run_resumes_with_fresh_envs_by_default(pz_run, tmp_path, capsys) -> None:
+def test_a_pettingzoo_run_resumes_without_pickling_by_default(pz_run, tmp_path, capsys) -> None:
+    """The checkpoint holds plain data only (each copy's episode number and actions since
+    its reset, replayed on resume: tests/test_pettingzoo_e2e.py), and resumes silently."""
     run = Path(shutil.copytree(pz_run, tmp_path / "run"))
     ck = io.read_checkpoint(io.checkpoint_paths(run)[-1])
     assert ck["env"]["pickle"] is None and ck["eval_env"]["pickle"] is None
+    assert ck["env"]["version"] == 2 and len(ck["env"]["actions"]) == 8
     capsys.readouterr()
     runner = resume_pz(run)
-    notes = [s for s in capsys.readouterr().err.splitlines() if s.startswith("mira: note:")]
-    assert len(notes) == 1 and "holds no state of the PettingZoo envs" in notes[0]
-    assert "restart fresh at episode 16" in notes[0]
-    assert runner.episodes == 16 and not bool(runner.ep_return.any())
+    assert not [s for s in capsys.readouterr().err.splitlines() if s.startswith("mira: note:")]
+    assert runner.episodes == 16
     runner.lock.acquire()
     runner.run()
     assert json.loads((run / "summary.json").read_text())["episodes"] == 24

@@ -24,9 +24,16 @@ from mira_marl.training.io import Progress
 
 # ------------------------------------------------------------------ one name per setting
 def test_a_setting_has_one_dotted_name_on_the_cli_in_files_and_in_sweeps(tmp_path, capsys):
-    cfg = parse_train_args(
-        ["--schedule.episodes", "300", "--mira.rollout-horizon", "3", "--masac.lr_actor", "3e-4"]
-    )
+    # --algo mira: it reads both groups (for masac a --mira.* flag is warned about).
+    flags = [
+        "--schedule.episodes",
+        "300",
+        "--mira.rollout-horizon",
+        "3",
+        "--masac.lr_actor",
+        "3e-4",
+    ]
+    cfg = parse_train_args(["--algo", "mira", *flags])
     assert (cfg.schedule.episodes, cfg.mira.rollout_horizon, cfg.masac.lr_actor) == (300, 3, 3e-4)
     assert capsys.readouterr().err == ""
     f = tmp_path / "c.toml"

@@ -1,7 +1,8 @@
-"""The docs run as written: every python block executes, and every command in a shell
-block is copy-pasteable (a .venv/bin/ prefix, no `a | b` or [optional] notation) and is
-accepted by the command it calls (train commands parse and validate; sweep and reproduce
-commands pass their --dry-run)."""
+"""The docs run as written: every python block executes (a notebook page's blocks in
+order, in one namespace), and every command in a shell block is copy-pasteable (a
+.venv/bin/ prefix, no `a | b` or [optional] notation) and is accepted by the command it
+calls (train commands parse and validate; sweep and reproduce commands pass their
+--dry-run)."""
 
 from __future__ import annotations
 
@@ -19,11 +20,14 @@ FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.M | re.S)
 PREFIXES = (".venv/bin/", "bash ", "cd ", "export ", "git ", "nohup ", "python3 -m venv ")
 #: Commands a doc may pipe into (anything else after " | " reads as "a or b").
 PIPES = ("tail", "head", "grep", "less", "tee", "sort")
+#: Pages whose python blocks build on one another, as a notebook's cells do: run in
+#: order, in one namespace (each other page's blocks run on their own).
+NOTEBOOKS = (ROOT / "docs" / "api.md",)
 
 
-def blocks(kind: str) -> list[tuple[str, str]]:
+def blocks(kind: str, docs: list[Path] = DOCS) -> list[tuple[str, str]]:
     out = []
-    for path in DOCS:
+    for path in docs:
         for lang, body in FENCE.findall(path.read_text()):
             if lang == kind:
                 out.append((f"{path.name}:{body.splitlines()[0][:40]}", body))
@@ -85,7 +89,19 @@ def test_mira_commands_are_accepted(where, argv, tmp_path, monkeypatch, capsys):
                 assert flag in params, f"{where}: mira {cmd} has no --{flag}"
 
 
-@pytest.mark.parametrize(("where", "code"), blocks("python"))
+@pytest.mark.parametrize(
+    ("where", "code"), blocks("python", [p for p in DOCS if p not in NOTEBOOKS])
+)
 def test_python_blocks_run(where, code, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # anything a block writes (runs/) lands here
     exec(compile(code, where, "exec"), {"__name__": "__doc__"})
+
+
+@pytest.mark.parametrize("page", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_pages_run_in_order(page, tmp_path, monkeypatch):
+    cells = blocks("python", [page])
+    assert len(cells) >= 3, f"{page.name} has no notebook to run"
+    monkeypatch.chdir(tmp_path)
+    namespace = {"__name__": "__doc__"}
+    for where, code in cells:  # one namespace: a later cell reads an earlier one's names
+        exec(compile(code, where, "exec"), namespace)

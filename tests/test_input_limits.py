@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io as std_io
+import os
 import time
 from pathlib import Path
 
@@ -288,13 +289,24 @@ def test_an_allocation_failure_anywhere_is_one_line(tmp_path, monkeypatch, capsy
     assert ("of 4.0 TB failed" in line) == isinstance(exc, RuntimeError)
 
 
-def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch) -> None:
+def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch, capsys) -> None:
     def bug(*args, **kwargs):
         raise RuntimeError("a bug, not a size")
 
     monkeypatch.setattr(runner_mod.ReplayBuffer, "for_env", bug)
-    with pytest.raises(RuntimeError, match="a bug"):
+    monkeypatch.setenv("MIRA_DEBUG", "0")
+    # A bug is reported as one, with its traceback in a file (MIRA_DEBUG=1 raises it).
+    with pytest.raises(SystemExit) as info:
         main(["train", "--run-dir", str(tmp_path / "r"), *QUIET])
+    line = _err_line(capsys)
+    assert info.value.code == 1 and "internal error, please report" in line
+    path = line.split("traceback in ")[1].split(": ")[0]
+    with open(path) as f:
+        assert "a bug, not a size" in f.read()
+    os.remove(path)
+    monkeypatch.setenv("MIRA_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["train", "--run-dir", str(tmp_path / "r2"), *QUIET])
 
 
 # ---------------------------------------------------------------------- command-line bounds

@@ -1,4 +1,4 @@
-"""Learning checks on the issue's budget (slow: run with ``pytest -m slow``).
+"""Learning checks at the documented budgets (slow: run with ``pytest -m slow``).
 
 MASAC, 3 seeds, 5,000 episodes each. Random-policy references (measured with mpe2):
 predator_prey predators' summed return about 14 +- 34; cooperative_navigation all-agent

@@ -15,6 +15,7 @@ from mira_marl.stats import (
     bootstrap_ci,
     compare_arms,
     comparison_cells,
+    iqm,
     permutation_p,
     regularized_beta,
     t_cdf,
@@ -62,6 +63,22 @@ def test_t_agrees_with_scipy_where_it_is_installed() -> None:
             assert t_cdf(t, df) == pytest.approx(sst.t.cdf(t, df), abs=1e-12)
         for p in (0.6, 0.9, 0.975, 0.999):
             assert t_ppf(p, df) == pytest.approx(sst.t.ppf(p, df), rel=1e-9)
+
+
+def test_bootstrap_and_iqm_equal_scipys_where_it_is_installed() -> None:
+    """Ours stays (docs/sweeps.md): scipy is no dependency, and its bootstrap refuses a
+    single value; on the same generator its percentile interval is ours, draw for draw."""
+    sst = pytest.importorskip("scipy.stats")
+    x = np.array([3.1, 7.2, 5.5, 9.0, 1.2, 4.4, 6.6])
+    for statistic, fn in (("mean", np.mean), ("iqm", lambda v, axis: sst.trim_mean(v, 0.25, axis))):
+        ref = sst.bootstrap(
+            (x,), fn, n_resamples=4000, method="percentile", rng=np.random.default_rng(7)
+        ).confidence_interval
+        ours = bootstrap_ci(x, resamples=4000, statistic=statistic, seed=7)
+        assert ours == pytest.approx((ref.low, ref.high), rel=1e-12)
+    for n in range(1, 12):
+        v = np.random.default_rng(n).normal(size=n)
+        assert iqm(v) == pytest.approx(sst.trim_mean(v, 0.25), rel=1e-12)
 
 
 # ------------------------------------------------------------------------------- Welch

@@ -56,8 +56,8 @@ class COMAConfig:
     CR 83 on predator_prey where 5 reached 41 and 1 reached 22."""
     critic_data: Literal["replay", "rollout"] = "replay"
     """What the critic learns from. ``replay``: ``critic_batches`` minibatches of
-    ``batch_size`` transitions from the run's replay buffer (``--buffer-size``) per rollout,
-    against one-step expected-SARSA targets ``r + gamma sum_a' pi(a'|o') Q'(s', a'_-i, a')``
+    ``batch_size`` transitions from the run's replay buffer (``--schedule.buffer_size``)
+    per rollout, against one-step expected-SARSA targets ``r + gamma sum_a' pi(a'|o') Q'(s', a'_-i, a')``
     under the current policies, so the critic still evaluates Q^pi of the policy being
     improved. ``rollout``: the original's TD(``td_lambda``) regression on each rollout alone,
     ``critic_epochs`` passes. On predator_prey the rollout critic never resolved the effect of

@@ -1,4 +1,4 @@
-"""Two controls for the non-stationarity question (issue 37): what knowing the prey's
+"""Two controls for the non-stationarity question: what knowing the prey's
 type is worth, and whether memory alone explains a gain.
 
 * ``masac-oracle`` (``MASACOracle``): MASAC whose actors and critics also get the prey's

@@ -93,6 +93,74 @@ def env_factory(name: str):
     return fn
 
 
+def factory_name(fn: Any) -> str:
+    """The ``MODULE:FACTORY`` name that ``env_factory`` resolves back to the callable
+    ``fn`` (a PettingZoo ParallelEnv factory), so that a run can record its env by
+    reference: ``fn.__module__:fn.__qualname__`` where that names it, else a public module
+    attribute bound to it (``mpe2.simple_spread_v3.parallel_env`` is PettingZoo's wrapper
+    ``parallel_wrapper_fn.<locals>.par_fn``, bound as ``mpe2.simple_spread_v3:parallel_env``).
+
+    ``ValueError`` in one line for a callable no other process could import by name (a
+    lambda, a function defined inside another, one defined in ``__main__``, a
+    ``functools.partial``), saying what to pass instead."""
+    import functools
+    import sys
+
+    instead = (
+        "define the factory at module level in an importable module and pass it (keyword "
+        "arguments go in the env options), or pass its name as 'MODULE:FACTORY'"
+    )
+    if not callable(fn):
+        raise ValueError(
+            f"env must be a scenario name, 'MODULE:FACTORY' or a PettingZoo ParallelEnv "
+            f"factory, got {fn!r} of type {type(fn).__name__}"
+        )
+    module = getattr(fn, "__module__", None)
+    qualname = getattr(fn, "__qualname__", None)
+    label = qualname or type(fn).__name__
+    candidates = []
+    if isinstance(module, str) and isinstance(qualname, str) and module != "__main__":
+        candidates.append(f"{module}:{qualname}")
+    main = sys.modules.get("__main__")
+    for name, mod in list(sys.modules.items()):  # where it was re-exported under a name
+        if mod is None or mod is main or name in ("__main__", "__mp_main__"):
+            continue
+        try:
+            items = list(vars(mod).items())
+        except TypeError:
+            continue
+        candidates += [f"{name}:{attr}" for attr, v in items if v is fn and attr[:1] != "_"]
+
+    def public_and_short(name: str) -> tuple[bool, int, int, str]:
+        mod = name.partition(":")[0]
+        return (any(p.startswith("_") for p in mod.split(".")), mod.count("."), len(name), name)
+
+    first = candidates[:1]
+    for name in dict.fromkeys(first + sorted(set(candidates) - set(first), key=public_and_short)):
+        if "<" in name:
+            continue
+        try:
+            found = env_factory(name)
+        except ValueError:
+            continue
+        if found is fn or found == fn:
+            return name
+    if isinstance(qualname, str) and "<lambda>" in qualname:
+        why = "is a lambda, which has no name to import it by"
+    elif isinstance(qualname, str) and "<locals>" in qualname:
+        why = "is defined inside a function, so it cannot be imported by name"
+    elif isinstance(fn, functools.partial):
+        why, label = "is a functools.partial, which has no name to import it by", repr(fn)
+    elif module == "__main__":
+        why = "is defined in __main__ (a notebook or script), which no other process can import"
+    else:
+        why = f"is not importable by name (no module attribute holds it; module {module!r})"
+    raise ValueError(
+        f"env {label!r} {why}; eval and --resume rebuild a run's env from its recorded "
+        f"name, so {instead}"
+    )
+
+
 def scenario_options(name: str) -> dict[str, Any]:
     """Every option ``make_vec_env`` accepts for ``name``, with its default."""
     return {**COMMON_OPTIONS, **scenario_class(name).option_defaults}

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
@@ -136,6 +137,13 @@ class MPEParallelEnv(ParallelEnv):
 #: wrapped PettingZoo env; the names ``"random"`` and ``"still"`` are built in.
 PZScriptedPolicy = Callable[[str, np.ndarray, spaces.Space], Any]
 
+#: The layout of ``PettingZooVecEnv.get_state`` (checkpoints before it held only a count
+#: of the episodes started, and the envs restarted fresh on resume).
+STATE_VERSION = 2
+#: The first entry of the pickled tuple (``system.pickle_env_state``), so that a restore
+#: can tell a tuple this adapter wrote from any other pickle.
+_PICKLE_TAG = "mira-pettingzoo-envs"
+
 
 def _still_action(space: spaces.Space) -> Any:
     if isinstance(space, spaces.Discrete):
@@ -145,21 +153,56 @@ def _still_action(space: spaces.Space) -> Any:
     raise TypeError(f"'still' is not defined for action space {space}")
 
 
+def team_of(agent: str) -> str:
+    """An agent's team by PettingZoo's naming: the name without a trailing ``_<number>``
+    (``adversary_0`` -> ``adversary``, ``agent_1`` -> ``agent``); a name without one is
+    its own team."""
+    head, sep, tail = agent.rpartition("_")
+    return head if sep and head and tail.isdigit() else agent
+
+
+def pickles_only_its_arguments(env: Any) -> bool:
+    """Whether pickling ``env`` keeps only how it was built, not its episode: gymnasium's
+    ``EzPickle`` (every mpe2 env) pickles the constructor's arguments and builds a fresh,
+    never reset env on load, so its pickle cannot continue an episode."""
+    from gymnasium.utils import EzPickle
+
+    return isinstance(getattr(env, "unwrapped", env), EzPickle)
+
+
 class PettingZooVecEnv(VecEnv):
     """``num_envs`` copies of a PettingZoo ``ParallelEnv`` behind the ``VecEnv`` interface.
 
     Args:
         env_fn: builds one ``ParallelEnv`` (e.g. ``mpe2.simple_tag_v3.parallel_env``).
         num_envs: copies to run.
-        seed: copy ``i`` is reset with ``seed + i`` the first time; later resets continue
-            each copy's own RNG.
+        seed: every episode is reset with its own seed, a function of ``seed``, the copy
+            ``e`` and the episode's number ``k`` in that copy only (``episode_seed``; the
+            first is ``seed + e``, as one would seed ``e`` mpe2 envs by hand). A fresh env
+            reset with it and given the same actions plays the same episode: that is how a
+            checkpoint restores the envs exactly without pickling them (see below).
+            ``None``: the envs seed themselves, and a restore restarts them fresh.
         scripted: agent -> ``"random"``, ``"still"`` or a ``PZScriptedPolicy``; those
-            agents act inside the wrapper and are not learning agents.
-        pickle_state: checkpoints (``get_state``) hold the wrapped envs pickled, and
-            ``set_state`` unpickles them, so that a resumed run continues each copy's
-            episode exactly. Off by default: unpickling runs whatever code the bytes name,
-            so it is for checkpoints you trust; without it a restore restarts the envs
-            fresh (``fresh_restart`` says why).
+            agents act inside the wrapper and are not learning agents. ``"random"`` draws
+            from per-copy action spaces reseeded at every episode, like the env.
+        teams: learning agent -> team name, for agents whose team their name does not
+            tell (``team_of``: ``adversary_0`` is on team ``adversary``); learners on
+            several teams make a competitive run, reported per team.
+        pickle_state: checkpoints (``get_state``) also hold the wrapped envs pickled, and
+            ``set_state`` unpickles them instead of replaying, for an env whose episode is
+            not determined by its reset seed and the actions. Off by default: unpickling
+            runs whatever code the bytes name, so it is for checkpoints you trust. Envs
+            that pickle only their constructor's arguments (``EzPickle``, all of mpe2's)
+            are never pickled: their pickle holds no episode, and the replay restores them.
+
+    Checkpoints: ``get_state`` is plain data (no pickle): each copy's episode number, the
+    learners' actions since that episode's reset and the observation reached. A restore
+    resets each copy with its episode's seed and replays those actions (scripted agents act
+    again as they did), which continues the episode exactly where the env is deterministic
+    given its seed and actions; where the replay does not reach the saved observation, the
+    envs start their next episodes and ``fresh_restart`` says why. The replay runs when the
+    envs are next stepped or read (``current``), not at all if they are reset first (an
+    evaluation env).
 
     Learning agents must share one action kind (all Box of one shape, or all Discrete
     of one size) and have 1-D Box observations. The global state is ``env.state()`` when
@@ -176,15 +219,21 @@ class PettingZooVecEnv(VecEnv):
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         scripted: Mapping[str, str | PZScriptedPolicy] | None = None,
+        teams: Mapping[str, str] | None = None,
         pickle_state: bool = False,
     ) -> None:
         self.pickle_state = bool(pickle_state)
-        #: After ``set_state``: None if the envs continue where they were, else why they
-        #: restarted fresh instead (one clause, for the resume's note).
+        #: After a restore: None if the envs continue where they were, else why they
+        #: started new episodes instead (one clause, for the resume's note).
         self.fresh_restart: str | None = None
-        self._resets = 0  # episodes started over all copies: seeds a fresh restart
+        #: After a restore that continues the episodes: anything worth a note (one clause).
+        self.restore_note: str | None = None
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+                raise ValueError(f"seed must be an integer or None, got {seed!r}")
+            seed = int(seed)
         self.envs = [env_fn() for _ in range(num_envs)]
         first = self.envs[0]
         if not isinstance(first, ParallelEnv) and not hasattr(first, "possible_agents"):
@@ -217,6 +266,7 @@ class PettingZooVecEnv(VecEnv):
         self.agents = [a for a in self.possible_agents if a not in scripted]
         if not self.agents:
             raise ValueError("scripted leaves no learning agent; at least one must learn")
+        self._teams = self._check_teams(teams)
 
         obs_spaces = {a: first.observation_space(a) for a in self.possible_agents}
         for a, sp in obs_spaces.items():
@@ -258,12 +308,39 @@ class PettingZooVecEnv(VecEnv):
         self.action_spaces = act_spaces
         self.state_space = spaces.Box(-inf, inf, shape=(self.state_dim,), dtype=np.float32)
         self._seed = seed
-        self._first_reset = True
+        #: Each copy's episode number since the seed was set (-1: not reset yet).
+        self._episode = [-1] * num_envs
+        #: Each copy's learner actions since its episode's reset (what a restore replays).
+        self._actions: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
         self._last_obs: list[dict[str, np.ndarray]] = [{} for _ in range(num_envs)]
-        self._rng = np.random.default_rng(seed)
-        self._script_spaces = {a: first.action_space(a) for a in scripted}
-        for i, a in enumerate(scripted):
-            self._script_spaces[a].seed(None if seed is None else seed + 7919 * (i + 1))
+        # One action space per copy and scripted agent: reseeded at each of that copy's
+        # episodes, so that the copy's scripted actions depend on its episode alone.
+        self._script_spaces = [
+            {a: copy.deepcopy(first.action_space(a)) for a in scripted} for _ in range(num_envs)
+        ]
+        # A restore's replay, pending until the envs are next stepped or read.
+        self._pending: tuple[list[int], list[np.ndarray], torch.Tensor] | None = None
+        # With render_mode="rgb_array", the frame an episode ended on, drawn before the
+        # automatic reset (``render(final=True)``).
+        self._capture_final = getattr(first, "render_mode", None) == "rgb_array"
+        self._final_frames: list[np.ndarray | None] = [None] * num_envs
+
+    def _check_teams(self, teams: Mapping[str, str] | None) -> dict[str, str]:
+        """Every learning agent's team: ``teams`` where given, else ``team_of`` its name."""
+        teams = dict(teams or {})
+        unknown = sorted(set(teams) - set(self.agents))
+        if unknown:
+            raise ValueError(
+                f"teams names {unknown}, which are not learning agents; the learning agents "
+                f"are {self.agents}"
+            )
+        bad = {a: t for a, t in teams.items() if not isinstance(t, str) or not t}
+        if bad:
+            raise ValueError(f"teams must map agents to non-empty team names, got {bad}")
+        return {a: teams.get(a, team_of(a)) for a in self.agents}
+
+    def learner_teams(self) -> list[str]:
+        return [self._teams[a] for a in self.agents]
 
     # ------------------------------------------------------------------ helpers
     def _pack_obs(self, obs_list: list[Mapping[str, np.ndarray]]) -> torch.Tensor:
@@ -287,59 +364,94 @@ class PettingZooVecEnv(VecEnv):
         s = np.stack([self._state_of(e, o) for e, o in enumerate(obs_list)])
         return torch.as_tensor(s, device=self.device, dtype=self.dtype)
 
-    def _reset_one(self, e: int) -> dict[str, np.ndarray]:
-        self._resets += 1
-        seed = None
-        if self._first_reset and self._seed is not None:
-            seed = self._seed + e
-        obs, _ = self.envs[e].reset(seed=seed)
+    def episode_seed(self, e: int, k: int, stream: int = 0) -> int | None:
+        """The seed of copy ``e``'s ``k``-th episode (stream 0: the env's reset; stream
+        ``1 + j``: scripted agent ``j``'s action sampling), None when unseeded. It depends on
+        the seed, ``e`` and ``k`` only, never on what ran before, so a fresh env reproduces
+        any episode from its start."""
+        if self._seed is None:
+            return None
+        if k == 0 and stream == 0 and self._seed >= 0:
+            return self._seed + e
+        entropy = [self._seed % 2**64, e, k, stream]
+        return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+    def _begin_episode(self, e: int, k: int) -> dict[str, np.ndarray]:
+        """Reset copy ``e`` as its ``k``-th episode: the reset seed, the scripted agents'
+        streams and the action log all start over."""
+        self._episode[e] = k
+        self._actions[e] = []
+        for j, space in enumerate(self._script_spaces[e].values()):
+            space.seed(self.episode_seed(e, k, 1 + j))
+        obs, _ = self.envs[e].reset(seed=self.episode_seed(e, k))
         return obs
 
-    # ---------------------------------------------------------------------- API
-    def reset(self, seed: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        if seed is not None:
-            self._seed, self._first_reset = seed, True
-        self._last_obs = [self._reset_one(e) for e in range(self.num_envs)]
-        self._first_reset = False
-        return self._pack_obs(self._last_obs), self._states(self._last_obs)
+    def _reset_one(self, e: int) -> dict[str, np.ndarray]:
+        return self._begin_episode(e, self._episode[e] + 1)
 
-    def _scripted_action(self, agent: str, obs: np.ndarray):
+    def _scripted_action(self, e: int, agent: str, obs: np.ndarray):
         spec = self.scripted[agent]
-        space = self._script_spaces[agent]
+        space = self._script_spaces[e][agent]
         if spec == "random":
             return space.sample()
         if spec == "still":
             return _still_action(space)
         return spec(agent, obs, space)
 
+    def _env_step(self, e: int, row: np.ndarray) -> tuple[dict, dict, dict, dict]:
+        """Step copy ``e`` with the learners' actions ``row`` (``[N, A]`` or ``[N]``), the
+        scripted agents acting on its last observations; the row joins the episode's log."""
+        env = self.envs[e]
+        live = list(env.agents)
+        act = {}
+        for i, name in enumerate(self.agents):
+            if name in live:
+                if self.continuous_actions:
+                    act[name] = row[i].astype(self.action_spaces[name].dtype)
+                else:
+                    act[name] = int(row[i]) + self._discrete_start[name]
+        for name in self.scripted:
+            if name in live:
+                act[name] = self._scripted_action(e, name, self._last_obs[e].get(name))
+        self._actions[e].append(np.array(row, copy=True))
+        obs, rew, term, trunc, _ = env.step(act)
+        return obs, rew, term, trunc
+
+    @staticmethod
+    def _episode_over(env: Any, term: Mapping[str, bool], trunc: Mapping[str, bool]) -> bool:
+        return not env.agents or all(term.get(x, False) or trunc.get(x, False) for x in env.agents)
+
+    # ---------------------------------------------------------------------- API
+    def reset(self, seed: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every copy starts its next episode; ``seed`` sets a new seed and numbers the
+        episodes from 0 again."""
+        self._pending = None  # a restore's replay would be discarded by this reset
+        if seed is not None:
+            self._seed, self._episode = int(seed), [-1] * self.num_envs
+        self._last_obs = [self._reset_one(e) for e in range(self.num_envs)]
+        return self._pack_obs(self._last_obs), self._states(self._last_obs)
+
     def step(self, actions: torch.Tensor | Mapping[str, Any]) -> VecStep:
+        self._settle()
         a = self.stack_actions(actions).detach().cpu().numpy()
         e_n = self.num_envs
         reward = np.zeros((e_n, self.num_agents))
         terminated = np.zeros(e_n, dtype=bool)
         truncated = np.zeros(e_n, dtype=bool)
         final_obs, final_state, next_obs = [], [], []
+        self._final_frames = [None] * e_n
         for e, env in enumerate(self.envs):
-            live = list(env.agents)
-            act = {}
-            for i, name in enumerate(self.agents):
-                if name in live:
-                    if self.continuous_actions:
-                        act[name] = a[e, i].astype(self.action_spaces[name].dtype)
-                    else:
-                        act[name] = int(a[e, i]) + self._discrete_start[name]
-            for name in self.scripted:
-                if name in live:
-                    act[name] = self._scripted_action(name, self._last_obs[e].get(name))
-            obs, rew, term, trunc, _ = env.step(act)
+            obs, rew, term, trunc = self._env_step(e, a[e])
             for i, name in enumerate(self.agents):
                 reward[e, i] = float(rew.get(name, 0.0))
             merged = obs
             final_obs.append(obs)
             final_state.append(self._state_of(e, obs))
-            if not env.agents or all(term.get(x, False) or trunc.get(x, False) for x in env.agents):
+            if self._episode_over(env, term, trunc):
                 truncated[e] = any(trunc.values())
                 terminated[e] = not truncated[e]
+                if self._capture_final:
+                    self._final_frames[e] = env.render()
                 merged = self._reset_one(e)
             next_obs.append(merged)
         self._last_obs = next_obs
@@ -354,8 +466,13 @@ class PettingZooVecEnv(VecEnv):
             final_state=torch.as_tensor(np.stack(final_state), dtype=self.dtype, **kw),
         )
 
-    def render(self, index: int = 0) -> np.ndarray:
-        frame = self.envs[index].render()
+    def render(self, index: int = 0, final: bool = False) -> np.ndarray:
+        """Copy ``index``'s frame; ``final``: where the last step ended its episode, the
+        frame it ended on rather than the next episode's first (as ``MPEVecEnv``)."""
+        self._settle()
+        frame = self._final_frames[index] if final else None
+        if frame is None:
+            frame = self.envs[index].render()
         if frame is None:
             raise RuntimeError(
                 "the wrapped env does not return frames; build it with render_mode='rgb_array'"
@@ -366,59 +483,188 @@ class PettingZooVecEnv(VecEnv):
         for env in self.envs:
             env.close()
 
-    # Checkpointing. Only with ``pickle_state``: the wrapped envs, their last observations
-    # and every RNG, pickled (as a uint8 tensor, so that the checkpoint stays plain data),
-    # so that a resumed run continues each copy's episode exactly where it was. Otherwise
-    # only a count of episodes started, from which a restore seeds a fresh restart.
-    def _picklable(self) -> tuple:
-        return (self.envs, self._last_obs, self._rng, self._script_spaces, self._first_reset)
-
     def current(self) -> tuple[torch.Tensor, torch.Tensor]:
+        self._settle()
         return self._pack_obs(self._last_obs), self._states(self._last_obs)
 
+    # ---------------------------------------------------------------- checkpoints
+    def _action_log(self, e: int) -> torch.Tensor:
+        """Copy ``e``'s actions since its reset, ``[T, N, A]`` (Box) or ``[T, N]`` long."""
+        shape = (
+            (0, self.num_agents, self.action_dim)
+            if self.continuous_actions
+            else (0, self.num_agents)
+        )
+        log = self._actions[e]
+        if not log:
+            dtype = self.dtype if self.continuous_actions else torch.long
+            return torch.zeros(shape, dtype=dtype)
+        return torch.from_numpy(np.stack(log))
+
     def get_state(self) -> dict[str, Any]:
-        state: dict[str, Any] = {"resets": self._resets, "pickle": None}
-        if not self.pickle_state:
+        self._settle()
+        state: dict[str, Any] = {
+            "version": STATE_VERSION,
+            "seed": self._seed,
+            "episode": torch.tensor(self._episode, dtype=torch.long),  # [E]
+            "actions": [self._action_log(e) for e in range(self.num_envs)],
+            "obs": self._pack_obs(self._last_obs).cpu(),  # [E, N, D], checks the replay
+            "pickle": None,
+        }
+        if not self.pickle_state or pickles_only_its_arguments(self.envs[0]):
             return state
         import pickle
 
         try:
-            blob = pickle.dumps(self._picklable())
+            blob = pickle.dumps((_PICKLE_TAG, self.envs, self._last_obs, self._script_spaces))
         except Exception as exc:  # a wrapped env holding a window, a socket, a lambda...
             raise TypeError(
                 f"cannot checkpoint {type(self.envs[0]).__name__}: the env does not pickle "
                 f"({exc}); leave system.pickle_env_state off to checkpoint without it"
             ) from None
-        state["pickle"] = torch.frombuffer(bytearray(blob), dtype=torch.uint8)  # [bytes]
+        # A uint8 tensor, so that the checkpoint stays plain data for the safe loader.
+        state["pickle"] = torch.frombuffer(bytearray(blob), dtype=torch.uint8)
         return state
 
     def set_state(self, state: Mapping[str, Any]) -> None:
-        blob = state.get("pickle")
-        if blob is None or not self.pickle_state:
-            self.fresh_restart = (
-                "the checkpoint holds no state of the PettingZoo envs (it was written "
-                "without system.pickle_env_state)"
-                if blob is None
-                else "the checkpoint holds the PettingZoo envs' pickled state, which is "
-                "unpickled only with --system.pickle_env_state (unpickling runs code named "
-                "in the file: give it only for a run you trust)"
-            )
-            self._resets = int(state.get("resets", 0))
-            # New seeds, the same for every resume from this checkpoint: copy e gets
-            # seed + episodes started so far + e (the first reset used seed + e).
-            fresh = None if self._seed is None else self._seed + self._resets
-            self.reset(seed=fresh)
+        self.fresh_restart = self.restore_note = None
+        self._pending = None
+        if state.get("version") != STATE_VERSION:
+            self._restart_legacy(state)
             return
+        seed, episode, actions, obs = self._checked_state(state)
+        self._seed = seed
+        blob = state.get("pickle")
+        if blob is not None and self.pickle_state:
+            self._unpickle(blob, episode, actions)
+            return
+        if blob is not None:
+            self.restore_note = (
+                "the checkpoint holds the PettingZoo envs' pickled state, which is unpickled "
+                "only with --system.pickle_env_state (unpickling runs code named in the file: "
+                "give it only for a run you trust); the envs replay their episodes in "
+                "progress from their seeds instead"
+            )
+        if seed is None:
+            self._episode = list(episode)
+            self._restart_all(
+                "the PettingZoo envs were not seeded, so their episodes in progress cannot "
+                "be replayed"
+            )
+            return
+        self._episode = list(episode)
+        self._pending = (list(episode), actions, obs)
+
+    def _checked_state(
+        self, state: Mapping[str, Any]
+    ) -> tuple[int | None, list[int], list[np.ndarray], torch.Tensor]:
+        """The plain-data fields of a checkpoint's env state, checked against this env (a
+        checkpoint is a file: a damaged or foreign one is one line, not a replay of junk)."""
+        e_n, n = self.num_envs, self.num_agents
+        seed = state.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise ValueError(f"the checkpoint's env state: seed must be an integer, got {seed!r}")
+        episode = state.get("episode")
+        if not isinstance(episode, torch.Tensor) or tuple(episode.shape) != (e_n,):
+            raise ValueError(
+                f"the checkpoint's env state holds episode numbers for "
+                f"{getattr(episode, 'shape', '?')} envs, this env has {e_n}"
+            )
+        episode_list = [int(k) for k in episode.tolist()]
+        if min(episode_list) < -1:  # -1: a copy not reset yet (an eval env before its first use)
+            raise ValueError(
+                f"the checkpoint's env state has episode number {min(episode_list)}; "
+                "allowed: -1 (not reset yet) or more"
+            )
+        actions = state.get("actions")
+        want = (n, self.action_dim) if self.continuous_actions else (n,)
+        dtype = self.dtype if self.continuous_actions else torch.long
+        if not isinstance(actions, list) or len(actions) != e_n:
+            raise ValueError(f"the checkpoint's env state must hold {e_n} action logs")
+        for log in actions:
+            if (
+                not isinstance(log, torch.Tensor)
+                or tuple(log.shape[1:]) != want
+                or log.dtype != dtype
+            ):
+                raise ValueError(
+                    f"the checkpoint's action logs must be {dtype} tensors [steps, "
+                    f"{', '.join(map(str, want))}], got {getattr(log, 'dtype', type(log))} "
+                    f"{list(getattr(log, 'shape', []))}"
+                )
+        obs = state.get("obs")
+        if not isinstance(obs, torch.Tensor) or tuple(obs.shape) != (e_n, n, self.obs_dim):
+            raise ValueError(
+                f"the checkpoint's env observations must be [{e_n}, {n}, {self.obs_dim}], got "
+                f"{list(getattr(obs, 'shape', []))}"
+            )
+        return seed, episode_list, [log.numpy() for log in actions], obs
+
+    def _settle(self) -> None:
+        """Run a restore's pending replay: each copy resets as its episode and takes the
+        logged actions again; then the observations must be the checkpoint's."""
+        if self._pending is None:
+            return
+        episode, actions, saved = self._pending
+        self._pending = None
+        replayed = True
+        for e in range(self.num_envs):
+            if episode[e] < 0:  # never reset: nothing to replay
+                continue
+            self._last_obs[e] = self._begin_episode(e, episode[e])
+            for row in actions[e]:
+                obs, _, term, trunc = self._env_step(e, row)
+                self._last_obs[e] = obs
+                # A logged episode was still running after its last action (the log starts
+                # over at each reset): one that ends in the replay is another episode.
+                if self._episode_over(self.envs[e], term, trunc):
+                    replayed = False
+                    break
+            if not replayed:
+                break
+        # Bit for bit on the machine that wrote the checkpoint; a tolerance for another
+        # machine's floating point.
+        now = self._pack_obs(self._last_obs).cpu().to(saved.dtype)
+        if not replayed or not torch.allclose(now, saved, rtol=1e-5, atol=1e-6):
+            self._restart_all(
+                "the PettingZoo env did not replay its episodes in progress to the "
+                "checkpoint's observations (it is not deterministic given its reset seed "
+                "and the actions; --system.pickle_env_state saves envs that pickle their "
+                "state)"
+            )
+
+    def _restart_all(self, why: str) -> None:
+        """Every copy starts its next episode (the ones in progress are lost): ``why``."""
+        self.fresh_restart = why
+        self._last_obs = [self._reset_one(e) for e in range(self.num_envs)]
+
+    def _unpickle(self, blob: Any, episode: list[int], actions: list[np.ndarray]) -> None:
         import pickle
 
         data = blob.numpy().tobytes() if isinstance(blob, torch.Tensor) else bytes(blob)
         loaded = pickle.loads(data)
-        if not (isinstance(loaded, tuple) and len(loaded) == 5):
+        if not (isinstance(loaded, tuple) and len(loaded) == 4 and loaded[0] == _PICKLE_TAG):
             raise ValueError("the checkpoint's pickled env state is not one this adapter wrote")
-        envs, last_obs, rng, script_spaces, first_reset = loaded
+        _, envs, last_obs, script_spaces = loaded
         if len(envs) != self.num_envs:
             raise ValueError(f"the saved state holds {len(envs)} envs, this one {self.num_envs}")
-        self.fresh_restart = None
-        self._resets = int(state.get("resets", 0))
-        self.envs, self._last_obs, self._rng = envs, last_obs, rng
-        self._script_spaces, self._first_reset = script_spaces, first_reset
+        self.envs, self._last_obs, self._script_spaces = envs, last_obs, script_spaces
+        self._episode = list(episode)
+        self._actions = [list(log) for log in actions]
+
+    def _restart_legacy(self, state: Mapping[str, Any]) -> None:
+        """A checkpoint from before the replay (``resets``: the episodes started over all
+        copies): the envs restart fresh, with seeds that every resume from it shares."""
+        if "resets" not in state:
+            raise ValueError(
+                f"the checkpoint's env state is not a PettingZoo env's (version "
+                f"{state.get('version')!r}, this adapter writes {STATE_VERSION})"
+            )
+        resets = int(state["resets"])
+        if state.get("pickle") is not None and self.pickle_state:
+            why = "the checkpoint's pickled env state predates this version's format"
+        else:
+            why = "the checkpoint holds no state of the PettingZoo envs (an older format)"
+        if self._seed is not None:
+            self._seed, self._episode = self._seed + resets, [-1] * self.num_envs
+        self._restart_all(why)

@@ -15,6 +15,7 @@ from mira_marl.config import TrainConfig, saved_config
 from mira_marl.envs import check_env_trusted
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
+from mira_marl.training.policy import Policy
 from mira_marl.training.resume import load_algorithm_state
 from mira_marl.training.runner import (
     CONFIG_FILE,
@@ -53,6 +54,32 @@ def load_policy(
 ) -> tuple[TrainConfig, Algorithm, Path]:
     """The run's config and its algorithm with the checkpoint's weights (``trust_env``:
     the ``MODULE:FACTORY`` envs the caller allows, see ``load_run_config``)."""
+    cfg, algo, path, env = _load_trained(run_dir, checkpoint, trust_env)
+    env.close()
+    return cfg, algo, path
+
+
+def load_run_policy(
+    run_dir: Path,
+    checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
+    *,
+    deterministic: bool = True,
+) -> Policy:
+    """The run's trained policy as a ``Policy``: ``act(obs_dict)`` on PettingZoo
+    observation dicts of its learning agents (``load_policy``'s arguments)."""
+    cfg, algo, path, env = _load_trained(run_dir, checkpoint, trust_env)
+    source = {"checkpoint": path.name, "episodes": io.checkpoint_episode(path), "env": cfg.env}
+    try:
+        return Policy.from_env(algo, env, cfg, deterministic=deterministic, source=source)
+    finally:
+        env.close()
+
+
+def _load_trained(
+    run_dir: Path, checkpoint: str | None, trust_env: Collection[str]
+) -> tuple[TrainConfig, Algorithm, Path, VecEnv]:
+    """``load_policy``'s, and the one copy of the run's env the algorithm was built for."""
     cfg = load_run_config(run_dir, trust_env)
     cfg.system.device = "cpu"
     cfg.system.compile = False
@@ -61,7 +88,7 @@ def load_policy(
     path, ck = io.load_checkpoint(run_dir, checkpoint)
     load_algorithm_state(algo, ck["algo"], f"run {str(run_dir)!r}, checkpoint {path.name},")
     algo.eval()
-    return cfg, algo, path
+    return cfg, algo, path, spec_env
 
 
 def eval_envs(
@@ -134,8 +161,18 @@ def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
         importlib.import_module("mpe2")
     except ImportError as exc:
         raise ImportError("--backend mpe2 needs mpe2: pip install 'mira-marl[mpe2]'") from exc
-    from mira_marl.envs import PettingZooVecEnv
+    from mira_marl.envs import PettingZooVecEnv, is_factory_name
 
+    if is_factory_name(cfg.env):
+        # A run on a PettingZoo factory has no scenario of ours to translate: one of mpe2's
+        # already is the reference env, any other has no mpe2 counterpart.
+        if cfg.env.partition(":")[0].split(".")[0] == "mpe2":
+            return build_envs(cfg, num_envs, seed)
+        raise ValueError(
+            f"backend='mpe2' evaluates a built-in scenario's run inside mpe2, but env "
+            f"{cfg.env!r} is a PettingZoo factory outside mpe2; allowed for this run: "
+            "backend='mira' (its own env)"
+        )
     ours = build_envs(cfg, 1, seed)
     scenario = ours.scenario
     for agent, policy in ours.scripted.items():

@@ -45,9 +45,12 @@ RESUME_MAY_CHANGE: dict[str, str] = {
     "logging.keep_checkpoints": "how many checkpoint files are kept",
     "logging.checkpoint_every": "when checkpoints are written",
     "logging.smoothing_sigma": "the smoothing of the summary's curve and CD",
+    "logging.wandb": "whether the metrics rows also go to Weights & Biases",
+    "logging.wandb_project": "the W&B project the rows go to",
+    "logging.wandb_entity": "the W&B entity the rows go to",
     "system.threads": "torch threads: speed",
     # Taken from the resuming command line only (a run directory cannot opt itself in to
-    # unpickling); off, the PettingZoo envs restart fresh, which the resume says.
+    # unpickling); off, the PettingZoo envs replay their episodes in progress instead.
     "system.pickle_env_state": "whether a PettingZoo env's pickled state is saved and unpickled",
 }
 

@@ -180,14 +180,21 @@ class StopOnSignal(SignalScope):
 
 
 def build_envs(
-    cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
+    cfg: TrainConfig,
+    num_envs: int,
+    seed: int,
+    overrides: dict[str, Any] | None = None,
+    *,
+    render: bool = False,
 ) -> VecEnv:
     """The scenario with the action kind the algorithm wants; ``overrides`` replace the
-    run's own scenario options (evaluation against another opponent, for instance)."""
+    run's own scenario options (evaluation against another opponent, for instance).
+    ``render``: envs that will be drawn (our scenarios always draw; a PettingZoo factory
+    is asked for ``render_mode="rgb_array"``)."""
     from mira_marl.config_options import parse_options
 
     if is_factory_name(cfg.env):
-        return pettingzoo_envs(cfg, num_envs, seed, overrides)
+        return pettingzoo_envs(cfg, num_envs, seed, overrides, render=render)
     return make_vec_env(
         cfg.env,
         num_envs,
@@ -201,24 +208,42 @@ def build_envs(
 
 
 def pettingzoo_envs(
-    cfg: TrainConfig, num_envs: int, seed: int, overrides: dict[str, Any] | None = None
+    cfg: TrainConfig,
+    num_envs: int,
+    seed: int,
+    overrides: dict[str, Any] | None = None,
+    *,
+    render: bool = False,
 ) -> VecEnv:
     """``num_envs`` copies of the PettingZoo ParallelEnv that ``cfg.env`` (MODULE:FACTORY)
     builds, called with the run's ``env_option`` as keyword arguments; the env decides the
-    action kind, which the algorithm must support."""
+    action kind, which the algorithm must support. ``render``: the factory is also given
+    ``render_mode="rgb_array"`` (PettingZoo's way to ask an env for frames; training
+    leaves it out, since an env that draws may be slower)."""
     from mira_marl.config_options import parse_options
     from mira_marl.envs import env_factory
     from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
 
     factory = env_factory(cfg.env)
     options = {**parse_options(cfg.env_option), **(overrides or {})}
-    env = PettingZooVecEnv(
-        lambda: factory(**options),
-        num_envs,
-        seed=seed,
-        device=cfg.system.device,
-        pickle_state=cfg.system.pickle_env_state,
-    )
+    if render:
+        options["render_mode"] = "rgb_array"
+    try:
+        env = PettingZooVecEnv(
+            lambda: factory(**options),
+            num_envs,
+            seed=seed,
+            device=cfg.system.device,
+            pickle_state=cfg.system.pickle_env_state,
+        )
+    except TypeError as exc:
+        if not render or "render_mode" not in str(exc):
+            raise
+        raise ValueError(
+            f"env {cfg.env!r} cannot be drawn: its factory does not take "
+            f"render_mode='rgb_array' ({exc}); rendering needs a factory that takes "
+            "PettingZoo's render_mode keyword"
+        ) from None
     names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
     for name in names:
         caps = algorithm_class(name).capabilities
@@ -504,12 +529,12 @@ class Runner:
                 self.run_dir / CONFIG_FILE,
                 {**cfg.to_dict(), "provenance": {**provenance(), **self.provenance_extra}},
             )
-        from torch.utils.tensorboard import SummaryWriter
+        from mira_marl.training.wandb_log import open_scalar_writer
 
-        # purge_step drops events a crashed run logged after its last checkpoint.
-        self.tb = SummaryWriter(
-            str(self.run_dir / "tb"), purge_step=self.env_steps if resume else None
-        )
+        # purge_step drops the events a crashed run logged after its checkpoint, those past
+        # its env step; the checkpoint's own step stays, as its row (a finished run's last
+        # row, say, which an extended run keeps) was logged before it was written.
+        self.tb = open_scalar_writer(self.cfg, self.run_dir, self.env_steps + 1 if resume else None)
 
     @staticmethod
     def _resolve_schedule(cfg: TrainConfig, announce: bool) -> None:
@@ -652,6 +677,12 @@ class Runner:
         if "team_log" in ck:
             self.ep_team_return = ck["ep_team_return"].to(self.ep_team_return)
             self.team_log = list(ck["team_log"])
+        # A PettingZoo env restores by replaying its episodes in progress (read by
+        # ``current`` above); what it has to say about that, and whether it had to start
+        # new episodes instead.
+        note = getattr(self.env, "restore_note", None)
+        if note is not None:
+            print(f"mira: note: {note}", file=sys.stderr, flush=True)
         fresh = getattr(self.env, "fresh_restart", None)
         if fresh is not None:
             self._drop_episodes_in_progress(fresh)
@@ -668,8 +699,8 @@ class Runner:
         print(f"resumed {self.run_dir} from {path.name} at episode {self.episodes}", flush=True)
 
     def _drop_episodes_in_progress(self, why: str) -> None:
-        """The envs restarted fresh on resume (a PettingZoo env whose state was not
-        unpickled, ``why``): the episodes in progress at the checkpoint are gone, so their
+        """The envs restarted fresh on resume (a PettingZoo env that could not replay
+        its episodes in progress, ``why``): the episodes in progress at the checkpoint are gone, so their
         partial returns and step counts are dropped, stateful actors start over, and the
         replay's last stored step of each env becomes a truncation (the episode did go
         on, but its next steps are not in the replay), so no window joins it to the next."""
@@ -955,10 +986,12 @@ class Runner:
         row["time/update_s"] = round(self.time_update, 4)
         row.update(self.algo.interval_metrics())
         step = self.env_steps
-        for k, v in row.items():
-            if k not in ("episodes", "env_steps") and isinstance(v, float) and math.isfinite(v):
-                key = k if "/" in k else f"charts/{k}"
-                self.tb.add_scalar(key, v, step)
+        scalars = {
+            (k if "/" in k else f"charts/{k}"): v
+            for k, v in row.items()
+            if k not in ("episodes", "env_steps") and isinstance(v, float) and math.isfinite(v)
+        }
+        self.tb.add_row(scalars, step)  # TensorBoard, and W&B with --logging.wandb
         fresh = len(self.episode_log) - rets.size
         for _ep, s, r in self.episode_log[fresh:] if rets.size else []:
             self.tb.add_scalar("charts/episode_return", r, s)
@@ -1018,7 +1051,7 @@ class Runner:
             self.episodes,
             self.env_steps,
             self.rows[-1].get("train_return", math.nan) if self.rows else math.nan,
-            0.0,
+            self.mean_rate(),  # the last line: the run's own mean, not the last instant's
             self.wall_time,
             force=True,
         )
@@ -1033,6 +1066,10 @@ class Runner:
         self.wall_time += wall
         if self.process_time is not None:
             self.process_time += wall / company
+
+    def mean_rate(self) -> float:
+        """Env steps per second over the whole run (every session of a resumed one)."""
+        return self.env_steps / self.wall_time if self.wall_time > 0 else 0.0
 
     def interval_rate(self, now: float) -> float:
         """Env steps per second over the logging interval so far."""
@@ -1177,24 +1214,16 @@ class Runner:
 def train(
     cfg: TrainConfig, *, resume: bool = False, env_fn: Callable[..., Any] | None = None
 ) -> dict[str, Any]:
-    """Run (or resume) one training run; returns its summary.
+    """Run (or resume) one training run; returns its summary, with its ``run_dir``.
 
     ``env_fn``: a PettingZoo ParallelEnv factory to train on instead of ``cfg.env``
-    (called with ``cfg.env_option`` as keyword arguments). It must be a module-level
-    function, since the run records it as ``MODULE:FACTORY`` so that ``mira eval`` and
-    ``--resume`` can rebuild the env."""
+    (called with ``cfg.env_option`` as keyword arguments). The run records it by
+    reference, as the ``MODULE:FACTORY`` that imports it (``envs.factory_name``), so that
+    ``mira eval`` and ``--resume`` can rebuild the env; a lambda or a local function is
+    refused in one line."""
     if env_fn is not None:
-        from mira_marl.envs import env_factory
+        from mira_marl.envs import factory_name
 
-        name = f"{env_fn.__module__}:{env_fn.__qualname__}"
-        try:
-            same = env_factory(name) is env_fn
-        except ValueError:
-            same = False
-        if not same:
-            raise ValueError(
-                f"env_fn {name!r} must be importable by that name (a module-level function), "
-                "so that eval and resume can rebuild the env"
-            )
-        cfg.env = name
-    return Runner(cfg, resume=resume).run()
+        cfg.env = factory_name(env_fn)
+    runner = Runner(cfg, resume=resume)
+    return {**runner.run(), "run_dir": str(runner.run_dir)}

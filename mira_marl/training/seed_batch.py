@@ -244,7 +244,9 @@ class SeedBatchRunner:
             if self._stop.signum and lead.episodes < cfg.schedule.episodes:
                 progress.close()
                 self._interrupt(self._stop.signum)
-        progress.update(lead.episodes, lead.env_steps, float("nan"), 0.0, lead.wall_time, True)
+        # The last line: the process's mean rate over the run (all its seeds' env steps).
+        rate = lead.mean_rate() * len(self.runners)
+        progress.update(lead.episodes, lead.env_steps, float("nan"), rate, lead.wall_time, True)
         progress.close()
         summaries = []
         for r in self.runners:
