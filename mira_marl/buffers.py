@@ -36,12 +36,18 @@ class Batch:
 
     def map(self, fn) -> Batch:
         """Apply ``fn`` to every tensor (``valid`` and the extras included)."""
-        out = {
+        out: dict[str, Any] = {
             f.name: None if (v := getattr(self, f.name)) is None else fn(v)
             for f in fields(self)
             if f.name != "extra"
         }
         return Batch(**out, extra={k: fn(v) for k, v in self.extra.items()})
+
+    def valid_steps(self) -> torch.Tensor:
+        """``valid`` of padded windows (``[B, H]``); flat transitions have none."""
+        if self.valid is None:
+            raise ValueError("these transitions carry no valid mask (padded replay windows do)")
+        return self.valid
 
     def to(self, device: torch.device) -> Batch:
         return self.map(lambda v: v.to(device))
@@ -51,7 +57,7 @@ class Batch:
         """Batches of the same shapes (one per seed of a seed-batched run) -> one batch
         with a new leading dimension, ``[S, B, ...]``."""
         first = batches[0]
-        out = {
+        out: dict[str, Any] = {
             f.name: None
             if getattr(first, f.name) is None
             else torch.stack([getattr(b, f.name) for b in batches])
@@ -93,7 +99,8 @@ def transition_storage(
 ) -> dict[str, torch.Tensor]:
     """Zeroed storage for every ``Batch`` field with leading dims ``lead`` (``[T, E]`` for
     the replay, ``[C]`` for the model buffer); Box actions as floats, Discrete as longs."""
-    n, kw = num_agents, {"device": device, "dtype": dtype}
+    n = num_agents
+    kw: dict[str, Any] = {"device": device, "dtype": dtype}
     act_shape = (*lead, n, action_dim) if continuous_actions else (*lead, n)
     act_dtype = dtype if continuous_actions else torch.long
     return {
@@ -293,11 +300,11 @@ class ReplayBuffer:
         for name, value in transition.items():
             self.data[name][self.ptr] = value
         for name, buf in self.extra.items():
-            value = (extra or {}).get(name)
-            if value is None:
+            given = (extra or {}).get(name)
+            if given is None:
                 buf[self.ptr] = 0
             else:
-                buf[self.ptr] = value
+                buf[self.ptr] = given
         self.ptr = (self.ptr + 1) % self.steps
         self.filled = min(self.filled + 1, self.steps)
 

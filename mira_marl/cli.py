@@ -6,9 +6,9 @@ import os
 import shlex
 import sys
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -491,7 +491,7 @@ def reproduce(
 
 
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
-COMMANDS = {
+COMMANDS: dict[str, Callable[..., Any]] = {
     "eval": evaluate,
     "export": export,
     "crossplay": crossplay,
@@ -521,9 +521,9 @@ def _usage() -> str:
         "",
         "commands:",
     ]
-    lines.append(f"  {'train':<11}{train.__doc__.splitlines()[0]}")
-    for name, fn in COMMANDS.items():
-        lines.append(f"  {name:<11}{fn.__doc__.splitlines()[0]}")
+    for name, fn in {"train": train, **COMMANDS}.items():
+        summary = (fn.__doc__ or "").splitlines()  # no docstrings under python -OO
+        lines.append(f"  {name:<11}{summary[0] if summary else ''}")
     lines.append("")
     lines.append("Run 'mira COMMAND --help' for a command's options.")
     lines.append("--debug (anywhere, or MIRA_DEBUG=1) shows an error's traceback.")

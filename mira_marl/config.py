@@ -19,7 +19,7 @@ import typing
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import tyro
 
@@ -34,6 +34,9 @@ from mira_marl.algos.vdn import VDNConfig
 from mira_marl.config_options import parse_value
 from mira_marl.errors import UserError
 from mira_marl.validation import check_ints
+
+if TYPE_CHECKING:
+    from mira_marl.algos.base import Algorithm
 
 
 @dataclass(frozen=True)
@@ -554,10 +557,10 @@ class TrainConfig:
         for team, algo in teams.items():
             for name in (algo, self.algo):
                 if not _off_policy(ALGORITHMS[name]):
-                    allowed = sorted(a for a, e in ALGORITHMS.items() if _off_policy(e))
+                    off_policy = sorted(a for a, e in ALGORITHMS.items() if _off_policy(e))
                     raise UserError(
                         f"team_algo {team}={algo} with --algo {self.algo}: teams with their own "
-                        f"algorithm must all learn off-policy; {name} does not (allowed: {allowed})"
+                        f"algorithm must all learn off-policy; {name} does not (allowed: {off_policy})"
                     )
             self.team_config(team).validate()
         self.logging.validate()
@@ -875,8 +878,8 @@ def _from_dict(cls: type, data: dict[str, Any], where: str, errors: list[str]) -
     return cls(**kwargs)
 
 
-def _algo_class(entry: AlgoEntry) -> type:
-    return getattr(importlib.import_module(entry.module), entry.cls)
+def _algo_class(entry: AlgoEntry) -> type[Algorithm]:
+    return cast("type[Algorithm]", getattr(importlib.import_module(entry.module), entry.cls))
 
 
 def _off_policy(entry: AlgoEntry) -> bool:

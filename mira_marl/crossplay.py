@@ -102,7 +102,8 @@ def crossplay(
         raise ValueError(f"episodes must be >= 2, got {episodes}")
     rows = []
     for label, runs in teams:
-        per_run, seen, all_eps = [], set(), []
+        seen: set[str] = set()
+        per_run, all_eps = [], []
         for run_dir in runs:
             cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
             _check_prey_run(cfg, run_dir)

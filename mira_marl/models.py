@@ -25,6 +25,10 @@ from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, seedwise
 class RunningNorm(nn.Module):
     """Per-group running mean and std of features ``[G, F]`` (counts shared by a group)."""
 
+    count: torch.Tensor
+    mean: torch.Tensor
+    m2: torch.Tensor
+
     def __init__(self, groups: int, features: int, min_std: float = 1e-4) -> None:
         super().__init__()
         self.min_std = min_std
@@ -70,6 +74,8 @@ class DynamicsEnsemble(nn.Module):
     member, then agent); ``forward``, ``loss`` and ``predict_delta`` then take a leading
     seed dimension (``x [S, N, B, in]``) and give one back (``[S, M, N, B, D]``).
     """
+
+    obs_mask: torch.Tensor
 
     def __init__(
         self,
@@ -226,12 +232,14 @@ class DynamicsEnsemble(nn.Module):
             out = x.new_empty(x.shape[0], b, self.d)
             out[:, deal.reshape(-1)] = delta.movedim(0, 1).flatten(1, 2)  # padded rows: last wins
             return out
+        if perm is None or (sample and noise is None):
+            raise ValueError("a seed-batched draw takes the caller's perm (and noise to sample)")
         s, n = x.shape[0], x.shape[1]
         deal = torch.cat((perm, perm[:, : share * m - b]), dim=1).view(s, m, share)
         idx = deal[:, :, None, :, None].expand(s, m, n, share, x.shape[-1])
         rows = x[:, None].expand(s, m, n, b, x.shape[-1]).gather(3, idx)  # [S, M, N, share, in]
         mu, std = self.predict_delta_members(rows)  # [S, M, N, share, D]
-        delta = mu + std * noise if sample else mu
+        delta = mu + std * noise if noise is not None and sample else mu  # noise: checked above
         out = x.new_empty(s, b, n, self.d)  # rows first, for the per-seed scatter
         seed = torch.arange(s, device=x.device)[:, None]
         out[seed, deal.reshape(s, -1)] = delta.permute(0, 1, 3, 2, 4).reshape(s, m * share, n, -1)
@@ -254,6 +262,10 @@ class OpponentModel(nn.Module):
     squashed into the Box, samples are clipped to it. (A tanh-squashed density would be
     dominated by the many saturated actions of trained policies, whose atanh is huge.)
     """
+
+    other_index: torch.Tensor
+    low: torch.Tensor
+    high: torch.Tensor
 
     def __init__(
         self,
@@ -368,7 +380,7 @@ class _LSTMFinalState(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: Any, x_proj: torch.Tensor, w_hh: torch.Tensor, mask: torch.Tensor | None
     ) -> torch.Tensor:
         g_, steps, b, four_h = x_proj.shape
@@ -399,9 +411,7 @@ class _LSTMFinalState(torch.autograd.Function):
         return h
 
     @staticmethod
-    def backward(  # type: ignore[override]
-        ctx: Any, dh: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, None]:
+    def backward(ctx: Any, dh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
         w_hh, mask, h_prev, *saved = ctx.saved_tensors
         steps = ctx.steps
         g_, b, hid = dh.shape

@@ -91,6 +91,9 @@ class SquashedGaussianActor(nn.Module):
             the same for every seed.
     """
 
+    scale: torch.Tensor
+    center: torch.Tensor
+
     def __init__(
         self,
         num_agents: int,
@@ -172,6 +175,6 @@ def seedwise(seeds: int) -> Callable[..., torch.Tensor]:
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """``target <- (1 - tau) target + tau source`` over all parameters, in one fused op."""
     with torch.no_grad():
-        t = [p for p in target.parameters()]
-        s = [p for p in source.parameters()]
+        t: list[torch.Tensor] = [p for p in target.parameters()]
+        s: list[torch.Tensor] = [p for p in source.parameters()]
         torch._foreach_lerp_(t, s, tau)

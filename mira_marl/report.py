@@ -32,6 +32,7 @@ from mira_marl.provenance import commit_of, provenance
 from mira_marl.stats import (
     COMPARISON_HEADER,
     MAX_EXACT_SPLITS,
+    Floats,
     compare_arms,
     comparison_cells,
     indistinguishable,
@@ -161,7 +162,7 @@ def _ci_cell(c: dict[str, float], digits: int = 1) -> str:
     return cell + (CI_FLAG if c["n"] < MIN_SEEDS_FOR_CI else "")
 
 
-def vs_random(crs: Sequence[float], ref: dict[str, float]) -> str:
+def vs_random(crs: Floats, ref: dict[str, float]) -> str:
     """ "random" when the CRs cannot be told from the random policy's (the difference of
     the means is within 1.96 standard errors: the seeds' spread plus the random CR's own
     spread over a 100-episode window), else "above" or "below"."""
@@ -432,7 +433,7 @@ def build_report(
         ]
 
     # ---- per-run table (cost included) -------------------------------------------
-    run_rows = []
+    run_rows: list[dict[str, Any]] = []
     for r in runs:
         cr, cd = cr_cd(r)
         s = r.summary
@@ -819,8 +820,10 @@ def build_report(
                     for r in runs
                     if r.trial.label == a and r.trial.env == env
                 ]
-                c = summarize(crs, bootstrap) if crs else None
-                cells.append(f"{_fmt(c['mean'])} +- {_fmt(c['std'])}" if c else "-")
+                cr_stats = summarize(crs, bootstrap) if crs else None
+                cells.append(
+                    f"{_fmt(cr_stats['mean'])} +- {_fmt(cr_stats['std'])}" if cr_stats else "-"
+                )
             rows.append([a, wm, latent, beta, *cells])
         md += ["## Ablations (Table 4)", ""]
         md += _md_table(

@@ -15,8 +15,11 @@ from typing import Any
 
 import numpy as np
 
+#: Numbers to summarise: a sequence or a 1-D array.
+Floats = Sequence[float] | np.ndarray
 
-def iqm(values: Sequence[float]) -> float:
+
+def iqm(values: Floats) -> float:
     """Interquartile mean: the mean after cutting ``floor(n / 4)`` values at each end
     (``scipy.stats.trim_mean(values, 0.25)``)."""
     x = np.sort(np.asarray(values, dtype=np.float64))
@@ -27,7 +30,7 @@ def iqm(values: Sequence[float]) -> float:
 
 
 def bootstrap_ci(
-    values: Sequence[float],
+    values: Floats,
     *,
     confidence: float = 0.95,
     resamples: int = 10_000,
@@ -61,7 +64,7 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
-def summarize(values: Sequence[float], resamples: int = 10_000) -> dict[str, float]:
+def summarize(values: Floats, resamples: int = 10_000) -> dict[str, float]:
     """n, mean, std (population, as the learning checks report), 95% CI of the mean, IQM."""
     x = np.asarray(values, dtype=np.float64)
     lo, hi = bootstrap_ci(x, resamples=resamples)
@@ -75,7 +78,7 @@ def summarize(values: Sequence[float], resamples: int = 10_000) -> dict[str, flo
     }
 
 
-def indistinguishable(values: Sequence[float], ref_mean: float, ref_se: float) -> str:
+def indistinguishable(values: Floats, ref_mean: float, ref_se: float) -> str:
     """ "random" if the mean of ``values`` is within 1.96 standard errors of ``ref_mean``
     (the values' own standard error, 0 for a single value, combined with ``ref_se``),
     else "above" or "below"."""
@@ -187,7 +190,7 @@ def t_ppf(p: float, df: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def _arm(values: Sequence[float], name: str) -> np.ndarray:
+def _arm(values: Floats, name: str) -> np.ndarray:
     x = np.asarray(values, dtype=np.float64).reshape(-1)
     if x.size == 0:
         raise ValueError(f"arm {name} has no values")
@@ -196,7 +199,7 @@ def _arm(values: Sequence[float], name: str) -> np.ndarray:
     return x
 
 
-def welch(a: Sequence[float], b: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
+def welch(a: Floats, b: Floats, confidence: float = 0.95) -> dict[str, float]:
     """Difference of the means ``mean(a) - mean(b)`` with Welch's ``confidence`` interval:
     the standard error ``sqrt(s_a^2 / n_a + s_b^2 / n_b)`` (sample variances), the
     Welch-Satterthwaite degrees of freedom, the t statistic and its two-sided p. Needs two
@@ -221,8 +224,8 @@ def welch(a: Sequence[float], b: Sequence[float], confidence: float = 0.95) -> d
 
 
 def permutation_p(
-    a: Sequence[float],
-    b: Sequence[float],
+    a: Floats,
+    b: Floats,
     *,
     max_exact: int = MAX_EXACT_SPLITS,
     resamples: int = PERMUTATION_RESAMPLES,
@@ -265,9 +268,7 @@ def permutation_p(
     return {"p": (1 + hits) / (1 + resamples), "exact": False, "count": resamples, "seed": seed}
 
 
-def tost(
-    a: Sequence[float], b: Sequence[float], margin: float, alpha: float = 0.05
-) -> dict[str, Any]:
+def tost(a: Floats, b: Floats, margin: float, alpha: float = 0.05) -> dict[str, Any]:
     """Two one-sided Welch t-tests of equivalence within ``+-margin``: H0 ``mean(a) -
     mean(b) <= -margin`` and H0 ``>= +margin``. ``p`` is the larger one-sided p;
     ``equivalent`` when ``p < alpha``, which is the same as the ``1 - 2 alpha`` Welch
@@ -289,8 +290,8 @@ def tost(
 
 
 def compare_arms(
-    a: Sequence[float],
-    b: Sequence[float],
+    a: Floats,
+    b: Floats,
     *,
     margin: float = 15.0,
     confidence: float = 0.95,

@@ -861,6 +861,15 @@ def run_sweep(
         if state.status[name].state != "done":
             state.update(name, state="done")
     todo = [t for t in trials if t.name not in skipped]
+    if not batch_seeds and any(trial_dir(sweep_dir, t).is_symlink() for t in todo):
+        # Trials started in a seed batch continue in it: alone they would resume in the
+        # ordinary loop, which does not give the batch's numbers for the same seed.
+        batch_seeds = True
+        print(
+            f"mira sweep: {sweep_dir} has unfinished seed batches; they resume seed-batched "
+            "(as if --batch-seeds were given)",
+            file=sys.stderr,
+        )
     units: list[Trial | SeedBatch] = seed_batches(sweep_dir, todo) if batch_seeds else list(todo)
     batches = sum(isinstance(u, SeedBatch) for u in units)
     echo(

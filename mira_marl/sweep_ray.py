@@ -99,7 +99,8 @@ def init_local_cluster(ray: ModuleType, **kwargs: Any) -> Callable[[], None]:
     saved_env = {name: os.environ.get(name) for name in _LOCAL_CLUSTER_ENV}
     # The variable is read only when Ray is imported, which in this process may have
     # happened already: clear the flag it set, too.
-    ray_constants: ModuleType | None
+    # Any: the flag is not in every Ray's module (read and written only where it is).
+    ray_constants: Any
     try:
         from ray._private import ray_constants
     except ImportError:  # moved in some Ray: the node-address check below still guards

@@ -247,7 +247,9 @@ def field_docs(cls: type) -> dict[str, str]:
     import textwrap
 
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body  # the class body
+    node = tree.body[0]
+    assert isinstance(node, ast.ClassDef)  # the source of a class
+    body = node.body  # the class body
     docs = {}
     for stmt, nxt in itertools.pairwise(body):
         if (

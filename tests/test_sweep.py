@@ -269,6 +269,37 @@ def _rows(run: Path) -> list[int]:
         return [int(r["episodes"]) for r in csv.DictReader(f)]
 
 
+def test_a_seed_batch_resumed_without_batch_seeds_stays_batched(tmp_path, capsys):
+    """Resumed alone, a batch member would continue in the ordinary loop, which does not
+    give the batch's numbers for its seed: the sweep keeps its batches batched."""
+    out = tmp_path / "sweep"
+    g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})
+    code = (
+        "from mira_marl import sweep as sw; import json, sys; "
+        "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
+        f"sw.run_sweep({str(out)!r}, [g], jobs=1, batch_seeds=True)"
+    )
+    payload = json.dumps({"algos": g.algos, "envs": g.envs, "seeds": g.seeds, "set": g.set})
+    proc = subprocess.Popen([sys.executable, "-c", code, payload], start_new_session=True)
+    member = out / "trials" / "predator_prey__vdn__s0"
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((member / "checkpoints").glob("ckpt_*.pt")):
+        time.sleep(0.2)
+    time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its batch, mid-run
+    proc.wait()
+    assert member.is_symlink() and not (member / "summary.json").exists()
+
+    lines: list[str] = []
+    result = sw.run_sweep(out, [g], jobs=2, echo=lines.append)  # no batch_seeds
+    assert result.ok
+    assert "resume seed-batched" in capsys.readouterr().err
+    assert any("1 seed batch(es), 1 processes" in line for line in lines)
+    assert not (out / "logs" / "predator_prey__vdn__s1.log").is_file() or (
+        out / "logs" / "predator_prey__vdn__s1.log"
+    ).is_symlink()  # no attempt of its own: it ran in the batch
+
+
 def test_sweep_runs_skips_and_resumes_an_interrupted_trial(tmp_path):
     out = tmp_path / "sweep"
     g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})

@@ -5,8 +5,9 @@ from __future__ import annotations
 import copy
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol, Self, cast
 
 import torch
 from torch import nn
@@ -98,6 +99,12 @@ class EnvSpec:
     def num_agents(self) -> int:
         return len(self.agents)
 
+    def action_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Box bounds ``(action_low, action_high)``, each ``[N, A]`` (continuous actions)."""
+        if self.action_low is None or self.action_high is None:
+            raise ValueError("discrete actions have no Box bounds")
+        return self.action_low, self.action_high
+
     @classmethod
     def from_env(cls, env: VecEnv) -> EnvSpec:
         low, high = env.action_bounds() if env.continuous_actions else (None, None)
@@ -165,7 +172,10 @@ class Algorithm(nn.Module, ABC):
     def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> Algorithm:
         """Construct from a ``TrainConfig`` (reads the algorithm's own config group);
         ``seeds`` > 0: seed-batched (``Capabilities.seed_batch``)."""
-        return cls(
+        # Every algorithm's constructor takes the device and compile keywords (the base's
+        # does not: it builds no network).
+        ctor: Callable[..., Algorithm] = cls
+        return ctor(
             spec,
             cfg.algo_config(),
             device=cfg.system.device,
@@ -246,12 +256,12 @@ class Algorithm(nn.Module, ABC):
         """One world-model gradient step on ``[B]`` real transitions."""
         raise NotImplementedError(f"{self.name} has no world model to train")
 
-    def model_transitions(self, start: Batch) -> Batch | None:
+    def model_transitions(self, start: Batch) -> Batch | list[Batch] | None:
         """Branched rollouts from ``[B]`` real replay transitions (for an algorithm with
         replay windows: ``[B, L]`` padded windows whose step ``window_back`` is the start)
         under the current policies -> a flat batch of model transitions (None until the
-        model is ready). ``start.extra["episode_step"]`` holds each step's index in its
-        episode."""
+        model is ready; seed-batched, a list of one batch per seed).
+        ``start.extra["episode_step"]`` holds each step's index in its episode."""
         raise NotImplementedError(f"{self.name} generates no model data")
 
     def interval_metrics(self) -> dict[str, float]:
@@ -299,7 +309,7 @@ class Algorithm(nn.Module, ABC):
         if not grads:
             return
         s = self.seeds
-        sq = sum(g.reshape(s, -1).pow(2).sum(-1) for g in grads)  # [S]
+        sq = cast(torch.Tensor, sum(g.reshape(s, -1).pow(2).sum(-1) for g in grads))  # [S]
         coef = (self.cfg.max_grad_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
         for g in grads:
             g.view(s, -1).mul_(coef[:, None])
@@ -369,6 +379,8 @@ class Algorithm(nn.Module, ABC):
             (*probs.shape[:-1], 1),
             lambda size, g, dev: torch.rand(size, generator=g, device=dev),
         )  # [S, ..., 1]
+        if u is None:
+            raise RuntimeError("seed_categorical draws for a seed-batched run only")
         return (probs.cumsum(-1) < u).sum(-1).clamp(max=probs.shape[-1] - 1)
 
     def seed_draw(
@@ -390,17 +402,17 @@ class Algorithm(nn.Module, ABC):
             [torch.zeros(shape[1:], device=device, dtype=dtype) if p is None else p for p in parts]
         )
 
-    def take_diagnoses(self, likes: list[Algorithm]) -> None:
+    def take_diagnoses(self, likes: list[Self]) -> None:
         """Seed-batched: after each seed's ordinary instance ``likes[s]`` ran ``diagnose``,
         take into this instance what the diagnosis changed (e.g. a chosen rollout length);
         by default a diagnosis only reports."""
 
-    def hand_over_interval(self, likes: list[Algorithm]) -> None:
+    def hand_over_interval(self, likes: list[Self]) -> None:
         """Seed-batched: move what ``interval_metrics`` reports (accumulated outside
         ``update``, e.g. acting time) into each seed's ordinary instance ``likes[s]``, whose
         runner logs it; called after every ``seed_train_state`` copy."""
 
-    def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
+    def seed_train_state(self, index: int, like: Self) -> dict[str, Any]:
         """Seed ``index``'s ``train_state`` in the layout of ``like``, an ordinary instance
         of the same algorithm and settings (its own run directory resumes and evaluates
         from it as from any run's)."""
@@ -468,8 +480,23 @@ class Algorithm(nn.Module, ABC):
         return {}
 
 
+class Acting(Protocol):
+    """What acting in an env needs: an ``Algorithm``, or another policy with these methods
+    (evaluation's random policy)."""
+
+    def act(
+        self, obs: torch.Tensor, state: torch.Tensor, deterministic: bool = ...
+    ) -> torch.Tensor: ...
+
+    def act_state(self) -> Any: ...
+
+    def load_act_state(self, state: Any, /) -> None: ...
+
+    def reset_episodes(self, done: torch.Tensor, /) -> None: ...
+
+
 def act_in(
-    algo: Algorithm,
+    algo: Acting,
     env: VecEnv,
     obs: torch.Tensor,
     state: torch.Tensor,

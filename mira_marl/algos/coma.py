@@ -175,6 +175,9 @@ class COMA(Algorithm):
     )
     config_cls: ClassVar[type] = COMAConfig
 
+    other_index: torch.Tensor
+    explore_steps: torch.Tensor
+
     def __init__(
         self,
         spec: EnvSpec,

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import torch
 import torch.nn.functional as F
 
-from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, seeds_kwarg
+from mira_marl.algos.base import Capabilities, EnvSpec, seeds_kwarg
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch
 from mira_marl.models import StackedLSTMCell, lstm_final_state
@@ -372,7 +372,7 @@ class MASACRNN(MASAC):
         self.load_act_state(state.get("act"))
 
     # Seed-batched, the acting state holds the seeds in front ([S, E, ...]).
-    def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
+    def seed_train_state(self, index: int, like: Self) -> dict[str, Any]:
         out = super().seed_train_state(index, like)
         out["act"] = {
             e: {k: v[index].clone() for k, v in st.items()} for e, st in self._act.items()

@@ -94,6 +94,11 @@ class AttentionCritic(nn.Module):
     N, A]`` -> ``[..., N, B, A]``. ``seeds`` > 0: one critic per seed, inputs and outputs
     with a leading ``[S]`` (the shared attention maps become one per seed)."""
 
+    query: SeedLinear | nn.Linear
+    key: SeedLinear | nn.Linear
+    value: SeedLinear | nn.Linear
+    not_self: torch.Tensor
+
     def __init__(
         self,
         num_agents: int,

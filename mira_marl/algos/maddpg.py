@@ -72,6 +72,10 @@ class MADDPG(Algorithm):
     )
     config_cls: ClassVar[type] = MADDPGConfig
 
+    perm: torch.Tensor
+    scale: torch.Tensor  # Box actions only
+    center: torch.Tensor
+
     def __init__(
         self,
         spec: EnvSpec,
@@ -93,12 +97,9 @@ class MADDPG(Algorithm):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.register_buffer("perm", own_first_index(n))
         if not self.discrete:
-            self.register_buffer(
-                "scale", ((spec.action_high - spec.action_low) / 2)[:, None, :].clone()
-            )
-            self.register_buffer(
-                "center", ((spec.action_high + spec.action_low) / 2)[:, None, :].clone()
-            )
+            low, high = spec.action_box()
+            self.register_buffer("scale", ((high - low) / 2)[:, None, :].clone())
+            self.register_buffer("center", ((high + low) / 2)[:, None, :].clone())
         self.to(device)
         self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
         self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
@@ -131,6 +132,7 @@ class MADDPG(Algorithm):
                 out.shape,
                 lambda size, g, dev: -torch.empty(size, device=dev).exponential_(generator=g).log(),
             )
+            assert gumbels is not None  # seed-batched: never None
             return ((out + gumbels) / self.cfg.gumbel_temperature).softmax(-1), out
         y = torch.tanh(out)
         if explore and self.cfg.exploration_noise > 0:

@@ -26,7 +26,7 @@ differs, the field says why (docs/baselines.md, "MAMBPO").
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, Self
 
 import torch
 
@@ -159,6 +159,11 @@ class MAMBPO(MASAC):
     )
     config_cls: ClassVar[type] = MAMBPOConfig
 
+    obs_index: torch.Tensor
+    obs_mask: torch.Tensor
+    model_rounds: torch.Tensor
+    rollout_steps: torch.Tensor
+
     @classmethod
     def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MAMBPO:
         return cls(
@@ -202,8 +207,10 @@ class MAMBPO(MASAC):
         )
         # r_i(s, a, s'), [S * N] groups seed-batched
         self.reward_model = StackedMLP(stack * n, 2 * s + n * a, cfg.reward_hidden, 1)
-        self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
-        self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
+        index = spec.state_obs_index
+        assert index is not None  # check_model_data_spec refused an env without one
+        self.register_buffer("obs_index", index.clamp(min=0))  # [N, D]
+        self.register_buffer("obs_mask", (index >= 0).float())  # [N, D]
         self.reward_rule = spec.reward_rule if cfg.reward == "rule" else None
         self.register_buffer("model_rounds", torch.zeros((), dtype=torch.long))
         # The rollout length in use: fixed, or (auto) chosen from the model's k-step error.
@@ -215,7 +222,7 @@ class MAMBPO(MASAC):
         self.to(device)
         params = list(self.dynamics.parameters()) + list(self.reward_model.parameters())
         # Seed-batched: the foreach kernel, exact per element wherever it sits (``Algorithm.adam``).
-        kernel = {"foreach": True} if seeds else {"fused": True}
+        kernel: dict[str, Any] = {"foreach": True} if seeds else {"fused": True}
         self.model_opt = torch.optim.Adam(
             params, lr=cfg.lr_model, weight_decay=cfg.weight_decay, **kernel
         )
@@ -256,7 +263,7 @@ class MAMBPO(MASAC):
         self._updates = int(state.get("updates", 0))
         self._model_steps = int(state.get("model_steps", 0))
 
-    def seed_train_state(self, index: int, like: MASAC) -> dict[str, Any]:
+    def seed_train_state(self, index: int, like: Self) -> dict[str, Any]:
         out = super().seed_train_state(index, like)
         out["updates"], out["model_steps"] = self._updates, self._model_steps
         return out
@@ -266,7 +273,7 @@ class MAMBPO(MASAC):
         self._updates = int(states[0].get("updates", 0))
         self._model_steps = int(states[0].get("model_steps", 0))
 
-    def take_diagnoses(self, likes: list[MASAC]) -> None:
+    def take_diagnoses(self, likes: list[Self]) -> None:
         """Seed-batched ``rollout_length=auto``: each seed's length, chosen by its own
         instance's diagnosis."""
         if self.auto_length:
@@ -283,7 +290,7 @@ class MAMBPO(MASAC):
         real joint actions, judged against the state's variance, picks the length."""
         from mira_marl.diagnostics import select_horizon
 
-        state, valid = windows.state, windows.valid  # [B, L, S], [B, L]
+        state, valid = windows.state, windows.valid_steps()  # [B, L, S], [B, L]
         s_hat, errors = state[:, 0], []
         for k in range(1, state.shape[1]):
             s_hat = self._mean_step(s_hat, windows.action[:, k - 1])
@@ -420,7 +427,8 @@ class MAMBPO(MASAC):
                 step = [v.flatten(0, 1)[going] for v in step]
                 seed = torch.arange(self.seeds, device=t.device).repeat_interleave(b)
                 extra["seed"] = seed[going]
-            rows.append(rollout_step(*step, limit, extra=extra))
+            o, st, ac, r, o2, st2, tj = step
+            rows.append(rollout_step(o, st, ac, r, o2, st2, tj, limit, extra=extra))
             state = next_state
         made = cat_batches(rows)
         return split_rows(made, "seed", self.seeds) if self.seeds else made

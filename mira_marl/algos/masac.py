@@ -10,8 +10,9 @@ update reads top to bottom in ``update``.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import nn
@@ -137,6 +138,8 @@ class MASAC(Algorithm):
     )
     config_cls: ClassVar[type] = MASACConfig
 
+    perm: torch.Tensor
+
     def __init__(
         self,
         spec: EnvSpec,
@@ -159,13 +162,7 @@ class MASAC(Algorithm):
         # memory; the critics then take latent_dim).
         actor_extra = latent_dim if actor_extra_dim is None else actor_extra_dim
         self.actor = SquashedGaussianActor(
-            n,
-            spec.obs_dim + actor_extra,
-            a,
-            cfg.hidden,
-            spec.action_low,
-            spec.action_high,
-            seeds=stack,
+            n, spec.obs_dim + actor_extra, a, cfg.hidden, *spec.action_box(), seeds=stack
         )
         self.critic = CentralCritic(
             n, spec.state_dim, a, cfg.hidden, extra_dim=latent_dim, seeds=stack
@@ -178,8 +175,9 @@ class MASAC(Algorithm):
         self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
         self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
         self.alpha_opt = self.adam([self.log_alpha], cfg.lr_alpha)
-        self._critic_loss_fn = self._critic_loss
-        self._actor_loss_fn = self._actor_loss
+        # The losses as called (compiled or not); subclasses put their own in.
+        self._critic_loss_fn: Callable[..., Any] = self._critic_loss
+        self._actor_loss_fn: Callable[..., Any] = self._actor_loss
         if compile:
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)

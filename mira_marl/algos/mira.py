@@ -39,12 +39,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, Self
 
 import torch
 
 from mira_marl.algos.base import (
-    Algorithm,
     Capabilities,
     EnvSpec,
     ModelDataSpec,
@@ -404,13 +403,17 @@ LATENT_INPUTS: dict[str, Callable[..., tuple[torch.Tensor, torch.Tensor | None]]
 # At act time the real future is unknown; ``real`` then acts on an imagined rollout.
 def others_action_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
     """``[N, B, (N-1) A]`` the other learning agents' actions a_-i^t."""
-    return algo.other_actions(windows.action[:, back]).flatten(2)
+    others = algo.other_actions(windows.action[:, back])
+    if others is None:
+        raise ValueError("others_action needs at least two learning agents")
+    return others.flatten(2)
 
 
 def future_obs_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
     """``[N, B, D]`` o_i^{t+k} - o_i^t with k = H, or the steps left in the episode."""
     h = algo.horizon
-    last = back + windows.valid[:, back : back + h].sum(1) - 1  # [B] last step in the episode
+    valid = windows.valid_steps()
+    last = back + valid[:, back : back + h].sum(1) - 1  # [B] last step in the episode
     rows = torch.arange(windows.obs.shape[0], device=last.device)
     future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
     return future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
@@ -429,6 +432,10 @@ class MIRA(MASAC):
         continuous_actions=True, discrete_actions=False, window_length=6, seed_batch=True
     )
     config_cls: ClassVar[type] = MIRAConfig
+
+    agent_horizon: torch.Tensor
+    obs_index: torch.Tensor  # model data only
+    obs_mask: torch.Tensor
 
     @classmethod
     def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MIRA:
@@ -471,7 +478,8 @@ class MIRA(MASAC):
         # its own generator (``seed_noise``, ``seed_draw``).
         stack = max(seeds, 1)
         if cfg.model_data:  # this instance makes model data; the runner reads its capabilities
-            self.capabilities = replace(type(self).capabilities, model_data=True)
+            # A per-instance override of the class's declaration (a ClassVar to the checker).
+            self.capabilities = replace(type(self).capabilities, model_data=True)  # type: ignore[misc]
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
         # Each agent's imagined rollout length: H, or with rollout_horizon=auto its own
         # choice from its model's error (1 until the first choice); checkpointed.
@@ -488,7 +496,7 @@ class MIRA(MASAC):
         )
         # With a single learning agent there are no opponents to model (a_-i is empty).
         self.opponent = (
-            OpponentModel(n, d, a, cfg.model_hidden, spec.action_low, spec.action_high, seeds=stack)
+            OpponentModel(n, d, a, cfg.model_hidden, *spec.action_box(), seeds=stack)
             if n > 1
             else None
         )
@@ -514,8 +522,10 @@ class MIRA(MASAC):
             else None
         )
         if cfg.model_data:
-            self.register_buffer("obs_index", spec.state_obs_index.clamp(min=0))  # [N, D]
-            self.register_buffer("obs_mask", (spec.state_obs_index >= 0).float())  # [N, D]
+            index = spec.state_obs_index
+            assert index is not None  # check_model_data_spec refused an env without one
+            self.register_buffer("obs_index", index.clamp(min=0))  # [N, D]
+            self.register_buffer("obs_mask", (index >= 0).float())  # [N, D]
         self._model_steps = 0
         self.to(device)
         model_params = (
@@ -571,7 +581,9 @@ class MIRA(MASAC):
         """Seed-batched: standard-normal ``[N, rows, Z]``, each seed's rows from its own
         generator (``active``: the seeds that draw)."""
         shape = (self.seeds, n, rows // self.seeds, self.mcfg.latent_dim)
-        return self._ungrouped(self.seed_noise(shape, active))
+        noise = self.seed_noise(shape, active)
+        assert noise is not None  # seed-batched: never None
+        return self._ungrouped(noise)
 
     # ------------------------------------------------------------ window layout
     @property
@@ -641,7 +653,7 @@ class MIRA(MASAC):
 
     # Seed-batched: the act state lives on the seeds' rows (keyed by S * E, ``z`` as
     # [N, S * E, Z], the rest [S * E, ...]); an ordinary instance's is keyed by E.
-    def seed_train_state(self, index: int, like: Algorithm) -> dict[str, Any]:
+    def seed_train_state(self, index: int, like: Self) -> dict[str, Any]:
         out = super().seed_train_state(index, like)
         s = self.seeds
 
@@ -672,7 +684,7 @@ class MIRA(MASAC):
         # The seeds' unlogged z statistics stay in their own instances, which log them.
         self._z_stats = []
 
-    def hand_over_interval(self, likes: list[Algorithm]) -> None:
+    def hand_over_interval(self, likes: list[Self]) -> None:
         for i, like in enumerate(likes):
             like._z_stats.extend(t[i].clone() for t in self._z_stats)
             for k, v in self._timers.items():  # the seeds share the process's time
@@ -838,7 +850,9 @@ class MIRA(MASAC):
             member = torch.randint(0, m, (1, n, e, 1), device=mu.device).expand(1, n, e, d)
             return mu.gather(0, member)[0], std.gather(0, member)[0]
         s, m, n, e, d = mu.shape
-        member = self.seed_randint(m, (s, 1, n, e, 1), active).expand(s, 1, n, e, d)
+        drawn = self.seed_randint(m, (s, 1, n, e, 1), active)
+        assert drawn is not None  # seed-batched: never None
+        member = drawn.expand(s, 1, n, e, d)
         return mu.gather(1, member)[:, 0], std.gather(1, member)[:, 0]
 
     def encode(
@@ -1042,7 +1056,7 @@ class MIRA(MASAC):
             return self._grouped(z), None, None
         age = extra["z_age"][:, k] if "z_age" in extra else 0
         anchor = k - age + torch.zeros_like(windows.obs[:, 0, 0, 0], dtype=torch.long)  # [B]
-        tr = Trajectories(windows.obs, windows.action, windows.valid, anchor)
+        tr = Trajectories(windows.obs, windows.action, windows.valid_steps(), anchor)
         return self.infer(tr, LATENT_INPUTS, sample=sample)
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
@@ -1088,10 +1102,10 @@ class MIRA(MASAC):
                 grouped = self._grouped(features[:, :, 0])  # [N, B, F] ([S, N, B, F])
                 self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
             z, mean, logvar = self.latent_at(windows, back)
-            if logvar is not None:
+            if mean is not None and logvar is not None:  # (a Gaussian z has both)
                 kl = kl_to_standard_normal(mean, logvar, self.seeds).mean(-1).sum(-1)
             use_mean = cfg.critic_z == "mean" and mean is not None
-            z_q = mean if use_mean else z  # what the critics see
+            z_q = mean if use_mean and mean is not None else z  # what the critics see
             if not cfg.critic_grad:
                 z_q = z_q.detach()
             z_next = z_q  # target_z="current": the transition's own z
@@ -1101,7 +1115,7 @@ class MIRA(MASAC):
                 with torch.no_grad():
                     nxt, _, _ = self.latent_at(windows, back + 1, sample=not use_mean)
                 # A transition that ended its episode has no next step: keep its own z.
-                going = self._grouped(windows.valid[:, back + 1][None, :, None])
+                going = self._grouped(windows.valid_steps()[:, back + 1][None, :, None])
                 z_next = torch.where(going, nxt, z_q)
         z_next = z_next.detach()
         z_pi = mean if cfg.act_z == "mean" and mean is not None else z  # what the actors use
@@ -1229,7 +1243,7 @@ class MIRA(MASAC):
         o = batch.obs.transpose(0, 1)  # [N, B, D]
         others = self.other_actions(batch.action)  # [N, B, N-1, A]
         if not dynamics:
-            assert self.opponent is not None
+            assert self.opponent is not None and others is not None
             opp_loss, per_agent = self.opponent.loss(
                 self._grouped(o), self._grouped(others), cfg.opponent_rho
             )
@@ -1259,7 +1273,7 @@ class MIRA(MASAC):
         dyn_loss, nll = self.dynamics.loss(x, delta, member_index)  # nll [N] ([S, N])
         loss = dyn_loss
         out = {"losses/dynamics_nll": nll.mean(-1)}
-        if self.opponent is not None:
+        if self.opponent is not None and others is not None:  # (others: None without one)
             opp_loss, per_agent = self.opponent.loss(
                 self._grouped(o), self._grouped(others), cfg.opponent_rho
             )  # per_agent [N] ([S, N])

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import torch
 from torch import nn
@@ -75,10 +75,15 @@ class Teams(Algorithm):
             self.register_buffer(f"_index{k}", torch.as_tensor(list(idx)), persistent=False)
         # The runner samples one batch for everyone: the largest any member asks for (a
         # member that wants fewer takes a prefix, itself a uniform sample).
-        self.batch_size = max(a.batch_size for a in self.members)
+        self.batch_size = max(a.batch_size for a in self.algos)
         self._pending: dict[int, tuple[int, int, int]] = {}
 
     # ----------------------------------------------------------------- layout
+    @property
+    def algos(self) -> list[Algorithm]:
+        """The member algorithms in team order (``members`` holds them as modules)."""
+        return cast("list[Algorithm]", list(self.members))
+
     def _index(self, k: int) -> torch.Tensor:
         return getattr(self, f"_index{k}")
 
@@ -88,14 +93,14 @@ class Teams(Algorithm):
 
     @property
     def window_back(self) -> int:
-        return max(a.window_back for a in self.members)
+        return max(a.window_back for a in self.algos)
 
     @property
     def window_length(self) -> int:
         # The runner samples windows of window_back + window_length steps with the
         # transition at step window_back; member k's own span (its window_back steps
         # before the transition, its window_length from it) is cut out of them.
-        return max(a.window_length for a in self.members)
+        return max(a.window_length for a in self.algos)
 
     def _member_batch(
         self, k: int, batch: Batch, env_keys: set[str], rows: int | None = None
@@ -104,7 +109,7 @@ class Teams(Algorithm):
         batch size): its own extras (unprefixed) and the env's info entries; the global
         state whole."""
         idx = self._index(k)
-        b = self.members[k].batch_size if rows is None else rows
+        b = self.algos[k].batch_size if rows is None else rows
         pre = self._prefix(k)
         own = {
             key[len(pre) :]: v
@@ -130,7 +135,7 @@ class Teams(Algorithm):
         return set(self.spec.hidden_pools)
 
     def _member_windows(self, k: int, windows: Batch, env_keys: set[str]) -> Batch:
-        member = self.members[k]
+        member = self.algos[k]
         start = self.window_back - member.window_back
         span = member.window_back + member.window_length
         cut = windows.map(lambda v: v[:, start : start + span])
@@ -140,14 +145,14 @@ class Teams(Algorithm):
     def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         return {
             self._prefix(k) + name: spec
-            for k, a in enumerate(self.members)
+            for k, a in enumerate(self.algos)
             for name, spec in a.replay_extras().items()
         }
 
     def act_extras(self) -> dict[str, torch.Tensor]:
         return {
             self._prefix(k) + name: v
-            for k, a in enumerate(self.members)
+            for k, a in enumerate(self.algos)
             for name, v in a.act_extras().items()
         }
 
@@ -157,7 +162,7 @@ class Teams(Algorithm):
     ) -> torch.Tensor:
         parts = [
             a.act(obs.index_select(1, self._index(k)), state, deterministic=deterministic)
-            for k, a in enumerate(self.members)
+            for k, a in enumerate(self.algos)
         ]
         out = parts[0].new_empty((obs.shape[0], self.spec.num_agents, *parts[0].shape[2:]))
         for k, part in enumerate(parts):
@@ -167,7 +172,7 @@ class Teams(Algorithm):
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         env_keys = self._env_keys()
         metrics: dict[str, torch.Tensor] = {}
-        for k, member in enumerate(self.members):
+        for k, member in enumerate(self.algos):
             if member.window_length:
                 assert windows is not None, "a member needs replay windows"
                 w = self._member_windows(k, windows, env_keys)
@@ -195,7 +200,7 @@ class Teams(Algorithm):
         for k, (count, b, n) in sorted(self._pending.items()):
             start = back - b
             cut = windows.map(lambda v, s=start, n=n, c=count: v[:c, s : s + n])
-            out = self.members[k].diagnose(self._member_batch(k, cut, env_keys, rows=count))
+            out = self.algos[k].diagnose(self._member_batch(k, cut, env_keys, rows=count))
             metrics.update({self._prefix(k) + key: v for key, v in out.items()})
         self._pending.clear()
         return metrics
@@ -203,28 +208,28 @@ class Teams(Algorithm):
     def interval_metrics(self) -> dict[str, float]:
         return {
             self._prefix(k) + key: v
-            for k, a in enumerate(self.members)
+            for k, a in enumerate(self.algos)
             for key, v in a.interval_metrics().items()
         }
 
     def reset_episodes(self, done: torch.Tensor) -> None:
-        for a in self.members:
+        for a in self.algos:
             a.reset_episodes(done)
 
     def act_state(self) -> list[Any]:
-        return [a.act_state() for a in self.members]
+        return [a.act_state() for a in self.algos]
 
     def load_act_state(self, state: list[Any] | None) -> None:
-        for a, st in zip(self.members, state or [None] * len(self.members), strict=True):
+        for a, st in zip(self.algos, state or [None] * len(self.algos), strict=True):
             a.load_act_state(st)
 
     def train_state(self) -> dict[str, Any]:
-        return {"teams": self.team_names, "members": [a.train_state() for a in self.members]}
+        return {"teams": self.team_names, "members": [a.train_state() for a in self.algos]}
 
     def load_train_state(self, state: dict[str, Any]) -> None:
         if state.get("teams") != self.team_names:
             raise ValueError(
                 f"checkpoint holds teams {state.get('teams')}, this run has {self.team_names}"
             )
-        for a, st in zip(self.members, state["members"], strict=True):
+        for a, st in zip(self.algos, state["members"], strict=True):
             a.load_train_state(st)

@@ -74,6 +74,8 @@ class VDN(Algorithm):
     )
     config_cls: ClassVar[type] = VDNConfig
 
+    explore_steps: torch.Tensor
+
     def __init__(
         self,
         spec: EnvSpec,
@@ -122,6 +124,7 @@ class VDN(Algorithm):
             pick = self.seed_draw(
                 greedy.shape, lambda size, g, d: torch.randint(0, a, size, generator=g, device=d)
             )
+            assert u is not None and pick is not None  # seed-batched: never None
             return torch.where(u < eps, pick, greedy)
         explore = torch.rand((e, n), device=obs.device) < eps
         return torch.where(explore, torch.randint_like(greedy, a), greedy)

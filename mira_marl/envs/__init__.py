@@ -83,7 +83,7 @@ def env_factory(name: str):
         mod = importlib.import_module(module)
     except ImportError as exc:
         raise ValueError(f"env {name!r}: cannot import module {module!r} ({exc})") from None
-    fn = mod
+    fn: Any = mod
     for part in attr.split("."):
         fn = getattr(fn, part, None)
         if fn is None:

@@ -12,6 +12,7 @@ import contextlib
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -98,7 +99,7 @@ class MPEPhysics:
         self.dt, self.damping = dt, damping
         self.contact_force, self.contact_margin = contact_force, contact_margin
         k = len(self.entities)
-        kw = {"device": device, "dtype": dtype}
+        kw: dict[str, Any] = {"device": device, "dtype": dtype}
         pairs = [
             (a, b)
             for a in range(k)
@@ -125,7 +126,7 @@ class MPEPhysics:
         self.pair_gather, self.pair_scatter = gather, scatter
         # The same pairs as indices, for the pair-by-pair path: pair j pushes +f onto
         # entity a and -f onto entity b, each only if that entity is movable.
-        idx = {"device": device, "dtype": torch.long}
+        idx: dict[str, Any] = {"device": device, "dtype": torch.long}
         self.pair_a = torch.tensor([a for a, _ in pairs], **idx)  # [P]
         self.pair_b = torch.tensor([b for _, b in pairs], **idx)  # [P]
         push_a = [(j, a) for j, (a, _) in enumerate(pairs) if self.entities[a].movable]

@@ -206,7 +206,7 @@ class MPEVecEnv(VecEnv):
         fast path cannot drift from the readable definition; checked on random worlds.
         """
         k2 = 2 * len(self.scenario.entities)
-        kw = {"device": self.device, "dtype": self.dtype}
+        kw: dict[str, Any] = {"device": self.device, "dtype": self.dtype}
         basis = torch.eye(2 * k2, **kw).reshape(2 * k2, 2, k2 // 2, 2)
         obs, state = self._observe_direct(basis[:, 0], basis[:, 1])
         zero_obs, zero_state = self._observe_direct(
@@ -381,7 +381,7 @@ class MPEVecEnv(VecEnv):
 
         k = len(self.scenario.entities)
         gen = torch.Generator(device=self.device).manual_seed(2)
-        kw = {"device": self.device, "dtype": self.dtype, "generator": gen}
+        kw: dict[str, Any] = {"device": self.device, "dtype": self.dtype, "generator": gen}
         pos, vel = torch.rand((256, k, 2), **kw) * 2 - 1, torch.randn((256, k, 2), **kw)
         obs, state = self._observe_direct(pos, vel)
         return assemble if torch.allclose(assemble(obs), state, atol=1e-4) else None
@@ -395,12 +395,14 @@ class MPEVecEnv(VecEnv):
         scenario, learn, read = self.scenario, self.learn_index, self.world_from_state
 
         def rule(next_state: torch.Tensor) -> torch.Tensor:
-            pos, vel = read(next_state)
+            world = read(next_state)
+            assert world is not None  # the linear map exists (checked above)
+            pos, vel = world
             return scenario.rewards(pos, vel)[:, learn].to(next_state.dtype)
 
         k = len(self.scenario.entities)
         gen = torch.Generator(device=self.device).manual_seed(1)
-        kw = {"device": self.device, "dtype": self.dtype, "generator": gen}
+        kw: dict[str, Any] = {"device": self.device, "dtype": self.dtype, "generator": gen}
         pos, vel = torch.rand((256, k, 2), **kw) * 2 - 1, torch.randn((256, k, 2), **kw)
         _, state = self._observe_direct(pos, vel)
         want = self.scenario.rewards(pos, vel)[:, learn]
@@ -571,8 +573,8 @@ class MPEVecEnv(VecEnv):
                 out = self._advance(self.pos, self.vel, self.t, a, self._scripted_control(scripted))
         else:
             a = self.stack_actions(actions)
-            scripted = self._scripted_control(self._scripted_actions())
-            out = self._advance(self.pos, self.vel, self.t, a, scripted)
+            control = self._scripted_control(self._scripted_actions())
+            out = self._advance(self.pos, self.vel, self.t, a, control)
         self.pos, self.vel, reward, self.t, truncated, final_obs, final_state = out
         final_obs, final_state = self._finite_observations(final_obs, final_state)
         terminated = torch.zeros_like(truncated)

@@ -10,7 +10,7 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -52,7 +52,8 @@ class MPEParallelEnv(ParallelEnv):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.vec = make_vec_env(scenario, 1, seed=seed, dtype=dtype, **options)
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "name": f"mira_{self.vec.scenario.name}"}
+        # Each instance's own copy with its name (a ClassVar to the checker, as in PettingZoo).
+        self.metadata = {**self.metadata, "name": f"mira_{self.vec.scenario.name}"}  # type: ignore[misc]
         self.possible_agents = list(self.vec.agents)
         self.agents: list[str] = []
         self.observation_spaces = dict(self.vec.observation_spaces)
@@ -82,6 +83,7 @@ class MPEParallelEnv(ParallelEnv):
     def step(self, actions: Mapping[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
+        batch: dict[str, np.ndarray]
         if self.vec.continuous_actions:
             batch = {a: np.asarray(actions[a], dtype=np.float32)[None] for a in actions}
         else:
@@ -134,8 +136,9 @@ class MPEParallelEnv(ParallelEnv):
 # ----------------------------------------------------------------------------- PZ -> ours
 
 #: ``policy(agent, observation, action_space) -> action`` for scripted agents of a
-#: wrapped PettingZoo env; the names ``"random"`` and ``"still"`` are built in.
-PZScriptedPolicy = Callable[[str, np.ndarray, spaces.Space], Any]
+#: wrapped PettingZoo env (the observation None where the env's last step gave the agent
+#: none); the names ``"random"`` and ``"still"`` are built in.
+PZScriptedPolicy = Callable[[str, np.ndarray | None, spaces.Space], Any]
 
 #: The layout of ``PettingZooVecEnv.get_state`` (checkpoints before it held only a count
 #: of the episodes started, and the envs restarted fresh on resume).
@@ -343,7 +346,7 @@ class PettingZooVecEnv(VecEnv):
         return [self._teams[a] for a in self.agents]
 
     # ------------------------------------------------------------------ helpers
-    def _pack_obs(self, obs_list: list[Mapping[str, np.ndarray]]) -> torch.Tensor:
+    def _pack_obs(self, obs_list: Sequence[Mapping[str, np.ndarray]]) -> torch.Tensor:
         out = np.zeros((self.num_envs, self.num_agents, self.obs_dim), dtype=np.float64)
         for e, obs in enumerate(obs_list):
             for i, a in enumerate(self.agents):
@@ -389,13 +392,14 @@ class PettingZooVecEnv(VecEnv):
     def _reset_one(self, e: int) -> dict[str, np.ndarray]:
         return self._begin_episode(e, self._episode[e] + 1)
 
-    def _scripted_action(self, e: int, agent: str, obs: np.ndarray):
+    def _scripted_action(self, e: int, agent: str, obs: np.ndarray | None):
         spec = self.scripted[agent]
         space = self._script_spaces[e][agent]
         if spec == "random":
             return space.sample()
         if spec == "still":
             return _still_action(space)
+        assert not isinstance(spec, str)  # validated: "random", "still" or a callable
         return spec(agent, obs, space)
 
     def _env_step(self, e: int, row: np.ndarray) -> tuple[dict, dict, dict, dict]:
@@ -455,7 +459,7 @@ class PettingZooVecEnv(VecEnv):
                 merged = self._reset_one(e)
             next_obs.append(merged)
         self._last_obs = next_obs
-        kw = {"device": self.device}
+        kw: dict[str, Any] = {"device": self.device}
         return VecStep(
             obs=self._pack_obs(next_obs),
             state=self._states(next_obs),

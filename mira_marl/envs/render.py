@@ -72,6 +72,7 @@ def rollout_frames(
     gen = torch.Generator(device=env.device)
     gen.manual_seed(0 if seed is None else seed)
     frames = [env.render(index)]
+    shape: tuple[int, ...]
     for _ in range(steps):
         if policy is not None:
             actions = policy(obs, state)

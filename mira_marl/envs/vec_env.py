@@ -12,7 +12,7 @@ import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -81,9 +81,10 @@ class VecEnv(ABC):
         """``[N, action_dim]`` lower and upper bounds of Box actions."""
         if not self.continuous_actions:
             raise TypeError("action_bounds() is only defined for continuous actions")
-        low = np.stack([self.action_spaces[a].low for a in self.agents])
-        high = np.stack([self.action_spaces[a].high for a in self.agents])
-        kw = {"device": self.device, "dtype": self.dtype}
+        boxes = [cast(spaces.Box, self.action_spaces[a]) for a in self.agents]
+        low = np.stack([box.low for box in boxes])
+        high = np.stack([box.high for box in boxes])
+        kw: dict[str, Any] = {"device": self.device, "dtype": self.dtype}
         return torch.as_tensor(low, **kw), torch.as_tensor(high, **kw)
 
     @abstractmethod
@@ -163,6 +164,7 @@ class VecEnv(ABC):
         """One learning agent's ``[E]`` (Discrete) or ``[E, action_dim]`` (Box) slice of a
         mapping of actions, checked before stacking so that a scalar or a wrong shape
         names the agent and the shape instead of failing inside ``torch.stack``."""
+        want: tuple[int, ...]
         if self.continuous_actions:
             dims, want = "[envs, action_dim]", (self.num_envs, self.action_dim)
             kind = "continuous"

@@ -13,6 +13,7 @@ import torch
 from mira_marl.algos.base import Algorithm, EnvSpec, act_in
 from mira_marl.config import TrainConfig, saved_config
 from mira_marl.envs import check_env_trusted
+from mira_marl.envs.mpe import MPEVecEnv
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
 from mira_marl.training.policy import Policy
@@ -174,6 +175,7 @@ def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
             "backend='mira' (its own env)"
         )
     ours = build_envs(cfg, 1, seed)
+    assert isinstance(ours, MPEVecEnv)  # a built-in scenario (factories returned above)
     scenario = ours.scenario
     for agent, policy in ours.scripted.items():
         if policy not in ("random", "still"):

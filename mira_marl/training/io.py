@@ -329,7 +329,7 @@ def read_csv(path: Path) -> list[dict[str, float]]:
             for row in reader:
                 line = reader.line_num
                 # DictReader keys surplus cells under None and fills missing ones with None.
-                surplus = row.pop(None, None) or []  # type: ignore[call-overload]
+                surplus = row.pop(None, None) or []
                 if surplus or None in row.values():
                     cells = sum(v is not None for v in row.values()) + len(surplus)
                     raise ValueError(
@@ -463,7 +463,7 @@ class _Window(io.RawIOBase):
     own, so that ``torch.load`` reads the payload in place after the header (no copy of
     the file in memory)."""
 
-    def __init__(self, f: BinaryIO, start: int, size: int) -> None:
+    def __init__(self, f: io.BufferedIOBase, start: int, size: int) -> None:
         super().__init__()
         self._f, self._start, self._size, self._pos = f, start, size, 0
 
@@ -524,7 +524,9 @@ def save_checkpoint(run_dir: Path, episode: int, state: Mapping[str, Any], keep:
     with atomic_writer(path) as f:
         f.write(CKPT_MAGIC + _PLACEHOLDER + b"\n")
         writer = _HashingWriter(f)
-        torch.save(state, writer)
+        # torch.save writes through any object with write and flush; its annotation says
+        # IO[bytes].
+        torch.save(state, writer)  # type: ignore[arg-type]
         f.flush()
         f.seek(len(CKPT_MAGIC))
         f.write(writer.sha.hexdigest().encode())  # over the placeholder, same length
@@ -572,7 +574,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
 _REFUSED_GLOBAL = re.compile(r"GLOBAL (\S+)")
 
 
-def _safe_load(f: BinaryIO, path: Path) -> Any:
+def _safe_load(f: io.RawIOBase, path: Path) -> Any:
     """``torch.load(f, weights_only=True)`` with torch's errors as one ``CheckpointError``
     line: a refused import (``UnsafeCheckpointError``) names what the file asked for and
     what is allowed; anything else the loader rejects is damage."""
@@ -580,14 +582,17 @@ def _safe_load(f: BinaryIO, path: Path) -> Any:
 
     from torch.torch_version import TorchVersion
 
-    if TorchVersion(torch.__version__) < SAFE_TORCH:
+    # TorchVersion compares with tuples through methods it sets at import (setattr), which
+    # the checker does not see.
+    if TorchVersion(torch.__version__) < SAFE_TORCH:  # type: ignore[operator]
         raise UnsafeCheckpointError(
             f"checkpoint {str(path)!r} not loaded: torch {torch.__version__} is older than "
             f"{'.'.join(map(str, SAFE_TORCH))}, the first whose safe loader can be relied on; "
             "install a newer torch (pyproject.toml)"
         )
     try:
-        return torch.load(f, map_location="cpu", weights_only=True)
+        # torch.load reads any seekable binary file object; its annotation says IO[bytes].
+        return torch.load(f, map_location="cpu", weights_only=True)  # type: ignore[arg-type]
     except pickle.UnpicklingError as exc:
         text = str(exc)
         found = _REFUSED_GLOBAL.search(text)

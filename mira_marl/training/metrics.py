@@ -7,13 +7,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: Numbers to summarise: a sequence or a 1-D array.
+Floats = Sequence[float] | np.ndarray
+
 
 def paper_sigma(env: str) -> float:
     """The smoothing the paper's figures use: sigma 35 on predator-prey, 15 otherwise."""
     return 35.0 if env in ("predator_prey", "simple_tag") else 15.0
 
 
-def gaussian_smooth(values: Sequence[float], sigma: float) -> np.ndarray:
+def gaussian_smooth(values: Floats, sigma: float) -> np.ndarray:
     """1-D Gaussian filter (truncated at 4 sigma, edges reflected), as scipy's
     ``gaussian_filter1d`` used for the paper's curves."""
     x = np.asarray(values, dtype=np.float64)
@@ -31,7 +34,7 @@ def gaussian_smooth(values: Sequence[float], sigma: float) -> np.ndarray:
     return np.convolve(x[idx], kernel, mode="valid")
 
 
-def convergence_reward(returns: Sequence[float], window: int = 100) -> float:
+def convergence_reward(returns: Floats, window: int = 100) -> float:
     """CR: mean episode return over the last ``window`` episodes."""
     x = np.asarray(returns, dtype=np.float64)
     if x.size == 0:
@@ -40,7 +43,7 @@ def convergence_reward(returns: Sequence[float], window: int = 100) -> float:
 
 
 def convergence_duration(
-    returns: Sequence[float], *, sigma: float = 15.0, tolerance: float = 0.025, window: int = 100
+    returns: Floats, *, sigma: float = 15.0, tolerance: float = 0.025, window: int = 100
 ) -> int:
     """CD: episodes until the smoothed curve enters and then stays within +-tolerance of CR.
 
@@ -60,7 +63,7 @@ def convergence_duration(
     return int(np.nonzero(outside)[0][-1] + 1)
 
 
-def episodes_to_reach(returns: Sequence[float], target: float, *, sigma: float) -> int | None:
+def episodes_to_reach(returns: Floats, target: float, *, sigma: float) -> int | None:
     """Sample efficiency at a fixed return: the number of episodes after which the
     smoothed curve (``gaussian_smooth``, ``sigma``) first reaches ``target`` (so 1 if its
     first value does), or None if it never does."""
@@ -95,7 +98,7 @@ def late_metric_summary(
     return {"mean": mean, "ci_low": lo, "ci_high": hi, "n": int(vals.size)}
 
 
-def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
+def t_interval(values: Floats) -> tuple[float, float, float]:
     """Mean of ``values`` and its two-sided 95% Student-t interval (NaN bounds for one value)."""
     x = np.asarray(values, dtype=np.float64)
     mean = float(x.mean())

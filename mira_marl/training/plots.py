@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from mira_marl.training.io import atomic_write_bytes
-from mira_marl.training.metrics import gaussian_smooth
+from mira_marl.training.metrics import Floats, gaussian_smooth
 
 YLABEL = "episode return (sum over learning agents)"
 
 
 def plot_curves(
     path: Path,
-    curves: Mapping[str, Sequence[Sequence[float]]],
+    curves: Mapping[str, Sequence[Floats]],
     sigma: float,
     title: str = "",
     raw: bool = False,
@@ -79,9 +79,7 @@ def save_figure(fig, path: Path) -> Path:
     return Path(path)
 
 
-def plot_learning_curve(
-    run_dir: Path, returns: Sequence[float], sigma: float, title: str = ""
-) -> Path:
+def plot_learning_curve(run_dir: Path, returns: Floats, sigma: float, title: str = "") -> Path:
     """``learning_curve.png`` of one run: raw episode returns and their smoothing."""
     return plot_curves(
         Path(run_dir) / "learning_curve.png",

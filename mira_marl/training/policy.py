@@ -65,7 +65,7 @@ class AgentSpaces:
     def of(cls, obs_space: spaces.Space, action_space: spaces.Space) -> AgentSpaces:
         if not isinstance(obs_space, spaces.Box):
             raise TypeError(f"observation space must be a Box, got {obs_space}")
-        obs = {
+        obs: dict[str, Any] = {
             "obs_shape": tuple(int(d) for d in obs_space.shape),
             "obs_low": tuple(float(x) for x in np.ravel(obs_space.low)),
             "obs_high": tuple(float(x) for x in np.ravel(obs_space.high)),
@@ -99,9 +99,17 @@ class AgentSpaces:
         high = np.asarray(self.obs_high, dtype=np.float32).reshape(self.obs_shape)
         return spaces.Box(low, high, dtype=np.float32)
 
+    def _discrete_actions(self) -> tuple[int, int]:
+        """Discrete: the number of actions and the first one's value (``action_n``,
+        ``action_start``)."""
+        if self.action_n is None or self.action_start is None:
+            raise ValueError(f"{self.action_kind} actions have no action_n and action_start")
+        return int(self.action_n), int(self.action_start)
+
     def action_space(self) -> spaces.Space:
         if self.action_kind == "discrete":
-            return spaces.Discrete(int(self.action_n), start=int(self.action_start))
+            n, start = self._discrete_actions()
+            return spaces.Discrete(n, start=start)
         low = np.asarray(self.action_low, dtype=self.action_dtype).reshape(self.action_shape)
         high = np.asarray(self.action_high, dtype=self.action_dtype).reshape(self.action_shape)
         return spaces.Box(low, high, dtype=np.dtype(self.action_dtype))
@@ -306,7 +314,8 @@ class Policy:
                 high = np.asarray(sp.action_high, dtype=np.float64)
                 value = np.clip(a[:, i], low, high).astype(sp.action_dtype)
             else:
-                value = (a[:, i].astype(np.int64) + int(sp.action_start)).astype(sp.action_dtype)
+                start = sp._discrete_actions()[1]
+                value = (a[:, i].astype(np.int64) + start).astype(sp.action_dtype)
             out[agent] = np.asarray(value[0]) if single else value
         return out
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from mira_marl import limits
-from mira_marl.algos.base import Algorithm, EnvSpec, act_in
+from mira_marl.algos.base import Acting, Algorithm, EnvSpec, ModelDataSpec, act_in
 from mira_marl.algos.teams import Teams, team_spec
 from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
 from mira_marl.config import ALGORITHMS, TrainConfig
@@ -313,7 +313,7 @@ def fill_random(env: VecEnv, buffer: ReplayBuffer, steps: int, seed: int = 0) ->
 
 @torch.no_grad()
 def evaluate_agents(
-    algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
+    algo: Acting, env: VecEnv, episodes: int, deterministic: bool = True
 ) -> torch.Tensor:
     """Returns ``[episodes, N]``: each learning agent's return in each episode.
 
@@ -338,9 +338,7 @@ def evaluate_agents(
     return torch.cat(returns)[:episodes].cpu()
 
 
-def evaluate(
-    algo: Algorithm, env: VecEnv, episodes: int, deterministic: bool = True
-) -> torch.Tensor:
+def evaluate(algo: Acting, env: VecEnv, episodes: int, deterministic: bool = True) -> torch.Tensor:
     """Returns ``[episodes]`` of episode returns summed over learning agents."""
     return evaluate_agents(algo, env, episodes, deterministic).sum(-1)
 
@@ -502,6 +500,7 @@ class Runner:
         # Competitive runs (learners on several teams) also log each team's return.
         learner_teams = self.env.learner_teams()
         self.team_names = list(dict.fromkeys(learner_teams))
+        self.team_matrix: torch.Tensor | None
         if len(self.team_names) > 1:
             index = torch.tensor([self.team_names.index(t) for t in learner_teams])
             self.team_matrix = torch.nn.functional.one_hot(index, len(self.team_names)).to(
@@ -519,6 +518,7 @@ class Runner:
         self.next_eval = cfg.logging.eval_every if cfg.logging.eval_every > 0 else math.inf
         self.next_ckpt = cfg.logging.checkpoint_every
         if resume:
+            assert resumed is not None  # opened above
             self._restore(*resumed)
             # The permitted changes (a longer budget, say) go into config.json, which then
             # records what the run continues with.
@@ -775,7 +775,7 @@ class Runner:
         return done
 
     def _warming_up(self) -> bool:
-        return not self.on_policy and self.env_steps < self.cfg.schedule.warmup_steps
+        return not self.on_policy and self.env_steps < self.cfg.schedule.effective_warmup()
 
     def _learn(self) -> None:
         cfg = self.cfg
@@ -784,8 +784,9 @@ class Runner:
                 rollout, replay = self.on_policy_data()
                 if replay is None:
                     self._record(self.algo.update(rollout))
-                else:
-                    self._record(self.algo.update(rollout, replay=replay))
+                else:  # an algorithm with replay_batches > 0 takes them (Algorithm.update)
+                    update: Callable[..., dict[str, torch.Tensor]] = self.algo.update
+                    self._record(update(rollout, replay=replay))
             return
         if not self.learning_ready():
             return
@@ -826,7 +827,7 @@ class Runner:
 
     def learning_ready(self) -> bool:
         """Off-policy: past the warm-up, with a batch (and a window) in the replay."""
-        if self.env_steps < self.cfg.schedule.warmup_steps:
+        if self.env_steps < self.cfg.schedule.effective_warmup():
             return False
         if len(self.buffer) < self.algo.batch_size:
             return False
@@ -836,45 +837,51 @@ class Runner:
         """Train the world model and roll it out when their vector step comes round."""
         train, rollout = self.model_data_due()
         if train:
-            for _ in range(self.model_spec.train_steps):
+            for _ in range(self._model_spec().train_steps):
                 metrics = self.algo.model_update(self.model_train_batch())
                 self._check_finite(metrics)
                 self._record(metrics, count_update=False)
         if rollout:
-            self.store_model_rows(self.algo.model_transitions(self.model_starts()))
+            made = self.algo.model_transitions(self.model_starts())
+            assert not isinstance(made, list)  # one batch: a list is a seed batch's
+            self.store_model_rows(made)
+
+    def _model_spec(self) -> ModelDataSpec:
+        """``model_spec`` of a run that makes model data (the only runs that ask)."""
+        assert self.model_spec is not None, "this run makes no model data"
+        return self.model_spec
 
     def model_data_due(self) -> tuple[bool, bool]:
         """Whether this vector step trains the world model and whether it rolls it out."""
-        spec, vstep = self.model_spec, self.env_steps // self.env.num_envs
+        spec, vstep = self._model_spec(), self.env_steps // self.env.num_envs
         return vstep % spec.train_every == 0, vstep % spec.rollout_every == 0
 
     def model_train_batch(self) -> Batch:
         """Real transitions for one world-model step, from the model's own stream."""
-        return self.buffer.sample(self.model_spec.train_batch, generator=self.model_gen)
+        return self.buffer.sample(self._model_spec().train_batch, generator=self.model_gen)
 
     def model_starts(self) -> Batch:
         """The start states of a branched rollout, from the model's own stream: replay
         windows with their past where the algorithm reads windows (MIRA infers z from it)."""
+        batch = self._model_spec().rollout_batch
         if self.window:
-            return self._update_windows(self.model_spec.rollout_batch, self.model_gen)
-        return self.buffer.sample(self.model_spec.rollout_batch, generator=self.model_gen)
+            return self._update_windows(batch, self.model_gen)
+        return self.buffer.sample(batch, generator=self.model_gen)
 
     def store_model_rows(self, made: Batch | None) -> None:
         """Keep a rollout's transitions (None: the model is not ready) in the model buffer,
         after checking that they are finite."""
+        buffer = self.model_buffer
+        assert buffer is not None  # a run that makes model data has one
         if made is not None:
             if not bool(torch.isfinite(made.next_state).all() & torch.isfinite(made.reward).all()):
                 raise NonFiniteError(
                     f"model transitions hold NaN or inf at env step {self.env_steps} "
                     f"(episode {self.episodes}); the world model diverged"
                 )
-            self.model_buffer.add(made)
+            buffer.add(made)
         self._record(
-            {
-                "charts/model_buffer": torch.tensor(
-                    float(len(self.model_buffer)), device=self.env.device
-                )
-            },
+            {"charts/model_buffer": torch.tensor(float(len(buffer)), device=self.env.device)},
             count_update=False,
         )
 
@@ -894,8 +901,10 @@ class Runner:
         batch of real windows (for the world model and the encoder) and the batch's real
         rows are its first ones."""
         b = self.algo.batch_size
-        mixed = self.model_buffer is not None and len(self.model_buffer) > 0
-        n_real = min(b, max(0, round(self.model_spec.real_ratio * b))) if mixed else b
+        spec, model_rows = self.model_spec, self.model_buffer  # both or neither
+        n_real = b
+        if spec is not None and model_rows is not None and len(model_rows) > 0:
+            n_real = min(b, max(0, round(spec.real_ratio * b)))
         windows = None
         if self.window:
             windows = self._update_windows(b)
@@ -906,7 +915,8 @@ class Runner:
             real = self.buffer.sample(n_real)
         if n_real == b:
             return real, windows
-        return mix_batches(real, self.model_buffer.sample(b - n_real)), windows
+        assert model_rows is not None  # n_real < b: mixed
+        return mix_batches(real, model_rows.sample(b - n_real)), windows
 
     def _check_finite(self, metrics: dict[str, torch.Tensor]) -> None:
         """Stop at the first update whose losses or parameters are NaN or inf.
@@ -1130,7 +1140,7 @@ class Runner:
         returns = [r for _, _, r in self.episode_log]
         sigma = self.cfg.sigma()
         evals = [r for r in self.rows if math.isfinite(r.get("eval_return", math.nan))]
-        summary = {
+        summary: dict[str, Any] = {
             "algo": self.cfg.algo,
             "env": self.cfg.env,
             "seed": self.cfg.seed,

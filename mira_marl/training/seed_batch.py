@@ -39,7 +39,7 @@ from collections.abc import Collection
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -155,6 +155,7 @@ class SeedBatchRunner:
         for seed in self.seeds:
             one = seed_config(cfg, seed, self.run_dir)
             if resume:
+                assert one.run_dir is not None  # seed_config sets it
                 paths = io.checkpoint_paths(one.run_dir)
                 if io.checkpoint_episode(paths[-1]) != episode:  # the newer one is set aside
                     one.checkpoint = next(
@@ -309,7 +310,8 @@ class SeedBatchRunner:
                     replace(b, extra={k: v for k, v in b.extra.items() if k in common})
                     for b in batches
                 ]
-            stacked = None if windows[0] is None else Batch.stack(windows)
+            # Every seed's run samples windows alike: all of them or none.
+            stacked = None if windows[0] is None else Batch.stack(cast("list[Batch]", windows))
             metrics = self.algo.update(Batch.stack(batches), stacked)  # each [S]
             self._check_finite(metrics)
             for i, r in enumerate(self.runners):
@@ -329,7 +331,7 @@ class SeedBatchRunner:
         whose transitions (one batch per seed) go to each seed's own model buffer."""
         train, rollout = self.runners[0].model_data_due()
         if train:
-            for _ in range(self.runners[0].model_spec.train_steps):
+            for _ in range(self.runners[0]._model_spec().train_steps):
                 real = Batch.stack([r.model_train_batch() for r in self.runners])
                 metrics = self.algo.model_update(real)  # each [S]
                 self._check_finite(metrics)
@@ -339,6 +341,7 @@ class SeedBatchRunner:
             made = self.algo.model_transitions(
                 Batch.stack([r.model_starts() for r in self.runners])
             )
+            assert not isinstance(made, Batch)  # seed-batched: one batch per seed
             for i, r in enumerate(self.runners):
                 r.store_model_rows(None if made is None else made[i])
 
@@ -354,7 +357,9 @@ class SeedBatchRunner:
         if data[0][1] is None:
             metrics = self.algo.update(rollout)
         else:
-            replay = [Batch.stack([d[1][j] for d in data]) for j in range(len(data[0][1]))]
+            # Every seed's run draws the same number of minibatches.
+            per_seed = [cast("list[Batch]", d[1]) for d in data]
+            replay = [Batch.stack([r[j] for r in per_seed]) for j in range(len(per_seed[0]))]
             metrics = self.algo.update(rollout, replay=replay)
         self._check_finite(metrics)
         for i, r in enumerate(self.runners):
