@@ -295,9 +295,10 @@ def test_a_seed_batch_resumed_without_batch_seeds_stays_batched(tmp_path, capsys
     assert result.ok
     assert "resume seed-batched" in capsys.readouterr().err
     assert any("1 seed batch(es), 1 processes" in line for line in lines)
-    assert not (out / "logs" / "predator_prey__vdn__s1.log").is_file() or (
-        out / "logs" / "predator_prey__vdn__s1.log"
-    ).is_symlink()  # no attempt of its own: it ran in the batch
+    assert (
+        not (out / "logs" / "predator_prey__vdn__s1.log").is_file()
+        or (out / "logs" / "predator_prey__vdn__s1.log").is_symlink()
+    )  # no attempt of its own: it ran in the batch
 
 
 def test_sweep_runs_skips_and_resumes_an_interrupted_trial(tmp_path):
