@@ -189,30 +189,7 @@ class MASACOracle(MASAC):
         if windows is None:
             raise ValueError(f"{self.name} needs replay windows (the runner provides them)")
         z, z_next = self.replay_types(windows)  # [..., N, B, Z] each
-        eps_next = self.seed_noise(self._noise_shape(batch.next_obs))  # None: an ordinary run
-        critic_loss, q_mean = self._critic_loss_fn(
-            batch.state,
-            batch.action,
-            batch.reward,
-            batch.next_obs,
-            batch.next_state,
-            batch.terminated,
-            z,
-            z_next,
-            **({} if eps_next is None else {"eps": eps_next}),
-        )
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
-        self._clip(self.critic.parameters())
-        self.critic_opt.step()
-
-        metrics = self._actor_step(batch.obs, batch.state, batch.action, z, z)
-        polyak_update(self.critic_target, self.critic, self.cfg.tau)
-        return {
-            "losses/critic": critic_loss.detach() / self.spec.num_agents,
-            "charts/q": q_mean,
-            **metrics,
-        }
+        return self._sac_update(batch, z, z_next)
 
 
 # --------------------------------------------------------------------- masac-rnn

@@ -211,6 +211,13 @@ class MASAC(Algorithm):
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
+        return self._sac_update(batch)
+
+    def _sac_update(
+        self, batch: Batch, z: torch.Tensor | None = None, z_next: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """The soft actor-critic update, with an extra input ``z`` to every actor and critic
+        (``z_next`` in the target) for the subclasses that have one (None: plain MASAC)."""
         # Critic step, then actor and temperature against the updated critic. The loss
         # functions are pure tensor code, so ``compile=True`` hands each of them (forward
         # and backward) to torch.compile(fullgraph=True); optimiser steps are Adam (``Algorithm.adam``).
@@ -224,6 +231,8 @@ class MASAC(Algorithm):
             batch.next_obs,
             batch.next_state,
             batch.terminated,
+            z,
+            z_next,
             **({} if eps_next is None else {"eps": eps_next}),
         )
         self.critic_opt.zero_grad(set_to_none=True)
@@ -231,7 +240,7 @@ class MASAC(Algorithm):
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
-        metrics = self._actor_step(batch.obs, batch.state, batch.action)
+        metrics = self._actor_step(batch.obs, batch.state, batch.action, z, z)
         polyak_update(self.critic_target, self.critic, self.cfg.tau)
         return {
             "losses/critic": critic_loss.detach() / self.spec.num_agents,
