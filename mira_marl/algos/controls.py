@@ -27,7 +27,7 @@ from typing import Any, ClassVar, Self
 import torch
 import torch.nn.functional as F
 
-from mira_marl.algos.base import Capabilities, EnvSpec, seeds_kwarg
+from mira_marl.algos.base import Capabilities, EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch
 from mira_marl.models import StackedLSTMCell, lstm_final_state
@@ -222,17 +222,6 @@ class MASACRNN(MASAC):
         continuous_actions=True, discrete_actions=False, window_length=1, seed_batch=True
     )
     config_cls: ClassVar[type] = RNNConfig
-
-    @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MASACRNN:
-        return cls(
-            spec,
-            cfg.masac,
-            cfg.algo_config(),
-            device=cfg.system.device,
-            compile=cfg.system.compile,
-            **seeds_kwarg(seeds),
-        )
 
     def __init__(
         self,

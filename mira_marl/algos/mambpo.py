@@ -35,7 +35,6 @@ from mira_marl.algos.base import (
     EnvSpec,
     ModelDataSpec,
     check_model_data_spec,
-    seeds_kwarg,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
@@ -163,17 +162,6 @@ class MAMBPO(MASAC):
     obs_mask: torch.Tensor
     model_rounds: torch.Tensor
     rollout_steps: torch.Tensor
-
-    @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MAMBPO:
-        return cls(
-            spec,
-            cfg.masac,
-            cfg.algo_config(),
-            device=cfg.system.device,
-            compile=cfg.system.compile,
-            **seeds_kwarg(seeds),
-        )
 
     def __init__(
         self,

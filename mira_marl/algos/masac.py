@@ -17,7 +17,7 @@ from typing import Any, ClassVar, Literal
 import torch
 from torch import nn
 
-from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, seeds_kwarg
 from mira_marl.buffers import Batch
 from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
 from mira_marl.validation import (
@@ -210,6 +210,23 @@ class MASAC(Algorithm):
         return action.transpose(-3, -2)
 
     # ------------------------------------------------------------------ update
+    @classmethod
+    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> Algorithm:
+        """As ``Algorithm.build``; a subclass with a config group of its own beside
+        ``masac`` (its ``config_cls`` is not ``MASACConfig``: MIRA, MAMBPO, masac-rnn) takes
+        both, the soft actor-critic's first."""
+        if cls.config_cls is MASACConfig:
+            return super().build(spec, cfg, seeds)
+        ctor: Callable[..., Algorithm] = cls
+        return ctor(
+            spec,
+            cfg.masac,
+            cfg.algo_config(),
+            device=cfg.system.device,
+            compile=cfg.system.compile,
+            **seeds_kwarg(seeds),
+        )
+
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         return self._sac_update(batch)
 

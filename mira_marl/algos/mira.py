@@ -48,7 +48,6 @@ from mira_marl.algos.base import (
     EnvSpec,
     ModelDataSpec,
     check_model_data_spec,
-    seeds_kwarg,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
@@ -436,17 +435,6 @@ class MIRA(MASAC):
     agent_horizon: torch.Tensor
     obs_index: torch.Tensor  # model data only
     obs_mask: torch.Tensor
-
-    @classmethod
-    def build(cls, spec: EnvSpec, cfg: Any, seeds: int = 0) -> MIRA:
-        return cls(
-            spec,
-            cfg.masac,
-            cfg.algo_config(),
-            device=cfg.system.device,
-            compile=cfg.system.compile,
-            **seeds_kwarg(seeds),
-        )
 
     def __init__(
         self,
