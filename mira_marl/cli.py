@@ -557,6 +557,12 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     try:
         if cmd == "train":
+            if argv is None:  # this process's own command line: it exits when train ends
+                import signal
+
+                from mira_marl.training.runner import StopOnSignal
+
+                StopOnSignal.after_sigterm_stop = signal.SIG_IGN
             from mira_marl.sweep import die_with_parent
 
             die_with_parent()  # a sweep's trial never outlives the sweep

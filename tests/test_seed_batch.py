@@ -573,12 +573,19 @@ def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
     run = tmp_path / "term"
     proc = _cli([*ARGS, "--run-dir", str(run)])
     _wait_for_checkpoint(run / "s1", 16)
-    proc.send_signal(signal.SIGTERM)
+    # A burst, as a dead sweep's trial gets one SIGTERM per thread of the sweep: the
+    # repeats must not abort the checkpoint half way through the seeds.
+    for _ in range(4):
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.01)
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 143, out
     assert "stopped every seed" in out and f"--resume {run}" in out
-    newest = {s: io.checkpoint_episode(io.checkpoint_paths(run / s)[-1]) for s in ("s0", "s1")}
-    assert newest["s0"] == newest["s1"] < 64
+    newest = {s: io.checkpoint_paths(run / s)[-1] for s in ("s0", "s1")}
+    assert newest["s0"].name == newest["s1"].name
+    assert io.checkpoint_episode(newest["s0"]) < 64
+    counters = [io.read_checkpoint(p)["counters"] for p in newest.values()]
+    assert counters[0] == counters[1]  # one step, not two
     done = subprocess.run(
         [sys.executable, "-m", "mira_marl.cli", "train", "--resume", str(run)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
@@ -587,6 +594,52 @@ def test_sigterm_checkpoints_every_seed_and_resumes(tmp_path) -> None:
     for seed in ("s0", "s1"):
         assert len(io.read_csv(run / seed / "episodes.csv")) == 64
         assert json.loads((run / seed / "summary.json").read_text())["episodes"] == 64
+
+
+def test_a_stop_after_the_periodic_checkpoint_keeps_it_and_resumes_exactly(
+    tmp_path, monkeypatch
+) -> None:
+    """Stopped a few steps after every seed checkpointed episode 16, the batch leaves
+    those files as they are (rewritten seed by seed, a kill in between would leave one
+    name holding two different steps) and the resume replays the steps since: the run
+    ends as the one never stopped."""
+    run, ref = tmp_path / "stopped", tmp_path / "straight"
+    seen: dict[str, bytes] = {}
+    calls = {"after": 0}
+    collect = SeedBatchRunner._collect
+
+    def collect_then_stop(self) -> None:
+        collect(self)
+        if all(io.checkpoint_paths(r.run_dir) for r in self.runners):
+            if not seen:
+                seen.update({r.run_dir.name: _ckpt_bytes(r.run_dir) for r in self.runners})
+            calls["after"] += 1
+            if calls["after"] == 3:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(SeedBatchRunner, "_collect", collect_then_stop)
+    with pytest.raises(SystemExit) as stop:
+        main(["train", *ARGS, "--run-dir", str(run)])
+    assert stop.value.code == 128 + signal.SIGTERM
+    monkeypatch.setattr(SeedBatchRunner, "_collect", collect)
+    for seed in ("s0", "s1"):
+        assert [p.name for p in io.checkpoint_paths(run / seed)] == ["ckpt_00000016.pt"]
+        assert _ckpt_bytes(run / seed) == seen[seed]
+    main(["train", "--resume", str(run)])
+    main(["train", *ARGS, "--run-dir", str(ref)])
+    for seed in ("s0", "s1"):
+        for key in ("train_return", "losses/critic"):
+            np.testing.assert_array_equal(
+                [r.get(key) for r in io.read_csv(run / seed / "metrics.csv")],
+                [r.get(key) for r in io.read_csv(ref / seed / "metrics.csv")],
+                err_msg=key,
+            )
+        for k, v in final_module(run / seed).items():
+            assert torch.equal(v, final_module(ref / seed)[k]), (seed, k)
+
+
+def _ckpt_bytes(run: Path) -> bytes:
+    return io.checkpoint_paths(run)[-1].read_bytes()
 
 
 def test_a_member_resumed_alone_pays_its_own_time(tmp_path) -> None:

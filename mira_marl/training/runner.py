@@ -12,6 +12,7 @@ import math
 import random
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -160,20 +161,48 @@ def all_finite(metrics: dict[str, torch.Tensor], params: list[torch.Tensor]) -> 
 
 
 class StopOnSignal(SignalScope):
-    """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set);
-    a second signal aborts at once."""
+    """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set).
+
+    A second SIGINT (Ctrl-C twice) aborts at once, without the checkpoint. A repeated
+    SIGTERM does not: it is the signal of process managers and of a sweep that died
+    (``sweep.die_with_parent``), and the kernel sends the latter once for every thread of
+    the dead sweep that the trial is handed to, so several can arrive in a burst. Aborting
+    on one of them would cut the checkpoint short (for a seed batch: some seeds written,
+    others not). SIGKILL is the way to stop without a checkpoint."""
+
+    after_sigterm_stop: Any = None
+    """What SIGTERM does once a stop it asked for is done: None gives the previous handler
+    back (a notebook's process goes on); the CLI sets ``signal.SIG_IGN``, as its process
+    exits next (143) and the rest of a burst must not turn that into "killed by
+    SIGTERM" (-15) on the way out."""
 
     def __init__(self, what: str = "training") -> None:
         super().__init__()
         self.what = what
 
+    def __exit__(self, *exc: Any) -> None:
+        super().__exit__(*exc)
+        if (
+            self.signum == signal.SIGTERM
+            and self.after_sigterm_stop is not None
+            and threading.current_thread() is threading.main_thread()
+        ):
+            signal.signal(signal.SIGTERM, self.after_sigterm_stop)
+
     def _handle(self, signum: int, frame: Any) -> None:
-        if self.signum:  # asked twice: stop now, without the checkpoint
-            raise KeyboardInterrupt
+        if self.signum:
+            if signum == signal.SIGINT:  # asked twice at a terminal: stop now, no checkpoint
+                raise KeyboardInterrupt
+            return  # a repeated SIGTERM: the stop is already under way
         self.signum = signum
+        again = (
+            "press Ctrl-C again to abort without a checkpoint"
+            if signum == signal.SIGINT
+            else "SIGKILL aborts without one"
+        )
         print(
             f"\nmira: {signal.Signals(signum).name}: finishing the current step of {self.what}, "
-            "then checkpointing (send it again to abort without a checkpoint)",
+            f"then checkpointing ({again})",
             file=sys.stderr,
             flush=True,
         )
@@ -1111,10 +1140,11 @@ class Runner:
                 self.next_ckpt += cfg.logging.checkpoint_every
             self._save_checkpoint()
 
-    def _stop_with_checkpoint(self) -> Path:
-        """The tables, a checkpoint of the step just finished, and TensorBoard closed."""
+    def _stop_with_checkpoint(self, write: bool = True) -> Path | None:
+        """The tables, a checkpoint of the step just finished (unless not ``write``), and
+        TensorBoard closed."""
         self._write_tables()
-        path = self._save_checkpoint()
+        path = self._save_checkpoint() if write else None
         self.tb.close()
         return path
 
@@ -1126,6 +1156,7 @@ class Runner:
     def _interrupt(self, signum: int) -> None:
         """Checkpoint the step just finished (and the tables up to it), then stop."""
         path = self._stop_with_checkpoint()
+        assert path is not None
         name = signal.Signals(signum).name
         raise RunInterrupted(
             f"{name}: stopped at episode {self.episodes} (env step {self.env_steps}); "

@@ -164,6 +164,12 @@ class SeedBatchRunner:
             self.runners.append(
                 Runner(one, resume=resume, provenance_extra=note, check_sizes=False)
             )
+        steps = {(r.env_steps, r.episodes, r.updates) for r in self.runners}
+        if len(steps) > 1:
+            raise ValueError(
+                f"{str(self.run_dir)!r}: the seeds' checkpoints are at different points "
+                f"(env steps, episodes, updates) {sorted(steps)}; resume them one by one"
+            )
         lead = self.runners[0]
         warning = limits.batch_warning(lead.cfg, lead.algo, lead.buffer.capacity)
         if warning:  # the same for every seed: said once
@@ -192,12 +198,6 @@ class SeedBatchRunner:
                 "seeds": self.seeds,
             }
         self.algo.set_seed_generators(self.generators)
-        steps = {(r.env_steps, r.episodes, r.updates) for r in self.runners}
-        if len(steps) > 1:
-            raise ValueError(
-                f"{str(self.run_dir)!r}: the seeds' checkpoints are at different points "
-                f"(env steps, episodes, updates) {sorted(steps)}; resume them one by one"
-            )
 
     def _release(self) -> None:
         for r in self.runners:
@@ -389,9 +389,19 @@ class SeedBatchRunner:
 
     def _interrupt(self, signum: int) -> None:
         self.sync()
-        for r in self.runners:
-            r._stop_with_checkpoint()
         lead = self.runners[0]
+        # The seeds' checkpoints are one set only if they hold the same step. Where every
+        # seed has a checkpoint of this episode count already (a stop soon after the
+        # periodic one), it stays: overwriting it seed by seed would leave, if the process
+        # died in between, two files of one name that hold different steps. A resume from
+        # it replays the steps since, exactly.
+        written = all(
+            (paths := io.checkpoint_paths(r.run_dir))
+            and io.checkpoint_episode(paths[-1]) == r.episodes
+            for r in self.runners
+        )
+        for r in self.runners:
+            r._stop_with_checkpoint(write=not written)
         raise RunInterrupted(
             f"{signal.Signals(signum).name}: stopped every seed at episode {lead.episodes} "
             f"(env step {lead.env_steps}), checkpointed; continue with: mira train --resume "
