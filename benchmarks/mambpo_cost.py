@@ -43,8 +43,7 @@ def runner(
         setattr(getattr(cfg, group), k, v)
     r = Runner(cfg)
     while r.env_steps < 2000 or (r.model_buffer is not None and len(r.model_buffer) == 0):
-        r._collect_step()
-        r._learn()
+        r.loop().step()
     return r
 
 
@@ -63,8 +62,7 @@ def episode_time(r: Runner, episodes: int) -> float:
     sync(r.env.device)
     start, t = r.episodes, time.perf_counter()
     while r.episodes < start + episodes:
-        r._collect_step()
-        r._learn()
+        r.loop().step()
     sync(r.env.device)
     return (time.perf_counter() - t) / (r.episodes - start)
 

@@ -58,13 +58,11 @@ def runner(
     if seeds:
         batch = SeedBatchRunner(cfg)
         while batch.runners[0].env_steps < 2000:  # past warm-up, with data for windows
-            batch._collect()
-            batch._learn()
+            batch.loop.step()
         return batch
     r = Runner(cfg)
     while r.env_steps < 2000:  # past warm-up, with data for windows
-        r._collect_step()
-        r._learn()
+        r.loop().step()
     return r
 
 

@@ -60,12 +60,10 @@ def train_step_ms(steps: int, threads: int) -> float:
     with tempfile.TemporaryDirectory() as root:
         runner = Runner(timing_config("masac", Path(root) / "run", threads))
         while runner.env_steps < runner.cfg.schedule.warmup_steps + 4 * 8:
-            runner._collect_step()
-            runner._learn()
+            runner.loop().step()
         t0 = time.perf_counter()
         for _ in range(steps):
-            runner._collect_step()
-            runner._learn()
+            runner.loop().step()
         ms = (time.perf_counter() - t0) / steps * 1e3
         runner.tb.close()
         runner.lock.release()

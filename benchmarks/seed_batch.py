@@ -1,4 +1,4 @@
-"""Seed-batched training speed: S seeds in one process against one ordinary run.
+"""Seed-batched training speed: S seeds in one process against one unstacked run.
 
     python benchmarks/seed_batch.py [--algo masac] [--seeds 1 5] [--steps 200] [--rounds 3] [--threads 1]
         [--devices cpu cuda]
@@ -7,8 +7,11 @@ Every variant runs the full training loop (act, env step, store, sample, update,
 bookkeeping) of the default configuration (Table 1 sizes, 8 envs per seed, predator_prey)
 in this process, after its warm-up, for ``--steps`` vector steps:
 
-- ``ordinary``: ``mira train --seed 0``'s ``Runner``, one seed (fused Adam). The baseline.
-- ``batched S=k``: ``mira train --seeds 0 .. k-1``'s ``SeedBatchRunner``.
+- ``ordinary``: one seed with its own unstacked instance (fused Adam) in the training
+  loop (``training.loop.OneRun``): how every ordinary run trained before ``--seed s``
+  became the loop's one-seed case, and how a ``team_algo`` run still does. The baseline.
+- ``batched S=k``: ``mira train --seeds 0 .. k-1``'s ``SeedBatchRunner``; S=1 is also what
+  ``mira train --seed 0`` runs now.
 
 Printed: env steps per second summed over the seeds, and each variant's ratio to the
 ordinary run and (where timed) to the seed-batched S=1, as medians over interleaved rounds
@@ -31,6 +34,7 @@ import torch
 from devices import add_devices_argument, chosen_devices, describe, sync, timing_config
 
 from mira_marl.config import TrainConfig
+from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 
@@ -47,13 +51,13 @@ def steps_per_s(variant: str, args, root: Path, device: str = "cpu") -> float:
     if variant == "ordinary":
         cfg = config(args.algo, args.env, run_dir, args.threads, [], device)
         runner = Runner(cfg)
-        step = lambda: (runner._collect_step(), runner._learn())  # noqa: E731
+        step = TrainingLoop([runner], OneRun(runner.algo), runner.run_dir, batch=False).step
         lead, seeds = runner, 1
     else:
         seeds = int(variant.split("=")[1])
         cfg = config(args.algo, args.env, run_dir, args.threads, list(range(seeds)), device)
         batch = SeedBatchRunner(cfg)
-        step = lambda: (batch._collect(), batch._learn())  # noqa: E731
+        step = batch.loop.step
         lead = batch.runners[0]
     while lead.env_steps < cfg.schedule.warmup_steps + 16 * cfg.schedule.num_envs:
         step()  # the warm-up, then a few training steps before the clock starts

@@ -42,6 +42,7 @@ from mira_marl.buffers import ReplayBuffer
 from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor, polyak_update
+from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner, fill_random
 
 
@@ -229,9 +230,11 @@ def training_env_steps_per_s(
             runner.algo.update(replay(runner.env, 40).sample(runner.algo.batch_size))
         sync(device)
         start = time.perf_counter()
+        # The variant's own instance, stepped unstacked: this compares implementations of
+        # the algorithm, not loops.
+        loop = TrainingLoop([runner], OneRun(runner.algo), runner.run_dir, batch=False)
         while runner.episodes < episodes:
-            runner._collect_step()
-            runner._learn()
+            loop.step()
         sync(device)
         return runner.env_steps / (time.perf_counter() - start)
     finally:

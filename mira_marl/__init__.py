@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
+from mira_marl.provenance import __version__ as __version__
 
 #: The names ``mira_marl`` takes from ``mira_marl.api``.
 API = (
@@ -25,6 +25,7 @@ API = (
 
 def __getattr__(name: str) -> Any:
     if name in API:
+        # lazy: the API imports torch and every algorithm; import mira_marl stays light
         from mira_marl import api
 
         return getattr(api, name)

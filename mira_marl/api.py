@@ -13,6 +13,7 @@ Settings are the dotted names of ``mira train`` (``schedule.warmup_steps``,
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Callable, Collection, Mapping
@@ -30,7 +31,11 @@ from mira_marl.config import (
     setting_types,
 )
 from mira_marl.config_options import parse_options
+from mira_marl.envs import factory_name, is_factory_name
+from mira_marl.training.evaluation import load_run_policy
 from mira_marl.training.policy import Policy, load_exported
+from mira_marl.training.runner import CONFIG_FILE
+from mira_marl.training.runner import train as run_training
 
 __all__ = [
     "Policy",
@@ -143,8 +148,6 @@ def train(
     )
     if cfg.run_dir is None:
         cfg.run_dir = _new_run_dir(cfg)
-    from mira_marl.training.runner import train as run_training
-
     summary = run_training(cfg)
     return TrainResult(
         run_dir=Path(summary["run_dir"]),
@@ -228,8 +231,6 @@ def load_policy(
     ``trust_env``: the ``MODULE:FACTORY`` envs this may build (``--trust-env``). A run on
     such an env is refused without it, since building the env imports and runs the code
     the run's config.json names, and a run directory may come from someone else."""
-    from mira_marl.training.evaluation import load_run_policy
-
     trusted = _trusted(trust_env)
     _check_trusted(Path(run_dir), trusted)
     return load_run_policy(Path(run_dir), checkpoint, trusted, deterministic=deterministic)
@@ -299,8 +300,6 @@ def _env_name(env: Any) -> str:
         raise ValueError(
             f"env must be a scenario name, 'MODULE:FACTORY' or a factory, got path {str(env)!r}"
         )
-    from mira_marl.envs import factory_name
-
     return factory_name(env)
 
 
@@ -364,11 +363,6 @@ def _check_trusted(run_dir: Path, trusted: list[str]) -> None:
     """The ``--trust-env`` rule in this API's words: a run whose config.json names a
     ``MODULE:FACTORY`` env loads only with ``trust_env`` naming it (``load_run_config``
     enforces it; a config.json that does not read is left to it to report)."""
-    import json
-
-    from mira_marl.envs import is_factory_name
-    from mira_marl.training.runner import CONFIG_FILE
-
     try:
         env = json.loads((run_dir / CONFIG_FILE).read_text()).get("env")
     except (OSError, ValueError, AttributeError):

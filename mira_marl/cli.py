@@ -1,4 +1,5 @@
-"""The ``mira`` command line."""
+"""The ``mira`` command line: each command's signature and help, which tyro reads, and
+the one place that runs a command (``_run``), importing what it needs only then."""
 
 from __future__ import annotations
 
@@ -12,26 +13,19 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from mira_marl.config_options import bool_flag_value_error, expand_list_values, parse_options
+from mira_marl.config_options import bool_flag_value_error, expand_list_values
 from mira_marl.errors import UserError
+from mira_marl.provenance import provenance
+from mira_marl.training.errors import PARENT_ENV, NonFiniteError, RunInterrupted, die_with_parent
 
-#: What ``mira eval --render`` writes.
-VIDEO_SUFFIXES = (".gif", ".mp4")
 
+def _run(command: str, *args: Any, **kwargs: Any) -> None:
+    """Run ``command``'s work: ``mira_marl.commands.<command>`` with the parsed arguments."""
+    # lazy: the commands import torch, the envs and every algorithm, which mira --help,
+    # mira COMMAND --help and a mistyped command never need
+    from mira_marl import commands
 
-def check_video_path(what: str, path: Path) -> None:
-    """Refuse, before any work, a video file that cannot be written: another extension,
-    or an .mp4 without the video extra."""
-    from importlib.util import find_spec
-
-    suffix = path.suffix.lower()
-    if suffix not in VIDEO_SUFFIXES:
-        raise UserError(f"{what} must end in .gif or .mp4, got {str(path)!r}")
-    if suffix == ".mp4" and (find_spec("imageio") is None or find_spec("imageio_ffmpeg") is None):
-        raise UserError(
-            f"{what}: writing MP4 needs the video extra: pip install 'mira-marl[video]' "
-            "(or write a .gif)"
-        )
+    getattr(commands, command)(*args, **kwargs)
 
 
 def render(
@@ -54,32 +48,12 @@ def render(
         env_option: scenario option as key=value, e.g. num_predators=4, as mira train takes it.
         fps: frames per second of the video.
     """
-    from mira_marl.envs import make_vec_env
-    from mira_marl.envs.render import rollout_frames, write_video
-    from mira_marl.limits import MAX_RENDER_STEPS, check_int_range
-
-    if fps < 1:
-        raise ValueError(f"fps must be >= 1, got {fps}")
-    if steps is not None:
-        check_int_range("steps", steps, 1, MAX_RENDER_STEPS)
-    if out.suffix.lower() not in (".gif", ".mp4"):
-        raise ValueError(f"out must end in .gif or .mp4, got {str(out)!r}")
-    vec = make_vec_env(
-        env, 1, seed=seed, continuous_actions=not discrete, **parse_options(env_option)
-    )
-    frames = rollout_frames(vec, steps=steps, seed=seed)
-    path = write_video(frames, out, fps=fps)
-    print(f"wrote {len(frames)} frames to {path}")
+    _run("render", **locals())
 
 
 def envs() -> None:
     """List the built-in scenarios with their options and defaults."""
-    from mira_marl.envs import SCENARIOS, SCRIPTED_POLICIES, scenario_options
-
-    for name in SCENARIOS:
-        opts = ", ".join(f"{k}={v!r}" for k, v in scenario_options(name).items())
-        print(f"{name}: {opts}")
-    print(f"scripted policies: {', '.join(sorted(SCRIPTED_POLICIES))}")
+    _run("envs")
 
 
 def evaluate(
@@ -107,46 +81,7 @@ def evaluate(
         env_option: scenario option key=value overriding the run's, e.g. prey_policy=flee; it must keep the learners' observation and action shapes.
         trust_env: let the run's saved config.json build this MODULE:FACTORY env (building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """
-    from mira_marl.training.evaluation import evaluate_run, load_policy
-
-    if render is not None:  # before the evaluation, which may take minutes
-        check_video_path("render", render)
-    overrides = parse_options(env_option)
-    res = evaluate_run(
-        run_dir,
-        checkpoint=checkpoint,
-        episodes=episodes,
-        seed=seed,
-        backend=backend,
-        deterministic=not stochastic,
-        env_options=overrides,
-        trust_env=trust_env,
-    )
-    against = f" with {overrides}" if overrides else ""
-    print(
-        f"{res['algo']} {res['checkpoint']} on {res['backend']}{against}: return {res['mean']:.2f} "
-        f"+- {res['std']:.2f} over {res['episodes']} episodes "
-        f"({'stochastic' if stochastic else 'deterministic'} actions)"
-    )
-    for name, t in res["teams"].items():
-        print(f"  {name}: {t['mean']:.2f} +- {t['std']:.2f}")
-    if render is not None:
-        from mira_marl.algos.base import act_in
-        from mira_marl.envs import is_factory_name
-        from mira_marl.envs.render import rollout_frames, write_video
-        from mira_marl.limits import MAX_RENDER_STEPS
-        from mira_marl.training.runner import build_envs
-
-        cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
-        # render=True: a PettingZoo factory is asked for render_mode="rgb_array". Its
-        # episode length is the env's own, so draw until the episode ends (within the cap).
-        env = build_envs(cfg, 1, seed, overrides, render=True)
-        steps = MAX_RENDER_STEPS if is_factory_name(cfg.env) else None
-        frames = rollout_frames(
-            env, lambda o, s: act_in(algo, env, o, s, not stochastic), steps=steps, seed=seed
-        )
-        env.close()
-        print(f"wrote {len(frames)} frames to {write_video(frames, render)}")
+    _run("evaluate", **locals())
 
 
 def export(
@@ -168,15 +103,7 @@ def export(
         checkpoint: checkpoint file name in run_dir/checkpoints (default: the newest).
         trust_env: let the run's saved config.json build this MODULE:FACTORY env (to read its spaces; building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """
-    from mira_marl.training.evaluation import load_run_policy
-
-    policy = load_run_policy(run_dir, checkpoint, trust_env)
-    path = policy.save(out)
-    print(
-        f"wrote {path} ({policy.algo_name}, {policy.source['checkpoint']}, agents "
-        f"{', '.join(policy.agents)}; {path.stat().st_size / 1e6:.2f} MB); load it with "
-        "mira_marl.load_exported or torch.load(path, weights_only=True)"
-    )
+    _run("export", **locals())
 
 
 def crossplay(
@@ -204,46 +131,12 @@ def crossplay(
         pool: the types the switching prey draws from (default: prey_types without mixture).
         trust_env: let the runs' saved config.json build this MODULE:FACTORY env (building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """
-    from mira_marl import crossplay as cp
-
-    teams = cp.parse_teams(runs, trust_env)
-    result = cp.crossplay(
-        teams, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint, trust_env=trust_env
-    )
-    print(f"crossplay: {cp.write_crossplay(result, out)}")
-    if switch:
-        chosen = pool or [t for t in prey_types if t != "mixture"]
-        res = cp.adaptation(
-            teams,
-            chosen,
-            switch,
-            episodes=episodes,
-            seed=seed,
-            checkpoint=checkpoint,
-            trust_env=trust_env,
-        )
-        print(f"adaptation: {cp.write_adaptation(res, out)}")
+    _run("crossplay", **locals())
 
 
 def train(argv: Sequence[str]) -> None:
     """Train an algorithm on a scenario (mira train --help for every option)."""
-    from mira_marl.train_args import parse_train_args
-    from mira_marl.training.runner import train as run_training
-
-    cfg = parse_train_args(argv)
-    cfg.validate()
-    if cfg.resume is not None:  # a finished run says so rather than finishing again
-        from mira_marl.training.resume import check_not_finished
-        from mira_marl.training.seed_batch import seed_dir
-
-        runs = [seed_dir(cfg.resume, s) for s in cfg.seeds] if cfg.seeds else [cfg.resume]
-        check_not_finished(cfg, runs)
-    if cfg.seeds:  # seed-batched: every seed in this one process
-        from mira_marl.training.seed_batch import train_seeds
-
-        train_seeds(cfg, resume=cfg.resume is not None)
-        return
-    run_training(cfg, resume=cfg.resume is not None)
+    _run("train", argv)
 
 
 def sweep(
@@ -291,95 +184,7 @@ def sweep(
         batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where their settings allow it (every built-in algorithm; a trial with a team_algo runs alone).
         trust_env: with --resume: let the recorded sweep (sweep.json, the trials' config.json) build this MODULE:FACTORY env, which imports and runs that module's code; refused without this flag, as a sweep directory may come from someone else. A factory in your own sweep file or --envs needs no flag. Give each factory exactly as the runs name it.
     """
-    import time
-
-    from mira_marl import sweep as sw
-    from mira_marl.envs import is_factory_name
-
-    # Key=value forms first: "--set episodes 100" would otherwise read 100 as a sweep file.
-    fixed = sw.parse_assignments(set, "set", as_list=False)
-    swept = sw.parse_assignments(grid, "grid", as_list=True)
-    if resume is not None:
-        if file is not None or algos or envs or set or grid:
-            raise ValueError(
-                "--resume takes the recorded sweep; give no file, --algos, --envs, --set or --grid"
-            )
-        groups, _ = sw.load_manifest(resume)
-        out = resume
-        # A recorded sweep is a saved file: only the factories named by --trust-env.
-        trusted = list(trust_env)
-    else:
-        groups = sw.command_line_groups(file, algos, envs, seeds, fixed, swept)
-        # The user's own sweep file or --envs: its factories are their choice.
-        trusted = [*trust_env, *(e for g in groups for e in g.envs if is_factory_name(e))]
-    if dry_run:
-        _list_trials(groups, trusted if resume is not None else None)
-        return
-    out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
-    _run_and_report(
-        out,
-        groups,
-        report,
-        backend,
-        address,
-        jobs,
-        threads,
-        max_retries,
-        batch_seeds,
-        trust_env=trusted if resume is not None else None,
-        report_trust=trusted,
-    )
-
-
-def _run_and_report(
-    out,
-    groups,
-    report,
-    backend,
-    address,
-    jobs,
-    threads,
-    max_retries,
-    batch_seeds=False,
-    trust_env: list[str] | None = None,
-    report_trust: list[str] | None = None,
-) -> None:
-    """Run a sweep, write its report, exit 1 if any trial failed. ``trust_env``: the
-    ``MODULE:FACTORY`` envs a recorded sweep may build (None: the sweep is the user's own
-    file or command line); ``report_trust``: those the report may build."""
-    from mira_marl import sweep as sw
-
-    result = sw.run_sweep(
-        out,
-        groups,
-        backend=backend,
-        jobs=jobs,
-        threads=threads,
-        max_retries=max_retries,
-        address=address,
-        batch_seeds=batch_seeds,
-        trust_env=trust_env,
-    )
-    if report and result.done:
-        from mira_marl.report import build_report
-
-        print(f"report: {build_report(out, trust_env=report_trust or ())}")
-    if not result.ok:
-        raise SystemExit(1)
-
-
-def _list_trials(groups, trust_env: list[str] | None = None) -> None:
-    from mira_marl import sweep as sw
-
-    notes: list[str] = []
-    trials = sw.expand(groups, notes)
-    for note in notes:
-        print(f"mira sweep: {note}", file=sys.stderr)
-    sw.validate_trials(trials, trust_env)
-    for t in trials:
-        # Shell-quoted: a value such as prey_pool=('random', 'flee') pastes as one word.
-        print(f"{t.name}: mira train {shlex.join(t.args())}")
-    print(f"{len(trials)} trials (valid)")
+    _run("sweep", **locals())
 
 
 def report(
@@ -389,12 +194,14 @@ def report(
     sigma: float = 0.0,
     last: int = 100,
     bootstrap: int = 10_000,
-    crossplay_episodes: int = 64,
-    random_episodes: int = 2000,
-    trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
     margin: float = 15.0,
 ) -> None:
     """Write a sweep's Markdown report with PNG figures and CSV tables.
+
+    The report reads the sweep directory only, and runs nothing: the random-policy
+    reference and a non-stationarity sweep's crossplay and adaptation are those the sweep
+    stored when it finished; one that is missing is a line naming the command that stores
+    it (mira sweep --resume SWEEP_DIR).
 
     Args:
         sweep_dir: directory written by mira sweep (or mira reproduce).
@@ -402,29 +209,9 @@ def report(
         sigma: Gaussian smoothing of the curves in episodes (0: the paper's 35 predator_prey, 15 otherwise).
         last: episodes at the end of training that CR and the box plots use.
         bootstrap: resamples of the 95% bootstrap confidence intervals (1 to 1,000,000).
-        crossplay_episodes: evaluation episodes per run and prey type for the crossplay and adaptation sections of a non-stationarity sweep.
-        random_episodes: episodes of the uniform random policy measured per setting, the reference row of every table and the dashed line of every learning-curve figure.
-        trust_env: let the runs' saved config.json build this MODULE:FACTORY env for the random-policy reference (and crossplay), which imports and runs that module's code; without it such a setting gets no random reference, with a note. Give each factory exactly as the runs name it.
         margin: equivalence margin of the pairwise comparisons' TOST, in CR units (the primary endpoint's: 15 for the MIRA against MASAC protocol).
     """
-    from mira_marl.report import build_report
-
-    if crossplay_episodes < 2:
-        raise ValueError(f"crossplay_episodes must be >= 2, got {crossplay_episodes}")
-    if random_episodes < 2:
-        raise ValueError(f"random_episodes must be >= 2, got {random_episodes}")
-    path = build_report(
-        sweep_dir,
-        out=out,
-        sigma=sigma,
-        last=last,
-        bootstrap=bootstrap,
-        crossplay_episodes=crossplay_episodes,
-        random_episodes=random_episodes,
-        trust_env=trust_env,
-        margin=margin,
-    )
-    print(f"report: {path}")
+    _run("report", **locals())
 
 
 def reproduce(
@@ -462,32 +249,7 @@ def reproduce(
         calibration_episodes: training episodes timed per trial shape for --estimate.
         batch_seeds: run each variant's seeds as one seed-batched process (mira train --seeds) where its settings allow it (every built-in algorithm; a trial with a team_algo runs alone).
     """
-    from mira_marl.profiles import PROFILES
-
-    groups = PROFILES[profile]()
-    out = out or Path("sweeps") / f"reproduce-{profile}"
-    if dry_run:
-        _list_trials(groups)
-        return
-    if estimate:
-        from mira_marl.estimate import estimate as run_estimate
-        from mira_marl.estimate import format_estimate
-
-        costs = run_estimate(
-            groups,
-            calibration_episodes=calibration_episodes,
-            threads=threads,
-            batch_seeds=batch_seeds,
-        )
-        print(f"reproduce --profile {profile}: estimated cost")
-        print(format_estimate(costs, threads))
-        return
-    if profile in ("quick", "nonstationary"):
-        print(
-            f"reproduce --profile {profile}: a REDUCED budget (see docs/sweeps.md); its numbers show "
-            "trends and are not comparable with the paper's tables"
-        )
-    _run_and_report(out, groups, True, backend, address, jobs, threads, max_retries, batch_seeds)
+    _run("reproduce", **locals())
 
 
 #: Subcommands taking parsed arguments (tyro builds their --help from the signature).
@@ -505,8 +267,6 @@ COMMANDS: dict[str, Callable[..., Any]] = {
 
 def version_line() -> str:
     """``mira --version``: the package version, its git commit where known, and torch's."""
-    from mira_marl.provenance import provenance
-
     p = provenance()
     commit = p.get("git_commit") or "unknown commit"
     dirty = " (modified)" if p.get("dirty") else ""
@@ -553,18 +313,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             file=sys.stderr,
         )
         raise SystemExit(2)
-    from mira_marl.training.errors import NonFiniteError, RunInterrupted
-
     try:
         if cmd == "train":
             if argv is None:  # this process's own command line: it exits when train ends
-                import signal
-
-                from mira_marl.training.runner import StopOnSignal
-
-                StopOnSignal.after_sigterm_stop = signal.SIG_IGN
-            from mira_marl.sweep import die_with_parent
-
+                _run("exit_after_sigterm_stop")
             die_with_parent()  # a sweep's trial never outlives the sweep
             train(rest)
         else:
@@ -594,7 +346,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             raise SystemExit(2) from None
         # A bug: said to be one, with its traceback kept in a file to attach to a report.
         path = write_traceback(exc, args)
-        if os.environ.get("MIRA_SWEEP_PARENT_PID"):  # a sweep's trial (sweep.PARENT_ENV):
+        if os.environ.get(PARENT_ENV):  # a sweep's trial (training.errors.PARENT_ENV):
             # its log is its record (and may be all that comes back from a Ray worker).
             import traceback
 
@@ -697,6 +449,8 @@ def _out_of_memory(exc: BaseException) -> str | None:
         return None
     asked = re.search(r"allocate (\d+) bytes", text)
     if asked:
+        # lazy: limits imports the config and the algorithms; only a failed allocation
+        # (after they were imported) reads it
         from mira_marl.limits import human_bytes
 
         size = f" of {human_bytes(int(asked.group(1)))}"

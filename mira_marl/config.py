@@ -1,8 +1,10 @@
 """Typed experiment configuration, config files and validation.
 
-``TrainConfig`` holds the runner's settings and one field per algorithm config (the
-command line shows each as its own group, e.g. ``--masac.lr-actor``). A JSON or TOML
-file with the same nesting can be loaded and then overridden by flags.
+``TrainConfig`` holds the runner's settings and one field per algorithm config group
+(the command line shows each as its own group, e.g. ``--masac.lr-actor``), which each
+algorithm's module declares with the algorithm (``mira_marl.algos.registry``); every
+check of an algorithm's name, groups or capabilities reads that registry. A JSON or
+TOML file with the same nesting can be loaded and then overridden by flags.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ import copy
 import dataclasses
 import difflib
 import functools
-import importlib
 import json
 import math
 import types
@@ -19,140 +20,20 @@ import typing
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import tyro
 
-from mira_marl.algos.coma import COMAConfig
-from mira_marl.algos.controls import RNNConfig
-from mira_marl.algos.maac import MAACConfig
-from mira_marl.algos.maddpg import MADDPGConfig
-from mira_marl.algos.mambpo import MAMBPOConfig
-from mira_marl.algos.masac import MASACConfig
-from mira_marl.algos.mira import MIRAConfig
-from mira_marl.algos.vdn import VDNConfig
-from mira_marl.config_options import parse_value
+from mira_marl.algos.registry import ALGORITHMS, GROUPS, AlgoEntry, config_groups
+from mira_marl.config_options import parse_options, parse_value
+from mira_marl.defaults import MAX_EPISODES, check_int_range, paper_sigma
+from mira_marl.envs import env_factory, is_factory_name, scenario_class, scenario_options
 from mira_marl.errors import UserError
+from mira_marl.extras import wandb_module
 from mira_marl.validation import check_ints
 
 if TYPE_CHECKING:
     from mira_marl.algos.base import Algorithm
-
-
-@dataclass(frozen=True)
-class AlgoEntry:
-    """What ``--algo NAME`` builds."""
-
-    module: str
-    cls: str
-    #: The TrainConfig field holding the algorithm's own settings.
-    config_field: str
-    #: Settings the preset fixes on top of that config (the paper's ablations).
-    preset: tuple[tuple[str, Any], ...] = ()
-    summary: str = ""
-
-
-ALGORITHMS: dict[str, AlgoEntry] = {
-    "masac": AlgoEntry(
-        "mira_marl.algos.masac", "MASAC", "masac", summary="multi-agent soft actor-critic"
-    ),
-    "mira-w": AlgoEntry(
-        "mira_marl.algos.masac", "MASAC", "masac", summary="MIRA without world model or z (= masac)"
-    ),
-    "maddpg": AlgoEntry(
-        "mira_marl.algos.maddpg",
-        "MADDPG",
-        "maddpg",
-        summary="deterministic actors, centralised critics (Lowe et al. 2017)",
-    ),
-    "coma": AlgoEntry(
-        "mira_marl.algos.coma",
-        "COMA",
-        "coma",
-        summary="counterfactual multi-agent policy gradients (Foerster et al. 2018)",
-    ),
-    "maac": AlgoEntry(
-        "mira_marl.algos.maac",
-        "MAAC",
-        "maac",
-        summary="actor-attention-critic (Iqbal and Sha 2019)",
-    ),
-    "vdn": AlgoEntry(
-        "mira_marl.algos.vdn",
-        "VDN",
-        "vdn",
-        summary="value decomposition, sum of per-agent Q (Sunehag et al. 2018)",
-    ),
-    "mambpo": AlgoEntry(
-        "mira_marl.algos.mambpo",
-        "MAMBPO",
-        "mambpo",
-        summary="MASAC on a learned world model's transitions (Willemsen et al. 2021)",
-    ),
-    "mira": AlgoEntry(
-        "mira_marl.algos.mira",
-        "MIRA",
-        "mira",
-        summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
-    ),
-    "mira-literal": AlgoEntry(
-        "mira_marl.algos.mira",
-        "MIRA",
-        "mira",
-        (
-            ("encoder_input", "imagined"),
-            ("target_z", "current"),
-            ("z_hold", 1),
-            ("critic_z", "sample"),
-            ("decoder", "none"),
-        ),
-        "MIRA as Algorithms 1-2 read literally: z from imagined rollouts, redrawn every step, "
-        "the transition's own z in the Bellman target",
-    ),
-    "mira-i": AlgoEntry(
-        "mira_marl.algos.mira",
-        "MIRA",
-        "mira",
-        (("beta", 0.0),),
-        "MIRA with beta = 0 (no information bottleneck)",
-    ),
-    "mira-q": AlgoEntry(
-        "mira_marl.algos.mira",
-        "MIRA",
-        "mira",
-        (("latent", "embedding"), ("beta", 0.0)),
-        "MIRA with a real-valued LSTM embedding instead of q(z | tau)",
-    ),
-    "masac-noise": AlgoEntry(
-        "mira_marl.algos.mira",
-        "MIRA",
-        "mira",
-        # target_z fixed as in every measured run of the control (for noise either is a
-        # draw independent of the state).
-        (
-            ("encoder_input", "noise"),
-            ("beta", 0.0),
-            ("target_z", "current"),
-            ("critic_z", "sample"),
-            ("decoder", "none"),
-        ),
-        "MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
-    ),
-    "masac-oracle": AlgoEntry(
-        "mira_marl.algos.controls",
-        "MASACOracle",
-        "masac",
-        summary="MASAC whose actors and critics also get the prey's hidden type, one-hot "
-        "(the upper bound of inferring it; needs prey_policy=mixture)",
-    ),
-    "masac-rnn": AlgoEntry(
-        "mira_marl.algos.controls",
-        "MASACRNN",
-        "rnn",
-        summary="MASAC whose actors also read an LSTM summary of their own past H steps "
-        "(memory alone: no z, KL, decoder or world model)",
-    ),
-}
 
 
 @dataclass
@@ -197,8 +78,6 @@ class ScheduleConfig:
             "schedule.",
             {"episodes": 1, "num_envs": 1, "max_cycles": 1, "buffer_size": 1},
         )
-        from mira_marl.limits import MAX_EPISODES, check_int_range
-
         # No machine trains past this budget (10^12 episodes once started with an ETA of
         # 16 million hours); the memory check sizes the rest before the run starts.
         check_int_range("schedule.episodes", self.episodes, 1, MAX_EPISODES)
@@ -260,8 +139,6 @@ class LoggingConfig:
                 f"logging.wandb_project must be a non-empty name, got {self.wandb_project!r}"
             )
         if self.wandb:
-            from mira_marl.training.wandb_log import wandb_module
-
             wandb_module()  # the one-line message where the package is missing, before any work
 
 
@@ -322,7 +199,24 @@ def device_available(device: str) -> bool | str:
     return True
 
 
+_C = typing.TypeVar("_C", bound=type)
+
+
+def _with_config_groups(cls: _C) -> _C:
+    """``cls`` with one field per registered config group after its own, for
+    ``@dataclass`` to make fields of: each algorithm's module declares its group
+    (``registry.config_group``), and importing the registry (above) imported every
+    built-in algorithm's module."""
+    for group in config_groups():
+        if group.name in cls.__annotations__:
+            raise TypeError(f"config group {group.name!r} would hide the setting of that name")
+        cls.__annotations__[group.name] = group.config_cls
+        setattr(cls, group.name, field(default_factory=group.config_cls))
+    return cls
+
+
 @dataclass
+@_with_config_groups
 class TrainConfig:
     """Train one algorithm on one scenario."""
 
@@ -368,22 +262,8 @@ class TrainConfig:
     """Evaluation, metrics, checkpoints, progress."""
     system: SystemConfig = field(default_factory=SystemConfig)
     """Device and speed."""
-    masac: MASACConfig = field(default_factory=MASACConfig)
-    """Soft actor-critic hyperparameters, shared by masac and every MIRA variant."""
-    mira: MIRAConfig = field(default_factory=MIRAConfig)
-    """World model, imagined rollouts and latent variable (mira, mira-literal, mira-i, mira-q, masac-noise)."""
-    maddpg: MADDPGConfig = field(default_factory=MADDPGConfig)
-    """MADDPG hyperparameters."""
-    vdn: VDNConfig = field(default_factory=VDNConfig)
-    """VDN hyperparameters."""
-    coma: COMAConfig = field(default_factory=COMAConfig)
-    """COMA hyperparameters."""
-    maac: MAACConfig = field(default_factory=MAACConfig)
-    """MAAC hyperparameters."""
-    mambpo: MAMBPOConfig = field(default_factory=MAMBPOConfig)
-    """MAMBPO's world model and model data (its soft actor-critic settings are masac's)."""
-    rnn: RNNConfig = field(default_factory=RNNConfig)
-    """masac-rnn's memory of the agent's own past (its soft actor-critic settings are masac's)."""
+    # One field per algorithm config group follows (``masac``, ``mira``, ...), added from
+    # the registry by ``_with_config_groups``.
 
     @classmethod
     def from_settings(cls, settings: dict[str, Any]) -> TrainConfig:
@@ -467,15 +347,10 @@ class TrainConfig:
     def sigma(self) -> float:
         if self.logging.smoothing_sigma > 0:
             return self.logging.smoothing_sigma
-        from mira_marl.training.metrics import paper_sigma
-
         return paper_sigma(self.env)
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field, its value and what is allowed."""
-        from mira_marl.config_options import parse_options
-        from mira_marl.envs import env_factory, is_factory_name, scenario_class, scenario_options
-
         if self.algo not in ALGORITHMS:
             raise UserError(f"algo must be one of {sorted(ALGORITHMS)}, got {self.algo!r}")
         if self.checkpoint is not None and self.resume is None:
@@ -565,8 +440,11 @@ class TrainConfig:
             self.team_config(team).validate()
         self.logging.validate()
         self.system.validate()
-        # MIRA's variants train with the masac group too; each config knows its flag prefix.
-        self.masac.validate()
+        # Groups other algorithms build from (MIRA's variants train with masac's too) are
+        # checked on every run; each config knows its flag prefix.
+        for group in GROUPS.values():
+            if group.shared:
+                getattr(self, group.name).validate()
         self.algo_config().validate()
         # What the algorithm needs of the env (masac-oracle: a hidden prey type), now.
         refusal = _algo_class(entry).env_refusal(self)
@@ -670,16 +548,8 @@ def did_you_mean(name: str) -> str:
 
 def algo_groups(algo: str) -> set[str]:
     """The algorithm-specific setting groups ``algo`` reads (MIRA's variants read masac's
-    soft actor-critic settings besides their own)."""
-    entry = ALGORITHMS[algo]
-    groups = {entry.config_field}
-    if entry.module in (
-        "mira_marl.algos.mira",
-        "mira_marl.algos.mambpo",
-        "mira_marl.algos.controls",
-    ):
-        groups.add("masac")
-    return groups
+    soft actor-critic settings besides their own: ``AlgoEntry.reads``)."""
+    return set(ALGORITHMS[algo].groups)
 
 
 def group_readers(group: str) -> list[str]:
@@ -879,7 +749,7 @@ def _from_dict(cls: type, data: dict[str, Any], where: str, errors: list[str]) -
 
 
 def _algo_class(entry: AlgoEntry) -> type[Algorithm]:
-    return cast("type[Algorithm]", getattr(importlib.import_module(entry.module), entry.cls))
+    return entry.algorithm
 
 
 def _off_policy(entry: AlgoEntry) -> bool:

@@ -9,6 +9,10 @@
 A *team* is one label with one or more run directories (seeds). With two or more runs
 the CI is a t-interval over the runs' means (seeds are the unit); with one run, over its
 evaluation episodes. Every output records the provenance of the code that made it.
+
+``evaluate_sweep`` runs both on a non-stationarity sweep's teams (``mira sweep`` when the
+sweep ends) and stores them in the sweep directory, where ``mira report`` reads them: the
+report itself evaluates nothing.
 """
 
 from __future__ import annotations
@@ -22,13 +26,41 @@ from typing import Any
 import numpy as np
 import torch
 
+from mira_marl.config_options import parse_options
 from mira_marl.envs import is_factory_name, scenario_options
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
 from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
 from mira_marl.provenance import provenance
+from mira_marl.report import (
+    ADAPTATION_DIR,
+    ADAPTATION_TAG,
+    CROSSPLAY_DIR,
+    CROSSPLAY_TAG,
+    interval_text,
+    load_runs,
+    read_json_object,
+    tag_teams,
+    team_trials,
+)
+from mira_marl.sweep import load_manifest
 from mira_marl.training import io
-from mira_marl.training.evaluation import eval_envs, load_policy, prey_overrides, rollout_steps
+from mira_marl.training.evaluation import (
+    eval_envs,
+    load_policy,
+    load_run_config,
+    prey_overrides,
+    rollout_steps,
+)
 from mira_marl.training.metrics import t_interval
+from mira_marl.training.plots import pyplot, save_figure
+
+#: Evaluation episodes per run and prey type of a sweep's stored crossplay (its adaptation
+#: takes at least as many): what the report evaluated with when it still ran them.
+SWEEP_EPISODES = 64
+#: Evaluation episodes per run of a sweep's stored adaptation, at least.
+ADAPTATION_EPISODES = 64
+#: Steps between a switching prey's switches where its settings name none.
+DEFAULT_SWITCH = 10
 
 
 def parse_teams(
@@ -37,8 +69,6 @@ def parse_teams(
     """``["mira=runs/a", "mira=runs/b", "runs/c"]`` -> teams in first-seen order; a bare
     run directory is labelled with its algorithm (its config read as ``load_run_config``
     reads it, ``trust_env`` the factories allowed)."""
-    from mira_marl.training.evaluation import load_run_config
-
     teams: dict[str, list[Path]] = {}
     for item in items:
         label, sep, path = item.partition("=")
@@ -54,8 +84,6 @@ def parse_teams(
 
 def trained_prey(cfg) -> tuple[str, ...]:
     """The prey types a run met in training (its pool for a mixture)."""
-    from mira_marl.config_options import parse_options
-
     opts = {**scenario_options(cfg.env), **parse_options(cfg.env_option)}
     policy = opts.get("prey_policy")
     if policy == MIXTURE:
@@ -233,6 +261,58 @@ def adaptation(
     }
 
 
+def evaluate_sweep(
+    sweep_dir: Path, *, episodes: int | None = None, trust_env: Collection[str] = ()
+) -> list[Path]:
+    """Store a non-stationarity sweep's evaluations, made from its finished intact runs,
+    where ``mira report`` reads them: the crossplay of the teams trained against the
+    mixture prey (``report.CROSSPLAY_TAG``) with every prey type, in
+    ``SWEEP_DIR/crossplay/``, and the adaptation of those trained against the switching
+    prey (``report.ADAPTATION_TAG``) in ``SWEEP_DIR/adaptation/``. An evaluation stored
+    from the same runs and settings is kept. ``episodes``: per run and prey type (default
+    ``SWEEP_EPISODES``; the adaptation takes at least ``ADAPTATION_EPISODES``);
+    ``trust_env``: as for ``crossplay``. Returns the Markdown files written."""
+    sweep_dir = Path(sweep_dir)
+    episodes = SWEEP_EPISODES if episodes is None else episodes
+    if not {t.tag for t in load_manifest(sweep_dir)[1]} & {CROSSPLAY_TAG, ADAPTATION_TAG}:
+        return []  # nothing to evaluate: the runs are not read
+    runs = [r for r in load_runs(sweep_dir)[0] if not r.damage]
+    written = []
+    teams = tag_teams(runs, CROSSPLAY_TAG)
+    if teams:
+        types = list(DEFAULT_PREY_POOL)
+        sources = {"trials": team_trials(teams), "episodes": episodes, "prey_types": types}
+        if _stored_sources(sweep_dir, CROSSPLAY_DIR) != sources:
+            dirs = [(label, [r.run_dir for r in group]) for label, group in teams]
+            result = crossplay(dirs, types, episodes=episodes, trust_env=trust_env)
+            out = sweep_dir / CROSSPLAY_DIR
+            written.append(write_crossplay({**result, "sources": sources}, out))
+    teams = tag_teams(runs, ADAPTATION_TAG)
+    if teams:
+        # The setting's prey: every run of the tag trained with the same options.
+        sample = next(r for r in runs if r.trial.tag == ADAPTATION_TAG)
+        opts = parse_options(sample.config.get("env_option", []))
+        pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
+        switch = int(opts.get("prey_switch", 0)) or DEFAULT_SWITCH
+        n = max(episodes, ADAPTATION_EPISODES)
+        sources = {"trials": team_trials(teams), "episodes": n, "pool": pool, "switch": switch}
+        if _stored_sources(sweep_dir, ADAPTATION_DIR) != sources:
+            dirs = [(label, [r.run_dir for r in group]) for label, group in teams]
+            res = adaptation(dirs, pool, switch, episodes=n, trust_env=trust_env)
+            out = sweep_dir / ADAPTATION_DIR
+            written.append(write_adaptation({**res, "sources": sources}, out))
+    return written
+
+
+def _stored_sources(sweep_dir: Path, name: str) -> Any:
+    """What a stored evaluation was made from (None: nothing stored, or unreadable)."""
+    path = sweep_dir / name / f"{name}.json"
+    try:
+        return read_json_object(path).get("sources") if path.exists() else None
+    except ValueError:  # damaged: made again
+        return None
+
+
 def recovery_steps(curve: np.ndarray, reference: np.ndarray, width: int = 3) -> int:
     """First k from which the ``width``-step moving average of ``curve`` stays at or above
     that of ``reference``; ``len(curve)`` if it never does."""
@@ -248,12 +328,6 @@ def recovery_steps(curve: np.ndarray, reference: np.ndarray, width: int = 3) -> 
         if ok[i:].all():
             return i
     return k
-
-
-def _fmt(mean: float, lo: float, hi: float) -> str:
-    if math.isnan(lo):
-        return f"{mean:.1f}"
-    return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
 def write_crossplay(result: dict[str, Any], out: Path) -> Path:
@@ -280,7 +354,7 @@ def write_crossplay(result: dict[str, Any], out: Path) -> Path:
         for kind in types:
             r = cell[(team, kind)]
             mark = "*" if r["seen_in_training"] else ""
-            cells.append(_fmt(r["mean"], r["ci_low"], r["ci_high"]) + mark)
+            cells.append(interval_text(r["mean"], r["ci_low"], r["ci_high"]) + mark)
         lines.append(
             f"| {team} ({cell[(team, types[0])]['runs']} runs) | " + " | ".join(cells) + " |"
         )
@@ -291,8 +365,6 @@ def write_crossplay(result: dict[str, Any], out: Path) -> Path:
 
 
 def _heatmap(teams, types, cell, path: Path) -> None:
-    from mira_marl.training.plots import pyplot, save_figure
-
     plt = pyplot()
     grid = np.array([[cell[(t, k)]["mean"] for k in types] for t in teams])
     fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(types), 1.0 + 0.6 * len(teams)))
@@ -314,8 +386,6 @@ def _heatmap(teams, types, cell, path: Path) -> None:
 
 def write_adaptation(result: dict[str, Any], out: Path) -> Path:
     """``adaptation.md``, ``adaptation.json`` and ``adaptation.png`` (curves)."""
-    from mira_marl.training.plots import pyplot, save_figure
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     io.write_json(out / "adaptation.json", {**result, "provenance": provenance()})
@@ -338,7 +408,7 @@ def write_adaptation(result: dict[str, Any], out: Path) -> Path:
         rec = team["recovery_steps"]
         lines.append(
             f"| {team['team']} | {team['runs']} | {team['pre']:.2f} | "
-            f"{_fmt(team['deficit'], team['ci_low'], team['ci_high'])} | "
+            f"{interval_text(team['deficit'], team['ci_low'], team['ci_high'])} | "
             f"{rec if rec < k else f'>= {k}'} |"
         )
         ax.plot(range(k), team["curve"], color=color, label=f"{team['team']} (switch)")

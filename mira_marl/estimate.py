@@ -33,6 +33,9 @@ from mira_marl.sweep import (
     seed_batches,
     validate_trials,
 )
+from mira_marl.train_args import parse_train_args
+from mira_marl.training.runner import Runner
+from mira_marl.training.seed_batch import SeedBatchRunner
 
 #: Overrides that do not change what an episode costs.
 _FREE = ("schedule.episodes", "schedule.warmup_steps", "schedule.buffer_size")
@@ -71,10 +74,6 @@ def calibrate(trial: Trial, episodes: int, threads: int, seeds: Sequence[int] = 
     """Seconds per training episode of ``trial``'s shape: ``episodes`` episodes after a
     warm-up of two batches, timed between the first and the last logging row after it.
     ``seeds``: of a seed-batched process training these seeds (one episode of each)."""
-    from mira_marl.train_args import parse_train_args
-    from mira_marl.training.runner import Runner
-    from mira_marl.training.seed_batch import SeedBatchRunner
-
     cfg = parse_train_args(trial.args(), quiet=True)
     sched = cfg.schedule
     batch = sched.num_envs

@@ -1,17 +1,19 @@
-"""Sizes checked before a run starts, and the bounds of the counts users type.
+"""Sizes checked before a run starts.
 
 A setting typed with a few zeros too many should fail in one line that names it, before
 anything is allocated, not as an allocator traceback minutes later (or a machine that
-swaps itself to a standstill). ``check_run_memory`` adds up what a training run will
-hold (the replay buffer from its exact tensor shapes, the networks with their gradients
-and Adam moments, the training and evaluation env batches, an update batch) and refuses a
-run that needs more than the machine has available. The estimate leaves out what the
+swaps itself to a standstill). The bounds of the counts users type live in
+``defaults``, below the config that checks them; ``check_run_memory`` adds up what a
+training run will hold (the replay buffer from its exact tensor shapes, the networks
+with their gradients and Adam moments, the training and evaluation env batches, an
+update batch) and refuses a run that needs more than the machine has available. The estimate leaves out what the
 process already holds and the short-lived activations of an update, so it is a lower
 bound: a run that passes can still be tight, one that fails cannot fit.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -19,27 +21,22 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import IO, Any
 
-from mira_marl.errors import UserError
+from mira_marl.algos.base import EnvSpec
+from mira_marl.buffers import ReplayBuffer, storage_nbytes
+from mira_marl.config import ALGORITHMS
 
-#: ``schedule.episodes`` at most: 10^9 episodes are 2.5 x 10^10 env steps at the default
-#: episode length, weeks even on a GPU at 10^4 steps/s; the paper trains 5 x 10^4.
-MAX_EPISODES = 10**9
-#: ``mira report --bootstrap`` at most: each interval draws resamples x seeds indices,
-#: and past 10^6 resamples the percentiles no longer move.
-MAX_BOOTSTRAP = 10**6
-#: ``mira render --steps`` at most: every frame (700 x 700 RGB, 1.5 MB) is held until
-#: the video is written, so 1,000 steps are 1.5 GB (40 episodes of predator-prey).
-MAX_RENDER_STEPS = 1000
+# The bounds of typed counts (``defaults``), which the report and others import from here.
+from mira_marl.defaults import (  # noqa: F401
+    MAX_BOOTSTRAP,
+    MAX_EPISODES,
+    MAX_RENDER_STEPS,
+    check_int_range,
+)
+from mira_marl.errors import UserError
+from mira_marl.training.build import build_algorithm, build_envs, replay_capacity
+
 #: An ETA longer than this gets a warning once it is measured.
 ETA_WARN_S = 7 * 24 * 3600.0
-
-
-def check_int_range(name: str, value: Any, low: int, high: int) -> int:
-    """``value`` if it is an integer in ``[low, high]``; else ``ValueError`` naming the
-    field, the value and the allowed range, in one line."""
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise UserError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
-    return value
 
 
 def human_bytes(n: float) -> str:
@@ -208,10 +205,6 @@ def _deferred_build(build: Callable[[], Any], limit: int = 1 << 26) -> Any:
 def _width_settings(cfg: Any) -> str:
     """The network-width settings that differ from their defaults, e.g.
     ``masac.hidden=(100000, 100000)`` (or the algorithm's name where none do)."""
-    import dataclasses
-
-    from mira_marl.config import ALGORITHMS
-
     groups = [ALGORITHMS[cfg.algo].config_field]
     if _batch_field(cfg).startswith("masac."):  # MASAC's actors and critics underneath
         groups = list(dict.fromkeys([*groups, "masac"]))
@@ -234,11 +227,6 @@ def run_memory_parts(cfg: Any, seeds_in_process: int = 1) -> tuple[list[MemoryPa
     Also returns the ``EnvSpec`` read from that env, which is the run's own (it does not
     depend on the number of envs), so the run need not derive it again."""
     import torch
-
-    from mira_marl.algos.base import EnvSpec
-    from mira_marl.buffers import ReplayBuffer, storage_nbytes
-    from mira_marl.config import ALGORITHMS
-    from mira_marl.training.runner import build_algorithm, build_envs, replay_capacity
 
     sched, s = cfg.schedule, seeds_in_process
     env = build_envs(cfg, 1, cfg.seed)  # the scenario's shapes (its counts are checked here)
@@ -349,8 +337,6 @@ def check_run_memory(cfg: Any, seeds_in_process: int = 1) -> Any:
 def _batch_field(cfg: Any) -> str:
     """The setting of the algorithm's batch size: its own group's, or masac's for the
     algorithms that train MASAC's losses (the MIRA variants, MAMBPO)."""
-    from mira_marl.config import ALGORITHMS
-
     group = ALGORITHMS[cfg.algo].config_field
     return f"{group if hasattr(getattr(cfg, group), 'batch_size') else 'masac'}.batch_size"
 

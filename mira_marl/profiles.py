@@ -27,13 +27,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from mira_marl.config import setting_applies
 from mira_marl.sweep import SweepGroup
 
 COMPARISON = ["mira", "maddpg", "coma", "maac", "vdn"]
-#: MIRA variants that have a world model, and the flag that keeps it training.
-MODEL_VARIANTS = ["mira", "mira-q", "mira-i"]
-PAPER_WORLD_MODEL = {"mira.world_model": "always"}
 ABLATIONS = ["mira-w", "mira-q", "mira-i"]
+#: The flag that keeps a world model training, and the algorithms of the comparison and
+#: the ablations it applies to (the registry's: those reading the group, without a
+#: preset fixing it; mira, mira-q and mira-i, not mira-w, which is masac).
+PAPER_WORLD_MODEL = {"mira.world_model": "always"}
+MODEL_VARIANTS = [
+    a
+    for a in dict.fromkeys(COMPARISON + ABLATIONS)
+    if all(setting_applies(key, a) for key in PAPER_WORLD_MODEL)
+]
 SCENARIOS = ["predator_prey", "cooperative_navigation"]
 #: Table 5's grid, and the self-adjusted H (Section 6's future work).
 H_SWEEP: list[int | str] = [1, 3, 5, 10, "auto"]

@@ -6,7 +6,9 @@ import functools
 import subprocess
 from pathlib import Path
 
-from mira_marl import __version__
+#: The package's version (``mira_marl.__version__``), here with the rest of what names the
+#: code that wrote a file, so that everything recording it imports it from below.
+__version__ = "0.1.0"
 
 
 @functools.cache

@@ -7,26 +7,36 @@ Writes ``report.md`` with PNGs under ``figures/`` and CSVs under ``tables/``:
 - learning curves (Figures 4-5, 6a-b): Gaussian-smoothed, mean and min-max band over seeds;
 - box plots of the end-of-training episode returns (Figure 6c-d);
 - opponent-model loss per agent (Figures 7-8);
-- the H sweep (Table 5, Figure 9): every ``mira-literal`` (and ``mira``) run grouped by its
-  rollout horizon;
+- the H sweep (Table 5, Figure 9): the runs of every algorithm whose runs differ in their
+  rollout horizon, grouped by it;
 - the ablation table (Table 4) and the wall-clock and env-step cost of every run.
 
 CR and CD are recomputed from each run's ``episodes.csv`` (so ``sigma`` and ``last``
 apply to every run alike); unfinished trials are listed and left out.
+
+The report is a function of the sweep directory: it builds no env and runs no policy.
+The random policy's reference is what the sweep stored when it finished
+(``sweep.RANDOM_REFERENCE``), a non-stationarity sweep's crossplay and adaptation what
+``crossplay.evaluate_sweep`` stored (``mira sweep`` runs it when the sweep ends); a
+result that is not stored is one line naming the command that computes it.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import shlex
+import sys
 from collections import defaultdict
 from collections.abc import Collection, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mira_marl.config import ALGORITHMS
+from mira_marl.envs import is_factory_name
 from mira_marl.limits import MAX_BOOTSTRAP, check_int_range
 from mira_marl.provenance import commit_of, provenance
 from mira_marl.stats import (
@@ -38,8 +48,22 @@ from mira_marl.stats import (
     indistinguishable,
     summarize,
 )
-from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
-from mira_marl.training.io import atomic_write_text, read_csv, write_csv
+from mira_marl.sweep import (
+    RANDOM_REFERENCE,
+    Trial,
+    is_finished,
+    load_manifest,
+    reference_key,
+    trial_dir,
+)
+from mira_marl.training.build import algorithm_class
+from mira_marl.training.io import (
+    atomic_write_bytes,
+    atomic_write_text,
+    read_csv,
+    regular_file_opener,
+    write_csv,
+)
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,
@@ -48,8 +72,9 @@ from mira_marl.training.metrics import (
 )
 from mira_marl.training.plots import YLABEL, plot_curves, save_figure
 
-ABLATION_ALGOS = ("mira", "mira-w", "masac", "mira-q", "mira-i")
-#: Table 4: what each preset keeps of MIRA.
+#: Table 4 of the paper: the presets it lists, in its order, and what each keeps of MIRA
+#: (world model, latent z, KL weight; ``beta``: the run's own ``mira.beta``). The paper
+#: names these presets; the registry has no field that says which method a preset ablates.
 ABLATION_ROWS = {
     "mira-w": ("no", "none", "-"),
     "masac": ("no", "none", "-"),
@@ -57,6 +82,18 @@ ABLATION_ROWS = {
     "mira-i": ("yes", "Gaussian q(z \\| tau)", "0 (no bottleneck)"),
     "mira": ("yes", "Gaussian q(z \\| tau)", "beta"),
 }
+#: The presets of Table 4 drawn with the ablations only (Figure 6), not among the learning
+#: curves of Figures 4-5 (mira-w is masac under another name).
+ABLATION_ONLY = ("mira-w", "mira-q", "mira-i")
+#: The settings (``SweepGroup.tag``, as ``profiles.nonstationary_settings`` names them)
+#: whose runs a non-stationarity sweep evaluates further: the mixture-trained teams
+#: against every prey type (crossplay), the switching-trained after a switch (adaptation).
+CROSSPLAY_TAG = "mixture"
+ADAPTATION_TAG = "switching"
+#: Where those evaluations are stored, under the sweep directory: ``crossplay/crossplay.json``
+#: and ``adaptation/adaptation.json`` with their Markdown, CSV and figure beside them.
+CROSSPLAY_DIR = "crossplay"
+ADAPTATION_DIR = "adaptation"
 
 
 @dataclass
@@ -111,45 +148,74 @@ class RunRecord:
         return self.trial.label != self.trial.algo
 
 
-class RandomReferences:
-    """The uniform random policy's return in each setting the runs trained in (measured
-    once per setting: scenario, options, episode length, action kind).
+#: The reference of a setting without a stored measurement: no verdict, no dashed line.
+NO_REFERENCE = {"mean": math.nan, "std": math.nan, "cr_se": math.nan, "episodes": 0}
 
-    A setting whose env is a ``MODULE:FACTORY`` (read from a run's config.json) is
-    measured only where ``trust_env`` names the factory, since building it imports and
-    runs that code; otherwise its reference is NaN (no verdict) and ``skipped`` names it."""
 
-    def __init__(self, episodes: int = 2000, trust_env: Collection[str] = ()) -> None:
-        self.episodes = episodes
-        self.trust_env = set(trust_env)
-        self.skipped: set[str] = set()
-        self._cache: dict[str, dict[str, float]] = {}
+@dataclass(frozen=True)
+class StoredReferences:
+    """The uniform random policy's return in each setting, as the sweep stored it when it
+    finished (``sweep.store_random_reference``); the report measures nothing itself."""
 
-    @staticmethod
-    def _setting(config: dict[str, Any]) -> dict[str, Any]:
-        keep = ("algo", "env", "env_option", "team_algo", "actions")
-        return {
-            **{k: config[k] for k in keep if k in config},
-            "schedule": {"max_cycles": config.get("schedule", {}).get("max_cycles", 25)},
-        }
+    episodes: int | None
+    """Episodes per setting; None where the sweep directory holds no stored reference."""
+    by_key: Mapping[str, Mapping[str, float]]
+    """``sweep.reference_key`` of a setting -> its mean, std, cr_se and episodes."""
+    not_measured: frozenset[str]
+    """``MODULE:FACTORY`` envs the sweep was not allowed to build."""
+
+    @classmethod
+    def load(cls, sweep_dir: Path) -> StoredReferences:
+        path = Path(sweep_dir) / RANDOM_REFERENCE
+        if not path.exists():  # a directory from before the file existed, or not finished
+            return cls(None, {}, frozenset())
+        data = read_json_object(path)
+        try:
+            by_key = {
+                reference_key(e["setting"]): {
+                    **{k: float(e[k]) for k in ("mean", "std", "cr_se")},
+                    "episodes": int(e["episodes"]),
+                }
+                for e in data["settings"]
+            }
+            return cls(int(data["episodes"]), by_key, frozenset(data.get("not_measured", ())))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ValueError(
+                f"{path}: not a stored random reference ({exc!r}); `mira sweep --resume "
+                f"{shlex.quote(str(sweep_dir))}` stores it again"
+            ) from None
 
     def of(self, run: RunRecord) -> dict[str, float]:
-        from mira_marl.config import TrainConfig, from_dict
-        from mira_marl.envs import is_factory_name
-        from mira_marl.training.evaluation import random_reference
+        """The reference of ``run``'s setting (NaN, no verdict, where none is stored)."""
+        return dict(self.by_key.get(reference_key(run.config), NO_REFERENCE))
 
-        setting = self._setting(run.config)
-        env = str(setting.get("env", ""))
-        if is_factory_name(env) and env not in self.trust_env:
-            self.skipped.add(env)
-            nan = float("nan")
-            return {"mean": nan, "std": nan, "cr_se": nan, "episodes": 0}
-        key = json.dumps({k: v for k, v in setting.items() if k != "algo"}, sort_keys=True)
-        if key not in self._cache:
-            self._cache[key] = random_reference(
-                from_dict(TrainConfig, setting), episodes=self.episodes
-            )
-        return self._cache[key]
+
+def read_stored(sweep_dir: Path, name: str) -> dict[str, Any] | None:
+    """A stored evaluation, ``SWEEP_DIR/<name>/<name>.json`` (``CROSSPLAY_DIR``,
+    ``ADAPTATION_DIR``), or None where there is none."""
+    path = Path(sweep_dir) / name / f"{name}.json"
+    return read_json_object(path) if path.exists() else None
+
+
+def tag_teams(runs: Sequence[RunRecord], tag: str) -> list[tuple[str, list[RunRecord]]]:
+    """The runs of the setting ``tag`` as teams: one per algorithm, in the order the
+    algorithms first appear among the sweep's tagged runs; each team's runs are its seeds."""
+    tagged = [r for r in runs if r.trial.tag]
+    algos = dict.fromkeys(r.trial.algo for r in tagged)
+    teams = [(a, [r for r in tagged if r.trial.tag == tag and r.trial.algo == a]) for a in algos]
+    return [(a, group) for a, group in teams if group]
+
+
+def team_trials(teams: Sequence[tuple[str, Sequence[RunRecord]]]) -> dict[str, list[str]]:
+    """Team -> its runs' trial names: what a stored evaluation records it was made from."""
+    return {label: [r.trial.name for r in group] for label, group in teams}
+
+
+def interval_text(mean: float, lo: float, hi: float) -> str:
+    """``"9.1 [0.2, 18.1]"``: a mean and its 95% CI (the mean alone where there is none)."""
+    if math.isnan(lo):
+        return f"{mean:.1f}"
+    return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
 #: Fewer seeds than this: confidence intervals are flagged as unreliable.
@@ -215,8 +281,9 @@ def _json_kind(value: Any) -> str:
 
 
 def read_json_object(path: Path) -> dict[str, Any]:
-    """A run's summary.json or config.json as a dict. Text that is not UTF-8 or not JSON,
-    or JSON that is not an object (a list, say), is one line naming the file."""
+    """A JSON object of a sweep directory (a run's summary.json or config.json, a stored
+    result) as a dict. Text that is not UTF-8 or not JSON, or JSON that is not an object
+    (a list, say), is one line naming the file."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except UnicodeDecodeError as exc:
@@ -352,37 +419,52 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]
     return out
 
 
-def build_report(
-    sweep_dir: Path,
-    *,
-    out: Path | None = None,
-    sigma: float = 0.0,
-    last: int = 100,
-    bootstrap: int = 10_000,
-    crossplay_episodes: int = 64,
-    random_episodes: int = 2000,
-    trust_env: Collection[str] = (),
-    margin: float = 15.0,
-) -> Path:
-    """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
-    returns the path of ``report.md``. Sweeps with tagged settings (``mira reproduce
-    --profile nonstationary``) also get crossplay and adaptation, evaluated here with
-    ``crossplay_episodes`` episodes per run and prey type. ``trust_env``: the
-    ``MODULE:FACTORY`` envs of the runs' config.json that the report may build (the
-    random reference and crossplay); any other is not built, and the report says so.
-    ``margin``: the equivalence margin (CR units) of the pairwise comparisons' TOST.
-    Runs whose episodes.csv is empty or holds non-finite returns are left out of every
-    statistic and listed as damaged; their variants get no verdict."""
-    if sigma < 0:
-        raise ValueError(f"sigma must be >= 0 (0: the paper's per scenario), got {sigma}")
-    if last < 1:
-        raise ValueError(f"last must be >= 1, got {last}")
-    check_int_range("bootstrap", bootstrap, 1, MAX_BOOTSTRAP)
-    if not (math.isfinite(margin) and margin > 0):
-        raise ValueError(f"margin must be a finite number > 0 (CR units), got {margin}")
+@dataclass(frozen=True)
+class ReportOptions:
+    """How the report reads the runs (``mira report``'s flags)."""
+
+    sigma: float = 0.0
+    """Gaussian smoothing of the curves in episodes (0: the paper's per scenario)."""
+    last: int = 100
+    """Episodes at the end of training that CR and the box plots use."""
+    bootstrap: int = 10_000
+    margin: float = 15.0
+    """The equivalence margin (CR units) of the pairwise comparisons' TOST."""
+
+    def __post_init__(self) -> None:
+        if self.sigma < 0:
+            raise ValueError(f"sigma must be >= 0 (0: the paper's per scenario), got {self.sigma}")
+        if self.last < 1:
+            raise ValueError(f"last must be >= 1, got {self.last}")
+        check_int_range("bootstrap", self.bootstrap, 1, MAX_BOOTSTRAP)
+        if not (math.isfinite(self.margin) and self.margin > 0):
+            raise ValueError(f"margin must be a finite number > 0 (CR units), got {self.margin}")
+
+    def sigma_of(self, env: str) -> float:
+        return self.sigma or paper_sigma(env)
+
+
+@dataclass(frozen=True)
+class SweepData:
+    """Everything a report reads from a sweep directory, loaded once."""
+
+    sweep_dir: Path
+    runs: list[RunRecord]
+    """The finished runs whose returns can be reported, in the sweep's order."""
+    damaged: list[RunRecord]
+    missing: list[str]
+    """The unfinished trials' names."""
+    references: StoredReferences
+    crossplay: dict[str, Any] | None
+    adaptation: dict[str, Any] | None
+
+
+def load_sweep(sweep_dir: Path) -> SweepData:
+    """A sweep directory's runs and stored results; a malformed file is one line naming
+    it, before any work."""
     sweep_dir = Path(sweep_dir)
     runs, missing = load_runs(sweep_dir)
-    for r in runs:  # a malformed summary.json is one line naming it, before any work
+    for r in runs:
         for key in ("episodes", "env_steps", "wall_time_s"):
             _summary_number(r, key)
     damaged = [r for r in runs if r.damage]
@@ -394,50 +476,87 @@ def build_report(
                 + "; ".join(f"{r.trial.name}: {r.damage}" for r in damaged)
             )
         raise ValueError(f"{sweep_dir} has no finished trials to report on")
-    random_refs = RandomReferences(random_episodes, trust_env)
-    out = Path(out) if out is not None else sweep_dir / "report"
+    tags = {r.trial.tag for r in runs}
+    return SweepData(
+        sweep_dir,
+        runs,
+        damaged,
+        missing,
+        StoredReferences.load(sweep_dir),
+        read_stored(sweep_dir, CROSSPLAY_DIR) if CROSSPLAY_TAG in tags else None,
+        read_stored(sweep_dir, ADAPTATION_DIR) if ADAPTATION_TAG in tags else None,
+    )
+
+
+@dataclass
+class Report:
+    """A report being written: the sweep's data and the options, each run's numbers
+    (its row of ``tables/runs.csv``), and the rows the sections add to the other tables."""
+
+    data: SweepData
+    opts: ReportOptions
+    out: Path
+    numbers: dict[str, dict[str, Any]]
+    """Trial name -> its CR, CD, cost (``run_rows``)."""
+    tables: dict[str, list[dict[str, Any]]] = field(default_factory=lambda: defaultdict(list))
+
+    def of(self, r: RunRecord) -> dict[str, Any]:
+        return self.numbers[r.trial.name]
+
+    def add_rows(self, table: str, rows: Sequence[dict[str, Any]]) -> None:
+        """Rows of ``tables/<table>.csv`` (a table no section adds to is not written)."""
+        if rows:
+            self.tables[table] += rows
+
+    def figure(self, name: str) -> Path:
+        return self.out / "figures" / name
+
+
+def build_report(
+    sweep_dir: Path,
+    *,
+    out: Path | None = None,
+    sigma: float = 0.0,
+    last: int = 100,
+    bootstrap: int = 10_000,
+    margin: float = 15.0,
+) -> Path:
+    """Write the report of ``sweep_dir`` into ``out`` (default ``SWEEP_DIR/report``);
+    returns the path of ``report.md``. It reads the sweep directory only: the random
+    policy's reference and a non-stationarity sweep's crossplay and adaptation are the
+    ones stored there, and a result that is not is one line naming the command that
+    computes it. ``margin``: the equivalence margin (CR units) of the pairwise
+    comparisons' TOST. Runs whose episodes.csv is empty or holds non-finite returns are
+    left out of every statistic and listed as damaged; their variants get no verdict."""
+    opts = ReportOptions(sigma, last, bootstrap, margin)
+    data = load_sweep(Path(sweep_dir))
+    out = Path(out) if out is not None else data.sweep_dir / "report"
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
+    rows = run_rows(data.runs, opts)
+    write_csv(out / "tables" / "runs.csv", rows)
+    rep = Report(data, opts, out, {row["trial"]: row for row in rows})
+    md = intro_section(rep) + damaged_section(data.damaged) + budget_section(rep)
+    for env in dict.fromkeys(r.trial.env for r in data.runs):
+        md += env_section(rep, env)
+    md += ablation_section(rep) + cost_section(rep)
+    md += nonstationary_section(rep) + crossplay_section(rep) + adaptation_section(rep)
+    md += reference_note_section(rep) + unfinished_section(data.missing)
+    md += provenance_lines(data.runs)
+    for name, table in rep.tables.items():
+        write_csv(out / "tables" / f"{name}.csv", table)
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(md))
+    return path
 
-    def sig(env: str) -> float:
-        return sigma or paper_sigma(env)
 
-    def cr_cd(r: RunRecord) -> tuple[float, int]:
-        env = r.trial.env
-        return convergence_reward(r.returns, last), convergence_duration(
-            r.returns, sigma=sig(env), window=last
-        )
-
-    episodes = sorted({int(r.summary["episodes"]) for r in runs})
-    md = [
-        f"# Sweep report: {sweep_dir.name}",
-        "",
-        f"{len(runs)} finished runs ({len(missing)} unfinished"
-        + (f", {len(damaged)} damaged" if damaged else "")
-        + f" left out); training episodes per run: "
-        f"{', '.join(map(str, episodes))}. CR: mean return of the last {last} training episodes; "
-        f"CD: episodes until the Gaussian-smoothed curve stays within +-2.5% of CR "
-        f"(sigma {f'{sigma:g}' if sigma else '35 predator_prey, 15 otherwise'}). "
-        "Statistics are over seeds: mean +- std, a 95% percentile-bootstrap interval of the "
-        "mean, and the interquartile mean (IQM). A run whose CD equals its length never "
-        "settled; the CD column counts the seeds that did.",
-        "",
-    ]
-    if damaged:
-        md += damaged_section(damaged)
-    if min(episodes) < 40_000:
-        md += [
-            f"**Reduced budget**: the paper trains 4-5x10^4 episodes per run; these runs have "
-            f"{', '.join(map(str, episodes))}. Compare trends, not values, with the paper's tables.",
-            "",
-        ]
-
-    # ---- per-run table (cost included) -------------------------------------------
-    run_rows: list[dict[str, Any]] = []
+def run_rows(runs: Sequence[RunRecord], opts: ReportOptions) -> list[dict[str, Any]]:
+    """Each run's row of ``tables/runs.csv``: its CR and CD (recomputed from episodes.csv
+    with ``opts``), final evaluation and cost."""
+    rows = []
     for r in runs:
-        cr, cd = cr_cd(r)
         s = r.summary
-        run_rows.append(
+        rows.append(
             {
                 "trial": r.trial.name,
                 "env": r.trial.env,
@@ -450,8 +569,10 @@ def build_report(
                 "env_steps_per_s": float(s["env_steps"]) / max(float(s["wall_time_s"]), 1e-9),
                 "seeds_in_process": r.seeds_in_process,
                 "process_s": process_seconds(s, r.seeds_in_process),
-                "cr": cr,
-                "cd": cd,
+                "cr": convergence_reward(r.returns, opts.last),
+                "cd": convergence_duration(
+                    r.returns, sigma=opts.sigma_of(r.trial.env), window=opts.last
+                ),
                 # In a competitive run, the predators' (first team's) return, as the CR.
                 "final_eval_return": float(
                     next(iter(s["teams"].values())).get("final_eval_return", float("nan"))
@@ -460,379 +581,437 @@ def build_report(
                 ),
             }
         )
-    write_csv(out / "tables" / "runs.csv", run_rows)
-    by_name = {row["trial"]: row for row in run_rows}
+    return rows
 
-    # ---- convergence tables ----------------------------------------------------------
-    conv_rows = []
-    comparison_rows: list[dict[str, Any]] = []  # tables/comparisons.csv
-    team_rows: list[dict[str, Any]] = []  # tables/teams.csv (competitive runs)
-    h_auto_rows: list[dict[str, Any]] = []  # the self-adjusted runs' H per span (tables/h_auto.csv)
-    for env, env_runs in _group(runs, lambda r: r.trial.env).items():
-        md += [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
-        rows = []
-        refs: dict[str, dict[str, float]] = {}  # setting name -> random policy there
-        arms: dict[str, list[float]] = {}  # variant -> its seeds' CRs, for the comparisons
-        for label, group in _group(env_runs, lambda r: r.trial.label).items():
-            crs = [by_name[r.trial.name]["cr"] for r in group]
-            arms[label] = crs
-            cds = [by_name[r.trial.name]["cd"] for r in group]
-            evals = [by_name[r.trial.name]["final_eval_return"] for r in group]
-            c, d = summarize(crs, bootstrap), summarize(cds, bootstrap)
-            e = summarize(evals, bootstrap)
-            ref = random_refs.of(group[0])
-            refs[
-                f"random policy @{group[0].trial.tag}" if group[0].trial.tag else "random policy"
-            ] = ref
-            # A damaged seed of the variant leaves it without a verdict: the intact seeds
-            # alone would be a selection.
-            hurt = [x for x in damaged if x.trial.env == env and x.trial.label == label]
-            verdict = NO_VERDICT if hurt else vs_random(crs, ref)
-            conv_rows.append(
-                {
-                    "env": env,
-                    "variant": label,
-                    "seeds": c["n"],
-                    **{f"cr_{k}": v for k, v in c.items() if k != "n"},
-                    **{f"cd_{k}": v for k, v in d.items() if k != "n"},
-                    "eval_mean": e["mean"],
-                    "eval_std": e["std"],
-                    "random_cr": ref["mean"],
-                    "vs_random": verdict,
-                }
+
+# --------------------------------------------------------------------------- sections
+def intro_section(rep: Report) -> list[str]:
+    """The title and what the numbers are."""
+    data, sigma, last = rep.data, rep.opts.sigma, rep.opts.last
+    episodes = sorted({int(r.summary["episodes"]) for r in data.runs})
+    return [
+        f"# Sweep report: {data.sweep_dir.name}",
+        "",
+        f"{len(data.runs)} finished runs ({len(data.missing)} unfinished"
+        + (f", {len(data.damaged)} damaged" if data.damaged else "")
+        + f" left out); training episodes per run: "
+        f"{', '.join(map(str, episodes))}. CR: mean return of the last {last} training episodes; "
+        f"CD: episodes until the Gaussian-smoothed curve stays within +-2.5% of CR "
+        f"(sigma {f'{sigma:g}' if sigma else '35 predator_prey, 15 otherwise'}). "
+        "Statistics are over seeds: mean +- std, a 95% percentile-bootstrap interval of the "
+        "mean, and the interquartile mean (IQM). A run whose CD equals its length never "
+        "settled; the CD column counts the seeds that did.",
+        "",
+    ]
+
+
+def budget_section(rep: Report) -> list[str]:
+    """A warning where the runs train for less than the paper's budget."""
+    episodes = sorted({int(r.summary["episodes"]) for r in rep.data.runs})
+    if min(episodes) >= 40_000:
+        return []
+    return [
+        f"**Reduced budget**: the paper trains 4-5x10^4 episodes per run; these runs have "
+        f"{', '.join(map(str, episodes))}. Compare trends, not values, with the paper's tables.",
+        "",
+    ]
+
+
+def env_section(rep: Report, env: str) -> list[str]:
+    """One scenario: its convergence table, teams and comparisons, the information in z and
+    the H tables, then its figures."""
+    runs = [r for r in rep.data.runs if r.trial.env == env]
+    refs = setting_references(rep, runs)
+    md = [f"## {env}", "", "### Convergence (Tables 2-3)", ""]
+    md += convergence_section(rep, env, runs, refs)
+    # Competitive runs: every team's CR, as the CR column holds only the first team's.
+    team_lines, team_table = teams_section(runs, rep.opts.last, rep.opts.bootstrap)
+    md += team_lines
+    rep.add_rows("teams", [{"env": env, **row} for row in team_table])
+    arms = {label: [rep.of(r)["cr"] for r in group] for label, group in _by_label(runs).items()}
+    hurt = {x.trial.label for x in rep.data.damaged if x.trial.env == env}
+    lines, table = comparison_section(arms, rep.opts.margin, left_out=hurt)
+    md += lines
+    rep.add_rows("comparisons", [{"env": env, **row} for row in table])
+    # A reference not stored (or not measured: an untrusted factory env) draws no line.
+    default_ref = {k: v["mean"] for k, v in refs.items() if math.isfinite(v["mean"])}
+    figs = curve_figures(rep, env, runs, default_ref) + opponent_loss_figure(rep, env, runs)
+    lines, more = z_probe_section(rep, env, runs)
+    md, figs = md + lines, figs + more
+    for algo in horizon_algorithms(runs):
+        by_h = _group([r for r in runs if r.trial.algo == algo and not r.trial.tag], _horizon)
+        lines, more = h_sweep_section(rep, env, algo, by_h, default_ref)
+        md, figs = md + lines, figs + more
+        lines, more = h_auto_section(rep, env, algo, by_h.get("auto", []))
+        md, figs = md + lines, figs + more
+    for title, p in figs:
+        md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
+    return md
+
+
+def setting_references(rep: Report, runs: Sequence[RunRecord]) -> dict[str, dict[str, float]]:
+    """Setting name (``random policy``, ``random policy @<tag>``) -> the stored random
+    reference there, as each variant's first run reads it."""
+    refs: dict[str, dict[str, float]] = {}
+    for group in _by_label(runs).values():
+        tag = group[0].trial.tag
+        refs[f"random policy @{tag}" if tag else "random policy"] = rep.data.references.of(group[0])
+    return refs
+
+
+#: The header of the convergence table.
+CONVERGENCE_HEADER = (
+    "variant",
+    "seeds",
+    "CR mean +- std",
+    "CR 95% CI",
+    "CR IQM",
+    "CD mean +- std",
+    "CD 95% CI",
+    "final eval",
+    "vs random",
+)
+
+
+def convergence_section(
+    rep: Report, env: str, runs: Sequence[RunRecord], refs: Mapping[str, Mapping[str, float]]
+) -> list[str]:
+    """Tables 2-3 for one scenario: each variant's CR, CD and final evaluation over seeds
+    with its verdict against the random policy, then a row per setting's random policy."""
+    rows = []
+    damaged = [x for x in rep.data.damaged if x.trial.env == env]
+    for label, group in _by_label(runs).items():
+        # A damaged seed of the variant leaves it without a verdict: the intact seeds
+        # alone would be a selection.
+        hurt = [x for x in damaged if x.trial.label == label]
+        rows.append(_convergence_row(rep, env, label, group, len(hurt)))
+    intact = {r.trial.label for r in runs}
+    for label in dict.fromkeys(x.trial.label for x in damaged):
+        if label not in intact:  # every seed of the variant damaged: a row that says so
+            n = sum(x.trial.label == label for x in damaged)
+            rows.append([label, f"0 (+{n} damaged)", *["-"] * 6, NO_VERDICT])
+            rep.add_rows(
+                "convergence", [{"env": env, "variant": label, "seeds": 0, "vs_random": NO_VERDICT}]
             )
-            rows.append(
-                [
-                    label,
-                    str(c["n"]) + (f" (+{len(hurt)} damaged)" if hurt else ""),
-                    f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
-                    _ci_cell(c),
-                    _fmt(c["iqm"]),
-                    f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, cds)})",
-                    _ci_cell(d, 0),
-                    f"{_fmt(e['mean'])} +- {_fmt(e['std'])}",
-                    "**= random**" if verdict == "random" else verdict,
-                ]
-            )
-        for label in dict.fromkeys(x.trial.label for x in damaged if x.trial.env == env):
-            if label not in arms:  # every seed of the variant damaged: a row that says so
-                n = sum(x.trial.env == env and x.trial.label == label for x in damaged)
-                rows.append([label, f"0 (+{n} damaged)", *["-"] * 6, NO_VERDICT])
-                conv_rows.append(
-                    {"env": env, "variant": label, "seeds": 0, "vs_random": NO_VERDICT}
-                )
-        for name, ref in refs.items():
-            rows.append(
-                [
-                    name,
-                    "-",
-                    f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])}",
-                    "-",
-                    "-",
-                    "-",
-                    "-",
-                    f"{_fmt(ref['mean'])} +- {_fmt(ref['std'])}",
-                    "-",
-                ]
-            )
-        md += _md_table(
-            [
-                "variant",
-                "seeds",
-                "CR mean +- std",
-                "CR 95% CI",
-                "CR IQM",
-                "CD mean +- std",
-                "CD 95% CI",
-                "final eval",
-                "vs random",
-            ],
-            rows,
+    for name, ref in refs.items():
+        cr = f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])}"
+        rows.append(
+            [name, "-", cr, "-", "-", "-", "-", f"{_fmt(ref['mean'])} +- {_fmt(ref['std'])}", "-"]
         )
+    episodes = rep.data.references.episodes
+    measured = (
+        f"uniform random actions, {episodes} episodes"
+        if episodes is not None
+        else "uniform random actions, not measured for this sweep (below)"
+    )
+    return [
+        *_md_table(CONVERGENCE_HEADER, rows),
+        "",
+        f"Random policy: {measured}; its CR "
+        "row gives the mean and the standard error of a 100-episode mean, its eval "
+        "column the per-episode std. **= random**: the variant's CR cannot be told from "
+        "the random policy's (difference of means within 1.96 standard errors, seeds' "
+        f"spread and the random CR's together). `{CI_FLAG.strip()}`: fewer than "
+        f"{MIN_SEEDS_FOR_CI} seeds, the interval is not reliable.",
+        "",
+    ]
+
+
+def _convergence_row(
+    rep: Report, env: str, label: str, group: Sequence[RunRecord], hurt: int
+) -> list[str]:
+    """One variant's cells of the convergence table (its CSV row goes to the table)."""
+    crs = [rep.of(r)["cr"] for r in group]
+    cds = [rep.of(r)["cd"] for r in group]
+    evals = [rep.of(r)["final_eval_return"] for r in group]
+    boot = rep.opts.bootstrap
+    c, d, e = summarize(crs, boot), summarize(cds, boot), summarize(evals, boot)
+    ref = rep.data.references.of(group[0])
+    verdict = NO_VERDICT if hurt else vs_random(crs, ref)
+    rep.add_rows(
+        "convergence",
+        [
+            {
+                "env": env,
+                "variant": label,
+                "seeds": c["n"],
+                **{f"cr_{k}": v for k, v in c.items() if k != "n"},
+                **{f"cd_{k}": v for k, v in d.items() if k != "n"},
+                "eval_mean": e["mean"],
+                "eval_std": e["std"],
+                "random_cr": ref["mean"],
+                "vs_random": verdict,
+            }
+        ],
+    )
+    return [
+        label,
+        str(c["n"]) + (f" (+{hurt} damaged)" if hurt else ""),
+        f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+        _ci_cell(c),
+        _fmt(c["iqm"]),
+        f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, cds)})",
+        _ci_cell(d, 0),
+        f"{_fmt(e['mean'])} +- {_fmt(e['std'])}",
+        "**= random**" if verdict == "random" else verdict,
+    ]
+
+
+def curve_figures(
+    rep: Report, env: str, runs: Sequence[RunRecord], reference: Mapping[str, float]
+) -> list[tuple[str, Path]]:
+    """Figures 4-5 (every ungridded variant but the ablations-only presets), 6a-b (the
+    ablation presets) and 6c-d (box plots of the last training episodes)."""
+    plain = [r for r in runs if not r.gridded]
+    sigma, last = rep.opts.sigma_of(env), rep.opts.last
+    comparison = _by_label([r for r in plain if r.trial.algo not in ABLATION_ONLY])
+    ablation = _by_label([r for r in plain if r.trial.algo in ABLATION_ROWS])
+    figs = []
+    if comparison:
+        p = rep.figure(f"curves_{env}.png")
+        curves = {k: [r.returns for r in v] for k, v in comparison.items()}
+        title = f"{env}: learning curves (band: min-max over seeds)"
+        plot_curves(p, curves, sigma, title, reference=reference)
+        figs.append(("Learning curves (Figures 4-5)", p))
+    if len(ablation) > 1:
+        p = rep.figure(f"ablation_curves_{env}.png")
+        curves = {k: [r.returns for r in v] for k, v in ablation.items()}
+        title = f"{env}: ablations (band: min-max over seeds)"
+        plot_curves(p, curves, sigma, title, reference=reference)
+        figs.append(("Ablations (Figure 6a-b)", p))
+    if plain:
+        p = rep.figure(f"box_{env}.png")
+        data = {
+            k: np.concatenate([r.returns[-last:] for r in v]) for k, v in _by_label(plain).items()
+        }
+        _boxplot(p, data, f"{env}: returns of the last {last} training episodes, all seeds")
+        figs.append(("End-of-training returns (Figure 6c-d)", p))
+    return figs
+
+
+def opponent_loss_figure(
+    rep: Report, env: str, runs: Sequence[RunRecord]
+) -> list[tuple[str, Path]]:
+    """Figures 7-8: the opponent models' loss per agent, mean over one variant's seeds:
+    the first ungridded variant of an algorithm without a preset (the method itself, not
+    one of its ablations) that logs the loss, else the first variant that does."""
+    opp = [r for r in runs if any(k.startswith("losses/opponent/") for k in _keys(r))]
+    if not opp:
+        return []
+    chosen = [r for r in opp if not r.gridded and not _is_preset(r.trial.algo)] or opp
+    label = chosen[0].trial.label
+    chosen = [r for r in chosen if r.trial.label == label]
+    series = {}
+    for key in sorted(k for k in _keys(chosen[0]) if k.startswith("losses/opponent/")):
+        x, y = _mean_metric(chosen, key)
+        if x.size:
+            series[key.rsplit("/", 1)[-1]] = (x, y)
+    if not series:
+        return []
+    p = rep.figure(f"opponent_loss_{env}.png")
+    title = f"{env}: opponent models of {label}, mean over {len(chosen)} seeds"
+    _lines(p, series, "opponent-model loss (NLL - rho * entropy)", title)
+    return [("Opponent-model loss per agent (Figures 7-8)", p)]
+
+
+def z_probe_section(
+    rep: Report, env: str, runs: Sequence[RunRecord]
+) -> tuple[list[str], list[tuple[str, Path]]]:
+    """The information in z (MIRA's latent probe) per variant, and its figure."""
+    probed = [r for r in runs if "z/probe_gain" in _keys(r)]
+    if not probed:
+        return [], []
+    md = [
+        "### Information in z",
+        "",
+        "Per run: mean of `z/probe_gain` (held-out R^2 of a regressor on (o_i, z) minus "
+        "on o_i alone; docs/mira.md) over the probes of the second half of training; "
+        "per variant: mean +- std over seeds and a 95% bootstrap CI of that mean.",
+        "",
+    ]
+    rows, series = [], {}
+    targets = sorted(k for k in _keys(probed[0]) if k.startswith("z/probe_gain/"))
+    for label, group in _by_label(probed).items():
+        cells = [label, str(len(group))]
+        for key in ("z/probe_gain", *targets, "z/critic_sensitivity"):
+            per_run = [late_metric_summary(r.metrics, key) for r in group]
+            vals = [p["mean"] for p in per_run if p is not None]
+            c = summarize(vals, rep.opts.bootstrap)
+            cells.append(
+                f"{c['mean']:.3f} +- {c['std']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]"
+                if vals
+                else "-"
+            )
+        rows.append(cells)
+        x, y = _mean_metric(group, "z/probe_gain")
+        if x.size:
+            series[label] = (x, y)
+    header = ["variant", "seeds", "z/probe_gain"]
+    header += [k.removeprefix("z/probe_gain/") for k in targets] + ["critic sensitivity"]
+    md += [*_md_table(header, rows), ""]
+    if not series:
+        return md, []
+    p = rep.figure(f"z_probe_gain_{env}.png")
+    _lines(p, series, "z/probe_gain (held-out R^2 gain)", f"{env}: information in z")
+    return md, [("Information in z beyond o_i (probe gain)", p)]
+
+
+def horizon_algorithms(runs: Sequence[RunRecord]) -> list[str]:
+    """The algorithms whose rollout horizon H the scenario's tables group: each whose
+    untagged runs differ in H (config.json's ``mira.rollout_horizon``; an algorithm that
+    does not read it has the default in every run) or adjust it themselves (``auto``).
+    Those whose H is the imagined rollout's (``mira.encoder_input=imagined``, Table 5's H)
+    come first; under the history input H is the length of the past window."""
+    by_algo = _group([r for r in runs if not r.trial.tag], lambda r: r.trial.algo)
+    swept = [
+        algo
+        for algo, group in by_algo.items()
+        if len({r.horizon for r in group}) > 1 or any(r.horizon == "auto" for r in group)
+    ]
+    return sorted(swept, key=lambda algo: _encoder_input(by_algo[algo][0]) != "imagined")
+
+
+def h_sweep_section(
+    rep: Report,
+    env: str,
+    algo: str,
+    by_h: Mapping[int | str, Sequence[RunRecord]],
+    reference: Mapping[str, float],
+) -> tuple[list[str], list[tuple[str, Path]]]:
+    """Table 5 and Figure 9 for one algorithm: its runs per H (``auto`` last) with CR, CD
+    and cost, and their curves beside those of the algorithm it builds on."""
+    if len(by_h) < 2:
+        return [], []
+    damaged = [x for x in rep.data.damaged if x.trial.env == env and x.trial.algo == algo]
+    rows, curves = [], {}
+    for h in sorted(by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)):
+        group = by_h[h]
+        crs = [rep.of(r)["cr"] for r in group]
+        cds = [rep.of(r)["cd"] for r in group]
+        c, d = summarize(crs, rep.opts.bootstrap), summarize(cds, rep.opts.bootstrap)
+        verdict = vs_random(crs, rep.data.references.of(group[0]))
+        if any(not x.trial.tag and x.horizon == h for x in damaged):
+            verdict = NO_VERDICT  # as in the convergence table
+        rows.append(
+            [
+                str(h),
+                str(c["n"]),
+                f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
+                f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
+                f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, cds)})",
+                f"{np.mean([rep.of(r)['process_s'] for r in group]):.0f}",
+                "**= random**" if verdict == "random" else verdict,
+            ]
+        )
+        row = {"env": env, "variant": f"{algo} H={h} (H sweep)", "seeds": c["n"]}
+        row |= {f"cr_{k}": v for k, v in c.items() if k != "n"}
+        row |= {f"cd_{k}": v for k, v in d.items() if k != "n"}
+        rep.add_rows("convergence", [{**row, "eval_mean": math.nan, "eval_std": math.nan}])
+        curves[f"{algo} H={h}"] = [r.returns for r in group]
+    bases = _base_algorithms(algo)
+    base = [
+        r for r in rep.data.runs if r.trial.env == env and not r.gridded and r.trial.algo in bases
+    ]
+    if base:
+        curves[base[0].trial.label] = [r.returns for r in base]
+    header = ["H", "seeds", "CR mean +- std", "CR 95% CI", "CD mean +- std"]
+    header += ["process s per run", "vs random"]
+    md = [f"### Rollout horizon H of {algo} (Table 5)", "", *_md_table(header, rows), ""]
+    p = rep.figure(f"h_sweep_{algo}_{env}.png")
+    title = f"{env}: {algo} for several rollout horizons H"
+    plot_curves(p, curves, rep.opts.sigma_of(env), title, reference=reference)
+    return md, [(f"Rollout horizon of {algo} (Figure 9)", p)]
+
+
+def h_auto_section(
+    rep: Report, env: str, algo: str, auto: Sequence[RunRecord]
+) -> tuple[list[str], list[tuple[str, Path]]]:
+    """The self-adjusted H of every ``auto`` run of one algorithm: each agent's choice over
+    training (the figure) and per fifth of its episodes (a table per run)."""
+    if not auto:
+        return [], []
+    md = [f"### Self-adjusted rollout horizon of {algo}", ""]
+    trace = {}
+    for r in auto:
+        for key in sorted(k for k in _keys(r) if k.startswith("model/horizon/")):
+            x, y = _mean_metric([r], key)
+            if x.size:
+                trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
+        spans = horizon_intervals(r)
+        if not spans:
+            continue
+        agents = [k.removeprefix("h_mean/") for k in spans[0] if k.startswith("h_mean/")]
+        longest = spans[0]["longest_k"]
         md += [
-            "",
-            f"Random policy: uniform random actions, {random_refs.episodes} episodes; its CR "
-            "row gives the mean and the standard error of a 100-episode mean, its eval "
-            "column the per-episode std. **= random**: the variant's CR cannot be told from "
-            "the random policy's (difference of means within 1.96 standard errors, seeds' "
-            f"spread and the random CR's together). `{CI_FLAG.strip()}`: fewer than "
-            f"{MIN_SEEDS_FOR_CI} seeds, the interval is not reliable.",
+            f"Self-adjusted H of `{r.trial.name}` per fifth of its episodes: each "
+            f"agent's mean H over the span ({', '.join(agents)}), the smallest in "
+            "brackets, and the mean open-loop error relative to the observations' "
+            f"variance (mean over agents) at 1 and {longest} steps:",
             "",
         ]
-        # Competitive runs: every team's CR, as the CR column holds only the first team's.
-        team_lines, team_table = teams_section(env_runs, last, bootstrap)
-        md += team_lines
-        team_rows += [{"env": env, **row} for row in team_table]
-        hurt_labels = {x.trial.label for x in damaged if x.trial.env == env}
-        lines, table = comparison_section(arms, margin, left_out=hurt_labels)
-        md += lines
-        comparison_rows += [{"env": env, **row} for row in table]
-        # A reference not measured (an untrusted factory env) draws no line.
-        default_ref = {k: v["mean"] for k, v in refs.items() if math.isfinite(v["mean"])}
+        rows = [
+            [f"{sp['lo']:,}-{sp['hi']:,}", _h_cell(sp, agents), f"{sp['error_1']:.4f}",
+             f"{sp['error_longest']:.3f}"]
+            for sp in spans
+        ]  # fmt: skip
+        header = ["episodes", "H per agent (min)", "1-step error", f"{longest}-step error"]
+        md += [*_md_table(header, rows), ""]
+        rep.add_rows("h_auto", [{"trial": r.trial.name, **sp} for sp in spans])
+    if not trace:
+        return md, []
+    p = rep.figure(f"h_auto_{algo}_{env}.png")
+    _lines(p, trace, "H chosen (rollout_horizon=auto)", f"{env}: self-adjusted H per agent")
+    return md, [(f"Self-adjusted H per agent of {algo}", p)]
 
-        # ---- curves ------------------------------------------------------------------
-        plain = [r for r in env_runs if not r.gridded]
-        comparison = _group(
-            [r for r in plain if r.trial.algo not in ("mira-w", "mira-q", "mira-i")],
-            lambda r: r.trial.label,
-        )
-        ablation = _group(
-            [r for r in plain if r.trial.algo in ABLATION_ALGOS], lambda r: r.trial.label
-        )
-        figs = []
-        if comparison:
-            p = out / "figures" / f"curves_{env}.png"
-            plot_curves(
-                p,
-                {k: [r.returns for r in v] for k, v in comparison.items()},
-                sig(env),
-                f"{env}: learning curves (band: min-max over seeds)",
-                reference=default_ref,
-            )
-            figs.append(("Learning curves (Figures 4-5)", p))
-        if len(ablation) > 1:
-            p = out / "figures" / f"ablation_curves_{env}.png"
-            plot_curves(
-                p,
-                {k: [r.returns for r in v] for k, v in ablation.items()},
-                sig(env),
-                f"{env}: ablations (band: min-max over seeds)",
-                reference=default_ref,
-            )
-            figs.append(("Ablations (Figure 6a-b)", p))
-        if plain:
-            p = out / "figures" / f"box_{env}.png"
-            _boxplot(
-                p,
-                {
-                    k: np.concatenate([r.returns[-last:] for r in v])
-                    for k, v in _group(plain, lambda r: r.trial.label).items()
-                },
-                f"{env}: returns of the last {last} training episodes, all seeds",
-            )
-            figs.append(("End-of-training returns (Figure 6c-d)", p))
 
-        # ---- opponent-model losses (Figures 7-8) ---------------------------------------
-        opp = [r for r in env_runs if any(k.startswith("losses/opponent/") for k in _keys(r))]
-        if opp:
-            chosen = [r for r in opp if r.trial.label == "mira"] or opp
-            label = chosen[0].trial.label
-            chosen = [r for r in chosen if r.trial.label == label]
-            agents = sorted(k for k in _keys(chosen[0]) if k.startswith("losses/opponent/"))
-            series = {}
-            for key in agents:
-                x, y = _mean_metric(chosen, key)
-                if x.size:
-                    series[key.rsplit("/", 1)[-1]] = (x, y)
-            if series:
-                p = out / "figures" / f"opponent_loss_{env}.png"
-                _lines(
-                    p,
-                    series,
-                    "opponent-model loss (NLL - rho * entropy)",
-                    f"{env}: opponent models of {label}, mean over {len(chosen)} seeds",
-                )
-                figs.append(("Opponent-model loss per agent (Figures 7-8)", p))
+def _encoder_input(run: RunRecord) -> str:
+    return str(run.config.get("mira", {}).get("encoder_input", "history"))
 
-        # ---- information in z (MIRA's latent probe) ------------------------------------
-        probed = [r for r in env_runs if "z/probe_gain" in _keys(r)]
-        if probed:
-            md += [
-                "### Information in z",
-                "",
-                "Per run: mean of `z/probe_gain` (held-out R^2 of a regressor on (o_i, z) minus "
-                "on o_i alone; docs/mira.md) over the probes of the second half of training; "
-                "per variant: mean +- std over seeds and a 95% bootstrap CI of that mean.",
-                "",
-            ]
-            rows, series = [], {}
-            targets = sorted(k for k in _keys(probed[0]) if k.startswith("z/probe_gain/"))
-            for label, group in _group(probed, lambda r: r.trial.label).items():
-                cells = [label, str(len(group))]
-                for key in ("z/probe_gain", *targets, "z/critic_sensitivity"):
-                    per_run = [late_metric_summary(r.metrics, key) for r in group]
-                    vals = [p["mean"] for p in per_run if p is not None]
-                    c = summarize(vals, bootstrap)
-                    cells.append(
-                        f"{c['mean']:.3f} +- {c['std']:.3f} [{c['ci_low']:.3f}, {c['ci_high']:.3f}]"
-                        if vals
-                        else "-"
-                    )
-                rows.append(cells)
-                x, y = _mean_metric(group, "z/probe_gain")
-                if x.size:
-                    series[label] = (x, y)
-            md += _md_table(
-                [
-                    "variant",
-                    "seeds",
-                    "z/probe_gain",
-                    *[k.removeprefix("z/probe_gain/") for k in targets],
-                    "critic sensitivity",
-                ],
-                rows,
-            )
-            md += [""]
-            if series:
-                p = out / "figures" / f"z_probe_gain_{env}.png"
-                _lines(p, series, "z/probe_gain (held-out R^2 gain)", f"{env}: information in z")
-                figs.append(("Information in z beyond o_i (probe gain)", p))
 
-        # ---- H sweep (Table 5, Figure 9) ------------------------------------------------
-        # Grouped per MIRA preset: under the default (history) input H is the past window's
-        # length, under mira-literal's the imagined rollout's (Table 5's H).
-        for algo in ("mira-literal", "mira"):
-            mira_runs = [r for r in env_runs if r.trial.algo == algo and not r.trial.tag]
-            by_h = _group(mira_runs, lambda r: r.horizon)
-            if len(by_h) > 1:
-                md += [f"### Rollout horizon H of {algo} (Table 5)", ""]
-                h_rows, curves = [], {}
-                for h in sorted(
-                    by_h, key=lambda h: (isinstance(h, str), h if isinstance(h, int) else 0)
-                ):
-                    group = by_h[h]
-                    crs = [by_name[r.trial.name]["cr"] for r in group]
-                    c = summarize(crs, bootstrap)
-                    verdict = vs_random(crs, random_refs.of(group[0]))
-                    if any(
-                        x.trial.env == env and x.trial.algo == algo and not x.trial.tag
-                        and x.horizon == h for x in damaged
-                    ):  # fmt: skip
-                        verdict = NO_VERDICT  # as in the convergence table
-                    d = summarize([by_name[r.trial.name]["cd"] for r in group], bootstrap)
-                    w = np.mean([by_name[r.trial.name]["process_s"] for r in group])
-                    h_rows.append(
-                        [
-                            str(h),
-                            str(c["n"]),
-                            f"{_fmt(c['mean'])} +- {_fmt(c['std'])}",
-                            f"[{_fmt(c['ci_low'])}, {_fmt(c['ci_high'])}]",
-                            f"{_fmt(d['mean'], 0)} +- {_fmt(d['std'], 0)} ({_settled(group, [by_name[r.trial.name]['cd'] for r in group])})",
-                            f"{w:.0f}",
-                            "**= random**" if verdict == "random" else verdict,
-                        ]
-                    )
-                    conv_rows.append(
-                        {
-                            "env": env,
-                            "variant": f"{algo} H={h} (H sweep)",
-                            "seeds": c["n"],
-                            **{f"cr_{k}": v for k, v in c.items() if k != "n"},
-                            **{f"cd_{k}": v for k, v in d.items() if k != "n"},
-                            "eval_mean": float("nan"),
-                            "eval_std": float("nan"),
-                        }
-                    )
-                    curves[f"{algo} H={h}"] = [r.returns for r in group]
-                base = [r for r in plain if r.trial.algo in ("mira-w", "masac")]
-                if base:
-                    curves[base[0].trial.label] = [r.returns for r in base]
-                md += _md_table(
-                    [
-                        "H",
-                        "seeds",
-                        "CR mean +- std",
-                        "CR 95% CI",
-                        "CD mean +- std",
-                        "process s per run",
-                        "vs random",
-                    ],
-                    h_rows,
-                )
-                md.append("")
-                p = out / "figures" / f"h_sweep_{algo}_{env}.png"
-                plot_curves(
-                    p,
-                    curves,
-                    sig(env),
-                    f"{env}: {algo} for several rollout horizons H",
-                    reference=default_ref,
-                )
-                figs.append((f"Rollout horizon of {algo} (Figure 9)", p))
+def _is_preset(algo: str) -> bool:
+    """Whether ``algo`` is a preset of another algorithm's settings (or not registered)."""
+    return algo not in ALGORITHMS or bool(ALGORITHMS[algo].preset)
 
-            # The self-adjusted H of every auto run: each agent's choice over training (the
-            # figure) and per fifth of its episodes (a table per run).
-            trace = {}
-            if by_h.get("auto"):
-                md += [f"### Self-adjusted rollout horizon of {algo}", ""]
-            for r in by_h.get("auto", []):
-                for key in sorted(k for k in _keys(r) if k.startswith("model/horizon/")):
-                    x, y = _mean_metric([r], key)
-                    if x.size:
-                        trace[f"{r.trial.name} {key.rsplit('/', 1)[-1]}"] = (x, y)
-                spans = horizon_intervals(r)
-                if not spans:
-                    continue
-                agents = [k.removeprefix("h_mean/") for k in spans[0] if k.startswith("h_mean/")]
-                md += [
-                    f"Self-adjusted H of `{r.trial.name}` per fifth of its episodes: each "
-                    f"agent's mean H over the span ({', '.join(agents)}), the smallest in "
-                    "brackets, and the mean open-loop error relative to the observations' "
-                    f"variance (mean over agents) at 1 and {spans[0]['longest_k']} steps:",
-                    "",
-                ]
-                rows = [
-                    [f"{sp['lo']:,}-{sp['hi']:,}", _h_cell(sp, agents), f"{sp['error_1']:.4f}",
-                     f"{sp['error_longest']:.3f}"]
-                    for sp in spans
-                ]  # fmt: skip
-                md += _md_table(
-                    ["episodes", "H per agent (min)", "1-step error",
-                     f"{spans[0]['longest_k']}-step error"], rows,
-                )  # fmt: skip
-                md.append("")
-                h_auto_rows += [{"trial": r.trial.name, **sp} for sp in spans]
-            if trace:
-                p = out / "figures" / f"h_auto_{algo}_{env}.png"
-                _lines(
-                    p,
-                    trace,
-                    "H chosen (rollout_horizon=auto)",
-                    f"{env}: self-adjusted H per agent",
-                )
-                figs.append((f"Self-adjusted H per agent of {algo}", p))
 
-        for title, p in figs:
-            md += [f"### {title}", "", f"![{title}](figures/{p.name})", ""]
+def _base_algorithms(algo: str) -> set[str]:
+    """The registered names (presets left out) of the algorithm that ``algo``'s class
+    builds on: for MIRA and its presets, masac and mira-w (MASAC)."""
+    if algo not in ALGORITHMS:
+        return set()
+    parent = algorithm_class(algo).__mro__[1]
+    return {
+        name
+        for name, entry in ALGORITHMS.items()
+        if not entry.preset and algorithm_class(name) is parent
+    }
 
-    write_csv(out / "tables" / "convergence.csv", conv_rows)
-    if comparison_rows:
-        write_csv(out / "tables" / "comparisons.csv", comparison_rows)
-    if team_rows:
-        write_csv(out / "tables" / "teams.csv", team_rows)
-    if h_auto_rows:
-        write_csv(out / "tables" / "h_auto.csv", h_auto_rows)
 
-    # ---- ablation table (Table 4) -------------------------------------------------------
+def ablation_section(rep: Report) -> list[str]:
+    """Table 4: what each of the paper's ablation presets keeps, with its CR per scenario."""
+    runs = rep.data.runs
     present = [a for a in ABLATION_ROWS if any(r.trial.label == a for r in runs)]
-    if len(present) > 1:
-        envs = sorted({r.trial.env for r in runs})
-        rows = []
-        for a in present:
-            wm, latent, beta = ABLATION_ROWS[a]
-            if beta == "beta":
-                cfg = next(r for r in runs if r.trial.label == a).config
-                beta = str(cfg.get("mira", {}).get("beta", "?"))
-            cells = []
-            for env in envs:
-                crs = [
-                    by_name[r.trial.name]["cr"]
-                    for r in runs
-                    if r.trial.label == a and r.trial.env == env
-                ]
-                cr_stats = summarize(crs, bootstrap) if crs else None
-                cells.append(
-                    f"{_fmt(cr_stats['mean'])} +- {_fmt(cr_stats['std'])}" if cr_stats else "-"
-                )
-            rows.append([a, wm, latent, beta, *cells])
-        md += ["## Ablations (Table 4)", ""]
-        md += _md_table(
-            ["preset", "world model", "latent z", "KL weight", *[f"CR {e}" for e in envs]], rows
-        )
-        md.append("")
+    if len(present) < 2:
+        return []
+    envs = sorted({r.trial.env for r in runs})
+    rows = []
+    for a in present:
+        wm, latent, beta = ABLATION_ROWS[a]
+        if beta == "beta":
+            cfg = next(r for r in runs if r.trial.label == a).config
+            beta = str(cfg.get("mira", {}).get("beta", "?"))
+        cells = []
+        for env in envs:
+            crs = [rep.of(r)["cr"] for r in runs if r.trial.label == a and r.trial.env == env]
+            c = summarize(crs, rep.opts.bootstrap) if crs else None
+            cells.append(f"{_fmt(c['mean'])} +- {_fmt(c['std'])}" if c else "-")
+        rows.append([a, wm, latent, beta, *cells])
+    header = ["preset", "world model", "latent z", "KL weight", *[f"CR {e}" for e in envs]]
+    return ["## Ablations (Table 4)", "", *_md_table(header, rows), ""]
 
-    # ---- cost ----------------------------------------------------------------------------
-    md += [
+
+def cost_section(rep: Report) -> list[str]:
+    """Wall time, env steps and process seconds per variant, and the total."""
+    md = [
         "## Cost",
         "",
         "Mean over seeds of each variant's runs (all runs: `tables/runs.csv`). Seeds trained "
@@ -843,8 +1022,10 @@ def build_report(
         "",
     ]
     rows = []
-    for (env, label), group in _group(runs, lambda r: (r.trial.env, r.trial.label)).items():
-        g = [by_name[r.trial.name] for r in group]
+    for (env, label), group in _group(
+        rep.data.runs, lambda r: (r.trial.env, r.trial.label)
+    ).items():
+        g = [rep.of(r) for r in group]
         rows.append(
             [
                 env,
@@ -858,45 +1039,57 @@ def build_report(
                 f"{np.mean([x['env_steps'] / max(x['process_s'], 1e-9) for x in g]):.0f}",
             ]
         )
-    md += _md_table(
-        [
-            "scenario",
-            "variant",
-            "runs",
-            "episodes",
-            "env steps",
-            "wall s",
-            "seeds per process",
-            "process s",
-            "env steps per process s",
-        ],
-        rows,
-    )
-    total = sum(x["process_s"] for x in run_rows)
-    md += ["", f"Total process time of all runs: {total:.0f} s (a seed batch counted once).", ""]
-    tagged = [r for r in runs if r.trial.tag]
-    if tagged:
-        md += nonstationary_section(
-            tagged, by_name, out, bootstrap, crossplay_episodes, random_refs, trust_env
-        )
-    if random_refs.skipped:
-        import sys
+    header = ["scenario", "variant", "runs", "episodes", "env steps", "wall s"]
+    header += ["seeds per process", "process s", "env steps per process s"]
+    total = sum(x["process_s"] for x in rep.numbers.values())
+    md += _md_table(header, rows)
+    return [
+        *md,
+        "",
+        f"Total process time of all runs: {total:.0f} s (a seed batch counted once).",
+        "",
+    ]
 
-        names = ", ".join(sorted(random_refs.skipped))
-        flags = " ".join(f"--trust-env {e}" for e in sorted(random_refs.skipped))
-        note = (
-            f"No random-policy reference for env {names}: a MODULE:FACTORY read from the "
-            f"runs' config.json is built only when allowed (mira report {flags}), as "
+
+def reference_note_section(rep: Report) -> list[str]:
+    """One line per reason a setting has no random-policy reference, naming the command
+    that measures it (the report measures nothing); the same lines go to stderr."""
+    refs, runs = rep.data.references, rep.data.runs
+    absent = {
+        str(r.config.get("env", "")) for r in runs if reference_key(r.config) not in refs.by_key
+    }
+    if not absent:
+        return []
+    # A resumed sweep builds a recorded MODULE:FACTORY env only where --trust-env names it.
+    factories = sorted({r.trial.env for r in runs if is_factory_name(r.trial.env)})
+    trust = [x for env in factories for x in ("--trust-env", env)]
+    command = f"`{shlex.join(['mira', 'sweep', '--resume', str(rep.data.sweep_dir), *trust])}`"
+    notes = []
+    if refs.episodes is None:
+        notes.append(
+            f"No stored random-policy reference ({RANDOM_REFERENCE}, written when the sweep "
+            f"finishes): {command} measures it; until then no row gets a verdict against it."
+        )
+    elif untrusted := sorted(absent & refs.not_measured):
+        notes.append(
+            f"No random-policy reference for env {', '.join(untrusted)}: a MODULE:FACTORY "
+            f"read from the runs' config.json is built only when allowed ({command}), as "
             "building it imports and runs that code; its rows get no verdict."
         )
+    if refs.episodes is not None and (others := sorted(absent - refs.not_measured)):
+        notes.append(
+            f"No stored random-policy reference for env {', '.join(others)} (those runs "
+            f"finished after it was measured): {command} measures it; its rows get no verdict."
+        )
+    for note in notes:
         print(f"mira report: note: {note}", file=sys.stderr)
-        md += ["## Random reference not measured", "", note, ""]
-    if missing:
-        md += ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
-    md += provenance_lines(runs)
-    path = out / "report.md"
-    atomic_write_text(path, "\n".join(md))
-    return path
+    return ["## Random reference not measured", "", *[x for note in notes for x in (note, "")]]
+
+
+def unfinished_section(missing: Sequence[str]) -> list[str]:
+    if not missing:
+        return []
+    return ["## Unfinished trials", "", *[f"- {m}" for m in missing], ""]
 
 
 #: The verdict cell of a variant with a damaged run.
@@ -905,6 +1098,8 @@ NO_VERDICT = "no verdict (damaged run)"
 
 def damaged_section(damaged: Sequence[RunRecord]) -> list[str]:
     """The report's list of runs left out for damaged returns, with the reason of each."""
+    if not damaged:
+        return []
     return [
         "## Damaged runs (left out, no verdict)",
         "",
@@ -1056,24 +1251,15 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
 
 
 # ------------------------------------------------------------------ non-stationarity
-def nonstationary_section(
-    runs: Sequence[RunRecord],
-    by_name: dict[str, dict[str, Any]],
-    out: Path,
-    bootstrap: int,
-    episodes: int,
-    random_refs: RandomReferences | None = None,
-    trust_env: Collection[str] = (),
-) -> list[str]:
-    """Tables per setting (the predators' CR, and the prey's where it learns), the
-    crossplay of the mixture-trained teams against every prey type, and adaptation of
-    the switching-trained teams after a switch (``trust_env``: as for ``build_report``)."""
-    from mira_marl import crossplay as cp
-    from mira_marl.config_options import parse_options
-    from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
-
+def nonstationary_section(rep: Report) -> list[str]:
+    """Tagged settings: the predators' CR per algorithm and setting (and the prey's where
+    it learns), with the random policy's in each setting."""
+    runs = [r for r in rep.data.runs if r.trial.tag]
+    if not runs:
+        return []
+    boot = rep.opts.bootstrap
     tags = list(dict.fromkeys(r.trial.tag for r in runs))
-    algos = list(dict.fromkeys(r.trial.algo for r in runs))
+    learning = {t for t in tags if any(r.team_returns for r in runs if r.trial.tag == t)}
     md = [
         "## Non-stationary opponents",
         "",
@@ -1085,112 +1271,144 @@ def nonstationary_section(
     ]
     header = ["algorithm"]
     for t in tags:
-        header.append(f"CR {t}")
-        if any(r.team_returns for r in runs if r.trial.tag == t):
-            header.append(f"prey CR {t}")
+        header += [f"CR {t}", f"prey CR {t}"] if t in learning else [f"CR {t}"]
     rows, table = [], []
-    for algo in algos:
+    for algo in dict.fromkeys(r.trial.algo for r in runs):
         cells = [algo]
         for t in tags:
             group = [r for r in runs if r.trial.tag == t and r.trial.algo == algo]
-            crs = [by_name[r.trial.name]["cr"] for r in group]
-            cells.append(_cr_cell(crs, bootstrap))
-            table.append(
-                {"algo": algo, "setting": t, "team": "predators", **_stats(crs, bootstrap)}
-            )
-            if any(r.team_returns for r in runs if r.trial.tag == t):
+            crs = [rep.of(r)["cr"] for r in group]
+            cells.append(_cr_cell(crs, boot))
+            table.append({"algo": algo, "setting": t, "team": "predators", **_stats(crs, boot)})
+            if t in learning:
                 prey = [
                     convergence_reward(r.team_returns["prey"])
                     for r in group
                     if "prey" in r.team_returns
                 ]
-                cells.append(_cr_cell(prey, bootstrap))
-                table.append(
-                    {"algo": algo, "setting": t, "team": "prey", **_stats(prey, bootstrap)}
-                )
+                cells.append(_cr_cell(prey, boot))
+                table.append({"algo": algo, "setting": t, "team": "prey", **_stats(prey, boot)})
         rows.append(cells)
-    if random_refs is not None:  # the random policy in each setting (both teams random)
-        cells = ["random policy"]
-        for t in tags:
-            ref = random_refs.of(next(r for r in runs if r.trial.tag == t))
-            cells.append(f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)")
-            if any(r.team_returns for r in runs if r.trial.tag == t):
-                cells.append("-")
-        rows.append(cells)
-    md += _md_table(header, rows)
-    md.append("")
-    write_csv(out / "tables" / "nonstationary.csv", table)
+    cells = ["random policy"]  # the random policy in each setting (both teams random)
+    for t in tags:
+        ref = rep.data.references.of(next(r for r in runs if r.trial.tag == t))
+        cells.append(f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)")
+        cells += ["-"] if t in learning else []
+    rows.append(cells)
+    rep.add_rows("nonstationary", table)
+    return [*md, *_md_table(header, rows), ""]
 
-    def teams_of(tag: str) -> list[tuple[str, list[Path]]]:
-        group = [r for r in runs if r.trial.tag == tag]
-        return [
-            (algo, [r.run_dir for r in group if r.trial.algo == algo])
-            for algo in algos
-            if any(r.trial.algo == algo for r in group)
-        ]
 
-    if "mixture" in tags:
-        result = cp.crossplay(
-            teams_of("mixture"), list(DEFAULT_PREY_POOL), episodes=episodes, trust_env=trust_env
-        )
-        cp.write_crossplay(result, out / "crossplay")
-        types = result["prey_types"]
-        cell = {(r["team"], r["prey"]): r for r in result["rows"]}
-        held = [
-            k
-            for k in types
-            if not any(cell[(a, k)]["seen_in_training"] for a, _ in teams_of("mixture"))
-        ]
-        md += [
-            "### Crossplay: mixture-trained predators against each prey type",
-            "",
-            f"Mean episode return, 95% CI over seeds; {episodes} evaluation episodes per run and "
-            f"type, deterministic actions; `*`: met in training"
-            + (f"; never met: {', '.join(held)}" if held else "")
-            + " (`crossplay/`).",
-            "",
-        ]
-        md += _md_table(
-            ["algorithm", *types],
+def crossplay_section(rep: Report) -> list[str]:
+    """The stored crossplay of the mixture-trained teams against every prey type."""
+    teams = tag_teams(rep.data.runs, CROSSPLAY_TAG)
+    if not teams:
+        return []
+    md = ["### Crossplay: mixture-trained predators against each prey type", ""]
+    result = rep.data.crossplay
+    if result is None:
+        return [*md, _not_stored(rep, CROSSPLAY_DIR), ""]
+    _copy_stored(rep, CROSSPLAY_DIR, (".md", ".csv", ".json", ".png"))
+    types, rows = result["prey_types"], result["rows"]
+    cell = {(r["team"], r["prey"]): r for r in rows}
+    names = list(dict.fromkeys(r["team"] for r in rows))
+    held = [k for k in types if not any(cell[(a, k)]["seen_in_training"] for a in names)]
+    md += [
+        f"Mean episode return, 95% CI over seeds; {rows[0]['episodes']} evaluation episodes "
+        f"per run and type, deterministic actions; `*`: met in training"
+        + (f"; never met: {', '.join(held)}" if held else "")
+        + " (`crossplay/`).",
+        "",
+        *_stale(rep, result, teams, CROSSPLAY_DIR),
+    ]
+    md += _md_table(
+        ["algorithm", *types],
+        [
+            [a] + [interval_text(cell[(a, k)]["mean"], cell[(a, k)]["ci_low"], cell[(a, k)]["ci_high"])
+                   + ("*" if cell[(a, k)]["seen_in_training"] else "") for k in types]
+            for a in names
+        ],
+    )  # fmt: skip
+    return [*md, "", "![crossplay](crossplay/crossplay.png)", ""]
+
+
+def adaptation_section(rep: Report) -> list[str]:
+    """The stored adaptation of the switching-trained teams after a switch of prey type."""
+    teams = tag_teams(rep.data.runs, ADAPTATION_TAG)
+    if not teams:
+        return []
+    result = rep.data.adaptation
+    if result is None:
+        title = "### Adaptation after a switch (switching-trained predators)"
+        return [title, "", _not_stored(rep, ADAPTATION_DIR), ""]
+    _copy_stored(rep, ADAPTATION_DIR, (".md", ".json", ".png"))
+    switch = result["switch"]
+    md = [
+        f"### Adaptation after a switch (switching-trained predators, every {switch} steps)",
+        "",
+        "Deficit: reward per step lost over the K steps after a switch of the prey's type, "
+        "against the same steps with a prey that keeps its type (95% CI over seeds); "
+        "recovery: steps until the 3-step moving average is back at that reference "
+        "(`adaptation/`).",
+        "",
+        *_stale(rep, result, teams, ADAPTATION_DIR),
+    ]
+    md += _md_table(
+        ["algorithm", "reward/step before", "deficit", "recovery steps"],
+        [
             [
-                [a] + [cp._fmt(cell[(a, k)]["mean"], cell[(a, k)]["ci_low"], cell[(a, k)]["ci_high"])
-                       + ("*" if cell[(a, k)]["seen_in_training"] else "") for k in types]
-                for a, _ in teams_of("mixture")
-            ],
-        )  # fmt: skip
-        md += ["", "![crossplay](crossplay/crossplay.png)", ""]
-    if "switching" in tags:
-        sample = next(r for r in runs if r.trial.tag == "switching")
-        opts = parse_options(sample.config.get("env_option", []))
-        pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
-        switch = int(opts.get("prey_switch", 0)) or 10
-        result = cp.adaptation(
-            teams_of("switching"), pool, switch, episodes=max(episodes, 64), trust_env=trust_env
-        )
-        cp.write_adaptation(result, out / "adaptation")
-        md += [
-            f"### Adaptation after a switch (switching-trained predators, every {switch} steps)",
-            "",
-            "Deficit: reward per step lost over the K steps after a switch of the prey's type, "
-            "against the same steps with a prey that keeps its type (95% CI over seeds); "
-            "recovery: steps until the 3-step moving average is back at that reference "
-            "(`adaptation/`).",
-            "",
-        ]
-        md += _md_table(
-            ["algorithm", "reward/step before", "deficit", "recovery steps"],
-            [
-                [
-                    t["team"],
-                    f"{t['pre']:.2f}",
-                    cp._fmt(t["deficit"], t["ci_low"], t["ci_high"]),
-                    str(t["recovery_steps"]) if t["recovery_steps"] < switch else f">= {switch}",
-                ]
-                for t in result["teams"]
-            ],
-        )
-        md += ["", "![adaptation](adaptation/adaptation.png)", ""]
-    return md
+                t["team"],
+                f"{t['pre']:.2f}",
+                interval_text(t["deficit"], t["ci_low"], t["ci_high"]),
+                str(t["recovery_steps"]) if t["recovery_steps"] < switch else f">= {switch}",
+            ]
+            for t in result["teams"]
+        ],
+    )
+    return [*md, "", "![adaptation](adaptation/adaptation.png)", ""]
+
+
+def _evaluation_command(rep: Report) -> str:
+    return f"`{shlex.join(['mira', 'sweep', '--resume', str(rep.data.sweep_dir)])}`"
+
+
+def _not_stored(rep: Report, name: str) -> str:
+    """The line of a stored evaluation the sweep directory does not hold."""
+    return (
+        f"Not computed: the sweep directory holds no {name}/{name}.json; "
+        f"{_evaluation_command(rep)} evaluates the finished runs and stores it."
+    )
+
+
+def _stale(
+    rep: Report,
+    result: Mapping[str, Any],
+    teams: Sequence[tuple[str, Sequence[RunRecord]]],
+    name: str,
+) -> list[str]:
+    """A line where a stored evaluation was made from other runs than the finished ones."""
+    made_from = result.get("sources", {}).get("trials")
+    if made_from is None or made_from == team_trials(teams):
+        return []
+    return [
+        f"These numbers were computed from other runs than the sweep's finished ones "
+        f"({name}/{name}.json): {_evaluation_command(rep)} computes them again.",
+        "",
+    ]
+
+
+def _copy_stored(rep: Report, name: str, suffixes: Sequence[str]) -> None:
+    """Copy a stored evaluation's files into the report (regular files only, as a shared
+    sweep directory may hold links), so that its links resolve and it travels whole."""
+    src, dst = rep.data.sweep_dir / name, rep.out / name
+    if src.resolve() == dst.resolve():
+        return
+    dst.mkdir(parents=True, exist_ok=True)
+    for suffix in suffixes:
+        path = src / f"{name}{suffix}"
+        if path.exists():
+            with open(path, "rb", opener=regular_file_opener) as f:
+                atomic_write_bytes(dst / path.name, f.read())
 
 
 def _setting_text(tag: str, runs: Sequence[RunRecord]) -> str:
@@ -1236,3 +1454,12 @@ def _mean_metric(runs: Sequence[RunRecord], key: str) -> tuple[np.ndarray, np.nd
     x = np.array(common, dtype=np.float64)
     y = np.array([np.mean([float(p[e]) for p in per_run]) for e in common], dtype=np.float64)
     return x, y
+
+
+def _by_label(runs: Sequence[RunRecord]) -> dict[Any, list[RunRecord]]:
+    """Runs per variant, in the order the variants first appear."""
+    return _group(runs, lambda r: r.trial.label)
+
+
+def _horizon(run: RunRecord) -> int | str:
+    return run.horizon

@@ -49,10 +49,23 @@ from typing import Any
 
 import numpy as np
 
+from mira_marl.config import (
+    ALGORITHMS,
+    read_table_file,
+    resolve_setting,
+    seed_batch_refusal,
+    setting_applies,
+)
 from mira_marl.config_options import parse_value, split_top_level
+from mira_marl.envs import check_env_trusted, is_factory_name
 from mira_marl.errors import UserError
+from mira_marl.provenance import provenance
+from mira_marl.sweep_ray import run_ray
+from mira_marl.train_args import parse_train_args
 from mira_marl.training import io
-from mira_marl.training.errors import RunInterrupted, SignalScope
+from mira_marl.training.errors import PARENT_ENV, RunInterrupted, SignalScope
+from mira_marl.training.errors import die_with_parent as die_with_parent  # trials call it
+from mira_marl.training.seed_batch import common_checkpoint, is_seed_batch_dir
 
 #: Settings a sweep sets itself on every trial.
 RESERVED = {"run_dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
@@ -64,8 +77,6 @@ def canonical_key(key: str, where: str) -> str:
     """An override key (a setting's dotted name; hyphens work for underscores; the old
     flat spellings with a deprecation line) -> its dotted name; ValueError naming the key,
     where it was given and the closest names."""
-    from mira_marl.config import resolve_setting
-
     if key.startswith("-"):
         raise UserError(f"{where}: override {key!r}: write setting names without dashes")
     name, note = resolve_setting(key, f"override ({where})")
@@ -198,8 +209,6 @@ def expand(groups: Sequence[SweepGroup], notes: list[str] | None = None) -> list
     mira.rollout_horizon=1,3,5,10`` runs four MIRA trials per seed and one MIRA-w trial,
     and says so in ``notes``. Overrides are stored by their dotted names; names and
     labels keep the keys as written, so a sweep recorded earlier resumes unchanged."""
-    from mira_marl.config import ALGORITHMS, setting_applies
-
     trials: dict[str, Trial] = {}
     for gi, group in enumerate(groups):
         where = f"group[{gi}]"
@@ -263,9 +272,6 @@ def validate_trials(trials: Sequence[Trial], trust_env: Collection[str] | None =
     the ``MODULE:FACTORY`` envs its trials may build; any other factory a trial's command
     line comes to is refused before it is imported (``envs.check_env_trusted``). None:
     the sweep is the user's own file or command line, whose factories are their choice."""
-    from mira_marl.envs import check_env_trusted
-    from mira_marl.train_args import parse_train_args
-
     if not trials:
         raise UserError("the sweep has no trials")
     for trial in trials:
@@ -318,8 +324,6 @@ def command_line_groups(
 def load_sweep_file(path: Path) -> list[SweepGroup]:
     """Groups from a TOML or JSON sweep file (``[[group]]`` tables, or one group's keys at
     the top level)."""
-    from mira_marl.config import read_table_file
-
     path = Path(path)
     # A missing file, another suffix or a syntax error (with its line): one line each.
     data = read_table_file(path, "sweep file")
@@ -387,8 +391,6 @@ def _trust_args(trial: Trial) -> list[str]:
     """``--trust-env`` for a trial's own ``MODULE:FACTORY`` env: ``run_sweep`` has checked
     that every trial's factory is the user's choice or trusted (``validate_trials``), so
     its resume may read the factory back from the trial's config.json, and no other."""
-    from mira_marl.envs import is_factory_name
-
     return ["--trust-env", trial.env] if is_factory_name(trial.env) else []
 
 
@@ -441,9 +443,6 @@ def seed_batches(sweep_dir: Path | None, trials: Sequence[Trial]) -> list[Trial 
     each; every other trial alone, and so is one that has a run directory of its own
     already (an earlier attempt without ``--batch-seeds``: it resumes as it started).
     ``sweep_dir`` None: no directory to look at (an estimate)."""
-    from mira_marl.config import seed_batch_refusal
-    from mira_marl.train_args import parse_train_args
-
     units: list[Trial | SeedBatch] = []
     shared: dict[str, list[Trial]] = {}
     for t in trials:
@@ -464,8 +463,6 @@ def batch_command(sweep_dir: Path, batch: SeedBatch, threads: int) -> list[str]:
     """The ``mira train --seeds`` command of a batch's next attempt (a resume where every
     seed has a common checkpoint, else a fresh start), after linking each member's trial
     directory and log to the batch's."""
-    from mira_marl.training.seed_batch import common_checkpoint, is_seed_batch_dir
-
     run = batch_dir(sweep_dir, batch)
     logs = Path(sweep_dir) / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -497,31 +494,6 @@ def unit_command(sweep_dir: Path, unit: Trial | SeedBatch, threads: int) -> list
     if isinstance(unit, SeedBatch):
         return batch_command(sweep_dir, unit, threads)
     return trial_command(sweep_dir, unit, threads)
-
-
-#: Set in a trial's environment: the trial asks the kernel for SIGTERM when the sweep
-#: process that started it dies (``die_with_parent``), so no trial outlives its sweep.
-PARENT_ENV = "MIRA_SWEEP_PARENT_PID"
-
-
-def die_with_parent() -> None:
-    """In a trial started by a sweep (``PARENT_ENV`` set): SIGTERM this process when its
-    parent dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``; a no-op elsewhere). The
-    trial then checkpoints and exits like any interrupted run."""
-    parent = os.environ.get(PARENT_ENV)
-    if not parent or not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    pr_set_pdeathsig = 1
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(parent):  # the sweep died before the request was made
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class SweepStop(SignalScope):
@@ -624,8 +596,6 @@ def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[Sw
     """Record the sweep; a directory already holding a different sweep is refused."""
     sweep_dir = Path(sweep_dir)
     path = sweep_dir / "sweep.json"
-    from mira_marl.provenance import provenance
-
     data = {
         "groups": [dataclasses.asdict(g) for g in groups],
         "trials": [t.to_dict() for t in trials],
@@ -650,6 +620,78 @@ def load_manifest(sweep_dir: Path) -> tuple[list[SweepGroup], list[Trial]]:
     data = json.loads(path.read_text())
     groups = [SweepGroup(**g) for g in data["groups"]]
     return groups, [Trial.from_dict(t) for t in data["trials"]]
+
+
+# --------------------------------------------------------------- random reference
+#: ``SWEEP_DIR/random_reference.json``: the uniform random policy's return in each setting
+#: of the sweep's finished trials, measured when the sweep ends (``store_random_reference``).
+#: The report reads it and measures nothing, so a report is a function of the directory.
+RANDOM_REFERENCE = "random_reference.json"
+RANDOM_EPISODES = 2000
+RANDOM_SEED = 12345
+#: Episodes of a CR: the reference's ``cr_se`` is the standard error of such a mean.
+CR_WINDOW = 100
+
+
+def reference_setting(config: dict[str, Any]) -> dict[str, Any]:
+    """What the random policy's return depends on, from a run's config.json (scenario,
+    options, episode length, action kind; the algorithm resolves ``actions=auto``)."""
+    keep = ("algo", "env", "env_option", "team_algo", "actions")
+    return {
+        **{k: config[k] for k in keep if k in config},
+        "schedule": {"max_cycles": config.get("schedule", {}).get("max_cycles", 25)},
+    }
+
+
+def reference_key(config: dict[str, Any]) -> str:
+    """A setting's name in random_reference.json. The algorithm is left out, so runs of
+    several algorithms in one setting share the measurement of the first of them."""
+    setting = reference_setting(config)
+    return json.dumps({k: v for k, v in setting.items() if k != "algo"}, sort_keys=True)
+
+
+def store_random_reference(
+    sweep_dir: Path, trials: Sequence[Trial], trust_env: Collection[str]
+) -> Path:
+    """Measure the random policy once per setting of the finished ``trials`` (in their
+    order) and write ``RANDOM_REFERENCE``. A setting whose env is a ``MODULE:FACTORY``
+    outside ``trust_env`` is not built (building it runs that code); it is listed as
+    ``not_measured``, and the report says so."""
+    # lazy: the random policy's measurement, needed only once trials have finished
+    from mira_marl.config import TrainConfig, from_dict
+    from mira_marl.training.evaluation import random_reference  # lazy: as above
+
+    measured: dict[str, dict[str, Any]] = {}
+    skipped: set[str] = set()
+    for t in trials:
+        run = trial_dir(sweep_dir, t)
+        if not is_finished(run):
+            continue
+        config = json.loads((run / "config.json").read_text(encoding="utf-8"))
+        key, setting = reference_key(config), reference_setting(config)
+        env = str(setting.get("env", ""))
+        if key in measured or env in skipped:
+            continue
+        if is_factory_name(env) and env not in trust_env:
+            skipped.add(env)
+            continue
+        cfg = from_dict(TrainConfig, setting)
+        ref = random_reference(cfg, RANDOM_EPISODES, window=CR_WINDOW, seed=RANDOM_SEED)
+        measured[key] = {"setting": setting, **ref}
+    path = Path(sweep_dir) / RANDOM_REFERENCE
+    io.write_json(
+        path,
+        {
+            "what": "the uniform random policy's episode return per setting: mean, std, and "
+            f"cr_se, the standard error of a {CR_WINDOW}-episode mean",
+            "episodes": RANDOM_EPISODES,
+            "seed": RANDOM_SEED,
+            "settings": list(measured.values()),
+            "not_measured": sorted(skipped),
+            "provenance": provenance(),
+        },
+    )
+    return path
 
 
 # ------------------------------------------------------------------ live status
@@ -862,8 +904,9 @@ def run_sweep(
             state.update(name, state="done")
     todo = [t for t in trials if t.name not in skipped]
     if not batch_seeds and any(trial_dir(sweep_dir, t).is_symlink() for t in todo):
-        # Trials started in a seed batch continue in it: alone they would resume in the
-        # ordinary loop, which does not give the batch's numbers for the same seed.
+        # Trials started in a seed batch continue in it, as a whole from the newest
+        # checkpoint all its seeds have (alone each would give the same numbers, but
+        # from its own newest checkpoint, one process per seed).
         batch_seeds = True
         print(
             f"mira sweep: {sweep_dir} has unfinished seed batches; they resume seed-batched "
@@ -883,9 +926,18 @@ def run_sweep(
     monitor = SweepMonitor(sweep_dir, units, state, workers, echo, every_s=status_every_s)
     with _STOP, monitor:
         if backend == "ray":
-            from mira_marl.sweep_ray import run_ray
-
-            failed = run_ray(sweep_dir, units, state, threads, max_retries, address, monitor.echo)
+            failed = run_ray(
+                sweep_dir,
+                units,
+                state,
+                threads,
+                max_retries,
+                address,
+                monitor.echo,
+                pool=run_pool,
+                run_trial=run_trial_process,
+                stopping=stopping,
+            )
         else:
             failed = run_pool(sweep_dir, units, state, threads, max_retries, workers, monitor.echo)
     done = [t.name for t in trials if state.status[t.name].state == "done"]
@@ -905,6 +957,12 @@ def run_sweep(
             echo(f"  {name}: {err.splitlines()[-1] if err else 'no output'}")
     else:
         echo(f"sweep {sweep_dir}: all {len(done)} trials finished")
+    if done:  # the report's random reference; every trial's env passed validate_trials above
+        try:
+            path = store_random_reference(sweep_dir, trials, {t.env for t in trials})
+            echo(f"random-policy reference: {path}")
+        except (OSError, ValueError) as exc:  # the trials are done; the report says it is missing
+            echo(f"random-policy reference not stored: {exc}")
     return SweepResult(done=done, failed=failed, skipped=skipped)
 
 

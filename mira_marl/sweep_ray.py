@@ -49,9 +49,10 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from mira_marl.sweep import SeedBatch, SweepState, Trial, run_pool, run_trial_process, stopping
+if TYPE_CHECKING:
+    from mira_marl.sweep import SeedBatch, SweepState, Trial
 
 # Logging stays the sweep's, and no dashboard unless the cluster already has one.
 _INIT_KWARGS: dict[str, Any] = dict(
@@ -152,7 +153,15 @@ def run_ray(
     max_retries: int,
     address: str | None,
     echo: Callable[[str], None],
+    *,
+    pool: Callable[..., dict[str, str]],
+    run_trial: Callable[[list[str], str], tuple[int, float, str]],
+    stopping: Callable[[], int],
 ) -> dict[str, str]:
+    """Run ``todo`` as Ray tasks: the sweep's own ``pool`` of attempts (``sweep.run_pool``:
+    retries, status, logs), each attempt ``run_trial`` (``sweep.run_trial_process``) on a
+    Ray worker, and a task cancelled once ``stopping()`` names a signal. The sweep hands
+    its functions over, so that this module, which it imports, need not import it."""
     ray = _import_ray()
     shutdown: Callable[[], None] | None = None  # set when this sweep started Ray
     if not ray.is_initialized():
@@ -165,7 +174,7 @@ def run_ray(
     try:
         echo(f"ray cluster: {ray.cluster_resources().get('CPU', 0):.0f} CPUs")
         # Retries are the sweep's own (they resume from the trial's checkpoint), not Ray's.
-        remote = ray.remote(num_cpus=threads, max_retries=0)(run_trial_process)
+        remote = ray.remote(num_cpus=threads, max_retries=0)(run_trial)
 
         def launch(command: list[str], log: str) -> tuple[int, float, str]:
             # Absolute, not resolved: a link at the log's name is refused where the log is
@@ -175,7 +184,8 @@ def run_ray(
                 while not ray.wait([ref], timeout=0.5)[0]:
                     if stopping():
                         # Killing the task's worker SIGTERMs its trial (the trial asked the
-                        # kernel for that: sweep.die_with_parent), which checkpoints and stops.
+                        # kernel for that: training.errors.die_with_parent), which
+                        # checkpoints and stops.
                         ray.cancel(ref, force=True)
                         return -stopping(), 0.0, "interrupted with the sweep"
                 return ray.get(ref)
@@ -183,9 +193,7 @@ def run_ray(
                 return -1, 0.0, f"ray task failed: {exc}"
 
         # Ray queues what the cluster cannot run yet; the threads only wait on tasks.
-        return run_pool(
-            sweep_dir, todo, state, threads, max_retries, min(len(todo), 256), echo, launch
-        )
+        return pool(sweep_dir, todo, state, threads, max_retries, min(len(todo), 256), echo, launch)
     finally:
         if shutdown is not None:
             shutdown()

@@ -10,20 +10,40 @@ deprecation line each on stderr.
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
 import itertools
 import sys
+import textwrap
+import types
+import typing
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Literal
 
+import tyro
+
+from mira_marl.algos.registry import GROUPS
 from mira_marl.config import (
+    ALGORITHMS,
+    TrainConfig,
+    _algo_class,
     changed_settings,
+    group_readers,
     legacy_name,
+    load_config_file,
+    setting_group,
     setting_types,
     unread_message,
     unread_settings,
 )
 from mira_marl.config_options import bool_flag_value_error, expand_list_values
+from mira_marl.envs import SCENARIOS
 from mira_marl.errors import UserError
+from mira_marl.training.evaluation import load_run_config
+from mira_marl.training.resume import check_resume_identity
+from mira_marl.training.seed_batch import is_seed_batch_dir, load_seed_batch_config
 
 TRAIN_HELP = """Train one algorithm on one scenario.
 
@@ -72,12 +92,6 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     unless a ``--trust-env`` names it; ``--env`` and a ``--config`` file are the user's own
     choice. ``--resume`` with another ``--algo``, ``--seed`` or ``--seeds`` than the run's
     is refused. Deprecation notes go to stderr unless ``quiet``."""
-    import tyro
-
-    from mira_marl.config import ALGORITHMS, TrainConfig, load_config_file
-    from mira_marl.training.evaluation import load_run_config
-    from mira_marl.training.resume import check_resume_identity
-
     argv, notes = translate_legacy(argv)
     # Not a setting (config.json never records it, so a saved run cannot grant itself
     # trust): taken off before the settings are parsed.
@@ -100,8 +114,6 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     config = _flag_value(argv, "--config")
     base = TrainConfig()
     if resume is not None:
-        from mira_marl.training.seed_batch import is_seed_batch_dir, load_seed_batch_config
-
         if is_seed_batch_dir(Path(resume)):  # a seed-batched run: all its seeds
             base = load_seed_batch_config(Path(resume), trust_env)
         else:
@@ -141,8 +153,6 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
 def _is_list_setting(name: str) -> bool:
     """Whether the setting ``name`` is a list given as one flag with several values
     (``--masac.hidden 64 64``; not the repeatable ``--env_option``)."""
-    import typing
-
     hint = setting_types().get(name)
     return typing.get_origin(hint) in (list, tuple)
 
@@ -183,8 +193,6 @@ def check_team_settings_read(cfg) -> None:
     """Refuse, in one line, a ``--team_set`` for a setting group the team's algorithm
     does not read (``prey:masac.lr_actor=...`` for a maddpg team): it names one team's
     algorithm, so a group of another is a mistake, never a shared flag set."""
-    from mira_marl.config import ALGORITHMS, group_readers, setting_group
-
     teams = dict(item.partition("=")[::2] for item in cfg.team_algo)
     for item in cfg.team_set:
         team, _, assignment = item.partition(":")
@@ -242,10 +250,6 @@ def _flag_value(argv: Sequence[str], flag: str) -> str | None:
 def field_docs(cls: type) -> dict[str, str]:
     """A dataclass's attribute docstrings (the string literal under each field), as one
     plain-text paragraph each: single line breaks joined, RST double backticks dropped."""
-    import ast
-    import inspect
-    import textwrap
-
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     node = tree.body[0]
     assert isinstance(node, ast.ClassDef)  # the source of a class
@@ -263,16 +267,22 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def settings_docs(cls: type) -> dict[str, str]:
+    """``field_docs``; for ``TrainConfig``, with its algorithm config groups' lines, which
+    each algorithm's module declares with the group (``registry.config_group``) rather
+    than ``TrainConfig``'s source."""
+    docs = field_docs(cls)
+    if cls is TrainConfig:
+        docs.update({g.name: plain_text(g.doc) for g in GROUPS.values()})
+    return docs
+
+
 def plain_text(doc: str) -> str:
     """Docstring -> one plain paragraph (no RST markup, no hard line breaks)."""
     return " ".join(doc.replace("``", "").split())
 
 
 def _metavar(hint) -> str:
-    import types
-    import typing
-    from typing import Literal
-
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin is typing.Annotated:
         return _metavar(args[0])
@@ -318,8 +328,6 @@ _TRUST_ENV_DOC = (
 
 def _seed_batch_algos() -> list[str]:
     """The algorithms whose runs train seed-batched (``--seeds``), from the registry."""
-    from mira_marl.config import ALGORITHMS, _algo_class
-
     return [n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch]
 
 
@@ -327,13 +335,6 @@ def train_help(width: int = 88, full: bool = False) -> str:
     """``mira train --help``: the common settings and the setting groups; with ``full``
     (``--help-all``) every setting by its dotted name, with its type or choices, its
     default and its docstring, in plain text."""
-    import dataclasses
-    import textwrap
-    import typing
-
-    from mira_marl.config import ALGORITHMS, TrainConfig
-    from mira_marl.envs import SCENARIOS
-
     choices = {
         "algo": "{" + ",".join(ALGORITHMS) + "}",
         "env": "{" + ",".join(SCENARIOS) + ",MODULE:FACTORY}",
@@ -371,7 +372,7 @@ def train_help(width: int = 88, full: bool = False) -> str:
 
     def section(cls: type, obj, prefix: str, title: str, doc: str = "") -> None:
         hints = typing.get_type_hints(cls, include_extras=True)
-        docs = field_docs(cls)
+        docs = settings_docs(cls)
         lines.append(title)
         if doc:
             lines.extend(wrap(doc, "  "))
@@ -399,7 +400,7 @@ def train_help(width: int = 88, full: bool = False) -> str:
             entry(name, leaf, hints[leaf], getattr(owner, leaf), doc)
         lines.append("")
         lines.append("setting groups (--GROUP.SETTING; mira train --help-all lists them):")
-        docs = field_docs(TrainConfig)
+        docs = settings_docs(TrainConfig)
         for f in dataclasses.fields(TrainConfig):
             value = getattr(defaults, f.name)
             if dataclasses.is_dataclass(value):

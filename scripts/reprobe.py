@@ -21,9 +21,9 @@ import torch
 from mira_marl.buffers import ReplayBuffer
 from mira_marl.provenance import provenance
 from mira_marl.training import io
+from mira_marl.training.build import build_envs
 from mira_marl.training.evaluation import load_policy
 from mira_marl.training.metrics import t_interval
-from mira_marl.training.runner import build_envs
 
 
 def reprobe(run_dir: Path, draws: int, samples: int, seed: int = 0) -> dict:

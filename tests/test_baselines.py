@@ -330,13 +330,14 @@ def test_coma_trains_on_policy_end_to_end(tmp_path, critic_data: str) -> None:
     else:
         assert runner.replay_batches == 0 and runner.buffer.capacity == 8 * 5  # one rollout
     seen: list[tuple[int, int]] = []
-    update = runner.algo.update
+    algo = runner.loop().algo  # the run's one-seed stack: batches [1, T, ...]
+    update = algo.update
 
     def spy(batch, windows=None, replay=None):
-        seen.append((batch.obs.shape[0], len(replay or [])))
-        return update(batch, windows, replay) if replay else update(batch)
+        seen.append((batch.obs.shape[1], len(replay or [])))
+        return update(batch, replay=replay) if replay else update(batch)
 
-    runner.algo.update = spy
+    algo.update = spy
     a = runner.run()
     # Every rollout once, from the first step (no warm-up), with the replay when asked for.
     assert a["updates"] == 48 * 25 // (8 * rollout) == len(seen)

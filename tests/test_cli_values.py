@@ -216,6 +216,20 @@ def _raised(fn) -> BaseException:
     raise AssertionError("nothing raised")
 
 
+def test_every_command_runs_with_the_parameters_it_parses():
+    """A command's signature (``cli``, which tyro reads) and its work (``commands``) name
+    the same parameters in the same order: ``cli`` hands them over by name."""
+    import inspect
+
+    from mira_marl import commands
+
+    for fn in [cli.train, *cli.COMMANDS.values()]:
+        work = getattr(commands, fn.__name__)
+        assert list(inspect.signature(work).parameters) == list(inspect.signature(fn).parameters), (
+            fn.__name__
+        )
+
+
 def test_eval_checks_the_render_extension_before_evaluating(tmp_path, monkeypatch, capsys):
     from mira_marl.training import evaluation
 

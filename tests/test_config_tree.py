@@ -236,7 +236,7 @@ def test_provenance_is_in_config_sweep_and_report(tmp_path):
     summary.write_text(json.dumps(data))
     from mira_marl.report import build_report
 
-    text = build_report(out, bootstrap=50, random_episodes=64).read_text()
+    text = build_report(out, bootstrap=50).read_text()  # the sweep stored its reference
     assert "## Provenance" in text and "different code versions" in text
     assert "| random policy |" in text and "(n<3)" in text
 
@@ -369,9 +369,9 @@ def test_train_on_a_non_mpe_parallel_env_resumes_exactly(tmp_path):
     c.env = "tests.pz_toy:parallel_env"
     runner = Runner(c)
     while runner.episodes < 24:
-        runner._collect_step()
-        runner._learn()
+        runner.loop().step()
         if runner.episodes >= 24:
+            runner.loop().sync()  # the run's own instance, which the checkpoint reads
             runner._log_row(None)
             runner._write_tables()
             runner._save_checkpoint()

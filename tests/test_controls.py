@@ -353,11 +353,12 @@ def test_interrupted_and_resumed_run_is_the_straight_run(tmp_path, algo) -> None
     runner = Runner(cut)
     real, calls = runner._collect_step, {"n": 0}
 
-    def collect() -> None:
-        real()
+    def collect(*args, **kwargs):
+        done = real(*args, **kwargs)
         calls["n"] += 1
         if calls["n"] == 3 * 25 + 7:  # inside the fourth batch of episodes, mid-interval
             os.kill(os.getpid(), signal.SIGINT)
+        return done
 
     runner._collect_step = collect
     with pytest.raises(RunInterrupted, match="stopped at episode 24"):

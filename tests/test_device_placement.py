@@ -96,13 +96,14 @@ def test_seed_batched_training_makes_no_tensor_off_the_run_device(tmp_path, case
 def test_the_check_catches_a_tensor_made_without_a_device(tmp_path, monkeypatch) -> None:
     """The test above can fail: an update metric made on the default device breaks it."""
     runner = Runner(config(tmp_path, "masac", {}))
-    update = runner.algo.update
+    algo = runner.loop().algo  # the run's one-seed stack: metrics [1]
+    update = algo.update
 
     def careless(batch, windows=None):
         metrics = update(batch, windows)
-        metrics["charts/careless"] = torch.tensor(1.0)  # no device=: the default device
+        metrics["charts/careless"] = torch.ones(1)  # no device=: the default device
         return metrics
 
-    monkeypatch.setattr(runner.algo, "update", careless)
+    monkeypatch.setattr(algo, "update", careless)
     with pytest.raises(RuntimeError, match="meta"):
         train_on_meta_default(runner)

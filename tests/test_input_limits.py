@@ -62,6 +62,7 @@ def test_a_10_12_buffer_is_refused_in_one_line_before_any_allocation(
         return real_build(cfg, num_envs, *args, **kwargs)
 
     monkeypatch.setattr(runner_mod, "build_envs", recording_build)
+    monkeypatch.setattr(limits, "build_envs", recording_build)  # the memory check's probe
     monkeypatch.setattr(runner_mod, "ReplayBuffer", _refuse_allocation)
     monkeypatch.setattr(limits, "available_memory", lambda device="cpu": MACHINE)
     # 10^9 episodes (the most allowed) give the 10^12 buffer 2.5 x 10^10 env steps to hold.

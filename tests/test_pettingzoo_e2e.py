@@ -82,11 +82,12 @@ def interrupt_at(runner: Runner, step: int, sig: int) -> None:
     """Send ``sig`` to this process during the runner's ``step``-th vector step."""
     real, calls = runner._collect_step, {"n": 0}
 
-    def collect() -> None:
-        real()
+    def collect(*args, **kwargs):
+        done = real(*args, **kwargs)
         calls["n"] += 1
         if calls["n"] == step:
             os.kill(os.getpid(), sig)
+        return done
 
     runner._collect_step = collect
 
@@ -340,7 +341,7 @@ def test_simple_adversary_trains_evaluates_and_reports_two_teams(tmp_path, capsy
     sweep = tmp_path / "sweep"
     sw.write_manifest(sweep, trials, groups)
     shutil.copytree(run, sw.trial_dir(sweep, trials[0]))
-    report = build_report(sweep, bootstrap=100, random_episodes=8, trust_env=[ADVERSARY])
+    report = build_report(sweep, bootstrap=100)
     text = Path(report).read_text()
     assert (
         "### Teams" in text

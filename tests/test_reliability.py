@@ -42,8 +42,10 @@ def small(run_dir: Path, algo: str) -> TrainConfig:
 
 
 def poison_after(runner: Runner, updates: int, where: str) -> None:
-    """From the ``updates``-th update on, corrupt a parameter or report a NaN loss."""
-    real = runner.algo.update
+    """From the ``updates``-th update on, corrupt a parameter or report a NaN loss (in the
+    algorithm the run's loop updates: its one-seed stack, metrics ``[1]``)."""
+    algo = runner.loop().algo
+    real = algo.update
     calls = {"n": 0}
 
     def update(*args, **kwargs):
@@ -52,12 +54,12 @@ def poison_after(runner: Runner, updates: int, where: str) -> None:
         if calls["n"] >= updates:
             if where == "parameter":
                 with torch.no_grad():
-                    next(runner.algo.parameters()).fill_(math.nan)
+                    next(iter(algo.parameters())).fill_(math.nan)
             else:
-                out = {**out, "losses/injected": torch.tensor(math.inf)}
+                out = {**out, "losses/injected": torch.full((1,), math.inf)}
         return out
 
-    runner.algo.update = update
+    algo.update = update
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -262,11 +264,12 @@ def _interrupt_at(runner: Runner, step: int, sig: int) -> None:
 
     real, calls = runner._collect_step, {"n": 0}
 
-    def collect() -> None:
-        real()
+    def collect(*args, **kwargs):
+        done = real(*args, **kwargs)
         calls["n"] += 1
         if calls["n"] == step:
             os.kill(os.getpid(), sig)
+        return done
 
     runner._collect_step = collect
 
@@ -287,7 +290,7 @@ def test_a_signal_checkpoints_the_step_and_resume_is_the_uninterrupted_run(
 ) -> None:
     import signal
 
-    from mira_marl.training.runner import RunInterrupted
+    from mira_marl.training.errors import RunInterrupted
 
     signum = getattr(signal, sig)
     cfg = small(tmp_path / "cut", algo)

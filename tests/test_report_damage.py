@@ -17,27 +17,29 @@ from mira_marl.cli import main
 from mira_marl.report import NO_VERDICT, build_report, load_runs
 from mira_marl.training.io import read_csv, write_csv
 
-#: Random-policy episodes per setting (the command line's minimum is 2).
-RANDOM = 16
 EPISODES = 120
 #: The random policy's reference in these tests: what the report compares CRs with.
-REFERENCE = {"mean": 10.0, "std": 30.0, "cr_se": 3.0, "episodes": RANDOM}
+REFERENCE = {"mean": 10.0, "std": 30.0, "cr_se": 3.0, "episodes": 16}
 
 
-@pytest.fixture(autouse=True)
-def fixed_reference(monkeypatch) -> None:
-    """These tests are about the runs' files; the random policy's measurement has tests
-    of its own, so here it is a fixed number (and the tests need no env)."""
-    from mira_marl import report
-
-    monkeypatch.setattr(report.RandomReferences, "of", lambda self, run: dict(REFERENCE))
+def store_reference(out: Path, config: dict) -> None:
+    """``REFERENCE`` as the stored random reference of ``config``'s setting (what a sweep
+    writes when it finishes): these tests are about the runs' files, and the random
+    policy's measurement has tests of its own."""
+    data = {"episodes": REFERENCE["episodes"], "settings": [
+        {"setting": sw.reference_setting(config), **REFERENCE}]}  # fmt: skip
+    (out / sw.RANDOM_REFERENCE).write_text(json.dumps(data))
 
 
 def fake_sweep(
-    out: Path, returns: Callable[[float, int], Sequence[float]], seeds: Sequence[int] = (0, 1, 2)
+    out: Path,
+    returns: Callable[[float, int], Sequence[float]],
+    seeds: Sequence[int] = (0, 1, 2),
+    reference: bool = True,
 ) -> list[sw.Trial]:
     """A finished sweep of VDN at two learning rates, written by hand (no training):
-    ``returns(lr, seed)`` gives each run's episode returns."""
+    ``returns(lr, seed)`` gives each run's episode returns; ``reference``: with the
+    random reference stored (``REFERENCE``), as a sweep that finished since it is."""
     groups = [
         sw.SweepGroup(
             algos=["vdn"],
@@ -68,6 +70,8 @@ def fake_sweep(
         write_csv(run / "metrics.csv", [{"episodes": 8, "train_return": 1.0}])
         summary = {"episodes": EPISODES, "env_steps": 25 * EPISODES, "wall_time_s": 10.0}
         (run / "summary.json").write_text(json.dumps(summary))
+    if reference:
+        store_reference(out, config)
     return trials
 
 
@@ -111,7 +115,7 @@ def test_the_report_flags_an_empty_or_nan_run_and_gives_it_no_verdict(tmp_path) 
     assert (sw.trial_dir(out, _trial(trials, 0.01, 0)) / "episodes.csv").read_text().strip() == (
         "episode,env_steps,return"
     )
-    text = build_report(out, bootstrap=200, random_episodes=RANDOM).read_text()
+    text = build_report(out, bootstrap=200).read_text()
     empty, nan = _trial(trials, 0.01, 0).name, _trial(trials, 0.01, 1).name
     assert "## Damaged runs (left out, no verdict)" in text
     assert f"- `{empty}`: episodes.csv holds no episodes" in text
@@ -135,7 +139,7 @@ def test_the_report_flags_an_empty_or_nan_run_and_gives_it_no_verdict(tmp_path) 
 def test_a_variant_whose_every_run_is_damaged_has_a_row_without_verdict(tmp_path) -> None:
     out = tmp_path / "sweep"
     fake_sweep(out, lambda lr, s: [] if lr == 0.01 else steady(lr, s), seeds=(0, 1))
-    rows = _rows(build_report(out, bootstrap=200, random_episodes=RANDOM))
+    rows = _rows(build_report(out, bootstrap=200))
     assert rows["vdn vdn.lr=0.01"]["seeds"] == "0 (+2 damaged)"
     assert rows["vdn vdn.lr=0.01"]["verdict"] == NO_VERDICT
 
@@ -144,11 +148,52 @@ def test_a_sweep_of_damaged_runs_only_is_one_line_naming_them(tmp_path, capsys) 
     out = tmp_path / "sweep"
     fake_sweep(out, lambda lr, s: [math.nan] * 5, seeds=(0,))
     with pytest.raises(SystemExit) as info:
-        main(["report", str(out), "--random-episodes", str(RANDOM)])
+        main(["report", str(out)])
     assert info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has no intact finished trial to report on; damaged: " in err[0]
     assert "predator_prey__vdn__vdn.lr=0.001__s0: episodes.csv has 5 non-finite" in err[0]
+
+
+# ------------------------------------------------------------ the stored random reference
+def test_a_sweep_without_a_stored_reference_names_the_command_that_stores_it(
+    tmp_path, capsys
+) -> None:
+    """A sweep directory from before the reference was stored still gets its report, with
+    one line naming the command that measures it; that command (the sweep run again, its
+    trials all finished) stores it, and the report then reads it."""
+    out = tmp_path / "sweep"
+    fake_sweep(out, steady, seeds=(0, 1), reference=False)
+    text = build_report(out, bootstrap=200).read_text()
+    line = text.split("## Random reference not measured\n\n", 1)[1].split("\n\n")[0]
+    assert "\n" not in line and f"`mira sweep --resume {out}` measures it" in line
+    assert line in capsys.readouterr().err
+    assert {r["verdict"] for r in _rows(out / "report" / "report.md").values()} == {"-"}
+    assert "| random policy | - | nan +- nan |" in text  # no number made up
+
+    groups, trials = sw.load_manifest(out)
+    result = sw.run_sweep(out, groups, echo=lambda s: None)
+    assert sorted(result.skipped) == sorted(t.name for t in trials)  # nothing trained
+    stored = json.loads((out / sw.RANDOM_REFERENCE).read_text())
+    assert stored["episodes"] == sw.RANDOM_EPISODES and stored["seed"] == sw.RANDOM_SEED
+    assert set(stored["provenance"]) >= {"version", "git_commit"}
+    (entry,) = stored["settings"]  # one setting: every trial's
+    assert entry["setting"]["env"] == "predator_prey" and entry["episodes"] == sw.RANDOM_EPISODES
+    text = build_report(out, bootstrap=200).read_text()
+    assert "Random reference not measured" not in text
+    assert f"| random policy | - | {entry['mean']:.1f} +- {entry['cr_se']:.1f} |" in text
+    assert {r["verdict"] for r in _rows(out / "report" / "report.md").values()} == {"above"}
+
+
+def test_a_damaged_stored_reference_is_one_line_naming_it(tmp_path, capsys) -> None:
+    out = tmp_path / "sweep"
+    fake_sweep(out, steady, seeds=(0,))
+    (out / sw.RANDOM_REFERENCE).write_text('{"episodes": 16, "settings": [{"mean": 1}]}')
+    with pytest.raises(SystemExit) as info:
+        main(["report", str(out)])
+    assert info.value.code == 2
+    (err,) = capsys.readouterr().err.strip().splitlines()
+    assert err.startswith(f"mira: error: {out / sw.RANDOM_REFERENCE}: not a stored random")
 
 
 def _csv_text(path: Path) -> list[dict[str, str]]:
@@ -185,7 +230,7 @@ def test_a_damaged_file_is_one_line_naming_it(tmp_path, capsys, name, content, m
     bad = sw.trial_dir(out, trials[1]) / name
     bad.write_bytes(content)
     with pytest.raises(SystemExit) as info:
-        main(["report", str(out), "--random-episodes", str(RANDOM)])
+        main(["report", str(out)])
     assert info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"mira: error: {bad}")

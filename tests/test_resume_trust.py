@@ -169,20 +169,29 @@ def _csv_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def test_report_skips_the_random_reference_of_a_saved_factory(
+def test_the_report_builds_no_env_and_a_trusted_resume_stores_the_reference(
     factory_run, marker, tmp_path, capsys
 ):
+    """The report of a sweep on a saved factory imports nothing of it: without a stored
+    reference it names the command that measures one, with the --trust-env it needs; that
+    resume stores it (building the factory, as allowed), and the report then reads it."""
     sweep = _sweep_of(factory_run, tmp_path / "sweep", FACTORY)
-    argv = ["report", str(sweep), "--random-episodes", "4", "--bootstrap", "100"]
+    argv = ["report", str(sweep), "--bootstrap", "100"]
     main(argv)
     err = capsys.readouterr().err
     assert not marker.exists()
-    assert f"--trust-env {FACTORY}" in err
+    assert f"`mira sweep --resume {sweep} --trust-env {FACTORY}` measures it" in err
     assert "Random reference not measured" in (sweep / "report" / "report.md").read_text()
     (row,) = _csv_rows(sweep / "report" / "tables" / "convergence.csv")
     assert row["vs_random"] == "-"  # no reference, no verdict
-    main([*argv, "--trust-env", FACTORY])
-    assert marker.exists()
+    main(["sweep", "--resume", str(sweep), "--no-report", "--trust-env", FACTORY])
+    assert marker.exists()  # the sweep measured the random policy in the factory's env
+    (entry,) = json.loads((sweep / sw.RANDOM_REFERENCE).read_text())["settings"]
+    assert entry["setting"]["env"] == FACTORY
+    marker.unlink()
+    sys.modules.pop(FACTORY_MODULE, None)  # an import would make the marker again
+    main(argv)
+    assert not marker.exists()
     assert "Random reference not measured" not in (sweep / "report" / "report.md").read_text()
     (row,) = _csv_rows(sweep / "report" / "tables" / "convergence.csv")
     assert row["vs_random"] in ("above", "below", "random")

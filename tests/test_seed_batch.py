@@ -35,6 +35,7 @@ from mira_marl.report import process_seconds
 from mira_marl.training import io
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.evaluation import load_policy, load_run_config
+from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner, fill_random
 from mira_marl.training.seed_batch import SeedBatchRunner, train_seeds
 
@@ -288,9 +289,10 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
      "mambpo+auto", "masac-oracle", "masac-rnn"],
 )  # fmt: skip
 def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
-    """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit (MIRA: its latent
+    """Seed 1 trained beside seed 0 is seed 1 trained alone, bit for bit, and the
+    ordinary run ``--seed 1`` too (the loop's one-seed case); MIRA: its latent
     statistics and per-seed probes too; with model data, its rollouts, reward models and
-    model buffer); the seeds' directories are ordinary runs."""
+    model buffer. The seeds' directories are ordinary runs."""
     model_data, rollout_critic = algo == "mira+model-data", algo == "coma+rollout"
     auto_length = algo == "mambpo+auto"
     algo = algo.split("+")[0]
@@ -311,11 +313,17 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
 
     pair = train_seeds(config(tmp_path / "pair", [0, 1]))
     alone = train_seeds(config(tmp_path / "alone", [1]))
+    ordinary_cfg = config(tmp_path / "ordinary", [])
+    ordinary_cfg.seed = 1
+    ordinary = Runner(ordinary_cfg).run()
     assert [s["seed"] for s in pair] == [0, 1]
     assert pair[1]["convergence_reward"] == alone[0]["convergence_reward"]
-    a, b = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1"
+    assert ordinary["convergence_reward"] == alone[0]["convergence_reward"]
+    a, b, c = tmp_path / "pair" / "s1", tmp_path / "alone" / "s1", tmp_path / "ordinary"
     assert io.read_csv(a / "episodes.csv") == io.read_csv(b / "episodes.csv")
+    assert io.read_csv(c / "episodes.csv") == io.read_csv(b / "episodes.csv")
     rows_a, rows_b = io.read_csv(a / "metrics.csv"), io.read_csv(b / "metrics.csv")
+    rows_c = io.read_csv(c / "metrics.csv")
     keys = ["losses/critic", "losses/actor", "charts/alpha", "eval_return"]
     if algo == "maac":
         keys += ["charts/entropy", "charts/q"]
@@ -343,8 +351,10 @@ def test_seed_runs_do_not_depend_on_their_company(tmp_path, algo) -> None:
             assert any(r.get("model/k_step_error/1") not in (None, "") for r in rows_a)
     for key in keys:
         assert [r.get(key) for r in rows_a] == [r.get(key) for r in rows_b], key
+        assert [r.get(key) for r in rows_c] == [r.get(key) for r in rows_b], key
     for k, v in final_module(a).items():
         assert torch.equal(v, final_module(b)[k]), k
+        assert torch.equal(final_module(c)[k], v), k
     # The two seeds did learn different things.
     assert io.read_csv(tmp_path / "pair" / "s0" / "episodes.csv") != io.read_csv(a / "episodes.csv")
     # Each seed's directory: its own config (seed, no seeds), summary and checkpoints, which
@@ -432,14 +442,41 @@ def test_stacked_mambpo_rolls_each_seed_out_for_its_own_length() -> None:
 
 
 def test_one_seed_of_a_batch_resumes_as_an_ordinary_run(tmp_path) -> None:
-    cfg = tiny(tmp_path / "b", [0, 2], episodes=32)
-    train_seeds(cfg)
-    # A seed's directory continues on its own with a larger budget.
+    """A seed's directory continues on its own with a larger budget, as the run it would
+    have been in its batch (the ordinary run is the same loop, with the seed's generator
+    from its checkpoint)."""
+    train_seeds(tiny(tmp_path / "b", [0, 2], episodes=32))
     one = load_run_config(tmp_path / "b" / "s2")
     one.resume = one.run_dir
     one.schedule.episodes = 48
     summary = Runner(one, resume=True).run()
     assert summary["episodes"] == 48 and summary["seed"] == 2
+    train_seeds(tiny(tmp_path / "whole", [0, 2], episodes=48))
+    got, want = tmp_path / "b" / "s2", tmp_path / "whole" / "s2"
+    assert io.read_csv(got / "episodes.csv") == io.read_csv(want / "episodes.csv")
+    for k, v in final_module(got).items():
+        assert torch.equal(v, final_module(want)[k]), k
+
+
+def test_a_checkpoint_of_the_unstacked_loop_resumes_unstacked(tmp_path) -> None:
+    """A checkpoint with no generator of the stacked loop (written by an ordinary run
+    before runs stacked) continues with the run's own instance, as it began."""
+    cfg = tiny(tmp_path / "r", [], episodes=32)
+    Runner(cfg).run()
+    path = io.checkpoint_paths(tmp_path / "r")[0]  # episode 16
+    state = io.read_checkpoint(path)
+    del state["seed_batch"]
+    for newer in io.checkpoint_paths(tmp_path / "r")[1:]:
+        newer.unlink()
+    (tmp_path / "r" / "summary.json").unlink()
+    io.save_checkpoint(tmp_path / "r", io.checkpoint_episode(path), state, keep=3)
+    again = load_run_config(tmp_path / "r")
+    again.resume = again.run_dir
+    runner = Runner(again, resume=True)
+    assert isinstance(runner.loop().algo, OneRun)
+    assert runner.run()["episodes"] == 32
+    fresh = tiny(tmp_path / "fresh", [], episodes=8)
+    assert not isinstance(Runner(fresh).loop().algo, OneRun)
 
 
 def _cli(args: list[str]) -> subprocess.Popen:
@@ -606,7 +643,7 @@ def test_a_stop_after_the_periodic_checkpoint_keeps_it_and_resumes_exactly(
     run, ref = tmp_path / "stopped", tmp_path / "straight"
     seen: dict[str, bytes] = {}
     calls = {"after": 0}
-    collect = SeedBatchRunner._collect
+    collect = TrainingLoop._collect
 
     def collect_then_stop(self) -> None:
         collect(self)
@@ -617,11 +654,11 @@ def test_a_stop_after_the_periodic_checkpoint_keeps_it_and_resumes_exactly(
             if calls["after"] == 3:
                 os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(SeedBatchRunner, "_collect", collect_then_stop)
+    monkeypatch.setattr(TrainingLoop, "_collect", collect_then_stop)
     with pytest.raises(SystemExit) as stop:
         main(["train", *ARGS, "--run-dir", str(run)])
     assert stop.value.code == 128 + signal.SIGTERM
-    monkeypatch.setattr(SeedBatchRunner, "_collect", collect)
+    monkeypatch.setattr(TrainingLoop, "_collect", collect)
     for seed in ("s0", "s1"):
         assert [p.name for p in io.checkpoint_paths(run / seed)] == ["ckpt_00000016.pt"]
         assert _ckpt_bytes(run / seed) == seen[seed]

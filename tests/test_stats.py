@@ -24,7 +24,7 @@ from mira_marl.stats import (
     welch,
 )
 from tests.script_loader import load_script
-from tests.test_report_damage import REFERENCE, fake_sweep, steady
+from tests.test_report_damage import fake_sweep, steady
 
 
 # ------------------------------------------------------------------------- Student's t
@@ -185,20 +185,13 @@ def test_compare_arms_notes_small_samples() -> None:
 
 
 # ------------------------------------------------------------------ in the report/script
-@pytest.fixture
-def fixed_reference(monkeypatch) -> None:
-    from mira_marl import report
-
-    monkeypatch.setattr(report.RandomReferences, "of", lambda self, run: dict(REFERENCE))
-
-
-def test_mira_report_prints_the_pairwise_statistics(tmp_path, fixed_reference) -> None:
+def test_mira_report_prints_the_pairwise_statistics(tmp_path) -> None:
     from mira_marl.cli import main
     from mira_marl.training.metrics import convergence_reward
 
     out = tmp_path / "sweep"
     fake_sweep(out, steady)
-    main(["report", str(out), "--margin", "5", "--random-episodes", "16", "--bootstrap", "200"])
+    main(["report", str(out), "--margin", "5", "--bootstrap", "200"])
     text = (out / "report" / "report.md").read_text()
     assert "### Pairwise comparisons of CR" in text and "TOST equivalence test at +-5 CR" in text
     crs = {lr: [convergence_reward(steady(lr, s)) for s in (0, 1, 2)] for lr in (0.001, 0.01)}

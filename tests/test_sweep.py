@@ -534,6 +534,51 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
         <= float(conv["vdn"]["cr_mean"])
         <= float(conv["vdn"]["cr_ci_high"])
     )
+    # The random reference: measured by the sweep when it finished, read by the report.
+    stored = json.loads((tiny_sweep / sw.RANDOM_REFERENCE).read_text())
+    (entry,) = stored["settings"]  # every trial trains in one setting
+    assert stored["episodes"] == entry["episodes"] == sw.RANDOM_EPISODES
+    assert stored["provenance"]["version"] and stored["not_measured"] == []
+    assert f"| random policy | - | {entry['mean']:.1f} +- {entry['cr_se']:.1f} |" in text
+    assert float(conv["vdn"]["random_cr"]) == pytest.approx(entry["mean"], rel=1e-5)
+    from mira_marl.config import TrainConfig, from_dict
+    from mira_marl.training.evaluation import random_reference
+
+    direct = random_reference(from_dict(TrainConfig, entry["setting"]), sw.RANDOM_EPISODES)
+    assert {k: entry[k] for k in direct} == direct  # the measurement, stored as made
+
+
+def forbid_simulation(monkeypatch) -> None:
+    """Building an env, or evaluating a policy or the random one, raises: what a report
+    must never do."""
+    from mira_marl import crossplay
+    from mira_marl.envs.mpe import MPEVecEnv
+    from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
+    from mira_marl.training import evaluation
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the report built an env or ran a policy")
+
+    for cls in (MPEVecEnv, PettingZooVecEnv):
+        monkeypatch.setattr(cls, "__init__", refuse)
+    for owner, name in (
+        (evaluation, "random_reference"),
+        (evaluation, "random_returns"),
+        (evaluation, "rollout_steps"),
+        (crossplay, "crossplay"),
+        (crossplay, "adaptation"),
+    ):
+        monkeypatch.setattr(owner, name, refuse)
+
+
+def test_the_report_of_a_sweep_directory_builds_no_env(tiny_sweep, tmp_path, monkeypatch):
+    """A report is a function of the sweep directory: with every env refusing to be built
+    (and every evaluation to run) it is written, and it is the same report."""
+    before = build_report(tiny_sweep, out=tmp_path / "a", bootstrap=100).read_text()
+    forbid_simulation(monkeypatch)
+    after = build_report(tiny_sweep, out=tmp_path / "b", bootstrap=100).read_text()
+    assert after == before and "| random policy | - | " in after
+    assert "Random reference not measured" not in after
 
 
 def test_horizon_intervals_on_a_known_trace():
@@ -667,7 +712,8 @@ def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_pat
     assert not any(_alive(p) for p in pids)
 
 
-def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
+def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
+    from mira_marl import crossplay as cp
     from mira_marl.profiles import nonstationary_settings
 
     out = tmp_path / "ns"
@@ -677,9 +723,22 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
         for tag, flags in nonstationary_settings().items()
     ]
     assert sw.run_sweep(out, groups, jobs=2, echo=lambda s: None).ok
-    path = build_report(out, bootstrap=200, crossplay_episodes=4)
+    # The library's run_sweep stores the random reference; crossplay and adaptation are
+    # mira sweep's (crossplay.evaluate_sweep): until they are stored the report says so.
+    text = build_report(out, bootstrap=200).read_text()
+    for name in ("crossplay", "adaptation"):
+        assert f"holds no {name}/{name}.json; `mira sweep --resume {out}` evaluates" in text
+    monkeypatch.setattr(cp, "SWEEP_EPISODES", 4)
+    main(["sweep", "--resume", str(out), "--no-report"])
+    printed = capsys.readouterr().out
+    assert f"stored: {out / 'crossplay' / 'crossplay.md'}" in printed
+    assert f"stored: {out / 'adaptation' / 'adaptation.md'}" in printed
+    assert cp.evaluate_sweep(out) == []  # stored from the same runs and settings: kept
+    forbid_simulation(monkeypatch)  # the report only reads what is stored
+    path = build_report(out, bootstrap=200)
     text = path.read_text()
     rep = path.parent
+    assert "4 evaluation episodes per run and type" in text and "computed from other" not in text
     assert "## Non-stationary opponents" in text
     assert "| algorithm | CR mixture | CR switching | CR learning | prey CR learning |" in text
     # Crossplay marks the held-out type as never met; adaptation has its table and figure.
@@ -701,6 +760,14 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path):
     assert float(runs_csv["predator_prey__learning__mira-w__s0"]["cr"]) == pytest.approx(
         learn["teams"]["predators"]["convergence_reward"], abs=1e-4
     )
+    # A stored evaluation made from other runs than the finished ones is flagged.
+    stored = out / "crossplay" / "crossplay.json"
+    data = json.loads(stored.read_text())
+    data["sources"]["trials"]["maddpg"] = []
+    stored.write_text(json.dumps(data))
+    text = build_report(out, bootstrap=200).read_text()
+    line = "computed from other runs than the sweep's finished ones (crossplay/crossplay.json)"
+    assert f"{line}: `mira sweep --resume {out}` computes them again" in text
 
 
 # ------------------------------------------------------------------------- seed batches

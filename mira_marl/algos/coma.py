@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
@@ -111,6 +112,9 @@ class COMAConfig:
         check_choice(self, where, "critic_data", ("replay", "rollout"))
         check_interval(self, where, ["epsilon_start", "epsilon_end"], 0, 1)
         check_nonnegative(self, where, "entropy_coef", "max_grad_norm")
+
+
+config_group("coma", COMAConfig, "COMA hyperparameters.")
 
 
 def counterfactual_advantage(
@@ -428,3 +432,11 @@ class COMA(Algorithm):
             self.critic_opt.step()
         polyak_update(self.critic_target, self.critic, cfg.tau)
         return loss.detach()
+
+
+register(
+    "coma",
+    COMA,
+    group="coma",
+    summary="counterfactual multi-agent policy gradients (Foerster et al. 2018)",
+)

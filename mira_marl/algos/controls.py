@@ -29,7 +29,10 @@ import torch.nn.functional as F
 
 from mira_marl.algos.base import Capabilities, EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
+from mira_marl.config_options import parse_options
+from mira_marl.envs import is_factory_name, make_vec_env
 from mira_marl.models import StackedLSTMCell, lstm_final_state
 from mira_marl.nn import polyak_update
 from mira_marl.validation import check_ints, check_positive
@@ -59,9 +62,6 @@ class MASACOracle(MASAC):
 
     @classmethod
     def env_refusal(cls, cfg: Any) -> str | None:
-        from mira_marl.config_options import parse_options
-        from mira_marl.envs import is_factory_name, make_vec_env
-
         pools: dict[str, tuple[str, ...]] = {}
         if not is_factory_name(cfg.env):  # a PettingZoo factory reports no hidden type
             env = make_vec_env(
@@ -192,6 +192,15 @@ class MASACOracle(MASAC):
         return self._sac_update(batch, z, z_next)
 
 
+register(
+    "masac-oracle",
+    MASACOracle,
+    group="masac",
+    summary="MASAC whose actors and critics also get the prey's hidden type, one-hot "
+    "(the upper bound of inferring it; needs prey_policy=mixture)",
+)
+
+
 # --------------------------------------------------------------------- masac-rnn
 @dataclass
 class RNNConfig:
@@ -210,6 +219,13 @@ class RNNConfig:
     def validate(self, where: str = "rnn.") -> None:
         check_ints(self, where, {"history": 1, "hidden": 1})
         check_positive(self, where, "lr")
+
+
+config_group(
+    "rnn",
+    RNNConfig,
+    "masac-rnn's memory of the agent's own past (its soft actor-critic settings are masac's).",
+)
 
 
 class MASACRNN(MASAC):
@@ -463,3 +479,13 @@ class MASACRNN(MASAC):
             .sum(-1)
         )
         return actor_loss, alpha_loss, -logp.detach().mean((-2, -1))
+
+
+register(
+    "masac-rnn",
+    MASACRNN,
+    group="rnn",
+    reads=("masac",),
+    summary="MASAC whose actors also read an LSTM summary of their own past H steps "
+    "(memory alone: no z, KL, decoder or world model)",
+)

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedLinear, StackedMLP, polyak_update
 from mira_marl.validation import (
@@ -67,6 +68,9 @@ class MAACConfig:
                 f"{where}hidden must be a multiple of {where}heads, got {self.hidden} and {self.heads}"
             )
         check_nonnegative(self, where, "alpha", "attention_reg", "max_grad_norm")
+
+
+config_group("maac", MAACConfig, "MAAC hyperparameters.")
 
 
 class SeedLinear(nn.Module):
@@ -317,3 +321,6 @@ class MAAC(Algorithm):
         loss = (lp * (self.cfg.alpha * lp.detach() - adv)).mean(-1).sum(-1)
         entropy = self._mean(-(probs * logp).sum(-1), 2)
         return loss, entropy.detach()
+
+
+register("maac", MAAC, group="maac", summary="actor-attention-critic (Iqbal and Sha 2019)")

@@ -21,6 +21,7 @@ from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
 from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
@@ -63,6 +64,9 @@ class MADDPGConfig:
         check_widths(self, where)
         check_ints(self, where, {"batch_size": 1})
         check_nonnegative(self, where, "exploration_noise", "action_reg", "max_grad_norm")
+
+
+config_group("maddpg", MADDPGConfig, "MADDPG hyperparameters.")
 
 
 class MADDPG(Algorithm):
@@ -208,3 +212,11 @@ class MADDPG(Algorithm):
         q = self.critic(state, joint_with_own(a_new, action, self.perm)).select(-3, 0)
         reg = (out**2).mean(-1).mean(-1)  # [..., N]
         return (-q.mean(-1) + self.cfg.action_reg * reg).sum(-1), reg.detach().mean(-1)
+
+
+register(
+    "maddpg",
+    MADDPG,
+    group="maddpg",
+    summary="deterministic actors, centralised critics (Lowe et al. 2017)",
+)

@@ -37,6 +37,8 @@ from mira_marl.algos.base import (
     check_model_data_spec,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.algos.probes import select_horizon
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
 from mira_marl.models import DynamicsEnsemble
 from mira_marl.nn import StackedMLP
@@ -149,6 +151,13 @@ class MAMBPOConfig:
         check_choice(self, where, "first_action", ("policy", "replay"))
         check_choice(self, where, "model_activation", ("relu", "silu", "leaky_relu"))
         check_choice(self, where, "model_step", ("sample", "mean"))
+
+
+config_group(
+    "mambpo",
+    MAMBPOConfig,
+    "MAMBPO's world model and model data (its soft actor-critic settings are masac's).",
+)
 
 
 class MAMBPO(MASAC):
@@ -276,8 +285,6 @@ class MAMBPO(MASAC):
     def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
         """``rollout_length=auto``: the open-loop k-step error of the state model under the
         real joint actions, judged against the state's variance, picks the length."""
-        from mira_marl.diagnostics import select_horizon
-
         state, valid = windows.state, windows.valid_steps()  # [B, L, S], [B, L]
         s_hat, errors = state[:, 0], []
         for k in range(1, state.shape[1]):
@@ -420,3 +427,12 @@ class MAMBPO(MASAC):
             state = next_state
         made = cat_batches(rows)
         return split_rows(made, "seed", self.seeds) if self.seeds else made
+
+
+register(
+    "mambpo",
+    MAMBPO,
+    group="mambpo",
+    reads=("masac",),
+    summary="MASAC on a learned world model's transitions (Willemsen et al. 2021)",
+)

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, seeds_kwarg
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
 from mira_marl.validation import (
@@ -65,6 +66,14 @@ class MASACConfig:
         check_ints(self, where, {"batch_size": 1})
         check_choice(self, where, "actor_others", ("policy", "buffer"))
         check_nonnegative(self, where, "max_grad_norm")
+
+
+config_group(
+    "masac",
+    MASACConfig,
+    "Soft actor-critic hyperparameters, shared by masac and every MIRA variant.",
+    shared=True,
+)
 
 
 def own_first_index(n: int) -> torch.Tensor:
@@ -346,3 +355,7 @@ class MASAC(Algorithm):
             .sum(-1)
         )
         return actor_loss, alpha_loss, -logp.detach().mean((-2, -1))
+
+
+register("masac", MASAC, group="masac", summary="multi-agent soft actor-critic")
+register("mira-w", MASAC, group="masac", summary="MIRA without world model or z (= masac)")

@@ -50,6 +50,14 @@ from mira_marl.algos.base import (
     check_model_data_spec,
 )
 from mira_marl.algos.masac import MASAC, MASACConfig
+from mira_marl.algos.probes import (
+    k_step_errors,
+    latent_information,
+    observation_scale,
+    register_targets,
+    select_horizon,
+)
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
 from mira_marl.models import (
     DynamicsEnsemble,
@@ -307,6 +315,14 @@ class MIRAConfig:
             raise ValueError(
                 f"{where}beta must be 0 with latent='embedding' (there is no distribution to regularise)"
             )
+
+
+config_group(
+    "mira",
+    MIRAConfig,
+    "World model, imagined rollouts and latent variable (mira, mira-literal, mira-i, "
+    "mira-q, masac-noise).",
+)
 
 
 def take_steps(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -1186,8 +1202,6 @@ class MIRA(MASAC):
             and self.trains_world_model
             and self._updates % cfg.diagnostics_every == 0
         ):
-            from mira_marl.diagnostics import k_step_errors
-
             ahead = windows.map(lambda v: v[:, back:])
             errors = k_step_errors(self, ahead, self.horizon)  # [H] ([S, H] seed-batched)
             for k in range(1, errors.shape[-1] + 1):
@@ -1199,8 +1213,6 @@ class MIRA(MASAC):
         """``rollout_horizon=auto``: each agent's H from its k-step error on the real
         windows ``ahead`` (starting at the sampled transitions), judged against its
         observations' variance (``diagnostics.select_horizon``)."""
-        from mira_marl.diagnostics import k_step_errors, observation_scale, select_horizon
-
         errors = k_step_errors(self, ahead, self.horizon, per_agent=True)  # [H, N] ([S, H, N])
         first = self._seeded(ahead.obs[:, 0])  # [B, N, D] ([S, B, N, D])
         scale = observation_scale(first, self.dynamics.obs_mask)  # [N] ([S, N])
@@ -1216,8 +1228,6 @@ class MIRA(MASAC):
 
     @torch.no_grad()
     def diagnose(self, windows: Batch) -> dict[str, torch.Tensor]:
-        from mira_marl.diagnostics import latent_information
-
         # Its own random stream: probing never changes what training draws next.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self._updates)
@@ -1394,3 +1404,60 @@ class MIRA(MASAC):
             obs, state = next_obs, next_state
         made = cat_batches(rows)
         return split_rows(made, "seed", self.seeds) if self.seeds else made
+
+
+register_targets(MIRA, DECODER_TARGETS)
+register(
+    "mira",
+    MIRA,
+    group="mira",
+    reads=("masac",),
+    summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
+)
+register(
+    "mira-literal",
+    MIRA,
+    group="mira",
+    preset=(
+        ("encoder_input", "imagined"),
+        ("target_z", "current"),
+        ("z_hold", 1),
+        ("critic_z", "sample"),
+        ("decoder", "none"),
+    ),
+    reads=("masac",),
+    summary="MIRA as Algorithms 1-2 read literally: z from imagined rollouts, redrawn every "
+    "step, the transition's own z in the Bellman target",
+)
+register(
+    "mira-i",
+    MIRA,
+    group="mira",
+    preset=(("beta", 0.0),),
+    reads=("masac",),
+    summary="MIRA with beta = 0 (no information bottleneck)",
+)
+register(
+    "mira-q",
+    MIRA,
+    group="mira",
+    preset=(("latent", "embedding"), ("beta", 0.0)),
+    reads=("masac",),
+    summary="MIRA with a real-valued LSTM embedding instead of q(z | tau)",
+)
+register(
+    "masac-noise",
+    MIRA,
+    group="mira",
+    # target_z fixed as in every measured run of the control (for noise either is a draw
+    # independent of the state).
+    preset=(
+        ("encoder_input", "noise"),
+        ("beta", 0.0),
+        ("target_z", "current"),
+        ("critic_z", "sample"),
+        ("decoder", "none"),
+    ),
+    reads=("masac",),
+    summary="MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
+)

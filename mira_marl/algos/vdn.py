@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
+from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import StackedMLP, polyak_update
 from mira_marl.validation import (
@@ -65,6 +66,9 @@ class VDNConfig:
         check_interval(self, where, ["epsilon_start", "epsilon_end"], 0, 1)
         check_choice(self, where, "team_reward", ("sum", "mean"))
         check_nonnegative(self, where, "max_grad_norm")
+
+
+config_group("vdn", VDNConfig, "VDN hyperparameters.")
 
 
 class VDN(Algorithm):
@@ -165,3 +169,11 @@ class VDN(Algorithm):
         if self.seeds:  # one loss per seed
             return ((q_team - y) ** 2).mean(-1), q_team.detach().mean(-1)
         return F.mse_loss(q_team, y), q_team.detach().mean()
+
+
+register(
+    "vdn",
+    VDN,
+    group="vdn",
+    summary="value decomposition, sum of per-agent Q (Sunehag et al. 2018)",
+)

@@ -13,38 +13,22 @@ from __future__ import annotations
 from collections.abc import Collection
 from typing import Any
 
-import torch
-
+from mira_marl.envs.make import (
+    ALIASES,
+    COMMON_OPTIONS,
+    SCENARIOS,
+    make_scenario,
+    make_vec_env,
+    resolve_dtype,
+    scenario_class,
+    scenario_options,
+)
 from mira_marl.envs.mpe import MPEVecEnv
 from mira_marl.envs.scenarios.base import Scenario
 from mira_marl.envs.scenarios.cooperative_navigation import CooperativeNavigation
 from mira_marl.envs.scenarios.predator_prey import PredatorPrey
 from mira_marl.envs.scripted import SCRIPTED_POLICIES, ScriptContext, register_scripted_policy
 from mira_marl.envs.vec_env import VecEnv, VecStep
-
-#: Scenario name -> class.
-SCENARIOS: dict[str, type[Scenario]] = {
-    PredatorPrey.name: PredatorPrey,
-    CooperativeNavigation.name: CooperativeNavigation,
-}
-#: mpe2 names accepted as aliases.
-ALIASES = {"simple_tag": "predator_prey", "simple_spread": "cooperative_navigation"}
-#: Options every scenario takes (see ``MPEVecEnv``).
-COMMON_OPTIONS = {"continuous_actions": True, "max_cycles": 25, "scripted": None}
-
-_DTYPES = {"float32": torch.float32, "float64": torch.float64}
-
-
-def scenario_class(name: str) -> type[Scenario]:
-    """Look up a scenario by name or mpe2 alias, with a clear error."""
-    key = ALIASES.get(name, name)
-    if key not in SCENARIOS:
-        raise ValueError(
-            f"unknown scenario {name!r}; allowed: {sorted(SCENARIOS)} (aliases "
-            f"{sorted(ALIASES)}), or a PettingZoo ParallelEnv factory as MODULE:FACTORY, "
-            "e.g. mpe2.simple_spread_v3:parallel_env"
-        )
-    return SCENARIOS[key]
 
 
 def is_factory_name(name: str) -> bool:
@@ -161,74 +145,16 @@ def factory_name(fn: Any) -> str:
     )
 
 
-def scenario_options(name: str) -> dict[str, Any]:
-    """Every option ``make_vec_env`` accepts for ``name``, with its default."""
-    return {**COMMON_OPTIONS, **scenario_class(name).option_defaults}
-
-
-def resolve_dtype(dtype: torch.dtype | str) -> torch.dtype:
-    if isinstance(dtype, str):
-        if dtype not in _DTYPES:
-            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
-        return _DTYPES[dtype]
-    if dtype not in _DTYPES.values():
-        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
-    return dtype
-
-
-def make_scenario(name: str, **options: Any) -> Scenario:
-    cls = scenario_class(name)
-    unknown = sorted(set(options) - set(cls.option_defaults))
-    if unknown:
-        raise ValueError(
-            f"unknown option(s) {unknown} for scenario {cls.name!r}; "
-            f"allowed: {sorted(scenario_options(cls.name))}"
-        )
-    return cls(**options)
-
-
-def make_vec_env(
-    scenario: str,
-    num_envs: int,
-    *,
-    seed: int | None = None,
-    device: str | torch.device = "cpu",
-    dtype: torch.dtype | str = torch.float32,
-    compile: bool = False,
-    **options: Any,
-) -> MPEVecEnv:
-    """Build ``num_envs`` batched copies of a scenario.
-
-    ``options`` are the scenario's own (e.g. ``num_predators``, ``num_agents``,
-    ``local_ratio``) plus ``continuous_actions`` (default True), ``max_cycles``
-    (default 25) and ``scripted`` (agent -> policy; default: the scenario's). Call
-    ``scenario_options(name)`` for the full list with defaults. ``compile``: the
-    compiled step (``MPEVecEnv``).
-    """
-    common = {k: options.pop(k) for k in list(options) if k in COMMON_OPTIONS}
-    sc = make_scenario(scenario, **options)
-    return MPEVecEnv(
-        sc,
-        num_envs,
-        seed=seed,
-        device=device,
-        dtype=resolve_dtype(dtype),
-        compile=compile,
-        **common,
-    )
-
-
 def make_parallel_env(
     scenario: str, *, seed: int | None = None, render_mode: str | None = None, **options: Any
 ):
     """One of our envs as a PettingZoo ``ParallelEnv`` (NumPy in and out)."""
-    from mira_marl.envs.pettingzoo_adapters import MPEParallelEnv
-
-    return MPEParallelEnv(scenario, seed=seed, render_mode=render_mode, **options)
+    return __getattr__("MPEParallelEnv")(scenario, seed=seed, render_mode=render_mode, **options)
 
 
-def __getattr__(name: str):  # lazy: PettingZoo adapters import pettingzoo
+def __getattr__(name: str):
     if name in ("PettingZooVecEnv", "MPEParallelEnv"):
+        # lazy: the adapters import pettingzoo, which only a PettingZoo env needs
         from mira_marl.envs import pettingzoo_adapters
 
         return getattr(pettingzoo_adapters, name)
@@ -237,6 +163,7 @@ def __getattr__(name: str):  # lazy: PettingZoo adapters import pettingzoo
 
 __all__ = [
     "ALIASES",
+    "COMMON_OPTIONS",
     "SCENARIOS",
     "SCRIPTED_POLICIES",
     "CooperativeNavigation",
@@ -249,7 +176,10 @@ __all__ = [
     "VecEnv",
     "VecStep",
     "make_parallel_env",
+    "make_scenario",
     "make_vec_env",
     "register_scripted_policy",
+    "resolve_dtype",
+    "scenario_class",
     "scenario_options",
 ]

@@ -19,6 +19,7 @@ from mira_marl.envs.core import (
     discrete_directions,
     tracing_step,
 )
+from mira_marl.envs.render import render_world
 from mira_marl.envs.scenarios.base import Scenario
 from mira_marl.envs.scripted import (
     MIXTURE,
@@ -598,8 +599,6 @@ class MPEVecEnv(VecEnv):
     def render(self, index: int = 0, final: bool = False) -> np.ndarray:
         """RGB frame of env ``index``; ``final=True`` draws the state the last step reached
         (before an automatic reset) instead of the current one."""
-        from mira_marl.envs.render import render_world
-
         if not 0 <= index < self.num_envs:
             raise IndexError(f"env index must be in [0, {self.num_envs - 1}], got {index}")
         pos, cam = (self._final_pos, self._final_cam) if final else (self.pos, self.cam_range0)

@@ -18,6 +18,7 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from mira_marl.envs.make import make_vec_env
 from mira_marl.envs.vec_env import VecEnv, VecStep
 
 # ----------------------------------------------------------------------------- ours -> PZ
@@ -46,8 +47,6 @@ class MPEParallelEnv(ParallelEnv):
         dtype: torch.dtype | str = torch.float64,
         **options: Any,
     ) -> None:
-        from mira_marl.envs import make_vec_env
-
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.vec = make_vec_env(scenario, 1, seed=seed, dtype=dtype, **options)

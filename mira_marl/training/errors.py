@@ -1,9 +1,12 @@
-"""Why a run stopped early, and the signal scope that stops it (importable without
-torch, for the command line and sweeps)."""
+"""Why a run stopped early, the signal scope that stops it, and the request that stops a
+sweep's trial when its sweep dies (importable without torch, for the command line and
+sweeps)."""
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -52,4 +55,28 @@ class SignalScope:
         self._old.clear()
 
 
-__all__ = ["NonFiniteError", "RunInterrupted", "SignalScope"]
+#: Set in a trial's environment: the trial asks the kernel for SIGTERM when the sweep
+#: process that started it dies (``die_with_parent``), so no trial outlives its sweep.
+PARENT_ENV = "MIRA_SWEEP_PARENT_PID"
+
+
+def die_with_parent() -> None:
+    """In a trial started by a sweep (``PARENT_ENV`` set): SIGTERM this process when its
+    parent dies, even by SIGKILL (Linux ``PR_SET_PDEATHSIG``; a no-op elsewhere). The
+    trial then checkpoints and exits like any interrupted run."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the sweep died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+__all__ = ["PARENT_ENV", "NonFiniteError", "RunInterrupted", "SignalScope", "die_with_parent"]

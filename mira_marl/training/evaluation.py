@@ -6,24 +6,24 @@ import importlib
 import json
 from collections.abc import Collection
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
 from mira_marl.algos.base import Algorithm, EnvSpec, act_in
 from mira_marl.config import TrainConfig, saved_config
-from mira_marl.envs import check_env_trusted
+from mira_marl.envs import check_env_trusted, is_factory_name
 from mira_marl.envs.mpe import MPEVecEnv
+from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
+from mira_marl.training.build import algorithm_class, build_algorithm, build_envs
 from mira_marl.training.policy import Policy
 from mira_marl.training.resume import load_algorithm_state
 from mira_marl.training.runner import (
     CONFIG_FILE,
-    algorithm_class,
-    build_algorithm,
-    build_envs,
     evaluate_agents,
+    random_actions,
     team_returns,
 )
 
@@ -162,8 +162,6 @@ def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
         importlib.import_module("mpe2")
     except ImportError as exc:
         raise ImportError("--backend mpe2 needs mpe2: pip install 'mira-marl[mpe2]'") from exc
-    from mira_marl.envs import PettingZooVecEnv, is_factory_name
-
     if is_factory_name(cfg.env):
         # A run on a PettingZoo factory has no scenario of ours to translate: one of mpe2's
         # already is the reference env, any other has no mpe2 counterpart.
@@ -188,8 +186,10 @@ def mpe2_vec_env(cfg: TrainConfig, num_envs: int, seed: int) -> VecEnv:
         max_cycles=cfg.schedule.max_cycles,
         **scenario.mpe2_kwargs(),
     )
+    # Every scripted policy is random or still by now (checked above): names mpe2 knows.
+    scripted = cast("dict[str, str]", dict(ours.scripted))
     return PettingZooVecEnv(
-        lambda: module.parallel_env(**kwargs), num_envs, seed=seed, scripted=dict(ours.scripted)
+        lambda: module.parallel_env(**kwargs), num_envs, seed=seed, scripted=scripted
     )
 
 
@@ -249,8 +249,6 @@ class RandomPolicy:
     for ``evaluate_agents``: the reference every learning curve is read against."""
 
     def __init__(self, env: VecEnv, seed: int = 0) -> None:
-        from mira_marl.training.runner import random_actions
-
         self._env, self._random = env, random_actions
         self._gen = torch.Generator(device=env.device).manual_seed(seed)
 

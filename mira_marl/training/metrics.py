@@ -7,13 +7,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+# The paper's smoothing is also what ``logging.smoothing_sigma = 0`` stands for, so it is
+# defined below the config; the figures' code takes it from here.
+from mira_marl.defaults import paper_sigma  # noqa: F401
+
 #: Numbers to summarise: a sequence or a 1-D array.
 Floats = Sequence[float] | np.ndarray
-
-
-def paper_sigma(env: str) -> float:
-    """The smoothing the paper's figures use: sigma 35 on predator-prey, 15 otherwise."""
-    return 35.0 if env in ("predator_prey", "simple_tag") else 15.0
 
 
 def gaussian_smooth(values: Floats, sigma: float) -> np.ndarray:

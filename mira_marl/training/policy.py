@@ -19,11 +19,13 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from mira_marl import __version__
 from mira_marl.algos.base import Algorithm, EnvSpec
 from mira_marl.config import TrainConfig, saved_config
 from mira_marl.envs.vec_env import VecEnv
+from mira_marl.provenance import __version__
 from mira_marl.training import io
+from mira_marl.training.build import build_algorithm
+from mira_marl.training.resume import load_algorithm_state
 
 #: What the exported file says it is, and the version of its layout.
 FORMAT = "mira-marl-policy"
@@ -356,9 +358,6 @@ class Policy:
     def from_data(cls, data: Any, where: str, *, deterministic: bool = True) -> Policy:
         """The policy an exported file holds (``to_data``'s layout); one ``ValueError``
         line naming ``where`` and what is wrong for anything else."""
-        from mira_marl.training.resume import load_algorithm_state
-        from mira_marl.training.runner import build_algorithm
-
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             found = data.get("format") if isinstance(data, dict) else type(data).__name__
             raise ValueError(

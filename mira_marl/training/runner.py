@@ -7,12 +7,9 @@ algorithm's ``capabilities`` (action kind, replay windows), never from its name.
 
 from __future__ import annotations
 
-import importlib
 import math
 import random
-import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -23,20 +20,33 @@ import numpy as np
 import torch
 
 from mira_marl import limits
-from mira_marl.algos.base import Acting, Algorithm, EnvSpec, ModelDataSpec, act_in
-from mira_marl.algos.teams import Teams, team_spec
+from mira_marl.algos.base import Acting, EnvSpec, ModelDataSpec, act_in
 from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
-from mira_marl.config import ALGORITHMS, TrainConfig
-from mira_marl.envs import is_factory_name, make_vec_env
+from mira_marl.config import ALGORITHMS, TrainConfig, seed_batch_refusal
+from mira_marl.envs import factory_name
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.provenance import provenance
 from mira_marl.training import io
-from mira_marl.training.errors import NonFiniteError, RunInterrupted, SignalScope
+from mira_marl.training.build import (
+    algorithm_class,
+    build_algorithm,
+    build_envs,
+    replay_capacity,
+)
+from mira_marl.training.errors import NonFiniteError
+from mira_marl.training.loop import (
+    OneRun,
+    TrainingLoop,
+    all_finite,
+    loss_metrics,
+    stacked_algorithm,
+)
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,
     late_metric_summary,
 )
+from mira_marl.training.plots import plot_learning_curve
 from mira_marl.training.resume import (
     check_resume_config,
     config_hash,
@@ -44,6 +54,7 @@ from mira_marl.training.resume import (
     load_algorithm_state,
     record_changes,
 )
+from mira_marl.training.wandb_log import open_scalar_writer
 
 #: The counters a checkpoint holds (``Runner._checkpoint_state``), restored on resume.
 CHECKPOINT_COUNTERS = (
@@ -115,208 +126,6 @@ ROW_COLUMNS = (
 )
 
 
-def algorithm_class(name: str) -> type[Algorithm]:
-    if name not in ALGORITHMS:
-        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {name!r}")
-    entry = ALGORITHMS[name]
-    return getattr(importlib.import_module(entry.module), entry.cls)
-
-
-def action_kind(cfg: TrainConfig) -> bool:
-    """True for Box actions: what ``cfg.actions`` asks for, checked against the algorithm
-    (against every team's, when teams learn with their own)."""
-    names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
-    caps = [algorithm_class(n).capabilities for n in names]
-    kinds = [
-        k
-        for k, ok in (
-            ("continuous", all(c.continuous_actions for c in caps)),
-            ("discrete", all(c.discrete_actions for c in caps)),
-        )
-        if ok
-    ]
-    who = " and ".join(names)
-    if not kinds:
-        raise ValueError(f"{who} share no action kind (one needs Box, another Discrete actions)")
-    if cfg.actions == "auto":
-        return kinds[0] == "continuous"
-    if cfg.actions not in kinds:
-        raise ValueError(f"actions={cfg.actions!r} is not supported by {who}; allowed: {kinds}")
-    return cfg.actions == "continuous"
-
-
-def loss_metrics(metrics: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The ``losses/*`` entries of an update's metrics (team members' too)."""
-    return {k: v for k, v in metrics.items() if k.startswith("losses/") or "/losses/" in k}
-
-
-def all_finite(metrics: dict[str, torch.Tensor], params: list[torch.Tensor]) -> bool:
-    """Whether every loss in ``metrics`` and every tensor of ``params`` is finite, in one
-    fused check (the parameters' norms: a NaN or inf gradient reaches the parameters
-    through the optimiser step, so this also catches the gradient)."""
-    values = [v.detach().float().reshape(-1) for v in loss_metrics(metrics).values()]
-    if params:
-        values += [n.float().reshape(1) for n in torch._foreach_norm(params)]
-    return not values or bool(torch.isfinite(torch.cat(values)).all())
-
-
-class StopOnSignal(SignalScope):
-    """While active, SIGINT and SIGTERM only ask the loop to stop (``signum`` is set).
-
-    A second SIGINT (Ctrl-C twice) aborts at once, without the checkpoint. A repeated
-    SIGTERM does not: it is the signal of process managers and of a sweep that died
-    (``sweep.die_with_parent``), and the kernel sends the latter once for every thread of
-    the dead sweep that the trial is handed to, so several can arrive in a burst. Aborting
-    on one of them would cut the checkpoint short (for a seed batch: some seeds written,
-    others not). SIGKILL is the way to stop without a checkpoint."""
-
-    after_sigterm_stop: Any = None
-    """What SIGTERM does once a stop it asked for is done: None gives the previous handler
-    back (a notebook's process goes on); the CLI sets ``signal.SIG_IGN``, as its process
-    exits next (143) and the rest of a burst must not turn that into "killed by
-    SIGTERM" (-15) on the way out."""
-
-    def __init__(self, what: str = "training") -> None:
-        super().__init__()
-        self.what = what
-
-    def __exit__(self, *exc: Any) -> None:
-        super().__exit__(*exc)
-        if (
-            self.signum == signal.SIGTERM
-            and self.after_sigterm_stop is not None
-            and threading.current_thread() is threading.main_thread()
-        ):
-            signal.signal(signal.SIGTERM, self.after_sigterm_stop)
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.signum:
-            if signum == signal.SIGINT:  # asked twice at a terminal: stop now, no checkpoint
-                raise KeyboardInterrupt
-            return  # a repeated SIGTERM: the stop is already under way
-        self.signum = signum
-        again = (
-            "press Ctrl-C again to abort without a checkpoint"
-            if signum == signal.SIGINT
-            else "SIGKILL aborts without one"
-        )
-        print(
-            f"\nmira: {signal.Signals(signum).name}: finishing the current step of {self.what}, "
-            f"then checkpointing ({again})",
-            file=sys.stderr,
-            flush=True,
-        )
-
-
-def build_envs(
-    cfg: TrainConfig,
-    num_envs: int,
-    seed: int,
-    overrides: dict[str, Any] | None = None,
-    *,
-    render: bool = False,
-) -> VecEnv:
-    """The scenario with the action kind the algorithm wants; ``overrides`` replace the
-    run's own scenario options (evaluation against another opponent, for instance).
-    ``render``: envs that will be drawn (our scenarios always draw; a PettingZoo factory
-    is asked for ``render_mode="rgb_array"``)."""
-    from mira_marl.config_options import parse_options
-
-    if is_factory_name(cfg.env):
-        return pettingzoo_envs(cfg, num_envs, seed, overrides, render=render)
-    return make_vec_env(
-        cfg.env,
-        num_envs,
-        seed=seed,
-        device=cfg.system.device,
-        continuous_actions=action_kind(cfg),
-        max_cycles=cfg.schedule.max_cycles,
-        compile=cfg.system.compile_env,
-        **{**parse_options(cfg.env_option), **(overrides or {})},
-    )
-
-
-def pettingzoo_envs(
-    cfg: TrainConfig,
-    num_envs: int,
-    seed: int,
-    overrides: dict[str, Any] | None = None,
-    *,
-    render: bool = False,
-) -> VecEnv:
-    """``num_envs`` copies of the PettingZoo ParallelEnv that ``cfg.env`` (MODULE:FACTORY)
-    builds, called with the run's ``env_option`` as keyword arguments; the env decides the
-    action kind, which the algorithm must support. ``render``: the factory is also given
-    ``render_mode="rgb_array"`` (PettingZoo's way to ask an env for frames; training
-    leaves it out, since an env that draws may be slower)."""
-    from mira_marl.config_options import parse_options
-    from mira_marl.envs import env_factory
-    from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
-
-    factory = env_factory(cfg.env)
-    options = {**parse_options(cfg.env_option), **(overrides or {})}
-    if render:
-        options["render_mode"] = "rgb_array"
-    try:
-        env = PettingZooVecEnv(
-            lambda: factory(**options),
-            num_envs,
-            seed=seed,
-            device=cfg.system.device,
-            pickle_state=cfg.system.pickle_env_state,
-        )
-    except TypeError as exc:
-        if not render or "render_mode" not in str(exc):
-            raise
-        raise ValueError(
-            f"env {cfg.env!r} cannot be drawn: its factory does not take "
-            f"render_mode='rgb_array' ({exc}); rendering needs a factory that takes "
-            "PettingZoo's render_mode keyword"
-        ) from None
-    names = list(dict.fromkeys([cfg.algo, *cfg.team_algos().values()]))
-    for name in names:
-        caps = algorithm_class(name).capabilities
-        ok = caps.continuous_actions if env.continuous_actions else caps.discrete_actions
-        if not ok:
-            kind = "Box" if env.continuous_actions else "Discrete"
-            raise ValueError(f"env {cfg.env!r} has {kind} actions, which {name} does not support")
-    if cfg.actions != "auto" and (cfg.actions == "continuous") != env.continuous_actions:
-        kind = "continuous" if env.continuous_actions else "discrete"
-        raise ValueError(f"actions={cfg.actions!r}, but env {cfg.env!r} has {kind} actions")
-    return env
-
-
-def build_algorithm(cfg: TrainConfig, spec: EnvSpec) -> Algorithm:
-    """``cfg.algo`` for every learner, or, with ``team_algo``, one member algorithm per
-    learning team (``Teams``), each with its own settings (``TrainConfig.team_config``)."""
-    own = cfg.team_algos()
-    if not own:
-        return algorithm_class(cfg.algo).build(spec, cfg)
-    names = list(dict.fromkeys(spec.teams))
-    unknown = sorted(set(own) - set(names))
-    if unknown or len(names) < 2:
-        raise ValueError(
-            f"team_algo names team(s) {unknown or sorted(own)}, but the learners of {cfg.env} "
-            f"with these options form the team(s) {names}; a team of its own needs learners on "
-            "several teams (e.g. predator_prey with prey_policy=None)"
-        )
-    members = []
-    for name in names:
-        index = [i for i, t in enumerate(spec.teams) if t == name]
-        team_cfg = cfg.team_config(name)
-        cls = algorithm_class(team_cfg.algo)
-        # MAMBPO always makes model data, MIRA with mira.model_data.
-        if cls.capabilities.model_data or getattr(team_cfg.algo_config(), "model_data", False):
-            raise ValueError(
-                f"team_algo {name}={team_cfg.algo}: an algorithm that trains on model data "
-                "cannot be one team's algorithm (its model covers the whole state); use it "
-                "as --algo"
-            )
-        algo = cls.build(team_spec(spec, index), team_cfg)
-        members.append((name, index, algo))
-    return Teams(spec, members)
-
-
 def random_actions(env: VecEnv, generator: torch.Generator) -> torch.Tensor:
     """Uniform actions over the action space, for warm-up."""
     e, n = env.num_envs, env.num_agents
@@ -380,20 +189,6 @@ def team_returns(returns: torch.Tensor, teams: list[str]) -> dict[str, torch.Ten
     }
 
 
-def replay_capacity(cfg: TrainConfig, algo: Algorithm) -> int:
-    """Transitions the run's replay buffer is built for: ``schedule.buffer_size``, but
-    never more than the run can fill (nor fewer than one vector step); on-policy, the
-    latest rollout (at least, where the algorithm also learns from a replay)."""
-    sched = cfg.schedule
-    run_steps = (sched.episodes + sched.num_envs) * sched.max_cycles
-    capacity = max(min(sched.buffer_size, run_steps), sched.num_envs)
-    if not algo.capabilities.off_policy:
-        rollout = sched.num_envs * algo.rollout_length
-        # Only the latest rollout, unless the algorithm also learns from a replay.
-        capacity = max(capacity, rollout) if algo.replay_batches else rollout
-    return capacity
-
-
 class Runner:
     """Runs ``cfg`` to completion in ``cfg.run_dir``; ``resume=True`` continues it."""
 
@@ -405,11 +200,14 @@ class Runner:
         on_log: Callable[[dict], None] | None = None,
         provenance_extra: dict[str, Any] | None = None,
         check_sizes: bool = True,
+        own_loop: bool = True,
     ) -> None:
         """``provenance_extra``: more to record under config.json's provenance (a
         seed-batched run's seeds). ``check_sizes``: check the run's memory against the
         machine's and warn of a batch it can never draw (``mira_marl.limits``) in
-        setup; False where the caller checks them (a seed batch, for all its seeds)."""
+        setup; False where the caller checks them (a seed batch, for all its seeds).
+        ``own_loop``: build the run's training loop (``loop``) now; False for a seed of
+        a seed batch, which runs in the batch's loop."""
         cfg.validate()
         self.check_sizes = check_sizes
         self.provenance_extra = dict(provenance_extra or {})
@@ -420,6 +218,8 @@ class Runner:
         #: checkpoints, and what it finds there on resume.
         self.seed_batch_state: Callable[[], Any] | None = None
         self.restored_seed_batch: Any = None
+        self.resumed = resume
+        self._loop: TrainingLoop | None = None
         #: On resume: the settings that took new values (``RESUME_MAY_CHANGE``), as
         #: dotted name -> (recorded, new).
         self.resume_changes: dict[str, tuple[Any, Any]] = {}
@@ -431,6 +231,8 @@ class Runner:
         self.lock = io.RunLock(self.run_dir).acquire()
         try:
             self._setup(cfg, resume)
+            if own_loop:  # built with the run, as its algorithm is (on the run's device)
+                self.loop()
         except BaseException:
             self.lock.release()
             raise
@@ -558,7 +360,6 @@ class Runner:
                 self.run_dir / CONFIG_FILE,
                 {**cfg.to_dict(), "provenance": {**provenance(), **self.provenance_extra}},
             )
-        from mira_marl.training.wandb_log import open_scalar_writer
 
         # purge_step drops the events a crashed run logged after its checkpoint, those past
         # its env step; the checkpoint's own step stays, as its row (a finished run's last
@@ -806,28 +607,6 @@ class Runner:
     def _warming_up(self) -> bool:
         return not self.on_policy and self.env_steps < self.cfg.schedule.effective_warmup()
 
-    def _learn(self) -> None:
-        cfg = self.cfg
-        if self.on_policy:
-            if self.rollout_due():
-                rollout, replay = self.on_policy_data()
-                if replay is None:
-                    self._record(self.algo.update(rollout))
-                else:  # an algorithm with replay_batches > 0 takes them (Algorithm.update)
-                    update: Callable[..., dict[str, torch.Tensor]] = self.algo.update
-                    self._record(update(rollout, replay=replay))
-            return
-        if not self.learning_ready():
-            return
-        if self.model_spec is not None:
-            self._model_data()
-        self.update_credit += cfg.schedule.updates_per_step
-        while self.update_credit >= 1.0:
-            self.update_credit -= 1.0
-            batch, windows = self.sample_update_batch()
-            self._record(self.algo.update(batch, windows))
-            self.diagnose()
-
     def rollout_due(self) -> bool:
         """On-policy: a rollout of ``rollout_length`` vector steps has just been collected
         (on-policy runs have no warm-up, so vector steps so far = env_steps / num_envs)."""
@@ -1048,55 +827,26 @@ class Runner:
         released when this returns or raises. SIGINT or SIGTERM stops it after the current
         step with a checkpoint of that step (``RunInterrupted``)."""
         try:
-            with StopOnSignal() as self._stop:
-                return self._run()
+            return self.loop().run()[0]
         finally:
             self.lock.release()
 
-    def _run(self) -> dict[str, Any]:
-        cfg = self.cfg
-        progress = io.Progress(cfg.schedule.episodes, cfg.logging.progress)
-        eta = limits.EtaWatch(cfg.schedule.episodes)
-        tick = time.monotonic()
-        while self.episodes < cfg.schedule.episodes:
-            t0 = time.monotonic()
-            self._collect_step()
-            t1 = time.monotonic()
-            self._learn()
-            now = time.monotonic()
-            self._add_time(t1 - t0, now - t1, now - tick)
-            tick = now
-            recent = (
-                self.interval_returns[-20:]
-                or [r for _, _, r in self.episode_log[-20:]]
-                or [math.nan]
+    def loop(self) -> TrainingLoop:
+        """This run's training loop (built once): the seed-batched loop's one-seed case,
+        so that the run is the one ``--seeds SEED`` gives its seed; with the unstacked
+        instance where the settings cannot stack (``config.seed_batch_refusal``) or the
+        run was checkpointed by a loop that did not stack, which it continues as begun."""
+        if self._loop is None:
+            stacks = seed_batch_refusal(self.cfg) is None and (
+                not self.resumed or self.restored_seed_batch is not None
             )
-            progress.update(
-                self.episodes,
-                self.env_steps,
-                float(np.mean(recent)),
-                self.interval_rate(now),
-                self.wall_time,
-                warmup=self._warming_up(),
+            algo = (
+                stacked_algorithm(algorithm_class(self.cfg.algo), self.cfg, [self], [self.cfg.seed])
+                if stacks
+                else OneRun(self.algo)
             )
-            eta.update(self.episodes, warmup=self._warming_up())
-            if self.periodic_due():
-                self._periodic()
-                tick = time.monotonic()
-            if self._stop.signum and self.episodes < cfg.schedule.episodes:
-                progress.close()
-                self._interrupt(self._stop.signum)
-        progress.update(
-            self.episodes,
-            self.env_steps,
-            self.rows[-1].get("train_return", math.nan) if self.rows else math.nan,
-            self.mean_rate(),  # the last line: the run's own mean, not the last instant's
-            self.wall_time,
-            force=True,
-        )
-        progress.close()
-        self.tb.close()
-        return self.finish(self.last_eval)
+            self._loop = TrainingLoop([self], algo, self.run_dir, batch=False)
+        return self._loop
 
     def _add_time(self, collect: float, update: float, wall: float, company: int = 1) -> None:
         """Count a stretch of training time; ``company``: the runs this process trained in it."""
@@ -1153,20 +903,8 @@ class Runner:
             self.run_dir, self.episodes, self._checkpoint_state(), self.cfg.logging.keep_checkpoints
         )
 
-    def _interrupt(self, signum: int) -> None:
-        """Checkpoint the step just finished (and the tables up to it), then stop."""
-        path = self._stop_with_checkpoint()
-        assert path is not None
-        name = signal.Signals(signum).name
-        raise RunInterrupted(
-            f"{name}: stopped at episode {self.episodes} (env step {self.env_steps}); "
-            f"checkpoint {path.name} written; continue with: mira train --resume {self.run_dir}",
-            signum,
-        )
-
     def finish(self, last_eval: torch.Tensor | None = None) -> dict[str, Any]:
         """Write summary.json and the learning-curve PNG; print CR and CD."""
-        from mira_marl.training.plots import plot_learning_curve
 
         returns = [r for _, _, r in self.episode_log]
         sigma = self.cfg.sigma()
@@ -1263,8 +1001,6 @@ def train(
     ``mira eval`` and ``--resume`` can rebuild the env; a lambda or a local function is
     refused in one line."""
     if env_fn is not None:
-        from mira_marl.envs import factory_name
-
         cfg.env = factory_name(env_fn)
     runner = Runner(cfg, resume=resume)
     return {**runner.run(), "run_dir": str(runner.run_dir)}

@@ -13,25 +13,13 @@ import re
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
-from mira_marl.errors import UserError
+from mira_marl.extras import wandb_module
+from mira_marl.training.io import atomic_write_text
 
 #: The W&B run id of a run directory, so that ``--resume`` continues the same W&B run.
 WANDB_ID_FILE = "wandb_run_id.txt"
-
-
-def wandb_module() -> ModuleType:
-    """``import wandb``, or a ``UserError`` saying how to install it."""
-    try:
-        import wandb
-    except ImportError:
-        raise UserError(
-            "logging.wandb needs the wandb package, which is not installed: pip install "
-            "'mira-marl[wandb]' (or drop --logging.wandb)"
-        ) from None
-    return wandb
 
 
 def run_id(run_dir: Path) -> str:
@@ -41,8 +29,6 @@ def run_id(run_dir: Path) -> str:
         text = path.read_text().strip()
         if re.fullmatch(r"[A-Za-z0-9_-]{1,64}", text):
             return text
-    from mira_marl.training.io import atomic_write_text
-
     new = uuid.uuid4().hex[:16]
     atomic_write_text(path, new + "\n")
     return new
