@@ -258,22 +258,10 @@ def _dotted(settings: Mapping[str, Any]) -> dict[str, Any]:
         name = key.replace("__", ".")
         if name.replace("-", "_") in groups and isinstance(value, Mapping):
             for leaf, item in value.items():
-                _put(out, _resolved(f"{name}.{leaf}"), item, f"{key}[{leaf!r}]")
+                _put(out, resolve_setting(f"{name}.{leaf}"), item, f"{key}[{leaf!r}]")
         else:
-            _put(out, _resolved(name), value, key)
+            _put(out, resolve_setting(name), value, key)
     return out
-
-
-def _resolved(name: str) -> str:
-    """The dotted name of a setting; a legacy flat spelling (``warmup_steps``) is refused
-    here, where no code was written with it."""
-    dotted, note = resolve_setting(name)
-    if note is not None:
-        raise ValueError(
-            f"setting {name!r} is not a dotted name; write {dotted!r} "
-            f"(**{{{dotted!r}: ...}} or {dotted.replace('.', '__')}=...)"
-        )
-    return dotted
 
 
 def _put(out: dict[str, Any], name: str, value: Any, given_as: str) -> None:

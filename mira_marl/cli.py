@@ -303,9 +303,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(version_line())
         return
     cmd, rest = args[0], args[1:]
-    if cmd == "render" and "--option" in rest:  # the old name of render's --env_option
-        print("mira: note: render --option is deprecated; write --env_option", file=sys.stderr)
-        rest = ["--env_option" if a == "--option" else a for a in rest]
     if cmd != "train" and cmd not in COMMANDS:
         print(_usage(), file=sys.stderr)
         print(

@@ -275,7 +275,7 @@ class TrainConfig:
         errors = []
         for key, value in settings.items():
             try:
-                name, _ = resolve_setting(key)
+                name = resolve_setting(key)
             except ValueError as exc:
                 errors.append(str(exc))
                 continue
@@ -358,6 +358,35 @@ class TrainConfig:
                 f"checkpoint={self.checkpoint!r} needs --resume RUN (it picks the checkpoint "
                 "a resumed run continues from)"
             )
+        self._validate_env()
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise UserError(f"seed must be an integer, got {self.seed!r}")
+        if self.system.compile_env and is_factory_name(self.env):
+            raise UserError(
+                f"system.compile_env compiles mira-marl's own MPE step; env {self.env!r} is a "
+                "PettingZoo factory (drop --system.compile_env)"
+            )
+        if self.seeds:
+            self._validate_seeds()
+        self._validate_actions()
+        entry = ALGORITHMS[self.algo]
+        self._validate_preset()
+        self.schedule.validate()
+        self._validate_teams()
+        self.logging.validate()
+        self.system.validate()
+        # Groups other algorithms build from (MIRA's variants train with masac's too) are
+        # checked on every run; each config knows its flag prefix.
+        for group in GROUPS.values():
+            if group.shared:
+                getattr(self, group.name).validate()
+        self.algo_config().validate()
+        # What the algorithm needs of the env (masac-oracle: a hidden prey type), now.
+        refusal = _algo_class(entry).env_refusal(self)
+        if refusal is not None:
+            raise UserError(refusal)
+
+    def _validate_env(self) -> None:
         opts = parse_options(self.env_option)
         if is_factory_name(self.env):  # a PettingZoo factory takes env_option as kwargs
             env_factory(self.env)
@@ -369,32 +398,28 @@ class TrainConfig:
                 raise UserError(
                     f"env_option {unknown} unknown for {self.env!r}; allowed: {sorted(allowed)}"
                 )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise UserError(f"seed must be an integer, got {self.seed!r}")
-        if self.system.compile_env and is_factory_name(self.env):
-            raise UserError(
-                f"system.compile_env compiles mira-marl's own MPE step; env {self.env!r} is a "
-                "PettingZoo factory (drop --system.compile_env)"
+
+    def _validate_seeds(self) -> None:
+        bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int)]
+        if bad:
+            raise UserError(f"seeds must be integers, got {bad[0]!r}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise UserError(f"seeds must differ from one another, got {self.seeds}")
+        if not _algo_class(ALGORITHMS[self.algo]).capabilities.seed_batch:
+            able = sorted(
+                n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch
             )
-        if self.seeds:
-            bad = [s for s in self.seeds if isinstance(s, bool) or not isinstance(s, int)]
-            if bad:
-                raise UserError(f"seeds must be integers, got {bad[0]!r}")
-            if len(set(self.seeds)) != len(self.seeds):
-                raise UserError(f"seeds must differ from one another, got {self.seeds}")
-            if not _algo_class(ALGORITHMS[self.algo]).capabilities.seed_batch:
-                able = sorted(
-                    n for n, e in ALGORITHMS.items() if _algo_class(e).capabilities.seed_batch
-                )
-                raise UserError(
-                    f"seeds: seed-batched training is built for {', '.join(able)}; got "
-                    f"algo={self.algo!r} (train its seeds as separate runs, e.g. mira sweep)"
-                )
-            reason = seed_batch_refusal(self)
-            if reason is not None:
-                raise UserError(
-                    f"seeds: {reason} (algo {self.algo!r}; train its seeds as separate runs)"
-                )
+            raise UserError(
+                f"seeds: seed-batched training is built for {', '.join(able)}; got "
+                f"algo={self.algo!r} (train its seeds as separate runs, e.g. mira sweep)"
+            )
+        reason = seed_batch_refusal(self)
+        if reason is not None:
+            raise UserError(
+                f"seeds: {reason} (algo {self.algo!r}; train its seeds as separate runs)"
+            )
+
+    def _validate_actions(self) -> None:
         if self.actions not in ("auto", "continuous", "discrete"):
             raise UserError(f"actions must be auto, continuous or discrete, got {self.actions!r}")
         caps = _algo_class(ALGORITHMS[self.algo]).capabilities
@@ -410,6 +435,8 @@ class TrainConfig:
             raise UserError(
                 f"actions={self.actions!r} is not supported by {self.algo}; allowed: {supported}"
             )
+
+    def _validate_preset(self) -> None:
         # A preset fixes some fields; a flag asking for another value is a contradiction.
         entry = ALGORITHMS[self.algo]
         own = getattr(self, entry.config_field)
@@ -421,7 +448,8 @@ class TrainConfig:
                     f"--algo {self.algo} fixes {key}={value!r}, but {key}={given!r} was asked for; "
                     f"drop that setting or pick another --algo (e.g. mira)"
                 )
-        self.schedule.validate()
+
+    def _validate_teams(self) -> None:
         teams = self.team_algos()
         set_teams = {_team_setting(item)[0] for item in self.team_set}  # the form first
         for team in sorted(set_teams - set(teams)):
@@ -438,18 +466,6 @@ class TrainConfig:
                         f"algorithm must all learn off-policy; {name} does not (allowed: {off_policy})"
                     )
             self.team_config(team).validate()
-        self.logging.validate()
-        self.system.validate()
-        # Groups other algorithms build from (MIRA's variants train with masac's too) are
-        # checked on every run; each config knows its flag prefix.
-        for group in GROUPS.values():
-            if group.shared:
-                getattr(self, group.name).validate()
-        self.algo_config().validate()
-        # What the algorithm needs of the env (masac-oracle: a hidden prey type), now.
-        refusal = _algo_class(entry).env_refusal(self)
-        if refusal is not None:
-            raise UserError(refusal)
 
     def to_dict(self) -> dict[str, Any]:
         return _asdict(self)
@@ -473,11 +489,6 @@ def _asdict(obj: Any) -> Any:
 # the config file's key (``[schedule] episodes = ...``) and a sweep override key
 # (``schedule.episodes = 2000``).
 
-#: Groups whose fields were flat flags before every group took its prefix
-#: (``--episodes``, ``--rollout-horizon``); those spellings still work, with a
-#: deprecation line (``legacy_name``).
-_ONCE_FLAT_GROUPS = ("schedule", "logging", "system", "mira")
-
 
 def _walk(cls: type, prefix: str = "") -> dict[str, Any]:
     hints = typing.get_type_hints(cls, include_extras=True)
@@ -498,42 +509,24 @@ def setting_types() -> dict[str, Any]:
     return _walk(TrainConfig)
 
 
-@functools.cache
-def _legacy_names() -> dict[str, str]:
-    return {
-        name.split(".", 1)[1]: name
-        for name in setting_types()
-        if name.split(".", 1)[0] in _ONCE_FLAT_GROUPS
-    }
-
-
 def setting_group(name: str) -> str:
     """The group a dotted name belongs to ("" for a top-level setting)."""
     return name.split(".", 1)[0] if "." in name else ""
 
 
-def legacy_name(key: str) -> str | None:
-    """The dotted name an old flat spelling (``warmup-steps``) stands for, else None."""
-    return _legacy_names().get(key.replace("-", "_"))
-
-
-def resolve_setting(key: str, where: str = "setting") -> tuple[str, str | None]:
-    """``key`` (dotted, hyphens or underscores) -> (its dotted name, a deprecation note or
-    None); ``ValueError`` naming the key with the closest names for an unknown one."""
+def resolve_setting(key: str, where: str = "setting") -> str:
+    """``key`` (dotted, hyphens or underscores) -> its dotted name; ``ValueError`` naming
+    the key with the closest names for an unknown one."""
     name = key.replace("-", "_")
     if name in setting_types():
-        return name, None
-    old = legacy_name(name)
-    if old is not None:
-        return old, f"{where} {key!r} is deprecated; write {old!r} (every group takes its prefix)"
+        return name
     raise UserError(f"unknown {where} {key!r}{did_you_mean(name)}")
 
 
 def did_you_mean(name: str) -> str:
     """``"; did you mean 'schedule.episodes'?"`` for the closest setting names, or ""."""
     names = setting_types()
-    close = [legacy_name(name)] if legacy_name(name) else []
-    close += difflib.get_close_matches(name, list(names), n=3, cutoff=0.6)
+    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.6)
     # The leaf alone too: "episods" is close to "schedule.episodes" by its last part.
     leaves: dict[str, list[str]] = {}
     for n in names:

@@ -240,35 +240,24 @@ def run_memory_parts(cfg: Any, seeds_in_process: int = 1) -> tuple[list[MemoryPa
     trainable = sum(p.numel() * p.element_size() for p in algo.parameters() if p.requires_grad)
     buffers = sum(b.numel() * b.element_size() for b in algo.buffers())
     count = sum(p.numel() for p in algo.parameters())
+    networks = (2 * s if s > 1 else 1) * (params + buffers + 3 * trainable)
 
     capacity = replay_capacity(cfg, algo)
     model_spec = algo.model_data_spec() if algo.capabilities.model_data else None
     extras = dict(algo.replay_extras())
     if model_spec is not None:
         extras["episode_step"] = ((), torch.long)
-    steps = -(-capacity // sched.num_envs)  # the buffer's own rounding to whole vector steps
-    replay = ReplayBuffer.nbytes_for_env(env, capacity, sched.num_envs, extra=extras)
-    row = replay // (steps * sched.num_envs)
+    replay, row = _replay_part(cfg, env, capacity, extras, s)
     # One env's step: a row without the algorithm's extras (observations and states
     # before and after, actions, rewards), counted twice: the env's own tensors and the
     # policy's inputs and activations while it acts.
     per_env = 2 * ReplayBuffer.nbytes_for_env(env, 1, 1)
-    run_steps = (sched.rounded_episodes() + sched.num_envs) * sched.max_cycles
-    capped = sched.buffer_size > run_steps and capacity < sched.buffer_size
     parts = [
-        MemoryPart(
-            "the replay buffer",
-            s * replay,
-            f"schedule.buffer_size={sched.buffer_size}",
-            f"{steps * sched.num_envs:,} transitions of {row:,} bytes"
-            + (f", capped at the run's {run_steps:,} env steps" if capped else ""),
-            "schedule.buffer_size" if not capped else "",
-            s * row,
-        ),
+        replay,
         MemoryPart(
             "the networks, their gradients and Adam moments",
             # A seed batch also holds the stacked copy of its seeds' networks.
-            (2 * s if s > 1 else 1) * (params + buffers + 3 * trainable),
+            networks,
             _width_settings(cfg),
             f"{count:,} parameters",
         ),
@@ -288,42 +277,73 @@ def run_memory_parts(cfg: Any, seeds_in_process: int = 1) -> tuple[list[MemoryPa
             "",  # num_envs also sizes the buffer: no single maximum to give
         ),
     ]
-    batch = getattr(algo, "batch_size", 0)
-    if batch and batch <= capacity:  # a batch larger than the buffer is never drawn
-        window = max(getattr(algo, "window_length", 0), 1)
-        field = _batch_field(cfg)
-        parts.append(
-            MemoryPart(
-                "an update batch",
-                s * batch * window * row,
-                f"{field}={batch}",
-                f"{batch:,} transitions" + (f" x {window}-step windows" if window > 1 else ""),
-                field,
-                s * window * row,
-            )
-        )
+    batch = _update_batch_part(cfg, algo, capacity, row, s)
+    if batch is not None:
+        parts.append(batch)
     if model_spec is not None:
-        group = ALGORITHMS[cfg.algo].config_field
-        model = storage_nbytes(
-            (model_spec.buffer_size,),
-            env.num_agents,
-            env.obs_dim,
-            env.state_dim,
-            env.action_dim,
-            env.continuous_actions,
-            extra=model_spec.extra,
-        )
-        parts.append(
-            MemoryPart(
-                "the model buffer",
-                s * model,
-                f"{group}.model_buffer_size={model_spec.buffer_size}",
-                f"{model_spec.buffer_size:,} model transitions",
-                f"{group}.model_buffer_size",
-                s * model // max(model_spec.buffer_size, 1),
-            )
-        )
+        parts.append(_model_buffer_part(cfg, env, model_spec, s))
     return parts, spec
+
+
+def _replay_part(
+    cfg: Any, env: Any, capacity: int, extras: dict[str, Any], s: int
+) -> tuple[MemoryPart, int]:
+    """The replay buffer of ``capacity`` transitions, and the bytes of one of them."""
+    sched = cfg.schedule
+    steps = -(-capacity // sched.num_envs)  # the buffer's own rounding to whole vector steps
+    replay = ReplayBuffer.nbytes_for_env(env, capacity, sched.num_envs, extra=extras)
+    row = replay // (steps * sched.num_envs)
+    run_steps = (sched.rounded_episodes() + sched.num_envs) * sched.max_cycles
+    capped = sched.buffer_size > run_steps and capacity < sched.buffer_size
+    part = MemoryPart(
+        "the replay buffer",
+        s * replay,
+        f"schedule.buffer_size={sched.buffer_size}",
+        f"{steps * sched.num_envs:,} transitions of {row:,} bytes"
+        + (f", capped at the run's {run_steps:,} env steps" if capped else ""),
+        "schedule.buffer_size" if not capped else "",
+        s * row,
+    )
+    return part, row
+
+
+def _update_batch_part(cfg: Any, algo: Any, capacity: int, row: int, s: int) -> MemoryPart | None:
+    """One update's batch of ``row``-byte transitions; None where none is ever drawn."""
+    batch = getattr(algo, "batch_size", 0)
+    if not batch or batch > capacity:  # a batch larger than the buffer is never drawn
+        return None
+    window = max(getattr(algo, "window_length", 0), 1)
+    field = _batch_field(cfg)
+    return MemoryPart(
+        "an update batch",
+        s * batch * window * row,
+        f"{field}={batch}",
+        f"{batch:,} transitions" + (f" x {window}-step windows" if window > 1 else ""),
+        field,
+        s * window * row,
+    )
+
+
+def _model_buffer_part(cfg: Any, env: Any, model_spec: Any, s: int) -> MemoryPart:
+    """The model-data buffer of an algorithm that trains on model rollouts."""
+    group = ALGORITHMS[cfg.algo].config_field
+    model = storage_nbytes(
+        (model_spec.buffer_size,),
+        env.num_agents,
+        env.obs_dim,
+        env.state_dim,
+        env.action_dim,
+        env.continuous_actions,
+        extra=model_spec.extra,
+    )
+    return MemoryPart(
+        "the model buffer",
+        s * model,
+        f"{group}.model_buffer_size={model_spec.buffer_size}",
+        f"{model_spec.buffer_size:,} model transitions",
+        f"{group}.model_buffer_size",
+        s * model // max(model_spec.buffer_size, 1),
+    )
 
 
 def check_run_memory(cfg: Any, seeds_in_process: int = 1) -> Any:

@@ -70,19 +70,13 @@ from mira_marl.training.seed_batch import common_checkpoint, is_seed_batch_dir
 #: Settings a sweep sets itself on every trial.
 RESERVED = {"run_dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
 
-_NOTED: set[str] = set()
-
 
 def canonical_key(key: str, where: str) -> str:
-    """An override key (a setting's dotted name; hyphens work for underscores; the old
-    flat spellings with a deprecation line) -> its dotted name; ValueError naming the key,
-    where it was given and the closest names."""
+    """An override key (a setting's dotted name; hyphens work for underscores) -> its
+    dotted name; ValueError naming the key, where it was given and the closest names."""
     if key.startswith("-"):
         raise UserError(f"{where}: override {key!r}: write setting names without dashes")
-    name, note = resolve_setting(key, f"override ({where})")
-    if note and key not in _NOTED:
-        _NOTED.add(key)
-        print(f"mira: note: {note}", file=sys.stderr)
+    name = resolve_setting(key, f"override ({where})")
     if name in RESERVED:
         raise UserError(
             f"{where}: override {key!r} is set by the sweep itself (use the group's "
@@ -882,14 +876,7 @@ def run_sweep(
     process where their algorithm can (``seed_batches``). ``trust_env``: the
     ``MODULE:FACTORY`` envs a sweep read back from its sweep.json may build (None: the
     groups are the user's own; see ``validate_trials``)."""
-    if backend not in ("local", "ray"):
-        raise UserError(f"backend must be 'local' or 'ray', got {backend!r}")
-    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-        raise UserError(f"max_retries must be an integer >= 0, got {max_retries!r}")
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise UserError(f"threads must be an integer >= 1, got {threads!r}")
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
-        raise UserError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
+    _check_sweep_options(backend, jobs, threads, max_retries)
     notes: list[str] = []
     trials = expand(groups, notes)
     for note in notes:
@@ -898,22 +885,7 @@ def run_sweep(
     sweep_dir = Path(sweep_dir)
     write_manifest(sweep_dir, trials, groups)
     state = SweepState(sweep_dir, trials)
-    skipped = [t.name for t in trials if is_finished(trial_dir(sweep_dir, t))]
-    for name in skipped:
-        if state.status[name].state != "done":
-            state.update(name, state="done")
-    todo = [t for t in trials if t.name not in skipped]
-    if not batch_seeds and any(trial_dir(sweep_dir, t).is_symlink() for t in todo):
-        # Trials started in a seed batch continue in it, as a whole from the newest
-        # checkpoint all its seeds have (alone each would give the same numbers, but
-        # from its own newest checkpoint, one process per seed).
-        batch_seeds = True
-        print(
-            f"mira sweep: {sweep_dir} has unfinished seed batches; they resume seed-batched "
-            "(as if --batch-seeds were given)",
-            file=sys.stderr,
-        )
-    units: list[Trial | SeedBatch] = seed_batches(sweep_dir, todo) if batch_seeds else list(todo)
+    skipped, todo, units, batch_seeds = _plan_units(sweep_dir, trials, state, batch_seeds)
     batches = sum(isinstance(u, SeedBatch) for u in units)
     echo(
         f"sweep {sweep_dir}: {len(trials)} trials, {len(skipped)} finished, {len(todo)} to run "
@@ -940,6 +912,54 @@ def run_sweep(
             )
         else:
             failed = run_pool(sweep_dir, units, state, threads, max_retries, workers, monitor.echo)
+    done = _sweep_outcome(sweep_dir, trials, state, failed, echo)
+    return SweepResult(done=done, failed=failed, skipped=skipped)
+
+
+def _plan_units(
+    sweep_dir: Path, trials: Sequence[Trial], state: SweepState, batch_seeds: bool
+) -> tuple[list[str], list[Trial], list[Trial | SeedBatch], bool]:
+    """(finished trials, trials to run, the processes that run them, whether seeds are
+    batched): a sweep with unfinished seed batches continues them batched."""
+    skipped = [t.name for t in trials if is_finished(trial_dir(sweep_dir, t))]
+    for name in skipped:
+        if state.status[name].state != "done":
+            state.update(name, state="done")
+    todo = [t for t in trials if t.name not in skipped]
+    if not batch_seeds and any(trial_dir(sweep_dir, t).is_symlink() for t in todo):
+        # Trials started in a seed batch continue in it, as a whole from the newest
+        # checkpoint all its seeds have (alone each would give the same numbers, but
+        # from its own newest checkpoint, one process per seed).
+        batch_seeds = True
+        print(
+            f"mira sweep: {sweep_dir} has unfinished seed batches; they resume seed-batched "
+            "(as if --batch-seeds were given)",
+            file=sys.stderr,
+        )
+    units: list[Trial | SeedBatch] = seed_batches(sweep_dir, todo) if batch_seeds else list(todo)
+    return skipped, todo, units, batch_seeds
+
+
+def _check_sweep_options(backend: str, jobs: int, threads: int, max_retries: int) -> None:
+    if backend not in ("local", "ray"):
+        raise UserError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise UserError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise UserError(f"threads must be an integer >= 1, got {threads!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
+        raise UserError(f"jobs must be an integer >= 0 (0: cores / threads), got {jobs!r}")
+
+
+def _sweep_outcome(
+    sweep_dir: Path,
+    trials: Sequence[Trial],
+    state: SweepState,
+    failed: dict[str, str],
+    echo: Callable[[str], None],
+) -> list[str]:
+    """Raise on a stop, else say what finished and failed (and store the report's
+    random-policy reference); returns the trials done."""
     done = [t.name for t in trials if state.status[t.name].state == "done"]
     if _STOP.signum:
         import signal
@@ -963,7 +983,7 @@ def run_sweep(
             echo(f"random-policy reference: {path}")
         except (OSError, ValueError) as exc:  # the trials are done; the report says it is missing
             echo(f"random-policy reference not stored: {exc}")
-    return SweepResult(done=done, failed=failed, skipped=skipped)
+    return done
 
 
 def _attempt_loop(

@@ -3,9 +3,7 @@ CLI, sweeps (which validate every trial exactly as ``mira train`` would) and the
 API share one parser.
 
 Every flag is a setting's dotted name (``--schedule.episodes``, ``--mira.rollout_horizon``,
-``--masac.lr_actor``; hyphens work for underscores). The spellings from before every
-group took its prefix (``--episodes``, ``--rollout-horizon``) are translated, with one
-deprecation line each on stderr.
+``--masac.lr_actor``; hyphens work for underscores).
 """
 
 from __future__ import annotations
@@ -31,7 +29,6 @@ from mira_marl.config import (
     _algo_class,
     changed_settings,
     group_readers,
-    legacy_name,
     load_config_file,
     setting_group,
     setting_types,
@@ -61,29 +58,6 @@ Examples:
 """
 
 
-def translate_legacy(argv: Sequence[str]) -> tuple[list[str], list[str]]:
-    """Old flat flags -> their dotted names; returns (argv, one note per old flag)."""
-    out, notes = [], []
-    known = setting_types()
-    for arg in argv:
-        if not arg.startswith("--") or arg == "--":
-            out.append(arg)
-            continue
-        flag, eq, value = arg[2:].partition("=")
-        name = flag.replace("-", "_")
-        negated = name.startswith("no_") and name not in known
-        base = name[3:] if negated else name
-        dotted = None if base in known else legacy_name(base)
-        if dotted is None:
-            out.append(arg)
-            continue
-        group, _, leaf = dotted.partition(".")
-        new = f"--{group}.no_{leaf}" if negated else f"--{dotted}"
-        notes.append(f"--{flag} is deprecated; write {new} (every group takes its prefix)")
-        out.append(new + (eq + value if eq else ""))
-    return out, notes
-
-
 def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     """``mira train`` arguments -> the ``TrainConfig`` they describe (not yet validated).
 
@@ -91,8 +65,8 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     other flags override either. A saved config's ``MODULE:FACTORY`` env is refused
     unless a ``--trust-env`` names it; ``--env`` and a ``--config`` file are the user's own
     choice. ``--resume`` with another ``--algo``, ``--seed`` or ``--seeds`` than the run's
-    is refused. Deprecation notes go to stderr unless ``quiet``."""
-    argv, notes = translate_legacy(argv)
+    is refused. Warnings about settings the run does not read go to stderr unless
+    ``quiet``."""
     # Not a setting (config.json never records it, so a saved run cannot grant itself
     # trust): taken off before the settings are parsed.
     argv, trust_env = take_trust_env(argv)
@@ -107,9 +81,6 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     hint = bool_flag_value_error(argv, lambda name: setting_types().get(name) is bool)
     if hint is not None:  # tyro would say only "Unrecognized options: false"
         raise UserError(hint)
-    if not quiet:
-        for note in dict.fromkeys(notes):
-            print(f"mira: note: {note}", file=sys.stderr)
     resume = _flag_value(argv, "--resume")
     config = _flag_value(argv, "--config")
     base = TrainConfig()

@@ -142,7 +142,7 @@ def test_settings_by_dotted_name_in_every_spelling():
     ("kwargs", "message"),
     [
         ({"masac__hiden": (8,)}, "unknown setting 'masac.hiden'; did you mean 'masac.hidden'"),
-        ({"warmup_steps": 10}, "write 'schedule.warmup_steps'"),
+        ({"warmup_steps": 10}, "unknown setting 'warmup_steps'; did you mean 'schedule.warmup_steps'"),
         ({"episodes": 8, "schedule__episodes": 8}, "'schedule.episodes' is given twice"),
         ({"algo": "masac", "mira__rollout_horizon": 3}, "'mira.rollout_horizon' is not read by algo 'masac'"),
         ({"masac__hidden": "wide"}, "masac.hidden must be a list, got 'wide'"),

@@ -18,7 +18,7 @@ from mira_marl import sweep as sw
 from mira_marl.cli import main
 from mira_marl.config import ALGORITHMS, TrainConfig, load_config_file
 from mira_marl.stats import indistinguishable
-from mira_marl.train_args import parse_train_args, train_help, translate_legacy
+from mira_marl.train_args import parse_train_args, train_help
 from mira_marl.training.io import Progress
 
 
@@ -47,23 +47,23 @@ def test_a_setting_has_one_dotted_name_on_the_cli_in_files_and_in_sweeps(tmp_pat
     assert (cfg.schedule.episodes, cfg.mira.rollout_horizon) == (300, 3)
 
 
-def test_old_flat_flags_keep_working_with_one_deprecation_line(capsys):
-    argv, notes = translate_legacy(
-        ["--episodes", "40", "--no-bootstrap", "--threads=2", "--seed", "1"]
-    )
-    assert argv == [
-        "--schedule.episodes",
-        "40",
-        "--mira.no_bootstrap",
-        "--system.threads=2",
-        "--seed",
-        "1",
-    ]
-    assert len(notes) == 3 and "--episodes is deprecated; write --schedule.episodes" in notes[0]
-    cfg = parse_train_args(["--rollout-horizon", "7", "--rollout-horizon", "8"])
-    assert cfg.mira.rollout_horizon == 8
-    err = capsys.readouterr().err
-    assert err.count("deprecated") == 1 and "--mira.rollout_horizon" in err
+@pytest.mark.parametrize(
+    "argv", [["--episodes", "40"], ["--no-bootstrap"], ["--threads=2"], ["--rollout-horizon", "7"]]
+)
+def test_undotted_flags_are_unknown(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        parse_train_args(argv)
+    assert exc.value.code == 2
+    assert argv[0].partition("=")[0] in capsys.readouterr().err
+
+
+def test_undotted_keys_are_unknown_in_files_and_the_api(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("episodes = 40\n")
+    with pytest.raises(ValueError, match=r"'episodes'.*did you mean 'schedule\.episodes'"):
+        load_config_file(f)
+    with pytest.raises(ValueError, match="unknown setting 'warmup_steps'; did you mean"):
+        TrainConfig.from_settings({"warmup_steps": 200})
 
 
 def test_a_config_file_reports_every_bad_key_at_once_with_suggestions(tmp_path):

@@ -64,6 +64,13 @@ LAYER_OF: dict[str, str] = {
     "mira_marl.algos.mambpo": "algos",
     "mira_marl.algos.masac": "algos",
     "mira_marl.algos.mira": "algos",
+    "mira_marl.algos.mira.algorithm": "algos",
+    "mira_marl.algos.mira.config": "algos",
+    "mira_marl.algos.mira.layout": "algos",
+    "mira_marl.algos.mira.routing": "algos",
+    "mira_marl.algos.mira.sources": "algos",
+    "mira_marl.algos.mira.targets": "algos",
+    "mira_marl.algos.mira.world_model": "algos",
     "mira_marl.algos.probes": "algos",
     "mira_marl.algos.registry": "algos",
     "mira_marl.algos.teams": "algos",
@@ -300,3 +307,63 @@ def test_function_level_imports_are_few_and_say_why(graph):
             f"{module} has {len(found)} function-level imports, more than its {most}: "
             + ", ".join(f"line {i.line} -> {i.target}" for i in found)
         )
+
+
+#: Longest function, in lines from its ``def`` (decorators excluded) to its last line.
+MAX_FUNCTION_LINES = 100
+#: Functions still longer, by module (or package: its modules too) and qualified name.
+#: The test fails when one of them is short enough or gone, so that this list may only
+#: shrink.
+LONG_FUNCTIONS: set[tuple[str, str]] = set()
+
+
+def function_spans(path: Path) -> Iterator[tuple[str, int]]:
+    """Every function and method in ``path`` (nested ones too) as (qualified name, lines)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+
+    def walk(node: ast.AST, prefix: str) -> Iterator[tuple[str, int]]:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef):
+                name = prefix + child.name
+                yield name, (child.end_lineno or child.lineno) - child.lineno + 1
+                yield from walk(child, name + ".")
+            elif isinstance(child, ast.ClassDef):
+                yield from walk(child, prefix + child.name + ".")
+            else:
+                yield from walk(child, prefix)
+
+    yield from walk(tree, "")
+
+
+def test_no_function_is_over_the_line_limit():
+    # Every file, not ``modules_on_disk``: while a module moves into a package of the
+    # same name, both are on disk under one module name.
+    long = [
+        (module_name(path), name, lines)
+        for path in sorted(ROOT.rglob("*.py"))
+        for name, lines in function_spans(path)
+        if lines > MAX_FUNCTION_LINES
+    ]
+
+    def allowed(module: str, name: str) -> tuple[str, str] | None:
+        for where, allowed_name in LONG_FUNCTIONS:
+            if name == allowed_name and (module == where or module.startswith(where + ".")):
+                return where, allowed_name
+        return None
+
+    over = [(module, name, lines) for module, name, lines in long if allowed(module, name) is None]
+    assert not over, (
+        f"functions over {MAX_FUNCTION_LINES} lines (split them into named steps):\n  "
+        + "\n  ".join(f"{module}: {name} ({lines} lines)" for module, name, lines in over)
+    )
+    stale = sorted(LONG_FUNCTIONS - {allowed(module, name) for module, name, _ in long})
+    assert not stale, (
+        f"no longer over {MAX_FUNCTION_LINES} lines (or gone); drop them from LONG_FUNCTIONS:\n  "
+        + "\n  ".join(f"{module}: {name}" for module, name in stale)
+    )
+
+
+def test_function_spans_count_nested_and_methods(tmp_path):
+    source = tmp_path / "m.py"
+    source.write_text("class A:\n    def f(self):\n        def g():\n            pass\n")
+    assert dict(function_spans(source)) == {"A.f": 3, "A.f.g": 2}

@@ -239,9 +239,8 @@ def test_an_env_that_does_not_replay_restarts_its_episodes_and_says_why() -> Non
     assert [len(x) for x in b.get_state()["actions"]] == [0, 0]  # new episodes begun
     with pytest.raises(ValueError, match="holds episode numbers for"):
         PettingZooVecEnv(_unseeded, 3, seed=0).set_state(a.get_state())
-    # A checkpoint from before the replay held only a count of episodes: a fresh start.
-    b.set_state({"resets": 8, "pickle": None})
-    assert "an older format" in b.fresh_restart
+    with pytest.raises(ValueError, match="is not a PettingZoo env's"):
+        b.set_state({"resets": 8, "pickle": None})
     with pytest.raises(ValueError, match="is not a PettingZoo env's"):
         b.set_state({"version": 99})
 

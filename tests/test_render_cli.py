@@ -71,15 +71,21 @@ def test_cli_render_and_errors(tmp_path, capsys) -> None:
             str(out),
             "--steps",
             "3",
-            "--option",
+            "--env_option",
             "num_agents=4",
         ]
     )
     assert out.exists() and "wrote 4 frames" in capsys.readouterr().out
     with pytest.raises(SystemExit) as exc:
-        main(["render", "--env", "predator_prey", "--out", str(out), "--option", "num_wolves=2"])
+        main(
+            ["render", "--env", "predator_prey", "--out", str(out), "--env_option", "num_wolves=2"]
+        )
     assert exc.value.code == 2
     assert "unknown option(s) ['num_wolves']" in capsys.readouterr().err
+    # --option was env_option's name once; it is an unknown flag now.
+    with pytest.raises(SystemExit) as exc:
+        main(["render", "--env", "predator_prey", "--out", str(out), "--option", "num_agents=4"])
+    assert exc.value.code == 2 and "--option" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["render", "--env", "nowhere", "--out", str(out)])
     assert "unknown scenario 'nowhere'" in capsys.readouterr().err

@@ -679,7 +679,7 @@ def _ckpt_bytes(run: Path) -> bytes:
     return io.checkpoint_paths(run)[-1].read_bytes()
 
 
-def test_a_member_resumed_alone_pays_its_own_time(tmp_path) -> None:
+def test_a_member_resumed_alone_pays_its_own_time(tmp_path, capsys) -> None:
     """A run's cost (summary.json's ``process_time_s``) is its share of the processes it
     trained in: half the time of a two-seed batch, then, resumed alone from an earlier
     checkpoint, all of its own time from there on (the report's process seconds)."""
@@ -697,15 +697,18 @@ def test_a_member_resumed_alone_pays_its_own_time(tmp_path) -> None:
     assert s["episodes"] == 32 and alone > 0
     assert s["process_time_s"] == pytest.approx(counted["process_time"] + alone, abs=0.01)
     assert process_seconds(s, 2) == s["process_time_s"]
-    # A checkpoint written before the count existed: the count is unknown from there on
-    # (null, never a guess), and the report charges wall time over the batch's seeds.
+    # A checkpoint of an earlier format, without the count: refused, naming what it lacks.
     _, state = io.load_checkpoint(run / "s0", first.name)
     del state["counters"]["process_time"]
     io.save_checkpoint(run / "s0", 16, state, keep=10)
-    main(["train", "--resume", str(run / "s0"), "--checkpoint", first.name])
-    s = json.loads((run / "s0" / "summary.json").read_text())
-    assert s["episodes"] == 32 and s["process_time_s"] is None
-    assert process_seconds(s, 2) == pytest.approx(s["wall_time_s"] / 2)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:
+        main(["train", "--resume", str(run / "s0"), "--checkpoint", first.name])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "lacks counters.process_time: " in err
+    # A recorded summary without the count: the report charges wall time over the seeds.
+    assert process_seconds({"wall_time_s": 10.0, "process_time_s": None}, 2) == 5.0
 
 
 def test_a_non_finite_seed_stops_the_batch_naming_it(tmp_path, monkeypatch) -> None:

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mira_marl import cli
 from mira_marl import sweep as sw
 from mira_marl.cli import main
 from mira_marl.profiles import PROFILES
@@ -77,13 +80,26 @@ def test_expand_products_labels_and_arguments():
     assert len(sw.expand([group(), group()])) == 1
 
 
-def test_old_flat_override_keys_still_work_with_a_note(capsys):
-    sw._NOTED.clear()
-    old = group(algos=["mira"], set={"episodes": 40, "warmup-steps": 200})
-    (trial,) = sw.expand([old])
-    assert trial.overrides == (("schedule.episodes", 40), ("schedule.warmup_steps", 200))
-    err = capsys.readouterr().err
-    assert "'episodes' is deprecated; write 'schedule.episodes'" in err
+def test_undotted_override_keys_are_unknown():
+    old = group(algos=["mira"], set={"episodes": 40})
+    with pytest.raises(ValueError, match=r"override \(.*\) 'episodes'; did you mean 'schedule"):
+        sw.expand([old])
+
+
+def test_the_help_examples_of_set_and_grid_parse():
+    """``mira sweep --help``'s own examples of --set and --grid are valid overrides."""
+    doc = cli.sweep.__doc__ or ""
+    examples = {
+        what: re.search(rf"^\s*{what}: .*?\((.*?)\)", doc, re.M) for what in ("set", "grid")
+    }
+    assert all(examples.values()), doc
+    fixed = sw.parse_assignments(examples["set"][1].split(", "), "set", as_list=False)
+    swept = sw.parse_assignments(examples["grid"][1].split(", "), "grid", as_list=True)
+    assert fixed and swept
+    (g,) = sw.command_line_groups(None, ["mira"], ["predator_prey"], [0], fixed, swept)
+    trials = sw.expand([g])
+    assert len(trials) == math.prod(len(v) for v in swept.values())
+    sw.validate_trials(trials)
     # A preset fixes encoder_input for masac-noise: the key does not apply to it.
     g = group(algos=["mira", "masac-noise"], grid={"mira.encoder_input": ["history", "imagined"]})
     assert sorted(t.label for t in sw.expand([g])) == [

@@ -67,12 +67,7 @@ class MPEVecEnv(VecEnv):
         scripted: Mapping[str, str | ScriptedPolicy] | None = None,
         compile: bool = False,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1:
-            raise ValueError(f"option 'max_cycles' must be an integer >= 1, got {max_cycles!r}")
-        if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+        self._check_sizes(num_envs, max_cycles, dtype)
         self.scenario = scenario
         self.num_envs = num_envs
         self.device = torch.device(device)
@@ -81,11 +76,38 @@ class MPEVecEnv(VecEnv):
         self.max_cycles = max_cycles
         self.action_dim = NUM_MOVE_ACTIONS
         self.possible_agents = scenario.agent_names
-        n = scenario.num_agents
         # Each agent's position among all agents: a dict, as ``list.index`` in the loops
         # below made building the env quadratic in the agent count.
         position = {a: i for i, a in enumerate(self.possible_agents)}
+        self._setup_scripted(scripted, position)
+        self._setup_physics()
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+        self._setup_spaces(position)
+        self._setup_state()
+        # The compiled step (``compile``): built at the first step, when its inputs exist.
+        self._compile = bool(compile)
+        self._compiled_step = None
+        # Like mpe2's constructor, start from a valid world (all-zero positions would put
+        # every entity on top of each other).
+        self.reset()
 
+    @staticmethod
+    def _check_sizes(num_envs: int, max_cycles: int, dtype: torch.dtype) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1:
+            raise ValueError(f"option 'max_cycles' must be an integer >= 1, got {max_cycles!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+
+    def _setup_scripted(
+        self,
+        scripted: Mapping[str, str | ScriptedPolicy] | None,
+        position: dict[str, int],
+    ) -> None:
+        """The learning agents, the mixture group and the scripted agents' policy groups."""
+        scenario = self.scenario
         scripted = (
             scenario.default_scripted() if scripted is None else check_scripted_option(scripted)
         )
@@ -125,8 +147,11 @@ class MPEVecEnv(VecEnv):
             (policy, torch.tensor(idx, device=self.device)) for policy, idx in groups.values()
         ]
         self.learn_index = torch.tensor([position[a] for a in self.agents], device=self.device)
-        self._all_learn = len(self.agents) == n
+        self._all_learn = len(self.agents) == scenario.num_agents
 
+    def _setup_physics(self) -> None:
+        scenario, dtype = self.scenario, self.dtype
+        n = scenario.num_agents
         self.physics = MPEPhysics(scenario.entities, device=self.device, dtype=dtype)
         agent_specs = scenario.entities[:n]
         self.accel = torch.tensor(
@@ -138,9 +163,9 @@ class MPEVecEnv(VecEnv):
         self._directions = discrete_directions(self.device, dtype)
         self._landmark_pad = scenario.num_landmarks
 
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
-
+    def _setup_spaces(self, position: dict[str, int]) -> None:
+        """Observation and action widths and spaces."""
+        scenario, dtype = self.scenario, self.dtype
         # Observation widths of every agent, from one probe world.
         probe = scenario.observations(
             torch.zeros((1, len(scenario.entities), 2), device=self.device, dtype=dtype),
@@ -165,7 +190,10 @@ class MPEVecEnv(VecEnv):
             self.action_spaces = {a: spaces.Discrete(NUM_MOVE_ACTIONS) for a in self.agents}
         self.state_space = spaces.Box(-inf, inf, shape=(self.state_dim,), dtype=np.float32)
 
-        e, k = num_envs, len(scenario.entities)
+    def _setup_state(self) -> None:
+        """The batched world's tensors (filled by the first reset)."""
+        dtype = self.dtype
+        e, k = self.num_envs, len(self.scenario.entities)
         self.pos = torch.zeros((e, k, 2), device=self.device, dtype=dtype)
         self.vel = torch.zeros_like(self.pos)
         self.t = torch.zeros(e, dtype=torch.long, device=self.device)
@@ -177,13 +205,9 @@ class MPEVecEnv(VecEnv):
         self.cam_range0 = torch.ones(e, device=self.device, dtype=dtype)
         self._final_pos, self._final_cam = self.pos, self.cam_range0
         # MPE observations are linear in (pos, vel): one matmul instead of many gathers.
-        self._obs_maps = self._linear_observation_map() if scenario.linear_observations else None
-        # The compiled step (``compile``): built at the first step, when its inputs exist.
-        self._compile = bool(compile)
-        self._compiled_step = None
-        # Like mpe2's constructor, start from a valid world (all-zero positions would put
-        # every entity on top of each other).
-        self.reset()
+        self._obs_maps = (
+            self._linear_observation_map() if self.scenario.linear_observations else None
+        )
 
     # ------------------------------------------------------------------ state
     def _observe_direct(

@@ -245,6 +245,18 @@ class PettingZooVecEnv(VecEnv):
         self.num_envs = num_envs
         self.device, self.dtype = torch.device(device), dtype
         self.possible_agents = list(first.possible_agents)
+        self.scripted = self._check_scripted(scripted)
+        self.agents = [a for a in self.possible_agents if a not in self.scripted]
+        if not self.agents:
+            raise ValueError("scripted leaves no learning agent; at least one must learn")
+        self._teams = self._check_teams(teams)
+        self._read_spaces(first)
+        self._init_copies(first, seed)
+
+    def _check_scripted(
+        self, scripted: Mapping[str, str | PZScriptedPolicy] | None
+    ) -> dict[str, str | PZScriptedPolicy]:
+        """``scripted`` as a dict, after checking its agents and policies."""
         allowed = "'random', 'still' or a callable(agent, obs, action_space)"
         if scripted is None:
             scripted = {}
@@ -264,12 +276,10 @@ class PettingZooVecEnv(VecEnv):
                 raise ValueError(
                     f"unknown scripted policy for agent {name!r}; allowed: {allowed}; got {spec!r}"
                 )
-        self.scripted = scripted
-        self.agents = [a for a in self.possible_agents if a not in scripted]
-        if not self.agents:
-            raise ValueError("scripted leaves no learning agent; at least one must learn")
-        self._teams = self._check_teams(teams)
+        return scripted
 
+    def _read_spaces(self, first: ParallelEnv) -> None:
+        """Observation, action and state spaces, from the first copy."""
         obs_spaces = {a: first.observation_space(a) for a in self.possible_agents}
         for a, sp in obs_spaces.items():
             if not isinstance(sp, spaces.Box) or len(sp.shape) != 1:
@@ -309,6 +319,10 @@ class PettingZooVecEnv(VecEnv):
         self.observation_spaces = {a: obs_spaces[a] for a in self.agents}
         self.action_spaces = act_spaces
         self.state_space = spaces.Box(-inf, inf, shape=(self.state_dim,), dtype=np.float32)
+
+    def _init_copies(self, first: ParallelEnv, seed: int | None) -> None:
+        """Each copy's episode bookkeeping (what checkpoints and restores use)."""
+        num_envs = self.num_envs
         self._seed = seed
         #: Each copy's episode number since the seed was set (-1: not reset yet).
         self._episode = [-1] * num_envs
@@ -318,7 +332,8 @@ class PettingZooVecEnv(VecEnv):
         # One action space per copy and scripted agent: reseeded at each of that copy's
         # episodes, so that the copy's scripted actions depend on its episode alone.
         self._script_spaces = [
-            {a: copy.deepcopy(first.action_space(a)) for a in scripted} for _ in range(num_envs)
+            {a: copy.deepcopy(first.action_space(a)) for a in self.scripted}
+            for _ in range(num_envs)
         ]
         # A restore's replay, pending until the envs are next stepped or read.
         self._pending: tuple[list[int], list[np.ndarray], torch.Tensor] | None = None
@@ -533,8 +548,10 @@ class PettingZooVecEnv(VecEnv):
         self.fresh_restart = self.restore_note = None
         self._pending = None
         if state.get("version") != STATE_VERSION:
-            self._restart_legacy(state)
-            return
+            raise ValueError(
+                f"the checkpoint's env state is not a PettingZoo env's (version "
+                f"{state.get('version')!r}, this adapter writes {STATE_VERSION})"
+            )
         seed, episode, actions, obs = self._checked_state(state)
         self._seed = seed
         blob = state.get("pickle")
@@ -654,20 +671,3 @@ class PettingZooVecEnv(VecEnv):
         self.envs, self._last_obs, self._script_spaces = envs, last_obs, script_spaces
         self._episode = list(episode)
         self._actions = [list(log) for log in actions]
-
-    def _restart_legacy(self, state: Mapping[str, Any]) -> None:
-        """A checkpoint from before the replay (``resets``: the episodes started over all
-        copies): the envs restart fresh, with seeds that every resume from it shares."""
-        if "resets" not in state:
-            raise ValueError(
-                f"the checkpoint's env state is not a PettingZoo env's (version "
-                f"{state.get('version')!r}, this adapter writes {STATE_VERSION})"
-            )
-        resets = int(state["resets"])
-        if state.get("pickle") is not None and self.pickle_state:
-            why = "the checkpoint's pickled env state predates this version's format"
-        else:
-            why = "the checkpoint holds no state of the PettingZoo envs (an older format)"
-        if self._seed is not None:
-            self._seed, self._episode = self._seed + resets, [-1] * self.num_envs
-        self._restart_all(why)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -129,15 +128,13 @@ def check_resume_config(
     """Refuse, in one line, to resume with a config that differs from the one checkpoint
     ``ck`` records beyond ``RESUME_MAY_CHANGE``; returns the permitted changes (dotted
     setting -> (old, new)), which the run's config.json then records. A checkpoint
-    written before checkpoints recorded their config is not checked (a note says so)."""
+    without its config (an earlier format) is refused."""
     recorded = ck.get("config")
     if not isinstance(recorded, Mapping):
-        print(
-            f"mira: note: {where}: the checkpoint predates recorded configs; the config "
-            "cannot be checked against the one the run was trained with",
-            file=sys.stderr,
+        raise ValueError(
+            f"{where}: the checkpoint records no config: it was written in an earlier "
+            "format, which this version does not resume"
         )
-        return {}
     current = config_record(cfg)
     if ck.get("config_hash") == config_hash(current):
         return {}

@@ -11,7 +11,7 @@ import math
 import random
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -189,6 +189,42 @@ def team_returns(returns: torch.Tensor, teams: list[str]) -> dict[str, torch.Ten
     }
 
 
+#: What ``Runner._restore`` reads of a checkpoint (``Runner._checkpoint_state`` writes
+#: all of it); ``seed_batch`` is optional, as a seed resumed alone may lack it.
+CHECKPOINT_PARTS = (
+    "algo",
+    "buffer",
+    "env",
+    "eval_env",
+    "rng",
+    "counters",
+    "ep_return",
+    "ep_step",
+    "model_buffer",
+    "ep_team_return",
+    "rows",
+    "episode_log",
+    "team_log",
+    "interval",
+)
+CHECKPOINT_RNG = ("torch", "numpy", "python", "action", "diagnostics", "model")
+
+
+def _check_checkpoint_parts(path: Path, ck: Mapping[str, Any]) -> None:
+    """One line naming what a checkpoint lacks of what this version writes, before any of
+    it is restored (a checkpoint of an earlier format is not read)."""
+    missing = [k for k in CHECKPOINT_PARTS if k not in ck]
+    if not missing:
+        rng, counters = ck["rng"], ck["counters"]
+        missing = [f"rng.{k}" for k in CHECKPOINT_RNG if k not in rng]
+        missing += [f"counters.{k}" for k in CHECKPOINT_COUNTERS if k not in counters]
+    if missing:
+        raise ValueError(
+            f"checkpoint {path.name} lacks {', '.join(missing)}: it was written in an earlier "
+            "format, which this version does not resume"
+        )
+
+
 class Runner:
     """Runs ``cfg`` to completion in ``cfg.run_dir``; ``resume=True`` continues it."""
 
@@ -238,21 +274,7 @@ class Runner:
             raise
 
     def _setup(self, cfg: TrainConfig, resume: bool) -> None:
-        if resume:
-            # Files a killed writer left half-written; ours now, as we hold the lock.
-            io.remove_stale_tmp(self.run_dir)
-        if not resume and io.checkpoint_paths(self.run_dir):
-            raise ValueError(
-                f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
-            )
-        if not resume:
-            left = sorted(p.name for p in self.run_dir.iterdir() if p.name != io.LOCK_FILE)
-            if left:
-                raise ValueError(
-                    f"run_dir {str(self.run_dir)!r} is not empty ({', '.join(left[:4])}"
-                    f"{', ...' if len(left) > 4 else ''}) and has no checkpoint to resume; "
-                    "pick another directory or remove it"
-                )
+        self._check_run_dir(resume)
         # Disk full, read-only or not ours: one line now, not a traceback after the setup.
         io.probe_writable(self.run_dir)
         self._resolve_schedule(cfg, announce=not resume)
@@ -276,6 +298,51 @@ class Runner:
         # Record the preset's effective settings, so config.json says what really ran.
         entry = ALGORITHMS[cfg.algo]
         setattr(cfg, entry.config_field, cfg.algo_config())
+        self._build_buffers(cfg)
+        self._init_counters(cfg)
+        self.obs, self.state = self.env.reset(seed=cfg.seed)
+        self._reset_interval()
+        self.next_log = cfg.logging.log_every
+        self.next_eval = cfg.logging.eval_every if cfg.logging.eval_every > 0 else math.inf
+        self.next_ckpt = cfg.logging.checkpoint_every
+        if resume:
+            assert resumed is not None  # opened above
+            self._restore(*resumed)
+            # The permitted changes (a longer budget, say) go into config.json, which then
+            # records what the run continues with.
+            record_changes(self.run_dir / CONFIG_FILE, self.resume_changes)
+        else:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            io.write_json(
+                self.run_dir / CONFIG_FILE,
+                {**cfg.to_dict(), "provenance": {**provenance(), **self.provenance_extra}},
+            )
+
+        # purge_step drops the events a crashed run logged after its checkpoint, those past
+        # its env step; the checkpoint's own step stays, as its row (a finished run's last
+        # row, say, which an extended run keeps) was logged before it was written.
+        self.tb = open_scalar_writer(self.cfg, self.run_dir, self.env_steps + 1 if resume else None)
+
+    def _check_run_dir(self, resume: bool) -> None:
+        """A fresh run needs an empty directory; a resumed one drops half-written files."""
+        if resume:
+            # Files a killed writer left half-written; ours now, as we hold the lock.
+            io.remove_stale_tmp(self.run_dir)
+        if not resume and io.checkpoint_paths(self.run_dir):
+            raise ValueError(
+                f"run_dir {str(self.run_dir)!r} already holds a run; resume it with --resume or pick another"
+            )
+        if not resume:
+            left = sorted(p.name for p in self.run_dir.iterdir() if p.name != io.LOCK_FILE)
+            if left:
+                raise ValueError(
+                    f"run_dir {str(self.run_dir)!r} is not empty ({', '.join(left[:4])}"
+                    f"{', ...' if len(left) > 4 else ''}) and has no checkpoint to resume; "
+                    "pick another directory or remove it"
+                )
+
+    def _build_buffers(self, cfg: TrainConfig) -> None:
+        """The replay (and model-data) buffers and the run's own generators."""
         self.window, self.back = self.algo.window_length, self.algo.window_back
         capacity = replay_capacity(cfg, self.algo)
         self.on_policy = not self.algo.capabilities.off_policy
@@ -316,14 +383,14 @@ class Runner:
         # switching them on or off leaves the training batches unchanged.
         self.diag_gen = torch.Generator(device=self.env.device).manual_seed(cfg.seed + 29)
 
-        # Counters and logs (all restored on resume).
+    def _init_counters(self, cfg: TrainConfig) -> None:
+        """Counters and logs (all restored on resume)."""
         self.env_steps = self.episodes = self.updates = 0
         self.wall_time = 0.0
         #: This run's share of the processes it trained in: each stretch of wall time over
         #: the runs its process trained then (a seed batch's S seeds share it; a member
-        #: resumed alone pays its own). None after a resume from a checkpoint that predates
-        #: the count.
-        self.process_time: float | None = 0.0
+        #: resumed alone pays its own).
+        self.process_time = 0.0
         self.update_credit = 0.0
         self.rows: list[dict[str, Any]] = []
         self.episode_log: list[tuple[int, int, float]] = []  # (episode, env_steps, return)
@@ -343,28 +410,6 @@ class Runner:
             cfg.schedule.num_envs, len(self.team_names), device=self.env.device
         )
         self.team_log: list[tuple[float, ...]] = []  # per episode, aligned with episode_log
-        self.obs, self.state = self.env.reset(seed=cfg.seed)
-        self._reset_interval()
-        self.next_log = cfg.logging.log_every
-        self.next_eval = cfg.logging.eval_every if cfg.logging.eval_every > 0 else math.inf
-        self.next_ckpt = cfg.logging.checkpoint_every
-        if resume:
-            assert resumed is not None  # opened above
-            self._restore(*resumed)
-            # The permitted changes (a longer budget, say) go into config.json, which then
-            # records what the run continues with.
-            record_changes(self.run_dir / CONFIG_FILE, self.resume_changes)
-        else:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            io.write_json(
-                self.run_dir / CONFIG_FILE,
-                {**cfg.to_dict(), "provenance": {**provenance(), **self.provenance_extra}},
-            )
-
-        # purge_step drops the events a crashed run logged after its checkpoint, those past
-        # its env step; the checkpoint's own step stays, as its row (a finished run's last
-        # row, say, which an extended run keeps) was logged before it was written.
-        self.tb = open_scalar_writer(self.cfg, self.run_dir, self.env_steps + 1 if resume else None)
 
     @staticmethod
     def _resolve_schedule(cfg: TrainConfig, announce: bool) -> None:
@@ -440,9 +485,7 @@ class Runner:
             },
         }
 
-    def _load_interval(self, state: dict[str, Any] | None) -> None:
-        if not state:
-            return
+    def _load_interval(self, state: dict[str, Any]) -> None:
         self.interval_returns = list(state["returns"])
         self.interval_metrics = dict(state["metrics"])
         self.interval_counts = dict(state["counts"])
@@ -465,6 +508,7 @@ class Runner:
         return path, ck
 
     def _restore(self, path: Path, ck: dict[str, Any]) -> None:
+        _check_checkpoint_parts(path, ck)
         load_algorithm_state(
             self.algo, ck["algo"], f"run {str(self.run_dir)!r}, checkpoint {path.name},"
         )
@@ -478,23 +522,18 @@ class Runner:
         set_numpy_rng_state(rng["numpy"], path)
         random.setstate(rng["python"])
         self.action_gen.set_state(rng["action"])
-        if "diagnostics" in rng:
-            self.diag_gen.set_state(rng["diagnostics"])
-        if "model" in rng:
-            self.model_gen.set_state(rng["model"])
-        if "ep_step" in ck:
-            self.ep_step = ck["ep_step"].to(self.ep_step)
+        self.diag_gen.set_state(rng["diagnostics"])
+        self.model_gen.set_state(rng["model"])
+        self.ep_step = ck["ep_step"].to(self.ep_step)
         if self.model_buffer is not None:
             if ck.get("model_buffer") is None:
                 raise ValueError(
                     f"checkpoint {path.name} holds no model buffer to resume {self.cfg.algo} with"
                 )
             self.model_buffer.load_state_dict(ck["model_buffer"])
-        self.process_time = None  # unknown, unless the checkpoint counted it
         # Only the known counters: a checkpoint's data never sets any other attribute.
         for k in CHECKPOINT_COUNTERS:
-            if k in ck["counters"]:
-                setattr(self, k, ck["counters"][k])
+            setattr(self, k, ck["counters"][k])
         if self.cfg.checkpoint is not None:
             # A checkpoint picked by hand: the newer ones belong to a future this run no
             # longer has. They leave the rotation (kept, renamed), so that the resumed run
@@ -504,9 +543,8 @@ class Runner:
                     io.set_aside(newer, "superseded")
         self.ep_return = ck["ep_return"].to(self.ep_return)
         self.rows, self.episode_log = list(ck["rows"]), list(ck["episode_log"])
-        if "team_log" in ck:
-            self.ep_team_return = ck["ep_team_return"].to(self.ep_team_return)
-            self.team_log = list(ck["team_log"])
+        self.ep_team_return = ck["ep_team_return"].to(self.ep_team_return)
+        self.team_log = list(ck["team_log"])
         # A PettingZoo env restores by replaying its episodes in progress (read by
         # ``current`` above); what it has to say about that, and whether it had to start
         # new episodes instead.
@@ -525,7 +563,7 @@ class Runner:
         # Rows a crashed run wrote after this checkpoint are dropped; they will be redone.
         self._write_tables()
         self._reset_interval()
-        self._load_interval(ck.get("interval"))
+        self._load_interval(ck["interval"])
         print(f"resumed {self.run_dir} from {path.name} at episode {self.episodes}", flush=True)
 
     def _drop_episodes_in_progress(self, why: str) -> None:
@@ -853,8 +891,7 @@ class Runner:
         self.time_collect += collect
         self.time_update += update
         self.wall_time += wall
-        if self.process_time is not None:
-            self.process_time += wall / company
+        self.process_time += wall / company
 
     def mean_rate(self) -> float:
         """Env steps per second over the whole run (every session of a resumed one)."""
@@ -918,7 +955,7 @@ class Runner:
             "updates": self.updates,
             "wall_time_s": round(self.wall_time, 2),
             # The run's cost: its share of its processes' time (``process_time``).
-            "process_time_s": None if self.process_time is None else round(self.process_time, 2),
+            "process_time_s": round(self.process_time, 2),
             "convergence_reward": convergence_reward(returns),
             "convergence_duration": convergence_duration(returns, sigma=sigma),
             "smoothing_sigma": sigma,
