@@ -4,7 +4,6 @@ prey's hidden type) and ``masac-rnn`` (MASAC with a memory of the agent's own pa
 from __future__ import annotations
 
 import copy
-import os
 import signal
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.errors import RunInterrupted
 from mira_marl.training.runner import Runner, fill_random
+from tests.signals import interrupt_at
 
 SAC = MASACConfig(hidden=(32, 32), batch_size=32)
 #: A small memory (a multiple of 16 wide, so that the stacked LSTM's elementwise ops
@@ -351,16 +351,7 @@ def test_interrupted_and_resumed_run_is_the_straight_run(tmp_path, algo) -> None
     then --resume: the same tables and weights as a run never interrupted."""
     cut = small_run(tmp_path / "cut", algo)
     runner = Runner(cut)
-    real, calls = runner._collect_step, {"n": 0}
-
-    def collect(*args, **kwargs):
-        done = real(*args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == 3 * 25 + 7:  # inside the fourth batch of episodes, mid-interval
-            os.kill(os.getpid(), signal.SIGINT)
-        return done
-
-    runner._collect_step = collect
+    interrupt_at(runner, 3 * 25 + 7, signal.SIGINT)  # inside the fourth batch, mid-interval
     with pytest.raises(RunInterrupted, match="stopped at episode 24"):
         runner.run()
     again = small_run(cut.run_dir, algo)

@@ -29,6 +29,7 @@ from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv, team_of
 from mira_marl.training import io
 from mira_marl.training.errors import RunInterrupted
 from mira_marl.training.runner import Runner
+from tests.signals import interrupt_at
 
 from .pz_toy import Rendezvous
 
@@ -76,20 +77,6 @@ def final_weights(run: Path) -> dict[str, torch.Tensor]:
 
     walk(io.read_checkpoint(io.checkpoint_paths(run)[-1])["algo"], "algo")
     return out
-
-
-def interrupt_at(runner: Runner, step: int, sig: int) -> None:
-    """Send ``sig`` to this process during the runner's ``step``-th vector step."""
-    real, calls = runner._collect_step, {"n": 0}
-
-    def collect(*args, **kwargs):
-        done = real(*args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == step:
-            os.kill(os.getpid(), sig)
-        return done
-
-    runner._collect_step = collect
 
 
 def one_error_line(capsys) -> str:

@@ -12,6 +12,7 @@ from mira_marl.cli import main
 from mira_marl.config import ALGORITHMS, LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training import io
 from mira_marl.training.runner import NonFiniteError, Runner
+from tests.signals import interrupt_at
 
 ALGOS = ["masac", "mira", "maddpg", "coma", "maac", "vdn"]
 
@@ -258,20 +259,6 @@ def test_checkpoints_verify_themselves_and_stale_tmp_files_go(tmp_path) -> None:
 
 
 # ------------------------------------------------------------------------------ signals
-def _interrupt_at(runner: Runner, step: int, sig: int) -> None:
-    """Send ``sig`` to this process during the ``step``-th vector step (mid-interval)."""
-    import os
-
-    real, calls = runner._collect_step, {"n": 0}
-
-    def collect(*args, **kwargs):
-        done = real(*args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == step:
-            os.kill(os.getpid(), sig)
-        return done
-
-    runner._collect_step = collect
 
 
 def _tables(run_dir: Path) -> tuple[list[dict], list[dict]]:
@@ -296,7 +283,7 @@ def test_a_signal_checkpoints_the_step_and_resume_is_the_uninterrupted_run(
     cfg = small(tmp_path / "cut", algo)
     cfg.schedule.episodes = 40
     runner = Runner(cfg)
-    _interrupt_at(runner, 3 * 25 + 7, signum)  # inside episode batch 4, mid-interval
+    interrupt_at(runner, 3 * 25 + 7, signum)  # inside episode batch 4, mid-interval
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with pytest.raises(RunInterrupted, match=rf"{sig}: stopped at episode 24") as info:
         runner.run()

@@ -285,25 +285,32 @@ def _rows(run: Path) -> list[int]:
         return [int(r["episodes"]) for r in csv.DictReader(f)]
 
 
-def test_a_seed_batch_resumed_without_batch_seeds_stays_batched(tmp_path, capsys):
-    """Resumed alone, a batch member would continue in the ordinary loop, which does not
-    give the batch's numbers for its seed: the sweep keeps its batches batched."""
-    out = tmp_path / "sweep"
-    g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})
+def _kill_sweep_mid_run(out: Path, g: sw.SweepGroup, batch_seeds: bool) -> Path:
+    """Run the sweep in a process of its own and SIGKILL it (and its trials' sweep)
+    soon after seed 0's first checkpoint; returns seed 0's trial directory."""
     code = (
         "from mira_marl import sweep as sw; import json, sys; "
         "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
-        f"sw.run_sweep({str(out)!r}, [g], jobs=1, batch_seeds=True)"
+        f"sw.run_sweep({str(out)!r}, [g], jobs=1, batch_seeds={batch_seeds})"
     )
     payload = json.dumps({"algos": g.algos, "envs": g.envs, "seeds": g.seeds, "set": g.set})
     proc = subprocess.Popen([sys.executable, "-c", code, payload], start_new_session=True)
-    member = out / "trials" / "predator_prey__vdn__s0"
+    first = out / "trials" / "predator_prey__vdn__s0"
     deadline = time.time() + 120
-    while time.time() < deadline and not list((member / "checkpoints").glob("ckpt_*.pt")):
+    while time.time() < deadline and not list((first / "checkpoints").glob("ckpt_*.pt")):
         time.sleep(0.2)
     time.sleep(0.5)
-    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its batch, mid-run
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep, mid-run
     proc.wait()
+    return first
+
+
+def test_a_seed_batch_resumed_without_batch_seeds_stays_batched(tmp_path, capsys):
+    """A sweep resumed without --batch-seeds continues its unfinished seed batches as
+    batches (one process, from the newest checkpoint all its seeds have)."""
+    out = tmp_path / "sweep"
+    g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})
+    member = _kill_sweep_mid_run(out, g, batch_seeds=True)
     assert member.is_symlink() and not (member / "summary.json").exists()
 
     lines: list[str] = []
@@ -320,20 +327,7 @@ def test_a_seed_batch_resumed_without_batch_seeds_stays_batched(tmp_path, capsys
 def test_sweep_runs_skips_and_resumes_an_interrupted_trial(tmp_path):
     out = tmp_path / "sweep"
     g = group(seeds=[0, 1], set={**TINY, "schedule.episodes": 160})
-    code = (
-        "from mira_marl import sweep as sw; import json, sys; "
-        "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
-        f"sw.run_sweep({str(out)!r}, [g], jobs=1)"
-    )
-    payload = json.dumps({"algos": g.algos, "envs": g.envs, "seeds": g.seeds, "set": g.set})
-    proc = subprocess.Popen([sys.executable, "-c", code, payload], start_new_session=True)
-    first = out / "trials" / "predator_prey__vdn__s0"
-    deadline = time.time() + 120
-    while time.time() < deadline and not list((first / "checkpoints").glob("ckpt_*.pt")):
-        time.sleep(0.2)
-    time.sleep(0.5)
-    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its trial, mid-run
-    proc.wait()
+    first = _kill_sweep_mid_run(out, g, batch_seeds=False)
     assert not (first / "summary.json").exists()
 
     result = sw.run_sweep(out, [g], jobs=2, echo=lambda s: None)
