@@ -118,16 +118,20 @@ def crossplay(
     pool: list[str] = [],  # noqa: B006
     trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
 ) -> None:
-    """Trained predator teams against prey types: a return matrix with 95% CIs.
+    """Trained teams against other opponents: a return matrix with 95% CIs.
+
+    predator_prey runs with a scripted prey play every prey type. Runs with two learning
+    teams (a learning prey, or a competitive PettingZoo env such as simple_adversary_v3)
+    play team against team: each label's first team against each label's second team.
 
     Args:
-        runs: run directories, as RUN_DIR or LABEL=RUN_DIR; runs sharing a label are one team's seeds (the CI is then over seeds, else over episodes).
-        prey_types: prey types to play against (scripted policies, or mixture); types a team did not meet in training show how it generalises.
+        runs: run directories, as RUN_DIR or LABEL=RUN_DIR; runs sharing a label are one team's seeds (the CI is then over seeds, else over episodes; team against team: over the pairings of runs).
+        prey_types: prey types to play against (scripted policies, or mixture); types a team did not meet in training show how it generalises. Scripted-prey runs only.
         episodes: evaluation episodes per run and prey type.
         seed: seeds the evaluation envs.
         checkpoint: checkpoint file name (default: each run's newest).
-        out: directory for crossplay.md/.csv/.json/.png (and adaptation.* with --switch).
-        switch: also measure adaptation: the prey's hidden type switches every this many steps (0: no adaptation measurement).
+        out: directory for crossplay.md/.csv/.json/.png (and adaptation.* with --switch; team_crossplay.* for team against team).
+        switch: also measure adaptation: the prey's hidden type switches every this many steps (0: no adaptation measurement). Scripted-prey runs only.
         pool: the types the switching prey draws from (default: prey_types without mixture).
         trust_env: let the runs' saved config.json build this MODULE:FACTORY env (building it imports and runs that module's code, so a factory read from a run directory is refused without this flag); give each factory exactly as the run names it.
     """

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from mira_marl import crossplay as cp
 from mira_marl import sweep as sw
+from mira_marl import team_crossplay as tc
 from mira_marl.algos.base import act_in
 from mira_marl.config_options import parse_options
 from mira_marl.defaults import MAX_RENDER_STEPS, check_int_range
@@ -156,6 +157,19 @@ def crossplay(
     trust_env: list[str],
 ) -> None:
     teams = cp.parse_teams(runs, trust_env)
+    first = evaluation.load_run_config(teams[0][1][0], trust_env)
+    if len(set(tc.learner_teams(first))) > 1:  # a competitive run: team against team
+        if switch or pool:
+            raise UserError(
+                f"switch={switch}, pool={pool}: adaptation measures predators against a "
+                f"switching scripted prey; run {str(teams[0][1][0])!r} is a game of learning "
+                "teams (drop --switch and --pool)"
+            )
+        res = tc.team_crossplay(
+            teams, episodes=episodes, seed=seed, checkpoint=checkpoint, trust_env=trust_env
+        )
+        print(f"team crossplay: {tc.write_team_crossplay(res, out)}")
+        return
     result = cp.crossplay(
         teams, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint, trust_env=trust_env
     )

@@ -236,6 +236,12 @@ class TrainConfig:
     team_set: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
     """A setting for one team's own algorithm, as TEAM:group.field=value, e.g.
     prey:masac.lr_actor=0.001 (repeatable); the team starts from this run's settings."""
+    env_team: Annotated[list[str], tyro.conf.UseAppendAction] = field(default_factory=list)
+    """A PettingZoo factory env's learning agent and its team, as AGENT=TEAM, e.g.
+    speaker_0=speaker (repeatable): for agents whose name does not tell their team.
+    Otherwise an agent's team is its name without a trailing _<number> (adversary_0 is on
+    team adversary); learners on two or more teams make a competitive run, reported per
+    team."""
     seed: int = 0
     """Seeds the networks, the envs and the replay sampling."""
     seeds: list[int] = field(default_factory=list)
@@ -386,11 +392,28 @@ class TrainConfig:
         if refusal is not None:
             raise UserError(refusal)
 
+    def env_teams(self) -> dict[str, str]:
+        """``env_team`` as agent -> team (checked by ``validate``)."""
+        return dict(item.split("=", 1) for item in self.env_team)
+
     def _validate_env(self) -> None:
         opts = parse_options(self.env_option)
+        seen: set[str] = set()
+        for item in self.env_team:
+            agent, sep, team = str(item).partition("=")
+            if not (sep and agent.strip() and team.strip()) or agent != agent.strip():
+                raise UserError(f"env_team {item!r} must be AGENT=TEAM, e.g. speaker_0=speaker")
+            if agent in seen:
+                raise UserError(f"env_team names agent {agent!r} twice; give each agent once")
+            seen.add(agent)
         if is_factory_name(self.env):  # a PettingZoo factory takes env_option as kwargs
             env_factory(self.env)
         else:
+            if self.env_team:
+                raise UserError(
+                    f"env_team {self.env_team} applies to PettingZoo MODULE:FACTORY envs; "
+                    f"{self.env!r} is a built-in scenario, whose teams are fixed"
+                )
             scenario_class(self.env)
             allowed = set(scenario_options(self.env)) - {"continuous_actions", "max_cycles"}
             unknown = sorted(set(opts) - allowed)

@@ -104,8 +104,9 @@ def _check_prey_run(cfg, run_dir: Path) -> None:
     if is_factory_name(cfg.env):
         raise ValueError(
             f"run {str(run_dir)!r} trains on {cfg.env!r}, a PettingZoo factory env, which "
-            "has no prey to swap: crossplay and adaptation replace predator_prey's scripted "
-            "prey by other types; evaluate this run with mira eval"
+            "has no prey to swap and one learning team: crossplay replaces predator_prey's "
+            "scripted prey by other types, or plays two learning teams of different runs "
+            "against each other; evaluate this run with mira eval"
         )
     if "prey_policy" not in scenario_options(cfg.env):
         raise ValueError(

@@ -101,6 +101,7 @@ LAYER_OF: dict[str, str] = {
     "mira_marl.sweep_ray": "experiments",
     # Reading runs back.
     "mira_marl.crossplay": "analysis",
+    "mira_marl.team_crossplay": "analysis",
     "mira_marl.diagnostics": "analysis",
     "mira_marl.report": "analysis",
     "mira_marl.stats": "analysis",

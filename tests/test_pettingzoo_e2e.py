@@ -1,8 +1,9 @@
 """A PettingZoo env given as MODULE:FACTORY end to end, on mpe2's own envs: it trains, is
 interrupted mid-episode and resumes to the uninterrupted run (episodes.csv and weights
 identical, without pickling the envs), renders a GIF, evaluates (also with --backend
-mpe2), refuses crossplay in one line, and a competitive env (simple_adversary_v3) is
-trained, evaluated and reported per team."""
+mpe2), refuses crossplay of a one-team env in one line, and a competitive env
+(simple_adversary_v3) is trained, evaluated and reported per team, and its runs play each
+other's teams (team crossplay)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,10 @@ from mira_marl import sweep as sw
 from mira_marl.cli import main
 from mira_marl.config import TrainConfig
 from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv, team_of
+from mira_marl.errors import UserError
+from mira_marl.team_crossplay import TwoTeams
 from mira_marl.training import io
+from mira_marl.training.build import build_envs
 from mira_marl.training.errors import RunInterrupted
 from mira_marl.training.runner import Runner
 from tests.signals import interrupt_at
@@ -286,12 +290,100 @@ def test_a_factory_outside_mpe2_refuses_backend_mpe2_and_rendering_in_one_line(t
     assert "does not take render_mode='rgb_array'" in err and not (tmp_path / "x.gif").exists()
 
 
-def test_crossplay_of_a_factory_run_is_refused_in_one_line(spread_run, tmp_path, capsys):
+def test_crossplay_of_a_one_team_factory_run_is_refused_in_one_line(spread_run, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["crossplay", str(spread_run), "--episodes", "2", "--out", str(tmp_path / "cp"),
               "--trust-env", SPREAD])  # fmt: skip
     err = one_error_line(capsys)
-    assert "a PettingZoo factory env, which has no prey to swap" in err and "mira eval" in err
+    assert "no prey to swap and one learning team" in err and "mira eval" in err
+
+
+def test_env_team_puts_agents_on_teams_their_names_do_not_tell(tmp_path) -> None:
+    cfg = pz_config(tmp_path / "r", SPREAD, env_team=["agent_2=solo"])
+    cfg.validate()
+    env = build_envs(cfg, 1, 0)
+    assert env.learner_teams() == ["agent", "agent", "solo"]
+    cfg = pz_config(tmp_path / "r", SPREAD, env_team=["wolf=x"])
+    with pytest.raises(ValueError, match=r"teams names \['wolf'\], which are not learning"):
+        build_envs(cfg, 1, 0)
+    bad = [
+        ({"env": "predator_prey", "env_team": ["predator_0=a"]}, "applies to PettingZoo"),
+        ({"env": SPREAD, "env_team": ["agent_0"]}, "must be AGENT=TEAM"),
+        ({"env": SPREAD, "env_team": ["agent_0=a", "agent_0=b"]}, "names agent 'agent_0' twice"),
+    ]
+    for settings, message in bad:
+        with pytest.raises(UserError, match=message):
+            TrainConfig.from_settings(settings).validate()
+
+
+class _Constant:
+    """A policy that plays ``value`` for every agent (an ``Acting``), counting its calls."""
+
+    def __init__(self, value: float) -> None:
+        self.value, self.calls = value, 0
+
+    def act(self, obs, state, deterministic=True):
+        self.calls += 1
+        return torch.full((*obs.shape[:2], 2), self.value)
+
+    def act_state(self):
+        return self.calls
+
+    def load_act_state(self, state) -> None:
+        pass
+
+    def reset_episodes(self, done) -> None:
+        pass
+
+
+def test_two_teams_takes_each_teams_rows_from_its_own_run() -> None:
+    first, second = _Constant(1.0), _Constant(-1.0)
+    mask = torch.tensor([True, False, False])
+    both = TwoTeams(first, second, mask, env=None)  # type: ignore[arg-type]
+    action = both.act(torch.zeros(4, 3, 5), torch.zeros(4, 7))
+    assert action.shape == (4, 3, 2)
+    assert (action[:, 0] == 1).all() and (action[:, 1:] == -1).all()
+    assert (first.calls, second.calls) == (1, 1) and both.act_state() == (1, 1)
+
+
+def test_adversary_runs_play_each_others_teams(spread_run, tmp_path, capsys) -> None:
+    from mira_marl.training.evaluation import evaluate_run
+
+    runs = [tmp_path / f"adv{s}" for s in (0, 1)]
+    for s, run in enumerate(runs):
+        Runner(pz_config(run, ADVERSARY, episodes=16, seed=s)).run()
+    out = tmp_path / "cp"
+    main(["crossplay", f"a={runs[0]}", f"b={runs[1]}", f"again={runs[0]}", "--episodes", "4",
+          "--out", str(out), "--trust-env", ADVERSARY])  # fmt: skip
+    assert "team crossplay:" in capsys.readouterr().out
+    with open(out / "team_crossplay.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 * 3 * 2  # first-team label x second-team label x team
+    cell = {(r["first"], r["second"], r["team"]): float(r["mean"]) for r in rows}
+    for label, run in (("a", runs[0]), ("b", runs[1])):  # the diagonal is the run alone
+        alone = evaluate_run(run, episodes=4, trust_env=[ADVERSARY])["teams"]
+        for team in ("adversary", "agent"):
+            assert cell[(label, label, team)] == pytest.approx(alone[team]["mean"], abs=1e-4)
+    # Two loaded copies of one run play that run's own game, through the mixing of rows.
+    for team in ("adversary", "agent"):
+        assert cell[("a", "again", team)] == pytest.approx(cell[("a", "a", team)], abs=1e-4)
+    # a's adversary against b's agents is a game neither run played in training.
+    assert cell[("a", "b", "adversary")] != pytest.approx(cell[("a", "a", "adversary")])
+    text = (out / "team_crossplay.md").read_text()
+    assert "## Return of team adversary" in text and "## Return of team agent" in text
+    assert "| adversary \\ agent | a | b | again |" in text
+    assert (out / "team_crossplay.png").stat().st_size > 0
+    saved = json.loads((out / "team_crossplay.json").read_text())
+    assert saved["teams"] == ["adversary", "agent"] and "provenance" in saved
+    with pytest.raises(SystemExit):
+        main(["crossplay", str(runs[0]), "--switch", "4", "--out", str(out),
+              "--trust-env", ADVERSARY])  # fmt: skip
+    assert "is a game of learning teams (drop --switch and --pool)" in one_error_line(capsys)
+    with pytest.raises(SystemExit):
+        main(["crossplay", f"a={runs[0]}", f"s={spread_run}", "--out", str(out),
+              "--trust-env", ADVERSARY, "--trust-env", SPREAD])  # fmt: skip
+    err = one_error_line(capsys)
+    assert "plays another game than the first run" in err and "agents" in err
 
 
 # ------------------------------------------------------------------ competitive env

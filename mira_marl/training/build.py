@@ -95,6 +95,7 @@ def pettingzoo_envs(
             num_envs,
             seed=seed,
             device=cfg.system.device,
+            teams=cfg.env_teams(),
             pickle_state=cfg.system.pickle_env_state,
         )
     except TypeError as exc:
