@@ -145,13 +145,16 @@ def test_a_crafted_checkpoint_runs_nothing_under_sweep_resume(run, marker, tmp_p
     assert "Traceback" not in log
 
 
-def test_a_headerless_crafted_file_is_loaded_safely_too(tmp_path, marker) -> None:
+def test_a_headerless_file_is_not_opened_as_a_checkpoint(tmp_path, marker) -> None:
     path = tmp_path / "checkpoints" / "ckpt_00000001.pt"
     path.parent.mkdir()
     torch.save({"counters": {"planted": Planted(marker)}}, path)
-    with pytest.raises(io.UnsafeCheckpointError, match="never loaded"):
+    with pytest.raises(io.CheckpointError, match="has no 'MIRA-CHECKPOINT 1' header"):
         io.read_checkpoint(path)
     assert not marker.exists()
+    torch.save({"counters": {"episodes": 1}}, path)  # plain data, but no header either
+    with pytest.raises(io.CheckpointError, match="not a checkpoint mira-marl 0.1 wrote"):
+        io.read_checkpoint(path)
 
 
 def test_a_torch_whose_safe_loader_is_unsound_loads_nothing(trained, monkeypatch) -> None:

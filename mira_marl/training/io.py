@@ -540,29 +540,30 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     file and what is wrong (``UnsafeCheckpointError`` where it holds more than plain data).
 
     The load is always ``torch.load(weights_only=True)``: it rebuilds tensors and plain
-    data and calls nothing a file names, whoever wrote the file, hash or no hash (a file
-    from before checkpoints carried one is loaded the same way, unverified)."""
+    data and calls nothing a file names, whoever wrote the file. A file without the
+    header (``CKPT_MAGIC`` and the hash) is not opened as a checkpoint at all."""
     path = Path(path)
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             head = f.read(_HEADER_LEN)
-            if head.startswith(CKPT_MAGIC):
-                digest = head[len(CKPT_MAGIC) : len(CKPT_MAGIC) + _HASH_LEN]
-                if len(head) < _HEADER_LEN or head[-1:] != b"\n":
-                    raise CheckpointError(f"checkpoint {str(path)!r} is truncated (no hash)")
-                sha = hashlib.sha256()
-                while chunk := f.read(_READ_CHUNK):
-                    sha.update(chunk)
-                if sha.hexdigest().encode() != digest:
-                    raise CheckpointError(
-                        f"checkpoint {str(path)!r} fails its SHA-256 check (truncated or corrupted)"
-                    )
-                start = _HEADER_LEN
-            else:
-                start = 0  # an older checkpoint without a hash: torch's own checks only
+            if not head.startswith(CKPT_MAGIC):
+                raise CheckpointError(
+                    f"checkpoint {str(path)!r} has no {CKPT_MAGIC.decode().strip()!r} header: "
+                    "not a checkpoint mira-marl 0.1 wrote (damaged, or another program's file)"
+                )
+            digest = head[len(CKPT_MAGIC) : len(CKPT_MAGIC) + _HASH_LEN]
+            if len(head) < _HEADER_LEN or head[-1:] != b"\n":
+                raise CheckpointError(f"checkpoint {str(path)!r} is truncated (no hash)")
+            sha = hashlib.sha256()
+            while chunk := f.read(_READ_CHUNK):
+                sha.update(chunk)
+            if sha.hexdigest().encode() != digest:
+                raise CheckpointError(
+                    f"checkpoint {str(path)!r} fails its SHA-256 check (truncated or corrupted)"
+                )
             # The same open file that was hashed: a rename in between cannot swap it.
-            state = _safe_load(_Window(f, start, size - start), path)
+            state = _safe_load(_Window(f, _HEADER_LEN, size - _HEADER_LEN), path)
     except OSError as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} cannot be read: {exc.strerror}") from exc
     if not isinstance(state, dict):
