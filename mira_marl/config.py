@@ -147,7 +147,7 @@ class SystemConfig:
     """Where and how fast."""
 
     threads: int = 1
-    """torch intra-op threads (1 is fastest for these small networks on a shared machine)."""
+    """torch intra-op threads of the process (docs/training.md measures 1 against more)."""
     device: str = "cpu"
     """Torch device for envs and networks."""
     compile: bool = False
@@ -155,11 +155,11 @@ class SystemConfig:
     encode); eager is the default."""
     compile_env: bool = False
     """Compile the MPE env's step into one TorchInductor graph (action checks, physics,
-    rewards, observations; 3.3-4.1x the eager step at 1-32 envs, after 2-8 s of
-    compiling; matches eager to float rounding); eager is the default."""
+    rewards, observations; it matches eager to float rounding; speed and compile time:
+    docs/environments.md, "The compiled step"); eager is the default."""
     flush_denormal: bool = True
-    """Flush denormal floats to zero on CPU (tiny Adam moments and weights otherwise slow
-    training by 10-20%; values below 1e-38 carry nothing for RL)."""
+    """Flush denormal floats (below about 1e-38) to zero on CPU, where arithmetic on them
+    is slow (docs/training.md, "Denormal floats")."""
     pickle_env_state: bool = False
     """PettingZoo MODULE:FACTORY envs only, for an env whose episode its reset seed and the
     actions do not determine: checkpoints also hold the envs pickled, and --resume

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from mira_marl.algos.registry import Ablation
 from mira_marl.config import ALGORITHMS
 from mira_marl.envs import is_factory_name
 from mira_marl.limits import MAX_BOOTSTRAP, check_int_range
@@ -72,19 +73,6 @@ from mira_marl.training.metrics import (
 )
 from mira_marl.training.plots import YLABEL, plot_curves, save_figure
 
-#: Table 4 of the paper: the presets it lists, in its order, and what each keeps of MIRA
-#: (world model, latent z, KL weight; ``beta``: the run's own ``mira.beta``). The paper
-#: names these presets; the registry has no field that says which method a preset ablates.
-ABLATION_ROWS = {
-    "mira-w": ("no", "none", "-"),
-    "masac": ("no", "none", "-"),
-    "mira-q": ("yes", "real-valued LSTM embedding", "-"),
-    "mira-i": ("yes", "Gaussian q(z \\| tau)", "0 (no bottleneck)"),
-    "mira": ("yes", "Gaussian q(z \\| tau)", "beta"),
-}
-#: The presets of Table 4 drawn with the ablations only (Figure 6), not among the learning
-#: curves of Figures 4-5 (mira-w is masac under another name).
-ABLATION_ONLY = ("mira-w", "mira-q", "mira-i")
 #: The settings (``SweepGroup.tag``, as ``profiles.nonstationary_settings`` names them)
 #: whose runs a non-stationarity sweep evaluates further: the mixture-trained teams
 #: against every prey type (crossplay), the switching-trained after a switch (adaptation).
@@ -764,8 +752,10 @@ def curve_figures(
     ablation presets) and 6c-d (box plots of the last training episodes)."""
     plain = [r for r in runs if not r.gridded]
     sigma, last = rep.opts.sigma_of(env), rep.opts.last
-    comparison = _by_label([r for r in plain if r.trial.algo not in ABLATION_ONLY])
-    ablation = _by_label([r for r in plain if r.trial.algo in ABLATION_ROWS])
+    rows = ablation_rows()
+    only = {name for name, row in rows.items() if row.ablation_only}
+    comparison = _by_label([r for r in plain if r.trial.algo not in only])
+    ablation = _by_label([r for r in plain if r.trial.algo in rows])
     figs = []
     if comparison:
         p = rep.figure(f"curves_{env}.png")
@@ -986,25 +976,34 @@ def _base_algorithms(algo: str) -> set[str]:
     }
 
 
+def ablation_rows() -> dict[str, Ablation]:
+    """The algorithms registered with a row of the ablation table (Table 4), in the
+    table's order (``Ablation.order``; equal orders in the order of registration)."""
+    declared = [(e.name, e.ablation) for e in ALGORITHMS.values() if e.ablation is not None]
+    return dict(sorted(declared, key=lambda row: row[1].order))
+
+
 def ablation_section(rep: Report) -> list[str]:
     """Table 4: what each of the paper's ablation presets keeps, with its CR per scenario."""
     runs = rep.data.runs
-    present = [a for a in ABLATION_ROWS if any(r.trial.label == a for r in runs)]
+    table = ablation_rows()
+    present = [a for a in table if any(r.trial.label == a for r in runs)]
     if len(present) < 2:
         return []
     envs = sorted({r.trial.env for r in runs})
     rows = []
     for a in present:
-        wm, latent, beta = ABLATION_ROWS[a]
+        row = table[a]
+        wm, latent, beta = "yes" if row.world_model else "no", row.latent, row.kl
         if beta == "beta":
             cfg = next(r for r in runs if r.trial.label == a).config
-            beta = str(cfg.get("mira", {}).get("beta", "?"))
+            beta = str(cfg.get(ALGORITHMS[a].config_field, {}).get("beta", "?"))
         cells = []
         for env in envs:
             crs = [rep.of(r)["cr"] for r in runs if r.trial.label == a and r.trial.env == env]
             c = summarize(crs, rep.opts.bootstrap) if crs else None
             cells.append(f"{_fmt(c['mean'])} +- {_fmt(c['std'])}" if c else "-")
-        rows.append([a, wm, latent, beta, *cells])
+        rows.append([a, wm, latent.replace("|", "\\|"), beta, *cells])
     header = ["preset", "world model", "latent z", "KL weight", *[f"CR {e}" for e in envs]]
     return ["## Ablations (Table 4)", "", *_md_table(header, rows), ""]
 

@@ -18,6 +18,7 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.runner import Runner, fill_random
+from tests.script_loader import load_script
 
 SMALL = MADDPGConfig(hidden=(16,), batch_size=32)
 
@@ -411,10 +412,7 @@ def test_maac_trains_end_to_end(tmp_path) -> None:
 
 
 def test_coma_critic_probe_scores_and_runs(capsys) -> None:
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    import coma_critic_probe as probe
+    probe = load_script("research/coma_critic_probe")
 
     q = torch.tensor([[1.0, 3.0, 2.0, 0.0, 0.0], [0.0, 0.0, 5.0, 1.0, 0.0]] * 4)
     perfect = probe.compare(q, q)

@@ -153,7 +153,7 @@ def test_a_headerless_file_is_not_opened_as_a_checkpoint(tmp_path, marker) -> No
         io.read_checkpoint(path)
     assert not marker.exists()
     torch.save({"counters": {"episodes": 1}}, path)  # plain data, but no header either
-    with pytest.raises(io.CheckpointError, match="not a checkpoint mira-marl 0.1 wrote"):
+    with pytest.raises(io.CheckpointError, match=r"not a checkpoint mira-marl 0\.1 wrote"):
         io.read_checkpoint(path)
 
 

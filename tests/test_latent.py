@@ -525,7 +525,7 @@ def test_reprobe_and_compare_scripts_read_a_finished_run(tmp_path) -> None:
     cfg.mira = small_mira(diagnostics_every=5, probe_every=40, probe_samples=256)
     Runner(cfg).run()
     before = sorted(p.name for p in run.rglob("*"))
-    res = load_script("reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
+    res = load_script("research/reprobe").main([str(run), "--draws", "2", "--samples", "128"])[0]
     assert res["run"] == "r" and "z/probe_gain/others_action" in res
     assert sorted(p.name for p in run.rglob("*")) == before  # only read
     out = ["--env", "predator_prey", "--out", str(tmp_path / "c"), "--window", "16"]

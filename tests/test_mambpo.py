@@ -17,6 +17,7 @@ from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.runner import Runner
+from tests.script_loader import load_script
 
 SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
 
@@ -335,16 +336,10 @@ def test_dynamics_activation_option_reaches_the_networks():
 
 
 def test_model_error_and_refit_scripts_score_a_run(tmp_path, capsys) -> None:
-    """scripts/model_error.py and scripts/model_refit.py on a short MAMBPO run: the
-    figures the docs quote are there, within their ranges, and --out writes them once."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-    try:
-        import model_error
-        import model_refit
-    finally:
-        sys.path.pop(0)
+    """scripts/model_error.py and scripts/research/model_refit.py on a short MAMBPO run:
+    the figures the docs quote are there, within their ranges, and --out writes them once."""
+    model_error = load_script("model_error")
+    model_refit = load_script("research/model_refit")
     run = tmp_path / "m"
     Runner(tiny(run, episodes=16)).run()
     out = tmp_path / "errors.json"

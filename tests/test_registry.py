@@ -124,6 +124,62 @@ def test_registrations_that_cannot_work_are_refused(toy):
     assert "toy-2" not in registry.ALGORITHMS and "toy-group" not in registry.GROUPS
 
 
+def test_the_reports_ablation_table_and_figures_take_a_registered_row(tmp_path, monkeypatch):
+    """An algorithm registered with an ``Ablation`` row is a row of the report's Table 4,
+    at its declared place, and drawn with the ablations only; report.py names none."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from mira_marl import report
+
+    before = list(report.ablation_rows())
+    assert before == ["mira-w", "masac", "mira-q", "mira-i", "mira"]
+    row = registry.Ablation(
+        order=2, world_model=True, latent="toy | z", kl="0.5", ablation_only=True
+    )
+    registry.register("toy-ablated", Toy, group="masac", summary="a toy", ablation=row)
+    try:
+        # Order 2 as masac: after it, in the order of registration.
+        assert list(report.ablation_rows()) == [*before[:2], "toy-ablated", *before[2:]]
+        runs, numbers = [], {}
+        for algo, cr in (("mira", 3.0), ("toy-ablated", 2.0), ("masac", 1.0), ("vdn", 0.0)):
+            for seed in (0, 1):
+                trial = SimpleNamespace(
+                    algo=algo, label=algo, env="predator_prey", name=f"{algo}-{seed}"
+                )
+                config = {"mira": {"beta": 0.25}}
+                runs.append(
+                    SimpleNamespace(trial=trial, config=config, returns=np.zeros(4), gridded=False)
+                )
+                numbers[trial.name] = {"cr": cr + seed}
+        rep = report.Report(
+            SimpleNamespace(runs=runs), report.ReportOptions(bootstrap=100), tmp_path, numbers
+        )
+        table = report.ablation_section(rep)
+        assert table[4:7] == [
+            "| masac | no | none | - | 1.5 +- 0.5 |",
+            "| toy-ablated | yes | toy \\| z | 0.5 | 2.5 +- 0.5 |",
+            "| mira | yes | Gaussian q(z \\| tau) | 0.25 | 3.5 +- 0.5 |",
+        ]
+        drawn = {}
+        monkeypatch.setattr(
+            report, "plot_curves", lambda p, curves, *a, **k: drawn.update({p.name: list(curves)})
+        )
+        monkeypatch.setattr(
+            report, "_boxplot", lambda p, data, t: drawn.update({p.name: list(data)})
+        )
+        report.curve_figures(rep, "predator_prey", runs, {})
+        assert drawn == {
+            "curves_predator_prey.png": ["mira", "masac", "vdn"],
+            "ablation_curves_predator_prey.png": ["mira", "toy-ablated", "masac"],
+            "box_predator_prey.png": ["mira", "toy-ablated", "masac", "vdn"],
+        }
+    finally:
+        del registry.ALGORITHMS["toy-ablated"]
+    assert list(report.ablation_rows()) == before
+
+
 def test_a_new_config_group_becomes_flags_and_a_config_section():
     code = "\n".join(
         [

@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, seeds_kwarg
-from mira_marl.algos.registry import config_group, register
+from mira_marl.algos.registry import Ablation, config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
 from mira_marl.validation import (
@@ -357,5 +357,17 @@ class MASAC(Algorithm):
         return actor_loss, alpha_loss, -logp.detach().mean((-2, -1))
 
 
-register("masac", MASAC, group="masac", summary="multi-agent soft actor-critic")
-register("mira-w", MASAC, group="masac", summary="MIRA without world model or z (= masac)")
+register(
+    "masac",
+    MASAC,
+    group="masac",
+    summary="multi-agent soft actor-critic",
+    ablation=Ablation(order=2, world_model=False),
+)
+register(
+    "mira-w",
+    MASAC,
+    group="masac",
+    summary="MIRA without world model or z (= masac)",
+    ablation=Ablation(order=1, world_model=False, ablation_only=True),
+)

@@ -6,8 +6,10 @@ settings dataclass and its one-line description) and registers the algorithm
 (``register``: its name, its class, the group it reads, a preset of that group's fields,
 the further groups it reads, a one-line summary); the capabilities are the class's own.
 The paper's ablations and controls are presets: ``mira-literal`` is ``MIRA`` with some
-``mira.*`` fields fixed. Everything that checks an algorithm's name, groups or
-capabilities reads these tables, and ``TrainConfig`` has one field per group.
+``mira.*`` fields fixed; an algorithm in the paper's ablation table (Table 4) declares
+its row there (``Ablation``). Everything that checks an algorithm's name, groups,
+capabilities or ablation row reads these tables, and ``TrainConfig`` has one field per
+group.
 
 Importing ``mira_marl.algos`` (any of its modules) registers the built-in algorithms. A
 group must be declared before ``mira_marl.config`` is imported, since ``TrainConfig`` is
@@ -39,6 +41,26 @@ class ConfigGroup:
 
 
 @dataclass(frozen=True)
+class Ablation:
+    """An algorithm's row of the paper's ablation table (Table 4): what it keeps of MIRA.
+    The report gives every algorithm registered with one that a sweep ran its row there,
+    and draws their learning curves together (Figure 6a-b)."""
+
+    #: Where the row stands in the table: rows are listed by ``order``, smallest first.
+    order: int
+    #: Whether the algorithm learns a world model.
+    world_model: bool
+    #: Its latent z, as the table's cell reads (``"none"``: no z).
+    latent: str = "none"
+    #: Its KL weight, as the table's cell reads; ``"beta"``: the run's own ``beta`` of the
+    #: algorithm's config group (``mira.beta`` for MIRA).
+    kl: str = "-"
+    #: Drawn only with the ablations (Figure 6), not among the learning curves of
+    #: Figures 4-5.
+    ablation_only: bool = False
+
+
+@dataclass(frozen=True)
 class AlgoEntry:
     """What ``--algo NAME`` builds."""
 
@@ -52,6 +74,8 @@ class AlgoEntry:
     #: Further config groups the algorithm reads (MIRA's variants, MAMBPO and masac-rnn
     #: train masac's soft actor-critic besides their own group).
     reads: tuple[str, ...] = ()
+    #: Its row of the ablation table (Table 4), or None where it has none.
+    ablation: Ablation | None = None
 
     @property
     def module(self) -> str:
@@ -107,10 +131,11 @@ def register(
     preset: Iterable[tuple[str, Any]] = (),
     reads: Sequence[str] = (),
     summary: str = "",
+    ablation: Ablation | None = None,
 ) -> AlgoEntry:
     """Make ``--algo name`` build ``algorithm`` from the config group ``group`` (its
     ``config_cls``), with ``preset``'s fields fixed; ``reads``: the further groups it
-    builds from."""
+    builds from; ``ablation``: its row of the ablation table (Table 4), if it has one."""
     if name in ALGORITHMS:
         raise ValueError(f"algorithm {name!r} is registered twice")
     for g in (group, *reads):
@@ -127,7 +152,7 @@ def register(
     unknown = sorted(k for k, _ in preset if k not in fields)
     if unknown:
         raise ValueError(f"algorithm {name!r}: preset fields {unknown} are not {group}'s")
-    entry = AlgoEntry(name, algorithm, group, preset, summary, tuple(reads))
+    entry = AlgoEntry(name, algorithm, group, preset, summary, tuple(reads), ablation)
     ALGORITHMS[name] = entry
     return entry
 

@@ -9,8 +9,8 @@ effect of the own action has counterfactual advantages Q(s, a) - mean_a' Q(s, a'
 correlated with the true ones. The random policy is the policy COMA starts from, so this is
 the signal its first actor updates get.
 
-    python scripts/coma_critic_probe.py                     # predator_prey, 5,000 episodes
-    python scripts/coma_critic_probe.py --env cooperative_navigation --episodes 1000
+    python scripts/research/coma_critic_probe.py            # predator_prey, 5,000 episodes
+    python scripts/research/coma_critic_probe.py --env cooperative_navigation --episodes 1000
 
 Prints, per critic mode and every ``--report-every`` episodes of data: the correlation of
 critic and true advantages over all probe states and over the quarter of them where the

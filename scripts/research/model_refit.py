@@ -1,9 +1,9 @@
 """Refit a fresh centralised dynamics ensemble (MAMBPO's form, ``p(s' - s | s, a)``) on
 fresh transitions of a trained run's policy, and score how well it predicts each
 learner's own velocity and position change on held-out transitions: the controlled
-experiment behind docs/baselines.md's account of MAMBPO's model error.
+experiment behind docs/research/model-data.md's account of MAMBPO's model error.
 
-    python scripts/model_refit.py RUN_DIR [--transitions 49152] [--steps 4000]
+    python scripts/research/model_refit.py RUN_DIR [--transitions 49152] [--steps 4000]
         [--hidden 200 200 200 200] [--activation relu] [--loss nll] [--nll-beta 0]
         [--lr 0.01] [--weight-decay 0.001] [--members 3] [--seed 0]
 
@@ -21,16 +21,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
-from model_error import play  # scripts/ is the script's own directory on sys.path
 
 from mira_marl.diagnostics import entry_model_errors, r2
 from mira_marl.models import DynamicsEnsemble
 from mira_marl.nn import ACTIVATIONS
 from mira_marl.training.evaluation import load_policy
+
+# scripts/model_error.py, one folder up (only the script's own folder is on sys.path).
+_SCRIPTS = str(Path(__file__).resolve().parents[1])
+if _SCRIPTS not in sys.path:
+    sys.path.insert(0, _SCRIPTS)
+from model_error import play  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -1,6 +1,6 @@
 """Probe the latent z of finished (or checkpointed) MIRA runs again, with today's probe.
 
-    python scripts/reprobe.py RUN_DIR... [--draws 6] [--samples 4096] [--out FILE.json]
+    python scripts/research/reprobe.py RUN_DIR... [--draws 6] [--samples 4096] [--out FILE.json]
 
 For each run: the newest checkpoint's networks and replay buffer, ``--draws``
 independent draws of ``--samples`` replay windows (their own generator; the run

@@ -63,7 +63,7 @@ from mira_marl.algos.mira.targets import (
     others_action_target,
 )
 from mira_marl.algos.probes import register_targets
-from mira_marl.algos.registry import register
+from mira_marl.algos.registry import Ablation, register
 
 __all__ = [
     "ACT_INPUTS",
@@ -97,6 +97,7 @@ register(
     group="mira",
     reads=("masac",),
     summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
+    ablation=Ablation(order=5, world_model=True, latent="Gaussian q(z | tau)", kl="beta"),
 )
 register(
     "mira-literal",
@@ -120,6 +121,13 @@ register(
     preset=(("beta", 0.0),),
     reads=("masac",),
     summary="MIRA with beta = 0 (no information bottleneck)",
+    ablation=Ablation(
+        order=4,
+        world_model=True,
+        latent="Gaussian q(z | tau)",
+        kl="0 (no bottleneck)",
+        ablation_only=True,
+    ),
 )
 register(
     "mira-q",
@@ -128,6 +136,9 @@ register(
     preset=(("latent", "embedding"), ("beta", 0.0)),
     reads=("masac",),
     summary="MIRA with a real-valued LSTM embedding instead of q(z | tau)",
+    ablation=Ablation(
+        order=3, world_model=True, latent="real-valued LSTM embedding", ablation_only=True
+    ),
 )
 register(
     "masac-noise",

@@ -142,9 +142,8 @@ class MIRAConfig:
     the posterior's noise while the policy still conditions on a sample (posterior
     sampling for exploration, Section 5.2.2); ``none`` (default): the critics get z = 0,
     so only the actors condition on z (the centralised critic already sees the global
-    state) and only the KL and the decoder shape it; a critic that sees z fits it as if it
-    were state and learns worse (docs/mira.md). ``sample`` is Algorithm 1's reading
-    (preset ``mira-literal``)."""
+    state) and only the KL and the decoder shape it (why this is the default:
+    docs/mira.md). ``sample`` is Algorithm 1's reading (preset ``mira-literal``)."""
     act_z: Literal["sample", "mean"] = "sample"
     """z the actors act and train with: a sample of q(z | tau) (Algorithm 2) or its mean, a
     deterministic function of the trajectory (evaluation always uses the mean)."""
