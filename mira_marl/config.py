@@ -151,8 +151,11 @@ class SystemConfig:
     device: str = "cpu"
     """Torch device for envs and networks."""
     compile: bool = False
-    """torch.compile the loss functions (fullgraph) and MIRA's act-path latent (imagine +
-    encode); eager is the default."""
+    """torch.compile the training update: for MASAC, MADDPG and masac-noise the whole
+    update (losses, gradients, clipping, Adam, soft target update) as one graph; for
+    MIRA's encoder readings the posterior, critic and encoder losses plus the actor step;
+    for the other algorithms the loss functions (fullgraph); and MIRA's act-path latent.
+    Eager is the default."""
     compile_env: bool = False
     """Compile the MPE env's step into one TorchInductor graph (action checks, physics,
     rewards, observations; it matches eager to float rounding; speed and compile time:

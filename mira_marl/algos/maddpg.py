@@ -20,6 +20,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
+from mira_marl.algos.compiled import (
+    AdamSlots,
+    Bound,
+    CompiledUpdate,
+    adam_,
+    clip_,
+    grads_of,
+    polyak_,
+)
 from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
 from mira_marl.algos.registry import config_group, register
 from mira_marl.buffers import Batch
@@ -107,28 +116,47 @@ class MADDPG(Algorithm):
         self.to(device)
         self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
         self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
-        self._critic_loss_fn, self._actor_loss_fn = self._critic_loss, self._actor_loss
+        # compile: the whole update as one graph (``algos.compiled``); None: eager.
+        self._whole: CompiledUpdate | None = None
         if compile:
-            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
-            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
+            names = {id(p): n for n, p in self.named_parameters()}
+            self._names = {
+                k: [names[id(p)] for p in o.param_groups[0]["params"]]
+                for k, o in self.optimizers().items()
+            }
+            self._slots = {k: AdamSlots(o) for k, o in self.optimizers().items()}
+            # A plain dict: the bound losses hold this module, and must not join its tree.
+            self._bound = {
+                "critic": Bound(self, self._critic_loss),
+                "actor": Bound(self, self._actor_loss),
+            }
+            self._whole = CompiledUpdate(self._whole_update)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt}
 
     # ----------------------------------------------------------------- policy
     def policy(
-        self, net: nn.Module, obs_nb: torch.Tensor, explore: bool
+        self,
+        net: nn.Module,
+        obs_nb: torch.Tensor,
+        explore: bool,
+        gumbels: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``obs [..., N, B, D]`` -> (critic-space action ``[..., N, B, A]``, pre-activation).
 
         Box: ``center + scale * tanh(out)`` (plus clipped noise when exploring). Discrete:
         a Gumbel-softmax sample of the logits when exploring, else their softmax. Seed-
-        batched, the noise comes from each seed's own generator.
+        batched, the noise comes from each seed's own generator. ``gumbels``: the
+        Gumbel(0, 1) draws of an exploring Discrete policy, drawn beforehand (the compiled
+        update's, ``_gumbels``); None: drawn here.
         """
         out = net(obs_nb)
         if self.discrete:
             if not explore:
                 return F.softmax(out, dim=-1), out
+            if gumbels is not None:  # F.gumbel_softmax's own formula
+                return ((out + gumbels) / self.cfg.gumbel_temperature).softmax(-1), out
             if not self.seeds:
                 return F.gumbel_softmax(out, tau=self.cfg.gumbel_temperature, hard=False), out
             # F.gumbel_softmax's own formula, with each seed's Gumbel(0, 1) draws.
@@ -163,7 +191,25 @@ class MADDPG(Algorithm):
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         action = self.to_critic_space(batch.action)  # [B, N, A]
-        critic_loss, q_mean = self._critic_loss_fn(
+        if self._whole is not None:
+            # The same steps as one compiled call; Discrete policies' Gumbel draws made
+            # here, eagerly, in the eager update's order (target policy, then actor).
+            g_next, g = self._gumbels(batch.next_obs), self._gumbels(batch.obs)
+            p = next(self.parameters())
+            return self._whole(
+                batch.state,
+                action,
+                batch.reward,
+                batch.next_obs,
+                batch.next_state,
+                batch.terminated,
+                batch.obs,
+                g_next,
+                g,
+                slots={k: s.tensors() for k, s in self._slots.items()},
+                static=(*(tuple(s.hyper().values()) for s in self._slots.values()), p.device),
+            )
+        critic_loss, q_mean = self._critic_loss(
             batch.state, action, batch.reward, batch.next_obs, batch.next_state, batch.terminated
         )
         self.critic_opt.zero_grad(set_to_none=True)
@@ -171,7 +217,7 @@ class MADDPG(Algorithm):
         self._clip(self.critic.parameters())
         self.critic_opt.step()
 
-        actor_loss, reg = self._actor_loss_fn(batch.obs, batch.state, action)
+        actor_loss, reg = self._actor_loss(batch.obs, batch.state, action)
         self.actor_opt.zero_grad(set_to_none=True)
         # The critic's weight gradients from this loss would be discarded: skip them.
         actor_loss.sum().backward(inputs=list(self.actor.parameters()))
@@ -188,12 +234,67 @@ class MADDPG(Algorithm):
             "charts/action_reg": reg,
         }
 
-    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated):
+    def _gumbels(self, obs: torch.Tensor) -> torch.Tensor | None:
+        """Discrete: Gumbel(0, 1) draws for an exploring policy on ``obs [..., B, N, D]``,
+        ``[..., N, B, A]``, as the eager policy draws them (F.gumbel_softmax's from the
+        global generator; seed-batched each seed's own); None for Box actions."""
+        if not self.discrete:
+            return None
+        *lead, b, n, _ = obs.shape
+        shape = (*lead, n, b, self.spec.action_dim)
+        if self.seeds:
+            return self.seed_draw(
+                shape,
+                lambda size, g, dev: -torch.empty(size, device=dev).exponential_(generator=g).log(),
+            )
+        return -torch.empty(shape, device=obs.device).exponential_().log()
+
+    def _whole_update(
+        self, state, action, reward, next_obs, next_state, terminated, obs, g_next, g, slots
+    ) -> dict[str, torch.Tensor]:
+        """The compiled update's graph: ``update``'s steps, in its order, on tensors in hand
+        (``algos.compiled``); the optimisers' state ``slots`` stepped in place."""
+        cfg, names = self.cfg, self._names
+        grads, (critic_loss, q_mean) = grads_of(
+            self._bound["critic"],
+            names["critic"],
+            state,
+            action,
+            reward,
+            next_obs,
+            next_state,
+            terminated,
+            gumbels=g_next,
+        )
+        clip_(grads, cfg.max_grad_norm, self.seeds)
+        self._adam_("critic", grads, slots)
+        grads, (actor_loss, reg) = grads_of(
+            self._bound["actor"], names["actor"], obs, state, action, gumbels=g
+        )
+        clip_(grads, cfg.max_grad_norm, self.seeds)
+        self._adam_("actor", grads, slots)
+        polyak_(self.critic_target, self.critic, cfg.tau)
+        polyak_(self.actor_target, self.actor, cfg.tau)
+        n = self.spec.num_agents
+        return {
+            "losses/critic": critic_loss / n,
+            "losses/actor": actor_loss / n,
+            "charts/q": q_mean,
+            "charts/action_reg": reg,
+        }
+
+    def _adam_(self, opt: str, grads: list[torch.Tensor], slots) -> None:
+        """Optimiser ``opt``'s Adam step on ``grads``, inside the compiled update."""
+        params = [self.get_parameter(n) for n in self._names[opt]]
+        adam_(params, grads, slots[opt], self._slots[opt].hyper())
+
+    def _critic_loss(self, state, action, reward, next_obs, next_state, terminated, gumbels=None):
         """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared
-        error. Shapes as in ``Batch``, with a leading [S] when seed-batched."""
+        error. Shapes as in ``Batch``, with a leading [S] when seed-batched. ``gumbels``:
+        the target policy's draws (Discrete; ``policy``)."""
         with torch.no_grad():
             a2, _ = self.policy(
-                self.actor_target, next_obs.transpose(-3, -2), explore=self.discrete
+                self.actor_target, next_obs.transpose(-3, -2), self.discrete, gumbels
             )  # [..., N, B, A]
             joint2 = joint_actions(a2.transpose(-3, -2), self.perm)
             q_next = self.critic_target(next_state, joint2).select(-3, 0)  # [..., N, B]
@@ -204,10 +305,11 @@ class MADDPG(Algorithm):
         q = self.critic(state, joint_actions(action, self.perm)).select(-3, 0)  # [..., N, B]
         return ((q - y) ** 2).mean(-1).sum(-1), q.detach().mean((-2, -1))
 
-    def _actor_loss(self, obs, state, action):
-        """-Q_i(s, mu_i(o_i), a_-i from the buffer) plus the pre-activation penalty."""
+    def _actor_loss(self, obs, state, action, gumbels=None):
+        """-Q_i(s, mu_i(o_i), a_-i from the buffer) plus the pre-activation penalty;
+        ``gumbels``: the policy's draws (Discrete; ``policy``)."""
         a_new, out = self.policy(
-            self.actor, obs.transpose(-3, -2), explore=self.discrete
+            self.actor, obs.transpose(-3, -2), self.discrete, gumbels
         )  # [..., N, B, A]
         q = self.critic(state, joint_with_own(a_new, action, self.perm)).select(-3, 0)
         reg = (out**2).mean(-1).mean(-1)  # [..., N]

@@ -18,6 +18,15 @@ import torch
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, seeds_kwarg
+from mira_marl.algos.compiled import (
+    AdamSlots,
+    Bound,
+    CompiledUpdate,
+    adam_,
+    clip_,
+    grads_of,
+    polyak_,
+)
 from mira_marl.algos.registry import Ablation, config_group, register
 from mira_marl.buffers import Batch
 from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
@@ -184,15 +193,35 @@ class MASAC(Algorithm):
         self.actor_opt = self.adam(self.actor.parameters(), cfg.lr_actor)
         self.critic_opt = self.adam(self.critic.parameters(), cfg.lr_critic)
         self.alpha_opt = self.adam([self.log_alpha], cfg.lr_alpha)
-        # The losses as called (compiled or not); subclasses put their own in.
+        # The losses as the eager update calls them; subclasses put their own in.
         self._critic_loss_fn: Callable[..., Any] = self._critic_loss
         self._actor_loss_fn: Callable[..., Any] = self._actor_loss
+        # compile: the whole update (both losses, their gradients, clipping, the Adam steps
+        # and the Polyak average) as one graph (``algos.compiled``); None: eager.
+        self._whole: CompiledUpdate | None = None
         if compile:
-            self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
-            self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
+            self._compile_whole_update()
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_opt, "critic": self.critic_opt, "alpha": self.alpha_opt}
+
+    def _compile_whole_update(self) -> None:
+        """Build ``_whole``: ``_whole_sac_update`` compiled, with what it reads (the
+        losses bound for ``grads_of``, the parameters' names in their optimisers' order,
+        the optimisers' state lists)."""
+        names = {id(p): n for n, p in self.named_parameters()}
+        opts = MASAC.optimizers(self)  # the soft actor-critic's (a subclass may have more)
+        self._names = {
+            k: [names[id(p)] for p in o.param_groups[0]["params"]] for k, o in opts.items()
+        }
+        self._slots = {k: AdamSlots(o) for k, o in opts.items()}
+        # A plain dict: the bound losses hold this module, and must not join its tree.
+        self._bound = {
+            "critic": Bound(self, self._critic_loss),
+            "actor": Bound(self, self._actor_objective),
+        }
+        self._whole = CompiledUpdate(self._whole_sac_update)
+        self._whole_actor: CompiledUpdate | None = None  # made where it is first needed
 
     # ----------------------------------------------------------------- helpers
     def joint(self, actions: torch.Tensor) -> torch.Tensor:
@@ -244,11 +273,18 @@ class MASAC(Algorithm):
     ) -> dict[str, torch.Tensor]:
         """The soft actor-critic update, with an extra input ``z`` to every actor and critic
         (``z_next`` in the target) for the subclasses that have one (None: plain MASAC)."""
-        # Critic step, then actor and temperature against the updated critic. The loss
-        # functions are pure tensor code, so ``compile=True`` hands each of them (forward
-        # and backward) to torch.compile(fullgraph=True); optimiser steps are Adam (``Algorithm.adam``).
-        # Seed-batched, every field has a leading [S] and the losses are per seed ([S]):
-        # their sum has each seed's own gradient in that seed's slice of the weights.
+        if self._whole is not None:
+            critic_loss, q_mean, metrics = self._compiled_sac_update(batch, z, z_next, z, z)
+            return {
+                "losses/critic": critic_loss / self.spec.num_agents,
+                "charts/q": q_mean,
+                **metrics,
+            }
+        # Critic step, then actor and temperature against the updated critic; optimiser
+        # steps are Adam (``Algorithm.adam``). ``compile=True`` runs the same steps as one
+        # compiled graph (``_compiled_sac_update``, above). Seed-batched, every field has a
+        # leading [S] and the losses are per seed ([S]): their sum has each seed's own
+        # gradient in that seed's slice of the weights.
         eps_next = self.seed_noise(self._noise_shape(batch.next_obs))
         critic_loss, q_mean = self._critic_loss_fn(
             batch.state,
@@ -273,6 +309,134 @@ class MASAC(Algorithm):
             "charts/q": q_mean,
             **metrics,
         }
+
+    def _compiled_sac_update(
+        self,
+        batch: Batch,
+        z: torch.Tensor | None,
+        z_next: torch.Tensor | None,
+        z_pi: torch.Tensor | None,
+        z_q: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """``_sac_update``'s critic step, actor and temperature step and Polyak average as
+        one compiled call (``compile``); the actors take ``z_pi`` and the critics ``z_q``
+        in the actor step (MIRA routes them apart). The noise is drawn here, eagerly, in
+        the eager update's order. Returns (critic loss, mean Q, the actor step's metrics)."""
+        eps_next = self._update_noise(batch.next_obs)
+        eps = self._update_noise(batch.obs)
+        assert self._whole is not None
+        return self._whole(
+            batch.state,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.next_state,
+            batch.terminated,
+            batch.obs,
+            (z, z_next, z_pi, z_q),
+            eps_next,
+            eps,
+            slots={k: s.tensors() for k, s in self._slots.items()},
+            static=self._static(),
+        )
+
+    def _static(self) -> tuple:
+        """What the compiled update reads besides its inputs that could change between
+        calls: the optimisers' settings, and where the parameters live."""
+        p = self.log_alpha
+        return (*(tuple(s.hyper().values()) for s in self._slots.values()), p.device, p.dtype)
+
+    def _update_noise(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actors' standard-normal noise on ``obs``, as the eager losses draw it: from
+        each seed's generator (seed-batched), else from the global one."""
+        shape = self._noise_shape(obs)
+        eps = self.seed_noise(shape)
+        return torch.randn(shape, device=obs.device) if eps is None else eps
+
+    def _whole_sac_update(
+        self, state, action, reward, next_obs, next_state, terminated, obs, zs, eps_next, eps, slots
+    ):
+        """The compiled update's graph: ``_sac_update``'s steps, in its order, on tensors
+        in hand (``algos.compiled``); the optimisers' state ``slots`` stepped in place."""
+        z, z_next, z_pi, z_q = zs
+        cfg, names = self.cfg, self._names
+        grads, (critic_loss, q_mean) = grads_of(
+            self._bound["critic"],
+            names["critic"],
+            state,
+            action,
+            reward,
+            next_obs,
+            next_state,
+            terminated,
+            z,
+            z_next,
+            eps=eps_next,
+        )
+        clip_(grads, cfg.max_grad_norm, self.seeds)
+        self._adam_("critic", grads, slots)
+        return (
+            critic_loss,
+            q_mean,
+            self._whole_actor_update(obs, state, action, z_pi, z_q, eps, slots),
+        )
+
+    def _whole_actor_update(self, obs, state, action, z_pi, z_q, eps, slots):
+        """Actor and temperature against the (updated) critic, one gradient of their sum,
+        then the Polyak average: the compiled update's second half, and a graph of its own
+        where the critic step is not compiled (``_compiled_actor_update``)."""
+        cfg, names = self.cfg, self._names
+        grads, (_, actor_loss, alpha_loss, entropy) = grads_of(
+            self._bound["actor"],
+            names["actor"] + names["alpha"],
+            obs,
+            state,
+            action,
+            z_pi,
+            z_q,
+            eps=eps,
+        )
+        n_actor = len(names["actor"])
+        clip_(grads[:n_actor], cfg.max_grad_norm, self.seeds)
+        self._adam_("actor", grads[:n_actor], slots)
+        self._adam_("alpha", grads[n_actor:], slots)
+        polyak_(self.critic_target, self.critic, cfg.tau)
+        n = self.spec.num_agents
+        return {
+            "losses/actor": actor_loss / n,
+            "losses/alpha": alpha_loss / n,
+            "charts/alpha": self._alpha().mean(-1),
+            "charts/entropy": entropy,
+        }
+
+    def _compiled_actor_update(
+        self, batch: Batch, z_pi: torch.Tensor | None, z_q: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
+        """``_actor_step`` and the Polyak average as one compiled call (``compile``), for
+        an update whose critic step runs on its own (MIRA's, where the encoder trains)."""
+        eps = self._update_noise(batch.obs)
+        if self._whole_actor is None:
+            self._whole_actor = CompiledUpdate(self._whole_actor_update)
+        return self._whole_actor(
+            batch.obs,
+            batch.state,
+            batch.action,
+            z_pi,
+            z_q,
+            eps,
+            slots={k: s.tensors() for k, s in self._slots.items() if k != "critic"},
+            static=self._static(),
+        )
+
+    def _adam_(self, opt: str, grads: list[torch.Tensor], slots) -> None:
+        """Optimiser ``opt``'s Adam step on ``grads``, inside the compiled update."""
+        params = [self.get_parameter(n) for n in self._names[opt]]
+        adam_(params, grads, slots[opt], self._slots[opt].hyper())
+
+    def _actor_objective(self, obs, state, action, z=None, z_q=None, eps=None):
+        """``_actor_loss`` with the sum the actor and temperature train on in front."""
+        actor_loss, alpha_loss, entropy = self._actor_loss(obs, state, action, z, z_q, eps=eps)
+        return actor_loss + alpha_loss, actor_loss, alpha_loss, entropy
 
     def _noise_shape(self, obs: torch.Tensor) -> tuple[int, ...]:
         """``obs [..., B, N, D]`` -> the shape of the actors' noise on it, ``[..., N, B, A]``."""

@@ -18,6 +18,7 @@ from mira_marl.algos.base import (
     check_model_data_spec,
 )
 from mira_marl.algos.masac import MASACConfig
+from mira_marl.algos.mira import compiled_lstm
 from mira_marl.algos.mira.config import MIRAConfig
 from mira_marl.algos.mira.routing import ZRoute, route_z
 from mira_marl.algos.mira.sources import SOURCES, InputFn, Trajectories
@@ -94,7 +95,13 @@ class MIRA(WorldModelPart):
         # eager runs bit for bit. Seed-batched runs draw from per-seed generators, which
         # the graph cannot hold: those draws break it (``fullgraph`` off).
         self._act_encode_fn = self._act_encode
-        if compile:  # MASAC's loss functions, which take z, and the act path's latent
+        if compile:
+            # Where no gradient reaches an encoder (the noise control; every reading before
+            # the warm-up ends), the soft actor-critic's whole update as one graph
+            # (``MASAC._compile_whole_update``); where the encoder trains, MASAC's loss
+            # functions, which take z. And the act path's latent.
+            self._compile_whole_update()
+            self._latent_losses_fn: Any = None  # compiled at the first update that needs it
             self._critic_loss_fn = torch.compile(self._critic_loss, fullgraph=True)
             self._actor_loss_fn = torch.compile(self._actor_loss, fullgraph=True)
             self._act_encode_fn = torch.compile(self._act_encode, fullgraph=not seeds)
@@ -289,22 +296,45 @@ class MIRA(WorldModelPart):
         mask: torch.Tensor | None = None,
         sample: bool = True,
         active: list[bool] | None = None,
+        noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """``tau [N, B, L, F]`` -> (z [N, B, Z], mean, logvar); embedding: z = mean, logvar None.
 
         Seed-batched: ``tau`` on rows ``[N, S * B, L, F]``, outputs ``[S, N, B, Z]``;
-        ``active`` (the seeds that draw a sample) as in ``Algorithm.seed_noise``."""
-        mean, logvar = self.encoder(
-            self._grouped(tau), None if mask is None else self._grouped(mask)
-        )
+        ``active`` (the seeds that draw a sample) as in ``Algorithm.seed_noise``. ``noise``:
+        the sample's standard-normal draw, drawn beforehand (the compiled update's); None:
+        drawn here."""
+        encoder = self._traced_encoder if self._whole is not None else self.encoder
+        mean, logvar = encoder(self._grouped(tau), None if mask is None else self._grouped(mask))
         if logvar is None:
             return mean, mean, None
         if not sample:
             return mean, mean, logvar
-        eps = self.seed_noise(tuple(mean.shape), active)
-        noise = torch.randn_like(mean) if eps is None else eps
+        if noise is None:
+            eps = self.seed_noise(tuple(mean.shape), active)
+            noise = torch.randn_like(mean) if eps is None else eps
         std = seedwise(self.seeds)(torch.exp, 0.5 * logvar)  # (``nn.per_seed``)
         return mean + std * noise, mean, logvar
+
+    def _traced_encoder(
+        self, tau: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``self.encoder(tau, mask)`` with its LSTM run by ``compiled_lstm`` (the same
+        hand-written sequence backward, in a form Dynamo traces): compiled instances
+        encode with it. The same math, to float rounding."""
+        enc = self.encoder
+        lead = tau.shape[:-3]
+        if len(lead) > 1:  # fold them into the groups (as TrajectoryEncoder.forward)
+            if mask is not None:
+                mask = mask.expand(*lead, *tau.shape[-3:-1]).reshape(-1, *tau.shape[-3:-1])
+            tau = tau.reshape(-1, *tau.shape[-3:])
+        x = (tau - enc.in_norm.mean[:, None, None]) / enc.in_norm.std[:, None, None]
+        out = enc.head(compiled_lstm.lstm_final_state(enc.cell, x, mask))
+        out = out.view(*lead, *out.shape[-2:])
+        if not enc.gaussian:
+            return out, None
+        mean, logvar = out.chunk(2, dim=-1)
+        return mean, logvar.clamp(-10.0, 2.0)
 
     def infer(
         self,
@@ -313,13 +343,14 @@ class MIRA(WorldModelPart):
         sample: bool = True,
         z_roll: torch.Tensor | None = None,
         active: list[bool] | None = None,
+        noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """z for every row of ``tr`` from the configured encoder input -> (z, mean, logvar),
         each ``[N, B, Z]`` (seed-batched: rows in, ``[S, N, B, Z]`` out). ``reading``: the
         context source's update or act input. ``z_roll`` replaces the prior mean inside an
         imagined rollout."""
         tau, mask = reading(self, tr, z_roll, active)
-        return self.encode(tau, mask, sample=sample, active=active)
+        return self.encode(tau, mask, sample=sample, active=active, noise=noise)
 
     # --------------------------------------------------------------------- acting
     def _env_state(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -459,7 +490,7 @@ class MIRA(WorldModelPart):
 
     # --------------------------------------------------------------------- update
     def latent_at(
-        self, windows: Batch, k: int, sample: bool = True
+        self, windows: Batch, k: int, sample: bool = True, noise: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """z of the transitions at window step ``k``, inferred from what the agent acted on:
         the stored z for ``noise``, else the encoder input at the step the acting z was
@@ -489,7 +520,7 @@ class MIRA(WorldModelPart):
         age = extra["z_age"][:, k] if "z_age" in extra else 0
         anchor = k - age + torch.zeros_like(windows.obs[:, 0, 0, 0], dtype=torch.long)  # [B]
         tr = Trajectories(windows.obs, windows.action, windows.valid_steps(), anchor)
-        return self.infer(tr, update_input, sample=sample)
+        return self.infer(tr, update_input, sample=sample, noise=noise)
 
     def update(self, batch: Batch, windows: Batch | None = None) -> dict[str, torch.Tensor]:
         if windows is None or windows.valid is None:
@@ -509,6 +540,10 @@ class MIRA(WorldModelPart):
 
         # World model (Algorithm 1, lines 13 and 17), where anything reads it.
         metrics = self.fit_world_model(real, self._updates)
+        if self._whole is not None and learn_z and not self.source.imagines:
+            # (An imagined input draws inside the encoder's input: those readings keep the
+            # critic step below, over the compiled critic loss.)
+            return self._compiled_encoder_update(batch, windows, real, back, metrics)
 
         # z of each transition from the same kind of trajectory it was acted on with (the
         # context source), and where it goes: actors, critics, Bellman target.
@@ -523,38 +558,148 @@ class MIRA(WorldModelPart):
         )
         zs = self._with_model_rows(batch, route, self._routed(route, post, windows, back))
 
-        # Critic with z (gradient flows into the encoder where route.critic_grad) plus
-        # beta * KL and the decoder's term (Eq. 10-12, Algorithm 1 line 19).
+        beta = self.current_beta() if latent_on else 0.0
+        if self._whole is not None and not learn_z:
+            # No gradient reaches an encoder (z is the noise control's, or 0 before the
+            # warm-up ends): the soft actor-critic's whole update as one compiled call.
+            critic_loss, q_mean, sac = self._compiled_sac_update(
+                batch, zs.critic, zs.target, zs.actor.detach(), zs.critic.detach()
+            )
+            metrics.update(sac)
+        else:
+            critic_loss, q_mean = self._critic_step(
+                batch, zs, post, beta, (windows, real, back), learn_z, metrics
+            )
+            # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC. The
+            # actor trains on the z it acts with: a posterior sample, or its mean under
+            # act_z="mean". Compiled, it and the Polyak average are one graph.
+            z_pi, z_q = zs.actor.detach(), zs.critic.detach()
+            if self._whole is not None:
+                metrics.update(self._compiled_actor_update(batch, z_pi, z_q))
+            else:
+                metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z_pi, z_q))
+                polyak_update(self.critic_target, self.critic, self.cfg.tau)
+
+        metrics.update(self._latent_metrics(post, critic_loss, q_mean, beta))
+        metrics.update(self._model_metrics(windows, back))
+        return metrics
+
+    def _compiled_encoder_update(
+        self, batch: Batch, windows: Batch, real: Batch, back: int, metrics: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
+        """``update`` where the encoder trains, compiled: the posterior, routing, critic and
+        encoder losses as one compiled function (its forward and backward graphs,
+        ``_latent_losses``), their optimiser steps, then the actor step and the Polyak
+        average as one graph (``_compiled_actor_update``). Every draw is made here, in the
+        eager update's order, and handed in."""
+        cfg = self.mcfg
+        route = route_z(
+            cfg.act_z, cfg.critic_z, cfg.target_z, cfg.critic_grad, has_mean=True, latent_on=True
+        )
+        gaussian = cfg.latent == "gaussian"
+        rows = real.obs.shape[0]
+        z_noise = self._z_noise(rows) if gaussian else None
+        next_noise = None
+        if gaussian and route.target == "next" and route.next_sample:
+            next_noise = self._z_noise(rows)
+        eps_next = self._update_noise(batch.next_obs)
+        beta = self.current_beta()
+        if self._latent_losses_fn is None:
+            self._latent_losses_fn = torch.compile(
+                self._latent_losses, fullgraph=True, dynamic=False
+            )
+        critic_loss, q_mean, encoder_loss, post, zs, extra = self._latent_losses_fn(
+            batch,
+            windows,
+            real,
+            back,
+            route,
+            (z_noise, next_noise, eps_next),
+            torch.tensor(beta, device=real.obs.device),
+        )
+        self.critic_opt.zero_grad(set_to_none=True)
+        self.encoder_opt.zero_grad(set_to_none=True)
+        (critic_loss + encoder_loss).sum().backward()  # seed-batched: each seed's own gradient
+        self._clip(self.critic.parameters())
+        self.critic_opt.step()
+        self.encoder_opt.step()
+        metrics.update(extra)
+        metrics.update(self._compiled_actor_update(batch, zs[0].detach(), zs[1].detach()))
+        metrics.update(self._latent_metrics(Posterior(*post), critic_loss, q_mean, beta))
+        metrics.update(self._model_metrics(windows, back))
+        return metrics
+
+    def _z_noise(self, rows: int) -> torch.Tensor:
+        """z's standard-normal draw for ``rows`` windows (all seeds' rows), ``[N, B, Z]``
+        (``[S, N, B, Z]``), as ``encode`` draws it."""
+        n, zd = self.spec.num_agents, self.mcfg.latent_dim
+        shape = (self.seeds, n, rows // self.seeds, zd) if self.seeds else (n, rows, zd)
+        eps = self.seed_noise(shape)
+        return torch.randn(shape, device=self.log_alpha.device) if eps is None else eps
+
+    def _latent_losses(self, batch, windows, real, back, route, noises, beta):
+        """The compiled part of ``_compiled_encoder_update``: the eager update's posterior,
+        routing, critic loss and encoder loss, on draws in hand. Returns (critic loss, mean
+        Q, encoder loss, the posterior's fields, the actors' and critics' z, the decoder's
+        metric)."""
+        z_noise, next_noise, eps_next = noises
+        post = self._posterior(batch, windows, real, back, True, True, noise=z_noise)
+        routed = self._routed(route, post, windows, back, noise=next_noise)
+        zs = self._with_model_rows(batch, route, routed)
+        critic_loss, q_mean = self._critic_loss(
+            batch.state,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.next_state,
+            batch.terminated,
+            zs.critic,
+            zs.target,
+            eps=eps_next,
+        )
+        extra: dict[str, torch.Tensor] = {}
+        encoder_loss = self._encoder_loss(post, beta, windows, real, back, True, extra)
+        fields = (post.z, post.mean, post.logvar, post.kl)
+        return critic_loss, q_mean, encoder_loss, fields, (zs.actor, zs.critic), extra
+
+    def _critic_step(
+        self,
+        batch: Batch,
+        zs: RoutedZ,
+        post: Posterior,
+        beta: float,
+        at: tuple[Batch, Batch, int],
+        learn_z: bool,
+        metrics: dict[str, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Critic with z (gradient flows into the encoder where route.critic_grad) plus
+        beta * KL and the decoder's term (Eq. 10-12, Algorithm 1 line 19), and the encoder
+        step where it trains; ``at``: (windows, real, back). Returns (critic loss, mean Q)."""
+        windows, real, back = at
         critic_loss, q_mean = self._critic_loss_z(batch, zs)
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
-        beta = self.current_beta() if latent_on else 0.0
         encoder_loss = self._encoder_loss(post, beta, windows, real, back, learn_z, metrics)
         (critic_loss + encoder_loss).sum().backward()  # seed-batched: each seed's own gradient
         self._clip(self.critic.parameters())
         self.critic_opt.step()
         if learn_z:
             self.encoder_opt.step()
-
-        # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC. The actor
-        # trains on the z it acts with: a posterior sample, or its mean under act_z="mean".
-        metrics.update(
-            self._actor_step(
-                batch.obs, batch.state, batch.action, zs.actor.detach(), zs.critic.detach()
-            )
-        )
-        polyak_update(self.critic_target, self.critic, self.cfg.tau)
-
-        metrics.update(self._latent_metrics(post, critic_loss, q_mean, beta))
-        metrics.update(self._model_metrics(windows, back))
-        return metrics
+        return critic_loss, q_mean
 
     def _posterior(
-        self, batch: Batch, windows: Batch, real: Batch, back: int, latent_on: bool, learn_z: bool
+        self,
+        batch: Batch,
+        windows: Batch,
+        real: Batch,
+        back: int,
+        latent_on: bool,
+        learn_z: bool,
+        noise: torch.Tensor | None = None,
     ) -> Posterior:
         """q(z | tau) of the transitions at window step ``back``; before the warm-up ends,
         z = 0 (as at act time) and nothing is drawn. The input normaliser learns from the
-        real step t where the encoder trains."""
+        real step t where the encoder trains. ``noise``: z's draw (``encode``)."""
         kl = batch.reward.new_zeros(batch.reward.shape[:-2])  # scalar ([S] seed-batched)
         if not latent_on:
             z = real.obs.new_zeros(self.spec.num_agents, real.obs.shape[0], self.mcfg.latent_dim)
@@ -564,13 +709,21 @@ class MIRA(WorldModelPart):
             features = step_features(real.obs[:, None], real.action[:, None])
             grouped = self._grouped(features[:, :, 0])  # [N, B, F] ([S, N, B, F])
             self.encoder.in_norm.update(grouped.reshape(-1, *grouped.shape[-2:]))
-        z, mean, logvar = self.latent_at(windows, back)  # [N, B, Z] ([S, N, B, Z])
+        z, mean, logvar = self.latent_at(windows, back, noise=noise)  # [N, B, Z] ([S, N, B, Z])
         if mean is not None and logvar is not None:  # (a Gaussian z has both)
             kl = kl_to_standard_normal(mean, logvar, self.seeds).mean(-1).sum(-1)
         return Posterior(z, mean, logvar, kl)
 
-    def _routed(self, route: ZRoute, post: Posterior, windows: Batch, back: int) -> RoutedZ:
-        """Apply ``route`` to the posterior: the critics', the target's and the actors' z."""
+    def _routed(
+        self,
+        route: ZRoute,
+        post: Posterior,
+        windows: Batch,
+        back: int,
+        noise: torch.Tensor | None = None,
+    ) -> RoutedZ:
+        """Apply ``route`` to the posterior: the critics', the target's and the actors' z
+        (``noise``: the next step's z draw, ``encode``)."""
         zero = torch.zeros_like(post.z)
         pick = {"sample": post.z, "mean": post.z if post.mean is None else post.mean, "zero": zero}
         z_q = pick[route.critic]  # [N, B, Z] ([S, N, B, Z])
@@ -578,7 +731,7 @@ class MIRA(WorldModelPart):
             z_q = z_q.detach()
         if route.target == "next":
             with torch.no_grad():
-                nxt, _, _ = self.latent_at(windows, back + 1, sample=route.next_sample)
+                nxt, _, _ = self.latent_at(windows, back + 1, sample=route.next_sample, noise=noise)
             # A transition that ended its episode has no next step: keep its own z.
             going = self._grouped(windows.valid_steps()[:, back + 1][None, :, None])
             z_next = torch.where(going, nxt, z_q)
@@ -604,7 +757,12 @@ class MIRA(WorldModelPart):
 
     def _critic_loss_z(self, batch: Batch, zs: RoutedZ) -> tuple[torch.Tensor, torch.Tensor]:
         """MASAC's critic loss (Eq. 11-12) with the critics' z and the target's."""
-        eps_next = self.seed_noise(self._noise_shape(batch.next_obs))  # None: an ordinary run
+        # None: an ordinary eager run (the loss draws it). Compiled, drawn here from the
+        # same stream, so the graph draws nothing of its own.
+        if self._whole is None:
+            eps_next = self.seed_noise(self._noise_shape(batch.next_obs))
+        else:
+            eps_next = self._update_noise(batch.next_obs)
         return self._critic_loss_fn(
             batch.state,
             batch.action,
