@@ -41,7 +41,7 @@ from typing import Any
 
 import torch
 
-from mira_marl.buffers import ReplayBuffer
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import SCENARIOS, make_vec_env
 from mira_marl.training import io as run_io
 

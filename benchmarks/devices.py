@@ -26,7 +26,7 @@ def timing_config(algo: str, run_dir: str | Path, threads: int, device: str = "c
     """A ``TrainConfig`` for timing steady training steps: a short warm-up, a budget no
     benchmark reaches, no evaluation, logging or checkpoint inside it, and ``REPLAY``;
     ``fields`` sets further top-level fields (``env``, ``seeds``)."""
-    from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+    from mira_marl.training.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 
     return TrainConfig(
         algo=algo,

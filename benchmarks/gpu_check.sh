@@ -57,7 +57,7 @@ rate() {
 log "gpu_check on $(hostname) at $(date -u +%FT%TZ), device $DEVICE, commit $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
 part environment 60 "$PY" -c "
 import torch, mira_marl, platform
-from mira_marl.provenance import provenance
+from mira_marl.core.provenance import provenance
 print('python', platform.python_version(), 'torch', torch.__version__, provenance())
 print('cuda available:', torch.cuda.is_available())
 if torch.cuda.is_available():
@@ -69,7 +69,7 @@ command -v nvidia-smi > /dev/null && nvidia-smi -L | tee -a "$LOG"
 part smoke "$SMOKE_S" "$PY" - "$DEVICE" "$RUNS" <<'PYEOF'
 import sys, time, traceback
 from mira_marl.cli import main
-from mira_marl.config import ALGORITHMS
+from mira_marl.training.config import ALGORITHMS
 device, runs = sys.argv[1], sys.argv[2]
 failed = []
 for algo in ALGORITHMS:

@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 from devices import add_devices_argument, chosen_devices, describe, sync, timing_config
 
-from mira_marl.config import TrainConfig
+from mira_marl.training.config import TrainConfig
 from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner

@@ -38,10 +38,10 @@ from torch import nn
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import ReplayBuffer
-from mira_marl.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
+from mira_marl.core.buffers import ReplayBuffer
+from mira_marl.core.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor, polyak_update
 from mira_marl.envs import make_vec_env
-from mira_marl.nn import LOG_STD_MAX, LOG_STD_MIN, SquashedGaussianActor, polyak_update
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, SystemConfig, TrainConfig
 from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner, fill_random
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from mira_marl.provenance import __version__ as __version__
+from mira_marl.core.provenance import __version__ as __version__
 
 #: The names ``mira_marl`` takes from ``mira_marl.api``.
 API = (

@@ -21,7 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mira_marl.config import (
+from mira_marl.core.config_options import parse_options
+from mira_marl.envs import factory_name, is_factory_name
+from mira_marl.training.config import (
     ALGORITHMS,
     TrainConfig,
     algo_groups,
@@ -30,8 +32,6 @@ from mira_marl.config import (
     setting_group,
     setting_types,
 )
-from mira_marl.config_options import parse_options
-from mira_marl.envs import factory_name, is_factory_name
 from mira_marl.training.evaluation import load_run_policy
 from mira_marl.training.policy import Policy, load_exported
 from mira_marl.training.runner import CONFIG_FILE

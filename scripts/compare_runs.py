@@ -14,7 +14,7 @@ half of the episodes it has (``late_metric_summary``), and the code it ran; with
 ``--reach R``, the episodes each run's smoothed curve (the figure's smoothing) took to
 first reach a return of R, and per variant their mean. For every two variants with
 finished runs: the difference of their mean CRs with a Welch 95% CI, an exact permutation
-p and the TOST equivalence verdict at ``--margin`` (``mira_marl.stats.compare_arms``, as
+p and the TOST equivalence verdict at ``--margin`` (``mira_marl.analysis.stats.compare_arms``, as
 ``mira report`` prints them). Writes ``OUT/compare.md``, ``OUT/compare.json``,
 ``OUT/comparisons.json`` (the comparisons' numbers) and ``OUT/<env>.png``.
 """
@@ -28,8 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mira_marl.provenance import provenance
-from mira_marl.stats import COMPARISON_HEADER, MAX_EXACT_SPLITS, compare_arms, comparison_cells
+from mira_marl.analysis.stats import (
+    COMPARISON_HEADER,
+    MAX_EXACT_SPLITS,
+    compare_arms,
+    comparison_cells,
+)
+from mira_marl.core.provenance import provenance
 from mira_marl.training.io import read_csv
 from mira_marl.training.metrics import (
     convergence_reward,

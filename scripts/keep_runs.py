@@ -22,7 +22,7 @@ import re
 import sys
 from pathlib import Path
 
-from mira_marl.sweep import Trial, is_finished, load_manifest, trial_dir
+from mira_marl.experiments.sweep import Trial, is_finished, load_manifest, trial_dir
 from mira_marl.training.io import atomic_write_bytes
 
 TABLES = ("episodes.csv", "metrics.csv", "summary.json")

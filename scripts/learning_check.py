@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mira_marl.provenance import provenance
+from mira_marl.core.provenance import provenance
 from mira_marl.training.io import read_csv
 from mira_marl.training.metrics import late_metric_summary, paper_sigma
 from mira_marl.training.plots import plot_curves

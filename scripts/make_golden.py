@@ -145,14 +145,14 @@ def golden_path(fp: str | None = None) -> Path:
 # ------------------------------------------------------------------------ the runs
 def algorithms() -> list[str]:
     """Every name ``--algo`` accepts (the presets are entries of the same table)."""
-    from mira_marl.config import ALGORITHMS
+    from mira_marl.training.config import ALGORITHMS
 
     return list(ALGORITHMS)
 
 
 def settings(algo: str) -> list[str]:
     """``algo``'s arguments to ``mira train``, without the seed and run directory."""
-    from mira_marl.config import algo_groups
+    from mira_marl.training.config import algo_groups
 
     groups = algo_groups(algo)
     unknown = sorted(groups - set(GROUP_ARGS))
@@ -164,9 +164,9 @@ def settings(algo: str) -> list[str]:
 
 def batch_refusal(args: Sequence[str]) -> str | None:
     """Why the run of ``args`` cannot be seed-batched, or None where it can."""
-    from mira_marl.config import seed_batch_refusal
-    from mira_marl.errors import UserError
-    from mira_marl.train_args import parse_train_args
+    from mira_marl.core.errors import UserError
+    from mira_marl.training.config import seed_batch_refusal
+    from mira_marl.training.train_args import parse_train_args
 
     parse_train_args([*args, *LOOPS["ordinary"]], quiet=True).validate()  # must train at all
     cfg = parse_train_args([*args, *LOOPS["seed_batched"]], quiet=True)

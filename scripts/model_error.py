@@ -30,9 +30,9 @@ from pathlib import Path
 
 import torch
 
-from mira_marl.buffers import Batch
-from mira_marl.diagnostics import entry_model_errors, r2, state_model_errors
-from mira_marl.provenance import provenance
+from mira_marl.analysis.diagnostics import entry_model_errors, r2, state_model_errors
+from mira_marl.core.buffers import Batch
+from mira_marl.core.provenance import provenance
 from mira_marl.training.build import build_envs
 from mira_marl.training.evaluation import load_policy
 

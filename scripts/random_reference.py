@@ -30,11 +30,11 @@ from pathlib import Path
 
 import torch
 
-from mira_marl.config import TrainConfig
-from mira_marl.profiles import nonstationary_settings
-from mira_marl.provenance import provenance
-from mira_marl.stats import summarize
+from mira_marl.analysis.stats import summarize
+from mira_marl.core.provenance import provenance
+from mira_marl.experiments.profiles import nonstationary_settings
 from mira_marl.training import io
+from mira_marl.training.config import TrainConfig
 from mira_marl.training.evaluation import random_returns
 
 SCENARIOS = ("predator_prey", "cooperative_navigation")

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mira_marl import sweep as sw
+from mira_marl.experiments import sweep as sw
 from mira_marl.training.io import atomic_write_bytes
 
 

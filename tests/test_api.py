@@ -15,7 +15,7 @@ import torch
 import mira_marl
 from mira_marl.api import TrainResult, train_config
 from mira_marl.cli import main
-from mira_marl.config import TrainConfig
+from mira_marl.training.config import TrainConfig
 
 mpe2 = pytest.importorskip("mpe2")
 from mpe2 import simple_spread_v3  # noqa: E402

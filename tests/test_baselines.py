@@ -12,11 +12,11 @@ import torch.nn.functional as F
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
-from mira_marl.buffers import ReplayBuffer
 from mira_marl.cli import main
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner, fill_random
 from tests.script_loader import load_script
 

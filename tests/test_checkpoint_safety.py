@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 import torch
 
-from mira_marl import sweep as sw
 from mira_marl.cli import main
-from mira_marl.config import TrainConfig
+from mira_marl.experiments import sweep as sw
 from mira_marl.training import io
+from mira_marl.training.config import TrainConfig
 from mira_marl.training.evaluation import load_run_config
 from mira_marl.training.runner import Runner, numpy_rng_state, set_numpy_rng_state
 

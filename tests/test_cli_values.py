@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 from mira_marl import cli
-from mira_marl import sweep as sw
 from mira_marl.cli import main
-from mira_marl.config import ALGORITHMS, _algo_class, did_you_mean, load_config_file
-from mira_marl.config_options import parse_options
-from mira_marl.profiles import PROFILES
-from mira_marl.train_args import parse_train_args, train_help
+from mira_marl.core.config_options import parse_options
+from mira_marl.experiments import sweep as sw
+from mira_marl.experiments.profiles import PROFILES
+from mira_marl.training.config import ALGORITHMS, _algo_class, did_you_mean, load_config_file
+from mira_marl.training.train_args import parse_train_args, train_help
 
 TINY = [
     "--schedule.episodes", "16", "--schedule.warmup_steps", "100", "--masac.hidden", "16",
@@ -59,7 +59,7 @@ def test_one_value_syntax_for_set_grid_team_set_and_env_option(capsys):
         "prey_pool": ["random", "flee"],
         "n": 3,
     }
-    from mira_marl.config_options import parse_value
+    from mira_marl.core.config_options import parse_value
 
     assert [parse_value(v) for v in ("None", "null", "flee", "(1, 2)")] == [
         None,
@@ -221,7 +221,7 @@ def test_every_command_runs_with_the_parameters_it_parses():
     the same parameters in the same order: ``cli`` hands them over by name."""
     import inspect
 
-    from mira_marl import commands
+    from mira_marl.cli import commands
 
     for fn in [cli.train, *cli.COMMANDS.values()]:
         work = getattr(commands, fn.__name__)

@@ -19,7 +19,7 @@ from mira_marl.algos.maddpg import MADDPG, MADDPGConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA
 from mira_marl.algos.mira.config import MIRAConfig
-from mira_marl.buffers import Batch, ReplayBuffer
+from mira_marl.core.buffers import Batch, ReplayBuffer
 from mira_marl.envs import make_vec_env
 from mira_marl.training.runner import fill_random
 

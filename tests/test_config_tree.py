@@ -14,12 +14,12 @@ import time
 
 import pytest
 
-from mira_marl import sweep as sw
+from mira_marl.analysis.stats import indistinguishable
 from mira_marl.cli import main
-from mira_marl.config import ALGORITHMS, TrainConfig, load_config_file
-from mira_marl.stats import indistinguishable
-from mira_marl.train_args import parse_train_args, train_help
+from mira_marl.experiments import sweep as sw
+from mira_marl.training.config import ALGORITHMS, TrainConfig, load_config_file
 from mira_marl.training.io import Progress
+from mira_marl.training.train_args import parse_train_args, train_help
 
 
 # ------------------------------------------------------------------ one name per setting
@@ -111,7 +111,12 @@ def test_a_bad_json_value_is_one_line_without_tyro_internals(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "module",
-    ["mira_marl.config", "mira_marl.training.runner", "mira_marl.sweep", "mira_marl.report"],
+    [
+        "mira_marl.training.config",
+        "mira_marl.training.runner",
+        "mira_marl.experiments.sweep",
+        "mira_marl.analysis.report",
+    ],
 )
 def test_the_layers_below_the_cli_never_import_it(module):
     code = f"import sys, {module}; print('mira_marl.cli' in sys.modules)"
@@ -234,7 +239,7 @@ def test_provenance_is_in_config_sweep_and_report(tmp_path):
     data = json.loads(summary.read_text())
     data["provenance"]["git_commit"] = "0" * 40
     summary.write_text(json.dumps(data))
-    from mira_marl.report import build_report
+    from mira_marl.analysis.report import build_report
 
     text = build_report(out, bootstrap=50).read_text()  # the sweep stored its reference
     assert "## Provenance" in text and "different code versions" in text
@@ -402,8 +407,8 @@ def test_a_discrete_only_algorithm_needs_a_discrete_env(tmp_path, capsys):
 
 # ------------------------------------------------------------------------ cost estimate
 def test_the_estimate_calibrates_each_shape_once_and_extrapolates(capsys):
-    from mira_marl.estimate import estimate, format_estimate
-    from mira_marl.profiles import PROFILES
+    from mira_marl.experiments.estimate import estimate, format_estimate
+    from mira_marl.experiments.profiles import PROFILES
 
     calls = []
 
@@ -425,7 +430,7 @@ def test_the_estimate_calibrates_each_shape_once_and_extrapolates(capsys):
 
 
 def test_a_real_calibration_measures_a_positive_rate():
-    from mira_marl.estimate import calibrate
+    from mira_marl.experiments.estimate import calibrate
 
     (trial,) = sw.expand(
         [
@@ -442,8 +447,8 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
     """--batch-seeds: each paper variant's 5 seeds (MIRA-w, MADDPG, VDN, MAAC, COMA, MIRA and
     its ablations with the world model trained, the H sweep) are one shape calibrated as
     one seed-batched process; its episodes are the process's (each seed's budget once)."""
-    from mira_marl.estimate import estimate, format_estimate
-    from mira_marl.profiles import PROFILES
+    from mira_marl.experiments.estimate import estimate, format_estimate
+    from mira_marl.experiments.profiles import PROFILES
 
     seen = []
 
@@ -472,7 +477,7 @@ def test_the_estimate_with_batched_seeds_counts_processes(capsys):
 
 
 def test_a_real_seed_batched_calibration_measures_a_positive_rate():
-    from mira_marl.estimate import calibrate
+    from mira_marl.experiments.estimate import calibrate
 
     (trial,) = sw.expand([sw.SweepGroup(["masac"], ["predator_prey"], [0], {"masac.hidden": [16]})])
     assert 0 < calibrate(trial, episodes=16, threads=1, seeds=[0, 1]) < 10

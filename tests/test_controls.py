@@ -15,9 +15,11 @@ from mira_marl.algos.base import EnvSpec, act_in
 from mira_marl.algos.controls import MASACRNN, MASACOracle, RNNConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRAConfig
-from mira_marl.buffers import Batch, ReplayBuffer
 from mira_marl.cli import main
-from mira_marl.config import (
+from mira_marl.core.buffers import Batch, ReplayBuffer
+from mira_marl.envs import make_vec_env
+from mira_marl.training import io
+from mira_marl.training.config import (
     ALGORITHMS,
     LoggingConfig,
     ScheduleConfig,
@@ -25,8 +27,6 @@ from mira_marl.config import (
     _algo_class,
     setting_applies,
 )
-from mira_marl.envs import make_vec_env
-from mira_marl.training import io
 from mira_marl.training.errors import RunInterrupted
 from mira_marl.training.runner import Runner, fill_random
 from tests.signals import interrupt_at

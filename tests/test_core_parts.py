@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from mira_marl.buffers import ReplayBuffer
-from mira_marl.nn import SquashedGaussianActor, StackedLinear, StackedMLP, polyak_update
+from mira_marl.core.buffers import ReplayBuffer
+from mira_marl.core.nn import SquashedGaussianActor, StackedLinear, StackedMLP, polyak_update
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,

@@ -100,7 +100,7 @@ def test_history_others_fills_the_others_slots_as_named() -> None:
 
 
 def test_predicted_trains_the_opponent_model_and_not_the_dynamics() -> None:
-    from mira_marl.buffers import ReplayBuffer
+    from mira_marl.core.buffers import ReplayBuffer
     from mira_marl.training.runner import fill_random
 
     env = make_vec_env("predator_prey", 4, seed=0)
@@ -133,7 +133,7 @@ def test_a_run_saved_before_history_others_is_read_as_it_trained(tmp_path) -> No
     import json
     from pathlib import Path
 
-    from mira_marl.config import saved_config
+    from mira_marl.training.config import saved_config
     from mira_marl.training.evaluation import load_run_config
 
     kept = Path(__file__).resolve().parent.parent / "results/mira-model-data/runs/predator_prey-s0"

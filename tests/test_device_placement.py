@@ -16,7 +16,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
 

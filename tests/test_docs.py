@@ -72,7 +72,7 @@ def _mira_commands():
 @pytest.mark.parametrize(("where", "argv"), _mira_commands())
 def test_mira_commands_are_accepted(where, argv, tmp_path, monkeypatch, capsys):
     from mira_marl import cli
-    from mira_marl.train_args import parse_train_args
+    from mira_marl.training.train_args import parse_train_args
 
     monkeypatch.chdir(tmp_path)
     cmd, rest = argv[0], argv[1:]

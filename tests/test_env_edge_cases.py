@@ -368,7 +368,7 @@ def test_compiled_step_checks_action_values_in_its_graph(monkeypatch, continuous
 
 
 def test_compile_env_is_refused_for_pettingzoo_envs():
-    from mira_marl.config import TrainConfig
+    from mira_marl.training.config import TrainConfig
 
     cfg = TrainConfig.from_settings(
         {"env": "mpe2.simple_spread_v3:parallel_env", "system.compile_env": True}

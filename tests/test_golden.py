@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from mira_marl.config import ALGORITHMS
+from mira_marl.training.config import ALGORITHMS
 from tests.script_loader import load_script
 
 golden = load_script("make_golden")

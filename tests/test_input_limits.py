@@ -11,11 +11,11 @@ import pytest
 import torch
 
 import mira_marl.training.runner as runner_mod
-from mira_marl import limits
-from mira_marl.buffers import ReplayBuffer, storage_nbytes
 from mira_marl.cli import main
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.core.buffers import ReplayBuffer, storage_nbytes
 from mira_marl.envs import make_vec_env
+from mira_marl.training import limits
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner, build_algorithm, build_envs
 
 #: What the checks compare against in these tests, whatever the machine has.

@@ -11,8 +11,8 @@ import torch
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.mira import MIRA, Trajectories, history_input
-from mira_marl.buffers import ReplayBuffer
-from mira_marl.diagnostics import latent_information, probe_gain
+from mira_marl.analysis.diagnostics import latent_information, probe_gain
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
 from mira_marl.training.runner import Runner, evaluate
@@ -40,7 +40,7 @@ def test_probe_finds_a_known_variable_and_nothing_in_noise() -> None:
 def test_a_target_entry_constant_on_the_fitted_rows_cannot_blow_the_probe_up() -> None:
     """An entry that did not move in the fitted rows (std ~1e-9) but moves in the held-out
     ones would be standardised by 1e-9 and swamp the score (a probe once read -6.4)."""
-    from mira_marl.diagnostics import probe_r2
+    from mira_marl.analysis.diagnostics import probe_r2
 
     torch.manual_seed(0)
     g, b = 2, 4096
@@ -59,7 +59,7 @@ def test_probe_gain_is_measured_against_z_shuffled() -> None:
     alone changes its fit (``capacity``); the gain compares it with the same regressor on
     z shuffled across rows, so noise scores about 0 and a z that knows the type clearly
     more. (On a mixture prey, noise z once "gained" 0.019 against o alone.)"""
-    from mira_marl.diagnostics import probe_r2, probe_scores
+    from mira_marl.analysis.diagnostics import probe_r2, probe_scores
 
     torch.manual_seed(0)
     g, b = 2, 4096
@@ -80,7 +80,7 @@ def test_probe_runs_on_several_threads() -> None:
     (``torch.linalg.solve``) then runs MKL's getrf concurrently and corrupts its pivots
     (pytorch/pytorch#142815): such a run died at its first probe. The probe's ridge fit
     must give the same R^2 on two threads as on one."""
-    from mira_marl.diagnostics import probe_r2
+    from mira_marl.analysis.diagnostics import probe_r2
 
     torch.manual_seed(0)
     g, b = 3, 1024
@@ -342,7 +342,7 @@ def test_critic_z_none_gives_the_critics_zeros_and_the_actors_z() -> None:
     assert torch.count_nonzero(seen["pi"]) > 0  # the policy does
     # The decoder (and the KL) still train the encoder.
     assert any(not torch.equal(a, b) for a, b in zip(enc, algo.encoder.parameters(), strict=True))
-    from mira_marl.diagnostics import latent_information
+    from mira_marl.analysis.diagnostics import latent_information
 
     probe = buf.sample_windows(256, back + algo.window_length, pad=True, back=back)
     out = latent_information(algo, probe, back)

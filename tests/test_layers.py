@@ -10,7 +10,9 @@ the module's head) is rare and says why. Every import counts: at module level an
 functions, absolute and relative. Imports under ``if TYPE_CHECKING:`` never run, so they
 close no cycle at run time; they still must not point to a higher layer.
 
-A new module fails ``test_every_module_has_a_layer`` until it is placed in ``LAYER_OF``.
+A module's layer is the folder it sits in: ``mira_marl/<layer>/`` for every layer above;
+only the package root and its Python API sit outside them (``TOP_LEVEL``), and a new
+module anywhere else fails ``test_every_module_has_a_layer``.
 """
 
 from __future__ import annotations
@@ -28,91 +30,19 @@ ROOT = Path(__file__).resolve().parent.parent / PACKAGE
 
 LAYERS = ("envs", "core", "algos", "training", "experiments", "analysis", "cli")
 
-#: Every module of the package and its layer.
-LAYER_OF: dict[str, str] = {
-    # The simulator and its adapters: torch and numpy only.
-    "mira_marl.envs": "envs",
-    "mira_marl.envs.core": "envs",
-    "mira_marl.envs.make": "envs",
-    "mira_marl.envs.mpe": "envs",
-    "mira_marl.envs.pettingzoo_adapters": "envs",
-    "mira_marl.envs.render": "envs",
-    "mira_marl.envs.scenarios": "envs",
-    "mira_marl.envs.scenarios.base": "envs",
-    "mira_marl.envs.scenarios.cooperative_navigation": "envs",
-    "mira_marl.envs.scenarios.predator_prey": "envs",
-    "mira_marl.envs.scripted": "envs",
-    "mira_marl.envs.vec_env": "envs",
-    # Networks, buffers and the leaf utilities everything above shares.
-    "mira_marl.defaults": "core",
-    "mira_marl.buffers": "core",
-    "mira_marl.config_options": "core",
-    "mira_marl.errors": "core",
-    "mira_marl.extras": "core",
-    "mira_marl.models": "core",
-    "mira_marl.nn": "core",
-    "mira_marl.provenance": "core",
-    "mira_marl.validation": "core",
-    # The algorithms, their registry, the probes they run while training, and the
-    # settings tree made of their config groups.
-    "mira_marl.algos": "algos",
-    "mira_marl.algos.base": "algos",
-    "mira_marl.algos.coma": "algos",
-    "mira_marl.algos.compiled": "algos",
-    "mira_marl.algos.controls": "algos",
-    "mira_marl.algos.maac": "algos",
-    "mira_marl.algos.maddpg": "algos",
-    "mira_marl.algos.mambpo": "algos",
-    "mira_marl.algos.masac": "algos",
-    "mira_marl.algos.mira": "algos",
-    "mira_marl.algos.mira.algorithm": "algos",
-    "mira_marl.algos.mira.compiled_lstm": "algos",
-    "mira_marl.algos.mira.config": "algos",
-    "mira_marl.algos.mira.layout": "algos",
-    "mira_marl.algos.mira.routing": "algos",
-    "mira_marl.algos.mira.sources": "algos",
-    "mira_marl.algos.mira.targets": "algos",
-    "mira_marl.algos.mira.world_model": "algos",
-    "mira_marl.algos.probes": "algos",
-    "mira_marl.algos.registry": "algos",
-    "mira_marl.algos.teams": "algos",
-    "mira_marl.algos.vdn": "algos",
-    "mira_marl.config": "algos",
-    # One training run (or a seed batch) from its settings to its run directory. The
-    # memory check builds the run's parts to size them; ``mira train``'s arguments are
-    # parsed here because sweeps validate every trial with the same parser.
-    "mira_marl.limits": "training",
-    "mira_marl.train_args": "training",
-    "mira_marl.training": "training",
-    "mira_marl.training.errors": "training",
-    "mira_marl.training.evaluation": "training",
-    "mira_marl.training.io": "training",
-    "mira_marl.training.build": "training",
-    "mira_marl.training.loop": "training",
-    "mira_marl.training.metrics": "training",
-    "mira_marl.training.plots": "training",
-    "mira_marl.training.policy": "training",
-    "mira_marl.training.resume": "training",
-    "mira_marl.training.runner": "training",
-    "mira_marl.training.seed_batch": "training",
-    "mira_marl.training.wandb_log": "training",
-    # Many runs: sweeps, their Ray backend, the paper's profiles, cost estimates.
-    "mira_marl.estimate": "experiments",
-    "mira_marl.profiles": "experiments",
-    "mira_marl.sweep": "experiments",
-    "mira_marl.sweep_ray": "experiments",
-    # Reading runs back.
-    "mira_marl.crossplay": "analysis",
-    "mira_marl.team_crossplay": "analysis",
-    "mira_marl.diagnostics": "analysis",
-    "mira_marl.report": "analysis",
-    "mira_marl.stats": "analysis",
-    # The entry points: the command line and the Python API (``import mira_marl``).
-    "mira_marl": "cli",
-    "mira_marl.api": "cli",
-    "mira_marl.cli": "cli",
-    "mira_marl.commands": "cli",
-}
+#: Modules outside the layer folders and their layer: the package root and the Python API
+#: it re-exports are entry points, as the command line is.
+TOP_LEVEL = {"mira_marl": "cli", "mira_marl.api": "cli"}
+
+
+def layer_of(module: str) -> str | None:
+    """A module's layer: the folder it sits in (``mira_marl/<layer>/...``), or
+    ``TOP_LEVEL``'s entry; None for a module in neither."""
+    parts = module.split(".")
+    if len(parts) >= 2 and parts[1] in LAYERS:
+        return parts[1]
+    return TOP_LEVEL.get(module)
+
 
 #: Imports that still close a cycle, each with why it is not yet broken. The test fails
 #: when one of them is gone, so that this list only shrinks.
@@ -154,7 +84,7 @@ def _is_type_checking(test: ast.expr) -> bool:
 
 def _targets(node: ast.Import | ast.ImportFrom, source: str, path: Path, known: set[str]):
     """The package's modules ``node`` imports: ``from mira_marl import sweep`` is the
-    module ``mira_marl.sweep``, ``from mira_marl.envs import make_vec_env`` the package
+    module ``mira_marl.experiments.sweep``, ``from mira_marl.envs import make_vec_env`` the package
     ``mira_marl.envs``."""
     if isinstance(node, ast.Import):
         for alias in node.names:
@@ -209,25 +139,22 @@ def graph() -> list[Import]:
 
 
 def test_every_module_has_a_layer():
-    disk = set(modules_on_disk())
-    unplaced = sorted(disk - set(LAYER_OF))
-    gone = sorted(set(LAYER_OF) - disk)
+    unplaced = sorted(m for m in modules_on_disk() if layer_of(m) is None)
     assert not unplaced, (
-        f"modules without a layer: {unplaced}; place each in LAYER_OF ({', '.join(LAYERS)}) "
-        "at the lowest layer whose modules it needs"
+        f"modules outside the layer folders: {unplaced}; move each into mira_marl/<layer>/ "
+        f"({', '.join(LAYERS)}), the lowest layer whose modules it needs"
     )
-    assert not gone, f"LAYER_OF names modules that no longer exist: {gone}; remove them"
-    assert set(LAYER_OF.values()) <= set(LAYERS)
+    assert set(TOP_LEVEL) <= set(modules_on_disk()), "TOP_LEVEL names a module that is gone"
 
 
 def test_no_import_points_to_a_higher_layer(graph):
     rank = {layer: i for i, layer in enumerate(LAYERS)}
     upward = sorted(
-        f"{i.source} ({LAYER_OF[i.source]}) -> {i.target} ({LAYER_OF[i.target]}), line {i.line}"
+        f"{i.source} ({layer_of(i.source)}) -> {i.target} ({layer_of(i.target)}), line {i.line}"
         for i in graph
-        if i.source in LAYER_OF
-        and i.target in LAYER_OF
-        and rank[LAYER_OF[i.target]] > rank[LAYER_OF[i.source]]
+        if layer_of(i.source) is not None
+        and layer_of(i.target) is not None
+        and rank[layer_of(i.target)] > rank[layer_of(i.source)]  # type: ignore[index]
     )
     assert not upward, "imports of a higher layer:\n  " + "\n  ".join(upward)
 

@@ -12,10 +12,10 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.mambpo import MAMBPO, MAMBPOConfig
 from mira_marl.algos.masac import MASACConfig
-from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.core.buffers import Batch, ModelBuffer, ReplayBuffer
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner
 from tests.script_loader import load_script
 
@@ -267,7 +267,7 @@ def test_auto_rollout_length_follows_the_models_error(tmp_path) -> None:
 
 
 def test_beta_nll_weights_each_entry_by_its_predicted_variance() -> None:
-    from mira_marl.models import DynamicsEnsemble
+    from mira_marl.core.models import DynamicsEnsemble
 
     torch.manual_seed(0)
     plain = DynamicsEnsemble(2, 1, 3, 2, (8,), torch.ones(1, 3))
@@ -298,7 +298,7 @@ def test_learner_contacts_marks_touching_learners_only():
 
 
 def test_entry_model_errors_linear_yardstick_and_contact_split():
-    from mira_marl.diagnostics import entry_model_errors
+    from mira_marl.analysis.diagnostics import entry_model_errors
 
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(4000, 6, generator=gen)
@@ -316,7 +316,7 @@ def test_entry_model_errors_linear_yardstick_and_contact_split():
 
 
 def test_dynamics_activation_option_reaches_the_networks():
-    from mira_marl.nn import StackedMLP
+    from mira_marl.core.nn import StackedMLP
 
     torch.manual_seed(0)
     relu = StackedMLP(2, 3, (8,), 1)

@@ -12,12 +12,10 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig, Trajectories
-from mira_marl.buffers import ReplayBuffer
+from mira_marl.analysis.diagnostics import k_step_errors
 from mira_marl.cli import main
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
-from mira_marl.diagnostics import k_step_errors
-from mira_marl.envs import make_vec_env
-from mira_marl.models import (
+from mira_marl.core.buffers import ReplayBuffer
+from mira_marl.core.models import (
     DynamicsEnsemble,
     OpponentModel,
     StackedLSTMCell,
@@ -25,7 +23,9 @@ from mira_marl.models import (
     kl_to_standard_normal,
     lstm_final_state,
 )
+from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner, fill_random
 
 SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)
@@ -497,7 +497,7 @@ def test_mira_same_seed_same_results_and_resume_restores_everything(tmp_path) ->
 
 # ------------------------------------------------------------ self-adjusting horizon
 def test_select_horizon_on_known_error_curves() -> None:
-    from mira_marl.diagnostics import select_horizon
+    from mira_marl.analysis.diagnostics import select_horizon
 
     nan = float("nan")
     errors = torch.tensor(

@@ -13,9 +13,9 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import Runner
 
 SMALL_SAC = MASACConfig(hidden=(32, 32), batch_size=64)

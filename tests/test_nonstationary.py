@@ -11,8 +11,8 @@ import torch
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.mira import MIRA
-from mira_marl.buffers import ReplayBuffer
-from mira_marl.diagnostics import probe_targets
+from mira_marl.analysis.diagnostics import probe_targets
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_parallel_env, make_vec_env
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
 from mira_marl.envs.scripted import CIRCLE_RADIUS
@@ -270,7 +270,7 @@ def test_eval_overrides_the_prey_and_refuses_shape_changes(trained_runs) -> None
 
 
 def test_crossplay_matrix_marks_seen_types_and_pools_seeds(trained_runs, tmp_path) -> None:
-    from mira_marl import crossplay as cp
+    from mira_marl.analysis import crossplay as cp
 
     teams = cp.parse_teams(
         [f"masac={trained_runs[0]}", f"masac={trained_runs[1]}", str(trained_runs[0])]
@@ -301,7 +301,7 @@ def test_crossplay_matrix_marks_seen_types_and_pools_seeds(trained_runs, tmp_pat
 
 
 def test_adaptation_curves_and_recovery(trained_runs, tmp_path) -> None:
-    from mira_marl import crossplay as cp
+    from mira_marl.analysis import crossplay as cp
 
     res = cp.adaptation([("masac", trained_runs)], ["still", "flee"], 5, episodes=8)
     team = res["teams"][0]
@@ -316,7 +316,7 @@ def test_adaptation_curves_and_recovery(trained_runs, tmp_path) -> None:
 
 
 def test_recovery_steps() -> None:
-    from mira_marl.crossplay import recovery_steps
+    from mira_marl.analysis.crossplay import recovery_steps
 
     ref = np.zeros(6)
     assert recovery_steps(np.array([-3.0, -2, -1, 0, 0, 0]), ref) == 3
@@ -325,7 +325,7 @@ def test_recovery_steps() -> None:
 
 
 def test_crossplay_needs_a_prey(tmp_path) -> None:
-    from mira_marl import crossplay as cp
+    from mira_marl.analysis import crossplay as cp
 
     cfg = tiny(tmp_path / "nav", algo="masac", episodes=8)
     cfg.env = "cooperative_navigation"
@@ -490,7 +490,7 @@ def test_a_prey_with_its_own_algorithm_and_settings_trains_and_resumes(tmp_path)
     ],
 )
 def test_bad_team_settings_are_one_line_errors(tmp_path, team_algo, team_set, options, message):
-    from mira_marl.config import TrainConfig
+    from mira_marl.training.config import TrainConfig
 
     cfg = TrainConfig(
         algo="masac", team_algo=team_algo, team_set=team_set, env_option=options,

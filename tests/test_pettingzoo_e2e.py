@@ -23,14 +23,14 @@ pytest.importorskip("mpe2")
 from gymnasium import spaces
 from mpe2 import simple_spread_v3, simple_tag_v3
 
-from mira_marl import sweep as sw
+from mira_marl.analysis.team_crossplay import TwoTeams
 from mira_marl.cli import main
-from mira_marl.config import TrainConfig
+from mira_marl.core.errors import UserError
 from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv, team_of
-from mira_marl.errors import UserError
-from mira_marl.team_crossplay import TwoTeams
+from mira_marl.experiments import sweep as sw
 from mira_marl.training import io
 from mira_marl.training.build import build_envs
+from mira_marl.training.config import TrainConfig
 from mira_marl.training.errors import RunInterrupted
 from mira_marl.training.runner import Runner
 from tests.signals import interrupt_at
@@ -388,7 +388,7 @@ def test_adversary_runs_play_each_others_teams(spread_run, tmp_path, capsys) -> 
 
 # ------------------------------------------------------------------ competitive env
 def test_simple_adversary_trains_evaluates_and_reports_two_teams(tmp_path, capsys):
-    from mira_marl.report import build_report
+    from mira_marl.analysis.report import build_report
     from mira_marl.training.evaluation import evaluate_run
 
     run = tmp_path / "adv"

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from mira_marl.sweep_ray import _LOCAL_CLUSTER_ENV, init_local_cluster
+from mira_marl.experiments.sweep_ray import _LOCAL_CLUSTER_ENV, init_local_cluster
 
 _LISTEN = "0A"  # TCP_LISTEN in the st column of /proc/net/tcp
 

@@ -1,7 +1,7 @@
 """Algorithms register themselves: one declared here, in this module only, is taken by
 the config, the ``mira train`` parser and the help like a built-in one.
 
-This module imports nothing that imports ``mira_marl.config`` at its head, so that a fresh
+This module imports nothing that imports ``mira_marl.training.config`` at its head, so that a fresh
 process can declare a config group of its own here before ``TrainConfig`` is built
 (``test_a_new_config_group_becomes_flags_and_a_config_section``)."""
 
@@ -19,8 +19,8 @@ import torch
 from mira_marl.algos import registry
 from mira_marl.algos.base import Algorithm, Capabilities
 from mira_marl.algos.masac import MASACConfig
-from mira_marl.buffers import Batch
-from mira_marl.validation import check_ints
+from mira_marl.core.buffers import Batch
+from mira_marl.core.validation import check_ints
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -59,7 +59,7 @@ class ToyWithGroup(Toy):
 
 
 def register_toy_with_group() -> None:
-    """A toy with a config group of its own (before ``mira_marl.config`` is imported)."""
+    """A toy with a config group of its own (before ``mira_marl.training.config`` is imported)."""
     registry.config_group("toy", ToyConfig, "The toy's settings.")
     registry.register("toy", ToyWithGroup, group="toy", summary="a toy with its own group")
 
@@ -79,7 +79,7 @@ def toy():
 
 
 def test_a_registered_algorithm_is_a_valid_run(toy):
-    from mira_marl.config import TrainConfig, algo_groups, group_readers, unread_settings
+    from mira_marl.training.config import TrainConfig, algo_groups, group_readers, unread_settings
 
     cfg = TrainConfig.from_settings({"algo": "toy", "masac.lr_actor": 3e-4, "seed": 2})
     cfg.validate()
@@ -95,8 +95,8 @@ def test_a_registered_algorithm_is_a_valid_run(toy):
 
 
 def test_the_train_parser_and_help_take_a_registered_algorithm(toy, capsys):
-    from mira_marl.config import setting_applies
-    from mira_marl.train_args import parse_train_args, train_help
+    from mira_marl.training.config import setting_applies
+    from mira_marl.training.train_args import parse_train_args, train_help
 
     cfg = parse_train_args(["--algo", "toy", "--masac.lr_actor", "0.002"])
     cfg.validate()
@@ -117,9 +117,9 @@ def test_registrations_that_cannot_work_are_refused(toy):
         registry.register("toy-2", Toy, group="mira")
     with pytest.raises(ValueError, match=r"preset fields \['widht'\]"):
         registry.register("toy-2", Toy, group="masac", preset=(("widht", 3),))
-    import mira_marl.config  # noqa: F401  (TrainConfig is built: its groups are fixed)
+    import mira_marl.training.config  # noqa: F401  (TrainConfig is built: its groups are fixed)
 
-    with pytest.raises(RuntimeError, match=r"after mira_marl\.config built"):
+    with pytest.raises(RuntimeError, match=r"after mira_marl\.training\.config built"):
         registry.config_group("toy-group", ToyConfig, "too late")
     assert "toy-2" not in registry.ALGORITHMS and "toy-group" not in registry.GROUPS
 
@@ -131,7 +131,7 @@ def test_the_reports_ablation_table_and_figures_take_a_registered_row(tmp_path, 
 
     import numpy as np
 
-    from mira_marl import report
+    from mira_marl.analysis import report
 
     before = list(report.ablation_rows())
     assert before == ["mira-w", "masac", "mira-q", "mira-i", "mira"]
@@ -185,7 +185,7 @@ def test_a_new_config_group_becomes_flags_and_a_config_section():
         [
             "import tests.test_registry as t",
             "t.register_toy_with_group()",
-            "from mira_marl.train_args import parse_train_args, train_help",
+            "from mira_marl.training.train_args import parse_train_args, train_help",
             "cfg = parse_train_args(['--algo', 'toy', '--toy.width', '7'], quiet=True)",
             "cfg.validate()",
             "print(cfg.algo, cfg.algo_config().width, list(cfg.to_dict())[-1])",
@@ -209,7 +209,7 @@ def test_a_new_config_group_becomes_flags_and_a_config_section():
 def test_the_built_in_algorithms_keep_their_names_groups_and_order():
     import dataclasses
 
-    from mira_marl.config import TrainConfig
+    from mira_marl.training.config import TrainConfig
 
     assert list(registry.ALGORITHMS) == [
         "masac",
@@ -234,7 +234,7 @@ def test_the_built_in_algorithms_keep_their_names_groups_and_order():
 
 
 def test_the_profiles_name_registered_algorithms():
-    from mira_marl.profiles import MODEL_VARIANTS, PROFILES
+    from mira_marl.experiments.profiles import MODEL_VARIANTS, PROFILES
 
     assert MODEL_VARIANTS == ["mira", "mira-q", "mira-i"]
     for name, make in PROFILES.items():

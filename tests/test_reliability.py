@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from mira_marl.cli import main
-from mira_marl.config import ALGORITHMS, LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training import io
+from mira_marl.training.config import ALGORITHMS, LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.runner import NonFiniteError, Runner
 from tests.signals import interrupt_at
 

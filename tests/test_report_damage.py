@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mira_marl import sweep as sw
+from mira_marl.analysis.report import NO_VERDICT, build_report, load_runs
 from mira_marl.cli import main
-from mira_marl.report import NO_VERDICT, build_report, load_runs
+from mira_marl.experiments import sweep as sw
 from mira_marl.training.io import read_csv, write_csv
 
 EPISODES = 120

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from mira_marl import sweep as sw
 from mira_marl.cli import main
+from mira_marl.experiments import sweep as sw
 from mira_marl.training import io
 
 #: A module whose import and whose factory each leave a marker file: a stand-in for a

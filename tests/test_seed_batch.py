@@ -26,13 +26,13 @@ from mira_marl.algos.mambpo import MAMBPO, MAMBPOConfig
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.mira import MIRA, MIRAConfig
 from mira_marl.algos.vdn import VDN, VDNConfig
-from mira_marl.buffers import Batch, ReplayBuffer
+from mira_marl.analysis.report import process_seconds
 from mira_marl.cli import main
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig
+from mira_marl.core.buffers import Batch, ReplayBuffer
+from mira_marl.core.nn import per_seed
 from mira_marl.envs import make_vec_env
-from mira_marl.nn import per_seed
-from mira_marl.report import process_seconds
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.evaluation import load_policy, load_run_config
 from mira_marl.training.loop import OneRun, TrainingLoop

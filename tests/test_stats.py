@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from mira_marl import stats
-from mira_marl.stats import (
+from mira_marl.analysis import stats
+from mira_marl.analysis.stats import (
     bootstrap_ci,
     compare_arms,
     comparison_cells,

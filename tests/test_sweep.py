@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from mira_marl import cli
-from mira_marl import sweep as sw
+from mira_marl.analysis.report import build_report
+from mira_marl.analysis.stats import bootstrap_ci, iqm, summarize
 from mira_marl.cli import main
-from mira_marl.profiles import PROFILES
-from mira_marl.report import build_report
-from mira_marl.stats import bootstrap_ci, iqm, summarize
+from mira_marl.experiments import sweep as sw
+from mira_marl.experiments.profiles import PROFILES
 from tests.script_loader import load_script
 
 # A trial small enough for tests: a few seconds of VDN (or MIRA) training.
@@ -208,7 +208,7 @@ def test_reproduce_profiles_cover_the_paper():
 
 
 def test_nonstationary_profiles_tag_their_settings():
-    from mira_marl.profiles import HELD_OUT, TRAIN_POOL
+    from mira_marl.experiments.profiles import HELD_OUT, TRAIN_POOL
 
     for name, seeds, episodes in (("nonstationary", 2, 1000), ("nonstationary-full", 3, 5000)):
         trials = sw.expand(PROFILES[name]())
@@ -551,7 +551,7 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
     assert stored["provenance"]["version"] and stored["not_measured"] == []
     assert f"| random policy | - | {entry['mean']:.1f} +- {entry['cr_se']:.1f} |" in text
     assert float(conv["vdn"]["random_cr"]) == pytest.approx(entry["mean"], rel=1e-5)
-    from mira_marl.config import TrainConfig, from_dict
+    from mira_marl.training.config import TrainConfig, from_dict
     from mira_marl.training.evaluation import random_reference
 
     direct = random_reference(from_dict(TrainConfig, entry["setting"]), sw.RANDOM_EPISODES)
@@ -561,7 +561,7 @@ def test_report_from_a_tiny_real_sweep(tiny_sweep):
 def forbid_simulation(monkeypatch) -> None:
     """Building an env, or evaluating a policy or the random one, raises: what a report
     must never do."""
-    from mira_marl import crossplay
+    from mira_marl.analysis import crossplay
     from mira_marl.envs.mpe import MPEVecEnv
     from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
     from mira_marl.training import evaluation
@@ -594,7 +594,7 @@ def test_the_report_of_a_sweep_directory_builds_no_env(tiny_sweep, tmp_path, mon
 def test_horizon_intervals_on_a_known_trace():
     """The self-adjusted H per fifth of a run: span means and minima per agent, the error
     columns, the last span holding the final row, and spans without rows left out."""
-    from mira_marl.report import RunRecord, horizon_intervals
+    from mira_marl.analysis.report import RunRecord, horizon_intervals
 
     metrics = [
         {"episodes": 100.0, "model/horizon/a": 1.0, "model/horizon/b": 1.0,
@@ -723,8 +723,8 @@ def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_pat
 
 
 def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
-    from mira_marl import crossplay as cp
-    from mira_marl.profiles import nonstationary_settings
+    from mira_marl.analysis import crossplay as cp
+    from mira_marl.experiments.profiles import nonstationary_settings
 
     out = tmp_path / "ns"
     tiny = {**TINY, "schedule.episodes": 24, "masac.hidden": [16], "masac.batch_size": 32}
@@ -891,7 +891,7 @@ def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
     byte for byte; trials without a kept run stay unfinished; a kept run that is not its
     trial's, or an output directory with files in it, is refused before anything is
     written."""
-    from mira_marl.report import load_runs
+    from mira_marl.analysis.report import load_runs
 
     restore_sweep = load_script("restore_sweep")
     groups = [group(seeds=[0, 1], grid={"vdn.lr": [0.001, 0.01]})]

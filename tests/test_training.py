@@ -17,11 +17,11 @@ import torch
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
-from mira_marl.buffers import ReplayBuffer
 from mira_marl.cli import main
-from mira_marl.config import LoggingConfig, ScheduleConfig, TrainConfig, load_config_file
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_vec_env
 from mira_marl.training import io
+from mira_marl.training.config import LoggingConfig, ScheduleConfig, TrainConfig, load_config_file
 from mira_marl.training.runner import Runner, fill_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -343,7 +343,7 @@ def test_eval_render_and_errors(trained_run, tmp_path, capsys) -> None:
 
 
 def test_every_algorithm_config_round_trips_through_json() -> None:
-    from mira_marl.config import ALGORITHMS, from_dict
+    from mira_marl.training.config import ALGORITHMS, from_dict
 
     for algo in ALGORITHMS:
         # (The oracle needs a prey of hidden type; the default random prey has none.)

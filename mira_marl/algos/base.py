@@ -12,7 +12,7 @@ from typing import Any, ClassVar, Protocol, Self, cast
 import torch
 from torch import nn
 
-from mira_marl.buffers import Batch
+from mira_marl.core.buffers import Batch
 from mira_marl.envs.vec_env import VecEnv
 
 

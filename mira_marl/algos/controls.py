@@ -30,12 +30,12 @@ import torch.nn.functional as F
 from mira_marl.algos.base import Capabilities, EnvSpec
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.registry import config_group, register
-from mira_marl.buffers import Batch
-from mira_marl.config_options import parse_options
+from mira_marl.core.buffers import Batch
+from mira_marl.core.config_options import parse_options
+from mira_marl.core.models import StackedLSTMCell, lstm_final_state
+from mira_marl.core.nn import polyak_update
+from mira_marl.core.validation import check_ints, check_positive
 from mira_marl.envs import is_factory_name, make_vec_env
-from mira_marl.models import StackedLSTMCell, lstm_final_state
-from mira_marl.nn import polyak_update
-from mira_marl.validation import check_ints, check_positive
 
 #: What an env needs for the oracle, as its refusal says it.
 ORACLE_NEEDS = (

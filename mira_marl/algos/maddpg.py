@@ -31,9 +31,9 @@ from mira_marl.algos.compiled import (
 )
 from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
 from mira_marl.algos.registry import config_group, register
-from mira_marl.buffers import Batch
-from mira_marl.nn import StackedMLP, polyak_update
-from mira_marl.validation import (
+from mira_marl.core.buffers import Batch
+from mira_marl.core.nn import StackedMLP, polyak_update
+from mira_marl.core.validation import (
     check_discount_and_polyak,
     check_ints,
     check_nonnegative,

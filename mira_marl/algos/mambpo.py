@@ -39,10 +39,10 @@ from mira_marl.algos.base import (
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.probes import select_horizon
 from mira_marl.algos.registry import config_group, register
-from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
-from mira_marl.models import DynamicsEnsemble
-from mira_marl.nn import StackedMLP
-from mira_marl.validation import (
+from mira_marl.core.buffers import Batch, cat_batches, rollout_step, split_rows
+from mira_marl.core.models import DynamicsEnsemble
+from mira_marl.core.nn import StackedMLP
+from mira_marl.core.validation import (
     check_choice,
     check_int_or_auto,
     check_ints,

@@ -28,9 +28,9 @@ from mira_marl.algos.compiled import (
     polyak_,
 )
 from mira_marl.algos.registry import Ablation, config_group, register
-from mira_marl.buffers import Batch
-from mira_marl.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
-from mira_marl.validation import (
+from mira_marl.core.buffers import Batch
+from mira_marl.core.nn import SquashedGaussianActor, StackedMLP, polyak_update, seedwise
+from mira_marl.core.validation import (
     check_choice,
     check_discount_and_polyak,
     check_ints,

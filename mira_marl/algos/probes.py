@@ -3,7 +3,7 @@ predictions drift from reality (and the rollout lengths chosen from that), and h
 information its latent z carries beyond the observation (``latent_information``).
 
 They read the algorithm's own networks on replay windows, so they sit with the
-algorithms; ``mira_marl.diagnostics`` adds the offline checks of a trained model.
+algorithms; ``mira_marl.analysis.diagnostics`` adds the offline checks of a trained model.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from mira_marl.buffers import Batch
+from mira_marl.core.buffers import Batch
 
 #: A probe target: ``(algo, windows, back) -> [N, B, *]``, what z should know at window
 #: step ``back``.

@@ -12,7 +12,7 @@ capabilities or ablation row reads these tables, and ``TrainConfig`` has one fie
 group.
 
 Importing ``mira_marl.algos`` (any of its modules) registers the built-in algorithms. A
-group must be declared before ``mira_marl.config`` is imported, since ``TrainConfig`` is
+group must be declared before ``mira_marl.training.config`` is imported, since ``TrainConfig`` is
 built from the groups then; an algorithm of an existing group can be registered later.
 """
 
@@ -113,8 +113,8 @@ def config_group(name: str, config_cls: type, doc: str, *, shared: bool = False)
         raise ValueError(f"config group {name!r} is declared twice")
     if _groups_taken:
         raise RuntimeError(
-            f"config group {name!r} is declared after mira_marl.config built TrainConfig's "
-            "groups; declare it in a module imported before mira_marl.config"
+            f"config group {name!r} is declared after mira_marl.training.config built TrainConfig's "
+            "groups; declare it in a module imported before mira_marl.training.config"
         )
     if not dataclasses.is_dataclass(config_cls):
         raise TypeError(f"config group {name!r}: {config_cls!r} is not a dataclass")

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec
-from mira_marl.buffers import Batch
+from mira_marl.core.buffers import Batch
 
 
 def team_spec(spec: EnvSpec, index: Sequence[int]) -> EnvSpec:

@@ -18,9 +18,9 @@ import torch.nn.functional as F
 
 from mira_marl.algos.base import Algorithm, Capabilities, EnvSpec, linear_schedule
 from mira_marl.algos.registry import config_group, register
-from mira_marl.buffers import Batch
-from mira_marl.nn import StackedMLP, polyak_update
-from mira_marl.validation import (
+from mira_marl.core.buffers import Batch
+from mira_marl.core.nn import StackedMLP, polyak_update
+from mira_marl.core.validation import (
     check_choice,
     check_discount_and_polyak,
     check_interval,

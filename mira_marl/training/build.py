@@ -9,11 +9,11 @@ from typing import Any
 
 from mira_marl.algos.base import Algorithm, EnvSpec
 from mira_marl.algos.teams import Teams, team_spec
-from mira_marl.config import ALGORITHMS, TrainConfig
-from mira_marl.config_options import parse_options
+from mira_marl.core.config_options import parse_options
 from mira_marl.envs import env_factory, is_factory_name, make_vec_env
 from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
 from mira_marl.envs.vec_env import VecEnv
+from mira_marl.training.config import ALGORITHMS, TrainConfig
 
 
 def algorithm_class(name: str) -> type[Algorithm]:

@@ -11,13 +11,13 @@ from typing import Any, cast
 import torch
 
 from mira_marl.algos.base import Algorithm, EnvSpec, act_in
-from mira_marl.config import TrainConfig, saved_config
 from mira_marl.envs import check_env_trusted, is_factory_name
 from mira_marl.envs.mpe import MPEVecEnv
 from mira_marl.envs.pettingzoo_adapters import PettingZooVecEnv
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
 from mira_marl.training.build import algorithm_class, build_algorithm, build_envs
+from mira_marl.training.config import TrainConfig, saved_config
 from mira_marl.training.policy import Policy
 from mira_marl.training.resume import load_algorithm_state
 from mira_marl.training.runner import (

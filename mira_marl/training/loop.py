@@ -33,9 +33,8 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import torch
 
-from mira_marl import limits
-from mira_marl.buffers import Batch
-from mira_marl.training import io
+from mira_marl.core.buffers import Batch
+from mira_marl.training import io, limits
 from mira_marl.training.errors import NonFiniteError, RunInterrupted, SignalScope
 
 if TYPE_CHECKING:

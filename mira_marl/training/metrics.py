@@ -9,7 +9,7 @@ import numpy as np
 
 # The paper's smoothing is also what ``logging.smoothing_sigma = 0`` stands for, so it is
 # defined below the config; the figures' code takes it from here.
-from mira_marl.defaults import paper_sigma  # noqa: F401
+from mira_marl.core.defaults import paper_sigma  # noqa: F401
 
 #: Numbers to summarise: a sequence or a 1-D array.
 Floats = Sequence[float] | np.ndarray

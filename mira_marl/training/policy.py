@@ -20,11 +20,11 @@ import torch
 from gymnasium import spaces
 
 from mira_marl.algos.base import Algorithm, EnvSpec
-from mira_marl.config import TrainConfig, saved_config
+from mira_marl.core.provenance import __version__
 from mira_marl.envs.vec_env import VecEnv
-from mira_marl.provenance import __version__
 from mira_marl.training import io
 from mira_marl.training.build import build_algorithm
+from mira_marl.training.config import TrainConfig, saved_config
 from mira_marl.training.resume import load_algorithm_state
 
 #: What the exported file says it is, and the version of its layout.

@@ -26,8 +26,8 @@ from typing import Any
 
 import torch
 
-from mira_marl.config import ALGORITHMS, TrainConfig
 from mira_marl.training import io
+from mira_marl.training.config import ALGORITHMS, TrainConfig
 
 #: Top-level settings that say where a run lives or how this session was started, not
 #: how it trains: left out of the record (a resumed run has ``resume`` set, for one).

@@ -19,20 +19,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from mira_marl import limits
 from mira_marl.algos.base import Acting, EnvSpec, ModelDataSpec, act_in
-from mira_marl.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
-from mira_marl.config import ALGORITHMS, TrainConfig, seed_batch_refusal
+from mira_marl.core.buffers import Batch, ModelBuffer, ReplayBuffer, mix_batches
+from mira_marl.core.provenance import provenance
 from mira_marl.envs import factory_name
 from mira_marl.envs.vec_env import VecEnv
-from mira_marl.provenance import provenance
-from mira_marl.training import io
+from mira_marl.training import io, limits
 from mira_marl.training.build import (
     algorithm_class,
     build_algorithm,
     build_envs,
     replay_capacity,
 )
+from mira_marl.training.config import ALGORITHMS, TrainConfig, seed_batch_refusal
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.loop import (
     OneRun,
@@ -240,7 +239,7 @@ class Runner:
     ) -> None:
         """``provenance_extra``: more to record under config.json's provenance (a
         seed-batched run's seeds). ``check_sizes``: check the run's memory against the
-        machine's and warn of a batch it can never draw (``mira_marl.limits``) in
+        machine's and warn of a batch it can never draw (``mira_marl.training.limits``) in
         setup; False where the caller checks them (a seed batch, for all its seeds).
         ``own_loop``: build the run's training loop (``loop``) now; False for a seed of
         a seed batch, which runs in the batch's loop."""

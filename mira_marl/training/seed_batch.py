@@ -38,11 +38,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from mira_marl import limits
-from mira_marl.config import TrainConfig, saved_config
+from mira_marl.core.provenance import provenance
 from mira_marl.envs import check_env_trusted
-from mira_marl.provenance import provenance
-from mira_marl.training import io
+from mira_marl.training import io, limits
+from mira_marl.training.config import TrainConfig, saved_config
 from mira_marl.training.loop import TrainingLoop, stacked_algorithm
 from mira_marl.training.resume import record_changes
 from mira_marl.training.runner import Runner, algorithm_class

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from mira_marl.extras import wandb_module
+from mira_marl.core.extras import wandb_module
 from mira_marl.training.io import atomic_write_text
 
 #: The W&B run id of a run directory, so that ``--resume`` continues the same W&B run.

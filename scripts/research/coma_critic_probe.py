@@ -27,7 +27,7 @@ import torch
 
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMA, COMAConfig
-from mira_marl.buffers import ReplayBuffer
+from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_vec_env
 
 

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import torch
 
-from mira_marl.diagnostics import entry_model_errors, r2
-from mira_marl.models import DynamicsEnsemble
-from mira_marl.nn import ACTIVATIONS
+from mira_marl.analysis.diagnostics import entry_model_errors, r2
+from mira_marl.core.models import DynamicsEnsemble
+from mira_marl.core.nn import ACTIVATIONS
 from mira_marl.training.evaluation import load_policy
 
 # scripts/model_error.py, one folder up (only the script's own folder is on sys.path).

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import torch
 
-from mira_marl.buffers import ReplayBuffer
-from mira_marl.provenance import provenance
+from mira_marl.core.buffers import ReplayBuffer
+from mira_marl.core.provenance import provenance
 from mira_marl.training import io
 from mira_marl.training.build import build_envs
 from mira_marl.training.evaluation import load_policy

@@ -25,9 +25,9 @@ from mira_marl.algos.mira.sources import SOURCES, InputFn, Trajectories
 from mira_marl.algos.mira.targets import DECODER_TARGETS
 from mira_marl.algos.mira.world_model import WorldModelPart
 from mira_marl.algos.probes import k_step_errors, latent_information
-from mira_marl.buffers import Batch, cat_batches, rollout_step, split_rows
-from mira_marl.models import TrajectoryEncoder, kl_to_standard_normal
-from mira_marl.nn import StackedMLP, polyak_update, seedwise
+from mira_marl.core.buffers import Batch, cat_batches, rollout_step, split_rows
+from mira_marl.core.models import TrajectoryEncoder, kl_to_standard_normal
+from mira_marl.core.nn import StackedMLP, polyak_update, seedwise
 
 
 @dataclass

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from mira_marl.models import StackedLSTMCell
+from mira_marl.core.models import StackedLSTMCell
 
 
 class _LSTMFinalState(torch.autograd.Function):

@@ -9,7 +9,7 @@ from typing import Literal
 
 from mira_marl.algos.mira.sources import ENCODER_INPUTS, source_of
 from mira_marl.algos.registry import config_group
-from mira_marl.validation import (
+from mira_marl.core.validation import (
     check_choice,
     check_int_or_auto,
     check_ints,

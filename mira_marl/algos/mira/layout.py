@@ -8,8 +8,8 @@ import torch
 from mira_marl.algos.masac import MASAC
 from mira_marl.algos.mira.config import MIRAConfig
 from mira_marl.algos.mira.sources import ContextSource
-from mira_marl.models import DynamicsEnsemble, OpponentModel
-from mira_marl.nn import StackedMLP
+from mira_marl.core.models import DynamicsEnsemble, OpponentModel
+from mira_marl.core.nn import StackedMLP
 
 
 class SeedRows(MASAC):

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from mira_marl.buffers import Batch
+from mira_marl.core.buffers import Batch
 
 if TYPE_CHECKING:
     from mira_marl.algos.mira.algorithm import MIRA

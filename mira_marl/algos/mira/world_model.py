@@ -12,8 +12,8 @@ from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.mira.config import MIRAConfig
 from mira_marl.algos.mira.layout import SeedRows
 from mira_marl.algos.probes import k_step_errors, observation_scale, select_horizon
-from mira_marl.buffers import Batch
-from mira_marl.models import DynamicsEnsemble, OpponentModel
+from mira_marl.core.buffers import Batch
+from mira_marl.core.models import DynamicsEnsemble, OpponentModel
 
 
 class WorldModelPart(SeedRows):

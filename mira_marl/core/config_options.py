@@ -16,7 +16,7 @@ import json
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from mira_marl.errors import UserError
+from mira_marl.core.errors import UserError
 
 #: Brackets that group a list item's commas (``[64,64],[32,32]`` is two items).
 _OPEN, _CLOSE = "([{", ")]}"

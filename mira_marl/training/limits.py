@@ -22,18 +22,18 @@ from dataclasses import dataclass
 from typing import IO, Any
 
 from mira_marl.algos.base import EnvSpec
-from mira_marl.buffers import ReplayBuffer, storage_nbytes
-from mira_marl.config import ALGORITHMS
+from mira_marl.core.buffers import ReplayBuffer, storage_nbytes
 
 # The bounds of typed counts (``defaults``), which the report and others import from here.
-from mira_marl.defaults import (  # noqa: F401
+from mira_marl.core.defaults import (  # noqa: F401
     MAX_BOOTSTRAP,
     MAX_EPISODES,
     MAX_RENDER_STEPS,
     check_int_range,
 )
-from mira_marl.errors import UserError
+from mira_marl.core.errors import UserError
 from mira_marl.training.build import build_algorithm, build_envs, replay_capacity
+from mira_marl.training.config import ALGORITHMS
 
 #: An ETA longer than this gets a warning once it is measured.
 ETA_WARN_S = 7 * 24 * 3600.0

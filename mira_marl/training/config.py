@@ -25,12 +25,12 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import tyro
 
 from mira_marl.algos.registry import ALGORITHMS, GROUPS, AlgoEntry, config_groups
-from mira_marl.config_options import parse_options, parse_value
-from mira_marl.defaults import MAX_EPISODES, check_int_range, paper_sigma
+from mira_marl.core.config_options import parse_options, parse_value
+from mira_marl.core.defaults import MAX_EPISODES, check_int_range, paper_sigma
+from mira_marl.core.errors import UserError
+from mira_marl.core.extras import wandb_module
+from mira_marl.core.validation import check_ints
 from mira_marl.envs import env_factory, is_factory_name, scenario_class, scenario_options
-from mira_marl.errors import UserError
-from mira_marl.extras import wandb_module
-from mira_marl.validation import check_ints
 
 if TYPE_CHECKING:
     from mira_marl.algos.base import Algorithm

@@ -49,23 +49,23 @@ from typing import Any
 
 import numpy as np
 
-from mira_marl.config import (
+from mira_marl.core.config_options import parse_value, split_top_level
+from mira_marl.core.errors import UserError
+from mira_marl.core.provenance import provenance
+from mira_marl.envs import check_env_trusted, is_factory_name
+from mira_marl.experiments.sweep_ray import run_ray
+from mira_marl.training import io
+from mira_marl.training.config import (
     ALGORITHMS,
     read_table_file,
     resolve_setting,
     seed_batch_refusal,
     setting_applies,
 )
-from mira_marl.config_options import parse_value, split_top_level
-from mira_marl.envs import check_env_trusted, is_factory_name
-from mira_marl.errors import UserError
-from mira_marl.provenance import provenance
-from mira_marl.sweep_ray import run_ray
-from mira_marl.train_args import parse_train_args
-from mira_marl.training import io
 from mira_marl.training.errors import PARENT_ENV, RunInterrupted, SignalScope
 from mira_marl.training.errors import die_with_parent as die_with_parent  # trials call it
 from mira_marl.training.seed_batch import common_checkpoint, is_seed_batch_dir
+from mira_marl.training.train_args import parse_train_args
 
 #: Settings a sweep sets itself on every trial.
 RESERVED = {"run_dir", "resume", "checkpoint", "config", "algo", "env", "seed"}
@@ -652,7 +652,7 @@ def store_random_reference(
     outside ``trust_env`` is not built (building it runs that code); it is listed as
     ``not_measured``, and the report says so."""
     # lazy: the random policy's measurement, needed only once trials have finished
-    from mira_marl.config import TrainConfig, from_dict
+    from mira_marl.training.config import TrainConfig, from_dict
     from mira_marl.training.evaluation import random_reference  # lazy: as above
 
     measured: dict[str, dict[str, Any]] = {}

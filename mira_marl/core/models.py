@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mira_marl.nn import LOG_STD_MIN, StackedLinear, StackedMLP, seedwise
+from mira_marl.core.nn import LOG_STD_MIN, StackedLinear, StackedMLP, seedwise
 
 
 class RunningNorm(nn.Module):

@@ -140,7 +140,7 @@ def storage_nbytes(
 ) -> int:
     """Bytes that ``transition_storage`` and ``extra_storage`` allocate for ``lead``:
     the same functions laid out on the meta device (shapes and dtypes, no memory), so
-    the size check before a run (``mira_marl.limits``) cannot drift from the storage."""
+    the size check before a run (``mira_marl.training.limits``) cannot drift from the storage."""
     meta = torch.device("meta")
     tensors = [
         *transition_storage(

@@ -26,12 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mira_marl.config_options import parse_options
-from mira_marl.envs import is_factory_name, scenario_options
-from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
-from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
-from mira_marl.provenance import provenance
-from mira_marl.report import (
+from mira_marl.analysis.report import (
     ADAPTATION_DIR,
     ADAPTATION_TAG,
     CROSSPLAY_DIR,
@@ -42,7 +37,12 @@ from mira_marl.report import (
     tag_teams,
     team_trials,
 )
-from mira_marl.sweep import load_manifest
+from mira_marl.core.config_options import parse_options
+from mira_marl.core.provenance import provenance
+from mira_marl.envs import is_factory_name, scenario_options
+from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
+from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
+from mira_marl.experiments.sweep import load_manifest
 from mira_marl.training import io
 from mira_marl.training.evaluation import (
     eval_envs,

@@ -13,17 +13,17 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from mira_marl.config_options import bool_flag_value_error, expand_list_values
-from mira_marl.errors import UserError
-from mira_marl.provenance import provenance
+from mira_marl.core.config_options import bool_flag_value_error, expand_list_values
+from mira_marl.core.errors import UserError
+from mira_marl.core.provenance import provenance
 from mira_marl.training.errors import PARENT_ENV, NonFiniteError, RunInterrupted, die_with_parent
 
 
 def _run(command: str, *args: Any, **kwargs: Any) -> None:
-    """Run ``command``'s work: ``mira_marl.commands.<command>`` with the parsed arguments."""
+    """Run ``command``'s work: ``mira_marl.cli.commands.<command>`` with the parsed arguments."""
     # lazy: the commands import torch, the envs and every algorithm, which mira --help,
     # mira COMMAND --help and a mistyped command never need
-    from mira_marl import commands
+    from mira_marl.cli import commands
 
     getattr(commands, command)(*args, **kwargs)
 
@@ -391,7 +391,7 @@ def _command_args(fn, args: list[str]) -> list[str]:
 
 
 #: This package's directory: a ``raise`` statement in a file under it is a check.
-_PACKAGE_DIR = Path(__file__).resolve().parent
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]  # mira_marl/cli/__init__.py -> mira_marl
 
 
 def is_user_error(exc: BaseException) -> bool:
@@ -452,7 +452,7 @@ def _out_of_memory(exc: BaseException) -> str | None:
     if asked:
         # lazy: limits imports the config and the algorithms; only a failed allocation
         # (after they were imported) reads it
-        from mira_marl.limits import human_bytes
+        from mira_marl.training.limits import human_bytes
 
         size = f" of {human_bytes(int(asked.group(1)))}"
     else:
@@ -468,7 +468,3 @@ def _one_line(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
         return f"{exc.strerror}: {exc.filename!r}"
     return str(exc)
-
-
-if __name__ == "__main__":
-    main()

@@ -52,7 +52,7 @@ from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from mira_marl.sweep import SeedBatch, SweepState, Trial
+    from mira_marl.experiments.sweep import SeedBatch, SweepState, Trial
 
 # Logging stays the sweep's, and no dashboard unless the cluster already has one.
 _INIT_KWARGS: dict[str, Any] = dict(

@@ -36,11 +36,7 @@ from typing import Any
 import numpy as np
 
 from mira_marl.algos.registry import Ablation
-from mira_marl.config import ALGORITHMS
-from mira_marl.envs import is_factory_name
-from mira_marl.limits import MAX_BOOTSTRAP, check_int_range
-from mira_marl.provenance import commit_of, provenance
-from mira_marl.stats import (
+from mira_marl.analysis.stats import (
     COMPARISON_HEADER,
     MAX_EXACT_SPLITS,
     Floats,
@@ -49,7 +45,9 @@ from mira_marl.stats import (
     indistinguishable,
     summarize,
 )
-from mira_marl.sweep import (
+from mira_marl.core.provenance import commit_of, provenance
+from mira_marl.envs import is_factory_name
+from mira_marl.experiments.sweep import (
     RANDOM_REFERENCE,
     Trial,
     is_finished,
@@ -58,6 +56,7 @@ from mira_marl.sweep import (
     trial_dir,
 )
 from mira_marl.training.build import algorithm_class
+from mira_marl.training.config import ALGORITHMS
 from mira_marl.training.io import (
     atomic_write_bytes,
     atomic_write_text,
@@ -65,6 +64,7 @@ from mira_marl.training.io import (
     regular_file_opener,
     write_csv,
 )
+from mira_marl.training.limits import MAX_BOOTSTRAP, check_int_range
 from mira_marl.training.metrics import (
     convergence_duration,
     convergence_reward,

@@ -23,7 +23,10 @@ from typing import Literal
 import tyro
 
 from mira_marl.algos.registry import GROUPS
-from mira_marl.config import (
+from mira_marl.core.config_options import bool_flag_value_error, expand_list_values
+from mira_marl.core.errors import UserError
+from mira_marl.envs import SCENARIOS
+from mira_marl.training.config import (
     ALGORITHMS,
     TrainConfig,
     _algo_class,
@@ -35,9 +38,6 @@ from mira_marl.config import (
     unread_message,
     unread_settings,
 )
-from mira_marl.config_options import bool_flag_value_error, expand_list_values
-from mira_marl.envs import SCENARIOS
-from mira_marl.errors import UserError
 from mira_marl.training.evaluation import load_run_config
 from mira_marl.training.resume import check_resume_identity
 from mira_marl.training.seed_batch import is_seed_batch_dir, load_seed_batch_config

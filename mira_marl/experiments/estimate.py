@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mira_marl.sweep import (
+from mira_marl.experiments.sweep import (
     SeedBatch,
     SweepGroup,
     Trial,
@@ -33,9 +33,9 @@ from mira_marl.sweep import (
     seed_batches,
     validate_trials,
 )
-from mira_marl.train_args import parse_train_args
 from mira_marl.training.runner import Runner
 from mira_marl.training.seed_batch import SeedBatchRunner
+from mira_marl.training.train_args import parse_train_args
 
 #: Overrides that do not change what an episode costs.
 _FREE = ("schedule.episodes", "schedule.warmup_steps", "schedule.buffer_size")

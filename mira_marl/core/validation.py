@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from mira_marl.errors import UserError
+from mira_marl.core.errors import UserError
 
 
 def check_ints(obj: Any, where: str, minimums: Mapping[str, int]) -> None:

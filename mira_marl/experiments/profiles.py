@@ -1,6 +1,6 @@
 """``mira reproduce`` profiles: the paper's whole evidence as predefined sweeps.
 
-Each profile returns sweep groups (``mira_marl.sweep.SweepGroup``):
+Each profile returns sweep groups (``mira_marl.experiments.sweep.SweepGroup``):
 
 - the comparison of Tables 2-3 / Figures 4-5: mira, maddpg, coma, maac, vdn on both scenarios;
 - the ablations of Table 4 / Figure 6: mira-w, mira-q, mira-i (with mira from the comparison);
@@ -27,8 +27,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from mira_marl.config import setting_applies
-from mira_marl.sweep import SweepGroup
+from mira_marl.experiments.sweep import SweepGroup
+from mira_marl.training.config import setting_applies
 
 COMPARISON = ["mira", "maddpg", "coma", "maac", "vdn"]
 ABLATIONS = ["mira-w", "mira-q", "mira-i"]

@@ -23,7 +23,7 @@ from mira_marl.algos.probes import (
     select_horizon,
     ungroup_rows,
 )
-from mira_marl.buffers import Batch
+from mira_marl.core.buffers import Batch
 
 __all__ = [
     "entry_model_errors",

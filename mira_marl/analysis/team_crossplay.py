@@ -31,12 +31,12 @@ import numpy as np
 import torch
 
 from mira_marl.algos.base import Acting, Algorithm, act_in
-from mira_marl.config import TrainConfig
-from mira_marl.config_options import parse_options
+from mira_marl.analysis.report import interval_text
+from mira_marl.core.config_options import parse_options
+from mira_marl.core.provenance import provenance
 from mira_marl.envs.vec_env import VecEnv
-from mira_marl.provenance import provenance
-from mira_marl.report import interval_text
 from mira_marl.training import io
+from mira_marl.training.config import TrainConfig
 from mira_marl.training.evaluation import eval_envs, load_policy
 from mira_marl.training.metrics import t_interval
 from mira_marl.training.plots import pyplot, save_figure

@@ -16,12 +16,13 @@ from collections.abc import Sequence
 from importlib.util import find_spec
 from pathlib import Path
 
-from mira_marl import crossplay as cp
-from mira_marl import sweep as sw
-from mira_marl import team_crossplay as tc
 from mira_marl.algos.base import act_in
-from mira_marl.config_options import parse_options
-from mira_marl.defaults import MAX_RENDER_STEPS, check_int_range
+from mira_marl.analysis import crossplay as cp
+from mira_marl.analysis import team_crossplay as tc
+from mira_marl.analysis.report import build_report
+from mira_marl.core.config_options import parse_options
+from mira_marl.core.defaults import MAX_RENDER_STEPS, check_int_range
+from mira_marl.core.errors import UserError
 from mira_marl.envs import (
     SCENARIOS,
     SCRIPTED_POLICIES,
@@ -30,18 +31,17 @@ from mira_marl.envs import (
     scenario_options,
 )
 from mira_marl.envs.render import rollout_frames, write_video
-from mira_marl.errors import UserError
-from mira_marl.estimate import estimate as run_estimate
-from mira_marl.estimate import format_estimate
-from mira_marl.profiles import PROFILES
-from mira_marl.report import build_report
-from mira_marl.train_args import parse_train_args
+from mira_marl.experiments import sweep as sw
+from mira_marl.experiments.estimate import estimate as run_estimate
+from mira_marl.experiments.estimate import format_estimate
+from mira_marl.experiments.profiles import PROFILES
 from mira_marl.training import evaluation
 from mira_marl.training.build import build_envs
 from mira_marl.training.loop import StopOnSignal
 from mira_marl.training.resume import check_not_finished
 from mira_marl.training.runner import train as run_training
 from mira_marl.training.seed_batch import seed_dir, train_seeds
+from mira_marl.training.train_args import parse_train_args
 
 #: What ``mira eval --render`` writes.
 VIDEO_SUFFIXES = (".gif", ".mp4")

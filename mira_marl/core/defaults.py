@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from mira_marl.errors import UserError
+from mira_marl.core.errors import UserError
 
 #: ``schedule.episodes`` at most: 10^9 episodes are 2.5 x 10^10 env steps at the default
 #: episode length, weeks even on a GPU at 10^4 steps/s; the paper trains 5 x 10^4.

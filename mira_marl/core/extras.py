@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from mira_marl.errors import UserError
+from mira_marl.core.errors import UserError
 
 
 def wandb_module() -> ModuleType:

@@ -16,7 +16,7 @@ def provenance() -> dict[str, str | bool | None]:
     """``{"version", "git_commit", "dirty", "torch"}``: the package version, the checkout's
     commit and whether tracked files differ from it (both None outside a git checkout),
     and the torch version."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # mira_marl/core/provenance.py -> the checkout
     commit, dirty = None, None
     try:
         commit = (
