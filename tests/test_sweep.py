@@ -210,18 +210,17 @@ def test_reproduce_profiles_cover_the_paper():
 def test_nonstationary_profiles_tag_their_settings():
     from mira_marl.experiments.profiles import HELD_OUT, TRAIN_POOL
 
-    for name, seeds, episodes in (("nonstationary", 2, 1000), ("nonstationary-full", 3, 5000)):
+    for name, seeds, episodes in (("nonstationary", 2, 1000), ("nonstationary-full", 5, 5000)):
         trials = sw.expand(PROFILES[name]())
         sw.validate_trials(trials)
-        assert len(trials) == 3 * 5 * seeds
+        # Seven arms in the mixture settings; the oracle needs a hidden type, so six
+        # against the learning prey.
+        assert len(trials) == (7 + 7 + 6) * seeds
         assert {t.tag for t in trials} == {"mixture", "switching", "learning"}
-        assert {t.algo for t in trials} == {
-            "mira",
-            "mira-literal",
-            "mira-w",
-            "maddpg",
-            "masac-noise",
-        }
+        arms = {"mira", "mira-literal", "mira-w", "maddpg", "masac-noise", "masac-rnn"}
+        for tag in ("mixture", "switching"):
+            assert {t.algo for t in trials if t.tag == tag} == arms | {"masac-oracle"}
+        assert {t.algo for t in trials if t.tag == "learning"} == arms
         assert {dict(t.overrides)["schedule.episodes"] for t in trials} == {episodes}
         assert len({t.name for t in trials}) == len(trials)  # settings never share a directory
     mix = next(t for t in trials if t.tag == "mixture" and t.algo == "mira")

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from mira_marl.algos.registry import ALGORITHMS
 from mira_marl.experiments.sweep import SweepGroup
 from mira_marl.training.config import setting_applies
 
@@ -108,7 +109,15 @@ def paper() -> list[SweepGroup]:
 
 
 # --------------------------------------------------------------------- non-stationarity
-NONSTATIONARY_ALGOS = ["mira", "mira-literal", "mira-w", "maddpg", "masac-noise"]
+NONSTATIONARY_ALGOS = [
+    "mira",
+    "mira-literal",
+    "mira-w",
+    "maddpg",
+    "masac-noise",
+    "masac-rnn",
+    "masac-oracle",
+]
 #: The prey types the mixture and switching settings train against; HELD_OUT is never
 #: met in training, and crossplay plays it.
 TRAIN_POOL = ("random", "flee", "still", "circle")
@@ -128,16 +137,27 @@ def nonstationary_settings() -> dict[str, dict]:
 
 
 def _nonstationary(seeds: list[int], episodes: int, extra: dict) -> list[SweepGroup]:
-    return [
-        SweepGroup(
-            list(NONSTATIONARY_ALGOS),
-            ["predator_prey"],
-            seeds,
-            set={"schedule.episodes": episodes, **extra, **flags},
-            tag=tag,
+    groups = []
+    for tag, flags in nonstationary_settings().items():
+        # An algorithm that reads the prey's hidden type (the oracle control) runs where
+        # the prey has one: the mixture settings, not the learning prey.
+        hidden = "prey_policy=mixture" in flags["env_option"]
+        algos = [a for a in NONSTATIONARY_ALGOS if hidden or not reads_hidden_type(a)]
+        groups.append(
+            SweepGroup(
+                algos,
+                ["predator_prey"],
+                seeds,
+                set={"schedule.episodes": episodes, **extra, **flags},
+                tag=tag,
+            )
         )
-        for tag, flags in nonstationary_settings().items()
-    ]
+    return groups
+
+
+def reads_hidden_type(algo: str) -> bool:
+    """Whether ``algo`` is handed the opponents' hidden type (``Capabilities.hidden_input``)."""
+    return ALGORITHMS[algo].capabilities.hidden_input
 
 
 def nonstationary() -> list[SweepGroup]:
@@ -146,9 +166,9 @@ def nonstationary() -> list[SweepGroup]:
 
 
 def nonstationary_full() -> list[SweepGroup]:
-    """The non-stationarity suite on the issue budget: 3 seeds x 5,000 episodes, the
-    default schedule."""
-    return _nonstationary([0, 1, 2], 5000, {})
+    """The non-stationarity suite at a budget where the teams learn: 5 seeds x 5,000
+    episodes, the default schedule."""
+    return _nonstationary([0, 1, 2, 3, 4], 5000, {})
 
 
 PROFILES: dict[str, Callable[[], list[SweepGroup]]] = {
