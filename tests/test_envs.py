@@ -261,3 +261,21 @@ def test_observation_fast_path_matches_definition() -> None:
     direct = env._observe_direct(env.pos, env.vel)
     for f, d in zip(fast, direct, strict=True):
         np.testing.assert_allclose(f.numpy(), d.numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("prey", ["random", "flee", "mixture"])
+def test_opponent_motion_reads_the_scripted_prey_velocity_off_the_state(prey) -> None:
+    env = make_vec_env("predator_prey", 8, seed=3, prey_policy=prey)
+    motion = env.opponent_motion()
+    assert motion is not None
+    env.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(6):
+        out = env.step(torch.rand(8, 3, 5, generator=gen))
+        assert not bool(out.truncated.any())
+        prey_vel = env.vel[:, 3:4]  # [E, 1, 2]: the prey is the fourth agent
+        assert torch.allclose(motion(out.state), prey_vel, atol=1e-5)
+    assert float(prey_vel.abs().max()) > 0.05  # it moved: the check is not of zeros
+    # Every agent learns: no opponent to read.
+    assert make_vec_env("cooperative_navigation", 2, seed=0).opponent_motion() is None
+    assert make_vec_env("predator_prey", 2, seed=0, prey_policy=None).opponent_motion() is None

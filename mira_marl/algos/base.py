@@ -94,6 +94,10 @@ class EnvSpec:
     #: The global state of the world the learners' observations describe, ``obs [B, N,
     #: D] -> [B, S]`` (``VecEnv.state_from_obs``), or None.
     state_from_obs: Any = None
+    #: The non-learning agents' velocities in a state, ``next_state [B, S] -> [B, K, 2]``
+    #: (``VecEnv.opponent_motion``), or None: a training-time target (MIRA's opponent
+    #: decoder), never an input of an actor.
+    opponent_motion: Any = None
 
     @property
     def num_agents(self) -> int:
@@ -128,6 +132,7 @@ class EnvSpec:
             state_obs_index=env.state_obs_index(),
             reward_rule=env.reward_rule(),
             state_from_obs=env.state_from_obs(),
+            opponent_motion=env.opponent_motion(),
         )
 
 

@@ -411,6 +411,24 @@ class MPEVecEnv(VecEnv):
         obs, state = self._observe_direct(pos, vel)
         return assemble if torch.allclose(assemble(obs), state, atol=1e-4) else None
 
+    def opponent_motion(self):
+        """The scripted agents' velocities ``[B, K, 2]`` in the world a state ``[B, S]``
+        describes (``world_from_state``); None without a linear map or a scripted agent."""
+        if self._obs_maps is None or not self.scripted:
+            return None
+        index = torch.tensor(
+            [i for i, name in enumerate(self.possible_agents) if name in self.scripted],
+            device=self.device,
+        )  # [K]: the agents come first among the entities, in possible_agents' order
+        read = self.world_from_state
+
+        def motion(state: torch.Tensor) -> torch.Tensor:
+            world = read(state)
+            assert world is not None  # a linear map (checked above)
+            return world[1][:, index]  # [B, K, 2]
+
+        return motion
+
     def reward_rule(self):
         """The scenario's reward of the world a reached state describes
         (``world_from_state``, then ``scenario.rewards``), checked against the scenario on

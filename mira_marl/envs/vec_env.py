@@ -132,6 +132,14 @@ class VecEnv(ABC):
         by side. Model-based data reads the learners' observations off a predicted state."""
         return None
 
+    def opponent_motion(self):
+        """The motion of the agents that do not learn (scripted opponents, such as the
+        prey): ``next_state [B, S] -> [B, K, 2]``, their velocities in the world a state
+        describes; None where the env cannot read them off its state or has no such agent.
+        Training-time information: no learner observes it through this (MIRA's opponent
+        decoder targets it)."""
+        return None
+
     def reward_rule(self):
         """The task's reward as a function of the reached state, ``next_state [B, S] ->
         reward [B, N]`` for the learners, or None where the env cannot offer one."""
