@@ -151,3 +151,60 @@ def test_gpu_check_script_runs_every_part_on_the_cpu(tmp_path):
         assert (tmp_path / "out" / f"{part}.txt").exists()
     assert "cuda available: False" in log and "gpu_check done" in log
     assert "50,000 episodes would take" in log  # MASAC's rate line
+
+
+def peers_missing_here() -> list[str]:
+    """The peer libraries peers.py would skip in this interpreter."""
+    import importlib.util
+
+    needs = {"jaxmarl": ("jax", "jaxmarl"), "vmas": ("vmas",), "benchmarl": ("benchmarl",)}
+    return [
+        p for p, mods in needs.items() if any(importlib.util.find_spec(m) is None for m in mods)
+    ]
+
+
+def test_peers_times_ours_and_names_each_missing_peer():
+    # Ours only (eager), plus whichever peers are absent here: each gets its line.
+    absent = peers_missing_here()
+    args = ["--only", "env", "--impls", "mira", *absent, "--sizes", "1", "3"]
+    out = run_bench("peers.py", *args, "--seconds", "0.02", "--repeats", "1", timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert "torch" in lines[0] and "1 thread" in lines[0]
+    for peer in absent:
+        assert sum(line.startswith(f"{peer} not installed") for line in lines) == 1, peer
+    assert any(line.startswith("versions: mira-marl ") for line in lines)
+    header = next(line.split() for line in lines if line.startswith("scenario"))
+    assert header == ["scenario", "E", "mira", "best", "peer", "eager/best"]
+    rows = [
+        line.split()
+        for line in lines
+        if line.split()[:1] in (["predator_prey"], ["cooperative_navigation"])
+    ]
+    assert {(r[0], r[1]) for r in rows} == {
+        (s, e) for s in ("predator_prey", "cooperative_navigation") for e in ("1", "3")
+    }
+    # No peer ran, so no best peer and no ratio; ours is a positive rate.
+    assert all(float(r[2].replace(",", "")) > 0 and r[3:] == ["-", "-"] for r in rows)
+
+
+@pytest.mark.slow
+def test_peers_trains_ours_and_reports_its_return():
+    out = run_bench(
+        "peers.py", "--only", "train", "--impls", "mira", "--episodes", "16", "--last", "8"
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    row = next(line.split() for line in out.stdout.splitlines() if line.startswith("mira "))
+    assert row[1] == "16" and float(row[5]) > 0  # episodes, episodes/s
+    assert "return (last 8)" in out.stdout
+
+
+@pytest.mark.slow
+def test_compile_speedup_ends_with_the_ratio():
+    # Compiling the update takes most of it (tens of seconds without torch's cache).
+    out = run_bench("compile_speedup.py", "--quick", "--steps", "2", "--repeats", "1", timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert "masac on predator_prey, cpu" in lines[0] and "matmul floor" in out.stdout
+    name, ratio = lines[-1].split(" ")
+    assert name == "compiled/eager" and float(ratio) > 0
