@@ -163,8 +163,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     out = []
     for run in args.runs:
         cfg, algo, path = load_policy(run, args.checkpoint)
-        if not hasattr(algo, "dynamics"):
-            p.error(f"{run}: not a run of an algorithm with a world model (mambpo, mira)")
+        if getattr(algo, "dynamics", None) is None:
+            p.error(
+                f"{run}: its algorithm trains no dynamics ensemble (mambpo does; mira where "
+                "its encoder_input imagines, with --mira.model_data or --mira.world_model always)"
+            )
         torch.manual_seed(args.seed)  # the policy's samples: the same transitions every time
         batch, contact = play(cfg, algo, args.transitions, args.seed)
         score = mambpo_errors if hasattr(algo, "rewards") else mira_errors

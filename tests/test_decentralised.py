@@ -109,14 +109,13 @@ def test_predicted_trains_the_opponent_model_and_not_the_dynamics() -> None:
     assert not algo.trains_world_model and algo.trains_opponent_model
     buf = ReplayBuffer.for_env(env, 2000, seed=0)
     fill_random(env, buf, 120)
-    dyn = [p.clone() for p in algo.dynamics.parameters()]
+    assert algo.dynamics is None  # nothing reads it: not kept
     opp = [p.clone() for p in algo.opponent.parameters()]
     w = buf.sample_windows(
         64, algo.window_back + algo.window_length, pad=True, back=algo.window_back
     )
     out = algo.update(w.step(algo.window_back), w)
     assert "losses/opponent" in out and "losses/dynamics_nll" not in out
-    assert all(torch.equal(x, y) for x, y in zip(dyn, algo.dynamics.parameters(), strict=True))
     assert any(not torch.equal(x, y) for x, y in zip(opp, algo.opponent.parameters(), strict=True))
     none = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", history_others="none"))
     assert not none.trains_opponent_model

@@ -406,12 +406,14 @@ def test_world_model_trains_only_where_read_unless_asked(tmp_path) -> None:
         algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", world_model=world_model))
         buf = ReplayBuffer.for_env(env, 2000, seed=0)
         fill_random(env, buf, 120)
-        before = [p.clone() for p in algo.dynamics.parameters()]
+        # Where nothing reads it the dynamics ensemble is not kept.
+        assert (algo.dynamics is not None) == trains
+        before = [p.clone() for p in algo.dynamics.parameters()] if trains else []
         w = buf.sample_windows(
             64, algo.window_back + algo.window_length, pad=True, back=algo.window_back
         )
         out = algo.update(w.step(algo.window_back), w)
-        moved = any(
+        moved = trains and any(
             not torch.equal(a, b) for a, b in zip(before, algo.dynamics.parameters(), strict=True)
         )
         assert moved == trains and ("losses/dynamics_nll" in out) == trains

@@ -83,7 +83,7 @@ def _is_type_checking(test: ast.expr) -> bool:
 
 
 def _targets(node: ast.Import | ast.ImportFrom, source: str, path: Path, known: set[str]):
-    """The package's modules ``node`` imports: ``from mira_marl import sweep`` is the
+    """The package's modules ``node`` imports: ``from mira_marl.experiments import sweep`` is the
     module ``mira_marl.experiments.sweep``, ``from mira_marl.envs import make_vec_env`` the package
     ``mira_marl.envs``."""
     if isinstance(node, ast.Import):

@@ -279,8 +279,8 @@ def test_mira_update_trains_every_part_and_reports_diagnostics(encoder_input: st
         history.append(algo.update(w.first(), w))
     after = algo.state_dict()
     for prefix in (
-        "dynamics.net",
-        "opponent.net",
+        "world_model.dynamics.net",
+        "world_model.opponent.net",
         "encoder.cell",
         "encoder.head",
         "actor.net",
@@ -482,7 +482,11 @@ def test_mira_same_seed_same_results_and_resume_restores_everything(tmp_path) ->
     again = Runner(tiny(tmp_path / "c"), resume=True)
     for k, v in src.algo.state_dict().items():
         torch.testing.assert_close(again.algo.state_dict()[k], v, msg=k)
-    for name in ("dynamics.in_norm.mean", "dynamics.out_norm.m2", "encoder.in_norm.count"):
+    for name in (
+        "world_model.dynamics.in_norm.mean",
+        "world_model.dynamics.out_norm.m2",
+        "encoder.in_norm.count",
+    ):
         assert (
             torch.equal(again.algo.state_dict()[name], src.algo.state_dict()[name])
             and src.algo.state_dict()[name].abs().sum() > 0

@@ -268,7 +268,7 @@ def test_stacked_mira_is_each_seeds_own_mira(changes) -> None:
     for k in mine["module"]:
         assert torch.equal(mine["module"][k], ref["module"][k]), k
     if two.trains_world_model:  # it trained, and each seed's model is its own
-        key = "dynamics.net.layers.0.weight"
+        key = "world_model.dynamics.net.layers.0.weight"
         assert not torch.equal(mine["module"][key], ordinary[1].state_dict()[key])
         assert not torch.equal(
             two.seed_train_state(0, ordinary[0])["module"][key], mine["module"][key]

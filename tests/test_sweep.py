@@ -288,7 +288,7 @@ def _kill_sweep_mid_run(out: Path, g: sw.SweepGroup, batch_seeds: bool) -> Path:
     """Run the sweep in a process of its own and SIGKILL it (and its trials' sweep)
     soon after seed 0's first checkpoint; returns seed 0's trial directory."""
     code = (
-        "from mira_marl import sweep as sw; import json, sys; "
+        "from mira_marl.experiments import sweep as sw; import json, sys; "
         "g = sw.SweepGroup(**json.loads(sys.argv[1])); "
         f"sw.run_sweep({str(out)!r}, [g], jobs=1, batch_seeds={batch_seeds})"
     )

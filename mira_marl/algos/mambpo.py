@@ -36,10 +36,11 @@ from mira_marl.algos.base import (
     ModelDataSpec,
     check_model_data_spec,
 )
+from mira_marl.algos.branched import branched_rollout
 from mira_marl.algos.masac import MASAC, MASACConfig
 from mira_marl.algos.probes import select_horizon
 from mira_marl.algos.registry import config_group, register
-from mira_marl.core.buffers import Batch, cat_batches, rollout_step, split_rows
+from mira_marl.core.buffers import Batch, split_rows
 from mira_marl.core.models import DynamicsEnsemble
 from mira_marl.core.nn import StackedMLP
 from mira_marl.core.validation import (
@@ -394,38 +395,51 @@ class MAMBPO(MASAC):
         t = start.extra.get("episode_step")
         t = torch.zeros_like(state[..., 0], dtype=torch.long) if t is None else t  # [B]
         lengths = self.rollout_steps.reshape(-1).tolist()  # [1] ([S])
-        rows = []
-        for j in range(max(lengths)):
-            active = [j < length for length in lengths] if self.seeds else None
-            obs = self.observations_of(state) if j > 0 else start.obs  # [B, N, D]
-            if j == 0 and cfg.first_action == "replay":
-                action = start.action
-            elif not self.seeds:
-                action = self.act(obs, state)  # a sample of every current policy
-            else:  # as act, drawn only by the seeds still rolling out
-                x = obs.transpose(-3, -2)  # [S, N, B, D]
-                eps = self.seed_noise((*x.shape[:-1], self.spec.action_dim), active)
-                action = self.actor.sample(x, eps=eps)[0].transpose(-3, -2)
+
+        def going(j: int) -> list[bool] | None:  # seed-batched: the seeds still rolling out
+            return [j < length for length in lengths] if self.seeds else None
+
+        def policy(j: int, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+            if not self.seeds:
+                return self.act(obs, state)  # a sample of every current policy
+            # as act, drawn only by the seeds still rolling out
+            x = obs.transpose(-3, -2)  # [S, N, B, D]
+            eps = self.seed_noise((*x.shape[:-1], self.spec.action_dim), going(j))
+            return self.actor.sample(x, eps=eps)[0].transpose(-3, -2)
+
+        def model_step(j, obs, state, action) -> tuple[torch.Tensor, torch.Tensor]:
             # (an ordinary run calls predict as it always has: the oracle test replaces it)
             next_state = (
-                self.predict(state, action, active) if self.seeds else self.predict(state, action)
+                self.predict(state, action, going(j)) if self.seeds else self.predict(state, action)
             )
-            reward = self.rewards(state, action, next_state)
-            next_obs = self.observations_of(next_state)
+            return self.observations_of(next_state), next_state
+
+        def reward(obs, state, action, next_obs, next_state) -> torch.Tensor:
+            return self.rewards(state, action, next_state)
+
+        def collect(j: int, step: list[torch.Tensor]) -> tuple[list[torch.Tensor], dict]:
             # t + j: the env step this transition would be in its episode (seed-batched:
             # on the seeds' rows, each row tagged with its seed, the idle seeds' dropped)
-            step = [obs, state, action, reward, next_obs, next_state, t + j]
-            extra = {}
-            if self.seeds:
-                b = t.shape[1]
-                going = torch.tensor(active, device=t.device).repeat_interleave(b)
-                step = [v.flatten(0, 1)[going] for v in step]
-                seed = torch.arange(self.seeds, device=t.device).repeat_interleave(b)
-                extra["seed"] = seed[going]
-            o, st, ac, r, o2, st2, tj = step
-            rows.append(rollout_step(o, st, ac, r, o2, st2, tj, limit, extra=extra))
-            state = next_state
-        made = cat_batches(rows)
+            active = going(j)
+            if active is None:
+                return step, {}
+            b = t.shape[1]
+            keep = torch.tensor(active, device=t.device).repeat_interleave(b)
+            seed = torch.arange(self.seeds, device=t.device).repeat_interleave(b)
+            return [v.flatten(0, 1)[keep] for v in step], {"seed": seed[keep]}
+
+        made = branched_rollout(
+            start.obs,
+            state,
+            t,
+            max(lengths),
+            limit,
+            policy,
+            model_step,
+            reward,
+            collect,
+            first_action=start.action if cfg.first_action == "replay" else None,
+        )
         return split_rows(made, "seed", self.seeds) if self.seeds else made
 
 

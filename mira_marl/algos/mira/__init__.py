@@ -35,8 +35,8 @@ Python loops run over the H rollout steps.
 
 The parts, one module each: ``config`` (``MIRAConfig``, the ``--mira.*`` settings),
 ``sources`` (the context sources), ``routing`` (where z goes in the update), ``targets``
-(the decoder's targets), ``layout`` (the seed layout), ``world_model`` (fitting and
-imagining) and ``algorithm`` (the ``MIRA`` class). This module registers the presets.
+(the decoder's targets), ``layout`` (the seed layout), ``world_model`` (``WorldModel``:
+fitting, imagining, model steps) and ``algorithm`` (the ``MIRA`` class). This module registers the presets.
 """
 
 from __future__ import annotations

@@ -17,15 +17,17 @@ from mira_marl.algos.base import (
     ModelDataSpec,
     check_model_data_spec,
 )
+from mira_marl.algos.branched import branched_rollout
 from mira_marl.algos.masac import MASACConfig
 from mira_marl.algos.mira import compiled_lstm
 from mira_marl.algos.mira.config import MIRAConfig
+from mira_marl.algos.mira.layout import seed_layout
 from mira_marl.algos.mira.routing import ZRoute, route_z
 from mira_marl.algos.mira.sources import SOURCES, InputFn, Trajectories
 from mira_marl.algos.mira.targets import DECODER_TARGETS
-from mira_marl.algos.mira.world_model import WorldModelPart
+from mira_marl.algos.mira.world_model import WorldModel, WorldModelPart
 from mira_marl.algos.probes import k_step_errors, latent_information
-from mira_marl.core.buffers import Batch, cat_batches, rollout_step, split_rows
+from mira_marl.core.buffers import Batch
 from mira_marl.core.models import TrajectoryEncoder, kl_to_standard_normal
 from mira_marl.core.nn import StackedMLP, polyak_update, seedwise
 
@@ -76,6 +78,7 @@ class MIRA(WorldModelPart):
         )
         self.mcfg = cfg
         self.source = SOURCES[cfg.encoder_input]
+        self.layout = seed_layout(seeds)  # how the seeds' rows and groups are laid out
         if cfg.model_data:  # this instance makes model data; the runner reads its capabilities
             # A per-instance override of the class's declaration (a ClassVar to the checker).
             self.capabilities = replace(type(self).capabilities, model_data=True)  # type: ignore[misc]
@@ -83,9 +86,12 @@ class MIRA(WorldModelPart):
         # groups (the dynamics S * M * N), seed outermost, and each seed's draws come from
         # its own generator (``seed_noise``, ``seed_draw``). The build order is that of
         # their initial draws from the random stream.
-        self._build_world_model(spec, cfg, seeds)
+        dynamics, opponent, own_mask = self._build_world_model(spec, cfg, seeds)
         self._build_encoder(spec, cfg, seeds)
-        self._build_model_data(spec, cfg, seeds)
+        reward_model = self._build_model_data(spec, cfg, seeds)
+        self.world_model = WorldModel(
+            spec, cfg, self.layout, self, dynamics, opponent, reward_model, own_mask
+        )
         self._model_steps = 0
         self.to(device)
         self._build_optimizers()
@@ -144,11 +150,11 @@ class MIRA(WorldModelPart):
             else None
         )
 
-    def _build_model_data(self, spec: EnvSpec, cfg: MIRAConfig, seeds: int) -> None:
-        """Model data: r_i(o_i, a, o_i') per agent (``model_reward=model``), and where each
-        observation entry sits in the global state, to assemble a predicted state."""
+    def _build_model_data(self, spec: EnvSpec, cfg: MIRAConfig, seeds: int) -> StackedMLP | None:
+        """Model data: where each observation entry sits in the global state, to assemble
+        a predicted state; returns r_i(o_i, a, o_i') per agent (``model_reward=model``)."""
         stack, n, a, d = max(seeds, 1), spec.num_agents, spec.action_dim, spec.obs_dim
-        self.reward_model = (
+        reward_model = (
             StackedMLP(stack * n, 2 * d + n * a, cfg.reward_hidden, 1)
             if cfg.model_data and cfg.model_reward == "model"
             else None
@@ -158,14 +164,12 @@ class MIRA(WorldModelPart):
             assert index is not None  # check_model_data_spec refused an env without one
             self.register_buffer("obs_index", index.clamp(min=0))  # [N, D]
             self.register_buffer("obs_mask", (index >= 0).float())  # [N, D]
+        return reward_model
 
     def _build_optimizers(self) -> None:
-        model_params = (
-            list(self.dynamics.parameters())
-            + (list(self.opponent.parameters()) if self.opponent else [])
-            + (list(self.reward_model.parameters()) if self.reward_model is not None else [])
-        )
-        self.model_opt = self.adam(model_params, self.mcfg.lr_model)
+        model_params = self.world_model.trained_parameters()
+        if model_params:  # (none: one learning agent and no dynamics ensemble to train)
+            self.world_model.opt = self.adam(model_params, self.mcfg.lr_model)
         encoder_params = list(self.encoder.parameters()) + (
             list(self.decoder.parameters()) if self.decoder is not None else []
         )
@@ -208,7 +212,8 @@ class MIRA(WorldModelPart):
         return self._last_extras
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {**super().optimizers(), "model": self.model_opt, "encoder": self.encoder_opt}
+        model = {} if self.model_opt is None else {"model": self.model_opt}
+        return {**super().optimizers(), **model, "encoder": self.encoder_opt}
 
     def act_state(self) -> dict[int, dict[str, torch.Tensor]]:
         return {e: {k: v.clone() for k, v in st.items()} for e, st in self._act.items()}
@@ -392,7 +397,7 @@ class MIRA(WorldModelPart):
         z = st["z"]
         if bool(draw.any()):
             # Seed-batched: only the seeds with an env drawing draw (as each would alone).
-            active = self._seeded(draw).any(1).tolist() if self.seeds else None
+            active = self.layout.drawing(draw)
             z_new = self._act_latent(st, obs, deterministic, active)
             z = torch.where(draw[None, :, None], z_new, z)
         st["age"] = torch.where(draw, 0, st["age"] + 1)
@@ -411,12 +416,10 @@ class MIRA(WorldModelPart):
         }
         self._timers["imagine"] += t1 - t0
         self._timers["policy"] += time.perf_counter() - t1
-        if not deterministic:
-            if self.seeds:  # [S, 2]: each seed's own statistics
-                zs = self._grouped(z).flatten(1)
-                self._z_stats.append(torch.stack((zs.abs().mean(1), zs.std(1)), dim=-1))
-            else:
-                self._z_stats.append(torch.stack((z.abs().mean(), z.std())))
+        if not deterministic:  # [2] ([S, 2]: each seed's own statistics)
+            zs = self._grouped(z)
+            lay = self.layout
+            self._z_stats.append(torch.stack((lay.mean(zs.abs()), lay.std(zs)), dim=-1))
         return action.transpose(-3, -2)
 
     def _act_latent(
@@ -431,9 +434,10 @@ class MIRA(WorldModelPart):
         if not self.latent_on or (self.source.act_input is None and deterministic):
             return obs.new_zeros(n, e, cfg.latent_dim)
         if self.source.act_input is None:
-            if self.seeds:
-                return self._normal_rows(n, e, active)
-            return torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)
+            fresh = self._normal_rows(n, e, active)  # None: an ordinary run
+            if fresh is None:
+                fresh = torch.randn(n, e, cfg.latent_dim, device=obs.device, dtype=obs.dtype)
+            return fresh
         return self._act_encode_fn(st, obs, deterministic, active)
 
     def _act_encode(
@@ -507,9 +511,8 @@ class MIRA(WorldModelPart):
         update_input = self.source.update_input
         if update_input is None:  # the noise control: the z stored at act time
             b, n = windows.obs.shape[0], self.spec.num_agents
-            if self.seeds:
-                fresh = self._normal_rows(n, b)
-            else:
+            fresh = self._normal_rows(n, b)  # None: an ordinary run
+            if fresh is None:
                 fresh = windows.obs.new_empty(n, b, self.mcfg.latent_dim).normal_()
             if "z" not in extra:  # a buffer without extras: z drawn anew at every step
                 return self._grouped(fresh), None, None
@@ -531,8 +534,7 @@ class MIRA(WorldModelPart):
         windows = windows.map(self._rows)
         latent_on = self.latent_on  # this update is past the world-model warm-up
         self._updates += 1
-        back = self.window_back
-        learn_z = self.source.encodes and latent_on
+        back, learn_z = self.window_back, self.source.encodes and latent_on
         # ``real``: the windows' own transitions, on which the world model and the encoder
         # train. ``batch`` is the actor-critic's: the same rows, or (model data) the first
         # of them followed by model rows, which carry the z they were rolled out with.
@@ -633,7 +635,7 @@ class MIRA(WorldModelPart):
         """z's standard-normal draw for ``rows`` windows (all seeds' rows), ``[N, B, Z]``
         (``[S, N, B, Z]``), as ``encode`` draws it."""
         n, zd = self.spec.num_agents, self.mcfg.latent_dim
-        shape = (self.seeds, n, rows // self.seeds, zd) if self.seeds else (n, rows, zd)
+        shape = self.layout.draw_shape(n, rows, zd)
         eps = self.seed_noise(shape)
         return torch.randn(shape, device=self.log_alpha.device) if eps is None else eps
 
@@ -801,18 +803,10 @@ class MIRA(WorldModelPart):
         self, post: Posterior, critic_loss: torch.Tensor, q_mean: torch.Tensor, beta: float
     ) -> dict[str, torch.Tensor]:
         """The update's critic, KL, beta and posterior-spread metrics (seed-batched ``[S]``)."""
-        n, z, logvar = self.spec.num_agents, post.z, post.logvar
-        if self.seeds:  # every metric per seed, [S]
-            spread = (0.5 * logvar).exp() if logvar is not None else z
-            z_spread = (
-                spread.flatten(1).mean(1) if logvar is not None else spread.flatten(1).std(1)
-            ).detach()
-            beta_metric = torch.full((self.seeds,), float(beta), device=critic_loss.device)
-        else:
-            z_spread = (
-                (0.5 * logvar).exp().mean().detach() if logvar is not None else z.std().detach()
-            )
-            beta_metric = torch.tensor(float(beta), device=critic_loss.device)
+        n, z, logvar, lay = self.spec.num_agents, post.z, post.logvar, self.layout
+        # Seed-batched, every metric per seed, [S]
+        z_spread = (lay.mean((0.5 * logvar).exp()) if logvar is not None else lay.std(z)).detach()
+        beta_metric = lay.full(float(beta), critic_loss.device)
         return {
             "losses/critic": critic_loss.detach() / n,
             "losses/kl": post.kl.detach() / n,
@@ -896,39 +890,37 @@ class MIRA(WorldModelPart):
             z = first.obs.new_zeros(n, b, cfg.latent_dim)
         t = first.extra["episode_step"]  # [B]
         # Seed-batched, each row's seed, to hand every seed its own rows at the end.
-        seed = {}
-        if self.seeds:
-            rows_s = b // self.seeds
-            seed["seed"] = torch.arange(self.seeds, device=t.device).repeat_interleave(rows_s)
-        obs, state, rows = first.obs, first.state, []
-        for j in range(cfg.model_rollout_length):
-            if j == 0 and cfg.model_first_action == "replay":
-                action = first.action
-            else:  # [B, N, A]: a sample of every current policy
-                x = self._grouped(torch.cat((obs.transpose(0, 1), z), dim=-1))
-                eps = self.seed_noise(
-                    (self.seeds, n, b // max(self.seeds, 1), self.spec.action_dim)
-                )
-                action = self._ungrouped(self.actor.sample(x, eps=eps)[0]).transpose(0, 1)
+        seed = self.layout.row_seeds(b, t.device)
+        z_rows = z.transpose(0, 1)  # [B, N, Z]
+
+        def policy(j: int, obs: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+            # [B, N, A]: a sample of every current policy
+            x = self._grouped(torch.cat((obs.transpose(0, 1), z), dim=-1))
+            eps = self.seed_noise((self.seeds, n, self.layout.per_seed(b), self.spec.action_dim))
+            return self._ungrouped(self.actor.sample(x, eps=eps)[0]).transpose(0, 1)
+
+        def model_step(j, obs, state, action) -> tuple[torch.Tensor, torch.Tensor]:
             # Each agent predicts its own next observation; they overlap (every predator
             # sees the prey), so they are reconciled into one world, whose state the
             # critic gets and whose observations the actors get: consistent, as real data.
             next_state = self.state_of(self.predict_next_obs(obs, action))
-            next_obs = self.observations_of(next_state)
-            reward = self.model_rewards(obs, action, next_obs, next_state)
-            rows.append(
-                rollout_step(
-                    obs,
-                    state,
-                    action,
-                    reward,
-                    next_obs,
-                    next_state,
-                    t + j,
-                    limit,
-                    extra={"z": z.transpose(0, 1), **seed},
-                )
-            )
-            obs, state = next_obs, next_state
-        made = cat_batches(rows)
-        return split_rows(made, "seed", self.seeds) if self.seeds else made
+            return self.observations_of(next_state), next_state
+
+        def collect(j: int, step: list[torch.Tensor]) -> tuple[list[torch.Tensor], dict]:
+            return step, {"z": z_rows, **seed}
+
+        made = branched_rollout(
+            first.obs,
+            first.state,
+            t,
+            cfg.model_rollout_length,
+            limit,
+            policy,
+            model_step,
+            lambda obs, state, action, next_obs, next_state: self.model_rewards(
+                obs, action, next_obs, next_state
+            ),
+            collect,
+            first_action=first.action if cfg.model_first_action == "replay" else None,
+        )
+        return self.layout.split(made)

@@ -55,9 +55,9 @@ def imagined_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = N
         return tau, None
     steps = torch.arange(tau.shape[2], device=tau.device)
     mask = steps <= algo.agent_horizon[..., None, None]  # [N, 1, H+1] ([S, N, 1, H+1])
-    if algo.seeds:  # each seed's agents' own H, on the seeds' rows
-        return tau, algo._ungrouped(mask.expand(-1, -1, tau.shape[1] // algo.seeds, -1))
-    return tau, mask.expand(-1, tau.shape[1], -1)
+    # Seed-batched, each seed's agents' own H, on the seeds' rows.
+    rows = algo.layout.per_seed(tau.shape[1])
+    return tau, algo.layout.ungrouped(mask.expand(*mask.shape[:-2], rows, -1))
 
 
 def history_input(algo: MIRA, tr: Trajectories, z_roll: torch.Tensor | None = None, active=None):

@@ -28,7 +28,7 @@ def future_obs_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
     last = back + valid[:, back : back + h].sum(1) - 1  # [B] last step in the episode
     rows = torch.arange(windows.obs.shape[0], device=last.device)
     future = windows.next_obs[rows, last] - windows.obs[:, back]  # [B, N, D]
-    return future.transpose(0, 1) * algo.dynamics.obs_mask[:, None, :]
+    return future.transpose(0, 1) * algo.world_model.obs_mask[:, None, :]
 
 
 #: What a decoder of (o_i^t, z_i) predicts (``decoder``); also the probe's targets.
