@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mira_marl.algos.base import EnvSpec
-from mira_marl.algos.mira import MIRA, Trajectories, history_input
+from mira_marl.algos.mira import MIRA, Trajectories, history_input, opponent_motion_target
 from mira_marl.analysis.diagnostics import latent_information, probe_gain
 from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_vec_env
@@ -255,7 +255,7 @@ def test_decoders_train_the_encoder_to_predict_their_targets() -> None:
     env, spec = spec_env(num_envs=8, max_cycles=25)
     buf = None
     grads = {}
-    for dec in ("none", "others_action", "future_obs"):
+    for dec in ("none", "others_action", "future_obs", "opponent_motion"):
         torch.manual_seed(0)
         algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", decoder=dec))
         if buf is None:
@@ -274,10 +274,31 @@ def test_decoders_train_the_encoder_to_predict_their_targets() -> None:
             w = buf.sample_windows(64, back + algo.window_length, pad=True, back=back)
             last = float(algo.update(w.step(back), w)["losses/decoder"])
         assert last < first
-    for dec in ("others_action", "future_obs"):
+    for dec in ("others_action", "future_obs", "opponent_motion"):
         assert not torch.allclose(grads["none"], grads[dec])  # it reaches the encoder
     with pytest.raises(ValueError, match="decoder must be 'none' with encoder_input='noise'"):
         small_mira(encoder_input="noise", decoder="others_action").validate()
+
+
+def test_the_opponent_decoder_targets_the_scripted_preys_next_velocity() -> None:
+    env, spec = spec_env(num_envs=8, max_cycles=25)
+    torch.manual_seed(0)
+    algo = MIRA(spec, SMALL_SAC, small_mira(encoder_input="history", decoder="opponent_motion"))
+    assert algo.decoder is not None
+    buf = ReplayBuffer.for_env(env, 8 * 12, extra=algo.replay_extras())
+    play(algo, env, 12, buf)
+    back = algo.window_back
+    w = buf.sample_windows(32, back + algo.window_length, pad=True, back=back)
+    target = opponent_motion_target(algo, w, back)  # [N, B, 2]: one prey
+    assert target.shape == (3, 32, 2)
+    assert torch.equal(target[0], target[2])  # every predator predicts the same motion
+    # The prey observes its own velocity first: its entries of the next state.
+    prey = sum(spec.obs_dims)  # the state is every agent's observation; the prey's is last
+    assert torch.allclose(target[0], w.next_state[:, back, prey : prey + 2], atol=1e-5)
+    assert float(target.abs().max()) > 0.05
+    nav = make_vec_env("cooperative_navigation", 2, seed=0)
+    with pytest.raises(ValueError, match=r"mira\.decoder='opponent_motion' predicts scripted"):
+        MIRA(EnvSpec.from_env(nav), SMALL_SAC, small_mira(decoder="opponent_motion"))
 
 
 def test_critic_z_mean_hands_the_critic_the_posterior_mean() -> None:

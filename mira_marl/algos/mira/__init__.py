@@ -59,7 +59,9 @@ from mira_marl.algos.mira.sources import (
 )
 from mira_marl.algos.mira.targets import (
     DECODER_TARGETS,
+    PROBE_TARGETS,
     future_obs_target,
+    opponent_motion_target,
     others_action_target,
 )
 from mira_marl.algos.probes import register_targets
@@ -84,13 +86,14 @@ __all__ = [
     "history_imagined_input",
     "history_input",
     "imagined_input",
+    "opponent_motion_target",
     "others_action_target",
     "real_future_input",
     "route_z",
     "take_steps",
 ]
 
-register_targets(MIRA, DECODER_TARGETS)
+register_targets(MIRA, PROBE_TARGETS)
 register(
     "mira",
     MIRA,

@@ -24,7 +24,7 @@ from mira_marl.algos.mira.config import MIRAConfig
 from mira_marl.algos.mira.layout import seed_layout
 from mira_marl.algos.mira.routing import ZRoute, route_z
 from mira_marl.algos.mira.sources import SOURCES, InputFn, Trajectories
-from mira_marl.algos.mira.targets import DECODER_TARGETS
+from mira_marl.algos.mira.targets import DECODER_TARGETS, opponent_motion_width
 from mira_marl.algos.mira.world_model import WorldModel, WorldModelPart
 from mira_marl.algos.probes import k_step_errors, latent_information
 from mira_marl.core.buffers import Batch
@@ -143,7 +143,17 @@ class MIRA(WorldModelPart):
             cfg.latent_dim,
             gaussian=cfg.latent == "gaussian",
         )
-        width = {"others_action": (n - 1) * a, "future_obs": d}.get(cfg.decoder, 0)
+        if cfg.decoder == "opponent_motion" and spec.opponent_motion is None:
+            raise ValueError(
+                "mira.decoder='opponent_motion' predicts scripted opponents' motion, read off "
+                "the env's state (predator_prey's scripted prey); this env gives none; "
+                "allowed here: none, others_action, future_obs"
+            )
+        width = {
+            "others_action": (n - 1) * a,
+            "future_obs": d,
+            "opponent_motion": opponent_motion_width(spec),
+        }.get(cfg.decoder, 0)
         self.decoder = (
             StackedMLP(stack * n, d + cfg.latent_dim, cfg.model_hidden, width)
             if width > 0

@@ -20,7 +20,7 @@ from mira_marl.core.validation import (
 
 HISTORY_OTHERS = ("none", "predicted", "true")
 #: What a decoder of (o_i^t, z_i) can predict (``decoder``; ``targets.DECODER_TARGETS``).
-DECODER_NAMES = ("others_action", "future_obs")
+DECODER_NAMES = ("others_action", "future_obs", "opponent_motion")
 
 
 @dataclass
@@ -99,13 +99,17 @@ class MIRAConfig:
     decentralised, and the decoder's target a_-i^t sits next to them in the input. The
     decoder may still target the real actions: that is training-time information only."""
     # -- Latent z: decoder term that shapes it
-    decoder: Literal["none", "others_action", "future_obs"] = "others_action"
+    decoder: Literal["none", "others_action", "future_obs", "opponent_motion"] = "others_action"
     """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
     predict the other learning agents' actions a_-i^t from (o_i^t, z_i), squared error
     weighted by ``decoder_weight``: the likelihood term of an ELBO whose KL is Eq. 10, in
     the manner of LIAM (opponent-representation decoders); ``future_obs`` predicts
     o_i^{t+H} - o_i^t (to the episode end if sooner) instead: where the opponents and the
-    agent will be, which a non-stationary opponent's type decides; ``none``: only the
+    agent will be, which a non-stationary opponent's type decides; ``opponent_motion``
+    predicts the non-learning agents' velocities at t+1 (the scripted prey's: what it did
+    at t, which its hidden type decides), read off the replay's next state
+    (``EnvSpec.opponent_motion``; training-time information, never an actor's input);
+    ``none``: only the
     KL and, where the critics see z (``critic_z`` not ``none``), the critic shape z, as
     Algorithm 1 writes (preset ``mira-literal``). Default
     ``others_action`` at weight 100: without it the posterior holds nothing the probe can

@@ -31,5 +31,25 @@ def future_obs_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
     return future.transpose(0, 1) * algo.world_model.obs_mask[:, None, :]
 
 
-#: What a decoder of (o_i^t, z_i) predicts (``decoder``); also the probe's targets.
-DECODER_TARGETS = {"others_action": others_action_target, "future_obs": future_obs_target}
+def opponent_motion_target(algo: MIRA, windows: Batch, back: int) -> torch.Tensor:
+    """``[N, B, 2K]`` the K non-learning agents' velocities at t+1 (what they did at t),
+    read off the next state (``EnvSpec.opponent_motion``), the same target for every
+    learner."""
+    motion = algo.spec.opponent_motion
+    if motion is None:
+        raise ValueError("opponent_motion needs an env whose state gives its opponents' motion")
+    velocity = motion(windows.next_state[:, back])  # [B, K, 2]
+    return velocity.flatten(1)[None].expand(algo.spec.num_agents, -1, -1)
+
+
+def opponent_motion_width(spec) -> int:
+    """2K: the width of ``opponent_motion_target`` (0 where the env gives no motion)."""
+    if spec.opponent_motion is None:
+        return 0
+    return int(spec.opponent_motion(torch.zeros(1, spec.state_dim)).flatten(1).shape[1])
+
+
+#: What the latent is probed for (``probes.register_targets``), each also a decoder target.
+PROBE_TARGETS = {"others_action": others_action_target, "future_obs": future_obs_target}
+#: What a decoder of (o_i^t, z_i) predicts (``decoder``).
+DECODER_TARGETS = {**PROBE_TARGETS, "opponent_motion": opponent_motion_target}
