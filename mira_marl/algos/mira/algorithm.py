@@ -570,7 +570,31 @@ class MIRA(WorldModelPart):
         )
         zs = self._with_model_rows(batch, route, self._routed(route, post, windows, back))
 
+        # Critic with z plus beta * KL and the decoder's term, then the actor and the
+        # temperature with z detached, and the Polyak average (``_soft_actor_critic``).
         beta = self.current_beta() if latent_on else 0.0
+        critic_loss, q_mean = self._soft_actor_critic(
+            batch, zs, post, beta, (windows, real, back), learn_z, metrics
+        )
+        metrics.update(self._latent_metrics(post, critic_loss, q_mean, beta))
+        metrics.update(self._model_metrics(windows, back))
+        return metrics
+
+    def _soft_actor_critic(
+        self,
+        batch: Batch,
+        zs: RoutedZ,
+        post: Posterior,
+        beta: float,
+        context: tuple[Batch, Batch, int],
+        learn_z: bool,
+        metrics: dict[str, torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The update's soft actor-critic on the routed z: the critic step (Eq. 11-12, with
+        the encoder's loss where it trains), then the actor and temperature (Eq. 13-14) on
+        z detached (z-bar, as in MASAC; the actor trains on the z it acts with) and the
+        Polyak average. Returns the critic loss and the mean Q. Compiled, the steps run as
+        graphs (``system.compile``)."""
         if self._whole is not None and not learn_z:
             # No gradient reaches an encoder (z is the noise control's, or 0 before the
             # warm-up ends): the soft actor-critic's whole update as one compiled call.
@@ -578,23 +602,15 @@ class MIRA(WorldModelPart):
                 batch, zs.critic, zs.target, zs.actor.detach(), zs.critic.detach()
             )
             metrics.update(sac)
+            return critic_loss, q_mean
+        critic_loss, q_mean = self._critic_step(batch, zs, post, beta, context, learn_z, metrics)
+        z_pi, z_q = zs.actor.detach(), zs.critic.detach()
+        if self._whole is not None:  # the actor step and the Polyak average as one graph
+            metrics.update(self._compiled_actor_update(batch, z_pi, z_q))
         else:
-            critic_loss, q_mean = self._critic_step(
-                batch, zs, post, beta, (windows, real, back), learn_z, metrics
-            )
-            # Actor and temperature (Eq. 13-14) with z detached (z-bar), as in MASAC. The
-            # actor trains on the z it acts with: a posterior sample, or its mean under
-            # act_z="mean". Compiled, it and the Polyak average are one graph.
-            z_pi, z_q = zs.actor.detach(), zs.critic.detach()
-            if self._whole is not None:
-                metrics.update(self._compiled_actor_update(batch, z_pi, z_q))
-            else:
-                metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z_pi, z_q))
-                polyak_update(self.critic_target, self.critic, self.cfg.tau)
-
-        metrics.update(self._latent_metrics(post, critic_loss, q_mean, beta))
-        metrics.update(self._model_metrics(windows, back))
-        return metrics
+            metrics.update(self._actor_step(batch.obs, batch.state, batch.action, z_pi, z_q))
+            polyak_update(self.critic_target, self.critic, self.cfg.tau)
+        return critic_loss, q_mean
 
     def _compiled_encoder_update(
         self, batch: Batch, windows: Batch, real: Batch, back: int, metrics: dict[str, torch.Tensor]
