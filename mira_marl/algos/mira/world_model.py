@@ -73,6 +73,14 @@ class WorldModel(nn.Module):
         self.opponent = opponent
         self.reward_model = reward_model
         self.register_buffer("obs_mask", obs_mask, persistent=False)
+        # [N, N-1]: row i, the other learning agents in increasing order (None with one
+        # agent): which actions are a_-i, whether or not the opponent models are kept.
+        n = spec.num_agents
+        others = [[j for j in range(n) if j != i] for i in range(n)]
+        self.other_index: torch.Tensor | None
+        self.register_buffer(
+            "other_index", torch.tensor(others) if n > 1 else None, persistent=False
+        )
         self.opt: torch.optim.Optimizer | None = None  # set by the algorithm (its Adam)
 
     def trained_parameters(self) -> list[nn.Parameter]:
@@ -96,9 +104,9 @@ class WorldModel(nn.Module):
 
     def other_actions(self, actions: torch.Tensor) -> torch.Tensor | None:
         """Real joint actions ``[..., N, A]`` -> each agent's others ``[N, ..., N-1, A]``."""
-        if self.opponent is None:
+        if self.other_index is None:
             return None
-        others = actions[..., self.opponent.other_index, :]  # [..., N, N-1, A]
+        others = actions[..., self.other_index, :]  # [..., N, N-1, A]
         return others.movedim(-3, 0)
 
     def model_input(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -291,8 +299,10 @@ class WorldModelPart(SeedRows):
     ) -> tuple[DynamicsEnsemble | None, OpponentModel | None, torch.Tensor]:
         """The rollout length H, the dynamics ensemble and the opponent models, and each
         agent's observation mask ``[N, D]``. Both networks are constructed in every reading
-        (their initial draws are part of every run's random stream); the dynamics ensemble
-        is kept only where something reads it (``trains_world_model``)."""
+        (their initial draws are part of every run's random stream); each is kept only
+        where something reads it: the dynamics ensemble where the world model trains
+        (``trains_world_model``), the opponent models also where the history input shows
+        their predictions (``history_others="predicted"``)."""
         stack = max(seeds, 1)
         n, a, d = spec.num_agents, spec.action_dim, spec.obs_dim
         # Each agent's imagined rollout length: H, or with rollout_horizon=auto its own
@@ -316,6 +326,11 @@ class WorldModelPart(SeedRows):
             if n > 1
             else None
         )
+        reads_opponent = self.source.trains_world_model(cfg.world_model, cfg.model_data) or (
+            self.source.reads_history and cfg.history_others == "predicted"
+        )
+        if not reads_opponent:
+            opponent = None  # its draws are made; nothing reads it
         return dynamics, opponent, obs_mask
 
     # The world model's parts and functions, under the names the probes and targets read.
@@ -326,7 +341,7 @@ class WorldModelPart(SeedRows):
 
     @property
     def opponent(self) -> OpponentModel | None:
-        """The opponent models (None with one learning agent)."""
+        """The opponent models (None with one learning agent, or where nothing reads them)."""
         return self.world_model.opponent
 
     @property
@@ -434,7 +449,7 @@ class WorldModelPart(SeedRows):
         imagined part of ``history+imagined`` (whose others come from the opponent model)
         lines up with the past."""
         mode = self.mcfg.history_others
-        if mode == "true" or self.opponent is None:
+        if mode == "true" or self.world_model.other_index is None:
             return self.trajectory_features(obs, actions)
         o = obs.movedim(2, 0)  # [N, B, L, D]
         own = actions.movedim(2, 0)  # [N, B, L, A]
