@@ -25,60 +25,11 @@ DECODER_NAMES = ("others_action", "future_obs", "opponent_motion")
 
 @dataclass
 class MIRAConfig:
-    """MIRA's own settings (the soft actor-critic ones are the masac group's)."""
+    """MIRA's own settings (the soft actor-critic ones are the masac group's), in groups:
+    the context source, the latent z (encoder, decoder, schedule and probes), z routing,
+    the world model, imagined rollouts and model data. Every setting is ``mira.<field>``
+    on the command line, in a config file and in a sweep."""
 
-    # -- Imagined rollouts: their length H
-    rollout_horizon: int | Literal["auto"] = 5
-    """H: imagined steps per rollout; trajectories hold the real o^t plus H imagined steps
-    (with ``history``, the past window's length). ``auto``: each agent picks its own H
-    from its dynamics model's measured k-step error (``horizon_threshold``), at most
-    ``max_rollout_horizon`` (Section 6's "self-adjusting the rollout length H")."""
-    max_rollout_horizon: int = 10
-    """With ``rollout_horizon=auto``: the longest H an agent may pick (rollouts, windows
-    and the history part of ``history+imagined`` are this long; steps past an agent's H
-    are masked out of its encoder input)."""
-    horizon_threshold: float = 0.1
-    """With ``rollout_horizon=auto``: an agent's H is the largest k whose open-loop k-step
-    error (mean square over its real observation entries, ensemble mean under the real
-    actions), and every shorter one's, stays at most this fraction of its observations'
-    variance (``diagnostics.select_horizon``)."""
-    horizon_every: int = 500
-    """With ``rollout_horizon=auto``: updates between two choices of H (from the update's
-    replay windows); until the first, every agent uses H = 1."""
-    # -- World model: dynamics ensemble and opponent models
-    ensemble_size: int = 5
-    """M: dynamics networks per agent (Table 1)."""
-    model_hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of the dynamics and opponent networks."""
-    lr_model: float = 1e-3
-    """Learning rate of the dynamics ensemble and the opponent models (Table 1)."""
-    lr_encoder: float = 1e-3
-    """Learning rate of the trajectory encoder."""
-    opponent_rho: float = 0.01
-    """rho: entropy bonus of the opponent models (Eq. 9, Table 1)."""
-    # -- Latent z: encoder q(z | tau) and its KL bottleneck
-    latent_dim: int = 8
-    """Dimension of z."""
-    encoder_hidden: int = 128
-    """LSTM hidden size of the encoder (Table 1's inference module)."""
-    beta: float = 0.1
-    """Weight of KL(q(z | tau) || N(0, I)) in the encoder loss (Eq. 10); mira-i sets 0."""
-    latent: Literal["gaussian", "embedding"] = "gaussian"
-    """z ~ q(z | tau) Gaussian (mira) or a real-valued LSTM embedding (mira-q)."""
-    # -- Imagined rollouts: how each step is drawn
-    propagation: Literal["random_member", "random_member_mean", "ensemble_mean"] = "random_member"
-    """Next imagined observation: a sample from one member drawn at random per step, env
-    and agent; that member's mean; or the mean over members."""
-    opponent_actions: Literal["sample", "mean"] = "sample"
-    """Other agents' imagined actions: samples of the opponent models, or their means."""
-    rollout_z: Literal["zero", "previous"] = "zero"
-    """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
-    # -- z routing (``routing.route_z``): the Bellman target's z
-    target_z: Literal["current", "next"] = "next"
-    """z in the Bellman target: ``next``, inferred at t+1 from the same kind of trajectory
-    (default: a z that encodes o^t paired with s^{t+1} is an input the target critic never
-    trains on; docs/mira.md, "Learning check"), or ``current``, the transition's own z
-    (detached), as Algorithm 1 reads literally (preset ``mira-literal``)."""
     # -- Context source (``sources.SOURCES``): what z is inferred from
     encoder_input: Literal["imagined", "real", "history", "history+imagined", "noise"] = "history"
     """What z is inferred from, at act time and in the update alike: ``history`` (default),
@@ -98,6 +49,15 @@ class MIRAConfig:
     their real actions, **privileged**: an agent cannot observe them when it executes
     decentralised, and the decoder's target a_-i^t sits next to them in the input. The
     decoder may still target the real actions: that is training-time information only."""
+    # -- Latent z: encoder q(z | tau) and its KL bottleneck
+    latent_dim: int = 8
+    """Dimension of z."""
+    encoder_hidden: int = 128
+    """LSTM hidden size of the encoder (Table 1's inference module)."""
+    beta: float = 0.1
+    """Weight of KL(q(z | tau) || N(0, I)) in the encoder loss (Eq. 10); mira-i sets 0."""
+    latent: Literal["gaussian", "embedding"] = "gaussian"
+    """z ~ q(z | tau) Gaussian (mira) or a real-valued LSTM embedding (mira-q)."""
     # -- Latent z: decoder term that shapes it
     decoder: Literal["none", "others_action", "future_obs", "opponent_motion"] = "others_action"
     """An extra term that shapes z: ``others_action`` also trains the encoder (through z) to
@@ -116,14 +76,7 @@ class MIRAConfig:
     find beyond o_i^t (docs/mira.md, "Learning check")."""
     decoder_weight: float = 100.0
     """Weight of the decoder's squared error in the encoder loss."""
-    # -- z routing: whether the critic loss trains the encoder
-    critic_grad: bool = True
-    """Where the critics see z (``critic_z`` ``sample`` or ``mean``), the critic loss trains
-    the encoder through it (Algorithm 1, line 19); under the default ``critic_z="none"``
-    the critics get z = 0 and this has no effect. False: the critics see z detached, so
-    only the KL and the decoder shape it (the critic cannot make z a noisy copy of
-    features it already has)."""
-    # -- Latent schedule and probes
+    # -- Latent z: schedule and probes
     z_hold: int = 1
     """Draw a new z every this many env steps of an episode (1: every step, Algorithm 2);
     0: once per episode, at its first step (PEARL-style posterior sampling). The replay
@@ -139,6 +92,12 @@ class MIRAConfig:
     updates (0: never); metrics ``z/probe_gain``, ``z/critic_sensitivity``."""
     probe_samples: int = 4096
     """Replay transitions per probe (a quarter held out for scoring)."""
+    # -- z routing (``routing.route_z``): the Bellman target's z
+    target_z: Literal["current", "next"] = "next"
+    """z in the Bellman target: ``next``, inferred at t+1 from the same kind of trajectory
+    (default: a z that encodes o^t paired with s^{t+1} is an input the target critic never
+    trains on; docs/mira.md, "Learning check"), or ``current``, the transition's own z
+    (detached), as Algorithm 1 reads literally (preset ``mira-literal``)."""
     # -- z routing: what the critics and the actors see
     critic_z: Literal["sample", "mean", "none"] = "none"
     """z the critics see (Eq. 11's Q(s, a, z) and Eq. 14's z-bar): a reparameterised sample
@@ -151,6 +110,24 @@ class MIRAConfig:
     act_z: Literal["sample", "mean"] = "sample"
     """z the actors act and train with: a sample of q(z | tau) (Algorithm 2) or its mean, a
     deterministic function of the trajectory (evaluation always uses the mean)."""
+    # -- z routing: whether the critic loss trains the encoder
+    critic_grad: bool = True
+    """Where the critics see z (``critic_z`` ``sample`` or ``mean``), the critic loss trains
+    the encoder through it (Algorithm 1, line 19); under the default ``critic_z="none"``
+    the critics get z = 0 and this has no effect. False: the critics see z detached, so
+    only the KL and the decoder shape it (the critic cannot make z a noisy copy of
+    features it already has)."""
+    # -- World model: dynamics ensemble and opponent models
+    ensemble_size: int = 5
+    """M: dynamics networks per agent (Table 1)."""
+    model_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the dynamics and opponent networks."""
+    lr_model: float = 1e-3
+    """Learning rate of the dynamics ensemble and the opponent models (Table 1)."""
+    lr_encoder: float = 1e-3
+    """Learning rate of the trajectory encoder."""
+    opponent_rho: float = 0.01
+    """rho: entropy bonus of the opponent models (Eq. 9, Table 1)."""
     # -- World model: training schedule and diagnostics
     model_every: int = 1
     """Train the world model once every this many RL updates."""
@@ -166,6 +143,32 @@ class MIRAConfig:
     """Give each ensemble member its own bootstrap resample of every model batch."""
     diagnostics_every: int = 50
     """Compute the k-step prediction error every this many updates (0: never)."""
+    # -- Imagined rollouts: their length H
+    rollout_horizon: int | Literal["auto"] = 5
+    """H: imagined steps per rollout; trajectories hold the real o^t plus H imagined steps
+    (with ``history``, the past window's length). ``auto``: each agent picks its own H
+    from its dynamics model's measured k-step error (``horizon_threshold``), at most
+    ``max_rollout_horizon`` (Section 6's "self-adjusting the rollout length H")."""
+    max_rollout_horizon: int = 10
+    """With ``rollout_horizon=auto``: the longest H an agent may pick (rollouts, windows
+    and the history part of ``history+imagined`` are this long; steps past an agent's H
+    are masked out of its encoder input)."""
+    horizon_threshold: float = 0.1
+    """With ``rollout_horizon=auto``: an agent's H is the largest k whose open-loop k-step
+    error (mean square over its real observation entries, ensemble mean under the real
+    actions), and every shorter one's, stays at most this fraction of its observations'
+    variance (``diagnostics.select_horizon``)."""
+    horizon_every: int = 500
+    """With ``rollout_horizon=auto``: updates between two choices of H (from the update's
+    replay windows); until the first, every agent uses H = 1."""
+    # -- Imagined rollouts: how each step is drawn
+    propagation: Literal["random_member", "random_member_mean", "ensemble_mean"] = "random_member"
+    """Next imagined observation: a sample from one member drawn at random per step, env
+    and agent; that member's mean; or the mean over members."""
+    opponent_actions: Literal["sample", "mean"] = "sample"
+    """Other agents' imagined actions: samples of the opponent models, or their means."""
+    rollout_z: Literal["zero", "previous"] = "zero"
+    """z the actor uses inside a rollout: the prior mean 0, or the z chosen at the previous step."""
     # -- Model data (MAMBPO-style branched rollouts)
     model_data: bool = False
     """The world model also makes training data (MAMBPO-style, docs/mira.md "Model
