@@ -15,7 +15,7 @@ from mira_marl.analysis.diagnostics import probe_targets
 from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_parallel_env, make_vec_env
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
-from mira_marl.envs.scripted import CIRCLE_RADIUS
+from mira_marl.envs.scripted import CIRCLE_RADIUS, SHY_RADIUS
 from mira_marl.training import io
 from mira_marl.training.runner import Runner
 from tests.test_mira import SMALL_SAC, small_mira, tiny
@@ -61,6 +61,39 @@ def test_circle_orbits_its_landmark_counter_clockwise(continuous: bool) -> None:
         radii.append(float(rel.norm()))
     assert turned > 2.0  # counter-clockwise, a third of a turn or more in 24 steps
     assert min(radii) > 0.3 and max(radii) < 0.55  # on the orbit
+
+
+@pytest.mark.parametrize("continuous", [True, False])
+def test_shy_prey_flees_only_the_predator_it_fears(continuous: bool) -> None:
+    """``shy_1`` stays put while predators 0 and 2 sit next to it, and runs from predator 1
+    (and from it alone) once predator 1 is inside ``SHY_RADIUS``."""
+    env = make_vec_env(
+        "predator_prey",
+        2,
+        seed=0,
+        num_obstacles=0,
+        prey_policy="shy_1",
+        continuous_actions=continuous,
+    )
+    noop = torch.zeros(2, 3, dtype=torch.long) if not continuous else idle(env)
+
+    def place(feared_at: tuple[float, float]) -> None:
+        pos = env.pos.clone()
+        pos[:, PREY] = torch.tensor([0.0, 0.0])
+        pos[:, 0] = torch.tensor([0.0, 0.2])  # a predator it does not fear, close by
+        pos[:, 2] = torch.tensor([0.0, -0.2])
+        pos[:, 1] = torch.tensor(feared_at)
+        env.set_world(pos, torch.zeros_like(pos))
+
+    place((SHY_RADIUS + 0.2, 0.0))  # the feared one outside the radius: no move
+    for _ in range(3):
+        env.step(noop)
+    assert float(env.pos[0, PREY].norm()) < 1e-6
+    place((SHY_RADIUS - 0.1, 0.0))  # inside: away from predator 1, along -x
+    for _ in range(3):
+        env.step(noop)
+    moved = env.pos[0, PREY]
+    assert float(moved[0]) < -0.05 and abs(float(moved[1])) < 1e-6
 
 
 def test_landmark_heads_for_the_nearest_obstacle() -> None:

@@ -163,6 +163,44 @@ def landmark_policy(ctx: ScriptContext) -> torch.Tensor:
     return direction_to_action(_nearest_landmark_offset(ctx), ctx.continuous)
 
 
+#: How close its feared rival may come before a ``shy_<k>`` agent flees it.
+SHY_RADIUS = 0.5
+#: ``shy_0`` .. ``shy_<SHY_TYPES - 1>`` are registered.
+SHY_TYPES = 4
+
+
+def shy_policy(k: int) -> ScriptedPolicy:
+    """``shy_<k>``: still until the ``k``-th agent of another team (in agent order: the
+    ``k``-th predator for a prey) comes within ``SHY_RADIUS``, then full thrust away from
+    that agent, and from no other. With fewer than ``k + 1`` rivals it stays still.
+
+    Why it exists: a pool of ``shy_0``, ``shy_1``, ... is one where a team's best play
+    depends on the hidden type and nothing observed gives it away early. Far from every
+    predator each type is a still prey; the team that knows which predator the prey fears
+    holds that one back and sends the others in, so the prey stays put while they touch
+    it, whereas a team that sends everyone in triggers the flight (the prey is faster).
+    Which rival a prey fears shows only once it flees."""
+
+    def policy(ctx: ScriptContext) -> torch.Tensor:
+        n = ctx.teams.numel()
+        me = ctx.agent_index  # [d] the driven agents
+        rival = ctx.teams[None, :] != ctx.teams[me][:, None]  # [d, n]
+        # The k-th rival of each driven agent, as a one-hot over the agents.
+        feared = rival & (rival.long().cumsum(1) == k + 1)  # [d, n]
+        has = feared.any(1)  # [d]
+        target = feared.long().argmax(1)  # [d] (0 where there is none; masked by ``has``)
+        away = ctx.pos[:, me] - ctx.pos[:, :n][:, target]  # [E, d, 2]
+        dist = torch.sqrt((away * away).sum(-1))  # [E, d]
+        flee = has[None] & (dist < SHY_RADIUS)  # [E, d]
+        flight, still = direction_to_action(away, ctx.continuous), still_policy(ctx)
+        if ctx.continuous:
+            return torch.where(flee[..., None], flight, still)
+        return torch.where(flee, flight, still)
+
+    policy.__name__ = f"shy_{k}_policy"
+    return policy
+
+
 SCRIPTED_POLICIES: dict[str, ScriptedPolicy] = {
     "random": random_policy,
     "still": still_policy,
@@ -170,6 +208,7 @@ SCRIPTED_POLICIES: dict[str, ScriptedPolicy] = {
     "circle": circle_policy,
     "landmark": landmark_policy,
     "follow": follow_policy,
+    **{f"shy_{k}": shy_policy(k) for k in range(SHY_TYPES)},
 }
 
 

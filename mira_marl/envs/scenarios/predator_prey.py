@@ -6,7 +6,7 @@ gets -10 per predator touching it and a boundary penalty. Obstacles (size 0.2) a
 immovable colliders.
 
 Prey behaviour (``prey_policy``): ``random`` (the paper's, a fresh uniform action every
-step), any other scripted policy (``flee``, ``still``, ``circle``, ``landmark``; see
+step), any other scripted policy (``flee``, ``still``, ``circle``, ``landmark``, ``shy_k``; see
 ``mira_marl.envs.scripted``), ``None`` (the prey learns), or ``mixture``: a hidden type
 drawn per env and per prey from ``prey_pool`` at each episode start, and switched every
 ``prey_switch`` steps if that is positive (see ``MixtureSpec``). The type in force is in
