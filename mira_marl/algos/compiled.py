@@ -6,8 +6,9 @@ dispatch overhead at the sizes this project trains. Compiled, the same update is
 function of tensors in and tensors out, which ``torch.compile(fullgraph=True)`` turns into
 one graph: gradients come from ``torch.func.grad`` over the parameters that train
 (``grads_of``), so no autograd graph outlives the call; clipping (``clip_``), Adam
-(``adam_``, torch's own foreach implementation, run on the optimiser's own state) and the
-Polyak average (``polyak_``) are in-place tensor ops in the same graph.
+(``adam_``, torch's own foreach implementation, run on the optimiser's own state), the
+three in turn for each network (``descend_``), and the Polyak average (``polyak_``) are
+in-place tensor ops in the same graph.
 
 Random draws stay outside the graph: the caller draws every noise tensor eagerly, in the
 order the eager update draws it, and hands it in (an ordinary run's from the global
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -149,6 +150,42 @@ def adam_(
         beta2=hyper["beta2"],
         eps=hyper["eps"],
     )
+
+
+class Descent(NamedTuple):
+    """One optimiser's share of a ``descend_`` step: the names of ``owner``'s parameters
+    it steps (in its parameter group's order), its state lists (``AdamSlots.tensors``)
+    and settings (``AdamSlots.hyper``), and whether its gradients are clipped first."""
+
+    names: Sequence[str]
+    state: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]]
+    hyper: dict[str, float]
+    clip: bool = True
+
+
+def descend_(
+    bound: Bound,
+    descents: Sequence[Descent],
+    max_norm: float,
+    seeds: int,
+    /,
+    *args: Any,
+    **kwargs: Any,
+) -> Any:
+    """One gradient step of ``bound.fn(*args, **kwargs)``'s first output, in place: its
+    gradients with respect to every descent's parameters at once (``grads_of``), then,
+    one optimiser after the other in ``descents``' order, each one's gradients clipped
+    (``clip_``, where ``clip``: the total norm is that optimiser's own) and its Adam step
+    (``adam_``). Returns the function's whole output, detached."""
+    grads, out = grads_of(bound, [n for d in descents for n in d.names], *args, **kwargs)
+    owner, start = bound.owner, 0
+    for d in descents:
+        part = grads[start : start + len(d.names)]
+        start += len(d.names)
+        if d.clip:
+            clip_(part, max_norm, seeds)
+        adam_([owner.get_parameter(n) for n in d.names], part, d.state, d.hyper)
+    return out
 
 
 def polyak_(target: nn.Module, source: nn.Module, tau: float) -> None:

@@ -24,9 +24,8 @@ from mira_marl.algos.compiled import (
     AdamSlots,
     Bound,
     CompiledUpdate,
-    adam_,
-    clip_,
-    grads_of,
+    Descent,
+    descend_,
     polyak_,
 )
 from mira_marl.algos.masac import CentralCritic, joint_actions, joint_with_own, own_first_index
@@ -254,10 +253,12 @@ class MADDPG(Algorithm):
     ) -> dict[str, torch.Tensor]:
         """The compiled update's graph: ``update``'s steps, in its order, on tensors in hand
         (``algos.compiled``); the optimisers' state ``slots`` stepped in place."""
-        cfg, names = self.cfg, self._names
-        grads, (critic_loss, q_mean) = grads_of(
+        cfg = self.cfg
+        critic_loss, q_mean = descend_(
             self._bound["critic"],
-            names["critic"],
+            [self._descent("critic", slots)],
+            cfg.max_grad_norm,
+            self.seeds,
             state,
             action,
             reward,
@@ -266,13 +267,16 @@ class MADDPG(Algorithm):
             terminated,
             gumbels=g_next,
         )
-        clip_(grads, cfg.max_grad_norm, self.seeds)
-        self._adam_("critic", grads, slots)
-        grads, (actor_loss, reg) = grads_of(
-            self._bound["actor"], names["actor"], obs, state, action, gumbels=g
+        actor_loss, reg = descend_(
+            self._bound["actor"],
+            [self._descent("actor", slots)],
+            cfg.max_grad_norm,
+            self.seeds,
+            obs,
+            state,
+            action,
+            gumbels=g,
         )
-        clip_(grads, cfg.max_grad_norm, self.seeds)
-        self._adam_("actor", grads, slots)
         polyak_(self.critic_target, self.critic, cfg.tau)
         polyak_(self.actor_target, self.actor, cfg.tau)
         n = self.spec.num_agents
@@ -283,10 +287,9 @@ class MADDPG(Algorithm):
             "charts/action_reg": reg,
         }
 
-    def _adam_(self, opt: str, grads: list[torch.Tensor], slots) -> None:
-        """Optimiser ``opt``'s Adam step on ``grads``, inside the compiled update."""
-        params = [self.get_parameter(n) for n in self._names[opt]]
-        adam_(params, grads, slots[opt], self._slots[opt].hyper())
+    def _descent(self, opt: str, slots) -> Descent:
+        """Optimiser ``opt``'s share of a step inside the compiled update (``descend_``)."""
+        return Descent(self._names[opt], slots[opt], self._slots[opt].hyper())
 
     def _critic_loss(self, state, action, reward, next_obs, next_state, terminated, gumbels=None):
         """y_i = r_i + gamma (1 - d) Q'_i(s', mu'_1(o'_1), ..., mu'_N(o'_N)); loss: squared

@@ -22,9 +22,8 @@ from mira_marl.algos.compiled import (
     AdamSlots,
     Bound,
     CompiledUpdate,
-    adam_,
-    clip_,
-    grads_of,
+    Descent,
+    descend_,
     polyak_,
 )
 from mira_marl.algos.registry import Ablation, config_group, register
@@ -207,7 +206,7 @@ class MASAC(Algorithm):
 
     def _compile_whole_update(self) -> None:
         """Build ``_whole``: ``_whole_sac_update`` compiled, with what it reads (the
-        losses bound for ``grads_of``, the parameters' names in their optimisers' order,
+        losses bound for ``descend_``, the parameters' names in their optimisers' order,
         the optimisers' state lists)."""
         names = {id(p): n for n, p in self.named_parameters()}
         opts = MASAC.optimizers(self)  # the soft actor-critic's (a subclass may have more)
@@ -359,10 +358,11 @@ class MASAC(Algorithm):
         """The compiled update's graph: ``_sac_update``'s steps, in its order, on tensors
         in hand (``algos.compiled``); the optimisers' state ``slots`` stepped in place."""
         z, z_next, z_pi, z_q = zs
-        cfg, names = self.cfg, self._names
-        grads, (critic_loss, q_mean) = grads_of(
+        critic_loss, q_mean = descend_(
             self._bound["critic"],
-            names["critic"],
+            [self._descent("critic", slots)],
+            self.cfg.max_grad_norm,
+            self.seeds,
             state,
             action,
             reward,
@@ -373,8 +373,6 @@ class MASAC(Algorithm):
             z_next,
             eps=eps_next,
         )
-        clip_(grads, cfg.max_grad_norm, self.seeds)
-        self._adam_("critic", grads, slots)
         return (
             critic_loss,
             q_mean,
@@ -385,10 +383,13 @@ class MASAC(Algorithm):
         """Actor and temperature against the (updated) critic, one gradient of their sum,
         then the Polyak average: the compiled update's second half, and a graph of its own
         where the critic step is not compiled (``_compiled_actor_update``)."""
-        cfg, names = self.cfg, self._names
-        grads, (_, actor_loss, alpha_loss, entropy) = grads_of(
+        cfg = self.cfg
+        # One gradient of the sum; the temperature's is not clipped (as ``_actor_step``).
+        _, actor_loss, alpha_loss, entropy = descend_(
             self._bound["actor"],
-            names["actor"] + names["alpha"],
+            [self._descent("actor", slots), self._descent("alpha", slots, clip=False)],
+            cfg.max_grad_norm,
+            self.seeds,
             obs,
             state,
             action,
@@ -396,10 +397,6 @@ class MASAC(Algorithm):
             z_q,
             eps=eps,
         )
-        n_actor = len(names["actor"])
-        clip_(grads[:n_actor], cfg.max_grad_norm, self.seeds)
-        self._adam_("actor", grads[:n_actor], slots)
-        self._adam_("alpha", grads[n_actor:], slots)
         polyak_(self.critic_target, self.critic, cfg.tau)
         n = self.spec.num_agents
         return {
@@ -428,10 +425,9 @@ class MASAC(Algorithm):
             static=self._static(),
         )
 
-    def _adam_(self, opt: str, grads: list[torch.Tensor], slots) -> None:
-        """Optimiser ``opt``'s Adam step on ``grads``, inside the compiled update."""
-        params = [self.get_parameter(n) for n in self._names[opt]]
-        adam_(params, grads, slots[opt], self._slots[opt].hyper())
+    def _descent(self, opt: str, slots, clip: bool = True) -> Descent:
+        """Optimiser ``opt``'s share of a step inside the compiled update (``descend_``)."""
+        return Descent(self._names[opt], slots[opt], self._slots[opt].hyper(), clip)
 
     def _actor_objective(self, obs, state, action, z=None, z_q=None, eps=None):
         """``_actor_loss`` with the sum the actor and temperature train on in front."""

@@ -175,6 +175,48 @@ def restore_rows(
             store[k][:filled] = v.to(store[k])
 
 
+def rows_state(
+    data: dict[str, torch.Tensor],
+    extra: dict[str, torch.Tensor],
+    ptr: int,
+    filled: int,
+    generator: torch.Generator,
+    **counters: int,
+) -> dict[str, Any]:
+    """A buffer's checkpoint: the first ``filled`` rows of its storage ``data`` and
+    ``extra`` (only the written rows: a fresh 1e6 buffer does not cost 1e6 rows on
+    disk), its write position, ``counters`` (integers of its own) and its sampling
+    generator's state. ``load_rows`` reads it back."""
+    return {
+        "data": {k: v[:filled].clone() for k, v in data.items()},
+        "extra": {k: v[:filled].clone() for k, v in extra.items()},
+        "ptr": ptr,
+        "filled": filled,
+        **counters,
+        "generator": generator.get_state(),
+    }
+
+
+def load_rows(
+    what: str,
+    unit: str,
+    rows: int,
+    data: dict[str, torch.Tensor],
+    extra: dict[str, torch.Tensor],
+    generator: torch.Generator,
+    state: dict[str, Any],
+) -> tuple[int, int]:
+    """Restore a ``rows_state`` checkpoint into a buffer of ``rows`` ``unit`` (its
+    capacity along the leading dimension of ``data`` and ``extra``) and ``generator``;
+    returns the saved ``(ptr, filled)``. ``what`` names the buffer in the errors."""
+    filled = int(state["filled"])
+    if filled > rows:
+        raise ValueError(f"saved {what} has {filled} {unit}, more than capacity {rows}")
+    restore_rows(what, data, extra, state, filled)
+    generator.set_state(state["generator"])
+    return int(state["ptr"]), filled
+
+
 class ReplayBuffer:
     """Circular buffer of ``capacity`` transitions from ``num_envs`` parallel envs.
 
@@ -459,22 +501,12 @@ class ReplayBuffer:
 
     # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        # Only the written slots: a fresh 1e6 buffer does not cost 1e6 rows on disk.
-        return {
-            "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
-            "extra": {k: v[: self.filled].clone() for k, v in self.extra.items()},
-            "ptr": self.ptr,
-            "filled": self.filled,
-            "generator": self.generator.get_state(),
-        }
+        return rows_state(self.data, self.extra, self.ptr, self.filled, self.generator)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        filled = int(state["filled"])
-        if filled > self.steps:
-            raise ValueError(f"saved buffer has {filled} slots, more than capacity {self.steps}")
-        restore_rows("buffer", self.data, self.extra, state, filled)
-        self.ptr, self.filled = int(state["ptr"]), filled
-        self.generator.set_state(state["generator"])
+        self.ptr, self.filled = load_rows(
+            "buffer", "slots", self.steps, self.data, self.extra, self.generator, state
+        )
 
 
 class ModelBuffer:
@@ -553,24 +585,15 @@ class ModelBuffer:
         )
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "data": {k: v[: self.filled].clone() for k, v in self.data.items()},
-            "extra": {k: v[: self.filled].clone() for k, v in self.extra.items()},
-            "ptr": self.ptr,
-            "filled": self.filled,
-            "added": self.added,
-            "generator": self.generator.get_state(),
-        }
+        return rows_state(
+            self.data, self.extra, self.ptr, self.filled, self.generator, added=self.added
+        )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        filled = int(state["filled"])
-        if filled > self.capacity:
-            raise ValueError(
-                f"saved model buffer has {filled} rows, more than capacity {self.capacity}"
-            )
-        restore_rows("model buffer", self.data, self.extra, state, filled)
-        self.ptr, self.filled, self.added = int(state["ptr"]), filled, int(state["added"])
-        self.generator.set_state(state["generator"])
+        self.ptr, self.filled = load_rows(
+            "model buffer", "rows", self.capacity, self.data, self.extra, self.generator, state
+        )
+        self.added = int(state["added"])
 
 
 def rollout_step(

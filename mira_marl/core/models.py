@@ -374,14 +374,24 @@ class _LSTMFinalState(torch.autograd.Function):
     (slice views whose backward zero-fills a full 4H gradient, ``where`` for the mask),
     and on a CPU these, not the matmuls, dominated MIRA's update. Inputs are step-major
     (``x_proj [G, L, B, 4H]``) so every per-step tensor is contiguous; the backward
-    writes each step's gate gradients into one ``[G, L, B, 4H]`` buffer (the gradient of
-    ``x_proj``) and forms ``dW_hh`` in one batched matmul over all steps. Step 0 skips
-    the recurrent matmul (h = 0).
+    keeps every step's gate gradients (together the gradient of ``x_proj``) and forms
+    ``dW_hh`` from them in one batched matmul over all steps. Step 0 skips the recurrent
+    matmul (h = 0).
+
+    ``traceable`` picks how the backward stores the gate gradients; the math is the same.
+    False (eager): written through ``out=`` into slices of one ``[G, L, B, 4H]`` buffer
+    (no per-step concatenation), with ``W_hh^T`` made contiguous once for the steps'
+    matmuls. True: concatenated per step and stacked, the form torch.compile (Dynamo)
+    traces, as it does not trace ``out=`` into slices. The two agree to float rounding.
     """
 
     @staticmethod
     def forward(
-        ctx: Any, x_proj: torch.Tensor, w_hh: torch.Tensor, mask: torch.Tensor | None
+        ctx: Any,
+        x_proj: torch.Tensor,
+        w_hh: torch.Tensor,
+        mask: torch.Tensor | None,
+        traceable: bool,
     ) -> torch.Tensor:
         g_, steps, b, four_h = x_proj.shape
         hid = four_h // 4
@@ -405,20 +415,33 @@ class _LSTMFinalState(torch.autograd.Function):
                 h, c = torch.where(m, h_new, h), torch.where(m, c_new, c)
             hs.append(h)
         ctx.steps = steps
+        ctx.masked = mask is not None
+        ctx.traceable = traceable
         # h^1 .. h^{L-1}, the recurrent inputs of steps 1 .. L-1 (none for a single step).
         h_prev = torch.stack(hs[1:steps], dim=1) if steps > 1 else h.new_zeros(g_, 0, b, hid)
-        ctx.save_for_backward(w_hh, mask, h_prev, *saved)
+        # The mask, where there is one, goes last: no None among the saved tensors.
+        if mask is None:
+            ctx.save_for_backward(w_hh, h_prev, *saved)
+        else:
+            ctx.save_for_backward(w_hh, h_prev, *saved, mask)
         return h
 
     @staticmethod
-    def backward(ctx: Any, dh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None]:
-        w_hh, mask, h_prev, *saved = ctx.saved_tensors
+    def backward(ctx: Any, dh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, None, None]:
+        w_hh, h_prev, *saved = ctx.saved_tensors
+        mask = saved.pop() if ctx.masked else None
         steps = ctx.steps
         g_, b, hid = dh.shape
-        w_t = w_hh.transpose(1, 2).contiguous()  # [G, 4H, H]
+        w_t = w_hh.transpose(1, 2)  # [G, 4H, H]
+        # d x_proj [G, L, B, 4H]: one buffer the steps write into (eager), or None and the
+        # steps' gradients collected in ``per_step`` (traceable).
+        buf: torch.Tensor | None = None
+        per_step: list[torch.Tensor] = []
+        if not ctx.traceable:
+            w_t = w_t.contiguous()  # one copy, not a strided read in every step's matmul
+            buf = dh.new_empty(g_, steps, b, 4 * hid)
+            dh = dh.contiguous()
         maskf = None if mask is None else mask.to(dh.dtype)
-        dgates = dh.new_empty(g_, steps, b, 4 * hid)  # = d x_proj
-        dh = dh.contiguous()
         dc = torch.zeros_like(dh)
         for k in range(steps - 1, -1, -1):
             a, g, c_prev, tc = saved[4 * k : 4 * k + 4]
@@ -430,38 +453,52 @@ class _LSTMFinalState(torch.autograd.Function):
                 dh_v, dc_v = dh * m, dc * m
                 dh_skip, dc_skip = dh - dh_v, dc - dc_v
             dct = torch.addcmul(dc_v, dh_v * o, 1.0 - tc * tc)  # total dL/dc^k
-            dpre = dgates[:, k]  # [G, B, 4H]
-            torch.mul(dct, g, out=dpre[..., :hid])  # d i
-            torch.mul(dct, c_prev, out=dpre[..., hid : 2 * hid])  # d f
-            torch.mul(dh_v, tc, out=dpre[..., 2 * hid : 3 * hid])  # d o
-            dpre[..., : 3 * hid].mul_(a[..., : 3 * hid] * (1.0 - a[..., : 3 * hid]))
-            torch.mul(dct * i, 1.0 - g * g, out=dpre[..., 3 * hid :])  # d g (pre-tanh)
+            a3 = a[..., : 3 * hid]
+            # The pre-activation gradients [G, B, 4H]: d i, d f, d o through the sigmoid,
+            # d g through the tanh.
+            if buf is None:
+                d_ifo = torch.cat((dct * g, dct * c_prev, dh_v * tc), dim=-1) * (a3 * (1.0 - a3))
+                dpre = torch.cat((d_ifo, (dct * i) * (1.0 - g * g)), dim=-1)
+                per_step.append(dpre)
+            else:
+                dpre = buf[:, k]
+                torch.mul(dct, g, out=dpre[..., :hid])  # d i
+                torch.mul(dct, c_prev, out=dpre[..., hid : 2 * hid])  # d f
+                torch.mul(dh_v, tc, out=dpre[..., 2 * hid : 3 * hid])  # d o
+                dpre[..., : 3 * hid].mul_(a3 * (1.0 - a3))
+                torch.mul(dct * i, 1.0 - g * g, out=dpre[..., 3 * hid :])  # d g (pre-tanh)
             dc = dct * f
             if k > 0:
                 dh = torch.bmm(dpre, w_t)
             if maskf is not None:
                 dc = dc + dc_skip
                 dh = dh + dh_skip
+        dgates = torch.stack(per_step[::-1], dim=1) if buf is None else buf  # [G, L, B, 4H]
         # dW_hh = sum_{k >= 1} (h^k)^T dgates^k, all steps in one matmul (h^0 = 0 adds nothing).
         dw = torch.bmm(
             h_prev.reshape(g_, -1, hid).transpose(1, 2), dgates[:, 1:].reshape(g_, -1, 4 * hid)
         )
-        return dgates, dw, None
+        return dgates, dw, None, None
 
 
 def lstm_final_state(
-    cell: StackedLSTMCell, x: torch.Tensor, mask: torch.Tensor | None = None
+    cell: StackedLSTMCell,
+    x: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    traceable: bool = False,
 ) -> torch.Tensor:
     """``x [G, B, L, in]`` -> final hidden state ``[G, B, H]`` of ``cell`` from a zero state.
 
     ``mask [G or 1, B, L]`` (bool) marks valid steps; the state is held over the others.
+    ``traceable``: the backward in the form torch.compile traces (``_LSTMFinalState``),
+    for compiled updates; the same math to float rounding.
     """
     g_, b, steps, _ = x.shape
     # Step-major input projections of every step in one batched matmul: [G, L, B, 4H].
     x_proj = cell.ih(x.transpose(1, 2).reshape(g_, steps * b, -1)).view(g_, steps, b, -1)
     if mask is not None:
         mask = mask.expand(g_, b, steps).transpose(1, 2).contiguous()  # [G, L, B]
-    return _LSTMFinalState.apply(x_proj, cell.hh_weight, mask)
+    return _LSTMFinalState.apply(x_proj, cell.hh_weight, mask, traceable)
 
 
 class TrajectoryEncoder(nn.Module):

@@ -19,7 +19,6 @@ from mira_marl.algos.base import (
 )
 from mira_marl.algos.branched import branched_rollout
 from mira_marl.algos.masac import MASACConfig
-from mira_marl.algos.mira import compiled_lstm
 from mira_marl.algos.mira.config import MIRAConfig
 from mira_marl.algos.mira.layout import seed_layout
 from mira_marl.algos.mira.routing import ZRoute, route_z
@@ -28,7 +27,7 @@ from mira_marl.algos.mira.targets import DECODER_TARGETS, opponent_motion_width
 from mira_marl.algos.mira.world_model import WorldModel, WorldModelPart
 from mira_marl.algos.probes import k_step_errors, latent_information
 from mira_marl.core.buffers import Batch
-from mira_marl.core.models import TrajectoryEncoder, kl_to_standard_normal
+from mira_marl.core.models import TrajectoryEncoder, kl_to_standard_normal, lstm_final_state
 from mira_marl.core.nn import StackedMLP, polyak_update, seedwise
 
 
@@ -334,9 +333,9 @@ class MIRA(WorldModelPart):
     def _traced_encoder(
         self, tau: torch.Tensor, mask: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``self.encoder(tau, mask)`` with its LSTM run by ``compiled_lstm`` (the same
-        hand-written sequence backward, in a form Dynamo traces): compiled instances
-        encode with it. The same math, to float rounding."""
+        """``self.encoder(tau, mask)`` with its LSTM run by ``lstm_final_state(...,
+        traceable=True)`` (the same hand-written sequence backward, in a form Dynamo
+        traces): compiled instances encode with it. The same math, to float rounding."""
         enc = self.encoder
         lead = tau.shape[:-3]
         if len(lead) > 1:  # fold them into the groups (as TrajectoryEncoder.forward)
@@ -344,7 +343,7 @@ class MIRA(WorldModelPart):
                 mask = mask.expand(*lead, *tau.shape[-3:-1]).reshape(-1, *tau.shape[-3:-1])
             tau = tau.reshape(-1, *tau.shape[-3:])
         x = (tau - enc.in_norm.mean[:, None, None]) / enc.in_norm.std[:, None, None]
-        out = enc.head(compiled_lstm.lstm_final_state(enc.cell, x, mask))
+        out = enc.head(lstm_final_state(enc.cell, x, mask, traceable=True))
         out = out.view(*lead, *out.shape[-2:])
         if not enc.gaussian:
             return out, None
