@@ -4,7 +4,8 @@
         [--threads 1] [--env predator_prey]
 
 Two ordinary runs of the default configuration (Table 1 sizes, 8 envs, 2 updates per
-vector step), one eager and one with ``system.compile``, are driven step by step through
+vector step), one eager and one with ``system.compile`` and ``system.compile_env`` (the
+whole step compiled: the update and the env step), are driven step by step through
 the training loop (act, env step, store, sample, update). After the random warm-up and
 16 learning steps each (the compiled run compiles on its first update; that time is
 printed), they take turns in blocks of ``--steps`` vector steps, ``--repeats`` times, so
@@ -15,7 +16,10 @@ step. The matmul floor is the time of the learn phase's batched matmuls alone
 (``bmm``, ``baddbmm``, ``mm``, ``addmm``, with the shapes and strides one eager learn
 step calls them with, replayed on random data): what no compiler removes. The last line
 is ``compiled/eager <ratio>``: compiled env steps per second over eager's (above 1:
-compiled is faster).
+compiled is faster). The line before it, ``ceiling``, is the ratio a compiled learn phase
+that cost no more than its matmul floor would give (eager's whole step over the floor
+plus the compiled collect phase): what no compiler of this update could beat without
+cheaper matmuls.
 
 ``--quick``: 20-step blocks (a couple of minutes, most of it compiling).
 """
@@ -32,6 +36,7 @@ import torch
 from devices import timing_config
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from mira_marl.envs import is_factory_name
 from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner
 
@@ -49,6 +54,8 @@ class Variant:
     def __init__(self, algo: str, env: str, compile: bool, threads: int, root: Path) -> None:
         cfg = timing_config(algo, tempfile.mkdtemp(dir=root), threads, env=env)
         cfg.system.compile = compile
+        # A PettingZoo factory's step is its own code: only our MPE step compiles.
+        cfg.system.compile_env = compile and not is_factory_name(env)
         self.runner = Runner(cfg)
         self.loop = TrainingLoop(
             [self.runner], OneRun(self.runner.algo), self.runner.run_dir, batch=False
@@ -175,6 +182,12 @@ def main(argv: list[str] | None = None) -> None:
         f"{learn['eager'] / floor:.2f}x it, compiled {learn['compiled'] / floor:.2f}x"
     )
     print(f"learn phase eager/compiled {learn['eager'] / learn['compiled']:.2f}")
+    collect = {n: statistics.median(c for c, _ in phases[n]) for n in names}
+    eager_step = statistics.median(c + x for c, x in phases["eager"])
+    print(
+        f"ceiling {eager_step / (floor + collect['compiled']):.2f} (compiled/eager with the "
+        "compiled learn phase at its matmul floor)"
+    )
     print(f"compiled/eager {rate['compiled'] / rate['eager']:.2f}")
 
 
