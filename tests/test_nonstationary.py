@@ -3,6 +3,7 @@ kept out of what the learners see but stored for analysis."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -532,3 +533,19 @@ def test_bad_team_settings_are_one_line_errors(tmp_path, team_algo, team_set, op
     with pytest.raises(ValueError, match=message):
         cfg.validate()
         Runner(cfg)
+
+
+def test_pool_check_tells_a_pool_that_rewards_the_type_from_one_that_does_not(tmp_path) -> None:
+    """``scripts/research/prey_pool_check.py``: against the shy pool the best scripted play
+    depends on the type (hold back the feared predator), so knowing it is worth a lot;
+    against still and random prey one play (rush) is best for both, so it is worth 0."""
+    from tests.script_loader import load_script
+
+    check = load_script("research/prey_pool_check")
+    out = tmp_path / "shy.json"
+    shy = check.main(["--pool", "shy_0,shy_1,shy_2", "--envs", "300", "--out", str(out)])
+    assert shy["informed"]["plays"] == {f"shy_{k}": f"hold_{k}" for k in range(3)}
+    assert shy["gap"] > 50
+    assert json.loads(out.read_text())["gap"] == shy["gap"]
+    plain = check.main(["--pool", "still,random", "--envs", "300"])
+    assert plain["blind"]["play"] == "rush" and plain["gap"] == 0.0

@@ -235,10 +235,11 @@ def reproduce(
 
     quick: a reduced budget that fits a 2-core machine in about 1.5 hours (trends, not the
     paper's numbers). paper: 5 seeds at the paper's episode counts (5x10^4 predator-prey,
-    4x10^4 navigation), for a cluster or a long night. nonstationary: MIRA, MIRA-w, MADDPG
-    and the noise control against a mixture, a switching and a learning prey, with
-    crossplay against a held-out type (quick budget: 1,000 episodes, 2 seeds;
-    nonstationary-full: 5,000 episodes, 3 seeds). Re-running resumes.
+    4x10^4 navigation), for a cluster or a long night. nonstationary: MIRA, MIRA-literal,
+    MIRA-w, MADDPG and the masac-noise, masac-rnn and masac-oracle controls against a
+    mixture, a switching and a learning prey, with crossplay against a held-out type
+    (quick budget: 1,000 episodes, 2 seeds; nonstationary-full: 5,000 episodes, 5 seeds).
+    Re-running resumes.
 
     Args:
         profile: quick, paper, nonstationary or nonstationary-full (see docs/sweeps.md for what each runs).
