@@ -368,3 +368,37 @@ def test_interrupted_and_resumed_run_is_the_straight_run(tmp_path, algo) -> None
     for k, v in ref["algo"]["module"].items():
         assert torch.equal(ck["algo"]["module"][k], v), k
     assert rows[-1]["updates"] > 0
+
+
+def test_crossplay_tells_the_oracle_each_type_it_knows_and_skips_the_others(tmp_path) -> None:
+    """``mira crossplay`` plays an oracle run against a type of its training pool as a
+    mixture of that one type, so its input is that type's one-hot (by name, whatever the
+    type's place in the evaluation env's pool); a type it never met has no input, and the
+    cell says n/a rather than failing or playing it on a wrong input."""
+    from mira_marl.analysis import crossplay as xp
+
+    cfg = small_run(tmp_path / "oracle", "masac-oracle")
+    cfg.env_option = ["prey_policy=mixture", "prey_pool=shy_0,shy_1"]
+    cfg.schedule = ScheduleConfig(episodes=16, warmup_steps=100)
+    Runner(cfg).run()
+    seen: list[torch.Tensor] = []
+    real_load = xp.load_policy
+
+    def load_and_watch(*args, **kwargs):
+        run_cfg, algo, info = real_load(*args, **kwargs)
+        algo.actor.net.register_forward_pre_hook(lambda _m, a: seen.append(a[0].detach()))
+        return run_cfg, algo, info
+
+    xp.load_policy = load_and_watch
+    try:
+        result = xp.crossplay([("oracle", [cfg.run_dir])], ["shy_1", "still"], episodes=4)
+    finally:
+        xp.load_policy = real_load
+    rows = {r["prey"]: r for r in result["rows"]}
+    assert rows["shy_1"]["playable"] and rows["shy_1"]["seen_in_training"]
+    assert torch.isfinite(torch.tensor(rows["shy_1"]["mean"]))
+    assert not rows["still"]["playable"] and torch.isnan(torch.tensor(rows["still"]["mean"]))
+    one_hot = torch.cat([x[..., -2:].reshape(-1, 2) for x in seen])  # the type's input
+    assert torch.equal(one_hot, torch.tensor([[0.0, 1.0]]).expand_as(one_hot))
+    md = xp.write_crossplay(result, tmp_path / "xp").read_text()
+    assert "n/a" in md

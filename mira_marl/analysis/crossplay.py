@@ -84,7 +84,11 @@ def parse_teams(
 
 def trained_prey(cfg) -> tuple[str, ...]:
     """The prey types a run met in training (its pool for a mixture)."""
-    opts = {**scenario_options(cfg.env), **parse_options(cfg.env_option)}
+    return _trained(cfg.env, cfg.env_option)
+
+
+def _trained(env: str, env_option: Sequence[str]) -> tuple[str, ...]:
+    opts = {**scenario_options(env), **parse_options(env_option)}
     policy = opts.get("prey_policy")
     if policy == MIXTURE:
         pool = opts.get("prey_pool") or DEFAULT_PREY_POOL
@@ -115,6 +119,24 @@ def _check_prey_run(cfg, run_dir: Path) -> None:
         )
 
 
+def _prey_for(algo: Any, cfg: Any, kind: str) -> dict[str, Any] | None:
+    """The scenario options that make a run's prey play ``kind``. An algorithm that acts
+    on the prey's hidden type (``Capabilities.hidden_input``: the ``masac-oracle``
+    control) is told it through a mixture of that one type, which names it, so that the
+    oracle's input is the type's own; it has no input for a type outside the pool it
+    trained against, nor for a mixture holding one, and then there is nothing to play
+    (None)."""
+    caps = getattr(algo, "capabilities", None)
+    if caps is None or not caps.hidden_input:
+        return prey_overrides(kind)
+    pool = trained_prey(cfg)
+    if kind == MIXTURE:
+        return None if set(DEFAULT_PREY_POOL) - set(pool) else prey_overrides(kind)
+    if kind not in pool:
+        return None
+    return {"prey_policy": MIXTURE, "prey_pool": (kind,), "prey_switch": 0}
+
+
 def crossplay(
     teams: Sequence[tuple[str, Sequence[Path]]],
     prey_types: Sequence[str],
@@ -125,7 +147,9 @@ def crossplay(
     trust_env: Collection[str] = (),
 ) -> dict[str, Any]:
     """Mean return (95% CI) of every team against every prey type (``trust_env``: the
-    ``MODULE:FACTORY`` envs the runs' config.json may build, see ``load_run_config``)."""
+    ``MODULE:FACTORY`` envs the runs' config.json may build, see ``load_run_config``). A
+    cell a team cannot play (an oracle against a type outside its training pool) has
+    ``playable`` False and NaN numbers."""
     _check_prey_types(prey_types)
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {episodes}")
@@ -139,8 +163,13 @@ def crossplay(
             seen.update(trained_prey(cfg))
             means = []
             for kind in prey_types:
+                overrides = _prey_for(algo, cfg, kind)
+                if overrides is None:  # an oracle has no input for a type it never met
+                    means.append(math.nan)
+                    all_eps.append(np.full(episodes, math.nan))
+                    continue
                 torch.manual_seed(seed)
-                env = eval_envs(cfg, min(episodes, 256), seed, prey_overrides(kind))
+                env = eval_envs(cfg, min(episodes, 256), seed, overrides)
                 reward, _ = rollout_steps(algo, env, episodes)
                 returns = reward.sum(1).double().numpy()  # [episodes]
                 means.append(returns.mean())
@@ -148,7 +177,11 @@ def crossplay(
             per_run.append(means)
         per_run_arr = np.array(per_run)  # [runs, types]
         for j, kind in enumerate(prey_types):
-            if len(runs) >= 2:
+            playable = not np.isnan(per_run_arr[:, j]).any()
+            if not playable:
+                mean = lo = hi = math.nan
+                unit = "seeds" if len(runs) >= 2 else "episodes"
+            elif len(runs) >= 2:
                 mean, lo, hi = t_interval(per_run_arr[:, j])
                 unit = "seeds"
             else:
@@ -159,6 +192,7 @@ def crossplay(
                     "team": label,
                     "prey": kind,
                     "seen_in_training": kind in seen,
+                    "playable": playable,
                     "mean": mean,
                     "ci_low": lo,
                     "ci_high": hi,
@@ -281,7 +315,16 @@ def evaluate_sweep(
     written = []
     teams = tag_teams(runs, CROSSPLAY_TAG)
     if teams:
-        types = list(DEFAULT_PREY_POOL)
+        # Every type of the scenario's default pool, and the types the teams trained
+        # against where those are others (a sweep on another pool).
+        trained = [
+            t
+            for _, group in teams
+            for r in group
+            for t in _trained(r.config["env"], r.config.get("env_option", []))
+            if t in SCRIPTED_POLICIES
+        ]
+        types = list(dict.fromkeys([*DEFAULT_PREY_POOL, *trained]))
         sources = {"trials": team_trials(teams), "episodes": episodes, "prey_types": types}
         if _stored_sources(sweep_dir, CROSSPLAY_DIR) != sources:
             dirs = [(label, [r.run_dir for r in group]) for label, group in teams]
@@ -376,7 +419,8 @@ def _heatmap(teams, types, cell, path: Path) -> None:
         for j, k in enumerate(types):
             r = cell[(t, k)]
             half = (r["ci_high"] - r["ci_low"]) / 2 if not math.isnan(r["ci_low"]) else math.nan
-            text = f"{r['mean']:.0f}" + ("" if math.isnan(half) else f"\n±{half:.0f}")
+            text = "n/a" if math.isnan(r["mean"]) else f"{r['mean']:.0f}"
+            text += "" if math.isnan(half) else f"\n±{half:.0f}"
             text += "*" if r["seen_in_training"] else ""
             ax.text(j, i, text, ha="center", va="center", color="w", fontsize=8)
     ax.set_xlabel("prey type (*: seen in training)")

@@ -200,7 +200,10 @@ def team_trials(teams: Sequence[tuple[str, Sequence[RunRecord]]]) -> dict[str, l
 
 
 def interval_text(mean: float, lo: float, hi: float) -> str:
-    """``"9.1 [0.2, 18.1]"``: a mean and its 95% CI (the mean alone where there is none)."""
+    """``"9.1 [0.2, 18.1]"``: a mean and its 95% CI (the mean alone where there is none;
+    ``n/a`` where there is no mean: a cell that could not be played)."""
+    if math.isnan(mean):
+        return "n/a"
     if math.isnan(lo):
         return f"{mean:.1f}"
     return f"{mean:.1f} [{lo:.1f}, {hi:.1f}]"
