@@ -15,7 +15,9 @@ half of the episodes it has (``late_metric_summary``), and the code it ran; with
 first reach a return of R, and per variant their mean. For every two variants with
 finished runs: the difference of their mean CRs with a Welch 95% CI, an exact permutation
 p and the TOST equivalence verdict at ``--margin`` (``mira_marl.analysis.stats.compare_arms``, as
-``mira report`` prints them). Writes ``OUT/compare.md``, ``OUT/compare.json``,
+``mira report`` prints them); with ``--decide N``, also the verdict in the words of the
+pre-registered rule (``stats.decision``), "not yet tested" while an arm has fewer than N
+finished runs. Writes ``OUT/compare.md``, ``OUT/compare.json``,
 ``OUT/comparisons.json`` (the comparisons' numbers) and ``OUT/<env>.png``.
 """
 
@@ -33,6 +35,7 @@ from mira_marl.analysis.stats import (
     MAX_EXACT_SPLITS,
     compare_arms,
     comparison_cells,
+    decision,
 )
 from mira_marl.core.provenance import provenance
 from mira_marl.training.io import read_csv
@@ -114,6 +117,24 @@ def comparison_lines(comparisons: list[dict], margin: float) -> list[str]:
     return lines
 
 
+def decision_lines(comparisons: list[dict], min_runs: int) -> list[str]:
+    """Each comparison's verdict in the rule's words (``stats.decision``)."""
+    if not comparisons:
+        return []
+    lines = [
+        "",
+        f"Verdict by the pre-registered rule (`stats.decision`; {min_runs} finished runs per "
+        "arm required):",
+        "",
+        "| A | B | verdict |",
+        "| --- | --- | --- |",
+    ]
+    for c in comparisons:
+        c["verdict"] = decision(c, min_runs)
+        lines.append(f"| {c['a']} | {c['b']} | {c['verdict']} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR")
@@ -133,7 +154,18 @@ def main(argv: list[str] | None = None) -> dict:
         default=15.0,
         help="equivalence margin of the TOST between variants, in CR units (default 15)",
     )
+    p.add_argument(
+        "--decide",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also each comparison's verdict by the pre-registered rule (stats.decision): "
+        "better, worse, equivalent within the margin or not distinguishable, and not yet "
+        "tested while an arm has fewer than N finished runs",
+    )
     args = p.parse_args(argv)
+    if args.decide is not None and args.decide < 2:
+        p.error(f"--decide must be >= 2 (finished runs per arm), got {args.decide}")
     if args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
     if not (math.isfinite(args.margin) and args.margin > 0):
@@ -204,6 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
             lines.append(f"| {label} | {cells} | {mean} | {len(got)}/{len(hits)} |")
     comparisons = compare_variants(groups, args.margin)
     lines += comparison_lines(comparisons, args.margin)
+    if args.decide is not None:
+        lines += decision_lines(comparisons, args.decide)
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {
         label: [{k: v for k, v in r.items() if k != "returns"} for r in runs]

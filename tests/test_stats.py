@@ -233,3 +233,39 @@ def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
     assert "not shown equivalent within +-20" in text
     with pytest.raises(SystemExit):
         load_script("compare_runs").main([*args[:4], "--margin", "-1", *runs])
+
+
+def test_decision_uses_the_pre_registered_words_in_order() -> None:
+    """better / worse need the Welch CI off 0 and permutation p < 0.05 (3 vs 3 can never
+    reach that: its smallest p is 0.1); equivalent needs TOST; otherwise not
+    distinguishable; too few runs: not yet tested."""
+    apart = [float(v) for v in range(10)]
+    high = compare_arms([v + 100 for v in apart], apart)
+    assert stats.decision(high) == "better"
+    assert stats.decision(compare_arms(apart, [v + 100 for v in apart])) == "worse"
+    assert stats.decision(high, min_runs=11) == "not yet tested"
+    # Every value of one arm above the other's, yet 3 vs 3: not "better".
+    assert stats.decision(compare_arms([110.0, 111, 112], [1.0, 2, 3])) == "not distinguishable"
+    same = compare_arms([v + 0.5 for v in apart], apart, margin=15)
+    assert stats.decision(same) == "equivalent within +-15"
+    assert stats.decision(compare_arms([0.0, 40, 80], [10.0, 50, 90])) == "not distinguishable"
+
+
+def test_compare_runs_decides_by_the_rule_when_asked(tmp_path) -> None:
+    runs = []
+    for label, base in (("a", 100.0), ("b", 50.0)):
+        for s in range(3):
+            run = tmp_path / f"{label}{s}"
+            run.mkdir()
+            rows = "\n".join(f"{i + 1},{25 * (i + 1)},{base + s}" for i in range(200))
+            (run / "episodes.csv").write_text("episode,env_steps,return\n" + rows + "\n")
+            (run / "summary.json").write_text("{}")
+            runs.append(f"{label}={run}")
+    out = tmp_path / "cmp"
+    load_script("compare_runs").main(
+        ["--env", "predator_prey", "--out", str(out), "--decide", "10", *runs]
+    )
+    text = (out / "compare.md").read_text()
+    assert "| a | b | not yet tested |" in text
+    (c,) = json.loads((out / "comparisons.json").read_text())
+    assert c["verdict"] == "not yet tested"

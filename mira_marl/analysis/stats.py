@@ -327,6 +327,25 @@ def compare_arms(
     return out
 
 
+def decision(c: dict[str, Any], min_runs: int = 0, alpha: float = 0.05) -> str:
+    """The words a pre-registered comparison's rule allows (results/mira-vs-masac/
+    protocol.md), from a ``compare_arms`` result at 95% confidence, in this order:
+    "better" (Welch CI above 0 and permutation p < ``alpha``), "worse" (below 0 and p <
+    ``alpha``), "equivalent within +-M" (TOST rejects both one-sided hypotheses at
+    ``alpha``: the 90% CI inside the margin), else "not distinguishable"; "not yet
+    tested" while an arm has fewer than ``min_runs`` runs."""
+    if min(c["n_a"], c["n_b"]) < max(min_runs, 2):
+        return "not yet tested"
+    significant = c["perm_p"] < alpha
+    if significant and c["ci_low"] > 0:
+        return "better"
+    if significant and c["ci_high"] < 0:
+        return "worse"
+    if c["equivalent"]:
+        return f"equivalent within +-{c['margin']:g}"
+    return "not distinguishable"
+
+
 def comparison_cells(c: dict[str, Any], digits: int = 1) -> list[str]:
     """A ``compare_arms`` result as table cells: n, difference [Welch CI], Welch p,
     permutation p (exact or Monte-Carlo, with its count), TOST verdict at the margin."""
