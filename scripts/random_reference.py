@@ -2,7 +2,7 @@
 
     python scripts/random_reference.py [--episodes 2000] [--seed 12345]
         [--envs predator_prey cooperative_navigation] [--actions continuous]
-        [--nonstationary] [--out results/random]
+        [--nonstationary] [--prey-types TYPE ...] [--out results/random]
 
 Runs the random policy (uniform actions over the action space, the warm-up's) for
 ``--episodes`` episodes per scenario at its default settings (predator-prey with the
@@ -18,7 +18,9 @@ sums it) and ``summary.json``: per setting the mean, the population std (ddof 0)
 ``--nonstationary`` measures predator-prey in the settings of ``mira reproduce --profile
 nonstationary`` instead (``profiles.nonstationary_settings``: the mixture prey, the
 switching prey, and the learning prey, which then acts randomly too), named
-``predator_prey-<setting>``.
+``predator_prey-<setting>``. ``--prey-types T ...`` also measures predator-prey against
+each scripted prey type alone (``predator_prey-prey-<T>``: a crossplay cell's
+reference).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import torch
 
 from mira_marl.analysis.stats import summarize
 from mira_marl.core.provenance import provenance
+from mira_marl.envs.scripted import SCRIPTED_POLICIES
 from mira_marl.experiments.profiles import nonstationary_settings
 from mira_marl.training import io
 from mira_marl.training.config import TrainConfig
@@ -40,6 +43,18 @@ from mira_marl.training.evaluation import random_returns
 SCENARIOS = ("predator_prey", "cooperative_navigation")
 #: Episodes of a CR (its standard error is reported beside the per-episode spread).
 CR_WINDOW = 100
+
+
+def prey_type_settings(types: list[str], actions: str) -> dict[str, TrainConfig]:
+    """Predator-prey against each scripted prey type alone (``prey_policy=TYPE``), named
+    ``predator_prey-prey-<TYPE>``: the random team's reference for a crossplay cell."""
+    algo = "vdn" if actions == "discrete" else "masac"
+    return {
+        f"predator_prey-prey-{t}": TrainConfig(
+            env="predator_prey", algo=algo, actions=actions, env_option=[f"prey_policy={t}"]
+        )
+        for t in types
+    }
 
 
 def settings(envs: list[str], actions: str, nonstationary: bool) -> dict[str, TrainConfig]:
@@ -84,11 +99,22 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--envs", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
     p.add_argument("--actions", default="continuous", choices=("continuous", "discrete"))
     p.add_argument("--nonstationary", action="store_true")
+    p.add_argument(
+        "--prey-types",
+        nargs="+",
+        default=[],
+        metavar="TYPE",
+        help="also predator-prey against each of these scripted prey types alone",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("results/random"))
     args = p.parse_args(argv)
     if args.episodes < 2:
         p.error("--episodes must be >= 2")
+    allowed = sorted(SCRIPTED_POLICIES)
+    bad = [t for t in args.prey_types if t not in SCRIPTED_POLICIES]
+    if bad:
+        p.error(f"--prey-types: unknown prey types {bad}; allowed: {allowed}")
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     result: dict = {
@@ -101,7 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
         ),
         "settings": {},
     }
-    for name, cfg in settings(args.envs, args.actions, args.nonstationary).items():
+    todo = settings(args.envs, args.actions, args.nonstationary)
+    todo |= prey_type_settings(args.prey_types, args.actions)
+    for name, cfg in todo.items():
         returns, summary = measure(cfg, args.episodes, args.seed)
         rows = [{"episode": i + 1, "return": r} for i, r in enumerate(returns)]
         io.write_csv(args.out / f"episodes-{name}.csv", rows, ("episode", "return"))

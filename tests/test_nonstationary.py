@@ -549,3 +549,23 @@ def test_pool_check_tells_a_pool_that_rewards_the_type_from_one_that_does_not(tm
     assert json.loads(out.read_text())["gap"] == shy["gap"]
     plain = check.main(["--pool", "still,random", "--envs", "300"])
     assert plain["blind"]["play"] == "rush" and plain["gap"] == 0.0
+
+
+def test_random_reference_per_prey_type(tmp_path) -> None:
+    """``scripts/random_reference.py --prey-types``: one setting per type, each measured
+    with that prey alone (a flee prey is touched less than a still one); an unknown type
+    is refused before any work."""
+    from tests.script_loader import load_script
+
+    ref = load_script("random_reference")
+    out = ref.main(
+        ["--envs", "predator_prey", "--prey-types", "still", "flee", "--episodes", "300",
+         "--out", str(tmp_path)]
+    )  # fmt: skip
+    got = out["settings"]
+    assert got["predator_prey-prey-still"]["settings"]["env_option"] == ["prey_policy=still"]
+    assert got["predator_prey-prey-flee"]["mean"] < got["predator_prey-prey-still"]["mean"]
+    assert (tmp_path / "episodes-predator_prey-prey-flee.csv").exists()
+    with pytest.raises(SystemExit):
+        ref.main(["--prey-types", "sleepy", "--out", str(tmp_path / "no")])
+    assert not (tmp_path / "no").exists()
