@@ -750,8 +750,13 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     assert "4 evaluation episodes per run and type" in text and "computed from other" not in text
     assert "## Non-stationary opponents" in text
     assert "| algorithm | CR mixture | CR switching | CR learning | prey CR learning |" in text
-    # Crossplay marks the held-out type as never met; adaptation has its table and figure.
-    assert "never met: landmark" in text and (rep / "crossplay" / "crossplay.png").exists()
+    # Crossplay plays the default pool's types (none met in training: the suite trains
+    # on the shy pool) and the trained ones; adaptation has its table and figure.
+    from mira_marl.experiments.profiles import HELD_OUT, TRAIN_POOL
+
+    assert "never met: random, flee, still, circle, landmark" in text and HELD_OUT in text
+    assert all(f"| {t} " in text or f" {t} |" in text for t in TRAIN_POOL)
+    assert (rep / "crossplay" / "crossplay.png").exists()
     assert "Adaptation after a switch" in text and (rep / "adaptation" / "adaptation.png").exists()
     table = list(csv.DictReader((rep / "tables" / "nonstationary.csv").read_text().splitlines()))
     assert {(r["setting"], r["team"]) for r in table} >= {

@@ -11,9 +11,10 @@ Each profile returns sweep groups (``mira_marl.experiments.sweep.SweepGroup``):
 
 ``nonstationary`` (quick budget) and ``nonstationary-full`` test the paper's claim where it
 could hold, against opponents that change (``NONSTATIONARY``): MIRA (the default reading
-and Algorithms 1-2's literal one), MIRA-w, MADDPG and the masac-noise control on
-predator-prey against a mixture prey of hidden type, a prey whose type switches within
-the episode, and a prey that learns (MASAC, the same for every predator algorithm); the
+and Algorithms 1-2's literal one), MIRA-w, MADDPG and the masac-noise, masac-rnn and
+masac-oracle controls on predator-prey against a mixture prey of hidden type (the shy
+types, ``TRAIN_POOL``), a prey whose type switches within the episode, and a prey that
+learns (MASAC, the same for every predator algorithm); the
 report plays the mixture-trained teams against every type, the held-out one included
 (crossplay), and measures adaptation after a switch.
 
@@ -118,10 +119,14 @@ NONSTATIONARY_ALGOS = [
     "masac-rnn",
     "masac-oracle",
 ]
-#: The prey types the mixture and switching settings train against; HELD_OUT is never
-#: met in training, and crossplay plays it.
-TRAIN_POOL = ("random", "flee", "still", "circle")
-HELD_OUT = "landmark"
+#: The prey types the mixture and switching settings train against: the shy types, still
+#: until predator k comes near and then fleeing that one, so that which predator must
+#: hold back depends on the hidden type (the pool on which knowing the type is worth
+#: something: docs/research/nonstationary.md). HELD_OUT, a prey that looks like every
+#: one of them from afar and never flees, is never met in training; crossplay plays it
+#: (with the scenario's default pool).
+TRAIN_POOL = ("shy_0", "shy_1", "shy_2")
+HELD_OUT = "still"
 #: Steps between switches of the switching prey (an episode has 25).
 SWITCH_EVERY = 10
 
