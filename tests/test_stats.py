@@ -211,7 +211,9 @@ def _csv(path):
         return list(csv.DictReader(f))
 
 
-def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
+def _two_arms(tmp_path) -> list[str]:
+    """Runs ``a0..a2`` (returns 100, 101, 102) and ``b0..b2`` (50, 51, 52), 200 episodes
+    each, as ``LABEL=RUN_DIR`` arguments of compare_runs."""
     runs = []
     for label, base in (("a", 100.0), ("b", 50.0)):
         for s in range(3):
@@ -222,6 +224,11 @@ def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
             (run / "episodes.csv").write_text("episode,env_steps,return\n" + rows + "\n")
             (run / "summary.json").write_text("{}")
             runs.append(f"{label}={run}")
+    return runs
+
+
+def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
+    runs = _two_arms(tmp_path)
     out = tmp_path / "cmp"
     args = ["--env", "predator_prey", "--out", str(out), "--margin", "20", *runs]
     load_script("compare_runs").main(args)
@@ -252,15 +259,7 @@ def test_decision_uses_the_pre_registered_words_in_order() -> None:
 
 
 def test_compare_runs_decides_by_the_rule_when_asked(tmp_path) -> None:
-    runs = []
-    for label, base in (("a", 100.0), ("b", 50.0)):
-        for s in range(3):
-            run = tmp_path / f"{label}{s}"
-            run.mkdir()
-            rows = "\n".join(f"{i + 1},{25 * (i + 1)},{base + s}" for i in range(200))
-            (run / "episodes.csv").write_text("episode,env_steps,return\n" + rows + "\n")
-            (run / "summary.json").write_text("{}")
-            runs.append(f"{label}={run}")
+    runs = _two_arms(tmp_path)
     out = tmp_path / "cmp"
     load_script("compare_runs").main(
         ["--env", "predator_prey", "--out", str(out), "--decide", "10", *runs]
