@@ -26,9 +26,9 @@ Writes the table and the summary to ``--out`` as JSON when asked.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 
@@ -36,6 +36,7 @@ from mira_marl.core.provenance import provenance
 from mira_marl.envs.make import make_vec_env
 from mira_marl.envs.mpe import MPEVecEnv
 from mira_marl.envs.scripted import SHY_RADIUS, direction_to_action
+from mira_marl.training import io
 
 Play = Callable[[MPEVecEnv], torch.Tensor]
 
@@ -127,8 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
         "provenance": provenance(),
     }
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(summary, f, indent=2)
+        io.write_json(Path(args.out), summary)  # atomic: never a half-written file
     return summary
 
 
