@@ -644,12 +644,7 @@ class MIRA(WorldModelPart):
             (z_noise, next_noise, eps_next),
             torch.tensor(beta, device=real.obs.device),
         )
-        self.critic_opt.zero_grad(set_to_none=True)
-        self.encoder_opt.zero_grad(set_to_none=True)
-        (critic_loss + encoder_loss).sum().backward()  # seed-batched: each seed's own gradient
-        self._clip(self.critic.parameters())
-        self.critic_opt.step()
-        self.encoder_opt.step()
+        self._critic_and_encoder_step(critic_loss, encoder_loss, step_encoder=True)
         metrics.update(extra)
         metrics.update(self._compiled_actor_update(batch, zs[0].detach(), zs[1].detach()))
         metrics.update(self._latent_metrics(Posterior(*post), critic_loss, q_mean, beta))
@@ -704,15 +699,23 @@ class MIRA(WorldModelPart):
         step where it trains; ``at``: (windows, real, back). Returns (critic loss, mean Q)."""
         windows, real, back = at
         critic_loss, q_mean = self._critic_loss_z(batch, zs)
+        encoder_loss = self._encoder_loss(post, beta, windows, real, back, learn_z, metrics)
+        self._critic_and_encoder_step(critic_loss, encoder_loss, step_encoder=learn_z)
+        return critic_loss, q_mean
+
+    def _critic_and_encoder_step(
+        self, critic_loss: torch.Tensor, encoder_loss: torch.Tensor, step_encoder: bool
+    ) -> None:
+        """One gradient of the critic's loss plus the encoder's, the critic's clipped, then
+        the critic's Adam step and (``step_encoder``) the encoder's; eager and compiled
+        updates alike."""
         self.critic_opt.zero_grad(set_to_none=True)
         self.encoder_opt.zero_grad(set_to_none=True)
-        encoder_loss = self._encoder_loss(post, beta, windows, real, back, learn_z, metrics)
         (critic_loss + encoder_loss).sum().backward()  # seed-batched: each seed's own gradient
         self._clip(self.critic.parameters())
         self.critic_opt.step()
-        if learn_z:
+        if step_encoder:
             self.encoder_opt.step()
-        return critic_loss, q_mean
 
     def _posterior(
         self,
