@@ -164,14 +164,13 @@ def main(argv: list[str] | None = None) -> None:
         f"steps of {variants['eager'].num_envs} envs, medians"
     )
     print(f"{'variant':<10} {'learn ms/step':>14} {'collect ms/step':>16} {'env steps/s':>12}")
-    rate = {}
-    for n in names:
-        collect = statistics.median(c for c, _ in phases[n])
-        learn = statistics.median(x for _, x in phases[n])
-        per_step = statistics.median(c + x for c, x in phases[n])
-        rate[n] = variants[n].num_envs / per_step
-        print(f"{n:<10} {learn * 1e3:>14.2f} {collect * 1e3:>16.2f} {rate[n]:>12.0f}")
+    # Medians over the blocks, seconds per vector step: each phase, and the whole step.
+    collect = {n: statistics.median(c for c, _ in phases[n]) for n in names}
     learn = {n: statistics.median(x for _, x in phases[n]) for n in names}
+    per_step = {n: statistics.median(c + x for c, x in phases[n]) for n in names}
+    rate = {n: variants[n].num_envs / per_step[n] for n in names}
+    for n in names:
+        print(f"{n:<10} {learn[n] * 1e3:>14.2f} {collect[n] * 1e3:>16.2f} {rate[n]:>12.0f}")
     first = {n: variants[n].compile_s for n in names}
     print(
         f"compile time: {first['compiled']:.1f} s (the compiled run's first learning step; "
@@ -182,11 +181,9 @@ def main(argv: list[str] | None = None) -> None:
         f"{learn['eager'] / floor:.2f}x it, compiled {learn['compiled'] / floor:.2f}x"
     )
     print(f"learn phase eager/compiled {learn['eager'] / learn['compiled']:.2f}")
-    collect = {n: statistics.median(c for c, _ in phases[n]) for n in names}
-    eager_step = statistics.median(c + x for c, x in phases["eager"])
     print(
-        f"ceiling {eager_step / (floor + collect['compiled']):.2f} (compiled/eager with the "
-        "compiled learn phase at its matmul floor)"
+        f"ceiling {per_step['eager'] / (floor + collect['compiled']):.2f} (compiled/eager "
+        "with the compiled learn phase at its matmul floor)"
     )
     print(f"compiled/eager {rate['compiled'] / rate['eager']:.2f}")
 

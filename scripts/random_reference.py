@@ -45,10 +45,16 @@ SCENARIOS = ("predator_prey", "cooperative_navigation")
 CR_WINDOW = 100
 
 
+def acting_algo(actions: str) -> str:
+    """An algorithm that takes ``actions`` (discrete or continuous); the random policy only
+    borrows its action kind."""
+    return "vdn" if actions == "discrete" else "masac"
+
+
 def prey_type_settings(types: list[str], actions: str) -> dict[str, TrainConfig]:
     """Predator-prey against each scripted prey type alone (``prey_policy=TYPE``), named
     ``predator_prey-prey-<TYPE>``: the random team's reference for a crossplay cell."""
-    algo = "vdn" if actions == "discrete" else "masac"
+    algo = acting_algo(actions)
     return {
         f"predator_prey-prey-{t}": TrainConfig(
             env="predator_prey", algo=algo, actions=actions, env_option=[f"prey_policy={t}"]
@@ -61,7 +67,7 @@ def settings(envs: list[str], actions: str, nonstationary: bool) -> dict[str, Tr
     """Setting name -> the config it runs in. The algorithm only fixes which action kinds
     are allowed (and, for the learning prey, that the prey is a learner); the random
     policy ignores it."""
-    algo = "vdn" if actions == "discrete" else "masac"
+    algo = acting_algo(actions)
     if not nonstationary:
         return {env: TrainConfig(env=env, algo=algo, actions=actions) for env in envs}
     return {
