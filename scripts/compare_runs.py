@@ -118,7 +118,7 @@ def comparison_lines(comparisons: list[dict], margin: float) -> list[str]:
 
 
 def decision_lines(comparisons: list[dict], min_runs: int) -> list[str]:
-    """Each comparison's verdict in the rule's words (``stats.decision``)."""
+    """Each comparison's verdict (``verdict``: ``stats.decision``'s words) as a table."""
     if not comparisons:
         return []
     lines = [
@@ -130,7 +130,6 @@ def decision_lines(comparisons: list[dict], min_runs: int) -> list[str]:
         "| --- | --- | --- |",
     ]
     for c in comparisons:
-        c["verdict"] = decision(c, min_runs)
         lines.append(f"| {c['a']} | {c['b']} | {c['verdict']} |")
     return lines
 
@@ -237,6 +236,8 @@ def main(argv: list[str] | None = None) -> dict:
     comparisons = compare_variants(groups, args.margin)
     lines += comparison_lines(comparisons, args.margin)
     if args.decide is not None:
+        for c in comparisons:  # kept in comparisons.json too
+            c["verdict"] = decision(c, args.decide)
         lines += decision_lines(comparisons, args.decide)
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {
