@@ -3,6 +3,7 @@ run is flagged and gets no verdict instead of a CR of nan read as "below random"
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import re
@@ -256,3 +257,61 @@ def test_intact_runs_still_load_as_before(tmp_path) -> None:
     runs, missing = load_runs(out)
     assert not missing and [r.trial.name for r in runs] == [t.name for t in trials]
     assert all(r.damage is None and r.returns.size == EPISODES for r in runs)
+
+
+# ----------------------------------------------------------- arms against mira-w, gap closed
+def test_the_report_reads_each_arm_against_mira_w_and_the_gap_it_closes(tmp_path) -> None:
+    """Per setting: arm - mira-w with its Welch CI, and (arm - mira-w) / (oracle - mira-w);
+    a setting where the oracle gains nothing clear gets no gap (it would be noise over
+    noise)."""
+    out = tmp_path / "ns"
+    # mixture: mira-w ~ 40, mira ~ 70, oracle ~ 100 -> mira closes half the gap.
+    # learning: the oracle no better than mira-w -> the gap is undefined.
+    level = {("mixture", "mira-w"): 40.0, ("mixture", "mira"): 70.0,
+             ("mixture", "masac-oracle"): 100.0, ("learning", "mira-w"): 50.0,
+             ("learning", "mira"): 51.0, ("learning", "masac-oracle"): 50.5}  # fmt: skip
+    groups = [
+        sw.SweepGroup(
+            ["mira-w", "mira", "masac-oracle"],
+            ["predator_prey"],
+            [0, 1, 2, 3],
+            {"schedule.episodes": EPISODES},
+            tag=tag,
+        )
+        for tag in ("mixture", "learning")
+    ]
+    trials = sw.expand(groups)
+    sw.write_manifest(out, trials, groups)
+    for t in trials:
+        run = sw.trial_dir(out, t)
+        run.mkdir(parents=True)
+        config = {"algo": t.algo, "env": "predator_prey", "env_option": [f"tag={t.tag}"],
+                  "seed": t.seed, "schedule": {"episodes": EPISODES, "max_cycles": 25}}  # fmt: skip
+        (run / "config.json").write_text(json.dumps(config))
+        rng = np.random.default_rng(t.seed)
+        rets = level[(t.tag, t.algo)] + (t.seed - 1.5) * 2.0 + rng.normal(0, 0.5, EPISODES)
+        write_csv(run / "episodes.csv",
+                  [{"episode": i + 1, "env_steps": 25 * (i + 1), "return": float(r)}
+                   for i, r in enumerate(rets)], ("episode", "env_steps", "return"))  # fmt: skip
+        write_csv(run / "metrics.csv", [{"episodes": 8, "train_return": 1.0}])
+        summary = {"episodes": EPISODES, "env_steps": 25 * EPISODES, "wall_time_s": 10.0}
+        (run / "summary.json").write_text(json.dumps(summary))
+    path = build_report(out, bootstrap=500)
+    text = path.read_text()
+    assert "### Against mira-w, per setting" in text
+    rows = {
+        (r["setting"], r["algo"]): r
+        for r in csv.DictReader((path.parent / "tables" / "vs_baseline.csv").open())
+    }
+    assert ("mixture", "mira-w") not in rows  # the baseline is not compared with itself
+    mix = rows[("mixture", "mira")]
+    assert float(mix["diff"]) == pytest.approx(30.0, abs=0.5)
+    assert float(mix["ci_low"]) > 0  # four tight seeds: a clear gain
+    assert float(mix["gap_closed"]) == pytest.approx(0.5, abs=0.02)
+    assert float(mix["gap_ci_low"]) < 0.5 < float(mix["gap_ci_high"])
+    assert not rows[("mixture", "masac-oracle")][
+        "gap_closed"
+    ]  # the oracle's own is 1 by definition
+    learn = re.search(r"\| learning \| mira \|[^\n]*", text)
+    assert learn is not None and "undefined (oracle's gain not clear)" in learn.group(0)
+    assert "not distinguishable" in learn.group(0)  # 51 against 50 with seed spread 2.6

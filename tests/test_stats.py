@@ -15,6 +15,7 @@ from mira_marl.analysis.stats import (
     bootstrap_ci,
     compare_arms,
     comparison_cells,
+    gap_closed,
     iqm,
     permutation_p,
     regularized_beta,
@@ -268,3 +269,20 @@ def test_compare_runs_decides_by_the_rule_when_asked(tmp_path) -> None:
     assert "| a | b | not yet tested |" in text
     (c,) = json.loads((out / "comparisons.json").read_text())
     assert c["verdict"] == "not yet tested"
+
+
+def test_gap_closed_is_the_share_of_the_oracle_gain_and_refuses_a_gain_that_is_noise() -> None:
+    base, oracle = [40.0, 44.0, 48.0], [100.0, 104.0, 108.0]
+    assert gap_closed(base, base, oracle)["ratio"] == pytest.approx(0.0)
+    assert gap_closed(oracle, base, oracle)["ratio"] == pytest.approx(1.0)
+    g = gap_closed([61.0, 64.0, 77.0], base, oracle, resamples=2000)
+    assert g["ratio"] == pytest.approx((np.mean([61, 64, 77]) - 44.0) / 60.0)
+    assert g["ci_low"] < g["ratio"] < g["ci_high"] and g["oracle_clear"]
+    # Beyond the oracle, or below the baseline, the share leaves [0, 1] as it should.
+    assert gap_closed([130.0, 134.0, 138.0], base, oracle)["ratio"] == pytest.approx(1.5)
+    assert gap_closed([10.0, 14.0, 18.0], base, oracle)["ratio"] == pytest.approx(-0.5)
+    # An oracle no better than the baseline: the ratio is flagged, not trusted.
+    noisy = gap_closed([70.0, 75.0, 80.0], base, [30.0, 50.0, 60.0])
+    assert not noisy["oracle_clear"]
+    with pytest.raises(ValueError, match="arm oracle holds a non-finite value"):
+        gap_closed(base, base, [1.0, float("nan")])

@@ -42,8 +42,10 @@ from mira_marl.analysis.stats import (
     Floats,
     compare_arms,
     comparison_cells,
+    gap_closed,
     indistinguishable,
     summarize,
+    welch,
 )
 from mira_marl.core.provenance import commit_of, provenance
 from mira_marl.envs import is_factory_name
@@ -531,7 +533,8 @@ def build_report(
     for env in dict.fromkeys(r.trial.env for r in data.runs):
         md += env_section(rep, env)
     md += ablation_section(rep) + cost_section(rep)
-    md += nonstationary_section(rep) + crossplay_section(rep) + adaptation_section(rep)
+    md += nonstationary_section(rep) + baseline_gap_section(rep)
+    md += crossplay_section(rep) + adaptation_section(rep)
     md += reference_note_section(rep) + unfinished_section(data.missing)
     md += provenance_lines(data.runs)
     for name, table in rep.tables.items():
@@ -1298,6 +1301,74 @@ def nonstationary_section(rep: Report) -> list[str]:
         cells += ["-"] if t in learning else []
     rows.append(cells)
     rep.add_rows("nonstationary", table)
+    return [*md, *_md_table(header, rows), ""]
+
+
+#: The non-stationarity suite's reference arm (MIRA without z: MASAC) and its upper
+#: bound (MASAC told the hidden prey type): what each arm's difference and gap are read
+#: against.
+BASELINE_ARM = "mira-w"
+ORACLE_ARM = "masac-oracle"
+
+
+def baseline_gap_section(rep: Report) -> list[str]:
+    """Per tagged setting, every arm against ``BASELINE_ARM``: the difference of the mean
+    CRs with its Welch 95% CI, and, where the setting has an ``ORACLE_ARM``, the gap
+    closed, ``(arm - mira-w) / (oracle - mira-w)``, with a bootstrap 95% CI. The gap is
+    undefined where the oracle's own gain over mira-w is not clear (its Welch CI reaches
+    0): then knowing the type bought nothing measurable, and no share of it can be read."""
+    runs = [r for r in rep.data.runs if r.trial.tag]
+    if not any(r.trial.algo == BASELINE_ARM for r in runs):
+        return []
+    boot = max(rep.opts.bootstrap, 1)
+    md = [
+        f"### Against {BASELINE_ARM}, per setting",
+        "",
+        f"Difference of the mean CRs (arm - {BASELINE_ARM}) with its Welch 95% CI, "
+        '"not distinguishable" where the CI spans 0; gap closed: (arm - '
+        f"{BASELINE_ARM}) / ({ORACLE_ARM} - {BASELINE_ARM}), the share of the oracle's "
+        "gain the arm recovers, with a 95% percentile-bootstrap CI (each arm's seeds "
+        f'resampled on their own), "undefined" where the {ORACLE_ARM}\'s own gain over '
+        f"{BASELINE_ARM} has a Welch CI that reaches 0.",
+        "",
+    ]
+    rows, table = [], []
+    for tag in dict.fromkeys(r.trial.tag for r in runs):
+        crs = {
+            algo: [rep.of(r)["cr"] for r in runs if r.trial.tag == tag and r.trial.algo == algo]
+            for algo in dict.fromkeys(r.trial.algo for r in runs if r.trial.tag == tag)
+        }
+        base, oracle = crs.get(BASELINE_ARM, []), crs.get(ORACLE_ARM, [])
+        for algo, values in crs.items():
+            if algo == BASELINE_ARM or not values or not base:
+                continue
+            row: dict[str, Any] = {"setting": tag, "algo": algo, "n": len(values),
+                                   "n_base": len(base), "diff": float(np.mean(values) - np.mean(base))}  # fmt: skip
+            if len(values) >= 2 and len(base) >= 2:
+                w = welch(values, base)
+                row |= {"ci_low": w["ci_low"], "ci_high": w["ci_high"], "welch_p": w["p"]}
+                spans = w["ci_low"] <= 0 <= w["ci_high"]
+                word = "not distinguishable" if spans else ("above" if w["ci_low"] > 0 else "below")
+                diff_cell = f"{interval_text(row['diff'], w['ci_low'], w['ci_high'])} {word}"
+            else:
+                diff_cell = f"{row['diff']:.1f} (needs 2 seeds per arm)"
+            gap_cell = "-"
+            if oracle and algo != ORACLE_ARM:
+                g = gap_closed(values, base, oracle, resamples=boot)
+                row |= {"gap_closed": g["ratio"], "gap_ci_low": g["ci_low"],
+                        "gap_ci_high": g["ci_high"], "oracle_clear": g["oracle_clear"]}  # fmt: skip
+                gap_cell = (
+                    f"{g['ratio']:.2f} [{g['ci_low']:.2f}, {g['ci_high']:.2f}]"
+                    if g["oracle_clear"]
+                    else "undefined (oracle's gain not clear)"
+                )
+            rows.append([tag, algo, f"{len(values)} vs {len(base)}", diff_cell, gap_cell])
+            table.append(row)
+    if not rows:
+        return []
+    rep.add_rows("vs_baseline", table)
+    header = ["setting", "arm", "n", f"difference from {BASELINE_ARM} [Welch 95% CI]",
+              "gap closed [95% CI]"]  # fmt: skip
     return [*md, *_md_table(header, rows), ""]
 
 

@@ -377,3 +377,38 @@ COMPARISON_HEADER = (
     "permutation p",
     "TOST",
 )
+
+
+def gap_closed(
+    arm: Floats,
+    base: Floats,
+    oracle: Floats,
+    *,
+    resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The share of the oracle's gain over ``base`` that ``arm`` recovers:
+    ``(mean(arm) - mean(base)) / (mean(oracle) - mean(base))``, with a percentile-bootstrap
+    interval that resamples each arm's seeds on its own (the three arms are independent
+    runs). ``oracle_clear``: the Welch ``confidence`` CI of ``oracle - base`` lies above
+    0. Where it does not, the denominator can be 0 or negative and the ratio means
+    nothing; the caller reports it as undefined (``ratio`` is still given)."""
+    x, b, o = _arm(arm, "arm"), _arm(base, "base"), _arm(oracle, "oracle")
+    gain = float(o.mean() - b.mean())
+    ratio = float(x.mean() - b.mean()) / gain if gain != 0.0 else math.nan
+    clear = b.size >= 2 and o.size >= 2 and welch(o, b, confidence)["ci_low"] > 0
+    rng = np.random.default_rng(seed)
+
+    def means(v: np.ndarray) -> np.ndarray:  # [resamples] bootstrap means of one arm
+        return v[rng.integers(0, v.size, (resamples, v.size))].mean(axis=1)
+
+    mx, mb, mo = means(x), means(b), means(o)
+    denom = mo - mb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        boot = np.where(denom != 0.0, (mx - mb) / denom, np.nan)
+    boot = boot[np.isfinite(boot)]
+    tail = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(boot, [tail, 1.0 - tail]) if boot.size else (math.nan, math.nan)
+    return {"ratio": ratio, "ci_low": float(lo), "ci_high": float(hi),
+            "oracle_gain": gain, "oracle_clear": bool(clear)}  # fmt: skip
