@@ -20,7 +20,11 @@ nonstationary`` instead (``profiles.nonstationary_settings``: the mixture prey, 
 switching prey, and the learning prey, which then acts randomly too), named
 ``predator_prey-<setting>``. ``--prey-types T ...`` also measures predator-prey against
 each scripted prey type alone (``predator_prey-prey-<T>``: a crossplay cell's
-reference).
+reference). ``--against-prey RUN ...`` measures random predators against each
+learning-prey run's trained prey (its final checkpoint, deterministic actions:
+``team_crossplay.random_against_second_team``), named ``against-prey-<RUN name>``, and
+their mean over the runs with a 95% t-interval as ``against-prey`` (the random reference
+of a setting whose prey learns: the prey the predators ended up facing).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from pathlib import Path
 import torch
 
 from mira_marl.analysis.stats import summarize
+from mira_marl.analysis.team_crossplay import random_against_second_team
 from mira_marl.core.provenance import provenance
 from mira_marl.envs.scripted import SCRIPTED_POLICIES
 from mira_marl.experiments.profiles import nonstationary_settings
@@ -112,6 +117,14 @@ def main(argv: list[str] | None = None) -> dict:
         metavar="TYPE",
         help="also predator-prey against each of these scripted prey types alone",
     )
+    p.add_argument(
+        "--against-prey",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="RUN",
+        help="learning-prey run directories: random predators against each one's trained prey",
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("results/random"))
     args = p.parse_args(argv)
@@ -145,6 +158,27 @@ def main(argv: list[str] | None = None) -> dict:
             f"{name}: {summary['mean']:.2f} +- {summary['std']:.2f} per episode "
             f"(n {summary['n']}, 95% CI of the mean [{lo:.2f}, {hi:.2f}], "
             f"SE of a {CR_WINDOW}-episode mean {summary['cr_se']:.2f})"
+        )
+    if args.against_prey:
+        against = random_against_second_team(
+            args.against_prey, episodes=args.episodes, seed=args.seed
+        )
+        for row in against["runs"]:
+            name = f"against-prey-{Path(row['run']).name}"
+            returns = row.pop("returns")
+            rows = [{"episode": i + 1, "return": r} for i, r in enumerate(returns)]
+            io.write_csv(args.out / f"episodes-{name}.csv", rows, ("episode", "return"))
+            stats = summarize(returns)
+            result["settings"][name] = {**row, "ci95_mean": [stats["ci_low"], stats["ci_high"]],
+                                        "std": stats["std"]}  # fmt: skip
+            print(f"{name}: {row['mean']:.2f} +- {stats['std']:.2f} per episode (n {row['n']})")
+        result["settings"]["against-prey"] = {
+            k: against[k]
+            for k in ("env", "env_option", "episodes", "seed", "mean", "ci_low", "ci_high")
+        } | {"runs": len(against["runs"]), "ci_over": "runs (t-interval)"}
+        print(
+            f"against-prey: {against['mean']:.2f} [{against['ci_low']:.2f}, "
+            f"{against['ci_high']:.2f}] over {len(against['runs'])} run(s)"
         )
     io.write_json(args.out / "summary.json", result)
     return result

@@ -16,7 +16,7 @@ from mira_marl.analysis.diagnostics import probe_targets
 from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.envs import make_parallel_env, make_vec_env
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
-from mira_marl.envs.scripted import CIRCLE_RADIUS, SHY_RADIUS
+from mira_marl.envs.scripted import CIRCLE_RADIUS, SHY_RADIUS, direction_to_action
 from mira_marl.training import io
 from mira_marl.training.runner import Runner
 from tests.test_mira import SMALL_SAC, small_mira, tiny
@@ -569,3 +569,62 @@ def test_random_reference_per_prey_type(tmp_path) -> None:
     with pytest.raises(SystemExit):
         ref.main(["--prey-types", "sleepy", "--out", str(tmp_path / "no")])
     assert not (tmp_path / "no").exists()
+
+
+def test_random_predators_against_a_trained_prey_play_that_prey(tmp_path, monkeypatch) -> None:
+    """``random_reference.py --against-prey RUN``: random predators against the run's own
+    trained prey. The prey's rows come from the run's policy: made to stand still it is
+    touched as often as the scripted still prey is (random predators alike), made to run
+    off it is touched less."""
+    from mira_marl.analysis import team_crossplay as tc
+    from mira_marl.training.config import TrainConfig
+    from mira_marl.training.evaluation import random_returns
+    from tests.script_loader import load_script
+
+    run = tmp_path / "learning"
+    c = tiny(run, algo="masac", episodes=16)
+    c.env_option = ["prey_policy=None"]
+    Runner(c).run()
+    ref = load_script("random_reference")
+    out = ref.main(["--envs", "predator_prey", "--against-prey", str(run), "--episodes", "64",
+                    "--out", str(tmp_path / "ref")])  # fmt: skip
+    got = out["settings"]
+    assert got["against-prey-learning"]["n"] == 64 and got["against-prey"]["runs"] == 1
+    assert got["against-prey-learning"]["checkpoint"].startswith("ckpt_")
+    assert (tmp_path / "ref" / "episodes-against-prey-learning.csv").exists()
+
+    real_load = tc.load_policy
+
+    def prey_acting(rule):
+        class Ruled:  # the trained algorithm, its acts replaced by ``rule(obs)``
+            def __init__(self, algo):
+                self.algo = algo
+
+            def act(self, obs, state, deterministic=True):
+                return rule(obs)
+
+            def __getattr__(self, name):
+                return getattr(self.algo, name)
+
+        def load(*args, **kwargs):
+            cfg, algo, path = real_load(*args, **kwargs)
+            return cfg, Ruled(algo), path
+
+        return load
+
+    rules = {
+        "still": lambda obs: obs.new_zeros((*obs.shape[:2], 5)),
+        # Full thrust at the first predator (the prey's observation holds its offset at
+        # 8:10, after its velocity, position and the two landmarks' offsets).
+        "chase": lambda obs: direction_to_action(obs[..., 8:10], True),
+    }
+    means = {}
+    for name, rule in rules.items():
+        monkeypatch.setattr(tc, "load_policy", prey_acting(rule))
+        means[name] = tc.random_against_second_team([run], episodes=1000, seed=3)["mean"]
+    scripted = random_returns(
+        TrainConfig(env="predator_prey", algo="masac", env_option=["prey_policy=still"]), 1000, 3
+    )
+    se = float(scripted.std()) / 1000**0.5
+    assert abs(means["still"] - float(scripted.mean())) < 4 * 2**0.5 * se
+    assert means["chase"] > means["still"] + 10 * se

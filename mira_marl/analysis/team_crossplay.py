@@ -37,7 +37,7 @@ from mira_marl.core.provenance import provenance
 from mira_marl.envs.vec_env import VecEnv
 from mira_marl.training import io
 from mira_marl.training.config import TrainConfig
-from mira_marl.training.evaluation import eval_envs, load_policy
+from mira_marl.training.evaluation import RandomPolicy, eval_envs, load_policy
 from mira_marl.training.metrics import t_interval
 from mira_marl.training.plots import pyplot, save_figure
 from mira_marl.training.runner import evaluate_agents, team_returns
@@ -48,7 +48,7 @@ class TwoTeams:
     rest (an ``Acting`` for ``evaluate_agents``). Both act on every step, so each keeps
     its own act state (histories, held latents) as it would in its own run."""
 
-    def __init__(self, first: Algorithm, second: Algorithm, mask: torch.Tensor, env: VecEnv):
+    def __init__(self, first: Acting, second: Acting, mask: torch.Tensor, env: VecEnv):
         self.first, self.second, self.env = first, second, env
         self.mask = mask  # [N] bool: the first team's agents
 
@@ -197,6 +197,58 @@ def team_crossplay(
         "rows": rows,
         "seed": seed,
     }
+
+
+def random_against_second_team(
+    runs: Sequence[Path],
+    *,
+    episodes: int = 2000,
+    seed: int = 12345,
+    window: int = 100,
+    checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
+) -> dict[str, Any]:
+    """Uniform random actions for the first team (the predators of a learning-prey run)
+    against each run's trained second team (its prey, at the checkpoint: the final policy
+    by default, deterministic): the random reference of a setting whose opponent learns.
+    The first team's episode return per run (``returns``, their mean, std, n, ``cr_se``
+    of a ``window``-episode mean), and over the runs the mean with a 95% t-interval. The random
+    team draws from its own generator (seed ``seed``), the env from ``seed`` too, so every
+    run meets the same random play."""
+    if episodes < 2:
+        raise ValueError(f"episodes must be >= 2, got {episodes}")
+    if not runs:
+        raise ValueError("runs: give at least one run directory of a two-team game")
+    rows, game = [], None
+    for run_dir in runs:
+        cfg, algo, ckpt = load_policy(Path(run_dir), checkpoint, trust_env)
+        per_agent_team, names = two_teams(cfg, Path(run_dir))
+        env = eval_envs(cfg, min(episodes, 256), seed)
+        this = game_of(cfg, env)
+        if game is None:
+            game = this
+        elif this != game:
+            diff = sorted(k for k in game if game[k] != this[k])
+            raise ValueError(
+                f"run {str(run_dir)!r} plays another game than the first run "
+                f"({', '.join(diff)} differ); give runs of one setting"
+            )
+        mask = torch.tensor([t == names[0] for t in per_agent_team])  # [N] the random team
+        torch.manual_seed(seed)
+        policy = TwoTeams(RandomPolicy(env, seed), algo, mask, env)
+        per_agent = evaluate_agents(policy, env, episodes)  # [episodes, N]
+        env.close()
+        ret = team_returns(per_agent, per_agent_team)[names[0]].double().numpy()  # [episodes]
+        std = float(ret.std(ddof=1))
+        rows.append({"run": str(run_dir), "checkpoint": ckpt.name, "random_team": names[0],
+                     "trained_team": names[1], "n": int(ret.size), "mean": float(ret.mean()),
+                     "std": std, "cr_se": std / window**0.5, "returns": ret.tolist()})  # fmt: skip
+    means = np.array([r["mean"] for r in rows])
+    mean, lo, hi = t_interval(means)
+    assert game is not None
+    return {"kind": "random_against_trained_team", "env": game["env"],
+            "env_option": game["env_option"], "episodes": episodes, "seed": seed,
+            "mean": mean, "ci_low": lo, "ci_high": hi, "runs": rows}  # fmt: skip
 
 
 def write_team_crossplay(result: dict[str, Any], out: Path) -> Path:
