@@ -1,7 +1,7 @@
 """Env-steps per second of our batched MPE against mpe2, measured in one process.
 
-    python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete] [--compiled]
-        [--devices cpu cuda]
+    python benchmarks/env_throughput.py [--threads 1] [--seconds 2] [--discrete] [--compiled
+        [--rollout]] [--devices cpu cuda]
 
 For each scenario it times mpe2's parallel env (one env, the usual Python loop) and
 ours at E = 1, 32, 1024, 4096, then prints env-steps/s, the ratio to mpe2 and the
@@ -11,7 +11,9 @@ step is measured; our env validates every action batch as in normal use.
 ``--compiled``: instead, our eager env against the compiled step (``compile=True``,
 ``--system.compile_env``) at the training sizes E = 1, 8, 32, in interleaved rounds
 (``--rounds``), with the compiled / eager ratio of each round's pair; the compile
-itself (the first step) is timed apart.
+itself (the first step) is timed apart. ``--rollout`` adds the compiled env's
+``rollout`` of 100 pre-drawn action steps per call (compiled graphs of ``--unroll``
+steps, default 10, chained inside the call), its ratio to eager and its compile time.
 
 ``--devices`` (default: the CPU, and the GPU too where torch sees one): our env on each
 device in turn, in this process; on a GPU the sizes go on to E = 65,536, where its
@@ -98,6 +100,10 @@ def main() -> None:
     )
     parser.add_argument("--rounds", type=int, default=3, help="rounds of --compiled")
     parser.add_argument(
+        "--rollout", action="store_true", help="with --compiled: also rollout(100 steps)"
+    )
+    parser.add_argument("--unroll", type=int, default=10, help="steps per rollout graph")
+    parser.add_argument(
         "--sizes", type=int, nargs="+", default=None, help="E values (default: per device)"
     )
     add_devices_argument(parser)
@@ -107,7 +113,14 @@ def main() -> None:
     continuous = not args.discrete
     if args.compiled:
         for device in devices:
-            compiled_vs_eager(continuous, args.seconds, args.rounds, device, args.sizes)
+            compiled_vs_eager(
+                continuous,
+                args.seconds,
+                args.rounds,
+                device,
+                args.sizes,
+                args.unroll if args.rollout else None,
+            )
         return
     print(
         f"torch {torch.__version__}, threads={args.threads}, actions={'continuous' if continuous else 'discrete'}"
@@ -129,14 +142,42 @@ def main() -> None:
                 )
 
 
+ROLLOUT_STEPS = 100  # steps per ``rollout`` call (JaxMARL's benchmark scans 100)
+
+
+def time_rollout(env, continuous: bool, seconds: float, unroll: int) -> float:
+    """Env-steps/s of ``env.rollout`` of ``ROLLOUT_STEPS`` pre-drawn action steps a call."""
+    shape = (ROLLOUT_STEPS, env.num_envs, env.num_agents)
+    acts = (
+        torch.rand(*shape, env.action_dim, device=env.device)
+        if continuous
+        else torch.randint(0, 5, shape, device=env.device)
+    )
+    env.rollout(acts, unroll=unroll)  # warm-up
+    sync(env.device)
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        env.rollout(acts, unroll=unroll)
+        sync(env.device)
+        calls += 1
+    return calls * ROLLOUT_STEPS * env.num_envs / (time.perf_counter() - start)
+
+
 def compiled_vs_eager(
-    continuous: bool, seconds: float, rounds: int, device: str, sizes: list[int] | None
+    continuous: bool,
+    seconds: float,
+    rounds: int,
+    device: str,
+    sizes: list[int] | None,
+    unroll: int | None = None,
 ) -> None:
     import statistics
 
     print(f"eager against compiled env step, {describe(device)}")
+    extra = "" if unroll is None else f"{'rollout':>10}{'x eager':>9}{'compile s':>11}"
     print(
         f"{'scenario':<24}{'E':>4}{'eager steps/s':>15}{'compiled':>10}{'x eager':>9}{'compile s':>11}"
+        + extra
     )
     for scenario in SCENARIOS:
         for e in sizes or (1, 8, 32):
@@ -160,17 +201,35 @@ def compiled_vs_eager(
                 env.step(first)
                 sync(env.device)
                 envs[compiled] = (env, time.perf_counter() - t0)
-            eager, comp, ratios = [], [], []
+            rolled, rollout_s = None, 0.0
+            if unroll is not None:  # a compiled env of its own, so each times its own calls
+                rolled = make_vec_env(
+                    scenario, e, seed=0, continuous_actions=continuous, compile=True, device=device
+                )
+                t0 = time.perf_counter()
+                time_rollout(rolled, continuous, 0.0, unroll)  # compiles its graph
+                rollout_s = time.perf_counter() - t0
+            eager, comp, ratios, roll, roll_ratios = [], [], [], [], []
             for _ in range(rounds):
                 a = time_ours(scenario, e, continuous, seconds, envs[False][0])[0]
                 b = time_ours(scenario, e, continuous, seconds, envs[True][0])[0]
                 eager.append(a)
                 comp.append(b)
                 ratios.append(b / a)
+                if rolled is not None:
+                    c = time_rollout(rolled, continuous, seconds, unroll or 1)
+                    roll.append(c)
+                    roll_ratios.append(c / a)
+            cells = ""
+            if rolled is not None:
+                cells = (
+                    f"{statistics.median(roll):>10,.0f}{statistics.median(roll_ratios):>8.2f}x"
+                    f"{rollout_s:>11.1f}"
+                )
             print(
                 f"{scenario:<24}{e:>4}{statistics.median(eager):>15,.0f}"
                 f"{statistics.median(comp):>10,.0f}{statistics.median(ratios):>8.2f}x"
-                f"{envs[True][1]:>11.1f}"
+                f"{envs[True][1]:>11.1f}" + cells
             )
 
 

@@ -12,7 +12,9 @@ simple_spread (``cooperative_navigation``) at E = 1, 8, 32, 1024, 4096 parallel 
 continuous actions drawn before timing; a vector step of E envs counts E env steps.
 
 * ``mira``: ``make_vec_env(name, E)``, eager; ``mira-compiled``: ``compile=True``
-  (``benchmarks/env_throughput.py`` times both the same way);
+  (``benchmarks/env_throughput.py`` times both the same way); ``mira-rollout``: the
+  compiled env's ``rollout`` of 100 pre-drawn action steps per call, as JaxMARL's scan
+  (compiled graphs of ``ROLLOUT_UNROLL`` steps, chained inside the call);
 * ``mpe2``: E copies of the PettingZoo parallel env stepped in a Python loop, only up
   to ``--mpe2-max`` (32) copies: its rate per env does not change with E;
 * ``jaxmarl``: ``jit(vmap(env.step))`` over E envs inside a ``jax.lax.scan`` of 100
@@ -67,8 +69,10 @@ SCENARIOS = {
 }
 SIZES = (1, 8, 32, 1024, 4096)
 QUICK_SIZES = (1, 32, 1024)
-OURS = ("mira", "mira-compiled")
-RATIO = {"mira": "eager/best", "mira-compiled": "compiled/best"}  # ratio columns
+OURS = ("mira", "mira-compiled", "mira-rollout")
+RATIO = {"mira": "eager/best", "mira-compiled": "compiled/best", "mira-rollout": "rollout/best"}
+ROLLOUT_STEPS = 100  # steps per ``rollout`` call, as JaxMARL's scan
+ROLLOUT_UNROLL = 10  # steps per compiled graph of ``rollout`` (its compile time grows with it)
 PEERS = ("mpe2", "jaxmarl", "vmas")
 EPISODE = 25  # steps per episode everywhere (mpe2's max_cycles)
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -131,6 +135,29 @@ def build_mira(scenario: str, num_envs: int, compiled: bool) -> tuple[Callable[[
             env.step(acts[i])
         return 16 * num_envs
 
+    return run, first
+
+
+def build_mira_rollout(scenario: str, num_envs: int) -> tuple[Callable[[], int], float]:
+    """The compiled env's ``rollout`` of ``ROLLOUT_STEPS`` pre-drawn steps per call."""
+    from mira_marl.envs import make_vec_env
+
+    env = make_vec_env(scenario, num_envs, seed=0, compile=True)
+    env.reset()
+    gen = torch.Generator().manual_seed(0)
+    shape = (ROLLOUT_STEPS, num_envs, env.num_agents, env.action_dim)
+    acts = torch.rand(shape, generator=gen)  # [K, E, N, 5]
+    t0 = time.perf_counter()
+    out = env.rollout(acts, unroll=ROLLOUT_UNROLL)  # compiles its graph here
+    first = time.perf_counter() - t0
+    if not out.fused:
+        raise RuntimeError(f"{scenario}: rollout did not run as compiled graphs")
+
+    def run() -> int:
+        env.rollout(acts, unroll=ROLLOUT_UNROLL)
+        return ROLLOUT_STEPS * num_envs
+
+    run()  # warm-up
     return run, first
 
 
@@ -260,6 +287,8 @@ def build_vmas(scenario: str, num_envs: int) -> tuple[Callable[[], int], float]:
 
 
 def build(impl: str, scenario: str, num_envs: int) -> tuple[Callable[[], int], float]:
+    if impl == "mira-rollout":
+        return build_mira_rollout(scenario, num_envs)
     if impl in OURS:
         return build_mira(scenario, num_envs, compiled=impl == "mira-compiled")
     return {"mpe2": build_mpe2, "jaxmarl": build_jaxmarl, "vmas": build_vmas}[impl](
@@ -312,9 +341,12 @@ def env_part(
             f"mpe2 is stepped as a Python loop over E copies, run up to E = {mpe2_max} only "
             f"(its steps/s does not grow with E); '-' above E = {mpe2_max}"
         )
-    timed = [i for i in ("mira-compiled", "jaxmarl") if i in impls]
+    timed = [i for i in ("mira-compiled", "mira-rollout", "jaxmarl") if i in impls]
     if timed:
-        print("\ncompile time, s (first call: TorchInductor graph / jax.jit of the 100-step scan)")
+        print(
+            "\ncompile time, s (first call: TorchInductor graph of one step / of "
+            f"{ROLLOUT_UNROLL} steps / jax.jit of the 100-step scan)"
+        )
         print(f"{'scenario':<24}{'E':>6}" + "".join(f"{i:>15}" for i in timed))
         for (scenario, e), times in compile_s.items():
             cells = [f"{times[i]:.1f}" if i in times else "-" for i in timed]

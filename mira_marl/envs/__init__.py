@@ -28,7 +28,7 @@ from mira_marl.envs.scenarios.base import Scenario
 from mira_marl.envs.scenarios.cooperative_navigation import CooperativeNavigation
 from mira_marl.envs.scenarios.predator_prey import PredatorPrey
 from mira_marl.envs.scripted import SCRIPTED_POLICIES, ScriptContext, register_scripted_policy
-from mira_marl.envs.vec_env import VecEnv, VecStep
+from mira_marl.envs.vec_env import Rollout, VecEnv, VecStep
 
 
 def is_factory_name(name: str) -> bool:
@@ -171,6 +171,7 @@ __all__ = [
     "MPEVecEnv",
     "PettingZooVecEnv",
     "PredatorPrey",
+    "Rollout",
     "Scenario",
     "ScriptContext",
     "VecEnv",

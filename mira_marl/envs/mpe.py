@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from gymnasium import spaces
 
+from mira_marl.envs import mpe_rollout
 from mira_marl.envs.core import (
     DEFAULT_ACCEL,
     NUM_MOVE_ACTIONS,
@@ -29,7 +30,7 @@ from mira_marl.envs.scripted import (
     check_scripted_option,
     resolve_scripted_policy,
 )
-from mira_marl.envs.vec_env import VecEnv, VecStep
+from mira_marl.envs.vec_env import Rollout, VecEnv, VecStep
 
 
 class MPEVecEnv(VecEnv):
@@ -51,7 +52,8 @@ class MPEVecEnv(VecEnv):
             too), physics, rewards, step counter and observations; the scripted agents'
             draws (from the env's generator; any callable), resets and the redo of a
             non-finite world stay eager. The first step compiles (2-8 s on a CPU);
-            results match eager to float rounding (tests).
+            results match eager to float rounding (tests). ``rollout`` runs K steps a
+            call, draws and resets included, as compiled graphs of several steps.
     """
 
     def __init__(
@@ -88,6 +90,9 @@ class MPEVecEnv(VecEnv):
         # The compiled step (``compile``): built at the first step, when its inputs exist.
         self._compile = bool(compile)
         self._compiled_step = None
+        # ``rollout``'s compiled graphs: (steps, policy) -> (policy, graph or None).
+        self._rollout_graphs: dict[tuple[int, Any], tuple[Any, Any]] = {}
+        self._runs_ok: bool | None = None  # ``_draws_in_runs``, checked at first use
         # Like mpe2's constructor, start from a valid world (all-zero positions would put
         # every entity on top of each other).
         self.reset()
@@ -463,18 +468,38 @@ class MPEVecEnv(VecEnv):
         type of envs whose step count reached a multiple of ``mixture.switch``."""
         if self.mixture is None:
             return
+        fresh, shift = self._type_draws(switch)
+        self.hidden_type = self._next_types(self.hidden_type, self.t, new_episode, fresh, shift)
+
+    def _type_draws(self, switch: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``_redraw_types``'s draws ``[E, k]``: a fresh type, and (``switch``, with
+        switching on) the shift of a switch."""
+        assert self.mixture is not None
         e, k, p = self.num_envs, self._mix_index.numel(), len(self.mixture.pool)
         # Both draws happen every time, whatever the masks, so the env's random stream
         # does not depend on which envs needed one.
         fresh = torch.randint(0, p, (e, k), generator=self.generator, device=self.device)
-        kind = self.hidden_type
-        if switch and self.mixture.switch:
-            shift = torch.randint(
-                1, max(p, 2), (e, k), generator=self.generator, device=self.device
-            )
-            due = (self.t % self.mixture.switch == 0) & (self.t > 0) & ~new_episode  # [E]
+        if not (switch and self.mixture.switch):
+            return fresh, None
+        shift = torch.randint(1, max(p, 2), (e, k), generator=self.generator, device=self.device)
+        return fresh, shift
+
+    def _next_types(
+        self,
+        kind: torch.Tensor,
+        t: torch.Tensor,
+        new_episode: torch.Tensor,
+        fresh: torch.Tensor,
+        shift: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """The hidden types ``[E, k]`` after ``_type_draws``' draws, from the types
+        ``kind`` and the step counts ``t [E]`` (after any reset): pure tensor code."""
+        assert self.mixture is not None
+        if shift is not None:
+            p = len(self.mixture.pool)
+            due = (t % self.mixture.switch == 0) & (t > 0) & ~new_episode  # [E]
             kind = torch.where(due[:, None], (kind + shift) % p, kind)
-        self.hidden_type = torch.where(new_episode[:, None], fresh, kind)
+        return torch.where(new_episode[:, None], fresh, kind)
 
     def _mixture_actions(self) -> torch.Tensor:
         """Actions of the mixture agents, each from its env's hidden type."""
@@ -483,7 +508,12 @@ class MPEVecEnv(VecEnv):
         )
         # Every type's action for every env ([P, E, k, ...]); then each env's own type.
         acts = torch.stack([policy(ctx) for policy in self._mix_policies])
-        kind = self.hidden_type[None]  # [1, E, k]
+        return self._pick_types(acts, self.hidden_type)
+
+    def _pick_types(self, acts: torch.Tensor, hidden_type: torch.Tensor) -> torch.Tensor:
+        """Each env's own type's actions, from every type's ``acts [P, E, k, ...]`` and the
+        types ``hidden_type [E, k]``."""
+        kind = hidden_type[None]  # [1, E, k]
         if self.continuous_actions:
             kind = kind[..., None].expand(1, *acts.shape[1:])
         return torch.gather(acts, 0, kind).squeeze(0)
@@ -495,12 +525,13 @@ class MPEVecEnv(VecEnv):
             return continuous_to_direction(actions)
         return self._directions[actions]
 
-    def _advance(self, pos, vel, t, actions, scripted, exact: bool = True):
+    def _advance(self, pos, vel, t, actions, scripted, exact: bool = True, observe=None):
         """The deterministic part of a step: the learners' ``actions`` and the scripted
         agents' controls (``_scripted_control``) -> the next world, the learners'
         rewards, the step counter, truncation and the observations (before the
         non-finite guard). ``exact=False`` (the compiled step): pure tensor code without
-        the physics' non-finite branch."""
+        the physics' non-finite branch. ``observe``: ``(pos, vel) -> (obs, state)`` in
+        place of ``_observe_of``."""
         control = self._directions_of(actions)  # [E, N, 2]
         if scripted is not None:
             full = scripted.clone()
@@ -515,7 +546,7 @@ class MPEVecEnv(VecEnv):
             reward = reward[:, self.learn_index]
         t = t + 1
         truncated = t >= self.max_cycles
-        obs, state = self._observe_of(pos, vel)
+        obs, state = (observe or self._observe_of)(pos, vel)
         return pos, vel, reward, t, truncated, obs, state
 
     def _scripted_actions(self) -> tuple[torch.Tensor, ...]:
@@ -534,12 +565,16 @@ class MPEVecEnv(VecEnv):
             out.append(self._mixture_actions())
         return tuple(out)
 
-    def _scripted_control(self, scripted: tuple[torch.Tensor, ...]) -> torch.Tensor | None:
+    def _scripted_control(
+        self, scripted: tuple[torch.Tensor, ...], like: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """``[E, n, 2]``: the ``scripted`` actions' unit controls in their agents' rows (the
-        learners' rows zero), or None when every agent learns."""
+        learners' rows zero), or None when every agent learns. ``like``: a tensor of the
+        positions' dtype and device (default ``self.pos``; a traced graph's own input)."""
         if self._all_learn:
             return None
-        full = self.pos.new_zeros((self.num_envs, len(self.possible_agents), 2))
+        like = self.pos if like is None else like
+        full = like.new_zeros((self.num_envs, len(self.possible_agents), 2))
         groups = [idx for _, idx in self._script_groups]
         if self.mixture is not None:
             groups.append(self._mix_index)
@@ -547,12 +582,11 @@ class MPEVecEnv(VecEnv):
             full[:, idx] = self._directions_of(actions)
         return full
 
-    def _fused_step(self, pos, vel, t, actions, scripted):
-        """What the compiled step runs as one graph: ``actions`` from ``action_tensor``
-        (format checked, values not) and the ``scripted`` actions -> ``_advance``'s
-        outputs (pure tensor code, ``exact=False``) and ``flags`` ``[4]`` bool: NaN
-        actions, actions out of range, a non-finite next world, any env truncated. The
-        step reads the flags in one sync and acts on them eagerly."""
+    def _checked_actions(
+        self, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Graph code for eager's action value checks: ``(actions clipped into range, NaN
+        flag, out-of-range flag)``, the flags 0-d bool tensors."""
         if self.continuous_actions:
             low, high = self._cached_bounds()
             nan = torch.isnan(actions).any()
@@ -564,6 +598,15 @@ class MPEVecEnv(VecEnv):
             out_of_range = ((actions < 0) | (actions >= self.action_dim)).any()
             # Kept in range for the graph's indexing; a flagged step raises anyway.
             actions = actions.clamp(0, self.action_dim - 1)
+        return actions, nan, out_of_range
+
+    def _fused_step(self, pos, vel, t, actions, scripted):
+        """What the compiled step runs as one graph: ``actions`` from ``action_tensor``
+        (format checked, values not) and the ``scripted`` actions -> ``_advance``'s
+        outputs (pure tensor code, ``exact=False``) and ``flags`` ``[4]`` bool: NaN
+        actions, actions out of range, a non-finite next world, any env truncated. The
+        step reads the flags in one sync and acts on them eagerly."""
+        actions, nan, out_of_range = self._checked_actions(actions)
         out = self._advance(pos, vel, t, actions, self._scripted_control(scripted), exact=False)
         finite = torch.isfinite(out[0]).all() & torch.isfinite(out[1]).all()
         flags = torch.stack((nan, out_of_range, ~finite, out[4].any()))
@@ -636,6 +679,22 @@ class MPEVecEnv(VecEnv):
         self._redraw_types(truncated, switch=True)
         self._obs, self._state = obs, state
         return VecStep(obs, state, reward, terminated, truncated, final_obs, final_state, info)
+
+    # ---------------------------------------------------------------- rollout
+    def rollout(
+        self,
+        actions: torch.Tensor | None = None,
+        *,
+        policy: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        steps: int | None = None,
+        unroll: int = 10,
+    ) -> Rollout:
+        """``K`` env steps in one call, stacked (``Rollout``, entries ``[K, E, ...]``), from
+        ``actions [K, E, N, ...]`` or ``policy`` (``obs [E, N, D] -> actions``) with
+        ``steps=K``; the env ends where K calls of ``step`` leave it, its random stream
+        included. With ``compile=True``, compiled graphs of ``unroll`` steps; else a loop
+        of ``step``. Every detail: ``mpe_rollout.rollout``."""
+        return mpe_rollout.rollout(self, actions, policy=policy, steps=steps, unroll=unroll)
 
     # ------------------------------------------------------------- rendering
     def render(self, index: int = 0, final: bool = False) -> np.ndarray:

@@ -51,6 +51,23 @@ def random_policy(ctx: ScriptContext) -> torch.Tensor:
     )
 
 
+def random_policy_steps(ctx: ScriptContext, steps: int) -> torch.Tensor:
+    """``steps`` calls of ``random_policy`` at once, stacked ``[steps, E, k, ...]``: the
+    same numbers where the generator hands them out one element after another whatever
+    the shape of a draw (a CPU generator; ``MPEVecEnv.rollout`` checks before using it)."""
+    e, k = ctx.pos.shape[0], ctx.agent_index.numel()
+    if ctx.continuous:
+        return torch.rand(
+            (steps, e, k, NUM_MOVE_ACTIONS),
+            generator=ctx.generator,
+            device=ctx.pos.device,
+            dtype=ctx.pos.dtype,
+        )
+    return torch.randint(
+        0, NUM_MOVE_ACTIONS, (steps, e, k), generator=ctx.generator, device=ctx.pos.device
+    )
+
+
 def still_policy(ctx: ScriptContext) -> torch.Tensor:
     """The no-op action: no control force (the agent still drifts and can be pushed)."""
     e, k = ctx.pos.shape[0], ctx.agent_index.numel()
@@ -210,6 +227,38 @@ SCRIPTED_POLICIES: dict[str, ScriptedPolicy] = {
     "follow": follow_policy,
     **{f"shy_{k}": shy_policy(k) for k in range(SHY_TYPES)},
 }
+
+
+#: ``rollout_kind``: the policy draws from the env's generator, in a shape that does not
+#: depend on the state (only on ``E``, ``k``, the action format), and reads nothing else.
+DRAWS = "draws"
+#: ``rollout_kind``: the policy is a pure tensor function of the state; it draws nothing.
+PURE = "pure"
+
+# The built-in policies' kinds, keyed by the function itself: a name registered again
+# (``register_scripted_policy``) maps to another function, which has no kind.
+_ROLLOUT_KINDS: dict[ScriptedPolicy, str] = {
+    random_policy: DRAWS,  # one torch.rand / torch.randint of shape (E, k[, 5])
+    # Functions of (pos, vel, teams, agent_index) without a draw; a new built-in is
+    # listed here only once it is checked to be one.
+    still_policy: PURE,
+    flee_policy: PURE,
+    circle_policy: PURE,
+    landmark_policy: PURE,
+    follow_policy: PURE,
+    **{SCRIPTED_POLICIES[f"shy_{k}"]: PURE for k in range(SHY_TYPES)},
+}
+
+
+def rollout_kind(policy: ScriptedPolicy) -> str | None:
+    """How ``MPEVecEnv.rollout`` can run ``policy`` inside its compiled graph of K steps:
+    ``DRAWS`` (its draws are made before the graph, in eager's order, and fed to it),
+    ``PURE`` (it runs inside the graph), or None for any other callable (a registered or a
+    custom one), whose env ``rollout`` steps one ``step`` at a time instead."""
+    try:
+        return _ROLLOUT_KINDS.get(policy)
+    except TypeError:  # an unhashable callable: not a built-in
+        return None
 
 
 #: The scripted-policy name that stands for "a hidden type drawn from the scenario's pool".

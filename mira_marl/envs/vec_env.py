@@ -47,6 +47,61 @@ class VecStep:
         return self.terminated | self.truncated
 
 
+@dataclass
+class Rollout:
+    """What ``MPEVecEnv.rollout`` returns: ``K`` consecutive ``VecStep``s stacked along a
+    leading step dimension (entry ``k`` is what the ``k``-th ``step`` would return)."""
+
+    obs: torch.Tensor
+    """``[K, E, N, D]`` observations to act on after each step (reset where truncated)."""
+    state: torch.Tensor
+    """``[K, E, S]`` global state matching ``obs``."""
+    reward: torch.Tensor
+    """``[K, E, N]`` reward of each step."""
+    terminated: torch.Tensor
+    """``[K, E]`` bool."""
+    truncated: torch.Tensor
+    """``[K, E]`` bool."""
+    final_obs: torch.Tensor
+    """``[K, E, N, D]`` observations each step reached, before any automatic reset."""
+    final_state: torch.Tensor
+    """``[K, E, S]`` global state each step reached, before any automatic reset."""
+    info: dict[str, torch.Tensor] = field(default_factory=dict)
+    """Each step's ``VecStep.info`` entries, stacked: e.g. ``prey_type [K, E, k]``."""
+    fused: bool = False
+    """True when the K steps ran as one compiled graph, False when step by step."""
+
+    @property
+    def done(self) -> torch.Tensor:
+        """``[K, E]`` bool, the episode ended at that step for either reason."""
+        return self.terminated | self.truncated
+
+    def __len__(self) -> int:
+        return int(self.reward.shape[0])
+
+    def __getitem__(self, k: int) -> VecStep:
+        """The ``k``-th step as a ``VecStep``."""
+        info = {key: value[k] for key, value in self.info.items()}
+        return VecStep(
+            self.obs[k],
+            self.state[k],
+            self.reward[k],
+            self.terminated[k],
+            self.truncated[k],
+            self.final_obs[k],
+            self.final_state[k],
+            info,
+        )
+
+    @classmethod
+    def stack(cls, steps: list[VecStep], fused: bool = False) -> Rollout:
+        """``K`` steps (K >= 1) as one ``Rollout``."""
+        info = {key: torch.stack([s.info[key] for s in steps]) for key in steps[0].info}
+        names = ("obs", "state", "reward", "terminated", "truncated", "final_obs", "final_state")
+        parts = {n: torch.stack([getattr(s, n) for s in steps]) for n in names}
+        return cls(**parts, info=info, fused=fused)
+
+
 class VecEnv(ABC):
     """Batched multi-agent env with a leading env dimension."""
 
