@@ -17,8 +17,13 @@ finished runs: the difference of their mean CRs with a Welch 95% CI, an exact pe
 p and the TOST equivalence verdict at ``--margin`` (``mira_marl.analysis.stats.compare_arms``, as
 ``mira report`` prints them); with ``--decide N``, also the verdict in the words of the
 pre-registered rule (``stats.decision``), "not yet tested" while an arm has fewer than N
-finished runs. Writes ``OUT/compare.md``, ``OUT/compare.json``,
-``OUT/comparisons.json`` (the comparisons' numbers) and ``OUT/<env>.png``.
+finished runs. ``--secondary`` also compares every two variants, with the same three
+tests, on the secondary endpoints of results/mira-vs-masac/protocol.md: the mean training
+return over all episodes, the episodes to reach ``--reach`` (a run that never reaches it
+counts as its length) and the final deterministic evaluation (``summary.json``'s
+``final_eval_return``). Writes ``OUT/compare.md``, ``OUT/compare.json``,
+``OUT/comparisons.json`` (the comparisons' numbers; ``OUT/secondary.json`` with
+``--secondary``) and ``OUT/<env>.png``.
 """
 
 from __future__ import annotations
@@ -65,11 +70,16 @@ def describe(run: Path, window: int, reach: float | None = None, sigma: float = 
     }
     if reach is not None:
         out["reach"] = episodes_to_reach(returns, reach, sigma=sigma)
+        out["reach_or_length"] = float(len(returns) if out["reach"] is None else out["reach"])
     logged = sorted({k for row in metrics for k in row if k.startswith("z/")})
     for key in logged:
         out[key] = late_metric_summary(metrics, key)
     if finished:
-        out["provenance"] = json.loads(summary.read_text()).get("provenance")
+        saved = json.loads(summary.read_text())
+        out["provenance"] = saved.get("provenance")
+        out["mean_return"] = float(np.mean(returns)) if returns else math.nan
+        final = saved.get("final_eval_return")
+        out["final_eval"] = float(final) if isinstance(final, (int, float)) else math.nan
     return out
 
 
@@ -94,6 +104,51 @@ def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]
         for i, a in enumerate(labels)
         for b in labels[i + 1 :]
     ]
+
+
+#: The secondary endpoints (``--secondary``): key -> (what it is, compared in CR units,
+#: so with the TOST margin; the episodes to a return are not).
+SECONDARY = {
+    "mean_return": ("mean training return over all episodes", True),
+    "reach_or_length": ("episodes to reach the return (never reached: the run's length)", False),
+    "final_eval": ("final deterministic evaluation (summary.json final_eval_return)", True),
+}
+
+
+def compare_secondary(groups: dict[str, list[dict]], margin: float) -> list[dict]:
+    """Every two variants compared on each secondary endpoint of their finished runs (an
+    endpoint a run lacks leaves that run out of it: e.g. no final evaluation logged)."""
+    out = []
+    for key, (what, _) in SECONDARY.items():
+        arms = {
+            label: [r[key] for r in runs if r["finished"] and math.isfinite(r.get(key, math.nan))]
+            for label, runs in groups.items()
+        }
+        labels = [k for k, v in arms.items() if v]
+        for i, a in enumerate(labels):
+            for b in labels[i + 1 :]:
+                c = compare_arms(arms[a], arms[b], margin=margin)
+                out.append({"endpoint": key, "what": what, "a": a, "b": b, **c})
+    return out
+
+
+def secondary_lines(comparisons: list[dict], margin: float) -> list[str]:
+    if not comparisons:
+        return []
+    lines = [
+        "",
+        "Secondary endpoints, A - B, the same tests as the CR's (TOST at +-"
+        f"{margin:g} for the endpoints in return units only):",
+        "",
+        "| endpoint | A | B | " + " | ".join(COMPARISON_HEADER) + " |",
+        "| --- " * (3 + len(COMPARISON_HEADER)) + "|",
+    ]
+    for c in comparisons:
+        cells = comparison_cells(c)
+        if not SECONDARY[c["endpoint"]][1]:
+            cells[-1] = "- (not in return units)"
+        lines.append(f"| {c['what']} | {c['a']} | {c['b']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def comparison_lines(comparisons: list[dict], margin: float) -> list[str]:
@@ -162,7 +217,15 @@ def main(argv: list[str] | None = None) -> dict:
         "better, worse, equivalent within the margin or not distinguishable, and not yet "
         "tested while an arm has fewer than N finished runs",
     )
+    p.add_argument(
+        "--secondary",
+        action="store_true",
+        help="also compare on the secondary endpoints (mean return over all episodes, "
+        "episodes to --reach, final deterministic evaluation); needs --reach",
+    )
     args = p.parse_args(argv)
+    if args.secondary and args.reach is None:
+        p.error("--secondary needs --reach R (the episodes-to-return endpoint)")
     if args.decide is not None and args.decide < 2:
         p.error(f"--decide must be >= 2 (finished runs per arm), got {args.decide}")
     if args.window < 1:
@@ -239,6 +302,10 @@ def main(argv: list[str] | None = None) -> dict:
         for c in comparisons:  # kept in comparisons.json too
             c["verdict"] = decision(c, args.decide)
         lines += decision_lines(comparisons, args.decide)
+    if args.secondary:
+        secondary = compare_secondary(groups, args.margin)
+        lines += secondary_lines(secondary, args.margin)
+        (args.out / "secondary.json").write_text(json.dumps(secondary, indent=2) + "\n")
     (args.out / "compare.md").write_text("\n".join(lines) + "\n")
     table = {
         label: [{k: v for k, v in r.items() if k != "returns"} for r in runs]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -286,3 +287,26 @@ def test_gap_closed_is_the_share_of_the_oracle_gain_and_refuses_a_gain_that_is_n
     assert not noisy["oracle_clear"]
     with pytest.raises(ValueError, match="arm oracle holds a non-finite value"):
         gap_closed(base, base, [1.0, float("nan")])
+
+
+def test_compare_runs_tests_the_secondary_endpoints(tmp_path) -> None:
+    """``--secondary``: the mean return over all episodes, the episodes to a return (a run
+    that never gets there counts as its length) and the final evaluation, each with the
+    CR's tests; the episodes endpoint gets no TOST (its margin is in return units)."""
+    runs = _two_arms(tmp_path)
+    for i, item in enumerate(runs):
+        run = Path(item.split("=", 1)[1])
+        (run / "summary.json").write_text(json.dumps({"final_eval_return": 10.0 * i}))
+    out = tmp_path / "cmp"
+    base = ["--env", "predator_prey", "--out", str(out), "--margin", "20"]
+    load_script("compare_runs").main([*base, "--reach", "75", "--secondary", *runs])
+    got = {c["endpoint"]: c for c in json.loads((out / "secondary.json").read_text())}
+    assert got["mean_return"]["diff"] == pytest.approx(50.0)
+    # a (100-102) reaches 75 at once, b (50-52) never: 200 episodes each.
+    assert got["reach_or_length"]["mean_b"] == 200.0 and got["reach_or_length"]["diff"] < -150
+    assert got["final_eval"]["mean_a"] == pytest.approx(10.0)  # 0, 10, 20
+    assert got["final_eval"]["diff"] == pytest.approx(-30.0)  # against 30, 40, 50
+    text = (out / "compare.md").read_text()
+    assert "- (not in return units)" in text and "final deterministic evaluation" in text
+    with pytest.raises(SystemExit):
+        load_script("compare_runs").main([*base, "--secondary", *runs])
