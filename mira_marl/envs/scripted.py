@@ -36,36 +36,31 @@ class ScriptContext:
 ScriptedPolicy = Callable[[ScriptContext], torch.Tensor]
 
 
-def random_policy(ctx: ScriptContext) -> torch.Tensor:
-    """Uniform over the action space (what ``action_space.sample()`` does in mpe2)."""
+def _uniform_actions(ctx: ScriptContext, lead: tuple[int, ...]) -> torch.Tensor:
+    """Uniform actions ``[*lead, E, k(, 5)]``, drawn from ``ctx.generator`` in one call."""
     e, k = ctx.pos.shape[0], ctx.agent_index.numel()
     if ctx.continuous:
         return torch.rand(
-            (e, k, NUM_MOVE_ACTIONS),
+            (*lead, e, k, NUM_MOVE_ACTIONS),
             generator=ctx.generator,
             device=ctx.pos.device,
             dtype=ctx.pos.dtype,
         )
     return torch.randint(
-        0, NUM_MOVE_ACTIONS, (e, k), generator=ctx.generator, device=ctx.pos.device
+        0, NUM_MOVE_ACTIONS, (*lead, e, k), generator=ctx.generator, device=ctx.pos.device
     )
+
+
+def random_policy(ctx: ScriptContext) -> torch.Tensor:
+    """Uniform over the action space (what ``action_space.sample()`` does in mpe2)."""
+    return _uniform_actions(ctx, ())
 
 
 def random_policy_steps(ctx: ScriptContext, steps: int) -> torch.Tensor:
     """``steps`` calls of ``random_policy`` at once, stacked ``[steps, E, k, ...]``: the
     same numbers where the generator hands them out one element after another whatever
     the shape of a draw (a CPU generator; ``MPEVecEnv.rollout`` checks before using it)."""
-    e, k = ctx.pos.shape[0], ctx.agent_index.numel()
-    if ctx.continuous:
-        return torch.rand(
-            (steps, e, k, NUM_MOVE_ACTIONS),
-            generator=ctx.generator,
-            device=ctx.pos.device,
-            dtype=ctx.pos.dtype,
-        )
-    return torch.randint(
-        0, NUM_MOVE_ACTIONS, (steps, e, k), generator=ctx.generator, device=ctx.pos.device
-    )
+    return _uniform_actions(ctx, (steps,))
 
 
 def still_policy(ctx: ScriptContext) -> torch.Tensor:
