@@ -11,7 +11,7 @@ from __future__ import annotations
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, cast
 
 import numpy as np
@@ -82,24 +82,18 @@ class Rollout:
     def __getitem__(self, k: int) -> VecStep:
         """The ``k``-th step as a ``VecStep``."""
         info = {key: value[k] for key, value in self.info.items()}
-        return VecStep(
-            self.obs[k],
-            self.state[k],
-            self.reward[k],
-            self.terminated[k],
-            self.truncated[k],
-            self.final_obs[k],
-            self.final_state[k],
-            info,
-        )
+        return VecStep(**{n: getattr(self, n)[k] for n in _STEP_TENSORS}, info=info)
 
     @classmethod
     def stack(cls, steps: list[VecStep], fused: bool = False) -> Rollout:
         """``K`` steps (K >= 1) as one ``Rollout``."""
         info = {key: torch.stack([s.info[key] for s in steps]) for key in steps[0].info}
-        names = ("obs", "state", "reward", "terminated", "truncated", "final_obs", "final_state")
-        parts = {n: torch.stack([getattr(s, n) for s in steps]) for n in names}
+        parts = {n: torch.stack([getattr(s, n) for s in steps]) for n in _STEP_TENSORS}
         return cls(**parts, info=info, fused=fused)
+
+
+#: The tensor fields a ``VecStep`` and a ``Rollout`` share (a rollout's with a leading K).
+_STEP_TENSORS = tuple(f.name for f in fields(VecStep) if f.name != "info")
 
 
 class VecEnv(ABC):
