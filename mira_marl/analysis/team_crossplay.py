@@ -107,6 +107,17 @@ def two_teams(cfg: TrainConfig, run_dir: Path) -> tuple[list[str], list[str]]:
     return teams, names
 
 
+def _check_same_game(game: dict[str, Any], this: dict[str, Any], run_dir: Path, fix: str) -> None:
+    """A one-line error naming what differs where ``run_dir``'s game (``game_of``) is not
+    the first run's; ``fix`` says what the runs must share."""
+    if this != game:
+        diff = sorted(k for k in game if game[k] != this[k])
+        raise ValueError(
+            f"run {str(run_dir)!r} plays another game than the first run "
+            f"({', '.join(diff)} differ); {fix}"
+        )
+
+
 def _load(
     teams: Sequence[tuple[str, Sequence[Path]]], checkpoint: str | None, trust_env
 ) -> tuple[dict[str, list[Algorithm]], TrainConfig, dict[str, Any]]:
@@ -122,13 +133,12 @@ def _load(
             env.close()
             if game is None:
                 first_cfg, game = cfg, this
-            elif this != game:
-                diff = sorted(k for k in game if game[k] != this[k])
-                raise ValueError(
-                    f"run {str(run_dir)!r} plays another game than the first run "
-                    f"({', '.join(diff)} differ); every run of a team crossplay must share "
-                    "the env, its options and the learners"
-                )
+            _check_same_game(
+                game,
+                this,
+                run_dir,
+                "every run of a team crossplay must share the env, its options and the learners",
+            )
             loaded.setdefault(label, []).append(algo)
     assert first_cfg is not None and game is not None
     return loaded, first_cfg, game
@@ -225,14 +235,8 @@ def random_against_second_team(
         per_agent_team, names = two_teams(cfg, Path(run_dir))
         env = eval_envs(cfg, min(episodes, 256), seed)
         this = game_of(cfg, env)
-        if game is None:
-            game = this
-        elif this != game:
-            diff = sorted(k for k in game if game[k] != this[k])
-            raise ValueError(
-                f"run {str(run_dir)!r} plays another game than the first run "
-                f"({', '.join(diff)} differ); give runs of one setting"
-            )
+        game = this if game is None else game
+        _check_same_game(game, this, run_dir, "give runs of one setting")
         mask = torch.tensor([t == names[0] for t in per_agent_team])  # [N] the random team
         torch.manual_seed(seed)
         policy = TwoTeams(RandomPolicy(env, seed), algo, mask, env)
