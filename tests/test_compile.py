@@ -108,6 +108,32 @@ def test_compiled_masac_update_matches_eager() -> None:
     check_equivalent(eager, compiled, [(buf.sample(SAC.batch_size), None) for _ in range(UPDATES)])
 
 
+def test_compiled_masac_is_eagers_arithmetic_in_float64() -> None:
+    """In float64, where rounding is 1e-16, the compiled update is eager's to rounding
+    over several updates: the same algorithm, not a close one. (torch's capturable Adam,
+    which it ran before, formed the bias corrections ``1 - beta^t`` in its float32 step
+    counter: every parameter's first step was then 6.6e-9 off, and the gap grew.)"""
+    torch.set_default_dtype(torch.float64)
+    try:
+        spec, buf = replay()
+        eager, compiled = pair(lambda c: MASAC(spec, SAC, compile=c))
+        torch.manual_seed(5)
+        f64 = [
+            buf.sample(SAC.batch_size).map(lambda v: v.double() if v.is_floating_point() else v)
+            for _ in range(5)
+        ]
+        for k, batch in enumerate(f64):
+            torch.manual_seed(100 + k)
+            eager.update(batch)
+            torch.manual_seed(100 + k)
+            compiled.update(batch)
+            for (name, p), q in zip(eager.named_parameters(), compiled.parameters(), strict=True):
+                assert p.dtype == torch.float64
+                torch.testing.assert_close(q, p, rtol=0, atol=1e-13, msg=f"update {k}: {name}")
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
 def test_a_compiled_update_checks_its_parameters_inside_its_graph() -> None:
     """The marker a compiled update hands back is NaN once a parameter is not finite (it
     is made after the update's last step), and the loop's check reads it in place of the

@@ -6,7 +6,7 @@ dispatch overhead at the sizes this project trains. Compiled, the same update is
 function of tensors in and tensors out, which ``torch.compile(fullgraph=True)`` turns into
 one graph: gradients come from ``torch.func.grad`` over the parameters that train
 (``grads_of``), so no autograd graph outlives the call; clipping (``clip_``), Adam
-(``adam_``, torch's own foreach implementation, run on the optimiser's own state), the
+(``adam_``, eager Adam's arithmetic on the optimiser's own state), the
 three in turn for each network (``descend_``), and the Polyak average (``polyak_``) are
 in-place tensor ops in the same graph.
 
@@ -27,7 +27,6 @@ from typing import Any, NamedTuple
 
 import torch
 from torch import nn
-from torch.optim.adam import adam as adam_functional
 from torch.optim.optimizer import _get_scalar_dtype
 
 
@@ -130,26 +129,31 @@ def adam_(
     state: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
     hyper: dict[str, float],
 ) -> None:
-    """One Adam step of ``params`` on ``grads`` in place: torch's own foreach Adam (its
-    step counts as tensors, the form torch.compile traces), on ``AdamSlots.tensors``."""
+    """One Adam step of ``params`` on ``grads`` in place, on ``AdamSlots.tensors``: the
+    arithmetic of torch's eager (non-capturable) Adam, op for op, with its step counts
+    kept as tensors (the form torch.compile traces).
+
+    Why not torch's capturable Adam, which also keeps tensor steps: it forms the bias
+    corrections ``1 - beta^t`` in the step tensor's float32, where the eager optimisers
+    (foreach and fused) form them in double and round once. At t = 1, ``1 - 0.999``
+    carries a relative error of 1.3e-5 in float32, so every parameter's first step
+    differed from eager's by 6.6e-6 of the learning rate, in float64 too
+    (results/compile-check/README.md). Here the corrections are formed in float64 and
+    rounded to the parameters' dtype as eager rounds its Python scalars, so a float64
+    run matches eager to float64 rounding."""
     m, v, step = state
-    adam_functional(
-        list(params),
-        grads,
-        m,
-        v,
-        [],
-        step,
-        foreach=True,
-        capturable=True,
-        amsgrad=False,
-        weight_decay=0.0,
-        maximize=False,
-        lr=hyper["lr"],
-        beta1=hyper["beta1"],
-        beta2=hyper["beta2"],
-        eps=hyper["eps"],
-    )
+    lr, beta1, beta2, eps = hyper["lr"], hyper["beta1"], hyper["beta2"], hyper["eps"]
+    torch._foreach_add_(step, 1)
+    torch._foreach_lerp_(m, grads, 1 - beta1)  # m <- beta1 m + (1 - beta1) g
+    torch._foreach_mul_(v, beta2)
+    torch._foreach_addcmul_(v, grads, grads, 1 - beta2)  # v <- beta2 v + (1 - beta2) g^2
+    for p, m_i, v_i, t in zip(params, m, v, step, strict=True):
+        t64 = t.to(torch.float64)
+        # step_size = -lr / (1 - beta1^t); sqrt(1 - beta2^t): double, rounded once
+        step_size = (-(lr / (1 - beta1**t64))).to(p.dtype)
+        bc2_sqrt = (1 - beta2**t64).sqrt().to(p.dtype)
+        denom = v_i.sqrt() / bc2_sqrt + eps
+        p.add_(step_size * m_i / denom)  # addcdiv's order: (value * m) / denom
 
 
 class Descent(NamedTuple):
