@@ -165,12 +165,6 @@ class Teams(Algorithm):
         cut = windows.map(lambda v: v.narrow(time_dim, start, span))
         return self._member_batch(k, cut, env_keys)
 
-    def _window_step(self, windows: Batch, k: int) -> Batch:
-        """``Batch.step(k)`` of ``[(S,) B, L, ...]`` windows."""
-        out = windows.map(lambda v: v.select(self._row_dim + 1, k))
-        out.valid = None
-        return out
-
     # -------------------------------------------------------------- interface
     def replay_extras(self) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
         return {
@@ -209,7 +203,7 @@ class Teams(Algorithm):
             if member.window_length:
                 assert windows is not None, "a member needs replay windows"
                 w = self._member_windows(k, windows, env_keys)
-                out = member.update(self._window_step(w, member.window_back), w)
+                out = member.update(w.step(member.window_back, lead=self._row_dim + 1), w)
             else:
                 out = member.update(self._member_batch(k, batch, env_keys))
             # A member's parameter check covers its own parameters only.
@@ -242,9 +236,13 @@ class Teams(Algorithm):
         pending = self._requests()
         back = max(b for _, b, _ in pending.values())
         metrics: dict[str, torch.Tensor] = {}
+        rd = self._row_dim  # 0: the loop diagnoses on each seed's own (unbatched) instance
         for k, (count, b, n) in sorted(pending.items()):
             start = back - b
-            cut = windows.map(lambda v, s=start, n=n, c=count: v[:c, s : s + n])
+            # member k's first ``count`` windows, its own span of each: [(S,) count, n, ...]
+            cut = windows.map(
+                lambda v, s=start, n=n, c=count: v.narrow(rd, 0, c).narrow(rd + 1, s, n)
+            )
             out = self.algos[k].diagnose(self._member_batch(k, cut, env_keys, rows=count))
             metrics.update({self._prefix(k) + key: v for key, v in out.items()})
         return metrics

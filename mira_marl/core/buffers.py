@@ -75,9 +75,11 @@ class Batch:
         """Split the leading ``[k * B]`` dim into ``k`` batches of ``[B]``."""
         return [self.map(lambda v, i=i: v.chunk(k)[i]) for i in range(k)]
 
-    def step(self, k: int) -> Batch:
-        """Step ``k`` of every window, as a ``[B]`` batch (no ``valid`` mask)."""
-        out = self.map(lambda v: v[:, k])
+    def step(self, k: int, lead: int = 1) -> Batch:
+        """Step ``k`` of every window of ``[..., B, L, ...]`` windows, as a ``[..., B]``
+        batch (no ``valid`` mask). ``lead``: the dims before ``L`` (1: ``[B, L, ...]``;
+        2: seed-batched ``[S, B, L, ...]``)."""
+        out = self.map(lambda v: v.select(lead, k))
         out.valid = None
         return out
 
