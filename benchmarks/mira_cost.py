@@ -82,7 +82,8 @@ def episode_time(r: Runner | SeedBatchRunner, episodes: int) -> float:
     seeds together (each seed's ``episodes``)."""
     batched = isinstance(r, SeedBatchRunner)
     lead = r.runners[0] if batched else r
-    collect, learn = (r._collect, r._learn) if batched else (r._collect_step, r._learn)
+    loop = r.loop if batched else r.loop()  # the loop training runs (the runner owns it)
+    collect, learn = loop._collect, loop._learn
     sync(lead.env.device)
     start, ep0 = time.perf_counter(), lead.episodes
     while lead.episodes - ep0 < episodes:
