@@ -138,7 +138,7 @@ def test_gpu_check_script_runs_every_part_on_the_cpu(tmp_path):
     """The device check's flow (install, parts with their caps, the rate lines) on the CPU;
     each part may stop at its cap, which the log says."""
     env = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu",
-           "SMOKE_S": "40", "BENCH_S": "25", "RUN_S": "30"}  # fmt: skip
+           "SMOKE_S": "40", "BENCH_S": "25", "RUN_S": "90"}  # fmt: skip
     out = subprocess.run(
         ["bash", str(BENCH / "gpu_check.sh"), str(tmp_path / "out")],
         capture_output=True, text=True, timeout=900, env=env, cwd=BENCH.parent,
