@@ -6,7 +6,8 @@
 Two ordinary runs of the default configuration (Table 1 sizes, 8 envs, 2 updates per
 vector step), one eager and one with ``system.compile`` and ``system.compile_env`` (the
 whole step compiled: the update and the env step), are driven step by step through
-the training loop (act, env step, store, sample, update). After the random warm-up and
+the training loop ``mira train`` runs (``Runner.loop``: the seed-batched loop's one-seed
+case, whose eager optimiser is foreach Adam; act, env step, store, sample, update). After the random warm-up and
 16 learning steps each (the compiled run compiles on its first update; that time is
 printed), they take turns in blocks of ``--steps`` vector steps, ``--repeats`` times, so
 a burst of load from elsewhere hits both alike; every figure is a median over the
@@ -37,7 +38,6 @@ from devices import timing_config
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from mira_marl.envs import is_factory_name
-from mira_marl.training.loop import OneRun, TrainingLoop
 from mira_marl.training.runner import Runner
 
 MATMULS = {
@@ -57,9 +57,8 @@ class Variant:
         # A PettingZoo factory's step is its own code: only our MPE step compiles.
         cfg.system.compile_env = compile and not is_factory_name(env)
         self.runner = Runner(cfg)
-        self.loop = TrainingLoop(
-            [self.runner], OneRun(self.runner.algo), self.runner.run_dir, batch=False
-        )
+        # The loop ``mira train`` runs: the seed-batched loop's one-seed case.
+        self.loop = self.runner.loop()
         self.num_envs = cfg.schedule.num_envs
         self.compile_s = 0.0
         while self.runner.updates == 0:  # the random warm-up, up to the first update
