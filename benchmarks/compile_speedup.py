@@ -5,22 +5,22 @@
 
 Two ordinary runs of the default configuration (Table 1 sizes, 8 envs, 2 updates per
 vector step), one eager and one with ``system.compile`` and ``system.compile_env`` (the
-whole step compiled: the update and the env step), are driven step by step through
-the training loop ``mira train`` runs (``Runner.loop``: the seed-batched loop's one-seed
-case, whose eager optimiser is foreach Adam; act, env step, store, sample, update). After the random warm-up and
-16 learning steps each (the compiled run compiles on its first update; that time is
-printed), they take turns in blocks of ``--steps`` vector steps, ``--repeats`` times, so
-a burst of load from elsewhere hits both alike; every figure is a median over the
-blocks. Printed per variant: the learn phase (sampling and updates) in ms per vector
-step, the collect phase (act, env step, store), and env steps per second of the whole
-step. The matmul floor is the time of the learn phase's batched matmuls alone
-(``bmm``, ``baddbmm``, ``mm``, ``addmm``, with the shapes and strides one eager learn
-step calls them with, replayed on random data): what no compiler removes. The last line
-is ``compiled/eager <ratio>``: compiled env steps per second over eager's (above 1:
-compiled is faster). The line before it, ``ceiling``, is the ratio a compiled learn phase
-that cost no more than its matmul floor would give (eager's whole step over the floor
-plus the compiled collect phase): what no compiler of this update could beat without
-cheaper matmuls.
+whole step compiled: the update and the env step), are driven step by step through the
+training loop ``mira train`` runs (``Runner.loop``: the seed-batched loop's one-seed
+case, whose eager optimiser is foreach Adam; act, env step, store, sample, update).
+After the random warm-up and 16 learning steps each (the compiled run compiles on its
+first update; that time is printed), they take turns in blocks of ``--steps`` vector
+steps, ``--repeats`` times, so a burst of load from elsewhere hits both alike; every
+figure is a median over the blocks. Printed per variant: the learn phase (sampling and
+updates) in ms per vector step, the collect phase (act, env step, store), and env steps
+per second of the whole step. The matmul floor is the time of the learn phase's batched
+matmuls alone (``bmm``, ``baddbmm``, ``mm``, ``addmm``, with the shapes and strides one
+eager learn step calls them with, replayed on random data): what no compiler removes.
+The last line is ``compiled/eager <ratio>``: compiled env steps per second over eager's
+(above 1: compiled is faster). The line before it, ``ceiling``, is the ratio a compiled
+learn phase that cost no more than its matmul floor would give (eager's whole step over
+the floor plus the compiled collect phase): what no compiler of this update could beat
+without cheaper matmuls.
 
 ``--quick``: 20-step blocks (a couple of minutes, most of it compiling).
 """

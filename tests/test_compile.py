@@ -113,6 +113,7 @@ def test_compiled_masac_is_eagers_arithmetic_in_float64() -> None:
     over several updates: the same algorithm, not a close one. (torch's capturable Adam,
     which it ran before, formed the bias corrections ``1 - beta^t`` in its float32 step
     counter: every parameter's first step was then 6.6e-9 off, and the gap grew.)"""
+    default = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)
     try:
         spec, buf = replay()
@@ -131,7 +132,7 @@ def test_compiled_masac_is_eagers_arithmetic_in_float64() -> None:
                 assert p.dtype == torch.float64
                 torch.testing.assert_close(q, p, rtol=0, atol=1e-13, msg=f"update {k}: {name}")
     finally:
-        torch.set_default_dtype(torch.float32)
+        torch.set_default_dtype(default)
 
 
 def test_a_compiled_update_checks_its_parameters_inside_its_graph() -> None:

@@ -236,13 +236,11 @@ class Teams(Algorithm):
         pending = self._requests()
         back = max(b for _, b, _ in pending.values())
         metrics: dict[str, torch.Tensor] = {}
-        rd = self._row_dim  # 0: the loop diagnoses on each seed's own (unbatched) instance
         for k, (count, b, n) in sorted(pending.items()):
             start = back - b
-            # member k's first ``count`` windows, its own span of each: [(S,) count, n, ...]
-            cut = windows.map(
-                lambda v, s=start, n=n, c=count: v.narrow(rd, 0, c).narrow(rd + 1, s, n)
-            )
+            # Member k's first ``count`` windows, its own span of each: [count, n, ...]
+            # (the loop diagnoses on each seed's own, unstacked instance: no seed dim).
+            cut = windows.map(lambda v, s=start, n=n, c=count: v[:c, s : s + n])
             out = self.algos[k].diagnose(self._member_batch(k, cut, env_keys, rows=count))
             metrics.update({self._prefix(k) + key: v for key, v in out.items()})
         return metrics
