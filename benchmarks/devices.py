@@ -35,7 +35,9 @@ def timing_config(algo: str, run_dir: str | Path, threads: int, device: str = "c
         logging=LoggingConfig(
             eval_every=0, log_every=10**6, checkpoint_every=10**6, progress="off"
         ),
-        system=SystemConfig(threads=threads, device=device),
+        # Eager unless a benchmark sets it: system.compile's auto would compile a budget
+        # this long, and the benchmarks built on this time eager against their variants.
+        system=SystemConfig(threads=threads, device=device, compile=False),
         **fields,
     )
 

@@ -17,7 +17,8 @@ Every variant runs the same MASAC math in this process:
 
 Printed: updates/s on replayed batches, env-steps/s of the full training loop (collect +
 store + update), and each ratio to the naive baseline, as medians over interleaved rounds. ``--full-run`` also times a
-default 5,000-episode predator_prey run. ``--devices`` (default: the CPU, and the GPU too
+default 5,000-episode predator_prey run (``system.compile`` auto, compile time included)
+against the same run eager, one after the other, and prints ``default/eager``. ``--devices`` (default: the CPU, and the GPU too
 where torch sees one) gives each device its own table, in this process; ratios are
 taken within one device.
 """
@@ -251,7 +252,9 @@ def main() -> None:
     )
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled variant")
     parser.add_argument(
-        "--full-run", action="store_true", help="also time a default 5,000-episode run"
+        "--full-run",
+        action="store_true",
+        help="also time a default 5,000-episode run against the same run eager",
     )
     add_devices_argument(parser)
     args = parser.parse_args()
@@ -262,21 +265,34 @@ def main() -> None:
         report(args, device)
     if args.full_run:
         for device in devices:
-            tmp = tempfile.mkdtemp()
-            try:
-                cfg = TrainConfig(
-                    run_dir=f"{tmp}/run",
-                    logging=LoggingConfig(progress="off"),
-                    system=SystemConfig(threads=args.threads, device=device),
-                )
-                start = time.perf_counter()
-                Runner(cfg).run()
-                print(
-                    f"default 5,000-episode predator_prey MASAC run, {describe(device)}: "
-                    f"{time.perf_counter() - start:.0f} s wall"
-                )
-            finally:
-                shutil.rmtree(tmp, ignore_errors=True)
+            # The default run (system.compile auto: compiled on CPU where a C++ compiler is
+            # found, its compile time included) against the same run eager, one after the
+            # other: the end-to-end ratio the default was chosen by.
+            walls = {}
+            for mode in ("eager", "default"):
+                tmp = tempfile.mkdtemp()
+                try:
+                    cfg = TrainConfig(
+                        run_dir=f"{tmp}/run",
+                        logging=LoggingConfig(progress="off"),
+                        system=SystemConfig(threads=args.threads, device=device),
+                    )
+                    if mode == "eager":
+                        cfg.system.compile = False
+                    start = time.perf_counter()
+                    runner = Runner(cfg)
+                    runner.run()
+                    walls[mode] = time.perf_counter() - start
+                    print(
+                        f"{mode} 5,000-episode predator_prey MASAC run "
+                        f"(system.compile={runner.cfg.system.compile}), {describe(device)}: "
+                        f"{walls[mode]:.0f} s wall"
+                    )
+                finally:
+                    shutil.rmtree(tmp, ignore_errors=True)
+            print(
+                f"default/eager end to end, {describe(device)}: {walls['eager'] / walls['default']:.2f}"
+            )
 
 
 def report(args: argparse.Namespace, device: str) -> None:

@@ -23,7 +23,9 @@ return over all episodes, the episodes to reach ``--reach`` (a run that never re
 counts as its length) and the final deterministic evaluation (``summary.json``'s
 ``final_eval_return``). Writes ``OUT/compare.md``, ``OUT/compare.json``,
 ``OUT/comparisons.json`` (the comparisons' numbers; ``OUT/secondary.json`` with
-``--secondary``) and ``OUT/<env>.png``.
+``--secondary``; ``OUT/comparisons_at.json`` with ``--at E``: every two variants on the
+mean return of the 100 episodes ending at episode E, the curves at equal episodes) and
+``OUT/<env>.png``.
 """
 
 from __future__ import annotations
@@ -104,6 +106,48 @@ def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]
         for i, a in enumerate(labels)
         for b in labels[i + 1 :]
     ]
+
+
+#: Episodes in the window ``--at E`` compares (E - 99 .. E), as many as CR averages.
+AT_WINDOW = 100
+
+
+def compare_at(groups: dict[str, list[dict]], episode: int, margin: float) -> list[dict]:
+    """Every two variants compared on the mean training return over the ``AT_WINDOW``
+    episodes ending at ``episode``, over the runs (finished or not) that have reached it:
+    the curves at equal episodes, where CR compares their ends."""
+    arms = {
+        label: [
+            float(np.mean(r["returns"][episode - AT_WINDOW : episode]))
+            for r in runs
+            if r["episodes"] >= episode
+        ]
+        for label, runs in groups.items()
+    }
+    labels = [k for k, v in arms.items() if len(v) >= 2]
+    return [
+        {"episode": episode, "a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
+        for i, a in enumerate(labels)
+        for b in labels[i + 1 :]
+    ]
+
+
+def at_lines(comparisons: list[dict], margin: float) -> list[str]:
+    if not comparisons:
+        return []
+    lines = [
+        "",
+        f"Mean training return over the {AT_WINDOW} episodes ending at each episode given "
+        "(`--at`; the runs that reached it), A - B, the same tests as the CR's (TOST at "
+        f"+-{margin:g}):",
+        "",
+        "| episodes | A | B | " + " | ".join(COMPARISON_HEADER) + " |",
+        "| --- " * (3 + len(COMPARISON_HEADER)) + "|",
+    ]
+    for c in comparisons:
+        span = f"{c['episode'] - AT_WINDOW + 1:,}-{c['episode']:,}"
+        lines.append(f"| {span} | {c['a']} | {c['b']} | " + " | ".join(comparison_cells(c)) + " |")
+    return lines
 
 
 #: The secondary endpoints (``--secondary``): key -> (what it is, compared in CR units,
@@ -223,7 +267,18 @@ def main(argv: list[str] | None = None) -> dict:
         help="also compare on the secondary endpoints (mean return over all episodes, "
         "episodes to --reach, final deterministic evaluation); needs --reach",
     )
+    p.add_argument(
+        "--at",
+        type=int,
+        action="append",
+        default=[],
+        metavar="E",
+        help=f"also compare every two variants on the mean return over the {AT_WINDOW} "
+        "training episodes ending at episode E, over the runs that reached it (repeatable)",
+    )
     args = p.parse_args(argv)
+    if any(e < AT_WINDOW for e in args.at):
+        p.error(f"--at must be >= {AT_WINDOW} (the window it averages), got {min(args.at)}")
     if args.secondary and args.reach is None:
         p.error("--secondary needs --reach R (the episodes-to-return endpoint)")
     if args.decide is not None and args.decide < 2:
@@ -302,6 +357,10 @@ def main(argv: list[str] | None = None) -> dict:
         for c in comparisons:  # kept in comparisons.json too
             c["verdict"] = decision(c, args.decide)
         lines += decision_lines(comparisons, args.decide)
+    if args.at:
+        at = [c for e in args.at for c in compare_at(groups, e, args.margin)]
+        lines += at_lines(at, args.margin)
+        (args.out / "comparisons_at.json").write_text(json.dumps(at, indent=2) + "\n")
     if args.secondary:
         secondary = compare_secondary(groups, args.margin)
         lines += secondary_lines(secondary, args.margin)

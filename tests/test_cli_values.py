@@ -146,12 +146,15 @@ def test_tyro_error_boxes_keep_their_lines(capsys):
 
 
 def test_a_switch_given_a_value_names_the_flag_pair(capsys):
-    for argv in (["train", "--system.compile", "false"], ["train", "--system.compile=false"]):
+    for argv in (
+        ["train", "--system.compile_env", "false"],
+        ["train", "--system.compile_env=false"],
+    ):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         (line,) = _err_lines(capsys)
-        assert exc.value.code == 2 and "--system.compile takes no value (got 'false')" in line
-        assert "--system.no_compile" in line
+        assert exc.value.code == 2 and "--system.compile_env takes no value (got 'false')" in line
+        assert "--system.no_compile_env" in line
     with pytest.raises(SystemExit):
         main(["sweep", "--dry-run", "no", "--algos", "masac", "--envs", "predator_prey"])
     assert "--no-dry-run" in _err_lines(capsys)[0]

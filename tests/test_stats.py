@@ -244,6 +244,25 @@ def test_compare_runs_prints_the_pairwise_statistics(tmp_path) -> None:
         load_script("compare_runs").main([*args[:4], "--margin", "-1", *runs])
 
 
+def test_compare_runs_compares_the_curves_at_equal_episodes(tmp_path) -> None:
+    runs = _two_arms(tmp_path)  # a: 100 + s, b: 50 + s over 200 episodes
+    short = tmp_path / "b9"  # a third b run that stops at 120 episodes, at 80
+    short.mkdir()
+    rows = "\n".join(f"{i + 1},{25 * (i + 1)},80.0" for i in range(120))
+    (short / "episodes.csv").write_text("episode,env_steps,return\n" + rows + "\n")
+    out = tmp_path / "cmp"
+    args = ["--env", "predator_prey", "--out", str(out), "--at", "100", "--at", "200"]
+    load_script("compare_runs").main([*args, *runs, f"b={short}"])
+    at100, at200 = json.loads((out / "comparisons_at.json").read_text())
+    # At 100 the short run counts (b: 50, 51, 52, 80); at 200 it has not got there.
+    assert (at100["episode"], at100["n_a"], at100["n_b"]) == (100, 3, 4)
+    assert at100["diff"] == pytest.approx(101 - np.mean([50, 51, 52, 80]))
+    assert (at200["n_b"], at200["diff"]) == (3, 50.0)
+    assert "| 1-100 | a | b |" in (out / "compare.md").read_text()
+    with pytest.raises(SystemExit):
+        load_script("compare_runs").main([*args[:4], "--at", "99", *runs])
+
+
 def test_decision_uses_the_pre_registered_words_in_order() -> None:
     """better / worse need the Welch CI off 0 and permutation p < 0.05 (3 vs 3 can never
     reach that: its smallest p is 0.1); equivalent needs TOST; otherwise not

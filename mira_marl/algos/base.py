@@ -184,7 +184,9 @@ class Algorithm(nn.Module, ABC):
             spec,
             cfg.algo_config(),
             device=cfg.system.device,
-            compile=cfg.system.compile,
+            # auto is the runner's to resolve (it knows the run's length, Runner's
+            # _resolve_compile); built from an unresolved config, an algorithm trains eager.
+            compile=cfg.system.compile is True,
             **seeds_kwarg(seeds),
         )
 

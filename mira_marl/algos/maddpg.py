@@ -326,4 +326,5 @@ register(
     MADDPG,
     group="maddpg",
     summary="deterministic actors, centralised critics (Lowe et al. 2017)",
+    compile_checked=True,
 )

@@ -267,7 +267,9 @@ class MASAC(Algorithm):
             cfg.masac,
             cfg.algo_config(),
             device=cfg.system.device,
-            compile=cfg.system.compile,
+            # auto is the runner's to resolve (it knows the run's length, Runner's
+            # _resolve_compile); built from an unresolved config, an algorithm trains eager.
+            compile=cfg.system.compile is True,
             **seeds_kwarg(seeds),
         )
 
@@ -533,6 +535,7 @@ register(
     group="masac",
     summary="multi-agent soft actor-critic",
     ablation=Ablation(order=2, world_model=False),
+    compile_checked=True,
 )
 register(
     "mira-w",
@@ -540,4 +543,5 @@ register(
     group="masac",
     summary="MIRA without world model or z (= masac)",
     ablation=Ablation(order=1, world_model=False, ablation_only=True),
+    compile_checked=True,
 )

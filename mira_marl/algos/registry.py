@@ -76,6 +76,10 @@ class AlgoEntry:
     reads: tuple[str, ...] = ()
     #: Its row of the ablation table (Table 4), or None where it has none.
     ablation: Ablation | None = None
+    #: ``system.compile="auto"`` may compile its update: the compiled path has its
+    #: equivalence test against eager and a 3-seed, 5,000-episode learning check not
+    #: distinguishable from eager (results/compile-check/). Give it only with both.
+    compile_checked: bool = False
 
     @property
     def module(self) -> str:
@@ -132,10 +136,13 @@ def register(
     reads: Sequence[str] = (),
     summary: str = "",
     ablation: Ablation | None = None,
+    compile_checked: bool = False,
 ) -> AlgoEntry:
     """Make ``--algo name`` build ``algorithm`` from the config group ``group`` (its
     ``config_cls``), with ``preset``'s fields fixed; ``reads``: the further groups it
-    builds from; ``ablation``: its row of the ablation table (Table 4), if it has one."""
+    builds from; ``ablation``: its row of the ablation table (Table 4), if it has one;
+    ``compile_checked``: its compiled update is checked against eager
+    (``AlgoEntry.compile_checked``)."""
     if name in ALGORITHMS:
         raise ValueError(f"algorithm {name!r} is registered twice")
     for g in (group, *reads):
@@ -152,7 +159,9 @@ def register(
     unknown = sorted(k for k, _ in preset if k not in fields)
     if unknown:
         raise ValueError(f"algorithm {name!r}: preset fields {unknown} are not {group}'s")
-    entry = AlgoEntry(name, algorithm, group, preset, summary, tuple(reads), ablation)
+    entry = AlgoEntry(
+        name, algorithm, group, preset, summary, tuple(reads), ablation, compile_checked
+    )
     ALGORITHMS[name] = entry
     return entry
 

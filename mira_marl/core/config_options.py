@@ -126,6 +126,52 @@ def expand_list_values(argv: Sequence[str], is_list_flag: Callable[[str], bool])
 _BOOL_WORDS = {"true", "false", "yes", "no", "on", "off", "1", "0"}
 
 
+def expand_choice_switches(
+    argv: Sequence[str], choices: Callable[[str], tuple[str, ...] | None]
+) -> list[str]:
+    """A setting that is a boolean or one of a few words (``system.compile``: true, false
+    or auto) keeps the switch pair every boolean has: ``--system.compile`` ->
+    ``--system.compile True``, ``--system.no_compile`` -> ``--system.compile False``, and
+    a value (``--system.compile=false``, ``--system.compile auto``) -> the spelling tyro
+    parses (``True``, ``False`` or the word). ``choices(name)``: the setting's words
+    besides true and false, or None for any other flag. Other arguments pass unchanged."""
+    out: list[str] = []
+    args = list(argv)
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        i += 1
+        if arg == "--":
+            out.extend(args[i - 1 :])
+            break
+        flag, eq, value = arg.partition("=")
+        if not flag.startswith("--"):
+            out.append(arg)
+            continue
+        name = flag[2:].replace("-", "_")
+        group, dot, leaf = name.rpartition(".")
+        off = f"{group}{dot}{leaf.removeprefix('no_')}"
+        if leaf.startswith("no_") and not eq and choices(off) is not None:
+            out += [f"--{off}", "False"]
+            continue
+        words = choices(name)
+        if words is None:
+            out.append(arg)
+            continue
+        if not eq and i < len(args) and not args[i].startswith("-"):
+            value, eq = args[i], "="
+            i += 1
+        if not eq:
+            out += [f"--{name}", "True"]
+            continue
+        word = value.strip().lower()
+        given = value if word in words else {"true": "True", "false": "False"}.get(word)
+        if given is None and word in _BOOL_WORDS:
+            given = "True" if word in ("yes", "on", "1") else "False"
+        out += [f"--{name}", value if given is None else given]  # a bad word: tyro names it
+    return out
+
+
 def bool_flag_value_error(
     argv: Sequence[str], is_bool_flag: Callable[[str], bool], *, positionals: bool = False
 ) -> str | None:

@@ -75,6 +75,9 @@ def calibrate(trial: Trial, episodes: int, threads: int, seeds: Sequence[int] = 
     warm-up of two batches, timed between the first and the last logging row after it.
     ``seeds``: of a seed-batched process training these seeds (one episode of each)."""
     cfg = parse_train_args(trial.args(), quiet=True)
+    # system.compile=auto as the whole trial decides it, not the short calibration run
+    # (the compile itself falls before the first timed row).
+    cfg.system.compile = cfg.compile_choice()[0]
     sched = cfg.schedule
     batch = sched.num_envs
     warm_episodes = 2 * batch

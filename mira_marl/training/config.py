@@ -15,6 +15,8 @@ import difflib
 import functools
 import json
 import math
+import os
+import shutil
 import types
 import typing
 from collections.abc import Iterable, Sequence
@@ -71,6 +73,12 @@ class ScheduleConfig:
             return self.warmup_steps
         budget = self.rounded_episodes() * self.max_cycles
         return min(self.DEFAULT_WARMUP_STEPS, int(self.DEFAULT_WARMUP_SHARE * budget))
+
+    def gradient_updates(self) -> int:
+        """About how many gradient updates the run makes: ``updates_per_step`` per vector
+        step of ``num_envs`` envs once the warm-up is over."""
+        learning_steps = max(0, self.rounded_episodes() * self.max_cycles - self.effective_warmup())
+        return int(learning_steps / self.num_envs * self.updates_per_step)
 
     def validate(self) -> None:
         check_ints(
@@ -150,12 +158,16 @@ class SystemConfig:
     """torch intra-op threads of the process (docs/training.md measures 1 against more)."""
     device: str = "cpu"
     """Torch device for envs and networks."""
-    compile: bool = False
+    compile: bool | Literal["auto"] = "auto"
     """torch.compile the training update: for MASAC, MADDPG and masac-noise the whole
     update (losses, gradients, clipping, Adam, soft target update) as one graph; for
     MIRA's encoder readings the posterior, critic and encoder losses plus the actor step;
     for the other algorithms the loss functions (fullgraph); and MIRA's act-path latent.
-    Eager is the default."""
+    True (``--system.compile``) or False (``--system.no_compile``) forces it; auto
+    compiles on CPU where a C++ compiler is found, every algorithm the run trains has a
+    compiled path checked against eager (masac, mira-w, masac-noise, mira, maddpg), and
+    the run makes at least 20,000 gradient updates, enough to repay the 20-70 s compile.
+    config.json records the choice (docs/training.md, "Compiled updates")."""
     compile_env: bool = False
     """Compile the MPE env's step into one TorchInductor graph (action checks, physics,
     rewards, observations; it matches eager to float rounding; speed and compile time:
@@ -174,6 +186,8 @@ class SystemConfig:
 
     def validate(self) -> None:
         check_ints(self, "system.", {"threads": 1})
+        if not (isinstance(self.compile, bool) or self.compile == "auto"):
+            raise UserError(f"system.compile must be true, false or auto, got {self.compile!r}")
         if not (self.device == "cpu" or self.device.startswith(("cuda", "mps"))):
             raise UserError(f"system.device must be cpu, cuda[:i] or mps, got {self.device!r}")
         if self.device != "cpu":
@@ -183,6 +197,25 @@ class SystemConfig:
                     f"system.device={self.device!r} is not available: {available}; "
                     "allowed on this machine: cpu"
                 )
+
+
+#: ``system.compile="auto"`` compiles only a run of at least this many gradient updates.
+#: The whole compiled MASAC update saves about 6 ms of eager's 15.6 ms (docs/training.md,
+#: "Compiled updates"), so 20,000 updates save about 2 minutes, more than a cold compile
+#: (20-70 s); the default 5,000-episode schedule makes 30,000. Shorter runs (tests, smoke
+#: runs, screens of a few hundred episodes) stay eager, where the compile would not pay.
+AUTO_COMPILE_MIN_UPDATES = 20_000
+
+
+def cxx_compiler() -> str | None:
+    """The C++ compiler TorchInductor would build CPU kernels with (``$CXX``, else the
+    usual names on PATH), or None: without one a compiled CPU update cannot run."""
+    names = [os.environ["CXX"]] if os.environ.get("CXX") else []
+    for name in (*names, "g++", "c++", "clang++"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
 
 
 def device_available(device: str) -> bool | str:
@@ -306,6 +339,35 @@ class TrainConfig:
         entry = ALGORITHMS[self.algo]
         return dataclasses.replace(getattr(self, entry.config_field), **dict(entry.preset))
 
+    def compile_choice(self) -> tuple[bool, str]:
+        """Whether the run compiles its update, and why: ``system.compile`` as given, or
+        for ``auto`` the rule its docstring states (each condition named where it fails)."""
+        value = self.system.compile
+        if value != "auto":
+            return bool(value), f"system.compile={value}"
+        algos = [self.algo, *self.team_algos().values()]
+        unchecked = [a for a in algos if not ALGORITHMS[a].compile_checked]
+        checked = sorted(a for a, e in ALGORITHMS.items() if e.compile_checked)
+        updates = self.schedule.gradient_updates()
+        if self.system.device != "cpu":
+            return (
+                False,
+                f"auto: eager on {self.system.device} (compiled runs are measured on CPU only)",
+            )
+        if unchecked:
+            return (
+                False,
+                f"auto: eager for {', '.join(unchecked)} (compiled by default: {', '.join(checked)})",
+            )
+        if updates < AUTO_COMPILE_MIN_UPDATES:
+            return False, (
+                f"auto: eager for a run of about {updates:,} gradient updates (compiled from "
+                f"{AUTO_COMPILE_MIN_UPDATES:,}, where the compile time pays)"
+            )
+        if cxx_compiler() is None:
+            return False, "auto: eager, as no C++ compiler (g++, c++, clang++ or $CXX) is on PATH"
+        return True, f"auto: compiled ({', '.join(algos)}, about {updates:,} gradient updates)"
+
     def team_algos(self) -> dict[str, str]:
         """``team_algo`` as {team: algorithm}; ValueError naming a malformed entry."""
         out: dict[str, str] = {}
@@ -345,12 +407,18 @@ class TrainConfig:
                 and not isinstance(value, bool)
             ):
                 value = float(value)
-            if type(value) is not type(default) and default is not None:
+            hint = setting_types()[f"{group_name}.{name}"]
+            if typing.get_origin(hint) in (typing.Union, types.UnionType):
+                # Each arm in turn (system.compile: true, false or auto), as config files are read.
+                value = _coerce(value, hint, f"team_set {item!r}: {key}")
+            elif type(value) is not type(default) and default is not None:
                 raise UserError(
                     f"team_set {item!r}: {key} must be {type(default).__name__} like "
                     f"{default!r}, got {value!r}"
                 )
             setattr(group, name, value)
+        if cfg.system.compile == "auto":  # a team's own auto: decided for its algorithm
+            cfg.system.compile = cfg.compile_choice()[0]
         return cfg
 
     def sigma(self) -> float:
@@ -647,6 +715,14 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
                 return _coerce(value, arm, name)
             except ValueError as exc:
                 errors.append(str(exc))
+        arms = [a for a in args if a is not type(None)]
+        if all(a is bool or typing.get_origin(a) is Literal for a in arms):  # bool | "auto"
+            allowed = [
+                w for a in arms for w in (("true", "false") if a is bool else typing.get_args(a))
+            ]
+            raise UserError(
+                f"{name} must be {', '.join(allowed[:-1])} or {allowed[-1]}, got {value!r}"
+            )
         raise UserError(errors[0])
     if origin is Literal:
         if value not in args:

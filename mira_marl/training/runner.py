@@ -277,6 +277,7 @@ class Runner:
         # Disk full, read-only or not ours: one line now, not a traceback after the setup.
         io.probe_writable(self.run_dir)
         self._resolve_schedule(cfg, announce=not resume)
+        compile_note = self._resolve_compile(cfg)
         # The checkpoint comes first on resume: a config it was not trained with is refused
         # before anything is built.
         resumed = self._open_resume_checkpoint(cfg) if resume else None
@@ -321,6 +322,8 @@ class Runner:
         # its env step; the checkpoint's own step stays, as its row (a finished run's last
         # row, say, which an extended run keeps) was logged before it was written.
         self.tb = open_scalar_writer(self.cfg, self.run_dir, self.env_steps + 1 if resume else None)
+        if compile_note and not resume:  # once the run is set up: its errors come alone
+            print(compile_note, file=sys.stderr)
 
     def _check_run_dir(self, resume: bool) -> None:
         """A fresh run needs an empty directory; a resumed one drops half-written files."""
@@ -434,6 +437,20 @@ class Runner:
                 file=sys.stderr,
             )
         sched.warmup_steps = warmup
+
+    @staticmethod
+    def _resolve_compile(cfg: TrainConfig) -> str | None:
+        """``system.compile=auto`` decided for this run (``TrainConfig.compile_choice``),
+        so that config.json records what ran. Returns the note to print once the run's
+        setup has passed (where auto compiles, as the first update then waits for the
+        compile, or finds no compiler), else None."""
+        on, why = cfg.compile_choice()
+        note = None
+        if cfg.system.compile == "auto" and (on or "compiler" in why):
+            off = "; --system.no_compile trains eager" if on else ""
+            note = f"mira: note: system.compile {why}{off}"
+        cfg.system.compile = on
+        return note
 
     # ---------------------------------------------------------------- bookkeeping
     def _reset_interval(self) -> None:

@@ -121,6 +121,7 @@ class SeedBatchRunner:
         # The whole batch against the machine, once and before anything is written: its
         # seeds' runs and the stacked copy of their networks (each seed's Runner then
         # skips its own check).
+        compile_note = Runner._resolve_compile(cfg)  # once, for every seed
         first = seed_config(cfg, self.seeds[0], self.run_dir)
         Runner._resolve_schedule(first, announce=False)
         limits.check_run_memory(first, seeds_in_process=len(self.seeds))
@@ -169,6 +170,8 @@ class SeedBatchRunner:
             record_changes(self.run_dir / MANIFEST, lead.resume_changes, under="config")
         self.algo = stacked_algorithm(cfg, self.runners, self.seeds)
         self.loop = TrainingLoop(self.runners, self.algo, self.run_dir, batch=True)
+        if compile_note and not resume:  # once the batch is set up: its errors come alone
+            print(compile_note, file=sys.stderr)
 
     def _release(self) -> None:
         for r in self.runners:

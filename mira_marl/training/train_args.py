@@ -23,7 +23,11 @@ from typing import Literal
 import tyro
 
 from mira_marl.algos.registry import GROUPS
-from mira_marl.core.config_options import bool_flag_value_error, expand_list_values
+from mira_marl.core.config_options import (
+    bool_flag_value_error,
+    expand_choice_switches,
+    expand_list_values,
+)
 from mira_marl.core.errors import UserError
 from mira_marl.envs import SCENARIOS
 from mira_marl.training.config import (
@@ -78,6 +82,7 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
         raise SystemExit(0)
     # One value syntax: a list flag takes [64,64] as --set and config files do.
     argv = expand_list_values(argv, _is_list_setting)
+    argv = expand_choice_switches(argv, _switch_choices)  # --system.compile, ... no_compile
     hint = bool_flag_value_error(argv, lambda name: setting_types().get(name) is bool)
     if hint is not None:  # tyro would say only "Unrecognized options: false"
         raise UserError(hint)
@@ -121,6 +126,18 @@ def parse_train_args(argv: Sequence[str], *, quiet: bool = False):
     return cfg
 
 
+def _switch_choices(name: str) -> tuple[str, ...] | None:
+    """For a setting typed ``bool | Literal[...]`` (``system.compile``), its words besides
+    true and false; None for every other name."""
+    hint = setting_types().get(name)
+    if typing.get_origin(hint) not in (typing.Union, types.UnionType):
+        return None
+    arms = typing.get_args(hint)
+    if bool not in arms or not all(a is bool or typing.get_origin(a) is Literal for a in arms):
+        return None
+    return tuple(w for a in arms if a is not bool for w in typing.get_args(a))
+
+
 def _is_list_setting(name: str) -> bool:
     """Whether the setting ``name`` is a list given as one flag with several values
     (``--masac.hidden 64 64``; not the repeatable ``--env_option``)."""
@@ -143,7 +160,7 @@ def given_settings(argv: Sequence[str]) -> list[str]:
         off = f"{group}{dot}{leaf.removeprefix('no_')}"
         if name in known:
             out.append(name)
-        elif leaf.startswith("no_") and known.get(off) is bool:
+        elif leaf.startswith("no_") and (known.get(off) is bool or _switch_choices(off)):
             out.append(off)
     return out
 
@@ -326,6 +343,9 @@ def train_help(width: int = 88, full: bool = False) -> str:
         prefix = name[: len(name) - len(leaf)]
         if hint is bool:
             head = f"--{name}, --{prefix}no_{leaf}"
+        elif _switch_choices(name):  # a switch that also takes a word: --system.compile auto
+            words = "|".join(("true", "false", *(_switch_choices(name) or ())))
+            head = f"--{name} [{words}], --{prefix}no_{leaf}"
         elif repeated:  # one value per flag, the flag given once per value
             head = f"--{name} {_metavar(typing.get_args(typing.get_args(hint)[0])[0])}"
             if "(repeatable)" not in doc:

@@ -101,6 +101,7 @@ register(
     reads=("masac",),
     summary="world model, imagined rollouts, Gaussian z with KL bottleneck",
     ablation=Ablation(order=5, world_model=True, latent="Gaussian q(z | tau)", kl="beta"),
+    compile_checked=True,
 )
 register(
     "mira-literal",
@@ -158,4 +159,5 @@ register(
     ),
     reads=("masac",),
     summary="MASAC with an N(0, I) input of z's shape, drawn as MIRA draws z (the null control)",
+    compile_checked=True,
 )
