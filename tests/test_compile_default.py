@@ -19,6 +19,7 @@ from mira_marl.training.train_args import parse_train_args
 @pytest.fixture
 def with_compiler(monkeypatch):
     monkeypatch.setattr(config_module, "cxx_compiler", lambda: "/usr/bin/g++")
+    monkeypatch.setattr(config_module, "inductor_cpu_problem", lambda: None)
 
 
 def test_auto_compiles_a_default_length_run_of_a_checked_algorithm(with_compiler):
@@ -44,6 +45,15 @@ def test_auto_trains_eager_where_a_condition_fails(with_compiler, monkeypatch):
     monkeypatch.setattr(config_module, "cxx_compiler", lambda: None)
     on, why = TrainConfig(algo="masac").compile_choice()
     assert not on and "no C++ compiler" in why
+    monkeypatch.setattr(config_module, "cxx_compiler", lambda: "/usr/bin/g++")
+    monkeypatch.setattr(config_module, "inductor_cpu_problem", lambda: "InductorError: no omp.h")
+    on, why = TrainConfig(algo="masac").compile_choice()
+    assert not on and "TorchInductor cannot build here (InductorError: no omp.h)" in why
+
+
+def test_the_inductor_probe_passes_where_the_compiled_tests_run():
+    # The compiled updates' own tests (tests/test_compile.py) compile on this machine.
+    assert config_module.inductor_cpu_problem() is None
 
 
 def test_an_explicit_value_is_kept_whatever_the_run(monkeypatch):
@@ -143,3 +153,34 @@ def test_a_bad_word_is_refused_before_any_work(capsys):
     cfg.system.compile = 1  # type: ignore[assignment]  # from Python: not a bool
     with pytest.raises(ValueError, match=r"system\.compile must be true, false or auto, got 1"):
         cfg.validate()
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_resume_with_auto_keeps_the_choice_the_run_recorded(tmp_path, with_compiler, batched):
+    # A run recorded eager; resumed from Python with a fresh config (auto) whose rule would
+    # now compile (the budget raised past the threshold), it stays eager as recorded.
+    cfg = _tiny(tmp_path / "run", episodes=16)
+    cfg.logging.checkpoint_every = 8
+    if batched:
+        cfg.seeds = [0, 1]
+        SeedBatchRunner(cfg).run()
+    else:
+        Runner(cfg).run()
+    again = _tiny(tmp_path / "run", episodes=200_000)
+    again.logging.checkpoint_every = 8
+    again.schedule.warmup_steps = 80  # as the run recorded it (a fifth of its 400 steps)
+    again.resume = tmp_path / "run"
+    assert again.compile_choice()[0] is True  # what a new run of this budget would do
+    if batched:
+        again.seeds = [0, 1]
+        batch = SeedBatchRunner(again, resume=True)
+        try:
+            assert [r.cfg.system.compile for r in batch.runners] == [False, False]
+        finally:
+            batch._release()
+    else:
+        runner = Runner(again, resume=True, own_loop=False)
+        try:
+            assert runner.cfg.system.compile is False and runner.algo._whole is None  # type: ignore[attr-defined]
+        finally:
+            runner.lock.release()

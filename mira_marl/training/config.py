@@ -164,7 +164,8 @@ class SystemConfig:
     MIRA's encoder readings the posterior, critic and encoder losses plus the actor step;
     for the other algorithms the loss functions (fullgraph); and MIRA's act-path latent.
     True (``--system.compile``) or False (``--system.no_compile``) forces it; auto
-    compiles on CPU where a C++ compiler is found, every algorithm the run trains has a
+    compiles on CPU where TorchInductor can build (a C++ compiler on PATH, and a tiny
+    kernel compiled once as a probe), every algorithm the run trains has a
     compiled path checked against eager (masac, mira-w, masac-noise, mira, maddpg), and
     the run makes at least 20,000 gradient updates, enough to repay the 20-70 s compile.
     config.json records the choice (docs/training.md, "Compiled updates")."""
@@ -216,6 +217,25 @@ def cxx_compiler() -> str | None:
         if found:
             return found
     return None
+
+
+@functools.cache
+def inductor_cpu_problem() -> str | None:
+    """Why TorchInductor cannot build a CPU kernel here (its error's first line), or None
+    where it can: a tiny function compiled and run once per process, as a compiler on
+    PATH may still lack what the build needs (headers, OpenMP, a writable cache). Costs a
+    few seconds (about 20 cold), paid only by a run that ``auto`` would compile."""
+    import torch
+
+    def probe(x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x * 2.0 + 1.0).sum()
+
+    try:
+        out = torch.compile(probe, fullgraph=True, dynamic=False)(torch.arange(4.0))
+    except Exception as exc:  # any failure means: train eager
+        lines = str(exc).strip().splitlines()
+        return f"{type(exc).__name__}: {lines[0] if lines else ''}"[:200]
+    return None if float(out) == 16.0 else f"the probe computed {float(out)}, not 16.0"
 
 
 def device_available(device: str) -> bool | str:
@@ -366,6 +386,9 @@ class TrainConfig:
             )
         if cxx_compiler() is None:
             return False, "auto: eager, as no C++ compiler (g++, c++, clang++ or $CXX) is on PATH"
+        problem = inductor_cpu_problem()
+        if problem is not None:
+            return False, f"auto: eager, as TorchInductor cannot build here ({problem})"
         return True, f"auto: compiled ({', '.join(algos)}, about {updates:,} gradient updates)"
 
     def team_algos(self) -> dict[str, str]:

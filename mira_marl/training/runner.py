@@ -277,7 +277,6 @@ class Runner:
         # Disk full, read-only or not ours: one line now, not a traceback after the setup.
         io.probe_writable(self.run_dir)
         self._resolve_schedule(cfg, announce=not resume)
-        compile_note = self._resolve_compile(cfg)
         # The checkpoint comes first on resume: a config it was not trained with is refused
         # before anything is built.
         resumed = self._open_resume_checkpoint(cfg) if resume else None
@@ -294,6 +293,8 @@ class Runner:
         self.env = build_envs(cfg, cfg.schedule.num_envs, cfg.seed)
         self.eval_env = build_envs(cfg, cfg.logging.eval_episodes, cfg.seed + 1_000_003)
         self.spec = spec if spec is not None else EnvSpec.from_env(self.env)
+        # Decided after the input checks (a run auto compiles probes the compiler first).
+        compile_note = self._resolve_compile(cfg)
         self.algo = build_algorithm(cfg, self.spec)
         # Record the preset's effective settings, so config.json says what really ran.
         entry = ALGORITHMS[cfg.algo]
@@ -520,6 +521,10 @@ class Runner:
             for bad, _ in skipped:
                 io.set_aside(bad, "corrupt")
         where = f"--resume {str(self.run_dir)!r} ({path.name})"
+        recorded = ck.get("config")
+        if cfg.system.compile == "auto" and isinstance(recorded, dict):
+            # auto, resumed: the choice the run made and recorded, whatever the rule says now.
+            cfg.system.compile = recorded.get("system", {}).get("compile", "auto")
         self.resume_changes = check_resume_config(ck, cfg, where)
         return path, ck
 

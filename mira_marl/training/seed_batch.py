@@ -121,10 +121,14 @@ class SeedBatchRunner:
         # The whole batch against the machine, once and before anything is written: its
         # seeds' runs and the stacked copy of their networks (each seed's Runner then
         # skips its own check).
-        compile_note = Runner._resolve_compile(cfg)  # once, for every seed
         first = seed_config(cfg, self.seeds[0], self.run_dir)
         Runner._resolve_schedule(first, announce=False)
         limits.check_run_memory(first, seeds_in_process=len(self.seeds))
+        if resume and cfg.system.compile == "auto" and is_seed_batch_dir(self.run_dir):
+            # auto, resumed: the choice the batch made and recorded (each seed then checks it).
+            recorded = json.loads((self.run_dir / MANIFEST).read_text())["config"]
+            cfg.system.compile = recorded.get("system", {}).get("compile", "auto")
+        compile_note = Runner._resolve_compile(cfg)  # once, for every seed, after the checks
         if resume:
             if not is_seed_batch_dir(self.run_dir):
                 raise ValueError(f"{str(self.run_dir)!r} holds no seed-batched run ({MANIFEST})")
