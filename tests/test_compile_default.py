@@ -49,6 +49,8 @@ def test_auto_trains_eager_where_a_condition_fails(with_compiler, monkeypatch):
     monkeypatch.setattr(config_module, "inductor_cpu_problem", lambda: "InductorError: no omp.h")
     on, why = TrainConfig(algo="masac").compile_choice()
     assert not on and "TorchInductor cannot build here (InductorError: no omp.h)" in why
+    # A toolchain that fails is said on stderr, as a missing compiler is.
+    assert Runner._resolve_compile(TrainConfig(algo="masac")) == f"mira: note: system.compile {why}"
 
 
 def test_the_inductor_probe_passes_where_the_compiled_tests_run():

@@ -207,6 +207,10 @@ class SystemConfig:
 #: runs, screens of a few hundred episodes) stay eager, where the compile would not pay.
 AUTO_COMPILE_MIN_UPDATES = 20_000
 
+#: How ``compile_choice`` begins its reason where auto trains eager for want of a working
+#: toolchain (no compiler, or the probe failed): the runner says so on stderr.
+TOOLCHAIN_EAGER = "auto: eager, as "
+
 
 def cxx_compiler() -> str | None:
     """The C++ compiler TorchInductor would build CPU kernels with (``$CXX``, else the
@@ -385,10 +389,10 @@ class TrainConfig:
                 f"{AUTO_COMPILE_MIN_UPDATES:,}, where the compile time pays)"
             )
         if cxx_compiler() is None:
-            return False, "auto: eager, as no C++ compiler (g++, c++, clang++ or $CXX) is on PATH"
+            return False, TOOLCHAIN_EAGER + "no C++ compiler (g++, c++, clang++ or $CXX) is on PATH"
         problem = inductor_cpu_problem()
         if problem is not None:
-            return False, f"auto: eager, as TorchInductor cannot build here ({problem})"
+            return False, f"{TOOLCHAIN_EAGER}TorchInductor cannot build here ({problem})"
         return True, f"auto: compiled ({', '.join(algos)}, about {updates:,} gradient updates)"
 
     def team_algos(self) -> dict[str, str]:

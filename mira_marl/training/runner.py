@@ -30,7 +30,12 @@ from mira_marl.training.build import (
     build_envs,
     replay_capacity,
 )
-from mira_marl.training.config import ALGORITHMS, TrainConfig, seed_batch_refusal
+from mira_marl.training.config import (
+    ALGORITHMS,
+    TOOLCHAIN_EAGER,
+    TrainConfig,
+    seed_batch_refusal,
+)
 from mira_marl.training.errors import NonFiniteError
 from mira_marl.training.loop import (
     OneRun,
@@ -444,10 +449,10 @@ class Runner:
         """``system.compile=auto`` decided for this run (``TrainConfig.compile_choice``),
         so that config.json records what ran. Returns the note to print once the run's
         setup has passed (where auto compiles, as the first update then waits for the
-        compile, or finds no compiler), else None."""
+        compile, or lacks a working toolchain), else None."""
         on, why = cfg.compile_choice()
         note = None
-        if cfg.system.compile == "auto" and (on or "compiler" in why):
+        if cfg.system.compile == "auto" and (on or why.startswith(TOOLCHAIN_EAGER)):
             off = "; --system.no_compile trains eager" if on else ""
             note = f"mira: note: system.compile {why}{off}"
         cfg.system.compile = on
