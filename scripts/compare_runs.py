@@ -93,6 +93,30 @@ def cell(summary: dict | None) -> str:
     return f"{summary['mean']:.3f} [{summary['ci_low']:.3f}, {summary['ci_high']:.3f}]"
 
 
+def reference_lines(groups: dict[str, list[dict]], references: dict[str, float]) -> list[str]:
+    """Each variant's mean CR (finished runs) as a fraction of each reference CR."""
+    if not references:
+        return []
+    lines = [
+        "",
+        "Mean CR (finished runs) against each reference:",
+        "",
+        "| variant | runs | mean CR | "
+        + " | ".join(f"of {k} ({v:g})" for k, v in references.items())
+        + " |",
+        "| --- " * (3 + len(references)) + "|",
+    ]
+    for label, runs in groups.items():
+        crs = [r["cr"] for r in runs if r["finished"]]
+        if not crs:
+            lines.append(f"| {label} | 0 | - | " + " | ".join("-" for _ in references) + " |")
+            continue
+        mean = float(np.mean(crs))
+        fracs = [f"{100 * mean / v:.0f}%" for v in references.values()]
+        lines.append(f"| {label} | {len(crs)} | {mean:.1f} | " + " | ".join(fracs) + " |")
+    return lines
+
+
 def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]:
     """Every two variants compared on the CRs of their finished runs (variants without
     one are left out): ``stats.compare_arms`` with the labels as ``a`` and ``b``."""
@@ -276,7 +300,25 @@ def main(argv: list[str] | None = None) -> dict:
         help=f"also compare every two variants on the mean return over the {AT_WINDOW} "
         "training episodes ending at episode E, over the runs that reached it (repeatable)",
     )
+    p.add_argument(
+        "--reference",
+        action="append",
+        default=[],
+        metavar="LABEL=CR",
+        help='a published or measured reference CR (e.g. "paper MASAC=330.2"): a dashed '
+        "line in the figure, and each variant's mean CR as a fraction of it (repeatable)",
+    )
     args = p.parse_args(argv)
+    references: dict[str, float] = {}
+    for item in args.reference:
+        label, _, value = item.rpartition("=")
+        try:
+            level = float(value)
+        except ValueError:
+            level = math.nan
+        if not label or not math.isfinite(level) or level == 0:
+            p.error(f"--reference wants LABEL=CR with a finite, non-zero CR, got {item!r}")
+        references[label] = level
     if any(e < AT_WINDOW for e in args.at):
         p.error(f"--at must be >= {AT_WINDOW} (the window it averages), got {min(args.at)}")
     if args.secondary and args.reach is None:
@@ -351,6 +393,7 @@ def main(argv: list[str] | None = None) -> dict:
             mean = f"{np.mean(got):.0f}" if got else "-"
             cells = ", ".join("-" if h is None else str(h) for h in hits)
             lines.append(f"| {label} | {cells} | {mean} | {len(got)}/{len(hits)} |")
+    lines += reference_lines(groups, references)
     comparisons = compare_variants(groups, args.margin)
     lines += comparison_lines(comparisons, args.margin)
     if args.decide is not None:
@@ -377,6 +420,7 @@ def main(argv: list[str] | None = None) -> dict:
         {label: [r["returns"] for r in runs] for label, runs in groups.items()},
         paper_sigma(args.env),
         f"{args.env}: training return (smoothed; curves end where the shortest run ends)",
+        reference=references,
     )
     print("\n".join(lines))
     return table

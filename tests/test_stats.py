@@ -263,6 +263,19 @@ def test_compare_runs_compares_the_curves_at_equal_episodes(tmp_path) -> None:
         load_script("compare_runs").main([*args[:4], "--at", "99", *runs])
 
 
+def test_compare_runs_measures_the_variants_against_a_reference_cr(tmp_path) -> None:
+    runs = _two_arms(tmp_path)  # CR: a 101, b 51 (the last 100 episodes' means)
+    out = tmp_path / "cmp"
+    args = ["--env", "predator_prey", "--out", str(out)]
+    load_script("compare_runs").main([*args, "--reference", "paper MASAC=202", *runs])
+    text = (out / "compare.md").read_text()
+    assert "| variant | runs | mean CR | of paper MASAC (202) |" in text
+    assert "| a | 3 | 101.0 | 50% |" in text and "| b | 3 | 51.0 | 25% |" in text
+    for bad in ("paper=abc", "=330", "paper=0", "paper=nan"):
+        with pytest.raises(SystemExit):
+            load_script("compare_runs").main([*args, "--reference", bad, *runs])
+
+
 def test_decision_uses_the_pre_registered_words_in_order() -> None:
     """better / worse need the Welch CI off 0 and permutation p < 0.05 (3 vs 3 can never
     reach that: its smallest p is 0.1); equivalent needs TOST; otherwise not
