@@ -122,6 +122,15 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def adopt_recorded_compile(cfg: TrainConfig, recorded: Any) -> None:
+    """A resume with ``system.compile="auto"`` keeps the choice the run made and recorded
+    (``recorded``: the run's config record), whatever the rule would decide now: a run
+    that trained eager goes on eager. ``true`` / ``false`` are left for the resume check,
+    which refuses one that differs from the record."""
+    if cfg.system.compile == "auto" and isinstance(recorded, Mapping):
+        cfg.system.compile = recorded.get("system", {}).get("compile", "auto")
+
+
 def check_resume_config(
     ck: Mapping[str, Any], cfg: TrainConfig, where: str
 ) -> dict[str, tuple[Any, Any]]:

@@ -52,6 +52,7 @@ from mira_marl.training.metrics import (
 )
 from mira_marl.training.plots import plot_learning_curve
 from mira_marl.training.resume import (
+    adopt_recorded_compile,
     check_resume_config,
     config_hash,
     config_record,
@@ -526,10 +527,7 @@ class Runner:
             for bad, _ in skipped:
                 io.set_aside(bad, "corrupt")
         where = f"--resume {str(self.run_dir)!r} ({path.name})"
-        recorded = ck.get("config")
-        if cfg.system.compile == "auto" and isinstance(recorded, dict):
-            # auto, resumed: the choice the run made and recorded, whatever the rule says now.
-            cfg.system.compile = recorded.get("system", {}).get("compile", "auto")
+        adopt_recorded_compile(cfg, ck.get("config"))
         self.resume_changes = check_resume_config(ck, cfg, where)
         return path, ck
 

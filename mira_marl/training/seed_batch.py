@@ -43,7 +43,7 @@ from mira_marl.envs import check_env_trusted
 from mira_marl.training import io, limits
 from mira_marl.training.config import TrainConfig, saved_config
 from mira_marl.training.loop import TrainingLoop, stacked_algorithm
-from mira_marl.training.resume import record_changes
+from mira_marl.training.resume import adopt_recorded_compile, record_changes
 from mira_marl.training.runner import Runner
 
 MANIFEST = "seed_batch.json"
@@ -124,10 +124,9 @@ class SeedBatchRunner:
         first = seed_config(cfg, self.seeds[0], self.run_dir)
         Runner._resolve_schedule(first, announce=False)
         limits.check_run_memory(first, seeds_in_process=len(self.seeds))
-        if resume and cfg.system.compile == "auto" and is_seed_batch_dir(self.run_dir):
-            # auto, resumed: the choice the batch made and recorded (each seed then checks it).
-            recorded = json.loads((self.run_dir / MANIFEST).read_text())["config"]
-            cfg.system.compile = recorded.get("system", {}).get("compile", "auto")
+        if resume and is_seed_batch_dir(self.run_dir):
+            # The batch's recorded choice for auto (each seed's resume then checks it).
+            adopt_recorded_compile(cfg, json.loads((self.run_dir / MANIFEST).read_text())["config"])
         compile_note = Runner._resolve_compile(cfg)  # once, for every seed, after the checks
         if resume:
             if not is_seed_batch_dir(self.run_dir):
