@@ -53,7 +53,7 @@ def plot_curves(
     # Long titles on two lines rather than off the figure (about 64 characters fit).
     ax.set_title("\n".join(textwrap.wrap(title, 64)))
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="best")  # the corner the curves leave free
     return save_figure(fig, path)
 
 
