@@ -117,6 +117,17 @@ def reference_lines(groups: dict[str, list[dict]], references: dict[str, float])
     return lines
 
 
+def pairwise(arms: dict[str, list[float]], margin: float, min_runs: int = 1, **keys) -> list[dict]:
+    """``stats.compare_arms`` of every two arms with at least ``min_runs`` values, in the
+    given order, labelled ``a`` and ``b`` after ``keys`` (what was compared)."""
+    labels = [k for k, v in arms.items() if len(v) >= min_runs]
+    return [
+        {**keys, "a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
+        for i, a in enumerate(labels)
+        for b in labels[i + 1 :]
+    ]
+
+
 def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]:
     """Every two variants compared on the CRs of their finished runs (variants without
     one are left out): ``stats.compare_arms`` with the labels as ``a`` and ``b``."""
@@ -124,12 +135,7 @@ def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]
         label: [r["cr"] for r in runs if r["finished"] and math.isfinite(r["cr"])]
         for label, runs in groups.items()
     }
-    labels = [k for k, v in arms.items() if v]
-    return [
-        {"a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
-        for i, a in enumerate(labels)
-        for b in labels[i + 1 :]
-    ]
+    return pairwise(arms, margin)
 
 
 #: Episodes in the window ``--at E`` compares (E - 99 .. E), as many as CR averages.
@@ -148,30 +154,30 @@ def compare_at(groups: dict[str, list[dict]], episode: int, margin: float) -> li
         ]
         for label, runs in groups.items()
     }
-    labels = [k for k, v in arms.items() if len(v) >= 2]
-    return [
-        {"episode": episode, "a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
-        for i, a in enumerate(labels)
-        for b in labels[i + 1 :]
-    ]
+    return pairwise(arms, margin, min_runs=2, episode=episode)
+
+
+def comparison_table(legend: str, heads: list[str], rows: list[list[str]]) -> list[str]:
+    """A legend and a Markdown table of comparisons: ``heads`` name the leading columns of
+    each row (the statistics columns, ``COMPARISON_HEADER``, follow in every row)."""
+    cols = [*heads, *COMPARISON_HEADER]
+    lines = ["", legend, "", "| " + " | ".join(cols) + " |", "| --- " * len(cols) + "|"]
+    return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
 
 def at_lines(comparisons: list[dict], margin: float) -> list[str]:
     if not comparisons:
         return []
-    lines = [
-        "",
+    legend = (
         f"Mean training return over the {AT_WINDOW} episodes ending at each episode given "
         "(`--at`; the runs that reached it), A - B, the same tests as the CR's (TOST at "
-        f"+-{margin:g}):",
-        "",
-        "| episodes | A | B | " + " | ".join(COMPARISON_HEADER) + " |",
-        "| --- " * (3 + len(COMPARISON_HEADER)) + "|",
+        f"+-{margin:g}):"
+    )
+    rows = [
+        [f"{c['episode'] - AT_WINDOW + 1:,}-{c['episode']:,}", c["a"], c["b"], *comparison_cells(c)]
+        for c in comparisons
     ]
-    for c in comparisons:
-        span = f"{c['episode'] - AT_WINDOW + 1:,}-{c['episode']:,}"
-        lines.append(f"| {span} | {c['a']} | {c['b']} | " + " | ".join(comparison_cells(c)) + " |")
-    return lines
+    return comparison_table(legend, ["episodes", "A", "B"], rows)
 
 
 #: The secondary endpoints (``--secondary``): key -> (what it is, compared in CR units,
@@ -192,49 +198,38 @@ def compare_secondary(groups: dict[str, list[dict]], margin: float) -> list[dict
             label: [r[key] for r in runs if r["finished"] and math.isfinite(r.get(key, math.nan))]
             for label, runs in groups.items()
         }
-        labels = [k for k, v in arms.items() if v]
-        for i, a in enumerate(labels):
-            for b in labels[i + 1 :]:
-                c = compare_arms(arms[a], arms[b], margin=margin)
-                out.append({"endpoint": key, "what": what, "a": a, "b": b, **c})
+        out += pairwise(arms, margin, endpoint=key, what=what)
     return out
 
 
 def secondary_lines(comparisons: list[dict], margin: float) -> list[str]:
     if not comparisons:
         return []
-    lines = [
-        "",
+    legend = (
         "Secondary endpoints, A - B, the same tests as the CR's (TOST at +-"
-        f"{margin:g} for the endpoints in return units only):",
-        "",
-        "| endpoint | A | B | " + " | ".join(COMPARISON_HEADER) + " |",
-        "| --- " * (3 + len(COMPARISON_HEADER)) + "|",
-    ]
+        f"{margin:g} for the endpoints in return units only):"
+    )
+    rows = []
     for c in comparisons:
         cells = comparison_cells(c)
         if not SECONDARY[c["endpoint"]][1]:
             cells[-1] = "- (not in return units)"
-        lines.append(f"| {c['what']} | {c['a']} | {c['b']} | " + " | ".join(cells) + " |")
-    return lines
+        rows.append([c["what"], c["a"], c["b"], *cells])
+    return comparison_table(legend, ["endpoint", "A", "B"], rows)
 
 
 def comparison_lines(comparisons: list[dict], margin: float) -> list[str]:
     """The comparisons as a Markdown table with its legend (nothing for fewer than 2)."""
     if not comparisons:
         return []
-    lines = [
-        "",
+    legend = (
         "CR of every two variants with finished runs, A - B: the difference of the means "
         "with its Welch 95% CI and p, the two-sided permutation p (every split of the runs "
         f"between the arms where there are at most {MAX_EXACT_SPLITS:,}, else a seeded "
-        f"Monte-Carlo) and the TOST equivalence test at +-{margin:g} CR (5%):",
-        "",
-        "| A | B | " + " | ".join(COMPARISON_HEADER) + " |",
-        "| --- " * (2 + len(COMPARISON_HEADER)) + "|",
-    ]
-    for c in comparisons:
-        lines.append(f"| {c['a']} | {c['b']} | " + " | ".join(comparison_cells(c)) + " |")
+        f"Monte-Carlo) and the TOST equivalence test at +-{margin:g} CR (5%):"
+    )
+    rows = [[c["a"], c["b"], *comparison_cells(c)] for c in comparisons]
+    lines = comparison_table(legend, ["A", "B"], rows)
     for note in sorted({c["note"] for c in comparisons if c["note"]}):
         lines += ["", f"Note: {note}."]
     return lines
