@@ -40,7 +40,7 @@ import numpy as np
 from mira_marl.analysis.stats import (
     COMPARISON_HEADER,
     MAX_EXACT_SPLITS,
-    compare_arms,
+    compare_pairs,
     comparison_cells,
     decision,
 )
@@ -107,7 +107,7 @@ def reference_lines(groups: dict[str, list[dict]], references: dict[str, float])
         "| --- " * (3 + len(references)) + "|",
     ]
     for label, runs in groups.items():
-        crs = [r["cr"] for r in runs if r["finished"]]
+        crs = [r["cr"] for r in runs if r["finished"] and math.isfinite(r["cr"])]
         if not crs:
             lines.append(f"| {label} | 0 | - | " + " | ".join("-" for _ in references) + " |")
             continue
@@ -117,17 +117,6 @@ def reference_lines(groups: dict[str, list[dict]], references: dict[str, float])
     return lines
 
 
-def pairwise(arms: dict[str, list[float]], margin: float, min_runs: int = 1, **keys) -> list[dict]:
-    """``stats.compare_arms`` of every two arms with at least ``min_runs`` values, in the
-    given order, labelled ``a`` and ``b`` after ``keys`` (what was compared)."""
-    labels = [k for k, v in arms.items() if len(v) >= min_runs]
-    return [
-        {**keys, "a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
-        for i, a in enumerate(labels)
-        for b in labels[i + 1 :]
-    ]
-
-
 def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]:
     """Every two variants compared on the CRs of their finished runs (variants without
     one are left out): ``stats.compare_arms`` with the labels as ``a`` and ``b``."""
@@ -135,7 +124,7 @@ def compare_variants(groups: dict[str, list[dict]], margin: float) -> list[dict]
         label: [r["cr"] for r in runs if r["finished"] and math.isfinite(r["cr"])]
         for label, runs in groups.items()
     }
-    return pairwise(arms, margin)
+    return compare_pairs(arms, margin)
 
 
 #: Episodes in the window ``--at E`` compares (E - 99 .. E), as many as CR averages.
@@ -154,7 +143,7 @@ def compare_at(groups: dict[str, list[dict]], episode: int, margin: float) -> li
         ]
         for label, runs in groups.items()
     }
-    return pairwise(arms, margin, min_runs=2, episode=episode)
+    return compare_pairs(arms, margin, min_runs=2, episode=episode)
 
 
 def comparison_table(legend: str, heads: list[str], rows: list[list[str]]) -> list[str]:
@@ -198,7 +187,7 @@ def compare_secondary(groups: dict[str, list[dict]], margin: float) -> list[dict
             label: [r[key] for r in runs if r["finished"] and math.isfinite(r.get(key, math.nan))]
             for label, runs in groups.items()
         }
-        out += pairwise(arms, margin, endpoint=key, what=what)
+        out += compare_pairs(arms, margin, endpoint=key, what=what)
     return out
 
 

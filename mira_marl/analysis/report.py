@@ -40,7 +40,7 @@ from mira_marl.analysis.stats import (
     COMPARISON_HEADER,
     MAX_EXACT_SPLITS,
     Floats,
-    compare_arms,
+    compare_pairs,
     comparison_cells,
     gap_closed,
     indistinguishable,
@@ -1180,18 +1180,17 @@ def comparison_section(
     """Every pair of variants compared on CR (``stats.compare_arms``): the Markdown
     lines and the rows of tables/comparisons.csv. Nothing for fewer than two variants.
     ``left_out``: variants with a damaged run, not compared (as they get no verdict)."""
-    labels = [k for k, v in arms.items() if len(v) and k not in left_out]
+    kept = {k: v for k, v in arms.items() if k not in left_out}
     skipped = sorted(set(left_out) & set(arms))
-    if len(labels) < 2:
+    pairs = compare_pairs(kept, margin)
+    if not pairs:
         return [], []
     rows, table, notes = [], [], set()
-    for i, a in enumerate(labels):
-        for b in labels[i + 1 :]:
-            c = compare_arms(arms[a], arms[b], margin=margin)
-            rows.append([a, b, *comparison_cells(c)])
-            table.append({"a": a, "b": b, **{k: v for k, v in c.items() if k != "note"}})
-            if c["note"]:
-                notes.add(c["note"])
+    for c in pairs:
+        rows.append([c["a"], c["b"], *comparison_cells(c)])
+        table.append({k: v for k, v in c.items() if k != "note"})
+        if c["note"]:
+            notes.add(c["note"])
     lines = [
         "### Pairwise comparisons of CR",
         "",

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -325,6 +325,20 @@ def compare_arms(
         min_p = min(1.0, (2.0 if x.size == y.size else 1.0) / splits)
         out["note"] = SMALL_N_NOTE.format(min_p=min_p)
     return out
+
+
+def compare_pairs(
+    arms: Mapping[str, Floats], margin: float = 15.0, min_runs: int = 1, **keys: Any
+) -> list[dict[str, Any]]:
+    """``compare_arms`` of every two arms with at least ``min_runs`` values, in the arms'
+    order (A before B), each row ``keys`` (what was compared), ``a``, ``b``, then the
+    statistics."""
+    labels = [k for k, v in arms.items() if len(v) >= min_runs]
+    return [
+        {**keys, "a": a, "b": b, **compare_arms(arms[a], arms[b], margin=margin)}
+        for i, a in enumerate(labels)
+        for b in labels[i + 1 :]
+    ]
 
 
 def decision(c: dict[str, Any], min_runs: int = 0, alpha: float = 0.05) -> str:

@@ -124,13 +124,13 @@ class SeedBatchRunner:
         first = seed_config(cfg, self.seeds[0], self.run_dir)
         Runner._resolve_schedule(first, announce=False)
         limits.check_run_memory(first, seeds_in_process=len(self.seeds))
-        if resume and is_seed_batch_dir(self.run_dir):
+        if resume:
+            if not is_seed_batch_dir(self.run_dir):
+                raise ValueError(f"{str(self.run_dir)!r} holds no seed-batched run ({MANIFEST})")
             # The batch's recorded choice for auto (each seed's resume then checks it).
             adopt_recorded_compile(cfg, json.loads((self.run_dir / MANIFEST).read_text())["config"])
         compile_note = Runner._resolve_compile(cfg)  # once, for every seed, after the checks
         if resume:
-            if not is_seed_batch_dir(self.run_dir):
-                raise ValueError(f"{str(self.run_dir)!r} holds no seed-batched run ({MANIFEST})")
             episode = common_checkpoint(self.run_dir, self.seeds)
         else:
             left = sorted(p.name for p in self.run_dir.iterdir() if p.name != io.LOCK_FILE)
