@@ -16,6 +16,7 @@ import pytest
 
 from mira_marl.analysis.stats import indistinguishable
 from mira_marl.cli import main
+from mira_marl.core import provenance as provenance_mod
 from mira_marl.experiments import sweep as sw
 from mira_marl.training.config import ALGORITHMS, TrainConfig, load_config_file
 from mira_marl.training.io import Progress
@@ -233,17 +234,46 @@ def test_provenance_is_in_config_sweep_and_report(tmp_path):
     ).ok
     for path in (out / "sweep.json", *sorted((out / "trials").glob("*/config.json"))):
         p = json.loads(path.read_text())["provenance"]
-        assert set(p) == {"version", "git_commit", "dirty", "torch"} and p["torch"]
-    # A report over runs of different commits says so.
-    summary = next((out / "trials").glob("*s1/summary.json"))
-    data = json.loads(summary.read_text())
-    data["provenance"]["git_commit"] = "0" * 40
-    summary.write_text(json.dumps(data))
+        assert set(p) == {"version", "git_commit", "dirty", "torch", "cpu"} and p["torch"]
+        assert p["cpu"] == provenance_mod.cpu_description()
     from mira_marl.analysis.report import build_report
 
     text = build_report(out, bootstrap=50).read_text()  # the sweep stored its reference
+    cpu = provenance_mod.cpu_description()
+    assert f"Trained on: {cpu} (2 runs)." in text and "CPU types" not in text
+    # A report over runs of different commits, or of different CPU types, says so.
+    summary = next((out / "trials").glob("*s1/summary.json"))
+    data = json.loads(summary.read_text())
+    data["provenance"]["git_commit"] = "0" * 40
+    data["provenance"]["cpu"] = "Other CPU (family 6, model 143; avx512 amx)"
+    summary.write_text(json.dumps(data))
+    text = build_report(out, bootstrap=50).read_text()
     assert "## Provenance" in text and "different code versions" in text
+    assert "trained on 2 CPU types" in text and "Other CPU" in text
     assert "| random policy |" in text and "(n<3)" in text
+
+
+_XEON = """processor\t: 0
+vendor_id\t: GenuineIntel
+cpu family\t: 6
+model\t\t: 143
+model name\t: Intel(R) Xeon(R) Platinum 8480+
+flags\t\t: fpu sse2 avx avx2 avx512f avx512bw amx_bf16 amx_tile
+
+processor\t: 1
+model name\t: a second block, never read
+"""
+
+
+def test_cpu_description_names_family_model_and_vector_width():
+    """Two CPUs sold under one name differ in family, model and SIMD width: all are kept."""
+    assert provenance_mod.describe_cpuinfo(_XEON) == (
+        "Intel(R) Xeon(R) Platinum 8480+ (family 6, model 143; avx512 amx)"
+    )
+    epyc = "cpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nflags\t\t: sse2 avx avx2\n"
+    assert provenance_mod.describe_cpuinfo(epyc) == "AMD EPYC (family 25, model 1; avx2)"
+    # No /proc/cpuinfo (macOS, Windows): what platform knows, never an empty string.
+    assert provenance_mod.describe_cpuinfo("")
 
 
 # ---------------------------------------------------------------------- sweep status

@@ -1212,10 +1212,12 @@ def comparison_section(
 
 
 def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
-    """The report's provenance section: the code that wrote it, the code each run was
-    trained with, and a warning when the runs come from different commits."""
+    """The report's provenance section: the code that wrote it, the code and CPU each run
+    was trained with, and a warning when the runs come from different commits or CPU
+    types (runs recorded before the CPU was, count as unknown CPU)."""
     trained: dict[str, int] = {}
     commits: set[str | None] = set()
+    cpus: dict[str, int] = {}
     unrecorded = 0
     for r in runs:
         p = r.summary.get("provenance")
@@ -1223,6 +1225,8 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
             unrecorded += 1
             continue
         commits.add(commit_of(p))
+        cpu = p.get("cpu") or "CPU not recorded"
+        cpus[cpu] = cpus.get(cpu, 0) + 1
         key = (
             f"{p.get('version', '?')} at {str(commit_of(p) or 'no commit')[:12]}"
             + (" (dirty)" if p.get("dirty") else "")
@@ -1249,6 +1253,17 @@ def provenance_lines(runs: Sequence[RunRecord]) -> list[str]:
             f"**Warning: the runs come from {len(commits) + bool(unrecorded)} different "
             "code versions** (commits above); rows of different commits may not be "
             "comparable.",
+            "",
+        ]
+    if cpus:
+        lines += [
+            "Trained on: " + "; ".join(f"{c} ({n} runs)" for c, n in sorted(cpus.items())) + ".",
+            "",
+        ]
+    if len(cpus) > 1:
+        lines += [
+            f"**Warning: the runs were trained on {len(cpus)} CPU types** (above): a seed "
+            "repeats bit for bit only on one, and their times are not comparable.",
             "",
         ]
     return lines
