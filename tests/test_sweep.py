@@ -26,6 +26,8 @@ from mira_marl.experiments import sweep as sw
 from mira_marl.experiments.profiles import PROFILES
 from tests.script_loader import load_script
 
+ROOT = Path(__file__).resolve().parent.parent
+
 # A trial small enough for tests: a few seconds of VDN (or MIRA) training.
 TINY = {
     "schedule.episodes": 40,
@@ -231,6 +233,19 @@ def test_nonstationary_profiles_tag_their_settings():
     assert HELD_OUT not in str(dict(mix.overrides)) and all(t in str(args) for t in TRAIN_POOL)
     learning = next(t for t in trials if t.tag == "learning")
     assert learning.args()[-4:] == ["--env_option", "prey_policy=None", "--team_algo", "prey=masac"]
+
+
+def test_nonstationary_suite_chunks_are_the_full_profile_exactly():
+    """results/nonstationary/sweeps/ splits the suite into chunks that fit a session; their
+    trials together must be the profile's, each once, with the same name and the same
+    mira train arguments (so a kept run is the profile's trial whichever chunk ran it)."""
+    chunks = sorted((ROOT / "results/nonstationary/sweeps").glob("*.toml"))
+    assert chunks
+    from_chunks = [t for path in chunks for t in sw.expand(sw.load_sweep_file(path))]
+    profile = sw.expand(PROFILES["nonstationary-full"]())
+    assert len(from_chunks) == len({t.name for t in from_chunks})  # no trial in two chunks
+    assert {t.name: t.args() for t in from_chunks} == {t.name: t.args() for t in profile}
+    assert {t.name: t.label for t in from_chunks} == {t.name: t.label for t in profile}
 
 
 def test_cli_sweep_errors_exit_2(capsys, tmp_path):
