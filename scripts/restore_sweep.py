@@ -19,25 +19,14 @@ holds anything: nothing is overwritten.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from mira_marl.experiments import sweep as sw
+from mira_marl.experiments.keep import run_name
 from mira_marl.training.io import atomic_write_bytes
-
-
-def _keep_runs():
-    """scripts/keep_runs.py, beside this file (scripts/ is not a package)."""
-    spec = importlib.util.spec_from_file_location(
-        "keep_runs", Path(__file__).with_name("keep_runs.py")
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 _MISSING = object()
 
@@ -69,11 +58,10 @@ def mismatch(trial: sw.Trial, config: dict[str, Any]) -> str | None:
 def restore(kept: Path, out: Path, template: str, groups: list[sw.SweepGroup]) -> dict[str, list]:
     """Write ``out`` as a sweep of ``groups`` holding the runs kept in ``kept`` under
     ``template``. Returns the trial names restored and those with no kept run."""
-    keep_runs = _keep_runs()
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"{out} already holds files; restore into a new directory")
     trials = sw.expand(groups)
-    names = {t.name: keep_runs.run_name(template, t) for t in trials}
+    names = {t.name: run_name(template, t) for t in trials}
     plan, result = {}, {"restored": [], "missing": []}
     for t in trials:
         src = kept / names[t.name]

@@ -902,6 +902,63 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
         keep_runs.main([str(sweep), str(out), "--name", "{lr}"])
 
 
+def test_sweep_keep_copies_each_trial_as_it_finishes(tmp_path):
+    """mira sweep --keep: each finished trial's tables go to the keep directory before the
+    next trial starts (a sweep whose directory is lost keeps what finished); a different
+    run already kept under a trial's name is left alone, named, and makes the sweep not
+    ok, while the other trials are still kept; a second run keeps nothing twice."""
+    from mira_marl.experiments.keep import Keeper
+
+    groups = [group(seeds=[0, 1])]
+    trials = sw.expand(groups)
+    sweep, kept = tmp_path / "sweep", tmp_path / "kept"
+    blocker = kept / "vdn-s1"
+    blocker.mkdir(parents=True)
+    (blocker / "summary.json").write_text("{}")  # someone else's run under seed 1's name
+    lines: list[str] = []
+    keeper = Keeper(sweep, trials, kept, "{algo}-s{seed}")
+    res = sw.run_sweep(sweep, groups, jobs=1, echo=lines.append, keeper=keeper)
+    assert res.failed == {} and len(res.done) == 2
+    assert not res.ok and list(res.not_kept) == [trials[1].name]
+    assert "already holds a different run" in res.not_kept[trials[1].name]
+    # Seed 0 was kept as it finished: before seed 1 was done.
+    done_0 = next(i for i, x in enumerate(lines) if x.startswith(f"done   {trials[0].name}"))
+    kept_0 = lines.index("kept   vdn-s0")
+    done_1 = next(i for i, x in enumerate(lines) if x.startswith(f"done   {trials[1].name}"))
+    assert done_0 < kept_0 < done_1
+    run0 = sw.trial_dir(sweep, trials[0])
+    assert sorted(p.name for p in (kept / "vdn-s0").iterdir()) == [
+        "config.json", "episodes.csv", "metrics.csv", "summary.json"
+    ]  # fmt: skip
+    for name in ("episodes.csv", "metrics.csv", "summary.json"):
+        assert (kept / "vdn-s0" / name).read_bytes() == (run0 / name).read_bytes()
+    assert (blocker / "summary.json").read_text() == "{}"  # never overwritten
+    assert any(x.startswith(f"not kept: {trials[1].name}") for x in lines)
+    # Cleared, a resume keeps seed 1 (finished already) and leaves seed 0 as it is.
+    (blocker / "summary.json").unlink()
+    blocker.rmdir()
+    again: list[str] = []
+    keeper = Keeper(sweep, trials, kept, "{algo}-s{seed}")
+    res = sw.run_sweep(sweep, groups, jobs=1, echo=again.append, keeper=keeper)
+    assert res.ok and "kept   vdn-s1" in again and keeper.kept == ["vdn-s1"]
+
+
+def test_cli_sweep_keep_errors_before_anything_runs(tmp_path, capsys):
+    """Bad --keep / --keep-name: one line, exit 2, no trial started."""
+    base = ["sweep", "--algos", "vdn", "--envs", "predator_prey", "--seeds", "0", "1"]
+    for args, message in (
+        (["--keep-name", "{seed}"], "--keep-name '{seed}' needs --keep DIR"),
+        (["--keep", str(tmp_path / "s" / "kept")], "is inside the sweep directory"),
+        (["--keep", str(tmp_path / "k"), "--keep-name", "{lr}"], "{lr} is not one of"),
+        (["--keep", str(tmp_path / "k"), "--keep-name", "{algo}"], "several trials one name"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main([*base, "--out", str(tmp_path / "s"), *args])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / "s").exists() and not (tmp_path / "k").exists()
+
+
 def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
     """scripts/restore_sweep.py: kept runs back into a sweep directory the report reads,
     byte for byte; trials without a kept run stay unfinished; a kept run that is not its

@@ -162,6 +162,8 @@ def sweep(
     dry_run: bool = False,
     batch_seeds: bool = False,
     trust_env: Annotated[list[str], tyro.conf.UseAppendAction] = [],  # noqa: B006
+    keep: Path | None = None,
+    keep_name: str | None = None,
 ) -> None:
     """Run algorithms x scenarios x seeds x overrides, one run directory per trial.
 
@@ -187,6 +189,8 @@ def sweep(
         dry_run: validate and list the trials' commands, run nothing.
         batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where their settings allow it (every built-in algorithm, with or without a team_algo).
         trust_env: with --resume: let the recorded sweep (sweep.json, the trials' config.json) build this MODULE:FACTORY env, which imports and runs that module's code; refused without this flag, as a sweep directory may come from someone else. A factory in your own sweep file or --envs needs no flag. Give each factory exactly as the runs name it.
+        keep: copy each trial's tables (episodes.csv, metrics.csv, summary.json, config.json; no checkpoints) into this directory as soon as it finishes, for a sweep directory that may not last (scratch disk, a machine that goes away); as scripts/keep_runs.py, and again at every --resume. A different run already kept under a trial's name is left alone, reported, and makes the sweep exit 1.
+        keep_name: with --keep: the kept directories' names, a template of the trial's fields ({env}, {algo}, {seed}, {label}, {tag}, any override such as {mira.rollout_horizon}); default: the trial's own name.
     """
     _run("sweep", **locals())
 
@@ -230,6 +234,8 @@ def reproduce(
     estimate: bool = False,
     calibration_episodes: int = 48,
     batch_seeds: bool = False,
+    keep: Path | None = None,
+    keep_name: str | None = None,
 ) -> None:
     """Run the paper's comparison, ablations and H sweep, then write the report.
 
@@ -253,6 +259,8 @@ def reproduce(
         estimate: print the predicted core-hours and wall time from a short calibration run of each distinct trial shape, and exit (runs nothing of the sweep).
         calibration_episodes: training episodes timed per trial shape for --estimate.
         batch_seeds: run each variant's seeds as one seed-batched process (mira train --seeds) where its settings allow it (every built-in algorithm, with or without a team_algo).
+        keep: copy each trial's tables into this directory as soon as it finishes (as mira sweep --keep).
+        keep_name: with --keep: the kept directories' names (as mira sweep --keep-name).
     """
     _run("reproduce", **locals())
 

@@ -34,6 +34,7 @@ from mira_marl.envs.render import rollout_frames, write_video
 from mira_marl.experiments import sweep as sw
 from mira_marl.experiments.estimate import estimate as run_estimate
 from mira_marl.experiments.estimate import format_estimate
+from mira_marl.experiments.keep import Keeper
 from mira_marl.experiments.profiles import PROFILES
 from mira_marl.training import evaluation
 from mira_marl.training.build import build_envs
@@ -224,6 +225,8 @@ def sweep(
     dry_run: bool,
     batch_seeds: bool,
     trust_env: list[str],
+    keep: Path | None = None,
+    keep_name: str | None = None,
 ) -> None:
     # Key=value forms first: "--set episodes 100" would otherwise read 100 as a sweep file.
     fixed = sw.parse_assignments(set, "set", as_list=False)
@@ -257,7 +260,27 @@ def sweep(
         batch_seeds,
         trust_env=trusted if resume is not None else None,
         report_trust=trusted,
+        keep_to=keep,
+        keep_name=keep_name,
     )
+
+
+def make_keeper(
+    out: Path, groups: Sequence[sw.SweepGroup], keep_to: Path | None, keep_name: str | None
+) -> Keeper | None:
+    """``--keep DIR [--keep-name TEMPLATE]``: the keeper of the sweep in ``out``, its names
+    checked before anything runs (None without --keep)."""
+    if keep_to is None:
+        if keep_name is not None:
+            raise ValueError(f"--keep-name {keep_name!r} needs --keep DIR (where the runs go)")
+        return None
+    sweep_dir, kept = Path(out).resolve(), Path(keep_to).resolve()
+    if kept == sweep_dir or sweep_dir in kept.parents:
+        raise ValueError(
+            f"--keep {keep_to} is inside the sweep directory {out}; it must be outside it, "
+            "as it is meant to outlast it"
+        )
+    return Keeper(out, sw.expand(groups), keep_to, keep_name)
 
 
 def run_and_report(
@@ -272,11 +295,15 @@ def run_and_report(
     batch_seeds: bool = False,
     trust_env: list[str] | None = None,
     report_trust: list[str] | None = None,
+    keep_to: Path | None = None,
+    keep_name: str | None = None,
 ) -> None:
     """Run a sweep, store its evaluations and write its report, exit 1 if any trial
-    failed. ``trust_env``: the ``MODULE:FACTORY`` envs a recorded sweep may build (None:
-    the sweep is the user's own file or command line); ``report_trust``: those its stored
-    evaluations (crossplay, adaptation) may build. The report itself builds nothing."""
+    failed or could not be kept. ``trust_env``: the ``MODULE:FACTORY`` envs a recorded
+    sweep may build (None: the sweep is the user's own file or command line);
+    ``report_trust``: those its stored evaluations (crossplay, adaptation) may build. The
+    report itself builds nothing. ``keep_to``, ``keep_name``: ``--keep``, ``--keep-name``."""
+    keeper = make_keeper(out, groups, keep_to, keep_name)
     result = sw.run_sweep(
         out,
         groups,
@@ -287,6 +314,7 @@ def run_and_report(
         address=address,
         batch_seeds=batch_seeds,
         trust_env=trust_env,
+        keeper=keeper,
     )
     if result.done:  # a non-stationarity sweep's crossplay and adaptation, for its report
         for path in cp.evaluate_sweep(out, trust_env=report_trust or ()):
@@ -335,6 +363,8 @@ def reproduce(
     estimate: bool,
     calibration_episodes: int,
     batch_seeds: bool,
+    keep: Path | None = None,
+    keep_name: str | None = None,
 ) -> None:
     groups = PROFILES[profile]()
     out = out or Path("sweeps") / f"reproduce-{profile}"
@@ -356,4 +386,16 @@ def reproduce(
             f"reproduce --profile {profile}: a REDUCED budget (see docs/sweeps.md); its numbers show "
             "trends and are not comparable with the paper's tables"
         )
-    run_and_report(out, groups, True, backend, address, jobs, threads, max_retries, batch_seeds)
+    run_and_report(
+        out,
+        groups,
+        True,
+        backend,
+        address,
+        jobs,
+        threads,
+        max_retries,
+        batch_seeds,
+        keep_to=keep,
+        keep_name=keep_name,
+    )

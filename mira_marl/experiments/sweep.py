@@ -45,7 +45,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import redirect_stderr, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -358,6 +358,18 @@ class TrialStatus:
     error: str = ""
 
 
+class TrialKeeper(Protocol):
+    """Keeps finished trials somewhere that outlasts the sweep directory
+    (``mira_marl.experiments.keep.Keeper``, ``mira sweep --keep``)."""
+
+    errors: dict[str, str]
+    """Trial name -> why it could not be kept (empty when every keep succeeded)."""
+
+    def keep(self, trials: Sequence[Trial]) -> list[str]:
+        """Keep the finished ones of ``trials``; returns the names newly kept."""
+        ...
+
+
 class SweepState:
     """``status.json``: each trial's state, written atomically after every change."""
 
@@ -366,6 +378,8 @@ class SweepState:
         self.lock = threading.Lock()
         old = json.loads(self.path.read_text()) if self.path.exists() else {}
         self.status = {t.name: TrialStatus(**old.get(t.name, {})) for t in trials}
+        self.keeper: TrialKeeper | None = None
+        """Where a trial goes once it is done (``run_sweep``'s ``keeper``)."""
 
     def update(self, name: str, **changes: Any) -> None:
         with self.lock:
@@ -580,10 +594,12 @@ class SweepResult:
     done: list[str]
     failed: dict[str, str]
     skipped: list[str]
+    not_kept: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Finished trials the keeper refused (``--keep``): name -> why."""
 
     @property
     def ok(self) -> bool:
-        return not self.failed
+        return not self.failed and not self.not_kept
 
 
 def write_manifest(sweep_dir: Path, trials: Sequence[Trial], groups: Sequence[SweepGroup]) -> None:
@@ -870,12 +886,15 @@ def run_sweep(
     status_every_s: float = 60.0,
     batch_seeds: bool = False,
     trust_env: Collection[str] | None = None,
+    keeper: TrialKeeper | None = None,
 ) -> SweepResult:
     """Validate, record and run every trial; returns what finished and what failed.
     ``batch_seeds``: trials that differ only in their seed run as one seed-batched
     process where their algorithm can (``seed_batches``). ``trust_env``: the
     ``MODULE:FACTORY`` envs a sweep read back from its sweep.json may build (None: the
-    groups are the user's own; see ``validate_trials``)."""
+    groups are the user's own; see ``validate_trials``). ``keeper``: keeps each trial's
+    tables as it finishes (and the finished ones at the start and the end), so a sweep
+    whose directory does not last loses no finished run."""
     _check_sweep_options(backend, jobs, threads, max_retries)
     notes: list[str] = []
     trials = expand(groups, notes)
@@ -893,6 +912,9 @@ def run_sweep(
         + (f"; {batches} seed batch(es), {len(units)} processes" if batch_seeds else "")
         + ")"
     )
+    if keeper is not None:
+        _echo_kept(echo, keeper.keep(trials))
+        state.keeper = keeper
     _STOP.signum = 0
     workers = jobs or max(1, (os.cpu_count() or 1) // threads)
     monitor = SweepMonitor(sweep_dir, units, state, workers, echo, every_s=status_every_s)
@@ -912,8 +934,19 @@ def run_sweep(
             )
         else:
             failed = run_pool(sweep_dir, units, state, threads, max_retries, workers, monitor.echo)
+    not_kept: dict[str, str] = {}
+    if keeper is not None:  # what a refused keep left out, tried once more
+        _echo_kept(echo, keeper.keep(trials))
+        not_kept = dict(keeper.errors)
+        for name, why in not_kept.items():
+            echo(f"not kept: {name}: {why}")
     done = _sweep_outcome(sweep_dir, trials, state, failed, echo)
-    return SweepResult(done=done, failed=failed, skipped=skipped)
+    return SweepResult(done=done, failed=failed, skipped=skipped, not_kept=not_kept)
+
+
+def _echo_kept(echo: Callable[[str], None], names: Sequence[str]) -> None:
+    if names:
+        echo(f"kept   {', '.join(names)}")
 
 
 def _plan_units(
@@ -1027,6 +1060,8 @@ def _attempt_loop(
                 own = _run_wall_s(trial_dir(sweep_dir, t))
                 state.update(t.name, state="done", wall_s=max(total, own), error="")
             echo(f"done   {unit.name} ({wall:.0f} s)")
+            if state.keeper is not None:
+                _echo_kept(echo, state.keeper.keep(trials))
             return None
         if stopping():  # the trial checkpointed and stopped on the sweep's signal
             # A Ray trial may still be writing its checkpoint: its lock says when it is done.
