@@ -189,7 +189,7 @@ def sweep(
         dry_run: validate and list the trials' commands, run nothing.
         batch_seeds: run the trials that differ only in their seed as one seed-batched process (mira train --seeds) where their settings allow it (every built-in algorithm, with or without a team_algo).
         trust_env: with --resume: let the recorded sweep (sweep.json, the trials' config.json) build this MODULE:FACTORY env, which imports and runs that module's code; refused without this flag, as a sweep directory may come from someone else. A factory in your own sweep file or --envs needs no flag. Give each factory exactly as the runs name it.
-        keep: copy each trial's tables (episodes.csv, metrics.csv, summary.json, config.json; no checkpoints) into this directory as soon as it finishes, for a sweep directory that may not last (scratch disk, a machine that goes away); as scripts/keep_runs.py, and again at every --resume. A different run already kept under a trial's name is left alone, reported, and makes the sweep exit 1.
+        keep: copy each trial's tables (episodes.csv, metrics.csv, summary.json, config.json; no checkpoints) into this directory as soon as it finishes, for a sweep directory that may not last (scratch disk, a machine that goes away); as scripts/keep_runs.py; give it again with --resume to keep on. A different run already kept under a trial's name is left alone, reported, and makes the sweep exit 1.
         keep_name: with --keep: the kept directories' names, a template of the trial's fields ({env}, {algo}, {seed}, {label}, {tag}, any override such as {mira.rollout_horizon}); default: the trial's own name.
     """
     _run("sweep", **locals())
