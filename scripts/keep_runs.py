@@ -13,6 +13,13 @@ adds only those. A run already kept under its name is left alone where its files
 same, and refused where they differ (``--force`` replaces it): nothing kept is lost by a
 second call. Seed-batched trials are read through their links, as the report reads them.
 ``mira sweep --keep OUT --keep-name TEMPLATE`` does the same as each trial finishes.
+
+``--evaluate`` first stores, in each finished run of a non-stationarity sweep's mixture
+and switching settings, its own crossplay and adaptation evaluations
+(``mira_marl.analysis.crossplay.evaluate_sweep``, from the run's final checkpoint), and
+keeps them beside its tables: a sweep restored from the kept runs
+(``scripts/restore_sweep.py``) then gives the report's crossplay heatmap and adaptation
+curves without any checkpoint. ``--trust-env`` as for ``mira crossplay``.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from mira_marl.analysis.crossplay import evaluate_sweep
 from mira_marl.experiments import keep as _keep
 from mira_marl.experiments.sweep import load_manifest
 
@@ -39,8 +47,19 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     p.add_argument("out", type=Path, help="where the runs go (one directory each)")
     p.add_argument("--name", default=None, help='e.g. "{env}-s{seed}" (default: trial names)')
     p.add_argument("--force", action="store_true", help="replace kept runs whose files differ")
+    p.add_argument(
+        "--evaluate",
+        action="store_true",
+        help="store each finished run's crossplay and adaptation first, and keep them too",
+    )
+    p.add_argument("--trust-env", action="append", default=[], help="as mira crossplay's")
     args = p.parse_args(argv)
     try:
+        _, trials = load_manifest(args.sweep)
+        _keep.kept_names(trials, args.name)  # a bad template fails before any evaluation
+        if args.evaluate:
+            for path in evaluate_sweep(args.sweep, trust_env=args.trust_env):
+                print(f"evaluated: {path}")
         result = keep(args.sweep, args.out, args.name, args.force)
     except ValueError as e:
         p.exit(2, f"keep_runs: {e}\n")

@@ -1,6 +1,7 @@
 """Rebuild a sweep directory from kept runs (the way back from ``scripts/keep_runs.py``), so
 that ``mira report`` draws a sweep again from what results/ holds, without its checkpoints
-or the machine that ran it:
+or the machine that ran it (and, for a non-stationarity sweep, its crossplay and
+adaptation from the runs' kept evaluations: ``keep_runs.py --evaluate``):
 
     python scripts/restore_sweep.py results/mira-literal-hsweep/runs RUNS/hsweep \\
         --name "{mira.rollout_horizon}-s{seed}" \\
@@ -24,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from mira_marl.analysis.crossplay import evaluate_sweep
 from mira_marl.experiments import sweep as sw
 from mira_marl.experiments.keep import run_name
 from mira_marl.training.io import atomic_write_bytes
@@ -47,6 +49,8 @@ def mismatch(trial: sw.Trial, config: dict[str, Any]) -> str | None:
         if config.get(key) != want:
             return f"{key} is {config.get(key)!r}, the trial's is {want!r}"
     for key, want in trial.overrides:
+        if key in sw.SWEEP_SET:  # the sweep's own value, not the trial's
+            continue
         got = _lookup(config, key)
         if got is _MISSING:
             return f"its config has no {key} (the trial sets {want!r})"
@@ -110,6 +114,13 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     print(f"restored ({len(result['restored'])}): {', '.join(result['restored'])}")
     if result["missing"]:
         print(f"no kept run ({len(result['missing'])}): {', '.join(result['missing'])}")
+    # A non-stationarity sweep's crossplay and adaptation, from the runs' kept evaluations
+    # (nothing to do for other sweeps): what mira report draws its heatmap and curves from.
+    try:
+        for path in evaluate_sweep(args.out):
+            print(f"stored: {path}")
+    except ValueError as e:
+        p.exit(1, f"restore_sweep: restored, but {e}\n")
     return result
 
 

@@ -736,6 +736,49 @@ def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_pat
     assert not any(_alive(p) for p in pids)
 
 
+def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> None:
+    """Each mixture and switching run stored its own part of the evaluations; kept with
+    its tables (keep_runs.py) and restored without checkpoints (restore_sweep.py), the
+    runs give the sweep's crossplay and adaptation again, number for number."""
+    from mira_marl.experiments.keep import EVALUATIONS, RUN_ADAPTATION, RUN_CROSSPLAY
+
+    trials = sw.load_manifest(out)[1]
+    for t in trials:
+        run = sw.trial_dir(out, t)
+        want = {"mixture": {RUN_CROSSPLAY}, "switching": {RUN_ADAPTATION}}.get(t.tag, set())
+        assert {n for n in EVALUATIONS if (run / n).exists()} == want, t.name
+    keep_runs, restore_sweep = load_script("keep_runs"), load_script("restore_sweep")
+    kept, back = tmp_path / "kept", tmp_path / "restored"
+    keep_runs.main([str(out), str(kept), "--name", "{tag}-{algo}-s{seed}", "--evaluate"])
+    assert (kept / "mixture-maddpg-s0" / RUN_CROSSPLAY).exists()
+    assert not list(kept.rglob("*.pt"))  # tables and evaluations, no checkpoints
+    groups, _ = sw.load_manifest(out)
+    file = tmp_path / "ns.json"
+    file.write_text(json.dumps({"group": [g.__dict__ for g in groups]}))
+    capsys.readouterr()
+    restore_sweep.main(
+        [str(kept), str(back), "--name", "{tag}-{algo}-s{seed}", "--file", str(file)]
+    )
+    printed = capsys.readouterr().out
+    assert f"stored: {back / 'crossplay' / 'crossplay.md'}" in printed
+    for name in ("crossplay", "adaptation"):
+        a = json.loads((out / name / f"{name}.json").read_text())
+        b = json.loads((back / name / f"{name}.json").read_text())
+        key = "rows" if name == "crossplay" else "teams"
+        assert a[key] == b[key] and a["sources"] == b["sources"]
+    # A kept run without its evaluation, and without a checkpoint to make it: an error
+    # naming the run, not a gap in the heatmap.
+    (kept / "mixture-maddpg-s0" / RUN_CROSSPLAY).unlink()
+    again = tmp_path / "restored-again"
+    with pytest.raises(SystemExit) as exc:
+        restore_sweep.main(
+            [str(kept), str(again), "--name", "{tag}-{algo}-s{seed}", "--file", str(file)]
+        )
+    assert exc.value.code == 1
+    err = capsys.readouterr().err
+    assert "has no checkpoint and no eval_crossplay.json" in err and "mixture__maddpg__s0" in err
+
+
 def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     from mira_marl.analysis import crossplay as cp
     from mira_marl.experiments.profiles import nonstationary_settings
@@ -789,6 +832,7 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     assert float(runs_csv["predator_prey__learning__mira-w__s0"]["cr"]) == pytest.approx(
         learn["teams"]["predators"]["convergence_reward"], abs=1e-4
     )
+    _kept_runs_give_the_same_evaluations(out, tmp_path, capsys)
     # A stored evaluation made from other runs than the finished ones is flagged.
     stored = out / "crossplay" / "crossplay.json"
     data = json.loads(stored.read_text())
@@ -883,6 +927,18 @@ def test_keep_runs_copies_finished_runs_tables_without_paths(tmp_path):
     assert json.loads((kept / "config.json").read_text()) == {"algo": "vdn", "seed": 0}
     again = keep_runs.main([str(sweep), str(out), "--name", "{vdn.lr}-{env}-s{seed}"])
     assert again["kept"] == [] and again["same"] == ["0.001-predator_prey-s0"]
+    # Its evaluation, made after it was kept, is added to the kept run (nothing else
+    # changed); a different evaluation later is a different run.
+    (done / "eval_crossplay.json").write_text('{"kind": "crossplay_run"}\n')
+    added = keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}")
+    assert added["kept"] == ["0.001-predator_prey-s0"]
+    assert (kept / "eval_crossplay.json").read_bytes() == (
+        done / "eval_crossplay.json"
+    ).read_bytes()
+    (done / "eval_crossplay.json").write_text('{"kind": "other"}\n')
+    with pytest.raises(ValueError, match="already holds a different run"):
+        keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}")
+    (done / "eval_crossplay.json").unlink()
     (kept / "summary.json").write_text("{}")  # a different run under that name
     with pytest.raises(ValueError, match="already holds a different run"):
         keep_runs.keep(sweep, out, "{vdn.lr}-{env}-s{seed}")

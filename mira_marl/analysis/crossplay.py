@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ from mira_marl.core.provenance import provenance
 from mira_marl.envs import is_factory_name, scenario_options
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
 from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
+from mira_marl.experiments.keep import RUN_ADAPTATION, RUN_CROSSPLAY
 from mira_marl.experiments.sweep import load_manifest
 from mira_marl.training import io
 from mira_marl.training.evaluation import (
@@ -137,6 +138,93 @@ def _prey_for(algo: Any, cfg: Any, kind: str) -> dict[str, Any] | None:
     return {"prey_policy": MIXTURE, "prey_pool": (kind,), "prey_switch": 0}
 
 
+def crossplay_run(
+    run_dir: Path,
+    prey_types: Sequence[str],
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
+) -> dict[str, Any]:
+    """One run against each prey type: ``returns[kind]``, its ``episodes`` returns
+    (deterministic actions, the same evaluation envs for every run: ``seed``), or None
+    where it cannot play ``kind`` (an oracle against a type outside its training pool);
+    ``seen``, the types it met in training; the checkpoint it was made from."""
+    _check_prey_types(prey_types)
+    cfg, algo, path = load_policy(run_dir, checkpoint, trust_env)
+    _check_prey_run(cfg, run_dir)
+    returns: dict[str, list[float] | None] = {}
+    for kind in prey_types:
+        overrides = _prey_for(algo, cfg, kind)
+        if overrides is None:  # an oracle has no input for a type it never met
+            returns[kind] = None
+            continue
+        torch.manual_seed(seed)
+        env = eval_envs(cfg, min(episodes, 256), seed, overrides)
+        reward, _ = rollout_steps(algo, env, episodes)
+        returns[kind] = reward.sum(1).double().tolist()  # [episodes]
+    return {
+        "kind": "crossplay_run",
+        "episodes": episodes,
+        "seed": seed,
+        "checkpoint": path.name,
+        "seen": list(trained_prey(cfg)),
+        "returns": returns,
+    }
+
+
+def crossplay_table(
+    teams: Sequence[tuple[str, Sequence[dict[str, Any]]]],
+    prey_types: Sequence[str],
+    *,
+    episodes: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The crossplay matrix from each team's runs' ``crossplay_run`` results: per team and
+    prey type the mean return with a 95% t-interval over the runs' means (over one run's
+    episodes where the team has one run)."""
+    rows = []
+    for label, evals in teams:
+        seen = {kind for e in evals for kind in e["seen"]}
+        # [runs, types]; NaN where a run cannot play the type
+        per_run = np.array(
+            [
+                [
+                    math.nan if e["returns"][k] is None else np.mean(e["returns"][k])
+                    for k in prey_types
+                ]
+                for e in evals
+            ]
+        )
+        for j, kind in enumerate(prey_types):
+            playable = not np.isnan(per_run[:, j]).any()
+            if not playable:
+                mean = lo = hi = math.nan
+                unit = "seeds" if len(evals) >= 2 else "episodes"
+            elif len(evals) >= 2:
+                mean, lo, hi = t_interval(per_run[:, j])
+                unit = "seeds"
+            else:
+                mean, lo, hi = t_interval(np.array(evals[0]["returns"][kind]))
+                unit = "episodes"
+            rows.append(
+                {
+                    "team": label,
+                    "prey": kind,
+                    "seen_in_training": kind in seen,
+                    "playable": playable,
+                    "mean": mean,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                    "runs": len(evals),
+                    "episodes": episodes,
+                    "ci_over": unit,
+                }
+            )
+    return {"kind": "crossplay", "prey_types": list(prey_types), "rows": rows, "seed": seed}
+
+
 def crossplay(
     teams: Sequence[tuple[str, Sequence[Path]]],
     prey_types: Sequence[str],
@@ -153,55 +241,128 @@ def crossplay(
     _check_prey_types(prey_types)
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {episodes}")
-    rows = []
-    for label, runs in teams:
-        seen: set[str] = set()
-        per_run, all_eps = [], []
-        for run_dir in runs:
-            cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
-            _check_prey_run(cfg, run_dir)
-            seen.update(trained_prey(cfg))
-            means = []
-            for kind in prey_types:
-                overrides = _prey_for(algo, cfg, kind)
-                if overrides is None:  # an oracle has no input for a type it never met
-                    means.append(math.nan)
-                    all_eps.append(np.full(episodes, math.nan))
-                    continue
-                torch.manual_seed(seed)
-                env = eval_envs(cfg, min(episodes, 256), seed, overrides)
-                reward, _ = rollout_steps(algo, env, episodes)
-                returns = reward.sum(1).double().numpy()  # [episodes]
-                means.append(returns.mean())
-                all_eps.append(returns)
-            per_run.append(means)
-        per_run_arr = np.array(per_run)  # [runs, types]
-        for j, kind in enumerate(prey_types):
-            playable = not np.isnan(per_run_arr[:, j]).any()
-            if not playable:
-                mean = lo = hi = math.nan
-                unit = "seeds" if len(runs) >= 2 else "episodes"
-            elif len(runs) >= 2:
-                mean, lo, hi = t_interval(per_run_arr[:, j])
-                unit = "seeds"
-            else:
-                mean, lo, hi = t_interval(all_eps[j])
-                unit = "episodes"
-            rows.append(
-                {
-                    "team": label,
-                    "prey": kind,
-                    "seen_in_training": kind in seen,
-                    "playable": playable,
-                    "mean": mean,
-                    "ci_low": lo,
-                    "ci_high": hi,
-                    "runs": len(runs),
-                    "episodes": episodes,
-                    "ci_over": unit,
-                }
-            )
-    return {"kind": "crossplay", "prey_types": list(prey_types), "rows": rows, "seed": seed}
+    evals = [
+        (
+            label,
+            [
+                crossplay_run(
+                    r,
+                    prey_types,
+                    episodes=episodes,
+                    seed=seed,
+                    checkpoint=checkpoint,
+                    trust_env=trust_env,
+                )
+                for r in runs
+            ],
+        )
+        for label, runs in teams
+    ]
+    return crossplay_table(evals, prey_types, episodes=episodes, seed=seed)
+
+
+def adaptation_run(
+    run_dir: Path,
+    pool: Sequence[str],
+    switch: int,
+    *,
+    episodes: int = 256,
+    seed: int = 0,
+    checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
+) -> dict[str, Any]:
+    """One run's reward per step after each switch (``adaptation``): the curve and its
+    no-switch reference over the K steps, the K steps before, the deficit, and each
+    episode's mean reward after a switch and in the reference."""
+    cfg, algo, path = load_policy(run_dir, checkpoint, trust_env)
+    _check_prey_run(cfg, run_dir)
+    t_len = cfg.schedule.max_cycles
+    starts = [s for s in range(switch, t_len, switch) if s + switch <= t_len]
+    if not starts:
+        raise ValueError(
+            f"switch={switch} leaves no switch with {switch} steps on both sides in "
+            f"episodes of {t_len} steps; use switch <= {t_len // 2}"
+        )
+    opts = {"prey_policy": MIXTURE, "prey_pool": tuple(pool)}
+    got = {}
+    for name, k in (("switched", switch), ("reference", 0)):
+        torch.manual_seed(seed)
+        env = eval_envs(cfg, min(episodes, 256), seed, {**opts, "prey_switch": k})
+        got[name], _ = rollout_steps(algo, env, episodes)
+    idx = torch.tensor(starts)[:, None] + torch.arange(switch)[None]  # [S, K]
+    post = got["switched"][:, idx].double()  # [B, S, K]
+    ref = got["reference"][:, idx].double()
+    pre_idx = torch.tensor(starts)[:, None] - torch.arange(1, switch + 1)[None]
+    return {
+        "kind": "adaptation_run",
+        "pool": list(pool),
+        "switch": switch,
+        "episodes": episodes,
+        "seed": seed,
+        "checkpoint": path.name,
+        "pre": float(got["switched"][:, pre_idx].double().mean()),
+        "curve": post.mean((0, 1)).tolist(),  # [K]
+        "reference": ref.mean((0, 1)).tolist(),  # [K]
+        "deficit": float(ref.mean() - post.mean()),
+        "post_episodes": post.mean((1, 2)).tolist(),  # [B]
+        "reference_episodes": ref.mean((1, 2)).tolist(),  # [B]
+    }
+
+
+def adaptation_table(
+    teams: Sequence[tuple[str, Sequence[dict[str, Any]]]],
+    pool: Sequence[str],
+    switch: int,
+    *,
+    episodes: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The adaptation of every team from its runs' ``adaptation_run`` results: the mean
+    curves, and the deficit with a 95% t-interval over the runs (over one run's episodes,
+    post against reference, where the team has one run)."""
+    out_teams = []
+    for label, evals in teams:
+        curve = np.mean([e["curve"] for e in evals], 0)
+        ref = np.mean([e["reference"] for e in evals], 0)
+        if len(evals) >= 2:
+            deficit, lo, hi = t_interval(np.array([e["deficit"] for e in evals]))
+            unit = "seeds"
+        else:
+            p = np.array(evals[0]["post_episodes"])
+            q = np.array(evals[0]["reference_episodes"])
+            deficit = float(q.mean() - p.mean())
+            half = 1.96 * math.sqrt(p.var(ddof=1) / p.size + q.var(ddof=1) / q.size)
+            lo, hi, unit = deficit - half, deficit + half, "episodes"
+        out_teams.append(
+            {
+                "team": label,
+                "runs": len(evals),
+                "curve": curve.tolist(),
+                "reference": ref.tolist(),
+                "pre": float(np.mean([e["pre"] for e in evals])),
+                "deficit": deficit,
+                "ci_low": lo,
+                "ci_high": hi,
+                "ci_over": unit,
+                "recovery_steps": recovery_steps(curve, ref),
+            }
+        )
+    return {
+        "kind": "adaptation",
+        "pool": list(pool),
+        "switch": switch,
+        "episodes": episodes,
+        "seed": seed,
+        "teams": out_teams,
+    }
+
+
+def _check_adaptation(pool: Sequence[str], switch: int) -> None:
+    _check_prey_types(pool)
+    if MIXTURE in pool or len(pool) < 2 or len(set(pool)) != len(pool):
+        raise ValueError(f"pool must be two or more distinct prey types, got {list(pool)}")
+    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 1:
+        raise ValueError(f"switch must be an integer >= 1, got {switch!r}")
 
 
 def adaptation(
@@ -229,71 +390,26 @@ def adaptation(
 
     ``trust_env``: as for ``crossplay``.
     """
-    _check_prey_types(pool)
-    if MIXTURE in pool or len(pool) < 2 or len(set(pool)) != len(pool):
-        raise ValueError(f"pool must be two or more distinct prey types, got {list(pool)}")
-    if isinstance(switch, bool) or not isinstance(switch, int) or switch < 1:
-        raise ValueError(f"switch must be an integer >= 1, got {switch!r}")
-    out_teams = []
-    for label, runs in teams:
-        curves, refs, pres, deficits, post_eps, ref_eps = [], [], [], [], [], []
-        for run_dir in runs:
-            cfg, algo, _ = load_policy(run_dir, checkpoint, trust_env)
-            _check_prey_run(cfg, run_dir)
-            t_len = cfg.schedule.max_cycles
-            starts = [s for s in range(switch, t_len, switch) if s + switch <= t_len]
-            if not starts:
-                raise ValueError(
-                    f"switch={switch} leaves no switch with {switch} steps on both sides in "
-                    f"episodes of {t_len} steps; use switch <= {t_len // 2}"
+    _check_adaptation(pool, switch)
+    evals = [
+        (
+            label,
+            [
+                adaptation_run(
+                    r,
+                    pool,
+                    switch,
+                    episodes=episodes,
+                    seed=seed,
+                    checkpoint=checkpoint,
+                    trust_env=trust_env,
                 )
-            opts = {"prey_policy": MIXTURE, "prey_pool": tuple(pool)}
-            got = {}
-            for name, k in (("switched", switch), ("reference", 0)):
-                torch.manual_seed(seed)
-                env = eval_envs(cfg, min(episodes, 256), seed, {**opts, "prey_switch": k})
-                got[name], _ = rollout_steps(algo, env, episodes)
-            idx = torch.tensor(starts)[:, None] + torch.arange(switch)[None]  # [S, K]
-            post = got["switched"][:, idx].double()  # [B, S, K]
-            ref = got["reference"][:, idx].double()
-            pre_idx = torch.tensor(starts)[:, None] - torch.arange(1, switch + 1)[None]
-            pres.append(float(got["switched"][:, pre_idx].double().mean()))
-            curves.append(post.mean((0, 1)).numpy())
-            refs.append(ref.mean((0, 1)).numpy())
-            deficits.append(float(ref.mean() - post.mean()))
-            post_eps.append(post.mean((1, 2)).numpy())
-            ref_eps.append(ref.mean((1, 2)).numpy())
-        curve, ref = np.mean(curves, 0), np.mean(refs, 0)
-        if len(runs) >= 2:
-            deficit, lo, hi = t_interval(np.array(deficits))
-            unit = "seeds"
-        else:
-            p, q = post_eps[0], ref_eps[0]
-            deficit = float(q.mean() - p.mean())
-            half = 1.96 * math.sqrt(p.var(ddof=1) / p.size + q.var(ddof=1) / q.size)
-            lo, hi, unit = deficit - half, deficit + half, "episodes"
-        out_teams.append(
-            {
-                "team": label,
-                "runs": len(runs),
-                "curve": curve.tolist(),
-                "reference": ref.tolist(),
-                "pre": float(np.mean(pres)),
-                "deficit": deficit,
-                "ci_low": lo,
-                "ci_high": hi,
-                "ci_over": unit,
-                "recovery_steps": recovery_steps(curve, ref),
-            }
+                for r in runs
+            ],
         )
-    return {
-        "kind": "adaptation",
-        "pool": list(pool),
-        "switch": switch,
-        "episodes": episodes,
-        "seed": seed,
-        "teams": out_teams,
-    }
+        for label, runs in teams
+    ]
+    return adaptation_table(evals, pool, switch, episodes=episodes, seed=seed)
 
 
 def evaluate_sweep(
@@ -303,8 +419,11 @@ def evaluate_sweep(
     where ``mira report`` reads them: the crossplay of the teams trained against the
     mixture prey (``report.CROSSPLAY_TAG``) with every prey type, in
     ``SWEEP_DIR/crossplay/``, and the adaptation of those trained against the switching
-    prey (``report.ADAPTATION_TAG``) in ``SWEEP_DIR/adaptation/``. An evaluation stored
-    from the same runs and settings is kept. ``episodes``: per run and prey type (default
+    prey (``report.ADAPTATION_TAG``) in ``SWEEP_DIR/adaptation/``. Each run's own part is
+    stored in its directory first (``RUN_CROSSPLAY``, ``RUN_ADAPTATION``) and reused where
+    it was made with the same settings, so kept runs (tables and these files, no
+    checkpoints) give the same evaluations again. An evaluation stored from the same runs
+    and settings is kept. ``episodes``: per run and prey type (default
     ``SWEEP_EPISODES``; the adaptation takes at least ``ADAPTATION_EPISODES``);
     ``trust_env``: as for ``crossplay``. Returns the Markdown files written."""
     sweep_dir = Path(sweep_dir)
@@ -327,8 +446,22 @@ def evaluate_sweep(
         types = list(dict.fromkeys([*DEFAULT_PREY_POOL, *trained]))
         sources = {"trials": team_trials(teams), "episodes": episodes, "prey_types": types}
         if _stored_sources(sweep_dir, CROSSPLAY_DIR) != sources:
-            dirs = [(label, [r.run_dir for r in group]) for label, group in teams]
-            result = crossplay(dirs, types, episodes=episodes, trust_env=trust_env)
+            want: dict[str, Any] = {"episodes": episodes, "seed": 0}
+
+            def run_crossplay(run_dir: Path) -> dict[str, Any]:
+                return crossplay_run(run_dir, types, episodes=episodes, trust_env=trust_env)
+
+            evals = [
+                (
+                    label,
+                    [
+                        _run_eval(r.run_dir, RUN_CROSSPLAY, want, types, run_crossplay)
+                        for r in group
+                    ],
+                )
+                for label, group in teams
+            ]
+            result = crossplay_table(evals, types, episodes=episodes)
             out = sweep_dir / CROSSPLAY_DIR
             written.append(write_crossplay({**result, "sources": sources}, out))
     teams = tag_teams(runs, ADAPTATION_TAG)
@@ -338,14 +471,62 @@ def evaluate_sweep(
         opts = parse_options(sample.config.get("env_option", []))
         pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
         switch = int(opts.get("prey_switch", 0)) or DEFAULT_SWITCH
+        _check_adaptation(pool, switch)
         n = max(episodes, ADAPTATION_EPISODES)
         sources = {"trials": team_trials(teams), "episodes": n, "pool": pool, "switch": switch}
         if _stored_sources(sweep_dir, ADAPTATION_DIR) != sources:
-            dirs = [(label, [r.run_dir for r in group]) for label, group in teams]
-            res = adaptation(dirs, pool, switch, episodes=n, trust_env=trust_env)
+            want = {"episodes": n, "seed": 0, "pool": pool, "switch": switch}
+
+            def run_adaptation(run_dir: Path) -> dict[str, Any]:
+                return adaptation_run(run_dir, pool, switch, episodes=n, trust_env=trust_env)
+
+            evals = [
+                (
+                    label,
+                    [_run_eval(r.run_dir, RUN_ADAPTATION, want, (), run_adaptation) for r in group],
+                )
+                for label, group in teams
+            ]
+            res = adaptation_table(evals, pool, switch, episodes=n)
             out = sweep_dir / ADAPTATION_DIR
             written.append(write_adaptation({**res, "sources": sources}, out))
     return written
+
+
+def _run_eval(
+    run_dir: Path,
+    name: str,
+    want: dict[str, Any],
+    types: Sequence[str],
+    make: Callable[[Path], dict[str, Any]],
+) -> dict[str, Any]:
+    """A run's stored evaluation ``name`` where it was made with ``want``'s settings (and,
+    for a crossplay, holds every one of ``types``) from the run's newest checkpoint;
+    otherwise made by ``make`` and stored. A run with neither its evaluation nor a
+    checkpoint (a kept run without it) is an error, not a gap in the table."""
+    path = Path(run_dir) / name
+    paths = io.checkpoint_paths(run_dir)
+    newest = paths[-1].name if paths else None
+    try:
+        stored = read_json_object(path) if path.exists() else None
+    except ValueError:  # damaged: made again, if the run can
+        stored = None
+    if (
+        stored is not None
+        and all(stored.get(k) == v for k, v in want.items())
+        and all(t in stored.get("returns", {}) for t in types)
+        and (newest is None or stored.get("checkpoint") == newest)
+    ):
+        return stored
+    if newest is None:
+        raise ValueError(
+            f"run {str(run_dir)!r} has no checkpoint and no {name} made with {want}: its "
+            "evaluation cannot be made; keep a sweep's runs with their evaluations "
+            "(scripts/keep_runs.py --evaluate) while their checkpoints exist"
+        )
+    result = make(Path(run_dir))
+    io.write_json(path, {**result, "provenance": provenance()})
+    return result
 
 
 def _stored_sources(sweep_dir: Path, name: str) -> Any:

@@ -319,9 +319,13 @@ def run_and_report(
     if result.done:  # a non-stationarity sweep's crossplay and adaptation, for its report
         for path in cp.evaluate_sweep(out, trust_env=report_trust or ()):
             print(f"stored: {path}")
+        if keeper is not None:  # the runs' own evaluations, beside their kept tables
+            keeper.keep()
+            for name, why in keeper.errors.items():
+                print(f"not kept: {name}: {why}")
     if report and result.done:
         print(f"report: {build_report(out)}")
-    if not result.ok:
+    if not result.ok or (keeper is not None and keeper.errors):
         raise SystemExit(1)
 
 

@@ -1,5 +1,6 @@
 """Keep a sweep's finished runs: each run's ``episodes.csv``, ``metrics.csv``,
-``summary.json`` and ``config.json`` (without its run paths) under a results directory,
+``summary.json`` and ``config.json`` (without its run paths), and its stored crossplay
+and adaptation evaluations where it has them, under a results directory,
 without checkpoints, TensorBoard events or figures, under names made from a template.
 
 Used by ``scripts/keep_runs.py`` (after a sweep) and by ``mira sweep --keep DIR`` (as each
@@ -23,6 +24,12 @@ from mira_marl.experiments.sweep import Trial, is_finished, trial_dir
 from mira_marl.training.io import atomic_write_bytes
 
 TABLES = ("episodes.csv", "metrics.csv", "summary.json")
+#: A run's own evaluations (``mira_marl.analysis.crossplay.evaluate_sweep`` stores them in
+#: a run of a non-stationarity sweep): kept beside its tables where it has them, they
+#: give the sweep's crossplay and adaptation again without the run's checkpoints.
+RUN_CROSSPLAY = "eval_crossplay.json"
+RUN_ADAPTATION = "eval_adaptation.json"
+EVALUATIONS = (RUN_CROSSPLAY, RUN_ADAPTATION)
 #: config.json entries that name this machine's run directories.
 RUN_PATHS = ("run_dir", "resume")
 FIELD = re.compile(r"\{([^{}]+)\}")
@@ -69,7 +76,9 @@ def kept_names(trials: Sequence[Trial], template: str | None) -> dict[str, str]:
 
 def kept_files(run: Path) -> dict[str, bytes]:
     """What is kept of a finished run: its tables as they are, its config without paths."""
-    files = {name: (run / name).read_bytes() for name in TABLES if (run / name).exists()}
+    files = {
+        name: (run / name).read_bytes() for name in (*TABLES, *EVALUATIONS) if (run / name).exists()
+    }
     config = json.loads((run / "config.json").read_text())
     for key in RUN_PATHS:  # absent reads as None, its default
         config.pop(key, None)
@@ -104,7 +113,7 @@ def keep(
         if old == files:
             result["same"].append(names[t.name])
             continue
-        if old and not force:
+        if old and not force and not _adds_evaluations(old, files):
             raise ValueError(
                 f"{dst} already holds a different run (not {t.name}'s files); "
                 "pick another --name or replace it with --force"
@@ -120,6 +129,15 @@ def keep(
     return result
 
 
+def _adds_evaluations(old: dict[str, bytes], new: dict[str, bytes]) -> bool:
+    """Whether ``new`` is the kept run ``old`` with its evaluations added (kept before they
+    were made): the same files, and more only among ``EVALUATIONS``."""
+    extra = set(new) - set(old)
+    return (
+        bool(extra) and extra <= set(EVALUATIONS) and all(new.get(k) == v for k, v in old.items())
+    )
+
+
 class Keeper:
     """``mira sweep --keep OUT``: keeps each trial as it finishes. The names are checked
     when it is made (before the sweep starts); ``keep`` may be called from the sweep's
@@ -129,18 +147,18 @@ class Keeper:
     def __init__(
         self, sweep: Path, trials: Sequence[Trial], out: Path, template: str | None
     ) -> None:
-        self.sweep, self.out = Path(sweep), Path(out)
+        self.sweep, self.out, self.trials = Path(sweep), Path(out), list(trials)
         self.names = kept_names(trials, template)
         self.kept: list[str] = []
         self.errors: dict[str, str] = {}
         self._lock = threading.Lock()
 
-    def keep(self, trials: Sequence[Trial]) -> list[str]:
-        """Keep the finished ones of ``trials``, each on its own (one refused run does not
+    def keep(self, trials: Sequence[Trial] | None = None) -> list[str]:
+        """Keep the finished ones of ``trials`` (default: the sweep's), each on its own (one refused run does not
         hold back the others); returns the names newly kept."""
         new: list[str] = []
         with self._lock:
-            for t in trials:
+            for t in self.trials if trials is None else trials:
                 try:
                     result = keep(self.sweep, [t], self.out, self.names)
                 except (OSError, ValueError) as exc:

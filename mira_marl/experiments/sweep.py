@@ -402,12 +402,22 @@ def _trust_args(trial: Trial) -> list[str]:
     return ["--trust-env", trial.env] if is_factory_name(trial.env) else []
 
 
+#: Settings the sweep gives every trial's process after the trial's own (``--threads``,
+#: and progress lines for the status display): what a run's config.json holds for these
+#: is the sweep's, whatever the trial set.
+SWEEP_SET = ("system.threads", "logging.progress")
+
+
+def _sweep_tail(threads: int) -> list[str]:
+    return ["--system.threads", str(threads), "--logging.progress", "lines"]
+
+
 def trial_command(sweep_dir: Path, trial: Trial, threads: int) -> list[str]:
     """The ``mira train`` command of a trial's next attempt: a resume where a checkpoint
     exists; otherwise a fresh start (a half-made directory without one is cleared)."""
     run = trial_dir(sweep_dir, trial)
     base = [sys.executable, "-m", "mira_marl.cli", "train"]
-    tail = ["--system.threads", str(threads), "--logging.progress", "lines"]
+    tail = _sweep_tail(threads)
     if io.checkpoint_paths(run) and (run / "config.json").exists():
         return [*base, "--resume", str(run), *_trust_args(trial), *tail]
     if run.exists():
@@ -486,7 +496,7 @@ def batch_command(sweep_dir: Path, batch: SeedBatch, threads: int) -> list[str]:
             log.unlink(missing_ok=True)
             log.symlink_to(f"{batch.name}.log")
     base = [sys.executable, "-m", "mira_marl.cli", "train"]
-    tail = ["--system.threads", str(threads), "--logging.progress", "lines"]
+    tail = _sweep_tail(threads)
     if is_seed_batch_dir(run):
         try:
             common_checkpoint(run, [t.seed for t in batch.trials])
