@@ -24,7 +24,10 @@ reference). ``--against-prey RUN ...`` measures random predators against each
 learning-prey run's trained prey (its final checkpoint, deterministic actions:
 ``team_crossplay.random_against_second_team``), named ``against-prey-<RUN name>``, and
 their mean over the runs with a 95% t-interval as ``against-prey`` (the random reference
-of a setting whose prey learns: the prey the predators ended up facing).
+of a setting whose prey learns: the prey the predators ended up facing). A sweep stores
+each learning-prey run's part in the run (``eval_random_against_prey.json``, at this
+script's default episodes and seed) and ``keep_runs.py --evaluate`` keeps it, so kept
+runs without checkpoints give the reference again; other settings need the checkpoint.
 """
 
 from __future__ import annotations
@@ -37,7 +40,11 @@ from pathlib import Path
 import torch
 
 from mira_marl.analysis.stats import summarize
-from mira_marl.analysis.team_crossplay import random_against_second_team
+from mira_marl.analysis.team_crossplay import (
+    RANDOM_EPISODES,
+    RANDOM_SEED,
+    random_against_second_team,
+)
 from mira_marl.core.provenance import provenance
 from mira_marl.envs.scripted import SCRIPTED_POLICIES
 from mira_marl.experiments.profiles import nonstationary_settings
@@ -105,8 +112,8 @@ def measure(cfg: TrainConfig, episodes: int, seed: int) -> tuple[list[float], di
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=2000)
-    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--episodes", type=int, default=RANDOM_EPISODES)
+    p.add_argument("--seed", type=int, default=RANDOM_SEED)
     p.add_argument("--envs", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
     p.add_argument("--actions", default="continuous", choices=("continuous", "discrete"))
     p.add_argument("--nonstationary", action="store_true")
@@ -160,9 +167,14 @@ def main(argv: list[str] | None = None) -> dict:
             f"SE of a {CR_WINDOW}-episode mean {summary['cr_se']:.2f})"
         )
     if args.against_prey:
-        against = random_against_second_team(
-            args.against_prey, episodes=args.episodes, seed=args.seed
-        )
+        # Each run's part as the sweep stored it in the run (the same settings: reused; a
+        # kept run has no checkpoint), else made from its final checkpoint and stored.
+        try:
+            against = random_against_second_team(
+                args.against_prey, episodes=args.episodes, seed=args.seed, stored=True
+            )
+        except ValueError as e:  # not a two-team run, another game, no checkpoint
+            p.exit(2, f"random_reference: --against-prey: {e}\n")
         for row in against["runs"]:
             name = f"against-prey-{Path(row['run']).name}"
             returns = row.pop("returns")

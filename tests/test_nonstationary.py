@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -625,6 +626,25 @@ def test_random_predators_against_a_trained_prey_play_that_prey(tmp_path, monkey
     assert got["against-prey-learning"]["n"] == 64 and got["against-prey"]["runs"] == 1
     assert got["against-prey-learning"]["checkpoint"].startswith("ckpt_")
     assert (tmp_path / "ref" / "episodes-against-prey-learning.csv").exists()
+    # Each run's part is stored in the run: a copy without checkpoints (a kept run) gives
+    # the same reference; asked at other settings it has none to give, and says so.
+    from mira_marl.experiments.keep import RUN_AGAINST_PREY
+
+    kept = tmp_path / "kept" / "learning"
+    kept.mkdir(parents=True)
+    for f in run.iterdir():
+        if f.is_file():
+            shutil.copy(f, kept / f.name)
+    assert (kept / RUN_AGAINST_PREY).exists() and not list(kept.rglob("*.pt"))
+    again = ref.main(["--envs", "predator_prey", "--against-prey", str(kept), "--episodes", "64",
+                      "--out", str(tmp_path / "ref2")])  # fmt: skip
+    assert (
+        again["settings"]["against-prey-learning"]["mean"] == got["against-prey-learning"]["mean"]
+    )
+    with pytest.raises(SystemExit) as exc:
+        ref.main(["--envs", "predator_prey", "--against-prey", str(kept), "--episodes", "65",
+                  "--out", str(tmp_path / "ref3")])  # fmt: skip
+    assert exc.value.code == 2
 
     real_load = tc.load_policy
 

@@ -740,12 +740,22 @@ def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> N
     """Each mixture and switching run stored its own part of the evaluations; kept with
     its tables (keep_runs.py) and restored without checkpoints (restore_sweep.py), the
     runs give the sweep's crossplay and adaptation again, number for number."""
-    from mira_marl.experiments.keep import EVALUATIONS, RUN_ADAPTATION, RUN_CROSSPLAY
+    from mira_marl.analysis import team_crossplay as tc
+    from mira_marl.experiments.keep import (
+        EVALUATIONS,
+        RUN_ADAPTATION,
+        RUN_AGAINST_PREY,
+        RUN_CROSSPLAY,
+    )
 
     trials = sw.load_manifest(out)[1]
     for t in trials:
         run = sw.trial_dir(out, t)
-        want = {"mixture": {RUN_CROSSPLAY}, "switching": {RUN_ADAPTATION}}.get(t.tag, set())
+        want = {
+            "mixture": {RUN_CROSSPLAY},
+            "switching": {RUN_ADAPTATION},
+            "learning": {RUN_AGAINST_PREY},  # random predators against its trained prey
+        }[t.tag]
         assert {n for n in EVALUATIONS if (run / n).exists()} == want, t.name
     keep_runs, restore_sweep = load_script("keep_runs"), load_script("restore_sweep")
     kept, back = tmp_path / "kept", tmp_path / "restored"
@@ -761,6 +771,16 @@ def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> N
     )
     printed = capsys.readouterr().out
     assert f"stored: {back / 'crossplay' / 'crossplay.md'}" in printed
+    # The learning prey's random reference, read from the kept runs as from the live ones
+    # (stored there when the sweep ended; nothing is played again).
+    live = [sw.trial_dir(out, t) for t in trials if t.tag == "learning"]
+    refs = [
+        tc.random_against_second_team(runs, episodes=tc.RANDOM_EPISODES, stored=True)
+        for runs in (live, sorted(kept.glob("learning-*")))
+    ]
+    assert len(refs[1]["runs"]) == len(live) == 2
+    assert [r["returns"] for r in refs[0]["runs"]] == [r["returns"] for r in refs[1]["runs"]]
+    assert refs[0]["mean"] == refs[1]["mean"]
     for name in ("crossplay", "adaptation"):
         a = json.loads((out / name / f"{name}.json").read_text())
         b = json.loads((back / name / f"{name}.json").read_text())
@@ -781,6 +801,7 @@ def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> N
 
 def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     from mira_marl.analysis import crossplay as cp
+    from mira_marl.analysis import team_crossplay as tc
     from mira_marl.experiments.profiles import nonstationary_settings
 
     out = tmp_path / "ns"
@@ -796,6 +817,7 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     for name in ("crossplay", "adaptation"):
         assert f"holds no {name}/{name}.json; `mira sweep --resume {out}` evaluates" in text
     monkeypatch.setattr(cp, "SWEEP_EPISODES", 4)
+    monkeypatch.setattr(tc, "RANDOM_EPISODES", 16)
     main(["sweep", "--resume", str(out), "--no-report"])
     printed = capsys.readouterr().out
     assert f"stored: {out / 'crossplay' / 'crossplay.md'}" in printed

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from mira_marl.analysis import team_crossplay as tc
 from mira_marl.analysis.report import (
     ADAPTATION_DIR,
     ADAPTATION_TAG,
@@ -37,6 +38,7 @@ from mira_marl.analysis.report import (
     tag_teams,
     team_trials,
 )
+from mira_marl.analysis.run_evals import stored_run_evaluation
 from mira_marl.core.config_options import parse_options
 from mira_marl.core.provenance import provenance
 from mira_marl.envs import is_factory_name, scenario_options
@@ -428,10 +430,20 @@ def evaluate_sweep(
     ``trust_env``: as for ``crossplay``. Returns the Markdown files written."""
     sweep_dir = Path(sweep_dir)
     episodes = SWEEP_EPISODES if episodes is None else episodes
-    if not {t.tag for t in load_manifest(sweep_dir)[1]} & {CROSSPLAY_TAG, ADAPTATION_TAG}:
+    trials = load_manifest(sweep_dir)[1]
+    two_teams = any("--team_algo" in t.args() for t in trials)
+    if not {t.tag for t in trials} & {CROSSPLAY_TAG, ADAPTATION_TAG} and not two_teams:
         return []  # nothing to evaluate: the runs are not read
     runs = [r for r in load_runs(sweep_dir)[0] if not r.damage]
     written = []
+    # A run whose opponents learn (a second team): its random reference, random
+    # predators against its trained prey, stored in the run (scripts/random_reference.py
+    # --against-prey reads it from there; it needs the final checkpoint).
+    for r in runs:
+        if r.config.get("team_algo"):
+            tc.random_against_second_team(
+                [r.run_dir], episodes=tc.RANDOM_EPISODES, trust_env=trust_env, stored=True
+            )
     teams = tag_teams(runs, CROSSPLAY_TAG)
     if teams:
         # Every type of the scenario's default pool, and the types the teams trained
@@ -455,7 +467,7 @@ def evaluate_sweep(
                 (
                     label,
                     [
-                        _run_eval(r.run_dir, RUN_CROSSPLAY, want, types, run_crossplay)
+                        stored_run_evaluation(r.run_dir, RUN_CROSSPLAY, want, run_crossplay, types)
                         for r in group
                     ],
                 )
@@ -483,7 +495,10 @@ def evaluate_sweep(
             evals = [
                 (
                     label,
-                    [_run_eval(r.run_dir, RUN_ADAPTATION, want, (), run_adaptation) for r in group],
+                    [
+                        stored_run_evaluation(r.run_dir, RUN_ADAPTATION, want, run_adaptation)
+                        for r in group
+                    ],
                 )
                 for label, group in teams
             ]
@@ -491,42 +506,6 @@ def evaluate_sweep(
             out = sweep_dir / ADAPTATION_DIR
             written.append(write_adaptation({**res, "sources": sources}, out))
     return written
-
-
-def _run_eval(
-    run_dir: Path,
-    name: str,
-    want: dict[str, Any],
-    types: Sequence[str],
-    make: Callable[[Path], dict[str, Any]],
-) -> dict[str, Any]:
-    """A run's stored evaluation ``name`` where it was made with ``want``'s settings (and,
-    for a crossplay, holds every one of ``types``) from the run's newest checkpoint;
-    otherwise made by ``make`` and stored. A run with neither its evaluation nor a
-    checkpoint (a kept run without it) is an error, not a gap in the table."""
-    path = Path(run_dir) / name
-    paths = io.checkpoint_paths(run_dir)
-    newest = paths[-1].name if paths else None
-    try:
-        stored = read_json_object(path) if path.exists() else None
-    except ValueError:  # damaged: made again, if the run can
-        stored = None
-    if (
-        stored is not None
-        and all(stored.get(k) == v for k, v in want.items())
-        and all(t in stored.get("returns", {}) for t in types)
-        and (newest is None or stored.get("checkpoint") == newest)
-    ):
-        return stored
-    if newest is None:
-        raise ValueError(
-            f"run {str(run_dir)!r} has no checkpoint and no {name} made with {want}: its "
-            "evaluation cannot be made; keep a sweep's runs with their evaluations "
-            "(scripts/keep_runs.py --evaluate) while their checkpoints exist"
-        )
-    result = make(Path(run_dir))
-    io.write_json(path, {**result, "provenance": provenance()})
-    return result
 
 
 def _stored_sources(sweep_dir: Path, name: str) -> Any:

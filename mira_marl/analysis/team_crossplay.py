@@ -32,9 +32,11 @@ import torch
 
 from mira_marl.algos.base import Acting, Algorithm, act_in
 from mira_marl.analysis.report import interval_text
+from mira_marl.analysis.run_evals import stored_run_evaluation
 from mira_marl.core.config_options import parse_options
 from mira_marl.core.provenance import provenance
 from mira_marl.envs.vec_env import VecEnv
+from mira_marl.experiments.keep import RUN_AGAINST_PREY
 from mira_marl.training import io
 from mira_marl.training.config import TrainConfig
 from mira_marl.training.evaluation import RandomPolicy, eval_envs, load_policy
@@ -209,14 +211,51 @@ def team_crossplay(
     }
 
 
+#: The settings of the random reference against a learned team: those of
+#: ``scripts/random_reference.py`` (2,000 episodes, seed 12345), so that the reference a
+#: sweep stores in each learning-prey run is the one the script reports.
+RANDOM_EPISODES = 2000
+RANDOM_SEED = 12345
+
+
+def random_against_prey_run(
+    run_dir: Path,
+    *,
+    episodes: int = RANDOM_EPISODES,
+    seed: int = RANDOM_SEED,
+    checkpoint: str | None = None,
+    trust_env: Collection[str] = (),
+) -> dict[str, Any]:
+    """One run's part of ``random_against_second_team``: uniform random actions for its
+    first team against its trained second team (deterministic), ``returns`` the first
+    team's return per episode; ``game`` what the run plays (``game_of``), so runs can be
+    checked to share one without their checkpoints."""
+    if episodes < 2:
+        raise ValueError(f"episodes must be >= 2, got {episodes}")
+    cfg, algo, ckpt = load_policy(Path(run_dir), checkpoint, trust_env)
+    per_agent_team, names = two_teams(cfg, Path(run_dir))
+    env = eval_envs(cfg, min(episodes, 256), seed)
+    game = json.loads(json.dumps(game_of(cfg, env)))  # as stored: tuples read as lists
+    mask = torch.tensor([t == names[0] for t in per_agent_team])  # [N] the random team
+    torch.manual_seed(seed)
+    policy = TwoTeams(RandomPolicy(env, seed), algo, mask, env)
+    per_agent = evaluate_agents(policy, env, episodes)  # [episodes, N]
+    env.close()
+    ret = team_returns(per_agent, per_agent_team)[names[0]].double()  # [episodes]
+    return {"kind": "random_against_prey_run", "episodes": episodes, "seed": seed,
+            "checkpoint": ckpt.name, "random_team": names[0], "trained_team": names[1],
+            "game": game, "returns": ret.tolist()}  # fmt: skip
+
+
 def random_against_second_team(
     runs: Sequence[Path],
     *,
-    episodes: int = 2000,
-    seed: int = 12345,
+    episodes: int = RANDOM_EPISODES,
+    seed: int = RANDOM_SEED,
     window: int = 100,
     checkpoint: str | None = None,
     trust_env: Collection[str] = (),
+    stored: bool = False,
 ) -> dict[str, Any]:
     """Uniform random actions for the first team (the predators of a learning-prey run)
     against each run's trained second team (its prey, at the checkpoint: the final policy
@@ -224,29 +263,35 @@ def random_against_second_team(
     The first team's episode return per run (``returns``, their mean, std, n, ``cr_se``
     of a ``window``-episode mean), and over the runs the mean with a 95% t-interval. The random
     team draws from its own generator (seed ``seed``), the env from ``seed`` too, so every
-    run meets the same random play."""
+    run meets the same random play. ``stored``: read each run's part from its directory
+    where it was made with these settings from the final checkpoint (``RUN_AGAINST_PREY``,
+    what a sweep stores), else make and store it, so a kept run without checkpoints gives
+    it again."""
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {episodes}")
     if not runs:
         raise ValueError("runs: give at least one run directory of a two-team game")
     rows, game = [], None
     for run_dir in runs:
-        cfg, algo, ckpt = load_policy(Path(run_dir), checkpoint, trust_env)
-        per_agent_team, names = two_teams(cfg, Path(run_dir))
-        env = eval_envs(cfg, min(episodes, 256), seed)
-        this = game_of(cfg, env)
-        game = this if game is None else game
-        _check_same_game(game, this, run_dir, "give runs of one setting")
-        mask = torch.tensor([t == names[0] for t in per_agent_team])  # [N] the random team
-        torch.manual_seed(seed)
-        policy = TwoTeams(RandomPolicy(env, seed), algo, mask, env)
-        per_agent = evaluate_agents(policy, env, episodes)  # [episodes, N]
-        env.close()
-        ret = team_returns(per_agent, per_agent_team)[names[0]].double().numpy()  # [episodes]
+
+        def make(path: Path) -> dict[str, Any]:
+            return random_against_prey_run(
+                path, episodes=episodes, seed=seed, checkpoint=checkpoint, trust_env=trust_env
+            )
+
+        if stored and checkpoint is None:
+            want = {"kind": "random_against_prey_run", "episodes": episodes, "seed": seed}
+            part = stored_run_evaluation(Path(run_dir), RUN_AGAINST_PREY, want, make)
+        else:
+            part = make(Path(run_dir))
+        game = part["game"] if game is None else game
+        _check_same_game(game, part["game"], run_dir, "give runs of one setting")
+        ret = np.asarray(part["returns"], dtype=np.float64)  # [episodes]
         std = float(ret.std(ddof=1))
-        rows.append({"run": str(run_dir), "checkpoint": ckpt.name, "random_team": names[0],
-                     "trained_team": names[1], "n": int(ret.size), "mean": float(ret.mean()),
-                     "std": std, "cr_se": std / window**0.5, "returns": ret.tolist()})  # fmt: skip
+        rows.append({"run": str(run_dir), "checkpoint": part["checkpoint"],
+                     "random_team": part["random_team"], "trained_team": part["trained_team"],
+                     "n": int(ret.size), "mean": float(ret.mean()), "std": std,
+                     "cr_se": std / window**0.5, "returns": ret.tolist()})  # fmt: skip
     means = np.array([r["mean"] for r in rows])
     mean, lo, hi = t_interval(means)
     assert game is not None

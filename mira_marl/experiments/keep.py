@@ -1,6 +1,6 @@
 """Keep a sweep's finished runs: each run's ``episodes.csv``, ``metrics.csv``,
-``summary.json`` and ``config.json`` (without its run paths), and its stored crossplay
-and adaptation evaluations where it has them, under a results directory,
+``summary.json`` and ``config.json`` (without its run paths), and its stored crossplay,
+adaptation and random-reference evaluations where it has them, under a results directory,
 without checkpoints, TensorBoard events or figures, under names made from a template.
 
 Used by ``scripts/keep_runs.py`` (after a sweep) and by ``mira sweep --keep DIR`` (as each
@@ -29,7 +29,9 @@ TABLES = ("episodes.csv", "metrics.csv", "summary.json")
 #: give the sweep's crossplay and adaptation again without the run's checkpoints.
 RUN_CROSSPLAY = "eval_crossplay.json"
 RUN_ADAPTATION = "eval_adaptation.json"
-EVALUATIONS = (RUN_CROSSPLAY, RUN_ADAPTATION)
+#: Random predators against a learning-prey run's trained prey (its random reference).
+RUN_AGAINST_PREY = "eval_random_against_prey.json"
+EVALUATIONS = (RUN_CROSSPLAY, RUN_ADAPTATION, RUN_AGAINST_PREY)
 #: config.json entries that name this machine's run directories.
 RUN_PATHS = ("run_dir", "resume")
 FIELD = re.compile(r"\{([^{}]+)\}")
