@@ -816,6 +816,7 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     text = build_report(out, bootstrap=200).read_text()
     for name in ("crossplay", "adaptation"):
         assert f"holds no {name}/{name}.json; `mira sweep --resume {out}` evaluates" in text
+    assert "No stored random reference against the trained prey in 2 run(s)" in text
     monkeypatch.setattr(cp, "SWEEP_EPISODES", 4)
     monkeypatch.setattr(tc, "RANDOM_EPISODES", 16)
     main(["sweep", "--resume", str(out), "--no-report"])
@@ -829,7 +830,11 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     rep = path.parent
     assert "4 evaluation episodes per run and type" in text and "computed from other" not in text
     assert "## Non-stationary opponents" in text
-    assert "| algorithm | CR mixture | CR switching | CR learning | prey CR learning |" in text
+    assert (
+        "| algorithm | CR mixture | CR switching | CR learning | prey CR learning "
+        "| random vs its prey learning |" in text
+    )
+    assert "No stored random reference against the trained prey" not in text
     # Crossplay plays the default pool's types (none met in training: the suite trains
     # on the shy pool) and the trained ones; adaptation has its table and figure.
     from mira_marl.experiments.profiles import HELD_OUT, TRAIN_POOL
@@ -841,8 +846,21 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     table = list(csv.DictReader((rep / "tables" / "nonstationary.csv").read_text().splitlines()))
     assert {(r["setting"], r["team"]) for r in table} >= {
         ("learning", "prey"),
+        ("learning", "random predators"),
         ("mixture", "predators"),
     }
+    # Its value is each run's stored reference, averaged over the seeds.
+    stored = [
+        np.mean(
+            json.loads((sw.trial_dir(out, t) / "eval_random_against_prey.json").read_text())[
+                "returns"
+            ]
+        )
+        for t in sw.load_manifest(out)[1]
+        if t.tag == "learning" and t.algo == "maddpg"
+    ]
+    row = next(r for r in table if r["team"] == "random predators" and r["algo"] == "maddpg")
+    assert float(row["mean"]) == pytest.approx(float(np.mean(stored)), abs=1e-6)
     # A learning-prey run's CR is the predators' (the sum of both sides means little).
     learn = json.loads(
         (out / "trials" / "predator_prey__learning__mira-w__s0" / "summary.json").read_text()

@@ -49,6 +49,7 @@ from mira_marl.analysis.stats import (
 )
 from mira_marl.core.provenance import commit_of, provenance
 from mira_marl.envs import is_factory_name
+from mira_marl.experiments.keep import RUN_AGAINST_PREY
 from mira_marl.experiments.sweep import (
     RANDOM_REFERENCE,
     Trial,
@@ -1290,8 +1291,11 @@ def nonstationary_section(rep: Report) -> list[str]:
     ]
     header = ["algorithm"]
     for t in tags:
-        header += [f"CR {t}", f"prey CR {t}"] if t in learning else [f"CR {t}"]
+        header += (
+            [f"CR {t}", f"prey CR {t}", f"random vs its prey {t}"] if t in learning else [f"CR {t}"]
+        )
     rows, table = [], []
+    missing = []  # learning runs without their stored random reference
     for algo in dict.fromkeys(r.trial.algo for r in runs):
         cells = [algo]
         for t in tags:
@@ -1307,15 +1311,53 @@ def nonstationary_section(rep: Report) -> list[str]:
                 ]
                 cells.append(_cr_cell(prey, boot))
                 table.append({"algo": algo, "setting": t, "team": "prey", **_stats(prey, boot)})
+                # Random predators against each seed's own trained prey: the reference
+                # of what the arm's predators faced once their prey had learned.
+                against = {r.trial.name: _random_against_prey(r) for r in group}
+                missing += [name for name, v in against.items() if v is None]
+                means = [v for v in against.values() if v is not None]
+                cells.append(_cr_cell(means, boot))
+                if means:
+                    table.append({"algo": algo, "setting": t, "team": "random predators",
+                                  "against": "its trained prey", **_stats(means, boot)})  # fmt: skip
         rows.append(cells)
     cells = ["random policy"]  # the random policy in each setting (both teams random)
     for t in tags:
         ref = rep.data.references.of(next(r for r in runs if r.trial.tag == t))
         cells.append(f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)")
-        cells += ["-"] if t in learning else []
+        cells += ["-", "-"] if t in learning else []
     rows.append(cells)
     rep.add_rows("nonstationary", table)
-    return [*md, *_md_table(header, rows), ""]
+    notes = []
+    if learning:
+        notes = [
+            "",
+            "`random vs its prey`: uniform random predators against each seed's trained "
+            "prey (final checkpoint, deterministic), mean episode return per seed, then "
+            f"over seeds (`{RUN_AGAINST_PREY}` in each run, stored when the sweep is "
+            "evaluated); the `random policy` row has both teams random.",
+        ]
+        if missing:
+            notes.append(
+                f"No stored random reference against the trained prey in {len(missing)} "
+                f"run(s) ({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}): "
+                "`mira sweep --resume SWEEP_DIR` or `scripts/keep_runs.py --evaluate` "
+                "stores it while the runs' checkpoints exist."
+            )
+    return [*md, *_md_table(header, rows), *notes, ""]
+
+
+def _random_against_prey(run: RunRecord) -> float | None:
+    """The run's stored random predators' mean return against its trained prey, or None
+    where it has none (the report plays nothing itself)."""
+    path = run.run_dir / RUN_AGAINST_PREY
+    if not path.exists():
+        return None
+    try:
+        returns = read_json_object(path).get("returns")
+    except ValueError:
+        return None
+    return float(np.mean(returns)) if returns else None
 
 
 #: The non-stationarity suite's reference arm (MIRA without z: MASAC) and its upper
