@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Collection, Sequence
+from collections.abc import Callable, Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -243,23 +243,14 @@ def crossplay(
     _check_prey_types(prey_types)
     if episodes < 2:
         raise ValueError(f"episodes must be >= 2, got {episodes}")
-    evals = [
-        (
-            label,
-            [
-                crossplay_run(
-                    r,
-                    prey_types,
-                    episodes=episodes,
-                    seed=seed,
-                    checkpoint=checkpoint,
-                    trust_env=trust_env,
-                )
-                for r in runs
-            ],
-        )
-        for label, runs in teams
-    ]
+
+    def one(run_dir: Path) -> dict[str, Any]:
+        return crossplay_run(
+            run_dir, prey_types, episodes=episodes, seed=seed, checkpoint=checkpoint,
+            trust_env=trust_env,
+        )  # fmt: skip
+
+    evals = per_team(teams, one)
     return crossplay_table(evals, prey_types, episodes=episodes, seed=seed)
 
 
@@ -393,25 +384,22 @@ def adaptation(
     ``trust_env``: as for ``crossplay``.
     """
     _check_adaptation(pool, switch)
-    evals = [
-        (
-            label,
-            [
-                adaptation_run(
-                    r,
-                    pool,
-                    switch,
-                    episodes=episodes,
-                    seed=seed,
-                    checkpoint=checkpoint,
-                    trust_env=trust_env,
-                )
-                for r in runs
-            ],
-        )
-        for label, runs in teams
-    ]
+
+    def one(run_dir: Path) -> dict[str, Any]:
+        return adaptation_run(
+            run_dir, pool, switch, episodes=episodes, seed=seed, checkpoint=checkpoint,
+            trust_env=trust_env,
+        )  # fmt: skip
+
+    evals = per_team(teams, one)
     return adaptation_table(evals, pool, switch, episodes=episodes, seed=seed)
+
+
+def per_team(
+    teams: Sequence[tuple[str, Sequence[Any]]], evaluate: Callable[[Any], dict[str, Any]]
+) -> list[tuple[str, list[dict[str, Any]]]]:
+    """``evaluate`` applied to every run of every labelled team, labels kept."""
+    return [(label, [evaluate(r) for r in runs]) for label, runs in teams]
 
 
 def evaluate_sweep(
@@ -463,16 +451,12 @@ def evaluate_sweep(
             def run_crossplay(run_dir: Path) -> dict[str, Any]:
                 return crossplay_run(run_dir, types, episodes=episodes, trust_env=trust_env)
 
-            evals = [
-                (
-                    label,
-                    [
-                        stored_run_evaluation(r.run_dir, RUN_CROSSPLAY, want, run_crossplay, types)
-                        for r in group
-                    ],
-                )
-                for label, group in teams
-            ]
+            evals = per_team(
+                teams,
+                lambda r: stored_run_evaluation(
+                    r.run_dir, RUN_CROSSPLAY, want, run_crossplay, types
+                ),
+            )
             result = crossplay_table(evals, types, episodes=episodes)
             out = sweep_dir / CROSSPLAY_DIR
             written.append(write_crossplay({**result, "sources": sources}, out))
@@ -492,16 +476,10 @@ def evaluate_sweep(
             def run_adaptation(run_dir: Path) -> dict[str, Any]:
                 return adaptation_run(run_dir, pool, switch, episodes=n, trust_env=trust_env)
 
-            evals = [
-                (
-                    label,
-                    [
-                        stored_run_evaluation(r.run_dir, RUN_ADAPTATION, want, run_adaptation)
-                        for r in group
-                    ],
-                )
-                for label, group in teams
-            ]
+            evals = per_team(
+                teams,
+                lambda r: stored_run_evaluation(r.run_dir, RUN_ADAPTATION, want, run_adaptation),
+            )
             res = adaptation_table(evals, pool, switch, episodes=n)
             out = sweep_dir / ADAPTATION_DIR
             written.append(write_adaptation({**res, "sources": sources}, out))
