@@ -1039,6 +1039,61 @@ def test_sweep_keep_copies_each_trial_as_it_finishes(tmp_path):
     assert res.ok and "kept   vdn-s1" in again and keeper.kept == ["vdn-s1"]
 
 
+def test_sweep_keep_stores_each_runs_evaluations_as_it_finishes(tmp_path, monkeypatch):
+    """mira sweep --keep on a non-stationarity sweep: each finished run's own evaluations
+    (its crossplay, adaptation or random reference) are made while its checkpoint exists
+    and kept with its tables as it finishes, not only when the whole sweep ends, so a
+    sweep whose directory is lost midway keeps them; the sweep's own evaluation then
+    reuses them instead of playing again; a run whose evaluation cannot be made is kept
+    without it, named, and makes the sweep not ok."""
+    from mira_marl.analysis import crossplay as cp
+    from mira_marl.analysis import team_crossplay as tc
+    from mira_marl.cli.commands import make_keeper
+    from mira_marl.experiments.keep import RUN_ADAPTATION, RUN_AGAINST_PREY, RUN_CROSSPLAY
+    from mira_marl.experiments.profiles import nonstationary_settings
+
+    monkeypatch.setattr(cp, "SWEEP_EPISODES", 4)
+    monkeypatch.setattr(tc, "RANDOM_EPISODES", 8)
+    tiny = {**TINY, "schedule.episodes": 16, "masac.hidden": [16], "masac.batch_size": 32}
+    groups = [
+        sw.SweepGroup(["mira-w"], ["predator_prey"], [0], {**tiny, **flags}, tag=tag)
+        for tag, flags in nonstationary_settings().items()
+    ]
+    sweep, kept = tmp_path / "sweep", tmp_path / "kept"
+    lines: list[str] = []
+    keeper = make_keeper(sweep, groups, kept, "{tag}")
+    # The library's run_sweep: no evaluation at its end, only the keeper's per trial.
+    assert sw.run_sweep(sweep, groups, jobs=1, echo=lines.append, keeper=keeper).ok
+    want = {"mixture": RUN_CROSSPLAY, "switching": RUN_ADAPTATION, "learning": RUN_AGAINST_PREY}
+    for tag, name in want.items():
+        assert sorted(p.name for p in (kept / tag).iterdir()) == sorted(
+            ["config.json", "episodes.csv", "metrics.csv", "summary.json", name]
+        ), tag
+    stored = {tag: (kept / tag / name).read_bytes() for tag, name in want.items()}
+    forbid_simulation(monkeypatch)  # the sweep's evaluation reuses the runs' own
+    monkeypatch.setattr(cp, "crossplay_run", None)
+    monkeypatch.setattr(cp, "adaptation_run", None)
+    assert len(cp.evaluate_sweep(sweep)) == 2  # crossplay.md and adaptation.md
+    for tag, name in want.items():
+        assert (
+            sw.trial_dir(sweep, next(t for t in sw.expand(groups) if t.tag == tag)) / name
+        ).read_bytes() == stored[tag]
+
+    # A run whose evaluation cannot be made (here: it fails) is kept with its tables,
+    # and the keeper names it.
+    def broken(trial, run_dir):
+        raise ValueError("no checkpoint to play")
+
+    from mira_marl.experiments.keep import Keeper
+
+    other = tmp_path / "kept2"
+    keeper = Keeper(sweep, sw.expand(groups), other, "{tag}", broken)
+    assert sorted(keeper.keep()) == ["learning", "mixture", "switching"]
+    assert (other / "mixture" / "episodes.csv").exists()
+    assert set(keeper.errors) == {t.name for t in sw.expand(groups)}
+    assert "kept without its evaluations" in keeper.errors[sw.expand(groups)[0].name]
+
+
 def test_cli_sweep_keep_errors_before_anything_runs(tmp_path, capsys):
     """Bad --keep / --keep-name: one line, exit 2, no trial started."""
     base = ["sweep", "--algos", "vdn", "--envs", "predator_prey", "--seeds", "0", "1"]

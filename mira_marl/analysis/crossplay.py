@@ -44,7 +44,7 @@ from mira_marl.core.provenance import provenance
 from mira_marl.envs import is_factory_name, scenario_options
 from mira_marl.envs.scenarios.predator_prey import DEFAULT_PREY_POOL
 from mira_marl.envs.scripted import MIXTURE, SCRIPTED_POLICIES
-from mira_marl.experiments.keep import RUN_ADAPTATION, RUN_CROSSPLAY
+from mira_marl.experiments.keep import RUN_ADAPTATION, RUN_AGAINST_PREY, RUN_CROSSPLAY
 from mira_marl.experiments.sweep import load_manifest
 from mira_marl.training import io
 from mira_marl.training.evaluation import (
@@ -424,38 +424,18 @@ def evaluate_sweep(
         return []  # nothing to evaluate: the runs are not read
     runs = [r for r in load_runs(sweep_dir)[0] if not r.damage]
     written = []
-    # A run whose opponents learn (a second team): its random reference, random
-    # predators against its trained prey, stored in the run (scripts/random_reference.py
-    # --against-prey reads it from there; it needs the final checkpoint).
-    for r in runs:
+    for r in runs:  # a run whose opponents learn: its random reference, in the run
         if r.config.get("team_algo"):
-            tc.random_against_second_team(
-                [r.run_dir], episodes=tc.RANDOM_EPISODES, trust_env=trust_env, stored=True
-            )
+            stored_against_prey(r.run_dir, trust_env)
     teams = tag_teams(runs, CROSSPLAY_TAG)
     if teams:
         # Every type of the scenario's default pool, and the types the teams trained
         # against where those are others (a sweep on another pool).
-        trained = [
-            t
-            for _, group in teams
-            for r in group
-            for t in _trained(r.config["env"], r.config.get("env_option", []))
-            if t in SCRIPTED_POLICIES
-        ]
-        types = list(dict.fromkeys([*DEFAULT_PREY_POOL, *trained]))
+        types = crossplay_types([r.config for _, group in teams for r in group])
         sources = {"trials": team_trials(teams), "episodes": episodes, "prey_types": types}
         if _stored_sources(sweep_dir, CROSSPLAY_DIR) != sources:
-            want: dict[str, Any] = {"episodes": episodes, "seed": 0}
-
-            def run_crossplay(run_dir: Path) -> dict[str, Any]:
-                return crossplay_run(run_dir, types, episodes=episodes, trust_env=trust_env)
-
             evals = per_team(
-                teams,
-                lambda r: stored_run_evaluation(
-                    r.run_dir, RUN_CROSSPLAY, want, run_crossplay, types
-                ),
+                teams, lambda r: stored_crossplay(r.run_dir, types, episodes, trust_env)
             )
             result = crossplay_table(evals, types, episodes=episodes)
             out = sweep_dir / CROSSPLAY_DIR
@@ -464,26 +444,102 @@ def evaluate_sweep(
     if teams:
         # The setting's prey: every run of the tag trained with the same options.
         sample = next(r for r in runs if r.trial.tag == ADAPTATION_TAG)
-        opts = parse_options(sample.config.get("env_option", []))
-        pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
-        switch = int(opts.get("prey_switch", 0)) or DEFAULT_SWITCH
-        _check_adaptation(pool, switch)
+        pool, switch = switching_prey(sample.config)
         n = max(episodes, ADAPTATION_EPISODES)
         sources = {"trials": team_trials(teams), "episodes": n, "pool": pool, "switch": switch}
         if _stored_sources(sweep_dir, ADAPTATION_DIR) != sources:
-            want = {"episodes": n, "seed": 0, "pool": pool, "switch": switch}
-
-            def run_adaptation(run_dir: Path) -> dict[str, Any]:
-                return adaptation_run(run_dir, pool, switch, episodes=n, trust_env=trust_env)
-
             evals = per_team(
-                teams,
-                lambda r: stored_run_evaluation(r.run_dir, RUN_ADAPTATION, want, run_adaptation),
+                teams, lambda r: stored_adaptation(r.run_dir, pool, switch, n, trust_env)
             )
             res = adaptation_table(evals, pool, switch, episodes=n)
             out = sweep_dir / ADAPTATION_DIR
             written.append(write_adaptation({**res, "sources": sources}, out))
     return written
+
+
+def evaluate_run(
+    run_dir: Path,
+    tag: str,
+    *,
+    episodes: int | None = None,
+    trust_env: Collection[str] = (),
+) -> list[str]:
+    """A finished run's own part of ``evaluate_sweep``, stored in its directory, with the
+    settings ``evaluate_sweep`` gives it where the sweep's runs share their prey pool
+    (then the sweep's evaluation reuses it): the crossplay of a run of ``CROSSPLAY_TAG``,
+    the adaptation of one of ``ADAPTATION_TAG``, the random reference of one whose
+    opponents learn. ``mira sweep --keep`` calls it as each trial finishes, so a sweep
+    whose directory does not last keeps every finished run's evaluations. Returns the
+    names of the files it stored or found."""
+    episodes = SWEEP_EPISODES if episodes is None else episodes
+    run_dir = Path(run_dir)
+    config = read_json_object(run_dir / "config.json")
+    done = []
+    if config.get("team_algo"):
+        stored_against_prey(run_dir, trust_env)
+        done.append(RUN_AGAINST_PREY)
+    if tag == CROSSPLAY_TAG:
+        stored_crossplay(run_dir, crossplay_types([config]), episodes, trust_env)
+        done.append(RUN_CROSSPLAY)
+    elif tag == ADAPTATION_TAG:
+        pool, switch = switching_prey(config)
+        stored_adaptation(run_dir, pool, switch, max(episodes, ADAPTATION_EPISODES), trust_env)
+        done.append(RUN_ADAPTATION)
+    return done
+
+
+def crossplay_types(configs: Sequence[dict[str, Any]]) -> list[str]:
+    """The prey types a sweep's crossplay plays: the scenario's default pool, then the
+    scripted types the runs (their config.json) trained against, in order."""
+    trained = [
+        t
+        for c in configs
+        for t in _trained(c["env"], c.get("env_option", []))
+        if t in SCRIPTED_POLICIES
+    ]
+    return list(dict.fromkeys([*DEFAULT_PREY_POOL, *trained]))
+
+
+def switching_prey(config: dict[str, Any]) -> tuple[list[str], int]:
+    """The pool and switch interval of a switching-prey run (its config.json)."""
+    opts = parse_options(config.get("env_option", []))
+    pool = list(opts.get("prey_pool") or DEFAULT_PREY_POOL)
+    switch = int(opts.get("prey_switch", 0)) or DEFAULT_SWITCH
+    _check_adaptation(pool, switch)
+    return pool, switch
+
+
+def stored_crossplay(
+    run_dir: Path, types: Sequence[str], episodes: int, trust_env: Collection[str]
+) -> dict[str, Any]:
+    """The run's ``crossplay_run`` against ``types``, stored in it (``RUN_CROSSPLAY``)."""
+    want: dict[str, Any] = {"episodes": episodes, "seed": 0}
+
+    def make(path: Path) -> dict[str, Any]:
+        return crossplay_run(path, types, episodes=episodes, trust_env=trust_env)
+
+    return stored_run_evaluation(run_dir, RUN_CROSSPLAY, want, make, types)
+
+
+def stored_adaptation(
+    run_dir: Path, pool: Sequence[str], switch: int, episodes: int, trust_env: Collection[str]
+) -> dict[str, Any]:
+    """The run's ``adaptation_run``, stored in it (``RUN_ADAPTATION``)."""
+    want = {"episodes": episodes, "seed": 0, "pool": list(pool), "switch": switch}
+
+    def make(path: Path) -> dict[str, Any]:
+        return adaptation_run(path, pool, switch, episodes=episodes, trust_env=trust_env)
+
+    return stored_run_evaluation(run_dir, RUN_ADAPTATION, want, make)
+
+
+def stored_against_prey(run_dir: Path, trust_env: Collection[str]) -> dict[str, Any]:
+    """Random predators against the run's trained prey (its random reference, what
+    ``scripts/random_reference.py --against-prey`` reports), stored in it
+    (``RUN_AGAINST_PREY``; it needs the final checkpoint to be made)."""
+    return tc.random_against_second_team(
+        [run_dir], episodes=tc.RANDOM_EPISODES, trust_env=trust_env, stored=True
+    )
 
 
 def _stored_sources(sweep_dir: Path, name: str) -> Any:

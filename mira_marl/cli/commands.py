@@ -12,7 +12,7 @@ import shlex
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from importlib.util import find_spec
 from pathlib import Path
 
@@ -266,10 +266,16 @@ def sweep(
 
 
 def make_keeper(
-    out: Path, groups: Sequence[sw.SweepGroup], keep_to: Path | None, keep_name: str | None
+    out: Path,
+    groups: Sequence[sw.SweepGroup],
+    keep_to: Path | None,
+    keep_name: str | None,
+    trust_env: Collection[str] = (),
 ) -> Keeper | None:
     """``--keep DIR [--keep-name TEMPLATE]``: the keeper of the sweep in ``out``, its names
-    checked before anything runs (None without --keep)."""
+    checked before anything runs (None without --keep). It stores each finished run's
+    own evaluations (a non-stationarity sweep's: ``crossplay.evaluate_run``, which may
+    build the ``trust_env`` envs) before keeping it."""
     if keep_to is None:
         if keep_name is not None:
             raise ValueError(f"--keep-name {keep_name!r} needs --keep DIR (where the runs go)")
@@ -280,7 +286,11 @@ def make_keeper(
             f"--keep {keep_to} is inside the sweep directory {out}; it must be outside it, "
             "as it is meant to outlast it"
         )
-    return Keeper(out, sw.expand(groups), keep_to, keep_name)
+
+    def evaluate(trial: sw.Trial, run_dir: Path) -> None:
+        cp.evaluate_run(run_dir, trial.tag, trust_env=trust_env)
+
+    return Keeper(out, sw.expand(groups), keep_to, keep_name, evaluate)
 
 
 def run_and_report(
@@ -303,7 +313,7 @@ def run_and_report(
     sweep may build (None: the sweep is the user's own file or command line);
     ``report_trust``: those its stored evaluations (crossplay, adaptation) may build. The
     report itself builds nothing. ``keep_to``, ``keep_name``: ``--keep``, ``--keep-name``."""
-    keeper = make_keeper(out, groups, keep_to, keep_name)
+    keeper = make_keeper(out, groups, keep_to, keep_name, report_trust or ())
     result = sw.run_sweep(
         out,
         groups,

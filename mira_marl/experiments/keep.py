@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import re
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from mira_marl.experiments.sweep import Trial, is_finished, trial_dir
@@ -147,10 +147,19 @@ class Keeper:
     that name) is recorded, not raised: the sweep goes on, and says so at its end."""
 
     def __init__(
-        self, sweep: Path, trials: Sequence[Trial], out: Path, template: str | None
+        self,
+        sweep: Path,
+        trials: Sequence[Trial],
+        out: Path,
+        template: str | None,
+        evaluate: Callable[[Trial, Path], object] | None = None,
     ) -> None:
+        """``evaluate(trial, run_dir)``: stores a finished run's own evaluations in it
+        before it is kept (``crossplay.evaluate_run``: they need its checkpoints, which
+        are not kept), so they are kept with its tables."""
         self.sweep, self.out, self.trials = Path(sweep), Path(out), list(trials)
         self.names = kept_names(trials, template)
+        self.evaluate = evaluate
         self.kept: list[str] = []
         self.errors: dict[str, str] = {}
         self._lock = threading.Lock()
@@ -161,12 +170,28 @@ class Keeper:
         new: list[str] = []
         with self._lock:
             for t in self.trials if trials is None else trials:
+                unevaluated = self._evaluate(t)
                 try:
                     result = keep(self.sweep, [t], self.out, self.names)
                 except (OSError, ValueError) as exc:
                     self.errors[t.name] = str(exc)
                     continue
                 self.errors.pop(t.name, None)
+                if unevaluated:  # its tables are kept, its evaluations are not
+                    self.errors[t.name] = unevaluated
                 new += result["kept"]
             self.kept += new
         return new
+
+    def _evaluate(self, trial: Trial) -> str:
+        """Store a finished trial's evaluations in its run; why they could not be made, or
+        "" (done, or nothing to do: not finished, or kept whole already)."""
+        run = trial_dir(self.sweep, trial)
+        done = self.names[trial.name] in self.kept and trial.name not in self.errors
+        if self.evaluate is None or done or not is_finished(run):
+            return ""
+        try:
+            self.evaluate(trial, run)
+        except (OSError, ValueError) as exc:
+            return f"kept without its evaluations, which could not be made: {exc}"
+        return ""
