@@ -881,6 +881,21 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     text = build_report(out, bootstrap=200).read_text()
     line = "computed from other runs than the sweep's finished ones (crossplay/crossplay.json)"
     assert f"{line}: `mira sweep --resume {out}` computes them again" in text
+    # A run that probes z for the prey's type (MIRA's) is listed with its late mean:
+    # here the probe values are written into a run's metrics by hand.
+    assert "What z knows of the prey's type" not in text  # no run here probes z
+    run = out / "trials" / "predator_prey__mixture__maddpg__s0"
+    rows = list(csv.DictReader((run / "metrics.csv").read_text().splitlines()))
+    for i, r in enumerate(rows):  # 0.01, 0.02, ... over the rows; the report takes the late half
+        r["z/probe_gain/prey_type"] = f"{0.01 * (i + 1):.2f}"
+    with (run / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    late = [0.01 * (i + 1) for i, r in enumerate(rows) if float(r["episodes"]) >= 12]
+    text = build_report(out, bootstrap=200).read_text()
+    assert "### What z knows of the prey's type, per run" in text
+    assert f"| mixture | maddpg | 0 | {np.mean(late):+.4f} [" in text
 
 
 # ------------------------------------------------------------------------- seed batches

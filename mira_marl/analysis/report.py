@@ -534,7 +534,7 @@ def build_report(
     for env in dict.fromkeys(r.trial.env for r in data.runs):
         md += env_section(rep, env)
     md += ablation_section(rep) + cost_section(rep)
-    md += nonstationary_section(rep) + baseline_gap_section(rep)
+    md += nonstationary_section(rep) + baseline_gap_section(rep) + prey_type_probe_section(rep)
     md += crossplay_section(rep) + adaptation_section(rep)
     md += reference_note_section(rep) + unfinished_section(data.missing)
     md += provenance_lines(data.runs)
@@ -1345,6 +1345,38 @@ def nonstationary_section(rep: Report) -> list[str]:
                 "stores it while the runs' checkpoints exist."
             )
     return [*md, *_md_table(header, rows), *notes, ""]
+
+
+#: The probe target that says whether z knows which prey it faces (docs/mira.md).
+PREY_TYPE_PROBE = "z/probe_gain/prey_type"
+
+
+def prey_type_probe_section(rep: Report) -> list[str]:
+    """Per tagged MIRA run, what its z knows of the prey's hidden type: the late mean of
+    ``PREY_TYPE_PROBE`` with its 95% t-interval (the paper's claim needs z to know it)."""
+    runs = [r for r in rep.data.runs if r.trial.tag and PREY_TYPE_PROBE in _keys(r)]
+    rows, table = [], []
+    for r in runs:
+        p = late_metric_summary(r.metrics, PREY_TYPE_PROBE)
+        if p is None:
+            continue
+        ci = "" if math.isnan(p["ci_low"]) else f" [{p['ci_low']:+.4f}, {p['ci_high']:+.4f}]"
+        rows.append([r.trial.tag, r.trial.algo, str(r.trial.seed), f"{p['mean']:+.4f}{ci}",
+                     str(p["n"])])  # fmt: skip
+        table.append({"setting": r.trial.tag, "algo": r.trial.algo, "seed": r.trial.seed, **p})
+    if not rows:
+        return []
+    rep.add_rows("prey_type_probe", table)
+    md = [
+        "### What z knows of the prey's type, per run",
+        "",
+        f"`{PREY_TYPE_PROBE}`: held-out R^2 of a regressor on (o_i, z) minus on o_i alone, "
+        "for the prey's hidden type, mean over the probes of the second half of training "
+        "with a 95% t-interval over those probes (n); near 0: z holds nothing of the type "
+        "beyond what the agent sees.",
+        "",
+    ]
+    return [*md, *_md_table(["setting", "algorithm", "seed", "probe gain [95% CI]", "n"], rows), ""]
 
 
 def _random_against_prey(run: RunRecord) -> float | None:
