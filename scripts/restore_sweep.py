@@ -14,7 +14,9 @@ a sweep file); ``--name`` is the template the runs were kept under. Each trial w
 run exists gets its four files in ``SWEEP/trials/<trial>/``; the rest stay unfinished (the
 report lists them). A kept run whose config.json disagrees with its trial (algorithm,
 scenario, seed or any override) is refused, and so is an output directory that already
-holds anything: nothing is overwritten.
+holds anything: nothing is overwritten. The random policy's reference per setting is
+measured again (``sweep.store_random_reference``, the same seed and episodes as the sweep
+used, so the same numbers); a ``MODULE:FACTORY`` env is built only with ``--trust-env``.
 """
 
 from __future__ import annotations
@@ -103,6 +105,12 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     p.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
     p.add_argument("--set", nargs="*", default=[], help="key=value, as mira sweep --set")
     p.add_argument("--grid", nargs="*", default=[], help="key=v1,v2, as mira sweep --grid")
+    p.add_argument(
+        "--trust-env",
+        action="append",
+        default=[],
+        help="a MODULE:FACTORY env the random reference may build (as mira sweep's)",
+    )
     args = p.parse_args(argv)
     try:
         fixed = sw.parse_assignments(args.set, "set", as_list=False)
@@ -114,6 +122,10 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     print(f"restored ({len(result['restored'])}): {', '.join(result['restored'])}")
     if result["missing"]:
         print(f"no kept run ({len(result['missing'])}): {', '.join(result['missing'])}")
+    # The random policy's reference per setting, as a finished sweep stores it (seconds
+    # of simulation; kept runs do not hold it): what the report reads every CR against.
+    _, trials = sw.load_manifest(args.out)
+    print(f"stored: {sw.store_random_reference(args.out, trials, args.trust_env)}")
     # A non-stationarity sweep's crossplay and adaptation, from the runs' kept evaluations
     # (nothing to do for other sweeps): what mira report draws its heatmap and curves from.
     try:

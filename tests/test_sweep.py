@@ -736,11 +736,19 @@ def test_sigterm_to_a_sweep_checkpoints_its_trials_and_leaves_no_orphans(tmp_pat
     assert not any(_alive(p) for p in pids)
 
 
-def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> None:
+def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     """Each mixture and switching run stored its own part of the evaluations; kept with
     its tables (keep_runs.py) and restored without checkpoints (restore_sweep.py), the
-    runs give the sweep's crossplay and adaptation again, number for number."""
+    runs give the sweep's crossplay and adaptation again, number for number, and the
+    restored sweep measures the same random reference as the sweep stored."""
+    from mira_marl.analysis import crossplay as cp
     from mira_marl.analysis import team_crossplay as tc
+
+    # Simulation is allowed again (the random reference is measured), at the sizes the
+    # sweep's evaluations were stored with.
+    monkeypatch.undo()
+    monkeypatch.setattr(cp, "SWEEP_EPISODES", 4)
+    monkeypatch.setattr(tc, "RANDOM_EPISODES", 16)
     from mira_marl.experiments.keep import (
         EVALUATIONS,
         RUN_ADAPTATION,
@@ -771,6 +779,8 @@ def _kept_runs_give_the_same_evaluations(out: Path, tmp_path: Path, capsys) -> N
     )
     printed = capsys.readouterr().out
     assert f"stored: {back / 'crossplay' / 'crossplay.md'}" in printed
+    reference = [json.loads((d / sw.RANDOM_REFERENCE).read_text()) for d in (out, back)]
+    assert reference[0]["settings"] == reference[1]["settings"] and reference[1]["settings"]
     # The learning prey's random reference, read from the kept runs as from the live ones
     # (stored there when the sweep ended; nothing is played again).
     live = [sw.trial_dir(out, t) for t in trials if t.tag == "learning"]
@@ -872,7 +882,7 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     assert float(runs_csv["predator_prey__learning__mira-w__s0"]["cr"]) == pytest.approx(
         learn["teams"]["predators"]["convergence_reward"], abs=1e-4
     )
-    _kept_runs_give_the_same_evaluations(out, tmp_path, capsys)
+    _kept_runs_give_the_same_evaluations(out, tmp_path, capsys, monkeypatch)
     # A stored evaluation made from other runs than the finished ones is flagged.
     stored = out / "crossplay" / "crossplay.json"
     data = json.loads(stored.read_text())
