@@ -905,6 +905,10 @@ def test_report_of_a_tiny_nonstationary_sweep(tmp_path, monkeypatch, capsys):
     late = [0.01 * (i + 1) for i, r in enumerate(rows) if float(r["episodes"]) >= 12]
     text = build_report(out, bootstrap=200).read_text()
     assert "### What z knows of the prey's type, per run" in text
+    # Without its stored random reference the random row says so, not "nan".
+    (out / sw.RANDOM_REFERENCE).unlink()
+    text = build_report(out, bootstrap=200).read_text()
+    assert "| random policy | not measured | not measured | not measured | - | - |" in text
     assert f"| mixture | maddpg | 0 | {np.mean(late):+.4f} [" in text
 
 

@@ -1324,7 +1324,12 @@ def nonstationary_section(rep: Report) -> list[str]:
     cells = ["random policy"]  # the random policy in each setting (both teams random)
     for t in tags:
         ref = rep.data.references.of(next(r for r in runs if r.trial.tag == t))
-        cells.append(f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)")
+        measured = math.isfinite(ref["mean"])  # absent: the report's note says why
+        cells.append(
+            f"{_fmt(ref['mean'])} +- {_fmt(ref['cr_se'])} (standard error)"
+            if measured
+            else "not measured"
+        )
         cells += ["-", "-"] if t in learning else []
     rows.append(cells)
     rep.add_rows("nonstationary", table)
