@@ -1132,11 +1132,18 @@ def test_cli_sweep_keep_errors_before_anything_runs(tmp_path, capsys):
         (["--keep", str(tmp_path / "k"), "--keep-name", "{lr}"], "{lr} is not one of"),
         (["--keep", str(tmp_path / "k"), "--keep-name", "{algo}"], "several trials one name"),
     ):
-        with pytest.raises(SystemExit) as exc:
-            main([*base, "--out", str(tmp_path / "s"), *args])
-        err = capsys.readouterr().err
-        assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
-        assert not (tmp_path / "s").exists() and not (tmp_path / "k").exists()
+        for dry in ([], ["--dry-run"]):  # a dry run checks them too, not "valid"
+            with pytest.raises(SystemExit) as exc:
+                main([*base, "--out", str(tmp_path / "s"), *args, *dry])
+            captured = capsys.readouterr()
+            err = captured.err
+            assert exc.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+            assert "(valid)" not in captured.out
+            assert not (tmp_path / "s").exists() and not (tmp_path / "k").exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--profile", "quick", "--dry-run", "--keep-name", "{lr}",
+              "--keep", str(tmp_path / "k"), "--out", str(tmp_path / "s")])  # fmt: skip
+    assert exc.value.code == 2 and "{lr} is not one of" in capsys.readouterr().err
 
 
 def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):

@@ -244,10 +244,11 @@ def sweep(
         groups = sw.command_line_groups(file, algos, envs, seeds, fixed, swept)
         # The user's own sweep file or --envs: its factories are their choice.
         trusted = [*trust_env, *(e for g in groups for e in g.envs if is_factory_name(e))]
+    out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
     if dry_run:
+        make_keeper(out, groups, keep, keep_name)  # --keep/--keep-name checked, nothing kept
         list_trials(groups, trusted if resume is not None else None)
         return
-    out = out or Path("sweeps") / time.strftime("%Y%m%d-%H%M%S")
     run_and_report(
         out,
         groups,
@@ -383,6 +384,7 @@ def reproduce(
     groups = PROFILES[profile]()
     out = out or Path("sweeps") / f"reproduce-{profile}"
     if dry_run:
+        make_keeper(out, groups, keep, keep_name)  # --keep/--keep-name checked, nothing kept
         list_trials(groups)
         return
     if estimate:
