@@ -1218,3 +1218,71 @@ def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
     with pytest.raises(SystemExit):  # the command line: one line, exit 2
         restore_sweep.main([str(kept), str(bad), "--name", "{lr}", "--algos", "vdn",
                             "--envs", "predator_prey"])  # fmt: skip
+
+
+def test_sweep_left_cuts_a_sweep_file_to_its_trials_not_kept(tmp_path, capsys):
+    """scripts/sweep_left.py: the written file holds exactly the trials whose kept run is
+    missing (or, with --evaluated, lacks its setting's evaluation), each with its
+    original name and arguments; a grid group is cut one value at a time."""
+    sweep_left = load_script("sweep_left")
+    spec = tmp_path / "chunk.toml"
+    spec.write_text(
+        '[[group]]\ntag = "mixture"\nalgos = ["masac", "mira-w"]\nenvs = ["predator_prey"]\n'
+        'seeds = [0, 1, 2]\nset = { "schedule.episodes" = 20 }\n\n'
+        '[[group]]\nalgos = ["mira"]\nenvs = ["predator_prey"]\nseeds = [0, 1]\n'
+        'grid = { "mira.rollout_horizon" = [1, 3] }\n'
+    )
+    original = {t.name: t for t in sw.expand(sw.load_sweep_file(spec))}
+    kept, out = tmp_path / "kept", tmp_path / "left.json"
+
+    def fake_kept(name: str, *extra: str) -> None:
+        (kept / name).mkdir(parents=True, exist_ok=True)
+        for f in ("episodes.csv", "metrics.csv", "summary.json", "config.json", *extra):
+            (kept / name / f).write_text("x")
+
+    def left(*flags: str, sweep_file: Path = spec) -> list[str]:
+        argv = [str(sweep_file), str(kept), *flags, "--out", str(out)]
+        names = [t.name for t in sweep_left.main(argv)]
+        cut = sw.expand(sw.load_sweep_file(out))
+        assert [t.name for t in cut] == names
+        assert all(original[t.name] == t for t in cut)  # same names, labels, arguments
+        return names
+
+    fake_kept("predator_prey__mixture__masac__s0", "eval_crossplay.json")
+    fake_kept("predator_prey__mixture__masac__s1")  # tables, no crossplay
+    fake_kept("predator_prey__mixture__mira-w__s2", "eval_crossplay.json")
+    fake_kept("predator_prey__mira__mira.rollout_horizon=3__s1")
+    (kept / "predator_prey__mixture__masac__s2").mkdir()  # no tables: not kept
+    names = left()
+    assert sorted(set(original) - set(names)) == [
+        "predator_prey__mira__mira.rollout_horizon=3__s1",
+        "predator_prey__mixture__masac__s0",
+        "predator_prey__mixture__masac__s1",
+        "predator_prey__mixture__mira-w__s2",
+    ]
+    groups = json.loads(out.read_text())["group"]
+    assert {"algos": ["mira"], "seeds": [0], "grid": {"mira.rollout_horizon": [3]}}.items() <= {
+        k: v for g in groups for k, v in g.items() if g["algos"] == ["mira"] and g["seeds"] == [0]
+    }.items()
+    # --evaluated: a mixture run without its crossplay is not done; an untagged one is.
+    names = left("--evaluated")
+    assert "predator_prey__mixture__masac__s1" in names
+    assert "predator_prey__mixture__masac__s0" not in names
+    assert "predator_prey__mira__mira.rollout_horizon=3__s1" not in names
+    # A template: the kept names it makes, and a field some trial lacks is one line.
+    tagged = tmp_path / "tagged.toml"
+    tagged.write_text(spec.read_text().split("\n\n")[0] + "\n")
+    fake_kept("mixture-mira-w-s0", "eval_crossplay.json")
+    names = left("--name", "{tag}-{algo}-s{seed}", sweep_file=tagged)
+    assert len(names) == 5 and "predator_prey__mixture__mira-w__s0" not in names
+    with pytest.raises(SystemExit) as exc:
+        left("--name", "{tag}-{algo}-s{seed}-{mira.rollout_horizon}", sweep_file=tagged)
+    assert exc.value.code == 2
+    assert "mira.rollout_horizon" in capsys.readouterr().err
+    # Nothing left: nothing written.
+    out.unlink()
+    for name in original:
+        if not (kept / name / "summary.json").exists():
+            fake_kept(name, "eval_crossplay.json")
+    assert sweep_left.main([str(spec), str(kept), "--out", str(out)]) == []
+    assert not out.exists()

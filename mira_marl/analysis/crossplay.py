@@ -474,18 +474,27 @@ def evaluate_run(
     episodes = SWEEP_EPISODES if episodes is None else episodes
     run_dir = Path(run_dir)
     config = read_json_object(run_dir / "config.json")
-    done = []
-    if config.get("team_algo"):
+    needed = run_evaluations(tag, bool(config.get("team_algo")))
+    if RUN_AGAINST_PREY in needed:
         stored_against_prey(run_dir, trust_env)
-        done.append(RUN_AGAINST_PREY)
-    if tag == CROSSPLAY_TAG:
+    if RUN_CROSSPLAY in needed:
         stored_crossplay(run_dir, crossplay_types([config]), episodes, trust_env)
-        done.append(RUN_CROSSPLAY)
-    elif tag == ADAPTATION_TAG:
+    if RUN_ADAPTATION in needed:
         pool, switch = switching_prey(config)
         stored_adaptation(run_dir, pool, switch, max(episodes, ADAPTATION_EPISODES), trust_env)
-        done.append(RUN_ADAPTATION)
-    return done
+    return needed
+
+
+def run_evaluations(tag: str, opponents_learn: bool) -> list[str]:
+    """The evaluation files ``evaluate_run`` stores in a run of setting ``tag``: the
+    random reference where its opponents learn (a ``team_algo``), the crossplay in the
+    mixture setting, the adaptation in the switching one."""
+    needed = [RUN_AGAINST_PREY] if opponents_learn else []
+    if tag == CROSSPLAY_TAG:
+        needed.append(RUN_CROSSPLAY)
+    elif tag == ADAPTATION_TAG:
+        needed.append(RUN_ADAPTATION)
+    return needed
 
 
 def crossplay_types(configs: Sequence[dict[str, Any]]) -> list[str]:
