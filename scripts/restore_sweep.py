@@ -10,7 +10,8 @@ adaptation from the runs' kept evaluations: ``keep_runs.py --evaluate``):
     mira report RUNS/hsweep --out results/mira-literal-hsweep/report
 
 The sweep is given as ``mira sweep`` takes it (``--algos/--envs/--seeds/--set/--grid``, or
-a sweep file); ``--name`` is the template the runs were kept under. Each trial whose kept
+a sweep file), or as a ``mira reproduce`` profile (``--profile nonstationary-full``: the
+suite kept in results/nonstationary/runs, whichever chunks ran it); ``--name`` is the template the runs were kept under. Each trial whose kept
 run exists gets its four files in ``SWEEP/trials/<trial>/``; the rest stay unfinished (the
 report lists them). A kept run whose config.json disagrees with its trial (algorithm,
 scenario, seed or any override) is refused, and so is an output directory that already
@@ -30,6 +31,7 @@ from typing import Any
 from mira_marl.analysis.crossplay import evaluate_sweep
 from mira_marl.experiments import sweep as sw
 from mira_marl.experiments.keep import run_name
+from mira_marl.experiments.profiles import PROFILES
 from mira_marl.training.io import atomic_write_bytes
 
 _MISSING = object()
@@ -100,6 +102,12 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     p.add_argument("out", type=Path, help="the sweep directory to write (new or empty)")
     p.add_argument("--name", required=True, help="the template the runs were kept under")
     p.add_argument("--file", type=Path, default=None, help="a sweep file, as mira sweep takes")
+    p.add_argument(
+        "--profile",
+        default=None,
+        choices=sorted(PROFILES),
+        help="the sweep of a mira reproduce profile (instead of --file or --algos ...)",
+    )
     p.add_argument("--algos", nargs="*", default=[])
     p.add_argument("--envs", nargs="*", default=[])
     p.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
@@ -115,7 +123,17 @@ def main(argv: list[str] | None = None) -> dict[str, list]:
     try:
         fixed = sw.parse_assignments(args.set, "set", as_list=False)
         swept = sw.parse_assignments(args.grid, "grid", as_list=True)
-        groups = sw.command_line_groups(args.file, args.algos, args.envs, args.seeds, fixed, swept)
+        if args.profile is not None:
+            if args.file is not None or args.algos or args.envs or fixed or swept:
+                raise ValueError(
+                    "--profile is the whole sweep: give no --file, --algos, "
+                    "--envs, --set or --grid with it"
+                )
+            groups = PROFILES[args.profile]()
+        else:
+            groups = sw.command_line_groups(
+                args.file, args.algos, args.envs, args.seeds, fixed, swept
+            )
         result = restore(args.kept, args.out, args.name, groups)
     except ValueError as e:
         p.exit(2, f"restore_sweep: {e}\n")

@@ -1220,6 +1220,30 @@ def test_restore_sweep_rebuilds_a_sweep_from_kept_runs(tmp_path):
                             "--envs", "predator_prey"])  # fmt: skip
 
 
+def test_restore_sweep_profile_is_the_whole_suite(tmp_path, monkeypatch, capsys):
+    """restore_sweep.py --profile: the sweep is the profile's trials (a kept run of the
+    non-stationarity suite, whichever chunk ran it, goes back under its trial), and it
+    takes no other sweep options."""
+    restore_sweep = load_script("restore_sweep")
+    monkeypatch.setattr(sw, "store_random_reference", lambda *a: "(not measured here)")
+    monkeypatch.setattr(restore_sweep, "evaluate_sweep", lambda out: [])
+    kept = tmp_path / "kept"
+    src = ROOT / "results/nonstationary/runs/mixture-maddpg-s0"
+    (kept / src.name).mkdir(parents=True)
+    for p in src.iterdir():
+        (kept / src.name / p.name).write_bytes(p.read_bytes())
+    out = tmp_path / "sweep"
+    argv = [str(kept), str(out), "--name", "{tag}-{algo}-s{seed}", "--profile"]
+    res = restore_sweep.main([*argv, "nonstationary-full"])
+    profile = sw.expand(PROFILES["nonstationary-full"]())
+    assert [t.name for t in sw.load_manifest(out)[1]] == [t.name for t in profile]
+    assert res["restored"] == ["predator_prey__mixture__maddpg__s0"]
+    assert len(res["missing"]) == len(profile) - 1
+    with pytest.raises(SystemExit) as exc:
+        restore_sweep.main([*argv, "nonstationary-full", "--algos", "masac"])
+    assert exc.value.code == 2 and "--profile is the whole sweep" in capsys.readouterr().err
+
+
 def test_sweep_left_cuts_a_sweep_file_to_its_trials_not_kept(tmp_path, capsys):
     """scripts/sweep_left.py: the written file holds exactly the trials whose kept run is
     missing (or, with --evaluated, lacks its setting's evaluation), each with its
