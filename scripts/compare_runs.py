@@ -71,8 +71,9 @@ def describe(run: Path, window: int, reach: float | None = None, sigma: float = 
         "returns": returns,
     }
     if reach is not None:
-        out["reach"] = episodes_to_reach(returns, reach, sigma=sigma)
-        out["reach_or_length"] = float(len(returns) if out["reach"] is None else out["reach"])
+        reached = episodes_to_reach(returns, reach, sigma=sigma)
+        out["reach"] = reached
+        out["reach_or_length"] = float(len(returns) if reached is None else reached)
     logged = sorted({k for row in metrics for k in row if k.startswith("z/")})
     for key in logged:
         out[key] = late_metric_summary(metrics, key)
@@ -385,9 +386,9 @@ def main(argv: list[str] | None = None) -> dict:
             c["verdict"] = decision(c, args.decide)
         lines += decision_lines(comparisons, args.decide)
     if args.at:
-        at = [c for e in args.at for c in compare_at(groups, e, args.margin)]
-        lines += at_lines(at, args.margin)
-        (args.out / "comparisons_at.json").write_text(json.dumps(at, indent=2) + "\n")
+        at_episodes = [c for e in args.at for c in compare_at(groups, e, args.margin)]
+        lines += at_lines(at_episodes, args.margin)
+        (args.out / "comparisons_at.json").write_text(json.dumps(at_episodes, indent=2) + "\n")
     if args.secondary:
         secondary = compare_secondary(groups, args.margin)
         lines += secondary_lines(secondary, args.margin)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -76,7 +77,8 @@ def play(cfg, algo, transitions: int, seed: int) -> tuple[Batch, torch.Tensor | 
                 )
             )
             obs, state = out.obs, out.state
-    batch = Batch(**{k: torch.cat([getattr(r, k) for r in rows]) for k in FIELDS})
+    columns: dict[str, Any] = {k: torch.cat([getattr(r, k) for r in rows]) for k in FIELDS}
+    batch = Batch(**columns)
     return batch, (torch.cat(contacts) if contacts else None)
 
 
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         torch.manual_seed(args.seed)  # the policy's samples: the same transitions every time
         batch, contact = play(cfg, algo, args.transitions, args.seed)
         score = mambpo_errors if hasattr(algo, "rewards") else mira_errors
-        res = {"run": str(run), "checkpoint": path.name}
+        res: dict[str, Any] = {"run": str(run), "checkpoint": path.name}
         res.update(score(algo, batch, contact, args.per_entry))
         if contact is not None:
             for i, name in enumerate(algo.spec.agents):

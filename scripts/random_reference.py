@@ -36,6 +36,7 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import Literal
 
 import torch
 
@@ -57,13 +58,17 @@ SCENARIOS = ("predator_prey", "cooperative_navigation")
 CR_WINDOW = 100
 
 
-def acting_algo(actions: str) -> str:
+#: The action kinds the random policy draws from (``--actions``).
+ActionKind = Literal["continuous", "discrete"]
+
+
+def acting_algo(actions: ActionKind) -> str:
     """An algorithm that takes ``actions`` (discrete or continuous); the random policy only
     borrows its action kind."""
     return "vdn" if actions == "discrete" else "masac"
 
 
-def prey_type_settings(types: list[str], actions: str) -> dict[str, TrainConfig]:
+def prey_type_settings(types: list[str], actions: ActionKind) -> dict[str, TrainConfig]:
     """Predator-prey against each scripted prey type alone (``prey_policy=TYPE``), named
     ``predator_prey-prey-<TYPE>``: the random team's reference for a crossplay cell."""
     algo = acting_algo(actions)
@@ -75,7 +80,7 @@ def prey_type_settings(types: list[str], actions: str) -> dict[str, TrainConfig]
     }
 
 
-def settings(envs: list[str], actions: str, nonstationary: bool) -> dict[str, TrainConfig]:
+def settings(envs: list[str], actions: ActionKind, nonstationary: bool) -> dict[str, TrainConfig]:
     """Setting name -> the config it runs in. The algorithm only fixes which action kinds
     are allowed (and, for the learning prey, that the prey is a learner); the random
     policy ignores it."""

@@ -70,7 +70,8 @@ def restore(kept: Path, out: Path, template: str, groups: list[sw.SweepGroup]) -
         raise ValueError(f"{out} already holds files; restore into a new directory")
     trials = sw.expand(groups)
     names = {t.name: run_name(template, t) for t in trials}
-    plan, result = {}, {"restored": [], "missing": []}
+    plan: dict[str, dict[str, bytes]] = {}
+    result: dict[str, list[str]] = {"restored": [], "missing": []}
     for t in trials:
         src = kept / names[t.name]
         if not (src / "summary.json").is_file():

@@ -28,6 +28,7 @@ import torch
 from mira_marl.algos.base import EnvSpec
 from mira_marl.algos.coma import COMA, COMAConfig
 from mira_marl.core.buffers import ReplayBuffer
+from mira_marl.core.nn import StackedLinear
 from mira_marl.envs import make_vec_env
 
 
@@ -136,8 +137,10 @@ def main(argv: list[str] | None = None) -> dict[str, list[dict[str, float]]]:
         torch.manual_seed(args.seed)
         algo = COMA(spec, cfg)
         # A uniform actor: the critic's targets then evaluate the policy the data came from.
-        torch.nn.init.zeros_(algo.actor.layers[-1].weight)
-        torch.nn.init.zeros_(algo.actor.layers[-1].bias)
+        last = algo.actor.layers[-1]
+        assert isinstance(last, StackedLinear)
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.zeros_(last.bias)
         steps = args.episodes * env.max_cycles // args.num_envs
         buf = ReplayBuffer.for_env(env, steps * args.num_envs, seed=args.seed)
         obs, st = env.reset(seed=args.seed)

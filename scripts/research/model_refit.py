@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     model.out_norm.update(delta[:, :n_fit])
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     index = algo.spec.state_obs_index
+    if index is None:
+        raise SystemExit(f"model_refit: {cfg.env} maps no state entries to observations")
     test = slice(n_fit, None)
     out, start = [], time.perf_counter()
     report = {max(1, args.steps * q // 4) for q in range(1, 5)}

@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
             table[name][kind] = float(episode_returns(env, play, args.seed).mean())
     row_mean = {name: sum(row.values()) / len(pool) for name, row in table.items()}
     blind = max(row_mean, key=row_mean.__getitem__)
-    informed = {kind: max(table, key=lambda n, k=kind: table[n][k]) for kind in pool}
+    informed = {kind: max(table, key=lambda n: table[n][kind]) for kind in pool}
     informed_value = sum(table[informed[k]][k] for k in pool) / len(pool)
     width = max(len(k) for k in pool) + 2
     print(f"mean predator return per episode, {args.envs} episodes per cell, seed {args.seed}")

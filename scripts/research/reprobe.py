@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from mira_marl.algos.mira.algorithm import MIRA
 from mira_marl.core.buffers import ReplayBuffer
 from mira_marl.core.provenance import provenance
 from mira_marl.training import io
@@ -28,7 +29,7 @@ from mira_marl.training.metrics import t_interval
 
 def reprobe(run_dir: Path, draws: int, samples: int, seed: int = 0) -> dict:
     cfg, algo, path = load_policy(run_dir)
-    if not hasattr(algo, "diagnose") or getattr(algo, "mcfg", None) is None:
+    if not isinstance(algo, MIRA):
         raise ValueError(f"run {str(run_dir)!r} is not a MIRA run ({cfg.algo})")
     _, ck = io.load_checkpoint(run_dir, path.name)
     env = build_envs(cfg, cfg.schedule.num_envs, cfg.seed)
@@ -36,7 +37,7 @@ def reprobe(run_dir: Path, draws: int, samples: int, seed: int = 0) -> dict:
     buffer = ReplayBuffer.for_env(env, filled * env.num_envs, extra=algo.replay_extras())
     buffer.load_state_dict(ck["buffer"])
     back = algo.window_back
-    length = back + max(algo.window_length, algo.mcfg.rollout_horizon + 1)
+    length = back + max(algo.window_length, algo.horizon + 1)  # as diagnostics_request
     gen = torch.Generator().manual_seed(seed)
     per_key: dict[str, list[float]] = {}
     for d in range(draws):
