@@ -11,11 +11,12 @@ adaptation from the runs' kept evaluations: ``keep_runs.py --evaluate``):
 
 The sweep is given as ``mira sweep`` takes it (``--algos/--envs/--seeds/--set/--grid``, or
 a sweep file), or as a ``mira reproduce`` profile (``--profile nonstationary-full``: the
-suite kept in results/nonstationary/runs, whichever chunks ran it); ``--name`` is the template the runs were kept under. Each trial whose kept
-run exists gets its four files in ``SWEEP/trials/<trial>/``; the rest stay unfinished (the
-report lists them). A kept run whose config.json disagrees with its trial (algorithm,
-scenario, seed or any override) is refused, and so is an output directory that already
-holds anything: nothing is overwritten. The random policy's reference per setting is
+suite kept in results/nonstationary/runs, whichever chunks ran it); ``--name`` is the
+template the runs were kept under. Each trial whose kept run exists gets its four files in
+``SWEEP/trials/<trial>/``; the rest stay unfinished (the report lists them). A kept run
+whose config.json disagrees with its trial (algorithm, scenario, seed or any override) is
+refused, and so is an output directory that already holds anything: nothing is
+overwritten. The random policy's reference per setting is
 measured again (``sweep.store_random_reference``, the same seed and episodes as the sweep
 used, so the same numbers); a ``MODULE:FACTORY`` env is built only with ``--trust-env``.
 """

@@ -1285,9 +1285,11 @@ def test_sweep_left_cuts_a_sweep_file_to_its_trials_not_kept(tmp_path, capsys):
         "predator_prey__mixture__mira-w__s2",
     ]
     groups = json.loads(out.read_text())["group"]
-    assert {"algos": ["mira"], "seeds": [0], "grid": {"mira.rollout_horizon": [3]}}.items() <= {
-        k: v for g in groups for k, v in g.items() if g["algos"] == ["mira"] and g["seeds"] == [0]
-    }.items()
+    mira_groups = [(g["seeds"], g["grid"]) for g in groups if g["algos"] == ["mira"]]
+    assert mira_groups == [
+        ([0, 1], {"mira.rollout_horizon": [1]}),
+        ([0], {"mira.rollout_horizon": [3]}),
+    ]
     # --evaluated: a mixture run without its crossplay is not done; an untagged one is.
     names = left("--evaluated")
     assert "predator_prey__mixture__masac__s1" in names
